@@ -1,0 +1,134 @@
+//! `airloc`: a thin command line over the AirLoc crates.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use airloc_model::state::StateDict;
+use airloc_model::{
+    Gcn, GcnConfig, Geometry, GeometryConfig, NetVlad, NetVladConfig, device_from_name, parity,
+};
+use anyhow::{Context, Result, bail};
+use clap::{Parser, Subcommand, ValueEnum};
+
+#[derive(Parser)]
+#[command(
+    name = "airloc",
+    version,
+    about = "AirLoc: object-based indoor relocalization"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Compare this build against the release's outputs in a parity fixture folder.
+    Parity {
+        /// The fixture folder (default: $AIRLOC_PARITY_FIXTURES or ../shared/fixtures/parity).
+        #[arg(long)]
+        fixtures: Option<PathBuf>,
+        /// flex, ndarray or wgpu.
+        #[arg(long, default_value = "flex")]
+        device: String,
+    },
+    /// Inspect and convert checkpoints.
+    #[command(subcommand)]
+    Checkpoint(CheckpointCommand),
+}
+
+#[derive(Subcommand)]
+enum CheckpointCommand {
+    /// List the tensors and metadata of a .pth, .safetensors or .bpk file.
+    Info { file: PathBuf },
+    /// Convert a checkpoint (the release's .pth or ours) to .bpk or .safetensors with the
+    /// release's key names.
+    Convert {
+        /// Which module the file holds.
+        #[arg(long, value_enum)]
+        kind: Kind,
+        /// Input checkpoint.
+        input: PathBuf,
+        /// Output file, `.bpk` or `.safetensors`.
+        output: PathBuf,
+    },
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum Kind {
+    Netvlad,
+    Geometry,
+    Gcn,
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Parity { fixtures, device } => {
+            let dir = fixtures.unwrap_or_else(parity::default_fixtures);
+            let gpu = device == "wgpu";
+            let device = device_from_name(&device)?;
+            let checks = parity::all(&dir, &device, gpu)
+                .with_context(|| format!("parity against {}", dir.display()))?;
+            println!(
+                "{:<44} {:>12} {:>10}  result",
+                "check", "max error", "tolerance"
+            );
+            for c in &checks {
+                let verdict = if c.passed() { "ok" } else { "FAILED" };
+                println!(
+                    "{:<44} {:>12.3e} {:>10.0e}  {verdict}",
+                    c.name, c.max_error, c.tolerance
+                );
+            }
+            if checks.iter().any(|c| !c.passed()) {
+                bail!("parity failed");
+            }
+        }
+        Command::Checkpoint(CheckpointCommand::Info { file }) => {
+            let s = StateDict::load(&file)?;
+            for (k, v) in &s.metadata {
+                println!("# {k} = {v}");
+            }
+            for (k, e) in &s.tensors {
+                println!("{k}\t{:?}", e.shape);
+            }
+            println!(
+                "{} tensors, {} values",
+                s.tensors.len(),
+                s.tensors.values().map(|e| e.data.len()).sum::<usize>()
+            );
+        }
+        Command::Checkpoint(CheckpointCommand::Convert {
+            kind,
+            input,
+            output,
+        }) => {
+            let d = device_from_name("flex")?;
+            match kind {
+                Kind::Netvlad => {
+                    let (m, c) = NetVlad::load(&input, &NetVladConfig::new(), &d)?;
+                    m.save(&c, &output)?;
+                }
+                Kind::Geometry => {
+                    Geometry::load(&input, &GeometryConfig::new(), &d)?.save(&output)?
+                }
+                Kind::Gcn => {
+                    let (m, c) = Gcn::load(&input, &GcnConfig::new(), &d)?;
+                    m.save(&c, &output)?;
+                }
+            }
+            println!("wrote {}", output.display());
+        }
+    }
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    match run(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

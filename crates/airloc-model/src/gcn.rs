@@ -1,0 +1,407 @@
+//! The GCN object-encoder baseline (paper Table I, "GCN"; REFERENCE.md section 5).
+
+use burn::config::Config;
+use burn::module::{Module, Param, RunningState};
+use burn::nn::{BatchNorm, Linear};
+use burn::tensor::activation::{leaky_relu, relu, softmax};
+use burn::tensor::{Device, Tensor};
+
+use crate::nn::{l2_normalize, linear, linear_from_state, linear_to_state, tensor_from};
+use crate::state::StateDict;
+use crate::{ModelError, Result};
+
+/// Widths of the GCN encoder; defaults are the release's.
+#[derive(Config, Debug)]
+pub struct GcnConfig {
+    /// SuperPoint descriptor width.
+    #[config(default = 256)]
+    pub descriptor_dim: usize,
+    /// Points encoder widths, input first.
+    #[config(default = "vec![2, 4, 8, 16]")]
+    pub points_encoder_dims: Vec<usize>,
+    /// Width of each attention head and of the merged message.
+    #[config(default = 512)]
+    pub hidden_dim: usize,
+    /// Heads per attention block.
+    #[config(default = 4)]
+    pub nheads: usize,
+    /// Width of the object descriptor.
+    #[config(default = 2048)]
+    pub nout: usize,
+    /// Negative slope of the attention's leaky ReLU.
+    #[config(default = 0.2)]
+    pub alpha: f64,
+}
+
+/// One head: `q, k, v = relu(·)`, `adj = softmax_row(leaky_relu(q kᵀ))`, output `adj v`.
+#[derive(Module, Debug)]
+pub struct GcnHead {
+    pub tranq: Linear,
+    pub trank: Linear,
+    pub tranv: Linear,
+}
+
+/// An attention block: heads, `merge` + ReLU, `[x, m]`, two MLP layers with BatchNorm.
+#[derive(Module, Debug)]
+pub struct GcnBlock {
+    pub heads: Vec<GcnHead>,
+    pub merge: Linear,
+    pub mlp1: Linear,
+    pub bn1: BatchNorm,
+    pub mlp2: Linear,
+    pub bn2: BatchNorm,
+}
+
+/// The GCN object encoder.
+#[derive(Module, Debug)]
+pub struct Gcn {
+    /// `points_encoder.point_encoder{0,3,6}`.
+    pub points_linear: Vec<Linear>,
+    /// `points_encoder.point_encoder{1,4}`.
+    pub points_bn: Vec<BatchNorm>,
+    pub atten1: GcnBlock,
+    pub atten2: GcnBlock,
+    pub tran1: Linear,
+    pub feature_encoder1: Linear,
+    pub feature_encoder2: Linear,
+    pub feature_encoder3: Linear,
+    pub location_encoder1: Linear,
+    pub location_encoder2: Linear,
+    pub alpha: f64,
+}
+
+fn batch_norm(gamma: Tensor<1>, beta: Tensor<1>, mean: Tensor<1>, var: Tensor<1>) -> BatchNorm {
+    BatchNorm {
+        gamma: Param::from_tensor(gamma),
+        beta: Param::from_tensor(beta),
+        training: Param::from_bool(true),
+        running_mean: RunningState::new(mean),
+        running_var: RunningState::new(var),
+        momentum: 0.1,
+        epsilon: 1e-5,
+    }
+}
+
+fn bn_from_state(s: &StateDict, prefix: &str, n: usize, device: &Device) -> Result<BatchNorm> {
+    let t = |k: &str| s.tensor(&format!("{prefix}.{k}"), [n], device);
+    Ok(batch_norm(
+        t("weight")?,
+        t("bias")?,
+        t("running_mean")?,
+        t("running_var")?,
+    ))
+}
+
+fn bn_to_state(s: &mut StateDict, prefix: &str, bn: &BatchNorm) {
+    s.insert(format!("{prefix}.weight"), bn.gamma.val());
+    s.insert(format!("{prefix}.bias"), bn.beta.val());
+    s.insert(format!("{prefix}.running_mean"), bn.running_mean.value());
+    s.insert(format!("{prefix}.running_var"), bn.running_var.value());
+    // torch keeps a 0-d counter; strict loading wants the key, its value is not used in eval.
+    s.tensors.insert(
+        format!("{prefix}.num_batches_tracked"),
+        crate::state::Entry {
+            shape: vec![],
+            data: vec![0.0],
+        },
+    );
+}
+
+fn fresh_bn(n: usize, device: &Device) -> BatchNorm {
+    batch_norm(
+        Tensor::ones([n], device),
+        Tensor::zeros([n], device),
+        Tensor::zeros([n], device),
+        Tensor::ones([n], device),
+    )
+}
+
+impl GcnConfig {
+    fn check(&self) -> Result<()> {
+        if self.points_encoder_dims.len() != 4 || self.points_encoder_dims[0] != 2 {
+            return Err(ModelError::Input(format!(
+                "GCN points_encoder_dims must be [2, a, b, c], found {:?}",
+                self.points_encoder_dims
+            )));
+        }
+        Ok(())
+    }
+
+    fn width(&self) -> usize {
+        self.descriptor_dim + self.points_encoder_dims[3]
+    }
+
+    /// A freshly initialised encoder.
+    pub fn init(&self, device: &Device) -> Result<Gcn> {
+        self.check()?;
+        let p = &self.points_encoder_dims;
+        let (w, hd) = (self.width(), self.hidden_dim);
+        let block = || GcnBlock {
+            heads: (0..self.nheads)
+                .map(|_| GcnHead {
+                    tranq: linear(w, hd, true, device),
+                    trank: linear(w, hd, true, device),
+                    tranv: linear(w, hd, true, device),
+                })
+                .collect(),
+            merge: linear(self.nheads * hd, hd, true, device),
+            mlp1: linear(w + hd, w + hd, true, device),
+            bn1: fresh_bn(w + hd, device),
+            mlp2: linear(w + hd, w, true, device),
+            bn2: fresh_bn(w, device),
+        };
+        Ok(Gcn {
+            points_linear: p
+                .windows(2)
+                .map(|d| linear(d[0], d[1], true, device))
+                .collect(),
+            points_bn: vec![fresh_bn(p[1], device), fresh_bn(p[2], device)],
+            atten1: block(),
+            atten2: block(),
+            tran1: linear(w, w, true, device),
+            feature_encoder1: linear(w, w, true, device),
+            feature_encoder2: linear(w, self.nout, true, device),
+            feature_encoder3: linear(self.nout, self.nout, true, device),
+            location_encoder1: linear(w, w, true, device),
+            location_encoder2: linear(w, self.nout, true, device),
+            alpha: self.alpha,
+        })
+    }
+
+    /// Build from the release's keys, BatchNorm running statistics included.
+    pub fn init_from_state(&self, state: &StateDict, device: &Device) -> Result<Gcn> {
+        self.check()?;
+        let p = &self.points_encoder_dims;
+        let (w, hd) = (self.width(), self.hidden_dim);
+        let pe = state.scope("points_encoder");
+        let points_linear = [0, 3, 6]
+            .iter()
+            .zip(p.windows(2))
+            .map(|(k, d)| {
+                linear_from_state(&pe, &format!("point_encoder{k}"), d[0], d[1], true, device)
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let points_bn = vec![
+            bn_from_state(&pe, "point_encoder1", p[1], device)?,
+            bn_from_state(&pe, "point_encoder4", p[2], device)?,
+        ];
+        let gcn = state.scope("gcn");
+        let block = |name: &str| -> Result<GcnBlock> {
+            let b = gcn.scope(name);
+            let heads = (0..self.nheads)
+                .map(|k| {
+                    let h = b.scope(&format!("attention_{k}"));
+                    Ok(GcnHead {
+                        tranq: linear_from_state(&h, "tranq", w, hd, true, device)?,
+                        trank: linear_from_state(&h, "trank", w, hd, true, device)?,
+                        tranv: linear_from_state(&h, "tranv", w, hd, true, device)?,
+                    })
+                })
+                .collect::<Result<Vec<_>>>()?;
+            Ok(GcnBlock {
+                heads,
+                merge: linear_from_state(&b, "merge", self.nheads * hd, hd, true, device)?,
+                mlp1: linear_from_state(&b, "mlp1", w + hd, w + hd, true, device)?,
+                bn1: bn_from_state(&b, "bn1", w + hd, device)?,
+                mlp2: linear_from_state(&b, "mlp2", w + hd, w, true, device)?,
+                bn2: bn_from_state(&b, "bn2", w, device)?,
+            })
+        };
+        let sp = gcn.scope("sparsification");
+        Ok(Gcn {
+            points_linear,
+            points_bn,
+            atten1: block("atten1")?,
+            atten2: block("atten2")?,
+            tran1: linear_from_state(&gcn, "tran1", w, w, true, device)?,
+            feature_encoder1: linear_from_state(&sp, "feature_encoder1", w, w, true, device)?,
+            feature_encoder2: linear_from_state(
+                &sp,
+                "feature_encoder2",
+                w,
+                self.nout,
+                true,
+                device,
+            )?,
+            feature_encoder3: linear_from_state(
+                &sp,
+                "feature_encoder3",
+                self.nout,
+                self.nout,
+                true,
+                device,
+            )?,
+            location_encoder1: linear_from_state(&sp, "location_encoder1", w, w, true, device)?,
+            location_encoder2: linear_from_state(
+                &sp,
+                "location_encoder2",
+                w,
+                self.nout,
+                true,
+                device,
+            )?,
+            alpha: self.alpha,
+        })
+    }
+}
+
+/// BatchNorm over the channel axis of `[B, N, C]` points.
+fn bn_points(bn: &BatchNorm, x: Tensor<3>) -> Tensor<3> {
+    let [b, n, c] = x.dims();
+    bn.forward(x.reshape([b * n, c])).reshape([b, n, c])
+}
+
+impl GcnBlock {
+    fn forward(&self, x: Tensor<3>, key_bias: Tensor<3>, alpha: f64) -> Tensor<3> {
+        let messages = self
+            .heads
+            .iter()
+            .map(|h| {
+                let q = relu(h.tranq.forward(x.clone()));
+                let k = relu(h.trank.forward(x.clone()));
+                let v = relu(h.tranv.forward(x.clone()));
+                let logits = leaky_relu(q.matmul(k.swap_dims(1, 2)), alpha) + key_bias.clone();
+                softmax(logits, 2).matmul(v)
+            })
+            .collect();
+        let m = relu(self.merge.forward(Tensor::cat(messages, 2)));
+        let x = Tensor::cat(vec![x, m], 2);
+        let x = relu(bn_points(&self.bn1, self.mlp1.forward(x)));
+        relu(bn_points(&self.bn2, self.mlp2.forward(x)))
+    }
+
+    fn to_state(&self, s: &mut StateDict, prefix: &str) {
+        for (k, h) in self.heads.iter().enumerate() {
+            linear_to_state(s, &format!("{prefix}.attention_{k}.tranq"), &h.tranq);
+            linear_to_state(s, &format!("{prefix}.attention_{k}.trank"), &h.trank);
+            linear_to_state(s, &format!("{prefix}.attention_{k}.tranv"), &h.tranv);
+        }
+        linear_to_state(s, &format!("{prefix}.merge"), &self.merge);
+        linear_to_state(s, &format!("{prefix}.mlp1"), &self.mlp1);
+        bn_to_state(s, &format!("{prefix}.bn1"), &self.bn1);
+        linear_to_state(s, &format!("{prefix}.mlp2"), &self.mlp2);
+        bn_to_state(s, &format!("{prefix}.bn2"), &self.bn2);
+    }
+}
+
+impl Gcn {
+    /// Width of the object descriptor.
+    pub fn output_dim(&self) -> usize {
+        self.feature_encoder3.weight.dims()[1]
+    }
+
+    /// Descriptor width expected at the input.
+    pub fn descriptor_dim(&self) -> usize {
+        self.tran1.weight.dims()[0] - self.points_linear[2].weight.dims()[1]
+    }
+
+    /// Object descriptors of a padded batch: positions `[B, N, 2]`, descriptors `[B, N, 256]`,
+    /// `mask` `[B, N]` (1 for a real keypoint). Returns `[B, nout]`, unit rows.
+    pub fn forward(&self, points: Tensor<3>, descs: Tensor<3>, mask: Tensor<2>) -> Tensor<2> {
+        let [b, n, _] = points.dims();
+        let mut p = points.reshape([b * n, 2]);
+        for (i, layer) in self.points_linear.iter().enumerate() {
+            p = layer.forward(p);
+            if let Some(bn) = self.points_bn.get(i) {
+                p = relu(bn.forward(p));
+            }
+        }
+        let p = l2_normalize(p, 1);
+        let [_, pw] = p.dims();
+        let x = Tensor::cat(vec![descs, p.reshape([b, n, pw])], 2);
+        // Padded keypoints are never attended to: a large negative bias on their columns.
+        let key_bias = (mask.clone() - 1.0).mul_scalar(1e9).unsqueeze_dim::<3>(1);
+        let x = self.atten1.forward(x, key_bias.clone(), self.alpha);
+        let x = self.atten2.forward(x, key_bias, self.alpha);
+        let x = relu(self.tran1.forward(x));
+        let d = relu(
+            self.feature_encoder2
+                .forward(relu(self.feature_encoder1.forward(x.clone()))),
+        );
+        let l = relu(
+            self.location_encoder2
+                .forward(relu(self.location_encoder1.forward(x))),
+        );
+        let pooled = (l * d * mask.unsqueeze_dim::<3>(2))
+            .sum_dim(1)
+            .reshape([b, self.output_dim()]);
+        l2_normalize(self.feature_encoder3.forward(pooled), 1)
+    }
+
+    /// Encode many objects, each `(positions N x 2, descriptors N x D)` row-major, `N >= 1`.
+    pub fn encode(&self, objects: &[(&[f32], &[f32])], device: &Device) -> Result<Tensor<2>> {
+        let d = self.descriptor_dim();
+        for (i, (p, x)) in objects.iter().enumerate() {
+            if p.is_empty() || p.len() % 2 != 0 || x.len() != p.len() / 2 * d {
+                return Err(ModelError::Input(format!(
+                    "object {i}: expected N x 2 positions and N x {d} descriptors with N >= 1, found {} and {} values",
+                    p.len(),
+                    x.len()
+                )));
+            }
+        }
+        if objects.is_empty() {
+            return Ok(Tensor::zeros([0, self.output_dim()], device));
+        }
+        let mut order: Vec<usize> = (0..objects.len()).collect();
+        order.sort_by_key(|&i| objects[i].0.len());
+        let mut parts = Vec::new();
+        for chunk in order.chunks(64) {
+            let n = chunk
+                .iter()
+                .map(|&i| objects[i].0.len() / 2)
+                .max()
+                .unwrap_or(1);
+            let c = chunk.len();
+            let (mut pts, mut ds, mut mask) =
+                (vec![0.0; c * n * 2], vec![0.0; c * n * d], vec![0.0; c * n]);
+            for (row, &i) in chunk.iter().enumerate() {
+                let (p, x) = objects[i];
+                pts[row * n * 2..row * n * 2 + p.len()].copy_from_slice(p);
+                ds[row * n * d..row * n * d + x.len()].copy_from_slice(x);
+                mask[row * n..row * n + p.len() / 2].fill(1.0);
+            }
+            parts.push(self.forward(
+                tensor_from(pts, [c, n, 2], device),
+                tensor_from(ds, [c, n, d], device),
+                tensor_from(mask, [c, n], device),
+            ));
+        }
+        let sorted = Tensor::cat(parts, 0);
+        let mut inverse = vec![0i64; order.len()];
+        for (pos, &i) in order.iter().enumerate() {
+            inverse[i] = pos as i64;
+        }
+        Ok(sorted.select(
+            0,
+            Tensor::<1, burn::tensor::Int>::from_data(
+                burn::tensor::TensorData::new(inverse, [order.len()]),
+                device,
+            ),
+        ))
+    }
+
+    /// The release's keys.
+    pub fn to_state(&self) -> StateDict {
+        let mut s = StateDict::default();
+        for (k, l) in [0, 3, 6].iter().zip(&self.points_linear) {
+            linear_to_state(&mut s, &format!("points_encoder.point_encoder{k}"), l);
+        }
+        for (k, bn) in [1, 4].iter().zip(&self.points_bn) {
+            bn_to_state(&mut s, &format!("points_encoder.point_encoder{k}"), bn);
+        }
+        self.atten1.to_state(&mut s, "gcn.atten1");
+        self.atten2.to_state(&mut s, "gcn.atten2");
+        linear_to_state(&mut s, "gcn.tran1", &self.tran1);
+        for (name, l) in [
+            ("feature_encoder1", &self.feature_encoder1),
+            ("feature_encoder2", &self.feature_encoder2),
+            ("feature_encoder3", &self.feature_encoder3),
+            ("location_encoder1", &self.location_encoder1),
+            ("location_encoder2", &self.location_encoder2),
+        ] {
+            linear_to_state(&mut s, &format!("gcn.sparsification.{name}"), l);
+        }
+        s
+    }
+}

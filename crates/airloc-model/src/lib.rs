@@ -1,0 +1,43 @@
+//! AirLoc's networks (Aryan et al., 2023) in burn, with the release's checkpoints.
+//!
+//! - [`netvlad`]: the appearance object encoder (NetVLAD over SuperPoint descriptors);
+//! - [`features`]: the 12 geometric features of an object;
+//! - [`geometry`]: the geometry module, a graph attention network over object differences;
+//! - [`gcn`]: the GCN object-encoder baseline;
+//! - [`loss`]: the room-matching loss;
+//! - [`state`]: reading `.pth`, safetensors and burnpack checkpoints, and writing the last two.
+//!
+//! Every module takes a [`burn::tensor::Device`]; nothing assumes a backend.
+
+pub mod checkpoint;
+pub mod error;
+pub mod features;
+pub mod gcn;
+pub mod geometry;
+pub mod loss;
+pub mod netvlad;
+pub mod nn;
+pub mod parity;
+pub mod state;
+
+pub use error::{ModelError, Result};
+pub use features::geometric_features;
+pub use gcn::{Gcn, GcnConfig};
+pub use geometry::{Geometry, GeometryConfig};
+pub use netvlad::{NetVlad, NetVladConfig};
+pub use state::StateDict;
+
+pub use burn::tensor::Device;
+
+/// Parse a device name: `flex` (default), `ndarray`, `wgpu`.
+pub fn device_from_name(name: &str) -> Result<Device> {
+    match name {
+        "flex" | "cpu" => Ok(Device::flex()),
+        #[allow(deprecated)]
+        "ndarray" => Ok(Device::ndarray()),
+        "wgpu" => Ok(Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)),
+        other => Err(ModelError::Input(format!(
+            "unknown device `{other}`: expected flex, ndarray or wgpu"
+        ))),
+    }
+}

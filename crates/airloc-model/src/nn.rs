@@ -1,0 +1,69 @@
+//! Small building blocks shared by the modules, each matching one torch function exactly.
+
+use burn::module::Param;
+use burn::nn::{Linear, LinearConfig};
+use burn::tensor::{Device, Tensor, TensorData};
+
+use crate::Result;
+use crate::state::StateDict;
+
+/// `torch.nn.functional.normalize(x, p=2, dim)`: `x / max(|x|, 1e-12)`.
+pub fn l2_normalize<const D: usize>(x: Tensor<D>, dim: usize) -> Tensor<D> {
+    let norm = x.clone().square().sum_dim(dim).sqrt().clamp_min(1e-12);
+    x.div(norm)
+}
+
+/// Build a burn `Linear` from torch keys `<prefix>.weight` `[out, in]` and `<prefix>.bias`.
+pub fn linear_from_state(
+    state: &StateDict,
+    prefix: &str,
+    d_in: usize,
+    d_out: usize,
+    bias: bool,
+    device: &Device,
+) -> Result<Linear> {
+    let weight = state.linear_weight(&format!("{prefix}.weight"), d_in, d_out, device)?;
+    let bias = if bias {
+        Some(Param::from_tensor(state.tensor(
+            &format!("{prefix}.bias"),
+            [d_out],
+            device,
+        )?))
+    } else {
+        None
+    };
+    Ok(Linear {
+        weight: Param::from_tensor(weight),
+        bias,
+    })
+}
+
+/// Write a burn `Linear` under torch keys.
+pub fn linear_to_state(state: &mut StateDict, prefix: &str, linear: &Linear) {
+    state.insert_linear_weight(format!("{prefix}.weight"), linear.weight.val());
+    if let Some(b) = &linear.bias {
+        state.insert(format!("{prefix}.bias"), b.val());
+    }
+}
+
+/// A fresh `Linear` with torch's default initialisation bounds.
+pub fn linear(d_in: usize, d_out: usize, bias: bool, device: &Device) -> Linear {
+    LinearConfig::new(d_in, d_out).with_bias(bias).init(device)
+}
+
+/// Row-major f32 data as a tensor.
+pub fn tensor_from<const D: usize>(
+    data: Vec<f32>,
+    shape: [usize; D],
+    device: &Device,
+) -> Tensor<D> {
+    Tensor::from_data(TensorData::new(data, shape), device)
+}
+
+/// Read a tensor back as row-major f32.
+pub fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data()
+        .convert::<f32>()
+        .try_to_vec::<f32>()
+        .unwrap_or_default()
+}

@@ -1,0 +1,431 @@
+//! A flat map of named f32 tensors: what every checkpoint format reads into and writes from.
+//!
+//! The release's `.pth` files, our safetensors exports and our burnpack checkpoints all become a
+//! [`StateDict`] keyed by the release's names (without the DataParallel `module.` prefix); each
+//! module builds itself from one with shape checks that name the offending key.
+
+use std::collections::BTreeMap;
+use std::fs;
+use std::path::{Path, PathBuf};
+
+use burn::tensor::{Device, Tensor, TensorData};
+
+use crate::error::{ModelError, Result};
+
+/// Checkpoint formats this crate reads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Format {
+    /// `torch.save` (zip or legacy), as the release writes.
+    Pytorch,
+    /// safetensors, as `airloc` exports for the release.
+    Safetensors,
+    /// burnpack, the project's own checkpoints.
+    Burnpack,
+}
+
+impl Format {
+    /// Tell the format from the file's first bytes (not its name).
+    pub fn sniff(path: &Path) -> Result<Format> {
+        use std::io::Read;
+        let mut head = [0u8; 16];
+        let mut file = fs::File::open(path).map_err(|e| ModelError::io(path, e))?;
+        let n = file.read(&mut head).map_err(|e| ModelError::io(path, e))?;
+        let head = &head[..n];
+        if head.starts_with(b"BURN") || head.starts_with(&[0x4E, 0x52, 0x55, 0x42]) {
+            return Ok(Format::Burnpack);
+        }
+        // zip archives (torch >= 1.6) or a legacy pickle (protocol 2 starts with 0x80 0x02).
+        if head.starts_with(b"PK") || head.first() == Some(&0x80) {
+            return Ok(Format::Pytorch);
+        }
+        // safetensors: u64 header length, then a JSON object.
+        if n >= 9 && head[8] == b'{' {
+            return Ok(Format::Safetensors);
+        }
+        Err(ModelError::Format {
+            path: path.to_path_buf(),
+            message: "not a checkpoint: expected a torch .pth, a safetensors or a burnpack file"
+                .into(),
+        })
+    }
+}
+
+/// One tensor of a checkpoint, row-major f32.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Entry {
+    pub shape: Vec<usize>,
+    pub data: Vec<f32>,
+}
+
+/// Named tensors plus string metadata, and the file they came from (for error messages).
+#[derive(Debug, Clone, Default)]
+pub struct StateDict {
+    pub source: PathBuf,
+    /// Prefix of this view's keys in the file (set by [`StateDict::scope`]), for messages.
+    pub prefix: String,
+    pub tensors: BTreeMap<String, Entry>,
+    pub metadata: BTreeMap<String, String>,
+}
+
+impl StateDict {
+    /// An empty dict that will name `source` in its errors.
+    pub fn new(source: impl Into<PathBuf>) -> Self {
+        Self {
+            source: source.into(),
+            ..Default::default()
+        }
+    }
+
+    /// Read any supported checkpoint; a leading `module.` (DataParallel) is dropped from keys.
+    pub fn load(path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref();
+        if !path.is_file() {
+            return Err(ModelError::io(
+                path,
+                std::io::Error::new(std::io::ErrorKind::NotFound, "no such file"),
+            ));
+        }
+        let mut dict = match Format::sniff(path)? {
+            Format::Pytorch => Self::read_pytorch(path)?,
+            Format::Safetensors => Self::read_safetensors(path)?,
+            Format::Burnpack => Self::read_burnpack(path)?,
+        };
+        dict.strip_prefix("module.");
+        Ok(dict)
+    }
+
+    fn read_pytorch(path: &Path) -> Result<Self> {
+        let reader = pytorch_reader::PytorchReader::new(path).map_err(|e| ModelError::Format {
+            path: path.to_path_buf(),
+            message: format!("cannot read as a torch checkpoint: {e}"),
+        })?;
+        let mut dict = Self::new(path);
+        for (name, tensor) in reader.into_tensors() {
+            let bytes = tensor.read().map_err(|e| ModelError::io(path, e))?;
+            let data = match tensor.dtype() {
+                pytorch_reader::DType::F32 => bytes
+                    .chunks_exact(4)
+                    .map(|b| f32::from_ne_bytes([b[0], b[1], b[2], b[3]]))
+                    .collect(),
+                pytorch_reader::DType::F64 => bytes
+                    .chunks_exact(8)
+                    .map(|b| f64::from_ne_bytes(b.try_into().unwrap_or([0; 8])) as f32)
+                    .collect(),
+                pytorch_reader::DType::I64 => bytes
+                    .chunks_exact(8)
+                    .map(|b| i64::from_ne_bytes(b.try_into().unwrap_or([0; 8])) as f32)
+                    .collect(),
+                other => {
+                    return Err(ModelError::Format {
+                        path: path.to_path_buf(),
+                        message: format!("tensor `{name}` has dtype {other:?}; expected f32"),
+                    });
+                }
+            };
+            dict.tensors.insert(
+                name,
+                Entry {
+                    shape: tensor.shape().to_vec(),
+                    data,
+                },
+            );
+        }
+        Ok(dict)
+    }
+
+    fn read_safetensors(path: &Path) -> Result<Self> {
+        let bytes = fs::read(path).map_err(|e| ModelError::io(path, e))?;
+        let bad = |message: String| ModelError::Format {
+            path: path.to_path_buf(),
+            message,
+        };
+        let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
+            .map_err(|e| bad(format!("cannot read as safetensors: {e}")))?;
+        let st = safetensors::SafeTensors::deserialize(&bytes)
+            .map_err(|e| bad(format!("cannot read as safetensors: {e}")))?;
+        let mut dict = Self::new(path);
+        if let Some(m) = meta.metadata() {
+            dict.metadata = m.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+        }
+        for (name, view) in st.tensors() {
+            let data = decode_le(view.dtype(), view.data()).ok_or_else(|| {
+                bad(format!(
+                    "tensor `{name}` has dtype {:?}; expected f32",
+                    view.dtype()
+                ))
+            })?;
+            dict.tensors.insert(
+                name,
+                Entry {
+                    shape: view.shape().to_vec(),
+                    data,
+                },
+            );
+        }
+        Ok(dict)
+    }
+
+    fn read_burnpack(path: &Path) -> Result<Self> {
+        let bad = |message: String| ModelError::Format {
+            path: path.to_path_buf(),
+            message,
+        };
+        let reader = burn_pack::Reader::from_file(path)
+            .map_err(|e| bad(format!("cannot read as burnpack: {e}")))?;
+        let mut dict = Self::new(path);
+        dict.metadata = reader.metadata().clone();
+        for tensor in reader
+            .into_tensors()
+            .map_err(|e| bad(format!("cannot read burnpack tensors: {e}")))?
+        {
+            if tensor.dtype != burn_pack::DType::F32 {
+                return Err(bad(format!(
+                    "tensor `{}` has dtype {:?}; expected f32",
+                    tensor.name, tensor.dtype
+                )));
+            }
+            let bytes = tensor
+                .to_bytes()
+                .map_err(|e| bad(format!("tensor `{}`: {e}", tensor.name)))?;
+            let data = bytes
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect();
+            dict.tensors.insert(
+                tensor.name.clone(),
+                Entry {
+                    shape: tensor.shape.to_vec(),
+                    data,
+                },
+            );
+        }
+        Ok(dict)
+    }
+
+    /// Drop `prefix` from every key that has it.
+    pub fn strip_prefix(&mut self, prefix: &str) {
+        if self.tensors.keys().any(|k| k.starts_with(prefix)) {
+            self.tensors = std::mem::take(&mut self.tensors)
+                .into_iter()
+                .map(|(k, v)| match k.strip_prefix(prefix) {
+                    Some(rest) => (rest.to_string(), v),
+                    None => (k, v),
+                })
+                .collect();
+        }
+    }
+
+    /// The keys under `prefix.` (with the prefix removed), as a dict of its own.
+    pub fn scope(&self, prefix: &str) -> StateDict {
+        let p = format!("{prefix}.");
+        StateDict {
+            source: self.source.clone(),
+            prefix: format!("{}{p}", self.prefix),
+            metadata: self.metadata.clone(),
+            tensors: self
+                .tensors
+                .iter()
+                .filter_map(|(k, v)| k.strip_prefix(&p).map(|r| (r.to_string(), v.clone())))
+                .collect(),
+        }
+    }
+
+    /// Is there a tensor named `key`?
+    pub fn contains(&self, key: &str) -> bool {
+        self.tensors.contains_key(key)
+    }
+
+    /// The tensor `key`, which must have exactly `shape`.
+    pub fn get(&self, key: &str, shape: &[usize]) -> Result<&Entry> {
+        let entry = self
+            .tensors
+            .get(key)
+            .ok_or_else(|| ModelError::MissingKey {
+                path: self.source.clone(),
+                key: format!("{}{key}", self.prefix),
+            })?;
+        if entry.shape != shape {
+            return Err(ModelError::Shape {
+                path: self.source.clone(),
+                key: format!("{}{key}", self.prefix),
+                expected: shape.to_vec(),
+                found: entry.shape.clone(),
+            });
+        }
+        Ok(entry)
+    }
+
+    /// The tensor `key` of `shape`, on `device`.
+    pub fn tensor<const D: usize>(
+        &self,
+        key: &str,
+        shape: [usize; D],
+        device: &Device,
+    ) -> Result<Tensor<D>> {
+        let e = self.get(key, &shape)?;
+        Ok(Tensor::from_data(
+            TensorData::new(e.data.clone(), shape),
+            device,
+        ))
+    }
+
+    /// A torch `Linear.weight` `[out, in]`, transposed to burn's `[in, out]`.
+    pub fn linear_weight(
+        &self,
+        key: &str,
+        d_in: usize,
+        d_out: usize,
+        device: &Device,
+    ) -> Result<Tensor<2>> {
+        let e = self.get(key, &[d_out, d_in])?;
+        Ok(Tensor::from_data(
+            TensorData::new(transpose(&e.data, d_out, d_in), [d_in, d_out]),
+            device,
+        ))
+    }
+
+    /// Insert a tensor read back from the device.
+    pub fn insert<const D: usize>(&mut self, key: impl Into<String>, tensor: Tensor<D>) {
+        let shape = tensor.dims().to_vec();
+        let data = tensor
+            .into_data()
+            .convert::<f32>()
+            .try_to_vec::<f32>()
+            .unwrap_or_default();
+        self.tensors.insert(key.into(), Entry { shape, data });
+    }
+
+    /// Insert a burn `[in, out]` linear weight as torch's `[out, in]`.
+    pub fn insert_linear_weight(&mut self, key: impl Into<String>, weight: Tensor<2>) {
+        self.insert(key, weight.transpose());
+    }
+
+    /// Copy each `from` key of `self` to `to` (the release stores some tensors twice).
+    pub fn alias(&mut self, from_prefix: &str, to_prefix: &str) {
+        let copies: Vec<(String, Entry)> = self
+            .tensors
+            .iter()
+            .filter_map(|(k, v)| {
+                k.strip_prefix(from_prefix)
+                    .map(|rest| (format!("{to_prefix}{rest}"), v.clone()))
+            })
+            .collect();
+        self.tensors.extend(copies);
+    }
+
+    /// Put every tensor of `other` under `prefix.`.
+    pub fn extend_scoped(&mut self, prefix: &str, other: StateDict) {
+        for (k, v) in other.tensors {
+            self.tensors.insert(format!("{prefix}.{k}"), v);
+        }
+    }
+
+    /// Write as safetensors (the release's keys), atomically: a temporary file, then a rename.
+    pub fn save_safetensors(&self, path: impl AsRef<Path>) -> Result<()> {
+        let path = path.as_ref();
+        let bytes: Vec<(String, Vec<u8>, Vec<usize>)> = self
+            .tensors
+            .iter()
+            .map(|(k, e)| {
+                let b = e.data.iter().flat_map(|v| v.to_le_bytes()).collect();
+                (k.clone(), b, e.shape.clone())
+            })
+            .collect();
+        let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = bytes
+            .iter()
+            .map(|(k, b, s)| {
+                safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b)
+                    .map(|v| (k.clone(), v))
+                    .map_err(|e| ModelError::Format {
+                        path: path.to_path_buf(),
+                        message: format!("tensor `{k}`: {e}"),
+                    })
+            })
+            .collect::<Result<_>>()?;
+        let meta = (!self.metadata.is_empty()).then(|| self.metadata.clone().into_iter().collect());
+        let out = safetensors::serialize(views, meta).map_err(|e| ModelError::Format {
+            path: path.to_path_buf(),
+            message: format!("cannot serialise: {e}"),
+        })?;
+        write_atomic(path, &out)
+    }
+
+    /// Write as burnpack with the metadata, atomically.
+    pub fn save_burnpack(&self, path: impl AsRef<Path>) -> Result<()> {
+        let path = path.as_ref();
+        let tensors = self
+            .tensors
+            .iter()
+            .map(|(k, e)| {
+                let raw: Vec<u8> = e.data.iter().flat_map(|v| v.to_le_bytes()).collect();
+                burn_pack::Tensor::new(
+                    k.clone(),
+                    burn_pack::DType::F32,
+                    e.shape.clone(),
+                    None,
+                    burn_pack::Bytes::from_bytes_vec(raw),
+                )
+            })
+            .collect();
+        let mut writer = burn_pack::Writer::new(tensors).auto_extension(false);
+        for (k, v) in &self.metadata {
+            writer = writer.with_metadata(k, v);
+        }
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            fs::create_dir_all(dir).map_err(|e| ModelError::io(dir, e))?;
+        }
+        writer.write_to_file(path).map_err(|e| ModelError::Format {
+            path: path.to_path_buf(),
+            message: format!("cannot write burnpack: {e}"),
+        })
+    }
+}
+
+/// Decode little-endian float bytes of a safetensors view to f32.
+fn decode_le(dtype: safetensors::Dtype, b: &[u8]) -> Option<Vec<f32>> {
+    use safetensors::Dtype as T;
+    Some(match dtype {
+        T::F32 => b
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect(),
+        T::F64 => b
+            .chunks_exact(8)
+            .map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]) as f32)
+            .collect(),
+        // Integer tensors (indices, counters) are read as f32 too.
+        T::I64 => b
+            .chunks_exact(8)
+            .map(|c| i64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]) as f32)
+            .collect(),
+        _ => return None,
+    })
+}
+
+/// Row-major `[rows, cols]` to `[cols, rows]`.
+pub(crate) fn transpose(data: &[f32], rows: usize, cols: usize) -> Vec<f32> {
+    let mut out = vec![0.0; data.len()];
+    for r in 0..rows {
+        for c in 0..cols {
+            out[c * rows + r] = data[r * cols + c];
+        }
+    }
+    out
+}
+
+/// Write `bytes` to `path` through a sibling temporary file and a rename.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        fs::create_dir_all(dir).map_err(|e| ModelError::io(dir, e))?;
+    }
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let tmp = path.with_file_name(format!(".{name}.{}.tmp", std::process::id()));
+    fs::write(&tmp, bytes).map_err(|e| ModelError::io(&tmp, e))?;
+    fs::rename(&tmp, path).map_err(|e| {
+        let _ = fs::remove_file(&tmp);
+        ModelError::io(path, e)
+    })
+}

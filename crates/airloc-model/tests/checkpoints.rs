@@ -1,0 +1,242 @@
+//! Checkpoint import and export: the release's files, our formats, and bad input.
+
+mod common;
+
+use std::fs;
+
+use airloc_model::geometry::RoomBatch;
+use airloc_model::loss::{Margins, room_matching_loss};
+use airloc_model::nn::{tensor_from, to_vec};
+use airloc_model::state::StateDict;
+use airloc_model::{
+    Device, Gcn, GcnConfig, Geometry, GeometryConfig, ModelError, NetVlad, NetVladConfig,
+};
+use common::*;
+
+/// The zip pin guard: zip 9.9 refuses this very file ("Invalid Central Directory header").
+#[test]
+fn geometry_dataparallel_pth_opens() {
+    let s = StateDict::load(fixture("geometry_dataparallel.pth"))
+        .expect("the DataParallel checkpoint must open");
+    assert_eq!(s.tensors["gnn.attn.tran.weight"].shape, vec![1024, 4096]);
+    // Every key of the manifest, with DataParallel's prefix dropped.
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(fixture("manifest.json")).unwrap()).unwrap();
+    let mut expected: Vec<String> = manifest["files"]["geometry_dataparallel.pth"]["keys"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|k| {
+            k.as_str()
+                .unwrap()
+                .trim_start_matches("module.")
+                .to_string()
+        })
+        .collect();
+    expected.sort();
+    assert_eq!(s.tensors.keys().cloned().collect::<Vec<_>>(), expected);
+}
+
+#[test]
+fn a_checkpoint_of_other_widths_is_refused_with_key_and_shapes() {
+    let err = Geometry::load(
+        fixture("geometry_small.pth"),
+        &GeometryConfig::new(),
+        &Device::flex(),
+    )
+    .unwrap_err();
+    match &err {
+        ModelError::Shape {
+            key,
+            expected,
+            found,
+            ..
+        } => {
+            assert_eq!(key, "points_encoder.point_encoder0.weight");
+            assert_eq!(expected, &vec![32, 12]);
+            assert_eq!(found, &vec![16, 12]);
+        }
+        other => panic!("expected a shape error, got {other}"),
+    }
+    let msg = err.to_string();
+    assert!(
+        msg.contains("geometry_small.pth") && msg.contains("[16, 12]") && msg.contains("[32, 12]"),
+        "{msg}"
+    );
+}
+
+#[test]
+fn bad_files_give_errors_that_name_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = Device::flex();
+    let missing = dir.path().join("nope.pth");
+    let err = NetVlad::load(&missing, &NetVladConfig::new(), &d).unwrap_err();
+    assert!(
+        matches!(err, ModelError::Io { .. }) && err.to_string().contains("nope.pth"),
+        "{err}"
+    );
+
+    let text = dir.path().join("notes.pth");
+    fs::write(&text, "these are not weights").unwrap();
+    let err = NetVlad::load(&text, &NetVladConfig::new(), &d).unwrap_err();
+    assert!(
+        matches!(err, ModelError::Format { .. }) && err.to_string().contains("notes.pth"),
+        "{err}"
+    );
+
+    let bytes = fs::read(fixture("geometry_dataparallel.pth")).unwrap();
+    for cut in [10, 1000, bytes.len() / 2, bytes.len() - 30] {
+        let truncated = dir.path().join(format!("cut{cut}.pth"));
+        fs::write(&truncated, &bytes[..cut]).unwrap();
+        let err = Geometry::load(&truncated, &GeometryConfig::new(), &d).unwrap_err();
+        assert!(err.to_string().contains(&format!("cut{cut}.pth")), "{err}");
+    }
+
+    // A checkpoint of another module: the key that is missing is named.
+    let err = NetVlad::load(fixture("gcn_small.pth"), &NetVladConfig::new(), &d).unwrap_err();
+    match err {
+        ModelError::MissingKey { key, .. } => assert_eq!(key, "netvlad.conv.weight"),
+        other => panic!("expected a missing key, got {other}"),
+    }
+
+    // One key removed from an otherwise good file.
+    let mut s = StateDict::load(fixture("netvlad.pth")).unwrap();
+    s.tensors.remove("netvlad.centroids");
+    let partial = dir.path().join("partial.safetensors");
+    s.save_safetensors(&partial).unwrap();
+    match NetVlad::load(&partial, &NetVladConfig::new(), &d).unwrap_err() {
+        ModelError::MissingKey { key, path } => {
+            assert_eq!(key, "netvlad.centroids");
+            assert_eq!(path, partial);
+        }
+        other => panic!("expected a missing key, got {other}"),
+    }
+}
+
+/// Export keeps the release's keys and values exactly (duplicates included), in both formats.
+#[test]
+fn exports_round_trip_with_the_release_keys() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = Device::flex();
+    let original = StateDict::load(fixture("geometry_dataparallel.pth")).unwrap();
+    let model = Geometry::load(
+        fixture("geometry_dataparallel.pth"),
+        &GeometryConfig::new(),
+        &d,
+    )
+    .unwrap();
+    for name in ["geometry.safetensors", "geometry.bpk"] {
+        let path = dir.path().join(name);
+        model.save(&path).unwrap();
+        let back = StateDict::load(&path).unwrap();
+        assert_eq!(
+            back.tensors.keys().collect::<Vec<_>>(),
+            original.tensors.keys().collect::<Vec<_>>(),
+            "{name}"
+        );
+        for (k, e) in &original.tensors {
+            assert_eq!(&back.tensors[k], e, "{name}: `{k}` differs");
+        }
+        // Our file carries its configuration: it loads even when the caller's config is wrong.
+        let small = GeometryConfig::new().with_hidden_dim(24);
+        let reloaded = Geometry::load(&path, &small, &d).unwrap();
+        assert_eq!(reloaded.config().hidden_dim, 512);
+    }
+
+    let original = StateDict::load(fixture("netvlad_dataparallel.pth")).unwrap();
+    let (nv, config) = NetVlad::load(
+        fixture("netvlad_dataparallel.pth"),
+        &NetVladConfig::new(),
+        &d,
+    )
+    .unwrap();
+    let path = dir.path().join("netvlad.safetensors");
+    nv.save(&config, &path).unwrap();
+    let back = StateDict::load(&path).unwrap();
+    assert_eq!(back.tensors, original.tensors);
+
+    let gcn_config = GcnConfig::new()
+        .with_hidden_dim(48)
+        .with_nheads(2)
+        .with_nout(96);
+    let original = StateDict::load(fixture("gcn_small.pth")).unwrap();
+    let (gcn, config) = Gcn::load(fixture("gcn_small.pth"), &gcn_config, &d).unwrap();
+    let path = dir.path().join("gcn.bpk");
+    gcn.save(&config, &path).unwrap();
+    let back = StateDict::load(&path).unwrap();
+    assert_eq!(
+        back.tensors.keys().collect::<Vec<_>>(),
+        original.tensors.keys().collect::<Vec<_>>()
+    );
+    for (k, e) in &original.tensors {
+        if !k.ends_with("num_batches_tracked") {
+            assert_eq!(&back.tensors[k], e, "gcn `{k}` differs");
+        }
+    }
+    let (_, stored) = Gcn::load(&path, &GcnConfig::new(), &d).unwrap();
+    assert_eq!((stored.hidden_dim, stored.nheads, stored.nout), (48, 2, 96));
+}
+
+/// The literal edge-space form and the node-space rewrite agree on rooms of every size.
+#[test]
+fn node_space_rewrite_equals_edge_space_form() {
+    let d = Device::flex();
+    let model = GeometryConfig::new().init(&d);
+    let mut seed = 12345u64;
+    let mut next = || {
+        seed = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        ((seed >> 33) as f32 / (1u64 << 31) as f32) * 400.0
+    };
+    let rooms: Vec<Vec<f32>> = (2..=14)
+        .map(|z| (0..z * 12).map(|_| next()).collect())
+        .collect();
+    let refs: Vec<&[f32]> = rooms.iter().map(|r| r.as_slice()).collect();
+    let batched = to_vec(model.embed_rooms(&refs, &d).unwrap());
+    for (r, room) in rooms.iter().enumerate() {
+        let plain =
+            to_vec(model.forward_edges(tensor_from(room.clone(), [room.len() / 12, 12], &d)));
+        let err = max_abs_diff(&plain, &batched[r * 1024..(r + 1) * 1024]);
+        assert!(err <= 1e-5, "Z = {}: {err}", room.len() / 12);
+    }
+    assert!(
+        model.embed_rooms(&[&rooms[0][..12]], &d).is_err(),
+        "one object has no edge"
+    );
+}
+
+/// The room-matching loss of the small geometry model on the training batch (step 0).
+#[test]
+fn room_matching_loss_matches_the_release() {
+    let d = Device::flex();
+    let config = GeometryConfig::new()
+        .with_points_encoder_dims(vec![12, 16, 32])
+        .with_hidden_dim(24)
+        .with_nheads(3)
+        .with_nout(40);
+    let model = Geometry::load(fixture("geometry_small.pth"), &config, &d).unwrap();
+    let g = cases("geometry_cases.safetensors");
+    let t = cases("training_cases.safetensors");
+    let db: Vec<&[f32]> = (0..4)
+        .map(|r| entry(&g, &format!("room_{r}_features")).data.as_slice())
+        .collect();
+    let q: Vec<&[f32]> = (0..6)
+        .map(|r| entry(&t, &format!("query_{r}_features")).data.as_slice())
+        .collect();
+    let reference = model.forward(&RoomBatch::new(&db, &d).unwrap());
+    let anchor = model.forward(&RoomBatch::new(&q, &d).unwrap());
+    let conns = entry(&t, "conns");
+    let conns = tensor_from(conns.data.clone(), [4, 6], &d);
+    let loss = to_vec(room_matching_loss(
+        reference,
+        anchor,
+        conns,
+        Margins::default(),
+    ))[0];
+    let expected = entry(&t, "losses").data[0];
+    assert!(
+        (loss - expected).abs() <= 1e-5,
+        "loss {loss} vs the release's {expected}"
+    );
+}

@@ -1,0 +1,56 @@
+//! Shared helpers of the parity tests: the fixture folder, the cases, the devices.
+#![allow(dead_code)]
+
+use std::path::PathBuf;
+
+use airloc_model::Device;
+use airloc_model::state::StateDict;
+
+pub fn fixtures() -> PathBuf {
+    airloc_model::parity::default_fixtures()
+}
+
+pub fn fixture(name: &str) -> PathBuf {
+    let p = fixtures().join(name);
+    assert!(
+        p.is_file(),
+        "fixture {} is missing (set AIRLOC_PARITY_FIXTURES)",
+        p.display()
+    );
+    p
+}
+
+pub fn cases(name: &str) -> StateDict {
+    StateDict::load(fixture(name)).expect("cases load")
+}
+
+pub fn entry<'a>(s: &'a StateDict, key: &str) -> &'a airloc_model::state::Entry {
+    s.tensors
+        .get(key)
+        .unwrap_or_else(|| panic!("cases have no `{key}`"))
+}
+
+#[allow(unused_imports)]
+pub use airloc_model::parity::max_abs_diff;
+
+/// The wgpu device if an adapter answers, else `None` (the test then reports the skip).
+pub fn wgpu() -> Option<Device> {
+    let probe = std::panic::catch_unwind(|| {
+        let d = airloc_model::device_from_name("wgpu").ok()?;
+        let t = burn::tensor::Tensor::<1>::from_floats([1.0, 2.0], &d);
+        let v: f32 = t.sum().into_scalar();
+        (v == 3.0).then_some(d)
+    });
+    match probe {
+        Ok(Some(d)) => Some(d),
+        _ => {
+            eprintln!("no wgpu adapter: wgpu parity skipped");
+            None
+        }
+    }
+}
+
+#[allow(deprecated)]
+pub fn ndarray() -> Device {
+    Device::ndarray()
+}
