@@ -1,0 +1,191 @@
+//! Databases and queries as the release assembles them (REFERENCE.md section 6): objects with
+//! more than 3 keypoints, grouped by instance id across a place's images, places with 4 objects
+//! or fewer left out and counted.
+
+use std::path::Path;
+
+use airloc_model::features::{GEOMETRIC_FEATURES, geometric_features};
+
+use crate::reloc::{self, ImageObjects, QueryImage};
+use crate::{DataError, Result};
+
+/// An object counts when it has more than this many keypoints in an image.
+pub const MIN_KEYPOINTS_EXCLUSIVE: usize = 3;
+/// A place counts when it has more than this many objects.
+pub const MIN_OBJECTS_EXCLUSIVE: usize = 4;
+
+/// One view of an object: its keypoints in one image.
+#[derive(Debug, Clone, PartialEq)]
+pub struct View {
+    pub points: Vec<[f32; 2]>,
+    /// Row-major `N x 256`.
+    pub descs: Vec<f32>,
+}
+
+/// An object of a place: its views and the mean of their geometric features.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlaceObject {
+    pub id: String,
+    pub views: Vec<View>,
+    pub features: [f32; GEOMETRIC_FEATURES],
+}
+
+/// A room's database entry or a query: objects of one or more images of one room.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Place {
+    /// `<dataset>_<scene>_<room>`.
+    pub room: String,
+    /// The images it was made from.
+    pub images: Vec<String>,
+    pub objects: Vec<PlaceObject>,
+}
+
+impl Place {
+    /// Row-major `Z x 12` geometric features.
+    pub fn features(&self) -> Vec<f32> {
+        self.objects.iter().flat_map(|o| o.features).collect()
+    }
+}
+
+/// Places kept, and the ones left out with their object counts.
+#[derive(Debug, Clone, Default)]
+pub struct Split {
+    pub places: Vec<Place>,
+    pub skipped: Vec<(String, usize)>,
+}
+
+/// Group the objects of `images` by instance id (first-seen order), keeping views with more
+/// than 3 keypoints; each object's features are the mean of its views' features.
+pub fn assemble_place(room: &str, images: &[&ImageObjects]) -> Place {
+    let mut objects: Vec<(String, Vec<View>)> = Vec::new();
+    for image in images {
+        for o in &image.objects {
+            if o.points.len() <= MIN_KEYPOINTS_EXCLUSIVE {
+                continue;
+            }
+            let view = View {
+                points: o.points.clone(),
+                descs: o.descs.clone(),
+            };
+            match objects.iter_mut().find(|(id, _)| *id == o.id) {
+                Some((_, views)) => views.push(view),
+                None => objects.push((o.id.clone(), vec![view])),
+            }
+        }
+    }
+    let objects = objects
+        .into_iter()
+        .map(|(id, views)| {
+            let mut mean = [0.0f64; GEOMETRIC_FEATURES];
+            for v in &views {
+                let p: Vec<[f64; 2]> = v
+                    .points
+                    .iter()
+                    .map(|p| [p[0] as f64, p[1] as f64])
+                    .collect();
+                // More than 3 keypoints, finite: the features exist.
+                if let Ok(f) = geometric_features(&p) {
+                    for (m, x) in mean.iter_mut().zip(f) {
+                        *m += x as f64;
+                    }
+                }
+            }
+            let n = views.len() as f64;
+            let mut features = [0.0f32; GEOMETRIC_FEATURES];
+            for (f, m) in features.iter_mut().zip(mean) {
+                *f = (m / n) as f32;
+            }
+            PlaceObject {
+                id,
+                views,
+                features,
+            }
+        })
+        .collect();
+    Place {
+        room: room.to_string(),
+        images: images.iter().map(|i| i.name.clone()).collect(),
+        objects,
+    }
+}
+
+fn keep(split: &mut Split, place: Place) {
+    if place.objects.len() > MIN_OBJECTS_EXCLUSIVE {
+        split.places.push(place);
+    } else {
+        split
+            .skipped
+            .push((place.room.clone(), place.objects.len()));
+    }
+}
+
+/// The database of a scene: for each room (sorted by name), its first `k` images (ids 0..k-1).
+pub fn database(root: &Path, scene: &str, k: usize) -> Result<Split> {
+    let dataset = reloc::dataset_of(root, scene)?;
+    let rooms_dir = root
+        .join("database_raw")
+        .join(&dataset)
+        .join(scene)
+        .join("rooms");
+    let mut split = Split::default();
+    for room in reloc::subdirs(&rooms_dir)? {
+        let dir = rooms_dir.join(&room);
+        let have = reloc::room_image_ids(&dir)?;
+        let mut images = Vec::with_capacity(k);
+        for id in 0..k as u32 {
+            if !have.contains(&id) {
+                return Err(DataError::invalid(
+                    &dir.join("points").join(format!("{id}.pkl")),
+                    format!(
+                        "a database of K = {k} needs images 0..{} of room `{room}`; this one is missing",
+                        k - 1
+                    ),
+                ));
+            }
+            images.push(reloc::read_database_image(&dir, id)?);
+        }
+        let refs: Vec<&ImageObjects> = images.iter().collect();
+        keep(
+            &mut split,
+            assemble_place(&format!("{dataset}_{scene}_{room}"), &refs),
+        );
+    }
+    Ok(split)
+}
+
+/// Queries from `images` (one file's images, in file order): one image each, or with
+/// `per_query == 2` the image and the next image of the same room (wrapping to its first).
+pub fn queries_from(images: &[QueryImage], per_query: usize) -> Result<Split> {
+    if !(1..=2).contains(&per_query) {
+        return Err(DataError::Invalid {
+            path: Default::default(),
+            message: format!("images per query must be 1 or 2, found {per_query}"),
+        });
+    }
+    let mut split = Split::default();
+    for (i, q) in images.iter().enumerate() {
+        let mut group = vec![&q.image];
+        if per_query == 2 {
+            let same: Vec<usize> = (0..images.len())
+                .filter(|&j| images[j].room_key == q.room_key)
+                .collect();
+            let pos = same.iter().position(|&j| j == i).unwrap_or(0);
+            let next = same[(pos + 1) % same.len()];
+            // A room with one query image pairs it with nothing rather than with itself.
+            if next != i {
+                group.push(&images[next].image);
+            }
+        }
+        keep(&mut split, assemble_place(&q.room_key, &group));
+    }
+    Ok(split)
+}
+
+/// The queries of a scene, from `<root>/data/<scene>.pkl`.
+pub fn queries(root: &Path, scene: &str, per_query: usize) -> Result<Split> {
+    let path = root.join("data").join(format!("{scene}.pkl"));
+    queries_from(&reloc::read_query_file(&path)?, per_query).map_err(|e| match e {
+        DataError::Invalid { message, .. } => DataError::invalid(&path, message),
+        other => other,
+    })
+}

@@ -1,0 +1,13 @@
+//! Reloc110 as the release distributes it, read in pure Rust (REFERENCE.md section 6).
+//!
+//! - [`pickle`]: a defensive pickle reader for the release's `.pkl` files (torch tensors inside);
+//! - [`reloc`]: the on-disk layout, `points/<id>.pkl` + `<id>_instance-seg.png` and `data/<scene>.pkl`;
+//! - [`assemble`]: databases (first K images per room) and queries (one image or a pair).
+
+pub mod assemble;
+pub mod error;
+pub mod pickle;
+pub mod pickle_write;
+pub mod reloc;
+
+pub use error::{DataError, Result};
