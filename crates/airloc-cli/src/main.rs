@@ -1,5 +1,7 @@
 //! `airloc`: a thin command line over the AirLoc crates.
 
+mod dataset;
+
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -35,6 +37,9 @@ enum Command {
     /// Inspect and convert checkpoints.
     #[command(subcommand)]
     Checkpoint(CheckpointCommand),
+    /// Generate, import and describe datasets.
+    #[command(subcommand)]
+    Dataset(dataset::DatasetCommand),
 }
 
 #[derive(Subcommand)]
@@ -63,6 +68,7 @@ enum Kind {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
+        Command::Dataset(cmd) => dataset::run(cmd)?,
         Command::Parity { fixtures, device } => {
             let dir = fixtures.unwrap_or_else(parity::default_fixtures);
             let gpu = device == "wgpu";

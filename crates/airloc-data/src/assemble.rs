@@ -7,6 +7,7 @@ use std::path::Path;
 use airloc_model::features::{GEOMETRIC_FEATURES, geometric_features};
 
 use crate::reloc::{self, ImageObjects, QueryImage};
+use crate::scene::SceneData;
 use crate::{DataError, Result};
 
 /// An object counts when it has more than this many keypoints in an image.
@@ -177,6 +178,33 @@ pub fn queries_from(images: &[QueryImage], per_query: usize) -> Result<Split> {
             }
         }
         keep(&mut split, assemble_place(&q.room_key, &group));
+    }
+    Ok(split)
+}
+
+/// The database of a scene in memory: for each room, its images 0..k-1.
+pub fn database_of(scene: &SceneData, k: usize) -> Result<Split> {
+    let mut split = Split::default();
+    for room in &scene.rooms {
+        let mut images = Vec::with_capacity(k);
+        for id in 0..k as u32 {
+            match room.images.iter().find(|(i, _)| *i == id) {
+                Some((_, image)) => images.push(image),
+                None => {
+                    return Err(DataError::Invalid {
+                        path: format!("{}/{}", scene.scene, room.name).into(),
+                        message: format!(
+                            "a database of K = {k} needs images 0..{}; image {id} is missing",
+                            k - 1
+                        ),
+                    });
+                }
+            }
+        }
+        keep(
+            &mut split,
+            assemble_place(&scene.room_key(&room.name), &images),
+        );
     }
     Ok(split)
 }

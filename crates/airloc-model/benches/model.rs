@@ -18,6 +18,7 @@ fn pseudo_random(n: usize, scale: f32, mut seed: u64) -> Vec<f32> {
 fn room_embedding(c: &mut Criterion) {
     let d = Device::flex();
     let model = GeometryConfig::new().init(&d);
+    let prepared = model.prepare();
     let mut group = c.benchmark_group("room_embedding");
     group.sample_size(10);
     for z in [5usize, 10, 20, 40] {

@@ -67,6 +67,19 @@ pub struct Geometry {
     pub slope: f64,
 }
 
+/// Products of the weights that the node-space form uses, made once per model (or per training
+/// step) instead of once per room: all heads' `Wᵀ` side by side, their logit directions `Wᵀa`
+/// pulled back to the node space, and layer 2's `W₂ᵀa`.
+#[derive(Debug, Clone)]
+pub struct Prepared {
+    w_all: Tensor<2>,
+    v1: Tensor<2>,
+    v2: Tensor<2>,
+    w2: Tensor<2>,
+    w2a1: Tensor<2>,
+    w2a2: Tensor<2>,
+}
+
 /// Upper bound on `rooms x heads x E x E` attention entries in one batched pass (~256 MB).
 const ATTENTION_BUDGET: usize = 64 << 20;
 
@@ -297,9 +310,37 @@ impl Geometry {
         l2_normalize(pooled, 1).reshape([self.output_dim()])
     }
 
+    /// The weight products the node-space form needs, computed once (see [`Prepared`]).
+    pub fn prepare(&self) -> Prepared {
+        let heads = &self.heads;
+        let fold = |pick: fn(&AttentionHead) -> Tensor<2>| {
+            Tensor::cat(
+                heads
+                    .iter()
+                    .map(|h| h.tran.weight.val().matmul(pick(h)))
+                    .collect(),
+                1,
+            )
+        };
+        let w2 = self.attn.tran.weight.val();
+        Prepared {
+            w_all: Tensor::cat(heads.iter().map(|h| h.tran.weight.val()).collect(), 1),
+            v1: fold(|h| h.att1.val()),
+            v2: fold(|h| h.att2.val()),
+            w2a1: w2.clone().matmul(self.attn.att1.val()),
+            w2a2: w2.clone().matmul(self.attn.att2.val()),
+            w2,
+        }
+    }
+
     /// Room embeddings of a padded batch, by the exact node-space rewrite (see the module doc).
     /// Returns `[R, nout]`, unit rows. Differentiable; the form training uses.
     pub fn forward(&self, batch: &RoomBatch) -> Tensor<2> {
+        self.forward_prepared(&self.prepare(), batch)
+    }
+
+    /// [`Geometry::forward`] with the weight products already made.
+    pub fn forward_prepared(&self, p: &Prepared, batch: &RoomBatch) -> Tensor<2> {
         let [r, z, _] = batch.features.dims();
         let [_, e, _] = batch.incidence.dims();
         let nh = self.heads.len();
@@ -307,26 +348,15 @@ impl Geometry {
         let slope = self.slope;
 
         let g = self.encode_objects(batch.features.clone()); // [R, Z, node]
-        // All heads' transforms side by side, and the logit directions W a pulled onto the nodes.
-        let w_all = Tensor::cat(self.heads.iter().map(|h| h.tran.weight.val()).collect(), 1);
-        let v1 = Tensor::cat(
-            self.heads
-                .iter()
-                .map(|h| h.tran.weight.val().matmul(h.att1.val()))
-                .collect(),
-            1,
-        );
-        let v2 = Tensor::cat(
-            self.heads
-                .iter()
-                .map(|h| h.tran.weight.val().matmul(h.att2.val()))
-                .collect(),
-            1,
-        );
-        let u = g.clone().matmul(w_all.unsqueeze_dim::<3>(0)); // [R, Z, H*D]
+        let u = g.clone().matmul(p.w_all.clone().unsqueeze_dim::<3>(0)); // [R, Z, H*D]
         let m = batch.incidence.clone();
-        let s1 = m.clone().matmul(g.clone().matmul(v1.unsqueeze_dim::<3>(0))); // [R, E, H]
-        let s2 = m.clone().matmul(g.matmul(v2.unsqueeze_dim::<3>(0)));
+        // Logits a·h_e = (M (g Wᵀa))_e for every head at once.
+        let s1 = m
+            .clone()
+            .matmul(g.clone().matmul(p.v1.clone().unsqueeze_dim::<3>(0))); // [R, E, H]
+        let s2 = m
+            .clone()
+            .matmul(g.matmul(p.v2.clone().unsqueeze_dim::<3>(0)));
         // A[r,h,i,j] = leaky(s1[j] + s2[i])
         let a = leaky_relu(
             s1.permute([0, 2, 1]).unsqueeze_dim::<4>(2)
@@ -340,26 +370,31 @@ impl Geometry {
         let x = leaky_relu(layer1, slope) * mask.clone().permute([0, 2, 1]); // [R, E, H*D]
 
         // Layer 2, pooled: logits X (W₂ᵀ a), column means of A₂, then one product with W₂.
-        let w2 = self.attn.tran.weight.val(); // [H*D, nout]
-        let t1 = x.clone().matmul(
-            w2.clone()
-                .matmul(self.attn.att1.val())
-                .unsqueeze_dim::<3>(0),
-        ); // [R, E, 1]
-        let t2 = x.clone().matmul(
-            w2.clone()
-                .matmul(self.attn.att2.val())
-                .unsqueeze_dim::<3>(0),
-        );
+        let t1 = x.clone().matmul(p.w2a1.clone().unsqueeze_dim::<3>(0)); // [R, E, 1]
+        let t2 = x.clone().matmul(p.w2a2.clone().unsqueeze_dim::<3>(0));
         let a2 = leaky_relu(t1.permute([0, 2, 1]) + t2, slope); // [R, E, E]: [i, j]
         let col_mean = mask.matmul(a2) / batch.edge_count.clone().unsqueeze_dim::<3>(2); // [R, 1, E]
-        let pooled = col_mean.matmul(x).reshape([r, nh * dh]).matmul(w2); // [R, nout]
+        let pooled = col_mean
+            .matmul(x)
+            .reshape([r, nh * dh])
+            .matmul(p.w2.clone()); // [R, nout]
         l2_normalize(self.linear.forward(pooled), 1)
     }
 
     /// Embeddings of many rooms, each row-major `Z_r x 12` (`Z_r >= 2`), `[R, nout]` in input
     /// order. Rooms are sorted by size and batched within a memory budget.
     pub fn embed_rooms(&self, rooms: &[&[f32]], device: &Device) -> Result<Tensor<2>> {
+        self.embed_rooms_with(&self.prepare(), rooms, device)
+    }
+
+    /// [`Geometry::embed_rooms`] with the weight products of [`Geometry::prepare`] made already
+    /// (a caller embedding rooms one at a time prepares once).
+    pub fn embed_rooms_with(
+        &self,
+        prepared: &Prepared,
+        rooms: &[&[f32]],
+        device: &Device,
+    ) -> Result<Tensor<2>> {
         if rooms.is_empty() {
             return Ok(Tensor::zeros([0, self.output_dim()], device));
         }
@@ -380,7 +415,7 @@ impl Geometry {
                 end += 1;
             }
             let chunk: Vec<&[f32]> = order[start..end].iter().map(|&i| rooms[i]).collect();
-            parts.push(self.forward(&RoomBatch::new(&chunk, device)?));
+            parts.push(self.forward_prepared(prepared, &RoomBatch::new(&chunk, device)?));
             start = end;
         }
         let sorted = Tensor::cat(parts, 0);

@@ -1,0 +1,202 @@
+//! `airloc dataset`: generate the synthetic world, import Reloc110 into the native cache, stats.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use airloc_data::reloc;
+use airloc_data::scene::{SceneData, cache_path};
+use airloc_data::synth::{self, WorldConfig};
+use anyhow::{Context, Result, bail};
+use clap::Subcommand;
+use indicatif::{ProgressBar, ProgressStyle};
+
+#[derive(Subcommand)]
+pub enum DatasetCommand {
+    /// Generate the deterministic synthetic world (release layout + native cache).
+    Generate {
+        /// Output folder.
+        #[arg(long, default_value = "datasets/synthetic")]
+        out: PathBuf,
+        #[arg(long, default_value_t = 7)]
+        seed: u64,
+        /// `default` (4 train + 2 test buildings of 8 rooms) or `tiny` (1 + 1 of 3 rooms).
+        #[arg(long, default_value = "default")]
+        size: String,
+        /// A JSON world configuration (overrides --size; --seed still applies).
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
+    /// Convert scenes of the release's layout into the native cache.
+    Import {
+        /// The dataset root (holding database_raw/ and data/).
+        #[arg(long)]
+        data: PathBuf,
+        /// Comma-separated scenes (default: every scene under database_raw/).
+        #[arg(long, value_delimiter = ',')]
+        scenes: Vec<String>,
+        /// Where the cache files go (default: DATA/cache).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Scenes, rooms, images, objects per image and keypoints per object.
+    Stats {
+        /// A dataset root (release layout) or a cache folder.
+        #[arg(long)]
+        data: PathBuf,
+        #[arg(long, value_delimiter = ',')]
+        scenes: Vec<String>,
+    },
+}
+
+fn bar(len: u64, what: &str) -> ProgressBar {
+    let pb = ProgressBar::new(len);
+    pb.set_style(
+        ProgressStyle::with_template(
+            "{msg:>10} [{bar:40}] {pos}/{len} {elapsed_precise} eta {eta}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar())
+        .progress_chars("=> "),
+    );
+    pb.set_message(what.to_string());
+    pb
+}
+
+/// The cache folder of a dataset root, or the folder itself when it holds cache files.
+pub fn cache_dir_of(data: &Path) -> PathBuf {
+    if data.join("cache").is_dir() {
+        data.join("cache")
+    } else {
+        data.to_path_buf()
+    }
+}
+
+/// Load `scene` from the cache when there is one, else from the release's layout.
+pub fn load_scene(data: &Path, scene: &str) -> Result<SceneData> {
+    let cached = cache_path(&cache_dir_of(data), scene);
+    if cached.is_file() {
+        return Ok(SceneData::load_cache(&cached)?);
+    }
+    if data.join("database_raw").is_dir() {
+        return Ok(SceneData::read_release(data, scene)?);
+    }
+    bail!(
+        "{}: no cache file {} and no database_raw/ folder",
+        data.display(),
+        cached.display()
+    )
+}
+
+/// Scenes of a dataset: from the cache folder, else from database_raw/.
+pub fn list_scenes(data: &Path) -> Result<Vec<String>> {
+    let dir = cache_dir_of(data);
+    let mut scenes: Vec<String> = std::fs::read_dir(&dir)
+        .with_context(|| format!("reading {}", dir.display()))?
+        .filter_map(|e| e.ok())
+        .filter_map(|e| {
+            e.file_name()
+                .to_str()
+                .and_then(|n| n.strip_suffix(".safetensors"))
+                .map(str::to_string)
+        })
+        .collect();
+    if scenes.is_empty() && data.join("database_raw").is_dir() {
+        scenes = reloc::scenes(data)?.into_iter().map(|(_, s)| s).collect();
+    }
+    scenes.sort();
+    if scenes.is_empty() {
+        bail!(
+            "{}: no scenes (expected cache files or a database_raw/ folder)",
+            data.display()
+        );
+    }
+    Ok(scenes)
+}
+
+pub fn run(cmd: DatasetCommand) -> Result<()> {
+    match cmd {
+        DatasetCommand::Generate {
+            out,
+            seed,
+            size,
+            config,
+        } => {
+            let mut cfg = match (&config, size.as_str()) {
+                (Some(p), _) => serde_json::from_slice(
+                    &std::fs::read(p).with_context(|| format!("reading {}", p.display()))?,
+                )
+                .with_context(|| format!("{}: not a world configuration", p.display()))?,
+                (None, "default") => WorldConfig::default(),
+                (None, "tiny") => WorldConfig::tiny(seed),
+                (None, other) => bail!("--size: unknown size `{other}`: expected default or tiny"),
+            };
+            cfg.seed = seed;
+            let rooms = (cfg.train_buildings + cfg.test_buildings) * cfg.rooms_per_building;
+            let pb = bar(rooms as u64, "rooms");
+            let start = Instant::now();
+            let world = synth::generate(&out, &cfg, &|n, _| pb.set_position(n as u64))?;
+            pb.finish();
+            println!(
+                "generated {} train and {} test buildings in {:.1} s under {}",
+                world.train_scenes.len(),
+                world.test_scenes.len(),
+                start.elapsed().as_secs_f64(),
+                out.display()
+            );
+        }
+        DatasetCommand::Import { data, scenes, out } => {
+            let scenes = if scenes.is_empty() {
+                reloc::scenes(&data)?.into_iter().map(|(_, s)| s).collect()
+            } else {
+                scenes
+            };
+            let out = out.unwrap_or_else(|| data.join("cache"));
+            let pb = bar(scenes.len() as u64, "scenes");
+            for scene in &scenes {
+                pb.set_message(scene.clone());
+                let s = SceneData::read_release(&data, scene)?;
+                s.save_cache(&cache_path(&out, scene))?;
+                pb.inc(1);
+            }
+            pb.finish();
+            println!("imported {} scenes into {}", scenes.len(), out.display());
+        }
+        DatasetCommand::Stats { data, scenes } => {
+            let scenes = if scenes.is_empty() {
+                list_scenes(&data)?
+            } else {
+                scenes
+            };
+            println!(
+                "{:<16} {:>6} {:>8} {:>8} {:>14} {:>18}",
+                "scene", "rooms", "db imgs", "queries", "objects/image", "keypoints/object"
+            );
+            for scene in scenes {
+                let start = Instant::now();
+                let s = load_scene(&data, &scene)?;
+                let images: Vec<&reloc::ImageObjects> = s
+                    .rooms
+                    .iter()
+                    .flat_map(|r| r.images.iter().map(|(_, i)| i))
+                    .chain(s.queries.iter().map(|q| &q.image))
+                    .collect();
+                let objects: usize = images.iter().map(|i| i.objects.len()).sum();
+                let keypoints: usize = images
+                    .iter()
+                    .flat_map(|i| i.objects.iter())
+                    .map(|o| o.points.len())
+                    .sum();
+                println!(
+                    "{:<16} {:>6} {:>8} {:>8} {:>14.2} {:>18.2}   (loaded in {:.0} ms)",
+                    scene,
+                    s.rooms.len(),
+                    s.rooms.iter().map(|r| r.images.len()).sum::<usize>(),
+                    s.queries.len(),
+                    objects as f64 / images.len().max(1) as f64,
+                    keypoints as f64 / objects.max(1) as f64,
+                    start.elapsed().as_secs_f64() * 1e3
+                );
+            }
+        }
+    }
+    Ok(())
+}

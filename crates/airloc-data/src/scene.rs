@@ -1,0 +1,385 @@
+//! A whole scene in memory, read from the release's layout or from the native cache.
+//!
+//! The native cache is one safetensors file per scene, `<dir>/<scene>.safetensors`:
+//!
+//! | tensor | shape | what |
+//! |---|---|---|
+//! | `points` | `P x 2` f32 | keypoint (row, col), every object of every image back to back |
+//! | `descs` | `P x 256` f32 | their descriptors |
+//! | `object_offsets` | `O + 1` i64 | where each object's keypoints start in `points` |
+//! | `image_offsets` | `I + 1` i64 | where each image's objects start |
+//! | `relative_distance` | `O x 3` f64 | the query files' per-instance field (zero for database images) |
+//!
+//! and in the metadata one key, `airloc.cache`, a JSON header: `version`, `dataset`, `scene`,
+//! `images` (a list of `{kind, room, name, id}`) and `object_ids` (a list of strings). Loading maps the
+//! file and copies each tensor once: memory bandwidth, not parsing, bounds it.
+
+use std::fs;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::reloc::{self, DESC_DIM, ImageObjects, QueryImage, RawObject};
+use crate::{DataError, Result};
+
+/// Version written to `airloc.cache`.
+pub const CACHE_VERSION: &str = "1";
+
+/// One database room with its images by id.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Room {
+    pub name: String,
+    /// `(image id, objects)`, ascending ids.
+    pub images: Vec<(u32, ImageObjects)>,
+}
+
+/// A scene: its database rooms and its query images.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SceneData {
+    pub dataset: String,
+    pub scene: String,
+    pub rooms: Vec<Room>,
+    pub queries: Vec<QueryImage>,
+}
+
+/// The metadata key holding the cache's header.
+const CACHE_KEY: &str = "airloc.cache";
+
+#[derive(Deserialize)]
+struct CacheHeader {
+    version: String,
+    dataset: String,
+    scene: String,
+    images: Vec<ImageMeta>,
+    object_ids: Vec<String>,
+}
+
+#[derive(Serialize, Deserialize)]
+struct ImageMeta {
+    kind: String,
+    room: String,
+    name: String,
+    id: u32,
+}
+
+impl SceneData {
+    /// `<dataset>_<scene>_<room>`.
+    pub fn room_key(&self, room: &str) -> String {
+        format!("{}_{}_{}", self.dataset, self.scene, room)
+    }
+
+    /// Read every database image and the query file of `scene` from the release's layout.
+    /// A scene without `data/<scene>.pkl` has no queries.
+    pub fn read_release(root: &Path, scene: &str) -> Result<SceneData> {
+        let dataset = reloc::dataset_of(root, scene)?;
+        let rooms_dir = root
+            .join("database_raw")
+            .join(&dataset)
+            .join(scene)
+            .join("rooms");
+        let mut rooms = Vec::new();
+        for name in reloc::subdirs(&rooms_dir)? {
+            let dir = rooms_dir.join(&name);
+            let images = reloc::room_image_ids(&dir)?
+                .into_iter()
+                .map(|id| Ok((id, reloc::read_database_image(&dir, id)?)))
+                .collect::<Result<Vec<_>>>()?;
+            rooms.push(Room { name, images });
+        }
+        let qpath = root.join("data").join(format!("{scene}.pkl"));
+        let queries = if qpath.exists() {
+            reloc::read_query_file(&qpath)?
+        } else {
+            Vec::new()
+        };
+        Ok(SceneData {
+            dataset,
+            scene: scene.to_string(),
+            rooms,
+            queries,
+        })
+    }
+
+    /// Images, database first, with their metadata.
+    fn images(&self) -> Vec<(ImageMeta, &ImageObjects, Option<&[[f64; 3]]>)> {
+        let mut out = Vec::new();
+        for room in &self.rooms {
+            for (id, image) in &room.images {
+                out.push((
+                    ImageMeta {
+                        kind: "db".into(),
+                        room: room.name.clone(),
+                        name: image.name.clone(),
+                        id: *id,
+                    },
+                    image,
+                    None,
+                ));
+            }
+        }
+        for (i, q) in self.queries.iter().enumerate() {
+            out.push((
+                ImageMeta {
+                    kind: "query".into(),
+                    room: q.room_key.clone(),
+                    name: q.image.name.clone(),
+                    id: i as u32,
+                },
+                &q.image,
+                Some(q.relative_distance.as_slice()),
+            ));
+        }
+        out
+    }
+
+    /// Write the native cache file, atomically (a temporary file, then a rename).
+    pub fn save_cache(&self, path: &Path) -> Result<()> {
+        let images = self.images();
+        let (mut points, mut descs, mut rel) =
+            (Vec::<u8>::new(), Vec::<u8>::new(), Vec::<u8>::new());
+        let (mut object_offsets, mut image_offsets, mut ids) = (vec![0i64], vec![0i64], Vec::new());
+        for (_, image, distances) in &images {
+            for (k, o) in image.objects.iter().enumerate() {
+                points.extend(
+                    o.points
+                        .iter()
+                        .flat_map(|p| p.iter().flat_map(|v| v.to_le_bytes())),
+                );
+                descs.extend(o.descs.iter().flat_map(|v| v.to_le_bytes()));
+                object_offsets
+                    .push(object_offsets[object_offsets.len() - 1] + o.points.len() as i64);
+                let r = distances
+                    .and_then(|d| d.get(k))
+                    .copied()
+                    .unwrap_or([0.0; 3]);
+                rel.extend(r.iter().flat_map(|v| v.to_le_bytes()));
+                ids.push(o.id.clone());
+            }
+            image_offsets.push(image_offsets[image_offsets.len() - 1] + image.objects.len() as i64);
+        }
+        let npoints = points.len() / 8;
+        let nobjects = ids.len();
+        let oo: Vec<u8> = object_offsets
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect();
+        let io: Vec<u8> = image_offsets.iter().flat_map(|v| v.to_le_bytes()).collect();
+        use safetensors::Dtype;
+        use safetensors::tensor::TensorView;
+        fn view<'a>(
+            path: &Path,
+            dtype: Dtype,
+            shape: Vec<usize>,
+            data: &'a [u8],
+        ) -> Result<TensorView<'a>> {
+            TensorView::new(dtype, shape, data)
+                .map_err(|e| DataError::invalid(path, format!("cannot build the cache: {e}")))
+        }
+        let tensors = vec![
+            ("points", view(path, Dtype::F32, vec![npoints, 2], &points)?),
+            (
+                "descs",
+                view(path, Dtype::F32, vec![npoints, DESC_DIM], &descs)?,
+            ),
+            (
+                "object_offsets",
+                view(path, Dtype::I64, vec![nobjects + 1], &oo)?,
+            ),
+            (
+                "image_offsets",
+                view(path, Dtype::I64, vec![images.len() + 1], &io)?,
+            ),
+            (
+                "relative_distance",
+                view(path, Dtype::F64, vec![nobjects, 3], &rel)?,
+            ),
+        ];
+        let metas: Vec<&ImageMeta> = images.iter().map(|(m, _, _)| m).collect();
+        // One metadata entry: safetensors keeps metadata in a hash map, so a single key is what
+        // makes the same scene give the same bytes.
+        let header = serde_json::json!({
+            "version": CACHE_VERSION,
+            "dataset": self.dataset,
+            "scene": self.scene,
+            "images": metas,
+            "object_ids": ids,
+        });
+        let metadata = [(CACHE_KEY.to_string(), header.to_string())]
+            .into_iter()
+            .collect();
+        let bytes = safetensors::serialize(tensors, Some(metadata))
+            .map_err(|e| DataError::invalid(path, format!("cannot serialise the cache: {e}")))?;
+        write_atomic(path, &bytes)
+    }
+
+    /// Load a native cache file written by [`SceneData::save_cache`].
+    pub fn load_cache(path: &Path) -> Result<SceneData> {
+        let file = fs::File::open(path).map_err(|e| DataError::io(path, e))?;
+        // SAFETY: the map is read-only and dropped before this function returns; a file changed
+        // underneath would give wrong values, which the offset checks below then catch or not,
+        // but never undefined behaviour in safe code reading the copied vectors.
+        let map = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| DataError::io(path, e))?;
+        let bad = |m: String| DataError::invalid(path, m);
+        let (_, meta) = safetensors::SafeTensors::read_metadata(&map)
+            .map_err(|e| bad(format!("not a native cache (safetensors): {e}")))?;
+        let st = safetensors::SafeTensors::deserialize(&map)
+            .map_err(|e| bad(format!("not a native cache: {e}")))?;
+        let md = meta.metadata().clone().unwrap_or_default();
+        let header: CacheHeader = md
+            .get(CACHE_KEY)
+            .ok_or_else(|| {
+                DataError::field(
+                    path,
+                    CACHE_KEY,
+                    "missing from the metadata: not a native cache",
+                )
+            })
+            .and_then(|h| {
+                serde_json::from_str(h).map_err(|e| {
+                    DataError::field(path, CACHE_KEY, format!("malformed cache header: {e}"))
+                })
+            })?;
+        if header.version != CACHE_VERSION {
+            return Err(DataError::field(
+                path,
+                "version",
+                format!("cache version {}, expected {CACHE_VERSION}", header.version),
+            ));
+        }
+        let (images, ids) = (header.images, header.object_ids);
+        let tensor = |name: &str, dtype: safetensors::Dtype, cols: Option<usize>| {
+            let t = st
+                .tensor(name)
+                .map_err(|_| DataError::field(path, name, "missing"))?;
+            if t.dtype() != dtype {
+                return Err(DataError::field(
+                    path,
+                    name,
+                    format!("dtype {:?}, expected {dtype:?}", t.dtype()),
+                ));
+            }
+            if let Some(c) = cols
+                && (t.shape().len() != 2 || t.shape()[1] != c)
+            {
+                return Err(DataError::field(
+                    path,
+                    name,
+                    format!("shape {:?}, expected N x {c}", t.shape()),
+                ));
+            }
+            Ok(t.data())
+        };
+        let f32s = |b: &[u8]| -> Vec<f32> {
+            b.chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect()
+        };
+        let i64s = |b: &[u8]| -> Vec<i64> {
+            b.chunks_exact(8)
+                .map(|c| i64::from_le_bytes(c.try_into().unwrap_or([0; 8])))
+                .collect()
+        };
+        let points = f32s(tensor("points", safetensors::Dtype::F32, Some(2))?);
+        let descs = f32s(tensor("descs", safetensors::Dtype::F32, Some(DESC_DIM))?);
+        let object_offsets = i64s(tensor("object_offsets", safetensors::Dtype::I64, None)?);
+        let image_offsets = i64s(tensor("image_offsets", safetensors::Dtype::I64, None)?);
+        let rel: Vec<f64> = tensor("relative_distance", safetensors::Dtype::F64, Some(3))?
+            .chunks_exact(8)
+            .map(|c| f64::from_le_bytes(c.try_into().unwrap_or([0; 8])))
+            .collect();
+        let npoints = points.len() / 2;
+        if descs.len() != npoints * DESC_DIM
+            || object_offsets.len() != ids.len() + 1
+            || image_offsets.len() != images.len() + 1
+            || rel.len() != ids.len() * 3
+            || !monotone(&object_offsets, npoints)
+            || !monotone(&image_offsets, ids.len())
+        {
+            return Err(bad(
+                "the cache's tensors and index disagree: the file is corrupt".into(),
+            ));
+        }
+        let mut scene = SceneData {
+            dataset: header.dataset,
+            scene: header.scene,
+            rooms: Vec::new(),
+            queries: Vec::new(),
+        };
+        for (i, m) in images.into_iter().enumerate() {
+            let (o0, o1) = (image_offsets[i] as usize, image_offsets[i + 1] as usize);
+            let objects: Vec<RawObject> = (o0..o1)
+                .map(|o| {
+                    let (p0, p1) = (object_offsets[o] as usize, object_offsets[o + 1] as usize);
+                    RawObject {
+                        id: ids[o].clone(),
+                        points: points[2 * p0..2 * p1]
+                            .chunks_exact(2)
+                            .map(|p| [p[0], p[1]])
+                            .collect(),
+                        descs: descs[p0 * DESC_DIM..p1 * DESC_DIM].to_vec(),
+                    }
+                })
+                .collect();
+            let image = ImageObjects {
+                name: m.name,
+                objects,
+            };
+            match m.kind.as_str() {
+                "db" => {
+                    if scene.rooms.last().map(|r| r.name != m.room).unwrap_or(true) {
+                        scene.rooms.push(Room {
+                            name: m.room.clone(),
+                            images: Vec::new(),
+                        });
+                    }
+                    if let Some(r) = scene.rooms.last_mut() {
+                        r.images.push((m.id, image));
+                    }
+                }
+                "query" => scene.queries.push(QueryImage {
+                    room_key: m.room,
+                    relative_distance: (o0..o1)
+                        .map(|o| [rel[3 * o], rel[3 * o + 1], rel[3 * o + 2]])
+                        .collect(),
+                    image,
+                }),
+                other => {
+                    return Err(DataError::field(
+                        path,
+                        "images",
+                        format!("unknown image kind `{other}`"),
+                    ));
+                }
+            }
+        }
+        Ok(scene)
+    }
+}
+
+fn monotone(offsets: &[i64], end: usize) -> bool {
+    offsets.first() == Some(&0)
+        && offsets.windows(2).all(|w| w[0] <= w[1])
+        && offsets.last() == Some(&(end as i64))
+}
+
+/// The cache file of `scene` in `dir`.
+pub fn cache_path(dir: &Path, scene: &str) -> PathBuf {
+    dir.join(format!("{scene}.safetensors"))
+}
+
+/// Write `bytes` through a sibling temporary file and a rename, so a failure loses nothing.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        fs::create_dir_all(dir).map_err(|e| DataError::io(dir, e))?;
+    }
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let tmp = path.with_file_name(format!(".{name}.{}.tmp", std::process::id()));
+    fs::write(&tmp, bytes).map_err(|e| DataError::io(&tmp, e))?;
+    fs::rename(&tmp, path).map_err(|e| {
+        let _ = fs::remove_file(&tmp);
+        DataError::io(path, e)
+    })
+}

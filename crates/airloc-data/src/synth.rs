@@ -1,0 +1,773 @@
+//! A deterministic, Reloc-like synthetic world: the embedded default dataset.
+//!
+//! The world model (see the crate README for the long form):
+//! - **Buildings** (scenes) hold **rooms** of shared **types** (bedroom, office, kitchen, ...).
+//!   A type draws its furniture from a category list, so rooms of one type look alike within
+//!   and across buildings: the perceptual aliasing AirLoc's geometry module is for.
+//! - An **object instance** is a box of its category's size, placed in the room, carrying 3D
+//!   keypoints on its faces. A keypoint's descriptor is a unit vector near one of its category's
+//!   visual words, perturbed per instance (instances of a category differ a little) and per view
+//!   (a detector never sees the same descriptor twice). The walls carry background keypoints of
+//!   shared "wall" words: instance id 0, an object like any other.
+//! - A **camera** with the Reloc110 intrinsics (fx = fy = 960, cx = 960.5, cy = 540.4,
+//!   1920 x 1080) stands where a person would (near a wall or the door, 1.2 to 1.7 m high) and
+//!   looks into the room, level give or take a few degrees.
+//! - **Rendering** projects every keypoint; objects are painted far to near into the instance
+//!   mask (their projected boxes), a keypoint survives when the mask shows its own instance at
+//!   its pixel (occlusion) and the detector keeps it (drop-out).
+//!
+//! Generation writes the release's layout, so the reader runs end to end, and the native cache.
+
+use std::path::{Path, PathBuf};
+
+use rand::rngs::ChaCha8Rng;
+use rand::{RngExt, SeedableRng};
+use rand_distr::{Distribution, Normal};
+use serde::{Deserialize, Serialize};
+
+use crate::pickle_write::{Py, TensorOut, dumps};
+use crate::reloc::{DESC_DIM, ImageObjects, QueryImage, RawObject};
+use crate::scene::{Room, SceneData, cache_path, write_atomic};
+use crate::{DataError, Result};
+
+/// Image size and intrinsics of Reloc110.
+pub const WIDTH: usize = 1920;
+pub const HEIGHT: usize = 1080;
+pub const FX: f64 = 960.0;
+pub const FY: f64 = 960.0;
+pub const CX: f64 = 960.5;
+pub const CY: f64 = 540.4;
+
+/// Sizes and difficulty of a synthetic world.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct WorldConfig {
+    pub seed: u64,
+    /// Buildings for training and held out for testing (whole buildings, as Reloc110 holds out scenes).
+    pub train_buildings: usize,
+    pub test_buildings: usize,
+    pub rooms_per_building: usize,
+    /// Database images per room (ids 0..n-1) and query images per room.
+    pub database_images: usize,
+    pub query_images: usize,
+    /// Objects per room, inclusive range.
+    pub objects_min: usize,
+    pub objects_max: usize,
+    /// Keypoints on one object instance, inclusive range.
+    pub keypoints_min: usize,
+    pub keypoints_max: usize,
+    /// Background (wall) keypoints per room.
+    pub wall_keypoints: usize,
+    /// Spread of an instance's descriptors around its category's words.
+    pub instance_noise: f64,
+    /// Spread of one view's descriptors around the instance's.
+    pub view_noise: f64,
+    /// Probability that the detector misses a visible keypoint.
+    pub dropout: f64,
+}
+
+impl Default for WorldConfig {
+    fn default() -> Self {
+        WorldConfig {
+            seed: 7,
+            train_buildings: 4,
+            test_buildings: 2,
+            rooms_per_building: 8,
+            database_images: 10,
+            query_images: 4,
+            objects_min: 14,
+            objects_max: 22,
+            keypoints_min: 30,
+            keypoints_max: 150,
+            wall_keypoints: 60,
+            instance_noise: 0.35,
+            view_noise: 0.25,
+            dropout: 0.2,
+        }
+    }
+}
+
+impl WorldConfig {
+    /// A small world for tests and quick runs.
+    pub fn tiny(seed: u64) -> Self {
+        WorldConfig {
+            seed,
+            train_buildings: 1,
+            test_buildings: 1,
+            rooms_per_building: 3,
+            database_images: 3,
+            query_images: 2,
+            ..Default::default()
+        }
+    }
+
+    fn check(&self) -> Result<()> {
+        let bad = |m: &str| Err(DataError::invalid(Path::new("world config"), m));
+        if self.train_buildings + self.test_buildings == 0 || self.rooms_per_building == 0 {
+            return bad("a world needs at least one building with one room");
+        }
+        if self.objects_min < 1 || self.objects_min > self.objects_max {
+            return bad("objects_min must be between 1 and objects_max");
+        }
+        if self.keypoints_min < 4 || self.keypoints_min > self.keypoints_max {
+            return bad("keypoints_min must be between 4 and keypoints_max");
+        }
+        if self.database_images == 0 {
+            return bad("database_images must be at least 1");
+        }
+        if !(0.0..1.0).contains(&self.dropout) {
+            return bad("dropout must be in [0, 1)");
+        }
+        Ok(())
+    }
+}
+
+/// (name, size in metres (w, d, h), on a wall?).
+const CATEGORIES: &[(&str, [f64; 3], bool)] = &[
+    ("bed", [1.6, 2.0, 0.6], false),
+    ("wardrobe", [1.2, 0.6, 2.0], true),
+    ("nightstand", [0.5, 0.4, 0.55], false),
+    ("lamp", [0.3, 0.3, 1.5], false),
+    ("desk", [1.4, 0.7, 0.75], true),
+    ("chair", [0.5, 0.5, 0.9], false),
+    ("monitor", [0.6, 0.2, 0.45], false),
+    ("shelf", [1.0, 0.35, 1.8], true),
+    ("sofa", [2.0, 0.9, 0.85], true),
+    ("tv", [1.2, 0.15, 0.7], true),
+    ("table", [1.2, 0.8, 0.75], false),
+    ("plant", [0.5, 0.5, 1.1], false),
+    ("fridge", [0.7, 0.7, 1.8], true),
+    ("oven", [0.6, 0.6, 0.9], true),
+    ("sink", [0.8, 0.5, 0.9], true),
+    ("toilet", [0.4, 0.7, 0.8], true),
+    ("bathtub", [0.8, 1.7, 0.6], true),
+    ("mirror", [0.6, 0.05, 0.9], true),
+    ("painting", [0.8, 0.05, 0.6], true),
+    ("door", [0.9, 0.08, 2.1], true),
+    ("window", [1.2, 0.08, 1.2], true),
+    ("cabinet", [0.8, 0.45, 1.0], true),
+];
+
+/// Room types and the categories they draw from (indices into [`CATEGORIES`]).
+const ROOM_TYPES: &[(&str, &[usize])] = &[
+    ("bedroom", &[0, 1, 2, 3, 5, 18, 19, 20, 7]),
+    ("office", &[4, 5, 6, 7, 11, 18, 19, 20, 21]),
+    ("livingroom", &[8, 9, 10, 5, 11, 3, 18, 19, 20, 7]),
+    ("kitchen", &[12, 13, 14, 10, 5, 21, 19, 20]),
+    ("bathroom", &[14, 15, 16, 17, 21, 19, 20]),
+];
+
+/// Visual words per category, and for the walls.
+const WORDS_PER_CATEGORY: usize = 6;
+const WALL_WORDS: usize = 10;
+
+struct Vocabulary {
+    /// `[category][word]` unit vectors; the last category is the wall.
+    words: Vec<Vec<Vec<f32>>>,
+}
+
+fn unit(v: &mut [f32]) {
+    let n = v.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
+    v.iter_mut().for_each(|x| *x /= n);
+}
+
+fn gaussian_vec(rng: &mut ChaCha8Rng, n: usize, sigma: f64) -> Vec<f32> {
+    let normal = Normal::new(0.0, sigma.max(1e-12))
+        .unwrap_or_else(|_| Normal::new(0.0, 1.0).expect("unit normal"));
+    (0..n).map(|_| normal.sample(rng) as f32).collect()
+}
+
+impl Vocabulary {
+    fn new(rng: &mut ChaCha8Rng) -> Self {
+        let mut words = Vec::new();
+        for c in 0..=CATEGORIES.len() {
+            let n = if c == CATEGORIES.len() {
+                WALL_WORDS
+            } else {
+                WORDS_PER_CATEGORY
+            };
+            words.push(
+                (0..n)
+                    .map(|_| {
+                        let mut v = gaussian_vec(rng, DESC_DIM, 1.0);
+                        unit(&mut v);
+                        v
+                    })
+                    .collect(),
+            );
+        }
+        Vocabulary { words }
+    }
+}
+
+/// A 3D keypoint with its instance-level descriptor.
+struct Keypoint {
+    pos: [f64; 3],
+    desc: Vec<f32>,
+}
+
+struct Instance {
+    id: u16,
+    /// Box centre and half extents, axis-aligned.
+    centre: [f64; 3],
+    half: [f64; 3],
+    keypoints: Vec<Keypoint>,
+}
+
+struct RoomModel {
+    size: [f64; 3],
+    /// Background first (id 0, no box), then the objects.
+    walls: Vec<Keypoint>,
+    objects: Vec<Instance>,
+}
+
+fn descriptor(rng: &mut ChaCha8Rng, word: &[f32], noise: f64) -> Vec<f32> {
+    let mut d = gaussian_vec(rng, DESC_DIM, noise / (DESC_DIM as f64).sqrt());
+    for (x, w) in d.iter_mut().zip(word) {
+        *x += w;
+    }
+    unit(&mut d);
+    d
+}
+
+fn build_room(
+    rng: &mut ChaCha8Rng,
+    vocab: &Vocabulary,
+    cfg: &WorldConfig,
+    kind: usize,
+) -> RoomModel {
+    let size = [
+        rng.random_range(3.5..7.0),
+        rng.random_range(3.0..6.0),
+        rng.random_range(2.5..3.0),
+    ];
+    let mut walls = Vec::with_capacity(cfg.wall_keypoints);
+    let wall = &vocab.words[CATEGORIES.len()];
+    for _ in 0..cfg.wall_keypoints {
+        let t: f64 = rng.random_range(0.0..1.0);
+        let z = rng.random_range(0.1..size[2] - 0.1);
+        let pos = match rng.random_range(0..4) {
+            0 => [t * size[0], 0.0, z],
+            1 => [t * size[0], size[1], z],
+            2 => [0.0, t * size[1], z],
+            _ => [size[0], t * size[1], z],
+        };
+        let w = &wall[rng.random_range(0..WALL_WORDS)];
+        walls.push(Keypoint {
+            pos,
+            desc: descriptor(rng, w, cfg.instance_noise),
+        });
+    }
+    let cats = ROOM_TYPES[kind].1;
+    let n = rng.random_range(cfg.objects_min..=cfg.objects_max);
+    let mut objects = Vec::with_capacity(n);
+    for k in 0..n {
+        let c = cats[rng.random_range(0..cats.len())];
+        let (_, dims, on_wall) = CATEGORIES[c];
+        let s: f64 = rng.random_range(0.85..1.15);
+        let half = [dims[0] * s / 2.0, dims[1] * s / 2.0, dims[2] * s / 2.0];
+        let centre = if on_wall {
+            // Against one of the four walls.
+            let t = rng.random_range(0.15..0.85);
+            let z = if CATEGORIES[c].0 == "painting"
+                || CATEGORIES[c].0 == "mirror"
+                || CATEGORIES[c].0 == "window"
+            {
+                1.5
+            } else {
+                half[2]
+            };
+            match rng.random_range(0..4) {
+                0 => [t * size[0], half[1] + 0.02, z],
+                1 => [t * size[0], size[1] - half[1] - 0.02, z],
+                2 => [half[1] + 0.02, t * size[1], z],
+                _ => [size[0] - half[1] - 0.02, t * size[1], z],
+            }
+        } else {
+            [
+                rng.random_range(0.8..size[0] - 0.8),
+                rng.random_range(0.8..size[1] - 0.8),
+                half[2],
+            ]
+        };
+        // The instance's own version of its category's words.
+        let words: Vec<Vec<f32>> = vocab.words[c]
+            .iter()
+            .map(|w| descriptor(rng, w, cfg.instance_noise))
+            .collect();
+        let m = rng.random_range(cfg.keypoints_min..=cfg.keypoints_max);
+        let keypoints = (0..m)
+            .map(|_| {
+                // A point on the box surface: pick a face, then a point on it.
+                let axis = rng.random_range(0..3);
+                let sign = if rng.random_range(0..2) == 0 {
+                    -1.0
+                } else {
+                    1.0
+                };
+                let mut p = [0.0; 3];
+                for a in 0..3 {
+                    p[a] = centre[a]
+                        + if a == axis {
+                            sign * half[a]
+                        } else {
+                            rng.random_range(-half[a]..half[a])
+                        };
+                }
+                let w = &words[rng.random_range(0..words.len())];
+                Keypoint {
+                    pos: p,
+                    desc: descriptor(rng, w, cfg.instance_noise * 0.5),
+                }
+            })
+            .collect();
+        objects.push(Instance {
+            id: (k + 1) as u16,
+            centre,
+            half,
+            keypoints,
+        });
+    }
+    RoomModel {
+        size,
+        walls,
+        objects,
+    }
+}
+
+/// A camera pose: world-to-camera rotation rows and the centre.
+struct Camera {
+    rot: [[f64; 3]; 3],
+    centre: [f64; 3],
+}
+
+impl Camera {
+    fn random(rng: &mut ChaCha8Rng, room: &RoomModel) -> Camera {
+        // A person photographs a room from near a wall or the door, facing into it.
+        let [w, d, _] = room.size;
+        let (along, off) = (rng.random_range(0.2..0.8), rng.random_range(0.3..1.0));
+        let (x, y) = match rng.random_range(0..4) {
+            0 => (along * w, off),
+            1 => (along * w, d - off),
+            2 => (off, along * d),
+            _ => (w - off, along * d),
+        };
+        let centre = [x, y, rng.random_range(1.2..1.7)];
+        let towards = (d / 2.0 - y).atan2(w / 2.0 - x);
+        let yaw: f64 = towards + rng.random_range(-0.5..0.5);
+        let pitch: f64 = Normal::new(-0.12, 0.06)
+            .map(|n| n.sample(rng))
+            .unwrap_or(-0.12);
+        // Camera axes in world coordinates: x right, y down, z forward.
+        let f = [
+            yaw.cos() * pitch.cos(),
+            yaw.sin() * pitch.cos(),
+            pitch.sin(),
+        ];
+        let r = [yaw.sin(), -yaw.cos(), 0.0];
+        let d = [
+            f[1] * r[2] - f[2] * r[1],
+            f[2] * r[0] - f[0] * r[2],
+            f[0] * r[1] - f[1] * r[0],
+        ];
+        Camera {
+            rot: [r, d, f],
+            centre,
+        }
+    }
+
+    /// Camera coordinates of a world point.
+    fn to_camera(&self, p: [f64; 3]) -> [f64; 3] {
+        let q = [
+            p[0] - self.centre[0],
+            p[1] - self.centre[1],
+            p[2] - self.centre[2],
+        ];
+        let dot = |r: [f64; 3]| r[0] * q[0] + r[1] * q[1] + r[2] * q[2];
+        [dot(self.rot[0]), dot(self.rot[1]), dot(self.rot[2])]
+    }
+
+    /// Pixel (row, col) of a camera-frame point in front of the camera.
+    fn project(&self, c: [f64; 3]) -> Option<(f64, f64)> {
+        if c[2] < 0.1 {
+            return None;
+        }
+        let col = FX * c[0] / c[2] + CX;
+        let row = FY * c[1] / c[2] + CY;
+        (row >= 0.0 && col >= 0.0 && row < HEIGHT as f64 && col < WIDTH as f64)
+            .then_some((row, col))
+    }
+}
+
+/// One rendered view: the instance mask (row-major) and the objects with visible keypoints.
+struct View {
+    mask: Vec<u16>,
+    objects: Vec<RawObject>,
+    /// Per object, the instance centre in the camera frame.
+    relative: Vec<[f64; 3]>,
+}
+
+fn render(rng: &mut ChaCha8Rng, room: &RoomModel, cam: &Camera, cfg: &WorldConfig) -> View {
+    let mut mask = vec![0u16; WIDTH * HEIGHT];
+    // Paint far to near: nearer objects cover farther ones.
+    let mut order: Vec<(f64, usize)> = room
+        .objects
+        .iter()
+        .enumerate()
+        .map(|(i, o)| (cam.to_camera(o.centre)[2], i))
+        .collect();
+    order.sort_by(|a, b| b.0.total_cmp(&a.0));
+    for &(_, i) in &order {
+        let o = &room.objects[i];
+        let mut corners = Vec::with_capacity(8);
+        let mut behind = false;
+        for k in 0..8 {
+            let p = [
+                o.centre[0] + if k & 1 == 0 { -o.half[0] } else { o.half[0] },
+                o.centre[1] + if k & 2 == 0 { -o.half[1] } else { o.half[1] },
+                o.centre[2] + if k & 4 == 0 { -o.half[2] } else { o.half[2] },
+            ];
+            let c = cam.to_camera(p);
+            if c[2] < 0.1 {
+                behind = true;
+                break;
+            }
+            corners.push((FY * c[1] / c[2] + CY, FX * c[0] / c[2] + CX));
+        }
+        if behind {
+            continue;
+        }
+        let lo = |f: fn(&(f64, f64)) -> f64| corners.iter().map(f).fold(f64::MAX, f64::min);
+        let hi = |f: fn(&(f64, f64)) -> f64| corners.iter().map(f).fold(f64::MIN, f64::max);
+        let (rmin, rmax, cmin, cmax) = (lo(|c| c.0), hi(|c| c.0), lo(|c| c.1), hi(|c| c.1));
+        if rmax < 0.0 || cmax < 0.0 || rmin > HEIGHT as f64 - 1.0 || cmin > WIDTH as f64 - 1.0 {
+            continue; // entirely outside the image
+        }
+        let (r0, r1) = (
+            rmin.max(0.0) as usize,
+            rmax.min(HEIGHT as f64 - 1.0) as usize,
+        );
+        let (c0, c1) = (
+            cmin.max(0.0) as usize,
+            cmax.min(WIDTH as f64 - 1.0) as usize,
+        );
+        for r in r0..=r1 {
+            mask[r * WIDTH + c0..=r * WIDTH + c1].fill(o.id);
+        }
+    }
+    let noise = cfg.view_noise;
+    let mut objects = Vec::new();
+    let mut relative = Vec::new();
+    let sources = std::iter::once((
+        0u16,
+        &room.walls,
+        [room.size[0] / 2.0, room.size[1] / 2.0, room.size[2] / 2.0],
+    ))
+    .chain(room.objects.iter().map(|o| (o.id, &o.keypoints, o.centre)));
+    for (id, keypoints, centre) in sources {
+        let mut o = RawObject {
+            id: id.to_string(),
+            points: Vec::new(),
+            descs: Vec::new(),
+        };
+        for kp in keypoints {
+            let Some((row, col)) = cam.project(cam.to_camera(kp.pos)) else {
+                continue;
+            };
+            let (row, col) = (
+                row.round().min(HEIGHT as f64 - 1.0),
+                col.round().min(WIDTH as f64 - 1.0),
+            );
+            if mask[row as usize * WIDTH + col as usize] != id
+                || rng.random_range(0.0..1.0) < cfg.dropout
+            {
+                continue;
+            }
+            o.points.push([row as f32, col as f32]);
+            o.descs.extend(descriptor(rng, &kp.desc, noise));
+        }
+        if !o.points.is_empty() {
+            objects.push(o);
+            relative.push(cam.to_camera(centre));
+        }
+    }
+    View {
+        mask,
+        objects,
+        relative,
+    }
+}
+
+/// What was generated: where, and which scenes are for training and testing.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct World {
+    pub config: WorldConfig,
+    pub dataset: String,
+    pub train_scenes: Vec<String>,
+    pub test_scenes: Vec<String>,
+}
+
+/// Name of the dataset folder the generator writes under `database_raw/`.
+pub const DATASET: &str = "synthetic";
+
+/// Generate a world into `out` (the release's layout, the native cache under `out/cache`, and
+/// `out/world.json`). Deterministic in `config.seed`. `progress` is called once per room.
+pub fn generate(
+    out: &Path,
+    config: &WorldConfig,
+    progress: &(dyn Fn(usize, usize) + Sync),
+) -> Result<World> {
+    config.check()?;
+    let total = config.train_buildings + config.test_buildings;
+    let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
+    let vocab = Vocabulary::new(&mut rng);
+    let names: Vec<String> = (0..total)
+        .map(|b| {
+            if b < config.train_buildings {
+                format!("train{b:02}")
+            } else {
+                format!("test{:02}", b - config.train_buildings)
+            }
+        })
+        .collect();
+    // Each building gets its own seed so buildings can be generated in parallel, identically.
+    let seeds: Vec<u64> = (0..total).map(|_| rng.random()).collect();
+    let rooms_total = total * config.rooms_per_building;
+    let done = std::sync::atomic::AtomicUsize::new(0);
+    let results: Vec<Result<()>> = std::thread::scope(|s| {
+        let workers = std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1)
+            .min(total);
+        let chunks: Vec<Vec<usize>> = (0..workers)
+            .map(|w| (w..total).step_by(workers).collect())
+            .collect();
+        let handles: Vec<_> = chunks
+            .into_iter()
+            .map(|buildings| {
+                let (vocab, names, seeds, done) = (&vocab, &names, &seeds, &done);
+                s.spawn(move || -> Result<()> {
+                    for b in buildings {
+                        building(out, config, vocab, &names[b], seeds[b], &|| {
+                            let n = done.fetch_add(1, std::sync::atomic::Ordering::SeqCst) + 1;
+                            progress(n, rooms_total);
+                        })?;
+                    }
+                    Ok(())
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| {
+                h.join()
+                    .unwrap_or_else(|_| Err(DataError::invalid(out, "a generator thread panicked")))
+            })
+            .collect()
+    });
+    results.into_iter().collect::<Result<Vec<()>>>()?;
+    let world = World {
+        config: config.clone(),
+        dataset: DATASET.into(),
+        train_scenes: names[..config.train_buildings].to_vec(),
+        test_scenes: names[config.train_buildings..].to_vec(),
+    };
+    let json =
+        serde_json::to_vec_pretty(&world).map_err(|e| DataError::invalid(out, e.to_string()))?;
+    write_atomic(&out.join("world.json"), &json)?;
+    Ok(world)
+}
+
+/// Read `world.json` of a generated world.
+pub fn read_world(dir: &Path) -> Result<World> {
+    let path = dir.join("world.json");
+    let bytes = std::fs::read(&path).map_err(|e| DataError::io(&path, e))?;
+    serde_json::from_slice(&bytes)
+        .map_err(|e| DataError::invalid(&path, format!("not a world description: {e}")))
+}
+
+fn building(
+    out: &Path,
+    cfg: &WorldConfig,
+    vocab: &Vocabulary,
+    scene: &str,
+    seed: u64,
+    tick: &dyn Fn(),
+) -> Result<()> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut counts = vec![0usize; ROOM_TYPES.len()];
+    let mut rooms = Vec::new();
+    let mut queries = Vec::new();
+    for r in 0..cfg.rooms_per_building {
+        // Every type once before any repeats; repeats get a suffix, as Reloc110's "office1".
+        let kind = if r < ROOM_TYPES.len() {
+            r
+        } else {
+            rng.random_range(0..ROOM_TYPES.len())
+        };
+        let name = match counts[kind] {
+            0 => ROOM_TYPES[kind].0.to_string(),
+            n => format!("{}{n}", ROOM_TYPES[kind].0),
+        };
+        counts[kind] += 1;
+        let model = build_room(&mut rng, vocab, cfg, kind);
+        let dir = out
+            .join("database_raw")
+            .join(DATASET)
+            .join(scene)
+            .join("rooms")
+            .join(&name);
+        let mut images = Vec::new();
+        for id in 0..cfg.database_images as u32 {
+            let cam = Camera::random(&mut rng, &model);
+            let view = render(&mut rng, &model, &cam, cfg);
+            write_database_image(&dir, id, &view)?;
+            images.push((
+                id,
+                ImageObjects {
+                    name: format!("{name}/{id}"),
+                    objects: regroup(&view),
+                },
+            ));
+        }
+        for q in 0..cfg.query_images {
+            let cam = Camera::random(&mut rng, &model);
+            let view = render(&mut rng, &model, &cam, cfg);
+            queries.push(QueryImage {
+                room_key: format!("{DATASET}_{scene}_{name}"),
+                image: ImageObjects {
+                    name: format!("{name}/query/{q}_rgb.png"),
+                    objects: view.objects,
+                },
+                relative_distance: view.relative,
+            });
+        }
+        rooms.push(Room { name, images });
+        tick();
+    }
+    rooms.sort_by(|a, b| a.name.cmp(&b.name));
+    let scene_data = SceneData {
+        dataset: DATASET.into(),
+        scene: scene.into(),
+        rooms,
+        queries,
+    };
+    write_query_file(
+        &out.join("data").join(format!("{scene}.pkl")),
+        &scene_data.queries,
+    )?;
+    scene_data.save_cache(&cache_path(&out.join("cache"), scene))
+}
+
+/// The objects as the reader will regroup them from the files: sorted by instance id.
+fn regroup(view: &View) -> Vec<RawObject> {
+    let mut objects = view.objects.clone();
+    objects.sort_by_key(|o| o.id.parse::<u16>().unwrap_or(0));
+    objects
+}
+
+fn write_database_image(dir: &Path, id: u32, view: &View) -> Result<()> {
+    let points: Vec<i64> = view
+        .objects
+        .iter()
+        .flat_map(|o| o.points.iter().flat_map(|p| [p[0] as i64, p[1] as i64]))
+        .collect();
+    let descs: Vec<f32> = view
+        .objects
+        .iter()
+        .flat_map(|o| o.descs.iter().copied())
+        .collect();
+    let n = points.len() / 2;
+    let pkl = dumps(
+        &Py::Dict(vec![
+            (Py::Str("points".into()), TensorOut::i64(&points, &[n, 2])),
+            (
+                Py::Str("point_descs".into()),
+                TensorOut::f32(&descs, &[n, DESC_DIM]),
+            ),
+        ]),
+        4,
+    );
+    write_atomic(&dir.join("points").join(format!("{id}.pkl")), &pkl)?;
+    let path = dir.join("raw_data").join(format!("{id}_instance-seg.png"));
+    write_mask_png(&path, &view.mask, WIDTH, HEIGHT)
+}
+
+/// A 16-bit grey PNG, written atomically.
+pub fn write_mask_png(path: &Path, mask: &[u16], width: usize, height: usize) -> Result<()> {
+    use image::ImageEncoder;
+    let mut bytes = Vec::new();
+    // The encoder takes native-endian samples and writes PNG's big-endian itself.
+    let raw: Vec<u8> = mask.iter().flat_map(|v| v.to_ne_bytes()).collect();
+    image::codecs::png::PngEncoder::new_with_quality(
+        &mut bytes,
+        image::codecs::png::CompressionType::Fast,
+        image::codecs::png::FilterType::Sub,
+    )
+    .write_image(
+        &raw,
+        width as u32,
+        height as u32,
+        image::ExtendedColorType::L16,
+    )
+    .map_err(|e| DataError::invalid(path, format!("cannot encode the mask: {e}")))?;
+    write_atomic(path, &bytes)
+}
+
+fn write_query_file(path: &Path, queries: &[QueryImage]) -> Result<()> {
+    let images = queries
+        .iter()
+        .map(|q| {
+            let o = &q.image.objects;
+            Py::Dict(vec![
+                (
+                    Py::Str("points".into()),
+                    Py::List(
+                        o.iter()
+                            .map(|o| TensorOut::f32(&o.points.concat(), &[o.points.len(), 2]))
+                            .collect(),
+                    ),
+                ),
+                (
+                    Py::Str("descs".into()),
+                    Py::List(
+                        o.iter()
+                            .map(|o| TensorOut::f32(&o.descs, &[o.points.len(), DESC_DIM]))
+                            .collect(),
+                    ),
+                ),
+                (
+                    Py::Str("relative_distance".into()),
+                    Py::List(
+                        q.relative_distance
+                            .iter()
+                            .map(|r| TensorOut::f64(r, &[3]))
+                            .collect(),
+                    ),
+                ),
+                (
+                    Py::Str("ids".into()),
+                    Py::List(o.iter().map(|o| Py::Str(o.id.clone())).collect()),
+                ),
+                (
+                    Py::Str("room_image_name".into()),
+                    Py::List(vec![
+                        Py::Str(q.room_key.clone()),
+                        Py::Str(q.image.name.clone()),
+                    ]),
+                ),
+            ])
+        })
+        .collect();
+    write_atomic(
+        path,
+        &dumps(
+            &Py::Dict(vec![(Py::Str("images".into()), Py::List(images))]),
+            4,
+        ),
+    )
+}
+
+/// Where a world's cache lives.
+pub fn cache_dir(world_dir: &Path) -> PathBuf {
+    world_dir.join("cache")
+}

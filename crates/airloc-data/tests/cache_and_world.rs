@@ -1,0 +1,186 @@
+//! The native cache round-trips the release's files, and the synthetic world is deterministic,
+//! readable through the release's layout, and aliased the way Reloc110 is.
+
+use std::path::PathBuf;
+
+use airloc_data::assemble;
+use airloc_data::scene::{SceneData, cache_path};
+use airloc_data::synth::{self, WorldConfig};
+
+fn fixture() -> PathBuf {
+    match std::env::var_os("AIRLOC_RELOC_FIXTURE") {
+        Some(p) => PathBuf::from(p),
+        None => {
+            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures/reloc110-mini")
+        }
+    }
+}
+
+#[test]
+fn the_cache_holds_exactly_what_the_release_files_hold() {
+    let dir = tempfile::tempdir().unwrap();
+    for scene in ["Mg6CBVoZT28", "oCRb3CgUXcf"] {
+        let raw = SceneData::read_release(&fixture(), scene).unwrap();
+        let path = cache_path(dir.path(), scene);
+        raw.save_cache(&path).unwrap();
+        let cached = SceneData::load_cache(&path).unwrap();
+        assert_eq!(cached, raw, "{scene}");
+        // Assembly from memory equals assembly from the files.
+        for k in 1..=3 {
+            let a = assemble::database_of(&cached, k).unwrap();
+            let b = assemble::database(&fixture(), scene, k).unwrap();
+            assert_eq!(a.places, b.places);
+            assert_eq!(a.skipped, b.skipped);
+        }
+        let q = assemble::queries_from(&cached.queries, 2).unwrap();
+        assert_eq!(
+            q.places,
+            assemble::queries(&fixture(), scene, 2).unwrap().places
+        );
+    }
+}
+
+#[test]
+fn the_synthetic_world_is_deterministic_and_reads_back_through_the_release_layout() {
+    let a = tempfile::tempdir().unwrap();
+    let b = tempfile::tempdir().unwrap();
+    let cfg = WorldConfig::tiny(11);
+    let world = synth::generate(a.path(), &cfg, &|_, _| {}).unwrap();
+    synth::generate(b.path(), &cfg, &|_, _| {}).unwrap();
+    assert_eq!(world.train_scenes, vec!["train00"]);
+    assert_eq!(world.test_scenes, vec!["test00"]);
+    assert_eq!(synth::read_world(a.path()).unwrap().config, cfg);
+    for scene in world.train_scenes.iter().chain(&world.test_scenes) {
+        let cache_a = std::fs::read(cache_path(&synth::cache_dir(a.path()), scene)).unwrap();
+        let cache_b = std::fs::read(cache_path(&synth::cache_dir(b.path()), scene)).unwrap();
+        assert!(
+            cache_a == cache_b,
+            "{scene}: the same seed must give the same world"
+        );
+        // What the generator meant (its cache) is what the reader finds in the files it wrote.
+        let cached =
+            SceneData::load_cache(&cache_path(&synth::cache_dir(a.path()), scene)).unwrap();
+        let raw = SceneData::read_release(a.path(), scene).unwrap();
+        for (r, c) in raw.rooms.iter().zip(&cached.rooms) {
+            for ((ia, a), (ib, b)) in r.images.iter().zip(&c.images) {
+                assert_eq!(ia, ib);
+                assert_eq!(a.name, b.name);
+                for (oa, ob) in a.objects.iter().zip(&b.objects) {
+                    assert_eq!(
+                        (&oa.id, oa.points.len()),
+                        (&ob.id, ob.points.len()),
+                        "{scene} {}",
+                        a.name
+                    );
+                }
+                assert_eq!(a, b, "{scene} {}", a.name);
+            }
+        }
+        assert_eq!(raw.queries, cached.queries, "{scene}");
+        assert_eq!(raw, cached, "{scene}");
+        assert_eq!(raw.rooms.len(), cfg.rooms_per_building);
+        assert_eq!(raw.queries.len(), cfg.rooms_per_building * cfg.query_images);
+        let db = assemble::database_of(&raw, cfg.database_images).unwrap();
+        assert!(!db.places.is_empty());
+        for p in &db.places {
+            assert!(
+                p.objects.iter().any(|o| o.id == "0"),
+                "the background is an object"
+            );
+            for o in &p.objects {
+                for v in &o.views {
+                    for d in v.descs.chunks(256) {
+                        let n: f32 = d.iter().map(|x| x * x).sum::<f32>().sqrt();
+                        assert!((n - 1.0).abs() < 1e-4, "descriptors are unit vectors");
+                    }
+                    for pt in &v.points {
+                        assert!(pt[0] >= 0.0 && pt[0] < 1080.0 && pt[1] >= 0.0 && pt[1] < 1920.0);
+                    }
+                }
+            }
+        }
+    }
+    let other = tempfile::tempdir().unwrap();
+    synth::generate(other.path(), &WorldConfig::tiny(12), &|_, _| {}).unwrap();
+    assert!(
+        std::fs::read(cache_path(&synth::cache_dir(other.path()), "train00")).unwrap()
+            != std::fs::read(cache_path(&synth::cache_dir(a.path()), "train00")).unwrap(),
+        "another seed gives another world"
+    );
+}
+
+/// Rooms of one type share categories, so their objects look alike: a query object's nearest
+/// descriptor is often in another room of the same type (perceptual aliasing), yet the true room
+/// wins more often than chance.
+#[test]
+fn rooms_alias_but_remain_distinguishable() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = WorldConfig {
+        train_buildings: 1,
+        test_buildings: 0,
+        rooms_per_building: 8,
+        database_images: 3,
+        query_images: 3,
+        ..WorldConfig::default()
+    };
+    let world = synth::generate(dir.path(), &cfg, &|_, _| {}).unwrap();
+    let scene = SceneData::load_cache(&cache_path(
+        &synth::cache_dir(dir.path()),
+        &world.train_scenes[0],
+    ))
+    .unwrap();
+    // Mean descriptor per view as a crude appearance vector.
+    let mean = |descs: &[f32]| -> Vec<f32> {
+        let mut m = vec![0.0; 256];
+        for d in descs.chunks(256) {
+            for (a, b) in m.iter_mut().zip(d) {
+                *a += b;
+            }
+        }
+        let n = m.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
+        m.iter().map(|x| x / n).collect()
+    };
+    let db = assemble::database_of(&scene, 3).unwrap();
+    let queries = assemble::queries_from(&scene.queries, 1).unwrap();
+    let kind = |room: &str| {
+        room.rsplit('_')
+            .next()
+            .unwrap_or("")
+            .trim_end_matches(char::is_numeric)
+            .to_string()
+    };
+    let (mut right, mut same_type_wrong, mut total) = (0, 0, 0);
+    for q in &queries.places {
+        for o in q.objects.iter().filter(|o| o.id != "0") {
+            let v = mean(&o.views[0].descs);
+            let mut best = (f32::MIN, String::new());
+            for p in &db.places {
+                for r in &p.objects {
+                    let w = mean(&r.views[0].descs);
+                    let s: f32 = v.iter().zip(&w).map(|(a, b)| a * b).sum();
+                    if s > best.0 {
+                        best = (s, p.room.clone());
+                    }
+                }
+            }
+            total += 1;
+            if best.1 == q.room {
+                right += 1;
+            } else if kind(&best.1) == kind(&q.room) {
+                same_type_wrong += 1;
+            }
+        }
+    }
+    let rooms = db.places.len() as f64;
+    assert!(
+        right as f64 / total as f64 > 1.5 / rooms,
+        "objects should find their room more often than chance: {right}/{total}"
+    );
+    assert!(
+        right < total,
+        "some objects must be confused: the world must not be trivially separable"
+    );
+    eprintln!(
+        "object nearest-neighbour: {right}/{total} in the true room, {same_type_wrong} in another room of its type"
+    );
+}
