@@ -279,16 +279,17 @@ impl SceneData {
                 .map(|c| i64::from_le_bytes(c.try_into().unwrap_or([0; 8])))
                 .collect()
         };
-        let points = f32s(tensor("points", safetensors::Dtype::F32, Some(2))?);
-        let descs = f32s(tensor("descs", safetensors::Dtype::F32, Some(DESC_DIM))?);
+        // Points and descriptors are decoded object by object straight from the map: one pass.
+        let points = tensor("points", safetensors::Dtype::F32, Some(2))?;
+        let descs = tensor("descs", safetensors::Dtype::F32, Some(DESC_DIM))?;
         let object_offsets = i64s(tensor("object_offsets", safetensors::Dtype::I64, None)?);
         let image_offsets = i64s(tensor("image_offsets", safetensors::Dtype::I64, None)?);
         let rel: Vec<f64> = tensor("relative_distance", safetensors::Dtype::F64, Some(3))?
             .chunks_exact(8)
             .map(|c| f64::from_le_bytes(c.try_into().unwrap_or([0; 8])))
             .collect();
-        let npoints = points.len() / 2;
-        if descs.len() != npoints * DESC_DIM
+        let npoints = points.len() / 8;
+        if descs.len() != npoints * DESC_DIM * 4
             || object_offsets.len() != ids.len() + 1
             || image_offsets.len() != images.len() + 1
             || rel.len() != ids.len() * 3
@@ -312,11 +313,11 @@ impl SceneData {
                     let (p0, p1) = (object_offsets[o] as usize, object_offsets[o + 1] as usize);
                     RawObject {
                         id: ids[o].clone(),
-                        points: points[2 * p0..2 * p1]
+                        points: f32s(&points[8 * p0..8 * p1])
                             .chunks_exact(2)
                             .map(|p| [p[0], p[1]])
                             .collect(),
-                        descs: descs[p0 * DESC_DIM..p1 * DESC_DIM].to_vec(),
+                        descs: f32s(&descs[4 * DESC_DIM * p0..4 * DESC_DIM * p1]),
                     }
                 })
                 .collect();

@@ -23,14 +23,27 @@ fn room_embedding(c: &mut Criterion) {
     group.sample_size(10);
     for z in [5usize, 10, 20, 40] {
         let room = pseudo_random(z * 12, 500.0, z as u64);
+        // The weight products made once, as a database or a query stream uses the module.
         group.bench_with_input(BenchmarkId::new("node_space", z), &room, |b, room| {
             b.iter(|| {
                 model
-                    .embed_rooms(&[room.as_slice()], &d)
+                    .embed_rooms_with(&prepared, &[room.as_slice()], &d)
                     .unwrap()
                     .into_data()
             })
         });
+        group.bench_with_input(
+            BenchmarkId::new("node_space_unprepared", z),
+            &room,
+            |b, room| {
+                b.iter(|| {
+                    model
+                        .embed_rooms(&[room.as_slice()], &d)
+                        .unwrap()
+                        .into_data()
+                })
+            },
+        );
         if z <= 20 {
             group.bench_with_input(BenchmarkId::new("edge_space", z), &room, |b, room| {
                 b.iter(|| {
@@ -41,6 +54,19 @@ fn room_embedding(c: &mut Criterion) {
             });
         }
     }
+    // Many rooms in one call: the batched form a database build uses.
+    let rooms: Vec<Vec<f32>> = (0..100)
+        .map(|i| pseudo_random((5 + i % 16) * 12, 500.0, i as u64))
+        .collect();
+    let refs: Vec<&[f32]> = rooms.iter().map(|r| r.as_slice()).collect();
+    group.bench_function("node_space_100_rooms_z5_to_20", |b| {
+        b.iter(|| {
+            model
+                .embed_rooms_with(&prepared, &refs, &d)
+                .unwrap()
+                .into_data()
+        })
+    });
     group.finish();
 }
 

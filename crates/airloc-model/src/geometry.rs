@@ -68,11 +68,12 @@ pub struct Geometry {
 }
 
 /// Products of the weights that the node-space form uses, made once per model (or per training
-/// step) instead of once per room: all heads' `Wᵀ` side by side, their logit directions `Wᵀa`
+/// step) instead of once per room: all heads' `Wᵀ` stacked, their logit directions `Wᵀa`
 /// pulled back to the node space, and layer 2's `W₂ᵀa`.
 #[derive(Debug, Clone)]
 pub struct Prepared {
-    w_all: Tensor<2>,
+    /// `[H, node, D]`: every head's transform.
+    w_heads: Tensor<3>,
     v1: Tensor<2>,
     v2: Tensor<2>,
     w2: Tensor<2>,
@@ -80,8 +81,9 @@ pub struct Prepared {
     w2a2: Tensor<2>,
 }
 
-/// Upper bound on `rooms x heads x E x E` attention entries in one batched pass (~256 MB).
-const ATTENTION_BUDGET: usize = 64 << 20;
+/// Upper bound on `rooms x heads x E x E` attention entries in one batched pass (16 MB): large
+/// enough to amortise the weights, small enough to stay in cache.
+const ATTENTION_BUDGET: usize = 4 << 20;
 
 impl GeometryConfig {
     /// The release's widths with `torch.nn.Linear`'s default initialisation.
@@ -324,7 +326,7 @@ impl Geometry {
         };
         let w2 = self.attn.tran.weight.val();
         Prepared {
-            w_all: Tensor::cat(heads.iter().map(|h| h.tran.weight.val()).collect(), 1),
+            w_heads: Tensor::stack(heads.iter().map(|h| h.tran.weight.val()).collect(), 0),
             v1: fold(|h| h.att1.val()),
             v2: fold(|h| h.att2.val()),
             w2a1: w2.clone().matmul(self.attn.att1.val()),
@@ -348,7 +350,10 @@ impl Geometry {
         let slope = self.slope;
 
         let g = self.encode_objects(batch.features.clone()); // [R, Z, node]
-        let u = g.clone().matmul(p.w_all.clone().unsqueeze_dim::<3>(0)); // [R, Z, H*D]
+        let u = g
+            .clone()
+            .unsqueeze_dim::<4>(1)
+            .matmul(p.w_heads.clone().unsqueeze_dim::<4>(0)); // [R, H, Z, D]
         let m = batch.incidence.clone();
         // Logits a·h_e = (M (g Wᵀa))_e for every head at once.
         let s1 = m
@@ -364,17 +369,27 @@ impl Geometry {
             slope,
         ); // [R, H, E, E]
         let am = a.matmul(m.unsqueeze_dim::<4>(1).expand([r, nh, e, z])); // [R, H, E, Z]
-        let u = u.reshape([r, z, nh, dh]).permute([0, 2, 1, 3]); // [R, H, Z, D]
-        let layer1 = am.matmul(u).permute([0, 2, 1, 3]).reshape([r, e, nh * dh]);
+        // Layer 1 stays head-major, [R, H, E, D]: the concatenation over heads is only ever
+        // contracted below, so it is never materialised.
         let mask = batch.edge_mask.clone(); // [R, 1, E]
-        let x = leaky_relu(layer1, slope) * mask.clone().permute([0, 2, 1]); // [R, E, H*D]
+        let x = leaky_relu(am.matmul(u), slope) * mask.clone().unsqueeze_dim::<4>(3); // [R, H, E, D]
 
         // Layer 2, pooled: logits X (W₂ᵀ a), column means of A₂, then one product with W₂.
-        let t1 = x.clone().matmul(p.w2a1.clone().unsqueeze_dim::<3>(0)); // [R, E, 1]
-        let t2 = x.clone().matmul(p.w2a2.clone().unsqueeze_dim::<3>(0));
+        let per_head = |v: &Tensor<2>| v.clone().reshape([1, nh, dh, 1]);
+        let t1 = x
+            .clone()
+            .matmul(per_head(&p.w2a1))
+            .sum_dim(1)
+            .reshape([r, e, 1]); // [R, E, 1]
+        let t2 = x
+            .clone()
+            .matmul(per_head(&p.w2a2))
+            .sum_dim(1)
+            .reshape([r, e, 1]);
         let a2 = leaky_relu(t1.permute([0, 2, 1]) + t2, slope); // [R, E, E]: [i, j]
         let col_mean = mask.matmul(a2) / batch.edge_count.clone().unsqueeze_dim::<3>(2); // [R, 1, E]
         let pooled = col_mean
+            .unsqueeze_dim::<4>(1)
             .matmul(x)
             .reshape([r, nh * dh])
             .matmul(p.w2.clone()); // [R, nout]
