@@ -370,17 +370,5 @@ pub fn cache_path(dir: &Path, scene: &str) -> PathBuf {
 
 /// Write `bytes` through a sibling temporary file and a rename, so a failure loses nothing.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        fs::create_dir_all(dir).map_err(|e| DataError::io(dir, e))?;
-    }
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let tmp = path.with_file_name(format!(".{name}.{}.tmp", std::process::id()));
-    fs::write(&tmp, bytes).map_err(|e| DataError::io(&tmp, e))?;
-    fs::rename(&tmp, path).map_err(|e| {
-        let _ = fs::remove_file(&tmp);
-        DataError::io(path, e)
-    })
+    airloc_model::state::write_file_atomic(path, bytes).map_err(|(p, e)| DataError::io(&p, e))
 }
