@@ -120,38 +120,10 @@ fn keep(split: &mut Split, place: Place) {
     }
 }
 
-/// The database of a scene: for each room (sorted by name), its first `k` images (ids 0..k-1).
+/// The database of a scene: for each room (sorted by name), its first `k` images (ids 0..k-1),
+/// reading only those files.
 pub fn database(root: &Path, scene: &str, k: usize) -> Result<Split> {
-    let dataset = reloc::dataset_of(root, scene)?;
-    let rooms_dir = root
-        .join("database_raw")
-        .join(&dataset)
-        .join(scene)
-        .join("rooms");
-    let mut split = Split::default();
-    for room in reloc::subdirs(&rooms_dir)? {
-        let dir = rooms_dir.join(&room);
-        let have = reloc::room_image_ids(&dir)?;
-        let mut images = Vec::with_capacity(k);
-        for id in 0..k as u32 {
-            if !have.contains(&id) {
-                return Err(DataError::invalid(
-                    &dir.join("points").join(format!("{id}.pkl")),
-                    format!(
-                        "a database of K = {k} needs images 0..{} of room `{room}`; this one is missing",
-                        k - 1
-                    ),
-                ));
-            }
-            images.push(reloc::read_database_image(&dir, id)?);
-        }
-        let refs: Vec<&ImageObjects> = images.iter().collect();
-        keep(
-            &mut split,
-            assemble_place(&format!("{dataset}_{scene}_{room}"), &refs),
-        );
-    }
-    Ok(split)
+    database_of(&SceneData::read_database(root, scene, k)?, k)
 }
 
 /// Queries from `images` (one file's images, in file order): one image each, or with

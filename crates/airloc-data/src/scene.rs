@@ -71,6 +71,20 @@ impl SceneData {
     /// Read every database image and the query file of `scene` from the release's layout.
     /// A scene without `data/<scene>.pkl` has no queries.
     pub fn read_release(root: &Path, scene: &str) -> Result<SceneData> {
+        let mut s = Self::read_rooms(root, scene, None)?;
+        let qpath = root.join("data").join(format!("{scene}.pkl"));
+        if qpath.exists() {
+            s.queries = reloc::read_query_file(&qpath)?;
+        }
+        Ok(s)
+    }
+
+    /// Read only images 0..k-1 of every room (no queries); a missing one is an error naming it.
+    pub fn read_database(root: &Path, scene: &str, k: usize) -> Result<SceneData> {
+        Self::read_rooms(root, scene, Some(k))
+    }
+
+    fn read_rooms(root: &Path, scene: &str, first: Option<usize>) -> Result<SceneData> {
         let dataset = reloc::dataset_of(root, scene)?;
         let rooms_dir = root
             .join("database_raw")
@@ -80,23 +94,33 @@ impl SceneData {
         let mut rooms = Vec::new();
         for name in reloc::subdirs(&rooms_dir)? {
             let dir = rooms_dir.join(&name);
-            let images = reloc::room_image_ids(&dir)?
+            let have = reloc::room_image_ids(&dir)?;
+            let ids = match first {
+                None => have,
+                Some(k) => {
+                    if let Some(id) = (0..k as u32).find(|id| !have.contains(id)) {
+                        return Err(DataError::invalid(
+                            &dir.join("points").join(format!("{id}.pkl")),
+                            format!(
+                                "a database of K = {k} needs images 0..{} of room `{name}`; this one is missing",
+                                k - 1
+                            ),
+                        ));
+                    }
+                    (0..k as u32).collect()
+                }
+            };
+            let images = ids
                 .into_iter()
                 .map(|id| Ok((id, reloc::read_database_image(&dir, id)?)))
                 .collect::<Result<Vec<_>>>()?;
             rooms.push(Room { name, images });
         }
-        let qpath = root.join("data").join(format!("{scene}.pkl"));
-        let queries = if qpath.exists() {
-            reloc::read_query_file(&qpath)?
-        } else {
-            Vec::new()
-        };
         Ok(SceneData {
             dataset,
             scene: scene.to_string(),
             rooms,
-            queries,
+            queries: Vec::new(),
         })
     }
 
