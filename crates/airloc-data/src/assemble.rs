@@ -135,19 +135,27 @@ pub fn queries_from(images: &[QueryImage], per_query: usize) -> Result<Split> {
             message: format!("images per query must be 1 or 2, found {per_query}"),
         });
     }
+    // Each image's partner: the next image of its room in file order, wrapping (one pass).
+    let mut next = vec![None; images.len()];
+    if per_query == 2 {
+        let mut by_room: std::collections::HashMap<&str, Vec<usize>> = Default::default();
+        for (i, q) in images.iter().enumerate() {
+            by_room.entry(q.room_key.as_str()).or_default().push(i);
+        }
+        for same in by_room.values() {
+            // A room with one query image pairs it with nothing rather than with itself.
+            if same.len() > 1 {
+                for (k, &i) in same.iter().enumerate() {
+                    next[i] = Some(same[(k + 1) % same.len()]);
+                }
+            }
+        }
+    }
     let mut split = Split::default();
     for (i, q) in images.iter().enumerate() {
         let mut group = vec![&q.image];
-        if per_query == 2 {
-            let same: Vec<usize> = (0..images.len())
-                .filter(|&j| images[j].room_key == q.room_key)
-                .collect();
-            let pos = same.iter().position(|&j| j == i).unwrap_or(0);
-            let next = same[(pos + 1) % same.len()];
-            // A room with one query image pairs it with nothing rather than with itself.
-            if next != i {
-                group.push(&images[next].image);
-            }
+        if let Some(j) = next[i] {
+            group.push(&images[j].image);
         }
         keep(&mut split, assemble_place(&q.room_key, &group));
     }

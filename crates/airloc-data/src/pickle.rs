@@ -333,6 +333,14 @@ impl<'a> Machine<'a> {
         Ok(s)
     }
 
+    /// A protocol-0 memo index (PUT / GET), newline-terminated decimal.
+    fn line_index(&mut self, op: &str) -> Result<usize> {
+        let s = self.line()?;
+        s.trim()
+            .parse()
+            .or_else(|_| self.err(format!("bad {op} index `{s}`")))
+    }
+
     fn utf8(&self, b: &[u8]) -> Result<Value> {
         match std::str::from_utf8(b) {
             Ok(s) => Ok(Value::Str(Rc::from(s))),
@@ -659,11 +667,7 @@ impl<'a> Machine<'a> {
                     self.memo_put(i)?;
                 }
                 b'p' => {
-                    let s = self.line()?;
-                    let i = s
-                        .trim()
-                        .parse()
-                        .or_else(|_| self.err(format!("bad PUT index `{s}`")))?;
+                    let i = self.line_index("PUT")?;
                     self.memo_put(i)?;
                 }
                 b'h' => {
@@ -675,11 +679,7 @@ impl<'a> Machine<'a> {
                     self.memo_get(i)?;
                 }
                 b'g' => {
-                    let s = self.line()?;
-                    let i = s
-                        .trim()
-                        .parse()
-                        .or_else(|_| self.err(format!("bad GET index `{s}`")))?;
+                    let i = self.line_index("GET")?;
                     self.memo_get(i)?;
                 }
                 b'c' => {

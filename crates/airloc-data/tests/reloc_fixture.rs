@@ -604,6 +604,34 @@ fn expected_objects(per_image: &[&[(String, usize)]]) -> Vec<String> {
     ids
 }
 
+/// The release's rule for a place: kept with its objects, or skipped with its count.
+fn classify(
+    key: String,
+    ids: Vec<String>,
+    kept: &mut Vec<(String, Vec<String>)>,
+    skipped: &mut Vec<(String, usize)>,
+) {
+    if ids.len() > MIN_OBJECTS_EXCLUSIVE {
+        kept.push((key, ids))
+    } else {
+        skipped.push((key, ids.len()))
+    }
+}
+
+/// Room key and object ids of every place kept.
+fn ids_by_place(split: &assemble::Split) -> Vec<(String, Vec<String>)> {
+    split
+        .places
+        .iter()
+        .map(|p| {
+            (
+                p.room.clone(),
+                p.objects.iter().map(|o| o.id.clone()).collect(),
+            )
+        })
+        .collect()
+}
+
 #[test]
 fn databases_follow_the_release_rules() {
     for k in 1..=3u32 {
@@ -624,23 +652,9 @@ fn databases_follow_the_release_rules() {
                     .collect();
                 let refs: Vec<&[(String, usize)]> = images.iter().map(|v| v.as_slice()).collect();
                 let ids = expected_objects(&refs);
-                let key = format!("mp3d_{scene}_{room}");
-                if ids.len() > MIN_OBJECTS_EXCLUSIVE {
-                    kept.push((key, ids))
-                } else {
-                    skipped.push((key, ids.len()))
-                }
+                classify(format!("mp3d_{scene}_{room}"), ids, &mut kept, &mut skipped);
             }
-            let got: Vec<(String, Vec<String>)> = split
-                .places
-                .iter()
-                .map(|p| {
-                    (
-                        p.room.clone(),
-                        p.objects.iter().map(|o| o.id.clone()).collect(),
-                    )
-                })
-                .collect();
+            let got = ids_by_place(&split);
             assert_eq!(got, kept, "{scene}, K = {k}");
             assert_eq!(split.skipped, skipped, "{scene}, K = {k}");
             for p in &split.places {
@@ -684,22 +698,9 @@ fn queries_single_and_paired() {
                     group.push(lists[same[(pos + 1) % same.len()]].as_slice());
                 }
                 let ids = expected_objects(&group);
-                if ids.len() > MIN_OBJECTS_EXCLUSIVE {
-                    kept.push((q.1.to_string(), ids))
-                } else {
-                    skipped.push((q.1.to_string(), ids.len()))
-                }
+                classify(q.1.to_string(), ids, &mut kept, &mut skipped);
             }
-            let got: Vec<(String, Vec<String>)> = split
-                .places
-                .iter()
-                .map(|p| {
-                    (
-                        p.room.clone(),
-                        p.objects.iter().map(|o| o.id.clone()).collect(),
-                    )
-                })
-                .collect();
+            let got = ids_by_place(&split);
             assert_eq!(got, kept, "{scene}, {per} per query");
             assert_eq!(split.skipped, skipped, "{scene}, {per} per query");
             assert!(split.places.iter().all(|p| p.images.len() == per));

@@ -367,18 +367,7 @@ impl Gcn {
                 tensor_from(mask, [c, n], device),
             ));
         }
-        let sorted = Tensor::cat(parts, 0);
-        let mut inverse = vec![0i64; order.len()];
-        for (pos, &i) in order.iter().enumerate() {
-            inverse[i] = pos as i64;
-        }
-        Ok(sorted.select(
-            0,
-            Tensor::<1, burn::tensor::Int>::from_data(
-                burn::tensor::TensorData::new(inverse, [order.len()]),
-                device,
-            ),
-        ))
+        Ok(crate::nn::unsort_rows(parts, &order, device))
     }
 
     /// The release's keys.

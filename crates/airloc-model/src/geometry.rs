@@ -433,15 +433,7 @@ impl Geometry {
             parts.push(self.forward_prepared(prepared, &RoomBatch::new(&chunk, device)?));
             start = end;
         }
-        let sorted = Tensor::cat(parts, 0);
-        let mut inverse = vec![0i64; order.len()];
-        for (pos, &i) in order.iter().enumerate() {
-            inverse[i] = pos as i64;
-        }
-        Ok(sorted.select(
-            0,
-            Tensor::<1, Int>::from_data(TensorData::new(inverse, [order.len()]), device),
-        ))
+        Ok(crate::nn::unsort_rows(parts, &order, device))
     }
 
     /// The release's keys, duplicates included (`layers.*`, `attns.*`), so that the release's

@@ -153,16 +153,7 @@ impl NetVlad {
             let mask = tensor_from(mask, [chunk.len(), n], device);
             parts.push(self.forward(descs, mask));
         }
-        let sorted = Tensor::cat(parts, 0);
-        let mut inverse = vec![0i64; order.len()];
-        for (pos, &i) in order.iter().enumerate() {
-            inverse[i] = pos as i64;
-        }
-        let idx = Tensor::<1, burn::tensor::Int>::from_data(
-            burn::tensor::TensorData::new(inverse, [order.len()]),
-            device,
-        );
-        Ok(sorted.select(0, idx))
+        Ok(crate::nn::unsort_rows(parts, &order, device))
     }
 
     /// The release's keys, with the 1x1 conv weight as `[K, D, 1, 1]`.

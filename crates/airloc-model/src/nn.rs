@@ -67,3 +67,16 @@ pub fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
         .try_to_vec::<f32>()
         .unwrap_or_default()
 }
+
+/// Rows computed in `order` (chunks of a length-sorted batch), concatenated and put back in the
+/// callers' order: row `order[k]` of the result is row `k` of the concatenation.
+pub fn unsort_rows(parts: Vec<Tensor<2>>, order: &[usize], device: &Device) -> Tensor<2> {
+    let sorted = Tensor::cat(parts, 0);
+    let mut inverse = vec![0i64; order.len()];
+    for (pos, &i) in order.iter().enumerate() {
+        inverse[i] = pos as i64;
+    }
+    let index =
+        Tensor::<1, burn::tensor::Int>::from_data(TensorData::new(inverse, [order.len()]), device);
+    sorted.select(0, index)
+}
