@@ -72,6 +72,14 @@ pub fn cache_dir_of(data: &Path) -> PathBuf {
 
 /// Load `scene` from the cache when there is one, else from the release's layout.
 pub fn load_scene(data: &Path, scene: &str) -> Result<SceneData> {
+    let known = list_scenes(data)?;
+    if !known.iter().any(|s| s == scene) {
+        bail!(
+            "{}: unknown scene `{scene}`: the dataset has {}",
+            data.display(),
+            known.join(", ")
+        );
+    }
     let cached = cache_path(&cache_dir_of(data), scene);
     if cached.is_file() {
         return Ok(SceneData::load_cache(&cached)?);

@@ -1,6 +1,7 @@
 //! `airloc`: a thin command line over the AirLoc crates.
 
 mod dataset;
+mod reloc;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -40,6 +41,13 @@ enum Command {
     /// Generate, import and describe datasets.
     #[command(subcommand)]
     Dataset(dataset::DatasetCommand),
+    /// Build and inspect room databases.
+    #[command(subcommand)]
+    Db(reloc::DbCommand),
+    /// Relocalize one query (an image or a pair) against a saved database.
+    Locate(reloc::LocateArgs),
+    /// Evaluate methods on a dataset: the paper's Tables I, II, III, V and VI.
+    Eval(reloc::EvalArgs),
 }
 
 #[derive(Subcommand)]
@@ -69,6 +77,9 @@ enum Kind {
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Dataset(cmd) => dataset::run(cmd)?,
+        Command::Db(cmd) => reloc::run_db(cmd)?,
+        Command::Locate(args) => reloc::run_locate(args)?,
+        Command::Eval(args) => reloc::run_eval(args)?,
         Command::Parity { fixtures, device } => {
             let dir = fixtures.unwrap_or_else(parity::default_fixtures);
             let gpu = device == "wgpu";

@@ -38,6 +38,9 @@ pub struct Place {
     pub room: String,
     /// The images it was made from.
     pub images: Vec<String>,
+    /// Where those images are: image ids for a database room, positions in the query file
+    /// for a query.
+    pub sources: Vec<usize>,
     pub objects: Vec<PlaceObject>,
 }
 
@@ -57,7 +60,7 @@ pub struct Split {
 
 /// Group the objects of `images` by instance id (first-seen order), keeping views with more
 /// than 3 keypoints; each object's features are the mean of its views' features.
-pub fn assemble_place(room: &str, images: &[&ImageObjects]) -> Place {
+pub fn assemble_place(room: &str, images: &[&ImageObjects], sources: Vec<usize>) -> Place {
     let mut objects: Vec<(String, Vec<View>)> = Vec::new();
     for image in images {
         for o in &image.objects {
@@ -106,6 +109,7 @@ pub fn assemble_place(room: &str, images: &[&ImageObjects]) -> Place {
     Place {
         room: room.to_string(),
         images: images.iter().map(|i| i.name.clone()).collect(),
+        sources,
         objects,
     }
 }
@@ -154,10 +158,12 @@ pub fn queries_from(images: &[QueryImage], per_query: usize) -> Result<Split> {
     let mut split = Split::default();
     for (i, q) in images.iter().enumerate() {
         let mut group = vec![&q.image];
+        let mut sources = vec![i];
         if let Some(j) = next[i] {
             group.push(&images[j].image);
+            sources.push(j);
         }
-        keep(&mut split, assemble_place(&q.room_key, &group));
+        keep(&mut split, assemble_place(&q.room_key, &group, sources));
     }
     Ok(split)
 }
@@ -183,7 +189,7 @@ pub fn database_of(scene: &SceneData, k: usize) -> Result<Split> {
         }
         keep(
             &mut split,
-            assemble_place(&scene.room_key(&room.name), &images),
+            assemble_place(&scene.room_key(&room.name), &images, (0..k).collect()),
         );
     }
     Ok(split)

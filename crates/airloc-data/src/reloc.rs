@@ -220,19 +220,27 @@ pub fn room_dir(root: &Path, dataset: &str, scene: &str, room: &str) -> PathBuf 
 
 /// One database image: `points/<id>.pkl` grouped by `raw_data/<id>_instance-seg.png`.
 pub fn read_database_image(room_dir: &Path, id: u32) -> Result<ImageObjects> {
-    let points_path = room_dir.join("points").join(format!("{id}.pkl"));
-    let mask_path = room_dir
-        .join("raw_data")
-        .join(format!("{id}_instance-seg.png"));
-    let (points, descs) = read_points_file(&points_path)?;
-    let mask = read_mask(&mask_path)?;
     let room = room_dir
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default();
+    read_image(
+        &room_dir.join("points").join(format!("{id}.pkl")),
+        &room_dir
+            .join("raw_data")
+            .join(format!("{id}_instance-seg.png")),
+        format!("{room}/{id}"),
+    )
+}
+
+/// Any image in the release's form: a keypoints file (`{"points", "point_descs"}`) grouped
+/// by its instance mask.
+pub fn read_image(points_path: &Path, mask_path: &Path, name: String) -> Result<ImageObjects> {
+    let (points, descs) = read_points_file(points_path)?;
+    let mask = read_mask(mask_path)?;
     Ok(ImageObjects {
-        name: format!("{room}/{id}"),
-        objects: group_by_mask(&mask, &mask_path, &points, &descs)?,
+        name,
+        objects: group_by_mask(&mask, mask_path, &points, &descs)?,
     })
 }
 

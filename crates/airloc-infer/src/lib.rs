@@ -1,1 +1,29 @@
+//! AirLoc relocalization (Aryan et al., 2023): room databases built once, queries answered by
+//! appearance with geometry where appearance is ambiguous, and the paper's evaluation.
+//!
+//! - [`encoders`]: the networks on one device, with fingerprints of their weights;
+//! - [`places`]: database rooms and queries encoded (NetVLAD objects, features, extras);
+//! - [`database`]: [`RoomDatabase`] (K images per room; saved and loaded) and [`QuerySet`];
+//! - [`matching`]: appearance and geometry scores, the ensemble (REFERENCE.md section 7);
+//! - [`methods`]: AirLoc and the baselines of Tables I and II;
+//! - [`pr`]: precision-recall, PR-AUC, F1; [`eval`]: the tables; [`locate`]: one query;
+//! - [`plot`]: PR curves and training curves as PNG.
 
+pub mod database;
+pub mod encoders;
+pub mod error;
+pub mod eval;
+pub mod locate;
+pub mod matching;
+pub mod methods;
+pub mod places;
+pub mod plot;
+pub mod pr;
+
+pub use database::{QuerySet, RoomDatabase, SceneDatabase};
+pub use encoders::{Encoders, Fingerprints};
+pub use error::{InferError, Result};
+pub use eval::{EvalOptions, Report, evaluate};
+pub use locate::{Located, locate};
+pub use matching::Ensemble;
+pub use methods::Method;

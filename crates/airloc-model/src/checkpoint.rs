@@ -75,6 +75,90 @@ fn stored_config<C: burn::config::Config>(state: &StateDict, kind: Kind) -> Resu
     }
 }
 
+/// The first axis of `key`'s shape, or a missing-key error naming the file.
+fn rows(state: &StateDict, key: &str) -> Result<usize> {
+    let e = state
+        .tensors
+        .get(key)
+        .ok_or_else(|| ModelError::MissingKey {
+            path: state.source.clone(),
+            key: key.to_string(),
+        })?;
+    Ok(e.shape.first().copied().unwrap_or(0))
+}
+
+/// How many `<prefix>{k}.<leaf>` keys there are for k = 0, 1, ...
+fn count(state: &StateDict, prefix: &str, leaf: &str) -> usize {
+    (0..)
+        .take_while(|k| state.contains(&format!("{prefix}{k}.{leaf}")))
+        .count()
+}
+
+impl GeometryConfig {
+    /// This configuration with its widths read off the release's keys (the slope is kept):
+    /// a `.pth` of any width loads without being told its configuration.
+    pub fn infer_from_state(&self, state: &StateDict) -> Result<GeometryConfig> {
+        let mut dims = vec![crate::features::GEOMETRIC_FEATURES];
+        for i in (0..).step_by(2) {
+            let key = format!("points_encoder.point_encoder{i}.weight");
+            if !state.contains(&key) {
+                break;
+            }
+            dims.push(rows(state, &key)?);
+        }
+        Ok(GeometryConfig {
+            points_encoder_dims: dims,
+            hidden_dim: rows(state, "gnn.attention_0.tran.weight")?,
+            nheads: count(state, "gnn.attention_", "tran.weight"),
+            nout: rows(state, "gnn.attn.tran.weight")?,
+            slope: self.slope,
+        })
+    }
+}
+
+impl GcnConfig {
+    /// This configuration with its widths read off the release's keys (alpha is kept).
+    pub fn infer_from_state(&self, state: &StateDict) -> Result<GcnConfig> {
+        let pe = |i: usize| rows(state, &format!("points_encoder.point_encoder{i}.weight"));
+        let tran1 = rows(state, "gcn.tran1.weight")?;
+        let points = pe(6)?;
+        Ok(GcnConfig {
+            descriptor_dim: tran1.saturating_sub(points),
+            points_encoder_dims: vec![2, pe(0)?, pe(3)?, points],
+            hidden_dim: rows(state, "gcn.atten1.merge.weight")?,
+            nheads: count(state, "gcn.atten1.attention_", "tranq.weight"),
+            nout: rows(state, "gcn.sparsification.feature_encoder3.weight")?,
+            alpha: self.alpha,
+        })
+    }
+}
+
+impl NetVladConfig {
+    /// This configuration with clusters and width read off `netvlad.centroids` (alpha kept).
+    pub fn infer_from_state(&self, state: &StateDict) -> Result<NetVladConfig> {
+        let e = state
+            .tensors
+            .get("netvlad.centroids")
+            .ok_or_else(|| ModelError::MissingKey {
+                path: state.source.clone(),
+                key: "netvlad.centroids".into(),
+            })?;
+        match e.shape[..] {
+            [k, d] => Ok(NetVladConfig {
+                clusters: k,
+                dim: d,
+                alpha: self.alpha,
+            }),
+            _ => Err(ModelError::Shape {
+                path: state.source.clone(),
+                key: "netvlad.centroids".into(),
+                expected: vec![self.clusters, self.dim],
+                found: e.shape.clone(),
+            }),
+        }
+    }
+}
+
 fn to_json<C: burn::config::Config>(c: &C) -> String {
     serde_json::to_string(c).unwrap_or_default()
 }
@@ -90,15 +174,18 @@ impl NetVlad {
         )
     }
 
-    /// Load the release's `.pth` (with `config`) or one of ours (its stored configuration wins).
+    /// Load the release's `.pth` (widths read off its shapes) or one of ours (its stored
+    /// configuration wins).
     pub fn load(
         path: impl AsRef<Path>,
         config: &NetVladConfig,
         device: &Device,
     ) -> Result<(NetVlad, NetVladConfig)> {
         let state = StateDict::load(path)?;
-        let config = stored_config::<NetVladConfig>(&state, Kind::NetVlad)?
-            .unwrap_or_else(|| config.clone());
+        let config = match stored_config::<NetVladConfig>(&state, Kind::NetVlad)? {
+            Some(c) => c,
+            None => config.infer_from_state(&state)?,
+        };
         Ok((config.init_from_state(&state, device)?, config))
     }
 }
@@ -114,15 +201,18 @@ impl Geometry {
         )
     }
 
-    /// Load the release's `.pth` (with `config`) or one of ours (its stored configuration wins).
+    /// Load the release's `.pth` (widths read off its shapes) or one of ours (its stored
+    /// configuration wins).
     pub fn load(
         path: impl AsRef<Path>,
         config: &GeometryConfig,
         device: &Device,
     ) -> Result<Geometry> {
         let state = StateDict::load(path)?;
-        let config = stored_config::<GeometryConfig>(&state, Kind::Geometry)?
-            .unwrap_or_else(|| config.clone());
+        let config = match stored_config::<GeometryConfig>(&state, Kind::Geometry)? {
+            Some(c) => c,
+            None => config.infer_from_state(&state)?,
+        };
         config.init_from_state(&state, device)
     }
 }
@@ -133,15 +223,18 @@ impl Gcn {
         save(self.to_state(), Kind::Gcn, to_json(config), path.as_ref())
     }
 
-    /// Load the release's `.pth` (with `config`) or one of ours (its stored configuration wins).
+    /// Load the release's `.pth` (widths read off its shapes) or one of ours (its stored
+    /// configuration wins).
     pub fn load(
         path: impl AsRef<Path>,
         config: &GcnConfig,
         device: &Device,
     ) -> Result<(Gcn, GcnConfig)> {
         let state = StateDict::load(path)?;
-        let config =
-            stored_config::<GcnConfig>(&state, Kind::Gcn)?.unwrap_or_else(|| config.clone());
+        let config = match stored_config::<GcnConfig>(&state, Kind::Gcn)? {
+            Some(c) => c,
+            None => config.infer_from_state(&state)?,
+        };
         Ok((config.init_from_state(&state, device)?, config))
     }
 }

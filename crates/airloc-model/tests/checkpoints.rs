@@ -38,13 +38,28 @@ fn geometry_dataparallel_pth_opens() {
 }
 
 #[test]
+fn a_pth_of_other_widths_loads_with_its_widths_read_off_the_keys() {
+    let d = Device::flex();
+    let m = Geometry::load(fixture("geometry_small.pth"), &GeometryConfig::new(), &d).unwrap();
+    let c = m.config();
+    // manifest.json: points_encoder_dims [12, 16, 32], hidden 24, nheads 3, nout 40.
+    assert_eq!(c.points_encoder_dims, vec![12, 16, 32]);
+    assert_eq!((c.hidden_dim, c.nheads, c.nout), (24, 3, 40));
+    let (g, gc) = Gcn::load(fixture("gcn_small.pth"), &GcnConfig::new(), &d).unwrap();
+    assert_eq!(gc.points_encoder_dims, vec![2, 4, 8, 16]);
+    assert_eq!(
+        (gc.descriptor_dim, gc.hidden_dim, gc.nheads, gc.nout),
+        (256, 48, 2, 96)
+    );
+    assert_eq!(g.output_dim(), 96);
+}
+
+#[test]
 fn a_checkpoint_of_other_widths_is_refused_with_key_and_shapes() {
-    let err = Geometry::load(
-        fixture("geometry_small.pth"),
-        &GeometryConfig::new(),
-        &Device::flex(),
-    )
-    .unwrap_err();
+    let state = StateDict::load(fixture("geometry_small.pth")).unwrap();
+    let err = GeometryConfig::new()
+        .init_from_state(&state, &Device::flex())
+        .unwrap_err();
     match &err {
         ModelError::Shape {
             key,

@@ -1,0 +1,439 @@
+//! `airloc db`, `airloc locate`, `airloc eval`: room databases, one query, the paper's tables.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use airloc_data::reloc::read_image;
+use airloc_data::scene::SceneData;
+use airloc_infer::eval::{EvalOptions, Report, ResultRow};
+use airloc_infer::methods::wants_of;
+use airloc_infer::{Encoders, Ensemble, Method, RoomDatabase, evaluate, locate};
+use airloc_model::device_from_name;
+use anyhow::{Context, Result, bail};
+use clap::{Args, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::dataset::{list_scenes, load_scene};
+
+/// The weights every command takes.
+#[derive(Args, Clone)]
+pub struct Weights {
+    /// NetVLAD weights: the release's .pth or ours (.bpk / .safetensors).
+    #[arg(long)]
+    pub netvlad: PathBuf,
+    /// Geometry module weights (needed by `airloc`).
+    #[arg(long)]
+    pub geometry: Option<PathBuf>,
+    /// GCN encoder weights (needed by `gcn`, `gcn-mean`).
+    #[arg(long)]
+    pub gcn: Option<PathBuf>,
+    /// flex (default), ndarray or wgpu.
+    #[arg(long, default_value = "flex")]
+    pub device: String,
+}
+
+impl Weights {
+    pub fn load(&self) -> Result<Encoders> {
+        let device = device_from_name(&self.device)?;
+        Encoders::load(
+            device,
+            &self.netvlad,
+            self.geometry.as_deref(),
+            self.gcn.as_deref(),
+        )
+        .context("loading weights")
+    }
+}
+
+#[derive(Subcommand)]
+pub enum DbCommand {
+    /// Build the room database of one or more buildings from K images per room.
+    Build {
+        /// Dataset root (release layout) or cache folder.
+        #[arg(long)]
+        data: PathBuf,
+        /// Comma-separated scenes (default: all).
+        #[arg(long, value_delimiter = ',')]
+        scenes: Vec<String>,
+        /// Images per room.
+        #[arg(long, default_value_t = 1)]
+        k: usize,
+        #[command(flatten)]
+        weights: Weights,
+        /// Output file (.safetensors).
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Describe a database file.
+    Info { file: PathBuf },
+}
+
+#[derive(Args)]
+pub struct LocateArgs {
+    /// A database written by `airloc db build`.
+    #[arg(long)]
+    pub db: PathBuf,
+    /// The query's keypoints file (`points/<id>.pkl`); twice for a pair.
+    #[arg(long, required = true)]
+    pub points: Vec<PathBuf>,
+    /// Its instance mask (`<id>_instance-seg.png`); one per --points.
+    #[arg(long, required = true)]
+    pub mask: Vec<PathBuf>,
+    #[command(flatten)]
+    pub weights: Weights,
+    /// airloc, appearance, netvlad, netvlad-mean, gcn or gcn-mean.
+    #[arg(long, default_value = "airloc")]
+    pub method: String,
+    /// Only rooms of this scene.
+    #[arg(long)]
+    pub scene: Option<String>,
+    #[arg(long, default_value_t = 0.1)]
+    pub t_diff: f32,
+    #[arg(long, default_value_t = 10.0)]
+    pub w: f32,
+    /// Rooms to print.
+    #[arg(long, default_value_t = 5)]
+    pub top: usize,
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Args)]
+pub struct EvalArgs {
+    /// Dataset root (release layout) or cache folder.
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Comma-separated scenes (default: all).
+    #[arg(long, value_delimiter = ',')]
+    pub scenes: Vec<String>,
+    /// Database images per room, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "1")]
+    pub k: Vec<usize>,
+    /// Comma-separated methods (default: those the given weights allow).
+    #[arg(long, value_delimiter = ',')]
+    pub methods: Vec<String>,
+    #[command(flatten)]
+    pub weights: Weights,
+    /// Images per query: 1, or 2 for pairs.
+    #[arg(long, default_value_t = 1)]
+    pub query_images: usize,
+    /// T_diff values, comma-separated (several: the sweep of Table V).
+    #[arg(long, value_delimiter = ',', default_value = "0.1")]
+    pub t_diff: Vec<f32>,
+    /// w values, comma-separated (several: the sweep of Table VI).
+    #[arg(long, value_delimiter = ',', default_value = "10")]
+    pub w: Vec<f32>,
+    /// Write the results as JSON here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// Write the PR curves as PNG here.
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
+}
+
+fn scenes_or_all(data: &Path, scenes: &[String]) -> Result<Vec<String>> {
+    if scenes.is_empty() {
+        list_scenes(data)
+    } else {
+        Ok(scenes.to_vec())
+    }
+}
+
+fn load_all(data: &Path, scenes: &[String]) -> Result<Vec<SceneData>> {
+    scenes.iter().map(|s| load_scene(data, s)).collect()
+}
+
+pub fn run_db(cmd: DbCommand) -> Result<()> {
+    match cmd {
+        DbCommand::Build {
+            data,
+            scenes,
+            k,
+            weights,
+            out,
+        } => {
+            let enc = weights.load()?;
+            let scenes = load_all(&data, &scenes_or_all(&data, &scenes)?)?;
+            let mut methods = vec![Method::Appearance, Method::Netvlad, Method::NetvladMean];
+            if enc.geometry.is_some() {
+                methods.push(Method::Airloc);
+            }
+            if enc.gcn.is_some() {
+                methods.extend([Method::Gcn, Method::GcnMean]);
+            }
+            let start = Instant::now();
+            let db = RoomDatabase::build(&enc, &scenes, k, wants_of(&methods))?;
+            db.save(&out)?;
+            for s in &db.scenes {
+                for (room, n) in &s.skipped {
+                    eprintln!("left out {room}: {n} objects (5 or more needed)");
+                }
+            }
+            println!(
+                "built {} rooms of {} scenes (K = {k}) in {:.2} s: {}",
+                db.room_count(),
+                db.scenes.len(),
+                start.elapsed().as_secs_f64(),
+                out.display()
+            );
+        }
+        DbCommand::Info { file } => {
+            let db = RoomDatabase::load(&file, &device_from_name("flex")?)?;
+            println!("K = {}", db.k);
+            println!(
+                "weights: netvlad {}, geometry {}, gcn {}",
+                db.fingerprints.netvlad,
+                db.fingerprints.geometry.as_deref().unwrap_or("-"),
+                db.fingerprints.gcn.as_deref().unwrap_or("-")
+            );
+            println!(
+                "{:<20} {:>6} {:>8} {:>8}",
+                "scene", "rooms", "objects", "left out"
+            );
+            for (scene, (rooms, objects, skipped)) in db.summary() {
+                println!("{scene:<20} {rooms:>6} {objects:>8} {skipped:>8}");
+            }
+        }
+    }
+    Ok(())
+}
+
+pub fn run_locate(a: LocateArgs) -> Result<()> {
+    if a.points.len() != a.mask.len() {
+        bail!(
+            "--points and --mask come in pairs: {} keypoint files, {} masks",
+            a.points.len(),
+            a.mask.len()
+        );
+    }
+    let method = Method::parse(&a.method)?;
+    let enc = a.weights.load()?;
+    let db = RoomDatabase::load(&a.db, &enc.device)?;
+    db.check_encoders(&enc, &a.db)?;
+    let images = a
+        .points
+        .iter()
+        .zip(&a.mask)
+        .map(|(p, m)| read_image(p, m, p.display().to_string()))
+        .collect::<std::result::Result<Vec<_>, _>>()?;
+    let start = Instant::now();
+    let ens = Ensemble {
+        t_diff: a.t_diff,
+        w: a.w,
+    };
+    let answer = locate(&db, &enc, &images, method, ens, a.scene.as_deref())?;
+    let ms = start.elapsed().as_secs_f64() * 1e3;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&answer)?);
+        return Ok(());
+    }
+    println!(
+        "{} objects; method {}; geometry {}{}; {:.1} ms",
+        answer.objects,
+        answer.method,
+        if answer.used_geometry {
+            "used"
+        } else {
+            "not needed"
+        },
+        answer
+            .gap
+            .map(|g| format!(" (appearance gap {g:.3}, T_diff {})", a.t_diff))
+            .unwrap_or_default(),
+        ms
+    );
+    println!("{:>4}  {:<40} {:>8} {:>9}", "rank", "room", "score", "raw");
+    for (i, r) in answer.ranked.iter().take(a.top).enumerate() {
+        println!(
+            "{:>4}  {:<40} {:>8.4} {:>9.4}",
+            i + 1,
+            r.room,
+            r.score,
+            r.raw
+        );
+    }
+    Ok(())
+}
+
+fn methods_of(names: &[String], enc: &Encoders) -> Result<Vec<Method>> {
+    if names.is_empty() {
+        let mut m = vec![Method::Appearance, Method::Netvlad, Method::NetvladMean];
+        if enc.geometry.is_some() {
+            m.insert(0, Method::Airloc);
+        }
+        if enc.gcn.is_some() {
+            m.extend([Method::Gcn, Method::GcnMean]);
+        }
+        return Ok(m);
+    }
+    Ok(names
+        .iter()
+        .map(|n| Method::parse(n))
+        .collect::<std::result::Result<Vec<_>, _>>()?)
+}
+
+pub fn run_eval(a: EvalArgs) -> Result<()> {
+    let enc = a.weights.load()?;
+    let opts = EvalOptions {
+        ks: a.k.clone(),
+        methods: methods_of(&a.methods, &enc)?,
+        query_images: a.query_images,
+        t_diffs: a.t_diff.clone(),
+        ws: a.w.clone(),
+    };
+    let names = scenes_or_all(&a.data, &a.scenes)?;
+    let scenes = load_all(&a.data, &names)?;
+    let total: usize = scenes.iter().map(|s| s.queries.len()).sum::<usize>() * opts.ks.len();
+    let pb = ProgressBar::new(total as u64);
+    pb.set_style(
+        ProgressStyle::with_template(
+            "{msg:>8} [{bar:40}] {pos}/{len} queries {elapsed_precise} eta {eta}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar())
+        .progress_chars("=> "),
+    );
+    pb.set_message("eval");
+    let start = Instant::now();
+    let report = evaluate(&enc, &scenes, &opts, &|done, _| {
+        pb.set_position(done as u64)
+    })?;
+    pb.finish_and_clear();
+    print_report(&report, &opts);
+    println!(
+        "evaluated in {:.1} s on {}",
+        start.elapsed().as_secs_f64(),
+        report.device
+    );
+    if let Some(path) = &a.json {
+        let json = serde_json::to_vec_pretty(&report)?;
+        airloc_model::state::write_atomic(path, &json)?;
+        println!("wrote {}", path.display());
+    }
+    if let Some(path) = &a.plot {
+        airloc_infer::plot::pr_curves(&report, path)?;
+        println!("wrote {}", path.display());
+    }
+    Ok(())
+}
+
+/// The row shown for a method in the main tables: airloc at the first T_diff and w.
+fn main_row<'a>(r: &'a Report, m: Method, k: usize, opts: &EvalOptions) -> Option<&'a ResultRow> {
+    let ens = (m == Method::Airloc).then(|| Ensemble {
+        t_diff: opts.t_diffs[0],
+        w: opts.ws[0],
+    });
+    r.row(m, k, ens)
+}
+
+fn table(title: &str, r: &Report, opts: &EvalOptions, cell: &dyn Fn(&ResultRow) -> String) {
+    println!("\n{title}");
+    print!("{:<14}", "method");
+    for k in &opts.ks {
+        print!(" {:>12}", format!("K={k}"));
+    }
+    println!();
+    for &m in &opts.methods {
+        print!("{:<14}", m.name());
+        for &k in &opts.ks {
+            let c = main_row(r, m, k, opts)
+                .map(cell)
+                .unwrap_or_else(|| "-".into());
+            print!(" {c:>12}");
+        }
+        println!();
+    }
+}
+
+fn sweep(
+    title: &str,
+    r: &Report,
+    opts: &EvalOptions,
+    values: &[(f32, f32)],
+    label: &dyn Fn(f32, f32) -> String,
+) {
+    println!("\n{title}");
+    print!("{:<14}", "");
+    for k in &opts.ks {
+        print!(" {:>12}", format!("K={k}"));
+    }
+    println!();
+    for &(t, w) in values {
+        print!("{:<14}", label(t, w));
+        for &k in &opts.ks {
+            let c = r
+                .row(Method::Airloc, k, Some(Ensemble { t_diff: t, w }))
+                .map(|row| format!("{:.2}", 100.0 * row.accuracy))
+                .unwrap_or_else(|| "-".into());
+            print!(" {c:>12}");
+        }
+        println!();
+    }
+}
+
+/// The paper's tables: accuracy (Table I), PR-AUC (Table II), best F1; sweeps (Tables V, VI).
+pub fn print_report(r: &Report, opts: &EvalOptions) {
+    println!(
+        "scenes {}; {} image(s) per query; airloc at T_diff {} and w {}",
+        r.scenes.join(", "),
+        r.query_images,
+        opts.t_diffs[0],
+        opts.ws[0]
+    );
+    table("Accuracy (%), as Table I", r, opts, &|row| {
+        format!("{:.2}", 100.0 * row.accuracy)
+    });
+    table("PR-AUC, as Table II", r, opts, &|row| {
+        format!("{:.4}", row.pr_auc)
+    });
+    table("best F1 (precision / recall)", r, opts, &|row| {
+        format!("{:.2} ({:.2}/{:.2})", row.f1, row.precision, row.recall)
+    });
+    table(
+        "queries evaluated / left out / with geometry",
+        r,
+        opts,
+        &|row| format!("{}/{}/{}", row.queries, row.skipped, row.used_geometry),
+    );
+    if opts.methods.contains(&Method::Airloc) {
+        if opts.t_diffs.len() > 1 {
+            let w = opts.ws[0];
+            let v: Vec<(f32, f32)> = opts.t_diffs.iter().map(|&t| (t, w)).collect();
+            sweep(
+                &format!("airloc accuracy (%) by T_diff at w = {w}, as Table V"),
+                r,
+                opts,
+                &v,
+                &|t, _| format!("T_diff={t}"),
+            );
+        }
+        if opts.ws.len() > 1 {
+            let t = opts.t_diffs[0];
+            let v: Vec<(f32, f32)> = opts.ws.iter().map(|&w| (t, w)).collect();
+            sweep(
+                &format!("airloc accuracy (%) by w at T_diff = {t}, as Table VI"),
+                r,
+                opts,
+                &v,
+                &|_, w| format!("w={w}"),
+            );
+        }
+    }
+    let t = &r.timing_ms_per_query;
+    println!(
+        "\nms per query, as Table III: node encoding {:.3}, appearance {:.3}, geometry {:.3}, overall {:.3}",
+        t.node_encoding, t.appearance, t.geometry, t.overall
+    );
+    let s = &r.skipped;
+    if !s.rooms.is_empty()
+        || !s.queries_few_objects.is_empty()
+        || !s.queries_room_missing.is_empty()
+    {
+        println!(
+            "left out: {} database rooms (4 objects or fewer), {} queries (4 objects or fewer), {} queries whose room the database left out",
+            s.rooms.len(),
+            s.queries_few_objects.len(),
+            s.queries_room_missing.len()
+        );
+    }
+}

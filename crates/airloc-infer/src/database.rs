@@ -1,0 +1,386 @@
+//! Room databases: K images per room encoded once, saved to one file, loaded again to answer
+//! queries without the dataset (REFERENCE.md section 6).
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use airloc_data::assemble::{self, Place};
+use airloc_data::reloc::ImageObjects;
+use airloc_data::scene::SceneData;
+use airloc_model::features::GEOMETRIC_FEATURES;
+use airloc_model::nn::{tensor_from, to_vec};
+use airloc_model::state::{Entry, StateDict};
+use burn::tensor::{Device, Tensor};
+use serde::{Deserialize, Serialize};
+
+use crate::encoders::{Encoders, Fingerprints};
+use crate::matching::ObjectIndex;
+use crate::places::{PlaceSet, Wants};
+use crate::{InferError, Result};
+
+/// Metadata key of a database file's header.
+pub const DATABASE_KEY: &str = "airloc.database";
+/// Version written to the header.
+pub const DATABASE_VERSION: u32 = 1;
+
+/// The database of one scene (building).
+#[derive(Debug, Clone)]
+pub struct SceneDatabase {
+    pub dataset: String,
+    pub scene: String,
+    pub rooms: PlaceSet,
+    /// Rooms left out (4 objects or fewer) with their object counts.
+    pub skipped: Vec<(String, usize)>,
+    /// NetVLAD room objects laid out for matching.
+    pub index: ObjectIndex,
+    /// GCN room objects laid out for matching, when the database has them.
+    pub gcn_index: Option<ObjectIndex>,
+}
+
+/// Databases of one or more scenes, built with one set of weights and one K.
+#[derive(Debug, Clone)]
+pub struct RoomDatabase {
+    pub k: usize,
+    pub fingerprints: Fingerprints,
+    pub wants: Wants,
+    pub scenes: Vec<SceneDatabase>,
+}
+
+#[derive(Serialize, Deserialize)]
+struct Header {
+    version: u32,
+    k: usize,
+    fingerprints: Fingerprints,
+    image_vlad: bool,
+    gcn: bool,
+    geometry: bool,
+    scenes: Vec<SceneHeader>,
+}
+
+#[derive(Serialize, Deserialize)]
+struct SceneHeader {
+    dataset: String,
+    scene: String,
+    rooms: Vec<RoomHeader>,
+    skipped: Vec<(String, usize)>,
+}
+
+#[derive(Serialize, Deserialize)]
+struct RoomHeader {
+    key: String,
+    images: Vec<String>,
+    objects: usize,
+}
+
+/// The images of database place `p` (its ids 0..K-1 in the scene).
+fn room_images<'a>(scene: &'a SceneData, place: &Place) -> Result<Vec<&'a ImageObjects>> {
+    let room = scene
+        .rooms
+        .iter()
+        .find(|r| scene.room_key(&r.name) == place.room)
+        .ok_or_else(|| InferError::Input(format!("room {} is not in its scene", place.room)))?;
+    place
+        .sources
+        .iter()
+        .map(|&id| {
+            room.images
+                .iter()
+                .find(|(i, _)| *i as usize == id)
+                .map(|(_, img)| img)
+                .ok_or_else(|| InferError::Input(format!("{}: image {id} is missing", place.room)))
+        })
+        .collect()
+}
+
+impl SceneDatabase {
+    /// The first `k` images of every room of `scene`, encoded.
+    pub fn build(enc: &Encoders, scene: &SceneData, k: usize, wants: Wants) -> Result<Self> {
+        if k == 0 {
+            return Err(InferError::Input("K must be 1 or more".into()));
+        }
+        let split = assemble::database_of(scene, k)?;
+        let images = if wants.image_vlad {
+            split
+                .places
+                .iter()
+                .map(|p| room_images(scene, p))
+                .collect::<Result<Vec<_>>>()?
+        } else {
+            Vec::new()
+        };
+        let rooms = PlaceSet::encode(enc, &split.places, &images, wants)?;
+        Ok(Self::indexed(
+            scene.dataset.clone(),
+            scene.scene.clone(),
+            rooms,
+            split.skipped,
+            &enc.device,
+        ))
+    }
+
+    fn indexed(
+        dataset: String,
+        scene: String,
+        rooms: PlaceSet,
+        skipped: Vec<(String, usize)>,
+        device: &Device,
+    ) -> Self {
+        let index = ObjectIndex::new(rooms.objects.clone(), &rooms.offsets, device);
+        let gcn_index = rooms
+            .gcn
+            .clone()
+            .map(|g| ObjectIndex::new(g, &rooms.offsets, device));
+        SceneDatabase {
+            dataset,
+            scene,
+            rooms,
+            skipped,
+            index,
+            gcn_index,
+        }
+    }
+
+    /// Index of the room with key `key`.
+    pub fn room_index(&self, key: &str) -> Option<usize> {
+        self.rooms.keys.iter().position(|k| k == key)
+    }
+}
+
+impl RoomDatabase {
+    /// Databases of `scenes` from their first `k` images per room.
+    pub fn build(enc: &Encoders, scenes: &[SceneData], k: usize, wants: Wants) -> Result<Self> {
+        let scenes = scenes
+            .iter()
+            .map(|s| SceneDatabase::build(enc, s, k, wants))
+            .collect::<Result<Vec<_>>>()?;
+        Ok(RoomDatabase {
+            k,
+            fingerprints: enc.fingerprints.clone(),
+            wants,
+            scenes,
+        })
+    }
+
+    /// Rooms kept over all scenes.
+    pub fn room_count(&self) -> usize {
+        self.scenes.iter().map(|s| s.rooms.len()).sum()
+    }
+
+    /// Refuse `enc` unless it holds the weights this database was built with (and those a
+    /// method needs).
+    pub fn check_encoders(&self, enc: &Encoders, source: &Path) -> Result<()> {
+        let mine = &self.fingerprints;
+        let theirs = &enc.fingerprints;
+        if mine.netvlad != theirs.netvlad {
+            return Err(InferError::database(
+                source,
+                format!(
+                    "built with NetVLAD weights {} but the query's NetVLAD is {}: rebuild the database or pass the weights it was built with",
+                    mine.netvlad, theirs.netvlad
+                ),
+            ));
+        }
+        for (what, a, b) in [
+            ("geometry", &mine.geometry, &theirs.geometry),
+            ("GCN", &mine.gcn, &theirs.gcn),
+        ] {
+            if let (Some(a), Some(b)) = (a, b)
+                && a != b
+            {
+                return Err(InferError::database(
+                    source,
+                    format!("built with {what} weights {a} but the given {what} weights are {b}"),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// Write the database (safetensors with a JSON header in its metadata), atomically.
+    pub fn save(&self, path: &Path) -> Result<()> {
+        let mut state = StateDict::new(path);
+        let mut scenes = Vec::new();
+        for s in &self.scenes {
+            let r = &s.rooms;
+            let put = |state: &mut StateDict, name: &str, t: &Tensor<2>| {
+                state.insert(format!("{}/{name}", s.scene), t.clone());
+            };
+            put(&mut state, "objects", &r.objects);
+            let o = r.offsets[r.offsets.len() - 1];
+            state.tensors.insert(
+                format!("{}/features", s.scene),
+                Entry {
+                    shape: vec![o, GEOMETRIC_FEATURES],
+                    data: r.features.clone(),
+                },
+            );
+            if let Some(g) = &r.geometry {
+                put(&mut state, "geometry", g);
+            }
+            if let Some(g) = &r.image_vlad {
+                put(&mut state, "image_vlad", g);
+            }
+            if let Some(g) = &r.gcn {
+                put(&mut state, "gcn", g);
+            }
+            scenes.push(SceneHeader {
+                dataset: s.dataset.clone(),
+                scene: s.scene.clone(),
+                rooms: (0..r.len())
+                    .map(|p| RoomHeader {
+                        key: r.keys[p].clone(),
+                        images: r.images[p].clone(),
+                        objects: r.object_count(p),
+                    })
+                    .collect(),
+                skipped: s.skipped.clone(),
+            });
+        }
+        let header = Header {
+            version: DATABASE_VERSION,
+            k: self.k,
+            fingerprints: self.fingerprints.clone(),
+            image_vlad: self.wants.image_vlad,
+            gcn: self.wants.gcn,
+            geometry: self.wants.geometry,
+            scenes,
+        };
+        let json = serde_json::to_string(&header)
+            .map_err(|e| InferError::database(path, format!("cannot write the header: {e}")))?;
+        state.metadata.insert(DATABASE_KEY.into(), json);
+        Ok(state.save_safetensors(path)?)
+    }
+
+    /// Read a database written by [`RoomDatabase::save`].
+    pub fn load(path: &Path, device: &Device) -> Result<Self> {
+        let state = StateDict::load(path)?;
+        let json = state.metadata.get(DATABASE_KEY).ok_or_else(|| {
+            InferError::database(
+                path,
+                format!("not a room database: its metadata has no `{DATABASE_KEY}` (build one with `airloc db build`)"),
+            )
+        })?;
+        let header: Header = serde_json::from_str(json)
+            .map_err(|e| InferError::database(path, format!("metadata `{DATABASE_KEY}`: {e}")))?;
+        if header.version != DATABASE_VERSION {
+            return Err(InferError::database(
+                path,
+                format!(
+                    "database version {} (this build reads version {DATABASE_VERSION}): rebuild it",
+                    header.version
+                ),
+            ));
+        }
+        let mut scenes = Vec::new();
+        for s in header.scenes {
+            let objects: usize = s.rooms.iter().map(|r| r.objects).sum();
+            let n = s.rooms.len();
+            let tensor = |name: &str, rows: usize| -> Result<Tensor<2>> {
+                let key = format!("{}/{name}", s.scene);
+                let e = state
+                    .tensors
+                    .get(&key)
+                    .ok_or_else(|| InferError::database(path, format!("missing tensor `{key}`")))?;
+                match e.shape[..] {
+                    [r, d] if r == rows => Ok(tensor_from(e.data.clone(), [r, d], device)),
+                    _ => Err(InferError::database(
+                        path,
+                        format!(
+                            "tensor `{key}` has shape {:?}, expected {rows} rows as the header lists",
+                            e.shape
+                        ),
+                    )),
+                }
+            };
+            let features = to_vec(tensor("features", objects)?);
+            let mut offsets = vec![0];
+            for r in &s.rooms {
+                offsets.push(offsets[offsets.len() - 1] + r.objects);
+            }
+            let rooms = PlaceSet {
+                keys: s.rooms.iter().map(|r| r.key.clone()).collect(),
+                images: s.rooms.iter().map(|r| r.images.clone()).collect(),
+                offsets,
+                objects: tensor("objects", objects)?,
+                features,
+                geometry: header.geometry.then(|| tensor("geometry", n)).transpose()?,
+                image_vlad: header
+                    .image_vlad
+                    .then(|| tensor("image_vlad", n))
+                    .transpose()?,
+                gcn: header.gcn.then(|| tensor("gcn", objects)).transpose()?,
+            };
+            scenes.push(SceneDatabase::indexed(
+                s.dataset, s.scene, rooms, s.skipped, device,
+            ));
+        }
+        Ok(RoomDatabase {
+            k: header.k,
+            fingerprints: header.fingerprints,
+            wants: Wants {
+                geometry: header.geometry,
+                image_vlad: header.image_vlad,
+                gcn: header.gcn,
+            },
+            scenes,
+        })
+    }
+
+    /// Rooms per scene and object counts, for `airloc db info`.
+    pub fn summary(&self) -> BTreeMap<String, (usize, usize, usize)> {
+        self.scenes
+            .iter()
+            .map(|s| {
+                let o = s.rooms.offsets[s.rooms.len()];
+                (s.scene.clone(), (s.rooms.len(), o, s.skipped.len()))
+            })
+            .collect()
+    }
+}
+
+/// Queries of one scene, encoded.
+#[derive(Debug, Clone)]
+pub struct QuerySet {
+    pub places: PlaceSet,
+    /// Queries left out (4 objects or fewer) with their object counts.
+    pub skipped: Vec<(String, usize)>,
+    /// Time spent on the node encoding (NetVLAD of every query object).
+    pub node_encoding: std::time::Duration,
+}
+
+impl QuerySet {
+    /// The queries of `scene` (one image each, or pairs), with what `wants` adds.
+    pub fn build(
+        enc: &Encoders,
+        scene: &SceneData,
+        per_query: usize,
+        wants: Wants,
+    ) -> Result<QuerySet> {
+        let split = assemble::queries_from(&scene.queries, per_query)?;
+        let images: Vec<Vec<&ImageObjects>> = if wants.image_vlad {
+            split
+                .places
+                .iter()
+                .map(|p| p.sources.iter().map(|&i| &scene.queries[i].image).collect())
+                .collect()
+        } else {
+            Vec::new()
+        };
+        let start = std::time::Instant::now();
+        let mut places = PlaceSet::encode_objects(enc, &split.places)?;
+        // Reading one value back waits for the device to finish.
+        let _ = to_vec(
+            places
+                .objects
+                .clone()
+                .slice([0..places.objects.dims()[0].min(1), 0..1]),
+        );
+        let node_encoding = start.elapsed();
+        places.add(enc, &split.places, &images, wants)?;
+        Ok(QuerySet {
+            places,
+            skipped: split.skipped,
+            node_encoding,
+        })
+    }
+}

@@ -1,0 +1,90 @@
+//! The networks a relocalizer uses, on one device, with fingerprints of their weights so that a
+//! database and its queries are known to come from the same ones.
+
+use std::path::Path;
+
+use airloc_model::geometry::Prepared;
+use airloc_model::state::StateDict;
+use airloc_model::{Device, Gcn, GcnConfig, Geometry, GeometryConfig, NetVlad, NetVladConfig};
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+use crate::Result;
+
+/// Content fingerprints (the first 16 hex digits of a SHA-256 over keys, shapes and values).
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Fingerprints {
+    pub netvlad: String,
+    pub geometry: Option<String>,
+    pub gcn: Option<String>,
+}
+
+/// Fingerprint of a module's state: independent of the file format it came from.
+pub fn fingerprint(state: &StateDict) -> String {
+    let mut h = Sha256::new();
+    for (k, e) in &state.tensors {
+        h.update(k.as_bytes());
+        for s in &e.shape {
+            h.update((*s as u64).to_le_bytes());
+        }
+        for v in &e.data {
+            h.update(v.to_le_bytes());
+        }
+    }
+    h.finalize()[..8]
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
+}
+
+/// NetVLAD (always), the geometry module and the GCN encoder (when a method needs them).
+pub struct Encoders {
+    pub device: Device,
+    pub netvlad: NetVlad,
+    pub geometry: Option<Geometry>,
+    pub gcn: Option<Gcn>,
+    /// The geometry module's weight products, made once.
+    pub(crate) prepared: Option<Prepared>,
+    pub fingerprints: Fingerprints,
+}
+
+impl Encoders {
+    pub fn new(
+        device: Device,
+        netvlad: NetVlad,
+        geometry: Option<Geometry>,
+        gcn: Option<Gcn>,
+    ) -> Encoders {
+        let fingerprints = Fingerprints {
+            netvlad: fingerprint(&netvlad.to_state()),
+            geometry: geometry.as_ref().map(|g| fingerprint(&g.to_state())),
+            gcn: gcn.as_ref().map(|g| fingerprint(&g.to_state())),
+        };
+        let prepared = geometry.as_ref().map(Geometry::prepare);
+        Encoders {
+            device,
+            netvlad,
+            geometry,
+            gcn,
+            prepared,
+            fingerprints,
+        }
+    }
+
+    /// Load the release's `.pth` or the project's checkpoints (widths are read off the files).
+    pub fn load(
+        device: Device,
+        netvlad: &Path,
+        geometry: Option<&Path>,
+        gcn: Option<&Path>,
+    ) -> Result<Encoders> {
+        let (nv, _) = NetVlad::load(netvlad, &NetVladConfig::new(), &device)?;
+        let geo = geometry
+            .map(|p| Geometry::load(p, &GeometryConfig::new(), &device))
+            .transpose()?;
+        let gcn = gcn
+            .map(|p| Gcn::load(p, &GcnConfig::new(), &device).map(|(m, _)| m))
+            .transpose()?;
+        Ok(Encoders::new(device, nv, geo, gcn))
+    }
+}

@@ -1,0 +1,31 @@
+//! Errors of relocalization: each names the file or input and what was expected.
+
+use std::path::PathBuf;
+
+use airloc_data::DataError;
+use airloc_model::ModelError;
+
+#[derive(Debug, thiserror::Error)]
+pub enum InferError {
+    #[error(transparent)]
+    Model(#[from] ModelError),
+    #[error(transparent)]
+    Data(#[from] DataError),
+    /// A database file that is not one, or does not fit the weights or the request.
+    #[error("{path}: {message}")]
+    Database { path: PathBuf, message: String },
+    /// A request that cannot be answered (unknown scene, K too large, a method without weights).
+    #[error("{0}")]
+    Input(String),
+}
+
+impl InferError {
+    pub fn database(path: impl Into<PathBuf>, message: impl Into<String>) -> Self {
+        InferError::Database {
+            path: path.into(),
+            message: message.into(),
+        }
+    }
+}
+
+pub type Result<T, E = InferError> = std::result::Result<T, E>;

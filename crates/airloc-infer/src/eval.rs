@@ -1,0 +1,312 @@
+//! Evaluation as in the paper's Tables I, II, V and VI: accuracy, precision-recall, PR-AUC and
+//! best F1 per method and K, sweeps over T_diff and w, and the per-stage timing of Table III.
+
+use std::collections::BTreeMap;
+use std::time::{Duration, Instant};
+
+use airloc_data::scene::SceneData;
+use serde::Serialize;
+
+use crate::database::{QuerySet, SceneDatabase};
+use crate::encoders::Encoders;
+use crate::matching::{Ensemble, argmax};
+use crate::methods::{Method, geometry_columns, raw_scores, wants_of};
+use crate::pr::{PrCurve, precision_recall};
+use crate::{InferError, Result};
+
+/// What to evaluate.
+#[derive(Debug, Clone)]
+pub struct EvalOptions {
+    /// Database images per room.
+    pub ks: Vec<usize>,
+    pub methods: Vec<Method>,
+    /// Images per query: 1, or 2 for pairs.
+    pub query_images: usize,
+    /// `T_diff` values (more than one: the sweep of Table V).
+    pub t_diffs: Vec<f32>,
+    /// `w` values (more than one: the sweep of Table VI).
+    pub ws: Vec<f32>,
+}
+
+impl Default for EvalOptions {
+    fn default() -> Self {
+        EvalOptions {
+            ks: vec![1],
+            methods: vec![Method::Airloc, Method::Appearance],
+            query_images: 1,
+            t_diffs: vec![0.1],
+            ws: vec![10.0],
+        }
+    }
+}
+
+/// One row of the results: a method at one K (and for `airloc` one `T_diff` and `w`).
+#[derive(Debug, Clone, Serialize)]
+pub struct ResultRow {
+    pub method: String,
+    pub k: usize,
+    pub t_diff: Option<f32>,
+    pub w: Option<f32>,
+    /// Queries evaluated.
+    pub queries: usize,
+    /// Queries left out: 4 objects or fewer, or a room the database left out.
+    pub skipped: usize,
+    pub used_geometry: usize,
+    pub accuracy: f64,
+    pub pr_auc: f64,
+    pub f1: f64,
+    pub precision: f64,
+    pub recall: f64,
+    #[serde(skip)]
+    pub curve: PrCurve,
+}
+
+/// Milliseconds per query of each stage of the `airloc` method (paper Table III).
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Timing {
+    pub node_encoding: f64,
+    pub appearance: f64,
+    pub geometry: f64,
+    pub overall: f64,
+}
+
+/// What was left out, by reason.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Skipped {
+    /// `(K, room, objects)`: database rooms with 4 objects or fewer.
+    pub rooms: Vec<(usize, String, usize)>,
+    /// `(room, objects)`: queries with 4 objects or fewer.
+    pub queries_few_objects: Vec<(String, usize)>,
+    /// `(K, room)`: queries whose room the database left out.
+    pub queries_room_missing: Vec<(usize, String)>,
+}
+
+/// An evaluation's results.
+#[derive(Debug, Clone, Serialize)]
+pub struct Report {
+    pub results: Vec<ResultRow>,
+    pub timing_ms_per_query: Timing,
+    pub device: String,
+    pub scenes: Vec<String>,
+    pub query_images: usize,
+    pub skipped: Skipped,
+}
+
+impl Report {
+    /// The row of `method` at `k` (and, for `airloc`, at `t_diff`, `w`).
+    pub fn row(&self, method: Method, k: usize, ens: Option<Ensemble>) -> Option<&ResultRow> {
+        self.results.iter().find(|r| {
+            r.method == method.name()
+                && r.k == k
+                && match ens {
+                    Some(e) => r.t_diff == Some(e.t_diff) && r.w == Some(e.w),
+                    None => true,
+                }
+        })
+    }
+}
+
+#[derive(Default)]
+struct Acc {
+    correct: usize,
+    queries: usize,
+    skipped: usize,
+    used_geometry: usize,
+    scores: Vec<f32>,
+    positive: Vec<bool>,
+}
+
+impl Acc {
+    fn add(&mut self, answer: usize, truth: usize, scores: &[f32], used_geometry: bool) {
+        self.queries += 1;
+        self.correct += (answer == truth) as usize;
+        self.used_geometry += used_geometry as usize;
+        self.scores.extend_from_slice(scores);
+        self.positive.extend((0..scores.len()).map(|r| r == truth));
+    }
+}
+
+type Key = (Method, usize, Option<(u32, u32)>);
+
+fn check(enc: &Encoders, opts: &EvalOptions, scenes: &[SceneData]) -> Result<()> {
+    if opts.ks.is_empty() || opts.ks.contains(&0) {
+        return Err(InferError::Input(format!(
+            "K must be a list of values of 1 or more, found {:?}",
+            opts.ks
+        )));
+    }
+    if opts.methods.is_empty() {
+        return Err(InferError::Input("no methods to evaluate".into()));
+    }
+    if !(1..=2).contains(&opts.query_images) {
+        return Err(InferError::Input(format!(
+            "images per query must be 1 or 2, found {}",
+            opts.query_images
+        )));
+    }
+    if opts.methods.contains(&Method::Airloc) {
+        if enc.geometry.is_none() {
+            return Err(InferError::Input(
+                "the airloc method needs geometry weights (--geometry)".into(),
+            ));
+        }
+        if opts.t_diffs.is_empty() || opts.ws.is_empty() {
+            return Err(InferError::Input("airloc needs a T_diff and a w".into()));
+        }
+    }
+    let gcn = opts
+        .methods
+        .iter()
+        .any(|m| matches!(m, Method::Gcn | Method::GcnMean));
+    if gcn && enc.gcn.is_none() {
+        return Err(InferError::Input(
+            "the gcn and gcn-mean methods need GCN weights (--gcn)".into(),
+        ));
+    }
+    if scenes.is_empty() {
+        return Err(InferError::Input("no scenes to evaluate".into()));
+    }
+    Ok(())
+}
+
+/// Evaluate `opts.methods` on `scenes`: each scene's queries against the database of its own
+/// building, pooled over scenes. `progress(done, total)` counts query images.
+pub fn evaluate(
+    enc: &Encoders,
+    scenes: &[SceneData],
+    opts: &EvalOptions,
+    progress: &dyn Fn(usize, usize),
+) -> Result<Report> {
+    check(enc, opts, scenes)?;
+    let wants = wants_of(&opts.methods);
+    let ensembles: Vec<Ensemble> = opts
+        .t_diffs
+        .iter()
+        .flat_map(|&t_diff| opts.ws.iter().map(move |&w| Ensemble { t_diff, w }))
+        .collect();
+    let t_max = opts
+        .t_diffs
+        .iter()
+        .copied()
+        .fold(f32::NEG_INFINITY, f32::max);
+    let total: usize = scenes.iter().map(|s| s.queries.len()).sum::<usize>() * opts.ks.len();
+    let mut done = 0;
+    let mut accs: BTreeMap<Key, Acc> = BTreeMap::new();
+    let mut skipped = Skipped::default();
+    let (mut node, mut appearance_time, mut geometry_time, mut decide_time) = (
+        Duration::ZERO,
+        Duration::ZERO,
+        Duration::ZERO,
+        Duration::ZERO,
+    );
+    let (mut encoded, mut matched) = (0usize, 0usize);
+
+    for scene in scenes {
+        let queries = QuerySet::build(enc, scene, opts.query_images, wants)?;
+        node += queries.node_encoding;
+        encoded += queries.places.len();
+        skipped
+            .queries_few_objects
+            .extend(queries.skipped.iter().cloned());
+        let q = &queries.places;
+        for &k in &opts.ks {
+            let db = SceneDatabase::build(enc, scene, k, wants).map_err(|e| match e {
+                InferError::Data(d) => InferError::Input(format!("K = {k}: {d}")),
+                other => other,
+            })?;
+            skipped
+                .rooms
+                .extend(db.skipped.iter().map(|(r, n)| (k, r.clone(), *n)));
+            // The true room of each query, or None when the database left it out.
+            let truth: Vec<Option<usize>> = q.keys.iter().map(|key| db.room_index(key)).collect();
+            for (i, t) in truth.iter().enumerate() {
+                if t.is_none() {
+                    skipped.queries_room_missing.push((k, q.keys[i].clone()));
+                }
+            }
+            let few = queries.skipped.len();
+            let missing = truth.iter().filter(|t| t.is_none()).count();
+            let mut appearance = None;
+            for &method in &opts.methods {
+                let start = Instant::now();
+                let raw = match (&appearance, method) {
+                    (Some(r), Method::Airloc | Method::Appearance) => Clone::clone(r),
+                    _ => raw_scores(method, &db, q, enc)?,
+                };
+                if method == Method::Airloc {
+                    appearance_time += start.elapsed();
+                    matched += q.len();
+                    let (geo, t) = geometry_columns(&db, q, enc, &raw, t_max)?;
+                    geometry_time += t;
+                    for (e_i, e) in ensembles.iter().enumerate() {
+                        let start = Instant::now();
+                        let key = (method, k, Some((e.t_diff.to_bits(), e.w.to_bits())));
+                        let acc = accs.entry(key).or_default();
+                        acc.skipped += few + missing;
+                        for (i, t) in truth.iter().enumerate() {
+                            if let Some(t) = t {
+                                let d = e.decide(&raw.column(i), geo[i].as_deref());
+                                acc.add(d.room, *t, &d.scores, d.used_geometry);
+                            }
+                        }
+                        // Decision time of the first setting: what one query costs.
+                        if e_i == 0 {
+                            decide_time += start.elapsed();
+                        }
+                    }
+                } else {
+                    let acc = accs.entry((method, k, None)).or_default();
+                    acc.skipped += few + missing;
+                    for (i, t) in truth.iter().enumerate() {
+                        if let Some(t) = t {
+                            let col = raw.column(i);
+                            acc.add(argmax(&col), *t, &method.pr_scores(&col), false);
+                        }
+                    }
+                }
+                if matches!(method, Method::Airloc | Method::Appearance) {
+                    appearance = Some(raw);
+                }
+            }
+            done += scene.queries.len();
+            progress(done, total);
+        }
+    }
+
+    let per = |d: Duration, n: usize| d.as_secs_f64() * 1e3 / n.max(1) as f64;
+    let timing = Timing {
+        node_encoding: per(node, encoded),
+        appearance: per(appearance_time, matched),
+        geometry: per(geometry_time, matched),
+        overall: per(node, encoded) + per(appearance_time + geometry_time + decide_time, matched),
+    };
+    let results = accs
+        .into_iter()
+        .map(|((method, k, ens), acc)| {
+            let curve = precision_recall(&acc.scores, &acc.positive);
+            ResultRow {
+                method: method.name().to_string(),
+                k,
+                t_diff: ens.map(|(t, _)| f32::from_bits(t)),
+                w: ens.map(|(_, w)| f32::from_bits(w)),
+                queries: acc.queries,
+                skipped: acc.skipped,
+                used_geometry: acc.used_geometry,
+                accuracy: acc.correct as f64 / acc.queries.max(1) as f64,
+                pr_auc: curve.auc,
+                f1: curve.f1,
+                precision: curve.precision,
+                recall: curve.recall,
+                curve,
+            }
+        })
+        .collect();
+    Ok(Report {
+        results,
+        timing_ms_per_query: timing,
+        device: format!("{:?}", enc.device),
+        scenes: scenes.iter().map(|s| s.scene.clone()).collect(),
+        query_images: opts.query_images,
+        skipped,
+    })
+}

@@ -1,0 +1,272 @@
+//! Room scores and the appearance + geometry ensemble (paper Sec. III-D; REFERENCE.md section 7).
+
+use airloc_model::nn::{l2_normalize, tensor_from, to_vec};
+use burn::tensor::{Device, Int, Tensor, TensorData};
+
+/// A `rooms x queries` score matrix, row-major.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Scores {
+    pub rooms: usize,
+    pub queries: usize,
+    pub data: Vec<f32>,
+}
+
+impl Scores {
+    /// An `[R, Q]` tensor read back.
+    pub fn from_tensor(t: Tensor<2>) -> Scores {
+        let [rooms, queries] = t.dims();
+        Scores {
+            rooms,
+            queries,
+            data: to_vec(t),
+        }
+    }
+
+    /// The scores of query `q` against every room.
+    pub fn column(&self, q: usize) -> Vec<f32> {
+        (0..self.rooms)
+            .map(|r| self.data[r * self.queries + q])
+            .collect()
+    }
+}
+
+/// Room objects laid out for the segmented max: room `r`'s unit object vectors in rows
+/// `r*Z .. r*Z + n_r` of one `[R*Z, D]` matrix; padding rows get a bias that no cosine reaches.
+/// Built once per database.
+#[derive(Debug, Clone)]
+pub struct ObjectIndex {
+    padded: Tensor<2>,
+    bias: Tensor<2>,
+    rooms: usize,
+    zmax: usize,
+}
+
+/// Below any cosine similarity: a padding row never wins the max.
+const PAD: f32 = -4.0;
+
+/// Upper bound on `query objects x padded room objects` similarities in one product.
+const SIMILARITY_BUDGET: usize = 8 << 20;
+
+impl ObjectIndex {
+    /// `objects` `[O, D]` (any length), `offsets` of the rooms (each owning one object or more).
+    pub fn new(objects: Tensor<2>, offsets: &[usize], device: &Device) -> ObjectIndex {
+        let rooms = offsets.len().saturating_sub(1);
+        let zmax = (0..rooms)
+            .map(|r| offsets[r + 1] - offsets[r])
+            .max()
+            .unwrap_or(1)
+            .max(1);
+        let mut index = vec![0i64; rooms * zmax];
+        let mut bias = vec![PAD; rooms * zmax];
+        for r in 0..rooms {
+            for (z, o) in (offsets[r]..offsets[r + 1]).enumerate() {
+                index[r * zmax + z] = o as i64;
+                bias[r * zmax + z] = 0.0;
+            }
+        }
+        let unit = l2_normalize(objects, 1);
+        let padded = if rooms == 0 {
+            unit
+        } else {
+            unit.select(
+                0,
+                Tensor::<1, Int>::from_data(TensorData::new(index, [rooms * zmax]), device),
+            )
+        };
+        ObjectIndex {
+            padded,
+            bias: tensor_from(bias, [1, rooms * zmax], device),
+            rooms,
+            zmax,
+        }
+    }
+
+    pub fn rooms(&self) -> usize {
+        self.rooms
+    }
+}
+
+/// Appearance scores `R[r,q] = Σ_{o_q} max_{o_r} cos(o_r, o_q)` (paper eq. 5): one matrix
+/// product of the query objects with every room object, a max within each room's rows, and a
+/// sum over each query's objects (one product with the query incidence matrix).
+pub fn appearance_scores(
+    index: &ObjectIndex,
+    queries: Tensor<2>,
+    offsets: &[usize],
+    device: &Device,
+) -> Scores {
+    let nq = offsets.len().saturating_sub(1);
+    let (r, z) = (index.rooms, index.zmax);
+    let unit = l2_normalize(queries, 1);
+    let mut data = vec![0.0f32; r * nq];
+    let per_chunk = (SIMILARITY_BUDGET / (r * z).max(1)).max(1);
+    let mut q0 = 0;
+    while q0 < nq && r > 0 {
+        // As many queries as fit the budget, at least one.
+        let mut q1 = q0 + 1;
+        while q1 < nq && offsets[q1 + 1] - offsets[q0] <= per_chunk {
+            q1 += 1;
+        }
+        let (o0, o1) = (offsets[q0], offsets[q1]);
+        let no = o1 - o0;
+        let q = unit.clone().slice([o0..o1]);
+        let sims = q.matmul(index.padded.clone().transpose()) + index.bias.clone();
+        let best = sims.reshape([no, r, z]).max_dim(2).reshape([no, r]); // [O_q, R]
+        let mut inc = vec![0.0f32; (q1 - q0) * no];
+        for (qi, qq) in (q0..q1).enumerate() {
+            for o in offsets[qq]..offsets[qq + 1] {
+                inc[qi * no + (o - o0)] = 1.0;
+            }
+        }
+        let sums = to_vec(tensor_from(inc, [q1 - q0, no], device).matmul(best)); // [Qc, R]
+        for (qi, qq) in (q0..q1).enumerate() {
+            for room in 0..r {
+                data[room * nq + qq] = sums[qi * r + room];
+            }
+        }
+        q0 = q1;
+    }
+    Scores {
+        rooms: r,
+        queries: nq,
+        data,
+    }
+}
+
+/// Geometry scores `G[r,q] = r_r · r_q` (paper eq. 6) of unit embeddings `[R, n]`, `[Q, n]`.
+pub fn geometry_scores(rooms: Tensor<2>, queries: Tensor<2>) -> Scores {
+    Scores::from_tensor(rooms.matmul(queries.transpose()))
+}
+
+/// `1 - |a_r - b_q|` for the vector baselines (`netvlad`, `netvlad-mean`, `gcn-mean`), in f64.
+pub fn one_minus_distance(rooms: &[f32], queries: &[f32], dim: usize) -> Scores {
+    let (nr, nq) = (rooms.len() / dim.max(1), queries.len() / dim.max(1));
+    let mut data = vec![0.0f32; nr * nq];
+    for r in 0..nr {
+        let a = &rooms[r * dim..(r + 1) * dim];
+        for q in 0..nq {
+            let b = &queries[q * dim..(q + 1) * dim];
+            let d2: f64 = a
+                .iter()
+                .zip(b)
+                .map(|(x, y)| (*x as f64 - *y as f64).powi(2))
+                .sum();
+            data[r * nq + q] = (1.0 - d2.sqrt()) as f32;
+        }
+    }
+    Scores {
+        rooms: nr,
+        queries: nq,
+        data,
+    }
+}
+
+/// Rows `0..n` means of consecutive groups given by `offsets` (objects to places), row-major.
+pub fn mean_rows(rows: &[f32], offsets: &[usize], dim: usize) -> Vec<f32> {
+    let n = offsets.len().saturating_sub(1);
+    let mut out = vec![0.0f32; n * dim];
+    for p in 0..n {
+        let acc = &mut out[p * dim..(p + 1) * dim];
+        for o in offsets[p]..offsets[p + 1] {
+            for (a, v) in acc.iter_mut().zip(&rows[o * dim..(o + 1) * dim]) {
+                *a += v;
+            }
+        }
+        let c = (offsets[p + 1] - offsets[p]).max(1) as f32;
+        acc.iter_mut().for_each(|a| *a /= c);
+    }
+    out
+}
+
+/// A column divided by its L2 norm (`F.normalize` over rooms, eps 1e-12).
+pub fn colnorm(col: &[f32]) -> Vec<f32> {
+    let n = col.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
+    col.iter().map(|v| v / n).collect()
+}
+
+/// Index of the first largest value.
+pub fn argmax(col: &[f32]) -> usize {
+    let mut best = 0;
+    for (i, v) in col.iter().enumerate() {
+        if *v > col[best] {
+            best = i;
+        }
+    }
+    best
+}
+
+/// `top1 - top2` of a column; infinite with a single room (nothing to confuse it with).
+pub fn gap(col: &[f32]) -> f32 {
+    let mut s: Vec<f32> = col.to_vec();
+    s.sort_by(|a, b| b.total_cmp(a));
+    match s.as_slice() {
+        [a, b, ..] => a - b,
+        _ => f32::INFINITY,
+    }
+}
+
+/// The ensemble's two settings: the appearance gap below which geometry is asked, and the
+/// weight of appearance against it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Ensemble {
+    pub t_diff: f32,
+    pub w: f32,
+}
+
+impl Default for Ensemble {
+    fn default() -> Self {
+        Ensemble {
+            t_diff: 0.1,
+            w: 10.0,
+        }
+    }
+}
+
+impl Ensemble {
+    /// Does a query with this appearance column need geometry?
+    pub fn ambiguous(&self, r: &[f32]) -> bool {
+        gap(r) <= self.t_diff
+    }
+
+    /// `w R/|R| + G/|G|` (the ensemble before the division by `1 + w`).
+    pub fn combine(&self, r: &[f32], g: &[f32]) -> Vec<f32> {
+        colnorm(r)
+            .iter()
+            .zip(colnorm(g))
+            .map(|(a, b)| self.w * a + b)
+            .collect()
+    }
+
+    /// The answer for one query: the appearance argmax when its gap is clear (or no geometry
+    /// column is given), else the argmax of the ensemble.
+    pub fn decide(&self, r: &[f32], g: Option<&[f32]>) -> Decision {
+        match g.filter(|_| self.ambiguous(r)) {
+            None => {
+                let scores = colnorm(r);
+                Decision {
+                    room: argmax(r),
+                    used_geometry: false,
+                    scores,
+                }
+            }
+            Some(g) => {
+                let combined = self.combine(r, g);
+                let room = argmax(&combined);
+                Decision {
+                    room,
+                    used_geometry: true,
+                    scores: combined.iter().map(|v| v / (1.0 + self.w)).collect(),
+                }
+            }
+        }
+    }
+}
+
+/// One query's answer with the scores precision/recall is measured on.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Decision {
+    pub room: usize,
+    pub used_geometry: bool,
+    /// Per room: `R/|R|` for a clear query, `(w R/|R| + G/|G|)/(1 + w)` for an ambiguous one.
+    pub scores: Vec<f32>,
+}

@@ -1,0 +1,211 @@
+//! Places (database rooms or queries) encoded once: NetVLAD object descriptors (mean over an
+//! object's views), geometric features, and what the other methods need.
+
+use airloc_data::assemble::Place;
+use airloc_data::reloc::ImageObjects;
+use airloc_model::features::GEOMETRIC_FEATURES;
+use airloc_model::nn::{tensor_from, to_vec};
+use burn::tensor::{Device, Tensor};
+
+use crate::encoders::Encoders;
+use crate::{InferError, Result};
+
+/// What to compute besides the NetVLAD objects.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Wants {
+    /// The geometry embedding of every place (database rooms; queries embed on demand).
+    pub geometry: bool,
+    /// One NetVLAD vector per image over all its keypoints, averaged over the place's images.
+    pub image_vlad: bool,
+    /// GCN object descriptors.
+    pub gcn: bool,
+}
+
+/// Encoded places of one scene.
+#[derive(Debug, Clone)]
+pub struct PlaceSet {
+    /// Room key of each place.
+    pub keys: Vec<String>,
+    /// The images each place was made from.
+    pub images: Vec<Vec<String>>,
+    /// Place `p` owns objects `offsets[p]..offsets[p + 1]`.
+    pub offsets: Vec<usize>,
+    /// `[O, K*D]`: per object, the mean of its views' NetVLAD vectors (not re-normalised).
+    pub objects: Tensor<2>,
+    /// Row-major `O x 12` geometric features.
+    pub features: Vec<f32>,
+    /// `[P, nout]` geometry embeddings, when asked for.
+    pub geometry: Option<Tensor<2>>,
+    /// `[P, K*D]` whole-image NetVLAD, when asked for.
+    pub image_vlad: Option<Tensor<2>>,
+    /// `[O, G]` GCN object descriptors (mean over views), when asked for.
+    pub gcn: Option<Tensor<2>>,
+}
+
+/// Row means over consecutive groups of `sizes[g]` rows (sizes sum to the row count).
+/// Groups of one are the common case for queries and stay on the device.
+fn mean_groups(rows: Tensor<2>, sizes: &[usize], device: &Device) -> Tensor<2> {
+    if sizes.iter().all(|&s| s == 1) {
+        return rows;
+    }
+    let [_, d] = rows.dims();
+    let data = to_vec(rows);
+    let mut out = vec![0.0f32; sizes.len() * d];
+    let mut start = 0;
+    for (g, &s) in sizes.iter().enumerate() {
+        let acc = &mut out[g * d..(g + 1) * d];
+        for r in start..start + s {
+            for (a, v) in acc.iter_mut().zip(&data[r * d..(r + 1) * d]) {
+                *a += v;
+            }
+        }
+        let n = s.max(1) as f32;
+        acc.iter_mut().for_each(|a| *a /= n);
+        start += s;
+    }
+    tensor_from(out, [sizes.len(), d], device)
+}
+
+impl PlaceSet {
+    /// Number of places.
+    pub fn len(&self) -> usize {
+        self.keys.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.keys.is_empty()
+    }
+
+    /// Objects of place `p`.
+    pub fn object_count(&self, p: usize) -> usize {
+        self.offsets[p + 1] - self.offsets[p]
+    }
+
+    /// Row-major `Z x 12` features of place `p`.
+    pub fn place_features(&self, p: usize) -> &[f32] {
+        &self.features
+            [self.offsets[p] * GEOMETRIC_FEATURES..self.offsets[p + 1] * GEOMETRIC_FEATURES]
+    }
+
+    /// NetVLAD object descriptors of `places` (every view of every object in one batched call),
+    /// then what `wants` adds; `images[p]` are place `p`'s images (read for `image_vlad` only).
+    pub fn encode(
+        enc: &Encoders,
+        places: &[Place],
+        images: &[Vec<&ImageObjects>],
+        wants: Wants,
+    ) -> Result<PlaceSet> {
+        let mut set = Self::encode_objects(enc, places)?;
+        set.add(enc, places, images, wants)?;
+        Ok(set)
+    }
+
+    /// The NetVLAD object descriptors and features alone (the paper's node encoding).
+    pub fn encode_objects(enc: &Encoders, places: &[Place]) -> Result<PlaceSet> {
+        let device = &enc.device;
+        let mut offsets = vec![0];
+        let mut views: Vec<&[f32]> = Vec::new();
+        let mut view_counts = Vec::new();
+        let mut features = Vec::new();
+        for p in places {
+            for o in &p.objects {
+                views.extend(o.views.iter().map(|v| v.descs.as_slice()));
+                view_counts.push(o.views.len());
+                features.extend_from_slice(&o.features);
+            }
+            offsets.push(offsets[offsets.len() - 1] + p.objects.len());
+        }
+        let objects = mean_groups(enc.netvlad.encode(&views, device)?, &view_counts, device);
+        Ok(PlaceSet {
+            keys: places.iter().map(|p| p.room.clone()).collect(),
+            images: places.iter().map(|p| p.images.clone()).collect(),
+            offsets,
+            objects,
+            features,
+            geometry: None,
+            image_vlad: None,
+            gcn: None,
+        })
+    }
+
+    /// Compute what `wants` asks for and this set lacks (`places` as given to encode).
+    pub fn add(
+        &mut self,
+        enc: &Encoders,
+        places: &[Place],
+        images: &[Vec<&ImageObjects>],
+        wants: Wants,
+    ) -> Result<()> {
+        let device = &enc.device;
+        if wants.geometry && self.geometry.is_none() {
+            let all: Vec<usize> = (0..self.len()).collect();
+            self.geometry = Some(self.embed_geometry(enc, &all)?);
+        }
+        if wants.image_vlad && self.image_vlad.is_none() {
+            if images.len() != self.len() {
+                return Err(InferError::Input(format!(
+                    "whole-image NetVLAD: {} places but images for {}",
+                    self.len(),
+                    images.len()
+                )));
+            }
+            let whole: Vec<Vec<f32>> = images
+                .iter()
+                .flatten()
+                .map(|img| {
+                    img.objects
+                        .iter()
+                        .flat_map(|o| o.descs.iter().copied())
+                        .collect()
+                })
+                .collect();
+            let refs: Vec<&[f32]> = whole.iter().map(Vec::as_slice).collect();
+            let sizes: Vec<usize> = images.iter().map(Vec::len).collect();
+            self.image_vlad = Some(mean_groups(
+                enc.netvlad.encode(&refs, device)?,
+                &sizes,
+                device,
+            ));
+        }
+        if wants.gcn && self.gcn.is_none() {
+            let gcn = enc
+                .gcn
+                .as_ref()
+                .ok_or_else(|| InferError::Input("the gcn methods need --gcn weights".into()))?;
+            let views: Vec<&airloc_data::assemble::View> = places
+                .iter()
+                .flat_map(|p| &p.objects)
+                .flat_map(|o| &o.views)
+                .collect();
+            let flat: Vec<Vec<f32>> = views
+                .iter()
+                .map(|v| v.points.iter().flatten().copied().collect())
+                .collect();
+            let pairs: Vec<(&[f32], &[f32])> = views
+                .iter()
+                .zip(&flat)
+                .map(|(v, pts)| (pts.as_slice(), v.descs.as_slice()))
+                .collect();
+            let counts: Vec<usize> = places
+                .iter()
+                .flat_map(|p| &p.objects)
+                .map(|o| o.views.len())
+                .collect();
+            self.gcn = Some(mean_groups(gcn.encode(&pairs, device)?, &counts, device));
+        }
+        Ok(())
+    }
+
+    /// Geometry embeddings `[which.len(), nout]` of the places `which` (for queries, only those
+    /// whose appearance gap calls for geometry).
+    pub fn embed_geometry(&self, enc: &Encoders, which: &[usize]) -> Result<Tensor<2>> {
+        let geo = enc.geometry.as_ref().ok_or_else(|| {
+            InferError::Input("the airloc method needs --geometry weights".into())
+        })?;
+        let rooms: Vec<&[f32]> = which.iter().map(|&p| self.place_features(p)).collect();
+        Ok(match &enc.prepared {
+            Some(prep) => geo.embed_rooms_with(prep, &rooms, &enc.device)?,
+            None => geo.embed_rooms(&rooms, &enc.device)?,
+        })
+    }
+}

@@ -1,0 +1,221 @@
+//! PNG plots: precision-recall curves as the paper's Fig. 6 (one panel per K, one curve per
+//! method) and line charts for training curves. Drawn with plotters; text uses a TrueType font
+//! found on the system (`AIRLOC_FONT` names one explicitly).
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use plotters::prelude::*;
+use plotters::style::FontStyle;
+
+use crate::eval::Report;
+use crate::{InferError, Result};
+
+const FONT_CANDIDATES: &[&str] = &[
+    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/TTF/DejaVuSans.ttf",
+    "/usr/share/fonts/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/truetype/liberation/LiberationSans-Regular.ttf",
+    "/usr/share/fonts/liberation/LiberationSans-Regular.ttf",
+    "/System/Library/Fonts/Supplemental/Arial.ttf",
+    "C:\\Windows\\Fonts\\arial.ttf",
+];
+
+/// Register a system font as plotters' `sans-serif` once per process.
+fn font() -> Result<()> {
+    static FONT: OnceLock<std::result::Result<(), String>> = OnceLock::new();
+    FONT.get_or_init(|| {
+        let mut tried: Vec<PathBuf> = Vec::new();
+        let explicit = std::env::var_os("AIRLOC_FONT").map(PathBuf::from);
+        for p in explicit
+            .into_iter()
+            .chain(FONT_CANDIDATES.iter().map(PathBuf::from))
+        {
+            if let Ok(bytes) = std::fs::read(&p) {
+                let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+                if plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).is_ok() {
+                    return Ok(());
+                }
+            }
+            tried.push(p);
+        }
+        Err(format!(
+            "no TrueType font to label the plot (tried {}); set AIRLOC_FONT to a .ttf file",
+            tried
+                .iter()
+                .map(|p| p.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        ))
+    })
+    .clone()
+    .map_err(InferError::Input)
+}
+
+fn err(path: &Path, e: impl std::fmt::Display) -> InferError {
+    InferError::Input(format!("{}: cannot draw the plot: {e}", path.display()))
+}
+
+/// Write to a temporary sibling and rename, so a failed plot leaves the old file.
+fn tmp_of(path: &Path) -> PathBuf {
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    path.with_file_name(format!(".{name}.{}.tmp.png", std::process::id()))
+}
+
+fn finish(tmp: &Path, path: &Path) -> Result<()> {
+    std::fs::rename(tmp, path).map_err(|e| {
+        let _ = std::fs::remove_file(tmp);
+        InferError::Input(format!("{}: {e}", path.display()))
+    })
+}
+
+/// Precision over recall, one panel per K and one curve per method (for `airloc`, the
+/// setting closest to T_diff 0.1, w 10).
+pub fn pr_curves(report: &Report, path: &Path) -> Result<()> {
+    font()?;
+    let mut ks: Vec<usize> = report.results.iter().map(|r| r.k).collect();
+    ks.sort();
+    ks.dedup();
+    if ks.is_empty() {
+        return Err(InferError::Input(
+            "nothing to plot: the report is empty".into(),
+        ));
+    }
+    let tmp = tmp_of(path);
+    {
+        let width = 480 * ks.len() as u32;
+        let root = BitMapBackend::new(&tmp, (width, 520)).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| err(path, e))?;
+        let panels = root.split_evenly((1, ks.len()));
+        for (panel, &k) in panels.iter().zip(&ks) {
+            let mut chart = ChartBuilder::on(panel)
+                .caption(format!("K = {k}"), ("sans-serif", 22))
+                .margin(12)
+                .x_label_area_size(40)
+                .y_label_area_size(50)
+                .build_cartesian_2d(0f64..1f64, 0f64..1.02f64)
+                .map_err(|e| err(path, e))?;
+            chart
+                .configure_mesh()
+                .x_desc("recall")
+                .y_desc("precision")
+                .draw()
+                .map_err(|e| err(path, e))?;
+            let mut methods: Vec<&str> = Vec::new();
+            for r in report.results.iter().filter(|r| r.k == k) {
+                if !methods.contains(&r.method.as_str()) {
+                    methods.push(&r.method);
+                }
+            }
+            for (i, m) in methods.iter().enumerate() {
+                let row = report
+                    .results
+                    .iter()
+                    .filter(|r| r.k == k && r.method == *m)
+                    .min_by(|a, b| {
+                        let d = |r: &crate::eval::ResultRow| {
+                            (r.t_diff.unwrap_or(0.1) - 0.1).abs()
+                                + (r.w.unwrap_or(10.0) - 10.0).abs() / 100.0
+                        };
+                        d(a).total_cmp(&d(b))
+                    });
+                let Some(row) = row else { continue };
+                let color = Palette99::pick(i).to_rgba();
+                chart
+                    .draw_series(LineSeries::new(
+                        row.curve.points.iter().map(|p| (p[1], p[0])),
+                        color.stroke_width(2),
+                    ))
+                    .map_err(|e| err(path, e))?
+                    .label(format!("{m} (AUC {:.3})", row.pr_auc))
+                    .legend(move |(x, y)| {
+                        PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(2))
+                    });
+            }
+            chart
+                .configure_series_labels()
+                .position(SeriesLabelPosition::LowerLeft)
+                .background_style(WHITE.mix(0.8))
+                .border_style(BLACK)
+                .label_font(("sans-serif", 14))
+                .draw()
+                .map_err(|e| err(path, e))?;
+        }
+        root.present().map_err(|e| err(path, e))?;
+    }
+    finish(&tmp, path)
+}
+
+/// One panel of line series sharing an x axis.
+pub struct Panel<'a> {
+    pub title: &'a str,
+    pub y_label: &'a str,
+    pub series: Vec<(String, Vec<(f64, f64)>)>,
+}
+
+/// Panels side by side over a common x axis (e.g. loss and accuracy per epoch).
+pub fn line_panels(panels: &[Panel<'_>], x_label: &str, path: &Path) -> Result<()> {
+    font()?;
+    if panels.is_empty() {
+        return Err(InferError::Input("nothing to plot".into()));
+    }
+    let tmp = tmp_of(path);
+    {
+        let root = BitMapBackend::new(&tmp, (520 * panels.len() as u32, 420)).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| err(path, e))?;
+        for (area, panel) in root.split_evenly((1, panels.len())).iter().zip(panels) {
+            let pts = panel.series.iter().flat_map(|s| s.1.iter());
+            let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+            for &(x, y) in pts {
+                if x.is_finite() && y.is_finite() {
+                    (x0, x1, y0, y1) = (x0.min(x), x1.max(x), y0.min(y), y1.max(y));
+                }
+            }
+            if x0 > x1 {
+                (x0, x1, y0, y1) = (0.0, 1.0, 0.0, 1.0);
+            }
+            let pad = ((y1 - y0) * 0.08).max(1e-3);
+            let mut chart = ChartBuilder::on(area)
+                .caption(panel.title, ("sans-serif", 20))
+                .margin(12)
+                .x_label_area_size(40)
+                .y_label_area_size(56)
+                .build_cartesian_2d(x0..x1.max(x0 + 1.0), (y0 - pad)..(y1 + pad))
+                .map_err(|e| err(path, e))?;
+            chart
+                .configure_mesh()
+                .x_desc(x_label)
+                .y_desc(panel.y_label)
+                .draw()
+                .map_err(|e| err(path, e))?;
+            for (i, (name, points)) in panel.series.iter().enumerate() {
+                let color = Palette99::pick(i).to_rgba();
+                chart
+                    .draw_series(LineSeries::new(
+                        points.iter().copied(),
+                        color.stroke_width(2),
+                    ))
+                    .map_err(|e| err(path, e))?
+                    .label(name.clone())
+                    .legend(move |(x, y)| {
+                        PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(2))
+                    });
+                chart
+                    .draw_series(points.iter().map(|&p| Circle::new(p, 3, color.filled())))
+                    .map_err(|e| err(path, e))?;
+            }
+            chart
+                .configure_series_labels()
+                .background_style(WHITE.mix(0.8))
+                .border_style(BLACK)
+                .label_font(("sans-serif", 14))
+                .draw()
+                .map_err(|e| err(path, e))?;
+        }
+        root.present().map_err(|e| err(path, e))?;
+    }
+    finish(&tmp, path)
+}

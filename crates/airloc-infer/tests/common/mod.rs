@@ -1,0 +1,73 @@
+//! Shared helpers: the fixture folders, f64-exact reading of the cases, devices.
+#![allow(dead_code)]
+
+use std::path::PathBuf;
+
+use airloc_model::Device;
+
+pub fn parity_dir() -> PathBuf {
+    airloc_model::parity::default_fixtures()
+}
+
+pub fn reloc_dir() -> PathBuf {
+    match std::env::var_os("AIRLOC_RELOC_FIXTURE") {
+        Some(p) => PathBuf::from(p),
+        None => {
+            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures/reloc110-mini")
+        }
+    }
+}
+
+/// A tensor of a safetensors file as f64 (whatever its dtype), with its shape.
+pub fn read_f64(file: &str, key: &str) -> (Vec<f64>, Vec<usize>) {
+    let path = parity_dir().join(file);
+    let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let st = safetensors::SafeTensors::deserialize(&bytes).expect("safetensors");
+    let v = st
+        .tensor(key)
+        .unwrap_or_else(|_| panic!("{file} has no `{key}`"));
+    let b = v.data();
+    let data = match v.dtype() {
+        safetensors::Dtype::F32 => b
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().unwrap()) as f64)
+            .collect(),
+        safetensors::Dtype::F64 => b
+            .chunks_exact(8)
+            .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
+            .collect(),
+        safetensors::Dtype::I64 => b
+            .chunks_exact(8)
+            .map(|c| i64::from_le_bytes(c.try_into().unwrap()) as f64)
+            .collect(),
+        other => panic!("{key}: dtype {other:?}"),
+    };
+    (data, v.shape().to_vec())
+}
+
+pub fn read_f32(file: &str, key: &str) -> (Vec<f32>, Vec<usize>) {
+    let (d, s) = read_f64(file, key);
+    (d.into_iter().map(|v| v as f32).collect(), s)
+}
+
+/// The wgpu device if an adapter answers, else `None` (the caller reports the skip).
+pub fn wgpu() -> Option<Device> {
+    let probe = std::panic::catch_unwind(|| {
+        let d = airloc_model::device_from_name("wgpu").ok()?;
+        let t = burn::tensor::Tensor::<1>::from_floats([1.0, 2.0], &d);
+        let v: f32 = t.sum().into_scalar();
+        (v == 3.0).then_some(d)
+    });
+    match probe {
+        Ok(Some(d)) => Some(d),
+        _ => {
+            eprintln!("no wgpu adapter: the wgpu comparison is skipped");
+            None
+        }
+    }
+}
+
+#[allow(deprecated)]
+pub fn ndarray() -> Device {
+    Device::ndarray()
+}

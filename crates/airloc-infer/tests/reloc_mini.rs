@@ -1,0 +1,339 @@
+//! Evaluation on `reloc110-mini` with the parity fixture's weights, against the protocol of
+//! REFERENCE.md sections 6 and 7 computed here independently: objects grouped by hand, NetVLAD
+//! one object at a time, the literal edge-space geometry module, cosines, the ensemble and
+//! precision/recall in f64 loops.
+
+mod common;
+
+use airloc_data::reloc::{ImageObjects, RawObject};
+use airloc_data::scene::SceneData;
+use airloc_infer::eval::{EvalOptions, Report};
+use airloc_infer::{Encoders, Ensemble, Method, evaluate};
+use airloc_model::nn::{tensor_from, to_vec};
+use airloc_model::{Device, geometric_features};
+use common::*;
+
+const SCENES: [&str; 2] = ["Mg6CBVoZT28", "oCRb3CgUXcf"];
+
+fn scenes() -> Vec<SceneData> {
+    SCENES
+        .iter()
+        .map(|s| SceneData::read_release(&reloc_dir(), s).expect("reloc110-mini reads"))
+        .collect()
+}
+
+fn encoders(device: Device) -> Encoders {
+    let p = parity_dir();
+    Encoders::load(
+        device,
+        &p.join("netvlad.pth"),
+        Some(&p.join("geometry_dataparallel.pth")),
+        Some(&p.join("gcn_small.pth")),
+    )
+    .expect("fixture weights load")
+}
+
+/// A place as the protocol defines it: objects with more than 3 keypoints, grouped by id in
+/// first-seen order; per object the NetVLAD vectors of its views and their features.
+struct Reference {
+    key: String,
+    objects: Vec<(Vec<f64>, [f64; 12])>,
+}
+
+fn reference_place(enc: &Encoders, key: &str, images: &[&ImageObjects]) -> Reference {
+    let mut groups: Vec<(String, Vec<&RawObject>)> = Vec::new();
+    for img in images {
+        for o in img.objects.iter().filter(|o| o.points.len() > 3) {
+            match groups.iter_mut().find(|(id, _)| *id == o.id) {
+                Some((_, v)) => v.push(o),
+                None => groups.push((o.id.clone(), vec![o])),
+            }
+        }
+    }
+    let objects = groups
+        .iter()
+        .map(|(_, views)| {
+            let mut vlad = vec![0.0f64; 8192];
+            let mut feat = [0.0f64; 12];
+            for v in views {
+                let n = v.points.len();
+                let out = to_vec(enc.netvlad.forward(
+                    tensor_from(v.descs.clone(), [1, n, 256], &enc.device),
+                    tensor_from(vec![1.0; n], [1, n], &enc.device),
+                ));
+                for (a, b) in vlad.iter_mut().zip(out) {
+                    *a += b as f64;
+                }
+                let pts: Vec<[f64; 2]> = v
+                    .points
+                    .iter()
+                    .map(|p| [p[0] as f64, p[1] as f64])
+                    .collect();
+                for (a, b) in feat.iter_mut().zip(geometric_features(&pts).unwrap()) {
+                    *a += b as f64;
+                }
+            }
+            let k = views.len() as f64;
+            vlad.iter_mut().for_each(|a| *a /= k);
+            feat.iter_mut().for_each(|a| *a /= k);
+            (vlad, feat)
+        })
+        .collect();
+    Reference {
+        key: key.to_string(),
+        objects,
+    }
+}
+
+fn geometry_embedding(enc: &Encoders, place: &Reference) -> Vec<f64> {
+    let z = place.objects.len();
+    let feats: Vec<f32> = place
+        .objects
+        .iter()
+        .flat_map(|(_, f)| f.iter().map(|v| *v as f32))
+        .collect();
+    let g = enc.geometry.as_ref().unwrap();
+    to_vec(g.forward_edges(tensor_from(feats, [z, 12], &enc.device)))
+        .into_iter()
+        .map(f64::from)
+        .collect()
+}
+
+fn cos(a: &[f64], b: &[f64]) -> f64 {
+    let dot: f64 = a.iter().zip(b).map(|(x, y)| x * y).sum();
+    let na = a.iter().map(|x| x * x).sum::<f64>().sqrt();
+    let nb = b.iter().map(|x| x * x).sum::<f64>().sqrt();
+    dot / (na * nb)
+}
+
+fn unit(v: &[f64]) -> Vec<f64> {
+    let n = v.iter().map(|x| x * x).sum::<f64>().sqrt();
+    v.iter().map(|x| x / n).collect()
+}
+
+struct Expected {
+    queries: usize,
+    correct: usize,
+    used_geometry: usize,
+    auc: f64,
+    appearance_correct: usize,
+    appearance_auc: f64,
+}
+
+fn pr_auc(pairs: &[(f64, bool)]) -> f64 {
+    let positives = pairs.iter().filter(|p| p.1).count() as f64;
+    let mut curve = Vec::new();
+    for i in 0..=200 {
+        let thr = i as f64 / 200.0;
+        let m: Vec<_> = pairs.iter().filter(|p| p.0 > thr).collect();
+        let tp = m.iter().filter(|p| p.1).count() as f64;
+        let precision = if m.is_empty() {
+            1.0
+        } else {
+            tp / m.len() as f64
+        };
+        curve.push((precision, tp / positives));
+    }
+    curve
+        .windows(2)
+        .map(|w| (w[0].1 - w[1].1) * (w[0].0 + w[1].0) / 2.0)
+        .sum()
+}
+
+/// The whole protocol for database K and one image per query, T_diff 0.1, w 10.
+fn expected(enc: &Encoders, scenes: &[SceneData], k: u32) -> Expected {
+    let (mut queries, mut correct, mut used) = (0, 0, 0);
+    let (mut app_correct, mut pairs, mut app_pairs) = (0, Vec::new(), Vec::new());
+    for s in scenes {
+        let rooms: Vec<Reference> = s
+            .rooms
+            .iter()
+            .map(|r| {
+                let imgs: Vec<&ImageObjects> = (0..k)
+                    .map(|id| &r.images.iter().find(|(i, _)| *i == id).unwrap().1)
+                    .collect();
+                reference_place(enc, &s.room_key(&r.name), &imgs)
+            })
+            .filter(|p| p.objects.len() > 4)
+            .collect();
+        let room_geo: Vec<Vec<f64>> = rooms.iter().map(|r| geometry_embedding(enc, r)).collect();
+        for q in &s.queries {
+            let place = reference_place(enc, &q.room_key, &[&q.image]);
+            if place.objects.len() <= 4 {
+                continue;
+            }
+            let Some(truth) = rooms.iter().position(|r| r.key == place.key) else {
+                continue;
+            };
+            queries += 1;
+            let r: Vec<f64> = rooms
+                .iter()
+                .map(|room| {
+                    place
+                        .objects
+                        .iter()
+                        .map(|(o, _)| {
+                            room.objects
+                                .iter()
+                                .map(|(x, _)| cos(x, o))
+                                .fold(f64::NEG_INFINITY, f64::max)
+                        })
+                        .sum()
+                })
+                .collect();
+            let first = |v: &[f64]| (0..v.len()).fold(0, |b, i| if v[i] > v[b] { i } else { b });
+            let mut sorted = r.clone();
+            sorted.sort_by(|a, b| b.total_cmp(a));
+            let gap = sorted[0] - sorted[1];
+            let rn = unit(&r);
+            let scores: Vec<f64>;
+            let answer;
+            if gap > 0.1 {
+                answer = first(&r);
+                scores = rn.clone();
+            } else {
+                used += 1;
+                let qg = geometry_embedding(enc, &place);
+                let g: Vec<f64> = room_geo
+                    .iter()
+                    .map(|rg| rg.iter().zip(&qg).map(|(a, b)| a * b).sum())
+                    .collect();
+                let gn = unit(&g);
+                let combined: Vec<f64> = rn.iter().zip(&gn).map(|(a, b)| 10.0 * a + b).collect();
+                answer = first(&combined);
+                scores = combined.iter().map(|v| v / 11.0).collect();
+            }
+            correct += (answer == truth) as usize;
+            app_correct += (first(&r) == truth) as usize;
+            for (i, s) in scores.iter().enumerate() {
+                pairs.push((*s, i == truth));
+                app_pairs.push((rn[i], i == truth));
+            }
+        }
+    }
+    Expected {
+        queries,
+        correct,
+        used_geometry: used,
+        auc: pr_auc(&pairs),
+        appearance_correct: app_correct,
+        appearance_auc: pr_auc(&app_pairs),
+    }
+}
+
+fn engine(enc: &Encoders, scenes: &[SceneData], ks: Vec<usize>, methods: Vec<Method>) -> Report {
+    let opts = EvalOptions {
+        ks,
+        methods,
+        ..EvalOptions::default()
+    };
+    evaluate(enc, scenes, &opts, &|_, _| {}).expect("evaluation runs")
+}
+
+#[test]
+fn evaluation_equals_the_protocol_computed_independently() {
+    let enc = encoders(Device::flex());
+    let scenes = scenes();
+    let report = engine(
+        &enc,
+        &scenes,
+        vec![1, 2, 3],
+        vec![Method::Airloc, Method::Appearance],
+    );
+    for k in 1..=3u32 {
+        let e = expected(&enc, &scenes, k);
+        let a = report
+            .row(Method::Airloc, k as usize, Some(Ensemble::default()))
+            .unwrap();
+        let p = report.row(Method::Appearance, k as usize, None).unwrap();
+        eprintln!(
+            "K = {k}: {} queries, airloc {}/{} correct ({} with geometry), PR-AUC ours {:.6} protocol {:.6}; appearance {}/{} PR-AUC {:.6} vs {:.6}",
+            a.queries,
+            (a.accuracy * a.queries as f64).round(),
+            e.correct,
+            a.used_geometry,
+            a.pr_auc,
+            e.auc,
+            (p.accuracy * p.queries as f64).round(),
+            e.appearance_correct,
+            p.pr_auc,
+            e.appearance_auc
+        );
+        assert_eq!(a.queries, e.queries, "K = {k}: queries evaluated");
+        assert!(e.queries > 0);
+        assert_eq!(
+            a.accuracy,
+            e.correct as f64 / e.queries as f64,
+            "K = {k}: airloc accuracy"
+        );
+        assert_eq!(
+            a.used_geometry, e.used_geometry,
+            "K = {k}: queries with geometry"
+        );
+        assert!((a.pr_auc - e.auc).abs() <= 1e-9, "K = {k}: airloc PR-AUC");
+        assert_eq!(p.accuracy, e.appearance_correct as f64 / e.queries as f64);
+        assert!(
+            (p.pr_auc - e.appearance_auc).abs() <= 1e-9,
+            "K = {k}: appearance PR-AUC"
+        );
+    }
+}
+
+#[test]
+fn left_out_rooms_and_queries_are_counted() {
+    let enc = encoders(Device::flex());
+    let scenes = scenes();
+    let report = engine(&enc, &scenes, vec![1], vec![Method::Appearance]);
+    let row = report.row(Method::Appearance, 1, None).unwrap();
+    let total: usize = scenes.iter().map(|s| s.queries.len()).sum();
+    let s = &report.skipped;
+    assert_eq!(
+        row.queries + s.queries_few_objects.len() + s.queries_room_missing.len(),
+        total,
+        "every query is evaluated or counted as left out"
+    );
+    assert_eq!(row.skipped, total - row.queries);
+    // Every room left out at K = 1 accounts for the queries of that room.
+    for (_, room) in &s.queries_room_missing {
+        assert!(s.rooms.iter().any(|(_, r, _)| r == room), "{room}");
+    }
+}
+
+/// Decisions identical, scores within 1e-3, on flex, ndarray and wgpu.
+#[test]
+fn results_agree_across_devices() {
+    let scenes = scenes();
+    let methods = vec![Method::Airloc, Method::Appearance, Method::NetvladMean];
+    let flex = engine(
+        &encoders(Device::flex()),
+        &scenes,
+        vec![1, 3],
+        methods.clone(),
+    );
+    let mut others = vec![(
+        "ndarray",
+        engine(&encoders(ndarray()), &scenes, vec![1, 3], methods.clone()),
+    )];
+    if let Some(w) = wgpu() {
+        others.push(("wgpu", engine(&encoders(w), &scenes, vec![1, 3], methods)));
+    }
+    for (name, other) in &others {
+        assert_eq!(flex.results.len(), other.results.len());
+        for (a, b) in flex.results.iter().zip(&other.results) {
+            assert_eq!((&a.method, a.k), (&b.method, b.k));
+            assert_eq!(
+                a.accuracy, b.accuracy,
+                "{name}: {} K={} accuracy",
+                a.method, a.k
+            );
+            assert_eq!(
+                a.used_geometry, b.used_geometry,
+                "{name}: {} K={}",
+                a.method, a.k
+            );
+            let err = (a.pr_auc - b.pr_auc).abs();
+            eprintln!("{name}: {} K={} PR-AUC differs by {err:.2e}", a.method, a.k);
+            assert!(err <= 1e-3);
+        }
+    }
+}
