@@ -1,0 +1,244 @@
+//! The `airloc` binary end to end on reloc110-mini: db build, db info, locate, eval, and the
+//! errors (non-zero exit, a message naming the file or field, nothing already written lost).
+
+use std::path::PathBuf;
+use std::process::{Command, Output};
+
+fn parity(name: &str) -> String {
+    airloc_model::parity::default_fixtures()
+        .join(name)
+        .display()
+        .to_string()
+}
+
+fn reloc() -> PathBuf {
+    match std::env::var_os("AIRLOC_RELOC_FIXTURE") {
+        Some(p) => PathBuf::from(p),
+        None => {
+            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures/reloc110-mini")
+        }
+    }
+}
+
+fn airloc(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_airloc"))
+        .args(args)
+        .output()
+        .expect("the binary runs")
+}
+
+fn text(o: &Output) -> String {
+    format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    )
+}
+
+#[test]
+fn build_a_database_then_locate_a_query_from_its_files() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("mini.safetensors");
+    let data = reloc().display().to_string();
+    let (nv, geo) = (parity("netvlad.pth"), parity("geometry_dataparallel.pth"));
+    let o = airloc(&[
+        "db",
+        "build",
+        "--data",
+        &data,
+        "--scenes",
+        "oCRb3CgUXcf",
+        "--k",
+        "1",
+        "--netvlad",
+        &nv,
+        "--geometry",
+        &geo,
+        "--out",
+        db.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let o = airloc(&["db", "info", db.to_str().unwrap()]);
+    assert!(
+        o.status.success() && text(&o).contains("oCRb3CgUXcf"),
+        "{}",
+        text(&o)
+    );
+
+    let room = reloc().join("database_raw/mp3d/oCRb3CgUXcf/rooms/bedroom");
+    let (pts, mask) = (
+        room.join("points/0.pkl"),
+        room.join("raw_data/0_instance-seg.png"),
+    );
+    let o = airloc(&[
+        "locate",
+        "--db",
+        db.to_str().unwrap(),
+        "--points",
+        pts.to_str().unwrap(),
+        "--mask",
+        mask.to_str().unwrap(),
+        "--netvlad",
+        &nv,
+        "--geometry",
+        &geo,
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["ranked"][0]["room"], "mp3d_oCRb3CgUXcf_bedroom");
+
+    // Other weights than the database's: refused, naming the database.
+    let o = airloc(&[
+        "locate",
+        "--db",
+        db.to_str().unwrap(),
+        "--points",
+        pts.to_str().unwrap(),
+        "--mask",
+        mask.to_str().unwrap(),
+        "--netvlad",
+        &parity("netvlad.pth"),
+        "--geometry",
+        &parity("geometry_small.pth"),
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        text(&o).contains("mini.safetensors") && text(&o).contains("geometry weights"),
+        "{}",
+        text(&o)
+    );
+
+    // A failed build leaves the database that was there.
+    let before = std::fs::read(&db).unwrap();
+    let o = airloc(&[
+        "db",
+        "build",
+        "--data",
+        &data,
+        "--scenes",
+        "oCRb3CgUXcf",
+        "--k",
+        "9",
+        "--netvlad",
+        &nv,
+        "--out",
+        db.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        text(&o).contains("K = 9") || text(&o).contains("image 3"),
+        "{}",
+        text(&o)
+    );
+    assert_eq!(std::fs::read(&db).unwrap(), before);
+}
+
+#[test]
+fn eval_writes_json_and_a_plot() {
+    let dir = tempfile::tempdir().unwrap();
+    let (json, png) = (dir.path().join("r.json"), dir.path().join("pr.png"));
+    let o = airloc(&[
+        "eval",
+        "--data",
+        &reloc().display().to_string(),
+        "--k",
+        "1,2",
+        "--methods",
+        "airloc,appearance,netvlad,netvlad-mean",
+        "--netvlad",
+        &parity("netvlad.pth"),
+        "--geometry",
+        &parity("geometry_dataparallel.pth"),
+        "--t-diff",
+        "0.05,0.1",
+        "--json",
+        json.to_str().unwrap(),
+        "--plot",
+        png.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let out = text(&o);
+    assert!(
+        out.contains("Accuracy (%), as Table I") && out.contains("as Table V"),
+        "{out}"
+    );
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let rows = v["results"].as_array().unwrap();
+    // airloc at 2 T_diff values, three other methods, two K.
+    assert_eq!(rows.len(), (2 + 3) * 2);
+    for key in [
+        "method",
+        "k",
+        "t_diff",
+        "w",
+        "queries",
+        "skipped",
+        "used_geometry",
+        "accuracy",
+        "pr_auc",
+        "f1",
+        "precision",
+        "recall",
+    ] {
+        assert!(rows[0].get(key).is_some(), "{key}");
+    }
+    for key in ["node_encoding", "appearance", "geometry", "overall"] {
+        assert!(v["timing_ms_per_query"][key].as_f64().unwrap() >= 0.0);
+    }
+    let png = std::fs::read(&png).unwrap();
+    assert_eq!(&png[1..4], b"PNG");
+}
+
+#[test]
+fn unknown_scenes_and_bad_weights_fail_with_a_message() {
+    let data = reloc().display().to_string();
+    let o = airloc(&[
+        "eval",
+        "--data",
+        &data,
+        "--scenes",
+        "NoSuchScene",
+        "--methods",
+        "appearance",
+        "--netvlad",
+        &parity("netvlad.pth"),
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        text(&o).contains("unknown scene `NoSuchScene`") && text(&o).contains("Mg6CBVoZT28"),
+        "{}",
+        text(&o)
+    );
+    let o = airloc(&[
+        "eval",
+        "--data",
+        &data,
+        "--methods",
+        "airloc",
+        "--netvlad",
+        &parity("netvlad.pth"),
+        "--geometry",
+        &parity("netvlad.pth"),
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        text(&o).contains("netvlad.pth") && text(&o).contains("missing key"),
+        "{}",
+        text(&o)
+    );
+    let o = airloc(&[
+        "eval",
+        "--data",
+        &data,
+        "--methods",
+        "nearest",
+        "--netvlad",
+        &parity("netvlad.pth"),
+    ]);
+    assert!(
+        !o.status.success() && text(&o).contains("unknown method `nearest`"),
+        "{}",
+        text(&o)
+    );
+}
