@@ -118,6 +118,25 @@ impl SceneDatabase {
         ))
     }
 
+    /// A database from places assembled elsewhere (a building not in the release's layout).
+    pub fn from_places(
+        enc: &Encoders,
+        dataset: &str,
+        scene: &str,
+        places: &[Place],
+        images: &[Vec<&ImageObjects>],
+        wants: Wants,
+    ) -> Result<Self> {
+        let rooms = PlaceSet::encode(enc, places, images, wants)?;
+        Ok(Self::indexed(
+            dataset.to_string(),
+            scene.to_string(),
+            rooms,
+            Vec::new(),
+            &enc.device,
+        ))
+    }
+
     fn indexed(
         dataset: String,
         scene: String,

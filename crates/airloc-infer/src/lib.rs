@@ -13,6 +13,7 @@ pub mod database;
 pub mod encoders;
 pub mod error;
 pub mod eval;
+mod kernel;
 pub mod locate;
 pub mod matching;
 pub mod methods;

@@ -36,13 +36,27 @@ impl Scores {
 #[derive(Debug, Clone)]
 pub struct ObjectIndex {
     padded: Tensor<2>,
+    /// `[R*Z, 1]`: 0 for a real object, [`PAD`] for padding.
     bias: Tensor<2>,
     rooms: usize,
     zmax: usize,
+    counts: Vec<usize>,
+    /// On CPU devices, the padded matrix on the host for [`crate::kernel::room_max_dots`].
+    host: Option<std::sync::Arc<Vec<f32>>>,
+}
+
+/// Flex and ndarray run on this CPU: the host kernel serves them.
+fn is_host(device: &Device) -> bool {
+    let name = format!("{device:?}");
+    name.contains("Flex") || name.contains("NdArray")
 }
 
 /// Below any cosine similarity: a padding row never wins the max.
 const PAD: f32 = -4.0;
+
+/// Query objects up to which the host kernel beats the general matrix product (measured with
+/// `cargo bench -p airloc-infer --bench locate`).
+const HOST_KERNEL_MAX_OBJECTS: usize = 64;
 
 /// Upper bound on `query objects x padded room objects` similarities in one product.
 const SIMILARITY_BUDGET: usize = 8 << 20;
@@ -73,11 +87,14 @@ impl ObjectIndex {
                 Tensor::<1, Int>::from_data(TensorData::new(index, [rooms * zmax]), device),
             )
         };
+        let host = is_host(device).then(|| std::sync::Arc::new(to_vec(padded.clone())));
         ObjectIndex {
             padded,
-            bias: tensor_from(bias, [1, rooms * zmax], device),
+            bias: tensor_from(bias, [rooms * zmax, 1], device),
             rooms,
             zmax,
+            counts: (0..rooms).map(|r| offsets[r + 1] - offsets[r]).collect(),
+            host,
         }
     }
 
@@ -87,8 +104,9 @@ impl ObjectIndex {
 }
 
 /// Appearance scores `R[r,q] = Σ_{o_q} max_{o_r} cos(o_r, o_q)` (paper eq. 5): one matrix
-/// product of the query objects with every room object, a max within each room's rows, and a
-/// sum over each query's objects (one product with the query incidence matrix).
+/// product of every room object with the query objects, a max within each room's rows, and a
+/// sum over each query's objects (one product with the query incidence matrix). The room
+/// matrix is the left operand as stored, so nothing of the database's size is copied.
 pub fn appearance_scores(
     index: &ObjectIndex,
     queries: Tensor<2>,
@@ -98,6 +116,30 @@ pub fn appearance_scores(
     let nq = offsets.len().saturating_sub(1);
     let (r, z) = (index.rooms, index.zmax);
     let unit = l2_normalize(queries, 1);
+    // Few query objects: the database streams once through the host kernel. Many (a batch in
+    // `eval`): the general matrix product is compute-bound and faster.
+    if let Some(rows) = index
+        .host
+        .as_ref()
+        .filter(|_| offsets[nq] <= HOST_KERNEL_MAX_OBJECTS)
+    {
+        let [_, dim] = unit.dims();
+        let best = crate::kernel::room_max_dots(rows, z, &index.counts, &to_vec(unit), dim);
+        let no = offsets[nq];
+        let mut data = vec![0.0f32; r * nq];
+        for room in 0..r {
+            for q in 0..nq {
+                data[room * nq + q] = best[room * no + offsets[q]..room * no + offsets[q + 1]]
+                    .iter()
+                    .sum();
+            }
+        }
+        return Scores {
+            rooms: r,
+            queries: nq,
+            data,
+        };
+    }
     let mut data = vec![0.0f32; r * nq];
     let per_chunk = (SIMILARITY_BUDGET / (r * z).max(1)).max(1);
     let mut q0 = 0;
@@ -109,20 +151,19 @@ pub fn appearance_scores(
         }
         let (o0, o1) = (offsets[q0], offsets[q1]);
         let no = o1 - o0;
-        let q = unit.clone().slice([o0..o1]);
-        let sims = q.matmul(index.padded.clone().transpose()) + index.bias.clone();
-        let best = sims.reshape([no, r, z]).max_dim(2).reshape([no, r]); // [O_q, R]
-        let mut inc = vec![0.0f32; (q1 - q0) * no];
+        let q = unit.clone().slice([o0..o1]).transpose(); // [D, O_q]: small
+        let sims = index.padded.clone().matmul(q) + index.bias.clone(); // [R*Z, O_q]
+        let best = sims.reshape([r, z, no]).max_dim(1).reshape([r, no]); // [R, O_q]
+        let mut inc = vec![0.0f32; no * (q1 - q0)];
         for (qi, qq) in (q0..q1).enumerate() {
             for o in offsets[qq]..offsets[qq + 1] {
-                inc[qi * no + (o - o0)] = 1.0;
+                inc[(o - o0) * (q1 - q0) + qi] = 1.0;
             }
         }
-        let sums = to_vec(tensor_from(inc, [q1 - q0, no], device).matmul(best)); // [Qc, R]
-        for (qi, qq) in (q0..q1).enumerate() {
-            for room in 0..r {
-                data[room * nq + qq] = sums[qi * r + room];
-            }
+        let sums = to_vec(best.matmul(tensor_from(inc, [no, q1 - q0], device))); // [R, Qc]
+        let qc = q1 - q0;
+        for room in 0..r {
+            data[room * nq + q0..room * nq + q1].copy_from_slice(&sums[room * qc..(room + 1) * qc]);
         }
         q0 = q1;
     }
