@@ -155,11 +155,16 @@ fn one_query_at_a_time_matches_the_release_too() {
     let (db, db_off, d) = stack("db", 6);
     let (q, q_off, _) = stack("query", 10);
     for device in [Device::flex(), ndarray()] {
-        let index = ObjectIndex::new(tensor_from(db.clone(), [db_off[6], d], &device), &db_off, &device);
+        let index = ObjectIndex::new(
+            tensor_from(db.clone(), [db_off[6], d], &device),
+            &db_off,
+            &device,
+        );
         for i in 0..10 {
             let rows = q[q_off[i] * d..q_off[i + 1] * d].to_vec();
             let n = q_off[i + 1] - q_off[i];
-            let one = appearance_scores(&index, tensor_from(rows, [n, d], &device), &[0, n], &device);
+            let one =
+                appearance_scores(&index, tensor_from(rows, [n, d], &device), &[0, n], &device);
             let err = max_diff(&one.data, &expected.column(i));
             assert!(err <= 1e-5, "query {i} alone differs by {err}");
         }
