@@ -2,6 +2,7 @@
 
 mod dataset;
 mod reloc;
+mod train;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -48,6 +49,11 @@ enum Command {
     Locate(reloc::LocateArgs),
     /// Evaluate methods on a dataset: the paper's Tables I, II, III, V and VI.
     Eval(reloc::EvalArgs),
+    /// Train the geometry module with the room-matching loss.
+    Train(train::TrainArgs),
+    /// Initialise NetVLAD without the release's weights.
+    #[command(subcommand)]
+    Netvlad(train::NetvladCommand),
 }
 
 #[derive(Subcommand)]
@@ -80,6 +86,8 @@ fn run(cli: Cli) -> Result<()> {
         Command::Db(cmd) => reloc::run_db(cmd)?,
         Command::Locate(args) => reloc::run_locate(args)?,
         Command::Eval(args) => reloc::run_eval(args)?,
+        Command::Train(args) => train::run_train(args)?,
+        Command::Netvlad(cmd) => train::run_netvlad(cmd)?,
         Command::Parity { fixtures, device } => {
             let dir = fixtures.unwrap_or_else(parity::default_fixtures);
             let gpu = device == "wgpu";

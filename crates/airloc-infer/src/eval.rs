@@ -233,9 +233,13 @@ pub fn evaluate(
                     (Some(r), Method::Airloc | Method::Appearance) => Clone::clone(r),
                     _ => raw_scores(method, &db, q, enc)?,
                 };
-                if method == Method::Airloc {
+                let first_appearance =
+                    appearance.is_none() && matches!(method, Method::Airloc | Method::Appearance);
+                if first_appearance {
                     appearance_time += start.elapsed();
                     matched += q.len();
+                }
+                if method == Method::Airloc {
                     let (geo, t) = geometry_columns(&db, q, enc, &raw, t_max)?;
                     geometry_time += t;
                     for (e_i, e) in ensembles.iter().enumerate() {

@@ -37,6 +37,10 @@ pub struct Adam {
     pub step: u64,
     /// Per parameter in visit order: first and second moments, flattened.
     moments: Vec<Option<(Tensor<1>, Tensor<1>)>>,
+    /// Per-element step scales of some parameters (index in visit order, `[n]` scales): Adam
+    /// on raw inputs with the first layer's rows scaled by `1/σ` steps as Adam on standardised
+    /// inputs would.
+    pub scales: Vec<(usize, Tensor<1>)>,
 }
 
 struct StepMapper<'a> {
@@ -75,7 +79,10 @@ impl ModuleMapper for StepMapper<'_> {
         let bc1 = 1.0 - s.beta1.powi(t);
         let bc2_sqrt = (1.0 - s.beta2.powi(t)).sqrt();
         let denom = v.clone().sqrt().div_scalar(bc2_sqrt).add_scalar(s.eps);
-        let delta = (m.clone() / denom).mul_scalar(s.lr / bc1);
+        let mut delta = (m.clone() / denom).mul_scalar(s.lr / bc1);
+        if let Some((_, scale)) = self.adam.scales.iter().find(|(p, _)| *p == i) {
+            delta = delta * scale.clone();
+        }
         let updated = tensor.inner() - delta.reshape(shape);
         self.adam.moments[i] = Some((m, v));
         Param::from_mapped_value(id, Tensor::from_inner(updated).require_grad(), mapper)
@@ -108,6 +115,7 @@ impl Adam {
             settings,
             step: 0,
             moments: Vec::new(),
+            scales: Vec::new(),
         }
     }
 

@@ -69,6 +69,13 @@ pub struct TrainConfig {
     pub out: PathBuf,
     /// flex, ndarray or wgpu.
     pub device: String,
+    /// Standardise the raw pixel features for the first layer: its initial weights and bias
+    /// absorb the training features' mean and spread, and its Adam steps are scaled by the
+    /// spread, which is Adam on standardised inputs in the release's architecture (checkpoints
+    /// stay the release's). Off reproduces the release's training.
+    pub standardize: bool,
+    /// Epoch checkpoints kept besides the best (the oldest are removed; 0 keeps all).
+    pub keep_last: usize,
     pub model: ModelWidths,
 }
 
@@ -90,6 +97,8 @@ impl Default for TrainConfig {
             w: 10.0,
             out: PathBuf::from("checkpoints/geometry"),
             device: "flex".into(),
+            keep_last: 3,
+            standardize: false,
             model: ModelWidths::default(),
         }
     }

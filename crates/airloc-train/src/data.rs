@@ -1,1 +1,166 @@
-//! (in progress)
+//! Training data for the geometry module: the database rooms of the training scenes (first K
+//! images) and their query images, drawn in pairs each epoch as the release does (an image and
+//! another of the same room at random, seeded). Per-image object features are computed once.
+
+use airloc_data::assemble::{self, MIN_OBJECTS_EXCLUSIVE};
+use airloc_data::scene::SceneData;
+use airloc_model::features::GEOMETRIC_FEATURES;
+use rand::rngs::ChaCha8Rng;
+use rand::{RngExt, SeedableRng};
+
+use crate::{Result, TrainError};
+
+/// A place's features: row-major `Z x 12`, and the index of its room.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Sample {
+    pub room: usize,
+    pub features: Vec<f32>,
+}
+
+/// One query image's objects (more than 3 keypoints) with their features, by instance id.
+#[derive(Debug, Clone)]
+struct ImageFeatures {
+    room: usize,
+    objects: Vec<(String, [f32; GEOMETRIC_FEATURES])>,
+}
+
+/// Rooms and query images of a set of scenes.
+#[derive(Debug, Clone)]
+pub struct TrainingSet {
+    /// Room keys, in the order of `rooms`.
+    pub keys: Vec<String>,
+    /// Scene index of each room (matching is within a building).
+    pub scene_of: Vec<usize>,
+    /// Each room's `Z x 12` features from its first K images.
+    pub rooms: Vec<Vec<f32>>,
+    /// Rooms left out (4 objects or fewer) and query images whose room is not kept.
+    pub skipped_rooms: Vec<(String, usize)>,
+    pub skipped_images: usize,
+    images: Vec<ImageFeatures>,
+    /// Query images of each room.
+    by_room: Vec<Vec<usize>>,
+}
+
+impl TrainingSet {
+    /// Build from `scenes` with K database images per room.
+    pub fn new(scenes: &[SceneData], k: usize) -> Result<TrainingSet> {
+        let mut set = TrainingSet {
+            keys: Vec::new(),
+            scene_of: Vec::new(),
+            rooms: Vec::new(),
+            skipped_rooms: Vec::new(),
+            skipped_images: 0,
+            images: Vec::new(),
+            by_room: Vec::new(),
+        };
+        for (si, scene) in scenes.iter().enumerate() {
+            let split = assemble::database_of(scene, k)?;
+            set.skipped_rooms.extend(split.skipped);
+            for p in split.places {
+                set.keys.push(p.room.clone());
+                set.scene_of.push(si);
+                set.rooms.push(p.features());
+                set.by_room.push(Vec::new());
+            }
+            for (i, q) in scene.queries.iter().enumerate() {
+                let Some(room) = set.keys.iter().position(|k| *k == q.room_key) else {
+                    set.skipped_images += 1;
+                    continue;
+                };
+                let place = assemble::assemble_place(&q.room_key, &[&q.image], vec![i]);
+                set.by_room[room].push(set.images.len());
+                set.images.push(ImageFeatures {
+                    room,
+                    objects: place
+                        .objects
+                        .into_iter()
+                        .map(|o| (o.id, o.features))
+                        .collect(),
+                });
+            }
+        }
+        if set.rooms.is_empty() {
+            return Err(TrainError::Config(format!(
+                "no rooms with 5 or more objects in scenes {}",
+                scenes
+                    .iter()
+                    .map(|s| s.scene.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            )));
+        }
+        Ok(set)
+    }
+
+    pub fn room_count(&self) -> usize {
+        self.rooms.len()
+    }
+
+    pub fn image_count(&self) -> usize {
+        self.images.len()
+    }
+
+    /// Objects of image `a` and `b` grouped by id (first-seen order), features averaged.
+    fn merge(&self, a: usize, b: Option<usize>) -> Vec<f32> {
+        let mut objects: Vec<(&str, [f64; GEOMETRIC_FEATURES], usize)> = Vec::new();
+        for &i in std::iter::once(&a).chain(b.as_ref()) {
+            for (id, f) in &self.images[i].objects {
+                match objects.iter_mut().find(|(o, _, _)| o == id) {
+                    Some((_, acc, n)) => {
+                        acc.iter_mut().zip(f).for_each(|(a, v)| *a += *v as f64);
+                        *n += 1;
+                    }
+                    None => objects.push((id, f.map(f64::from), 1)),
+                }
+            }
+        }
+        objects
+            .into_iter()
+            .flat_map(|(_, acc, n)| acc.map(|v| (v / n as f64) as f32))
+            .collect()
+    }
+
+    /// This epoch's queries: every image paired with another image of its room drawn at random
+    /// (alone when its room has one), in a random order; queries with 4 objects or fewer are
+    /// left out. Deterministic in `seed`.
+    pub fn epoch_queries(&self, seed: u64) -> Vec<Sample> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut out = Vec::with_capacity(self.images.len());
+        for (i, img) in self.images.iter().enumerate() {
+            let same = &self.by_room[img.room];
+            let partner = if same.len() > 1 {
+                let mut j = same[rng.random_range(0..same.len() - 1)];
+                if j == i {
+                    j = same[same.len() - 1];
+                }
+                Some(j)
+            } else {
+                None
+            };
+            let features = self.merge(i, partner);
+            if features.len() / GEOMETRIC_FEATURES > MIN_OBJECTS_EXCLUSIVE {
+                out.push(Sample {
+                    room: img.room,
+                    features,
+                });
+            }
+        }
+        // Fisher-Yates with the same generator.
+        for i in (1..out.len()).rev() {
+            let j = rng.random_range(0..=i);
+            out.swap(i, j);
+        }
+        out
+    }
+
+    /// The validation queries: one image each, in file order (the deterministic protocol).
+    pub fn single_image_queries(&self) -> Vec<Sample> {
+        (0..self.images.len())
+            .map(|i| Sample {
+                room: self.images[i].room,
+                features: self.merge(i, None),
+            })
+            .filter(|s| s.features.len() / GEOMETRIC_FEATURES > MIN_OBJECTS_EXCLUSIVE)
+            .collect()
+    }
+}

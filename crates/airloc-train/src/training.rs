@@ -1,1 +1,473 @@
-//! (in progress)
+//! Training the geometry module with the room-matching loss (REFERENCE.md section 4): batches of
+//! queries against every training room, Adam as torch, validation each epoch, checkpoints with
+//! the optimiser state for an exact resume, a CSV log and a PNG of the curves.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use airloc_data::scene::SceneData;
+use airloc_infer::eval::EvalOptions;
+use airloc_infer::{Encoders, Method, evaluate};
+use airloc_model::checkpoint::{CONFIG_KEY, KIND_KEY};
+use airloc_model::geometry::RoomBatch;
+use airloc_model::loss::{Margins, room_matching_loss};
+use airloc_model::nn::{tensor_from, to_vec};
+use airloc_model::state::{StateDict, write_atomic};
+use airloc_model::{Device, Geometry, NetVlad, NetVladConfig, device_from_name};
+use burn::module::Module;
+use burn::tensor::Tensor;
+use serde::{Deserialize, Serialize};
+
+use crate::adam::{Adam, parameter_sizes};
+use crate::config::{ModelWidths, TrainConfig};
+use crate::data::{Sample, TrainingSet};
+use crate::{Result, TrainError};
+
+/// Metadata key of the training state in a checkpoint.
+pub const TRAIN_KEY: &str = "airloc.train";
+
+/// What one epoch measured.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpochMetrics {
+    pub epoch: usize,
+    pub train_loss: f64,
+    pub val_loss: Option<f64>,
+    /// Room accuracy of the geometry embedding alone on the validation queries.
+    pub val_geometry_accuracy: Option<f64>,
+    /// Accuracy of the full `airloc` method (needs NetVLAD weights) and of appearance alone.
+    pub val_airloc_accuracy: Option<f64>,
+    pub val_appearance_accuracy: Option<f64>,
+    pub queries_per_second: f64,
+    pub seconds: f64,
+}
+
+/// Callbacks for progress bars.
+pub trait Progress {
+    fn start(&self, _first_epoch: usize, _epochs: usize, _batches: usize) {}
+    fn batch(&self, _epoch: usize, _batch: usize, _loss: f32) {}
+    fn epoch(&self, _metrics: &EpochMetrics) {}
+}
+
+/// No progress output.
+pub struct Silent;
+impl Progress for Silent {}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct TrainState {
+    epoch: usize,
+    step: u64,
+    seed: u64,
+    best_epoch: Option<usize>,
+    best_score: f64,
+    model: ModelWidths,
+    history: Vec<EpochMetrics>,
+}
+
+/// The outcome of a run.
+#[derive(Debug, Clone)]
+pub struct Trained {
+    pub best_epoch: usize,
+    /// `best.bpk` (with the training state) and its export `best.safetensors`.
+    pub best: PathBuf,
+    pub exported: PathBuf,
+    pub history: Vec<EpochMetrics>,
+    pub rooms: usize,
+    pub images: usize,
+}
+
+fn epoch_seed(seed: u64, epoch: usize) -> u64 {
+    seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ (epoch as u64).wrapping_mul(0xD1B5_4A32_D192_ED03)
+}
+
+fn features_of(samples: &[Sample]) -> Vec<&[f32]> {
+    samples.iter().map(|s| s.features.as_slice()).collect()
+}
+
+/// `[R, Q]` with 1 where query `q` is of room `r`.
+fn connections(rooms: usize, samples: &[Sample], device: &Device) -> Tensor<2> {
+    let mut c = vec![0.0f32; rooms * samples.len()];
+    for (q, s) in samples.iter().enumerate() {
+        c[s.room * samples.len() + q] = 1.0;
+    }
+    tensor_from(c, [rooms, samples.len()], device)
+}
+
+struct Validation<'a> {
+    set: TrainingSet,
+    queries: Vec<Sample>,
+    scenes: &'a [SceneData],
+}
+
+fn validate(
+    cfg: &TrainConfig,
+    model: &Geometry,
+    val: &Validation<'_>,
+    netvlad: Option<&NetVlad>,
+    device: &Device,
+) -> Result<(f64, f64, Option<f64>, Option<f64>)> {
+    let rooms_refs: Vec<&[f32]> = val.set.rooms.iter().map(Vec::as_slice).collect();
+    let rooms = model.embed_rooms(&rooms_refs, device)?;
+    let queries = model.embed_rooms(&features_of(&val.queries), device)?;
+    let margins = Margins {
+        positive: cfg.positive_margin,
+        negative: cfg.negative_margin,
+    };
+    let conns = connections(val.set.room_count(), &val.queries, device);
+    let loss = to_vec(room_matching_loss(
+        rooms.clone(),
+        queries.clone(),
+        conns,
+        margins,
+    ))[0] as f64;
+    // Geometry alone: the best room of the query's own building.
+    let g = to_vec(queries.matmul(rooms.transpose())); // [Q, R]
+    let r = val.set.room_count();
+    let mut correct = 0;
+    for (q, s) in val.queries.iter().enumerate() {
+        let scene = val.set.scene_of[s.room];
+        let best = (0..r)
+            .filter(|&i| val.set.scene_of[i] == scene)
+            .max_by(|&a, &b| g[q * r + a].total_cmp(&g[q * r + b]).then(b.cmp(&a)));
+        correct += (best == Some(s.room)) as usize;
+    }
+    let geometry_acc = correct as f64 / val.queries.len().max(1) as f64;
+    let (airloc, appearance) = match netvlad {
+        Some(nv) => {
+            let enc = Encoders::new(device.clone(), nv.clone(), Some(model.clone()), None);
+            let opts = EvalOptions {
+                ks: vec![cfg.k],
+                methods: vec![Method::Airloc, Method::Appearance],
+                query_images: 1,
+                t_diffs: vec![cfg.t_diff],
+                ws: vec![cfg.w],
+            };
+            let report = evaluate(&enc, val.scenes, &opts, &|_, _| {})?;
+            let acc = |m| report.row(m, cfg.k, None).map(|r| r.accuracy);
+            (acc(Method::Airloc), acc(Method::Appearance))
+        }
+        None => (None, None),
+    };
+    Ok((loss, geometry_acc, airloc, appearance))
+}
+
+fn checkpoint_state(model: &Geometry, adam: &Adam, ts: &TrainState) -> Result<StateDict> {
+    let mut state = model.to_state();
+    adam.to_state(&mut state);
+    state.metadata.insert(KIND_KEY.into(), "geometry".into());
+    state.metadata.insert(
+        CONFIG_KEY.into(),
+        serde_json::to_string(&model.config()).unwrap_or_default(),
+    );
+    state.metadata.insert(
+        TRAIN_KEY.into(),
+        serde_json::to_string(ts).map_err(|e| TrainError::Config(e.to_string()))?,
+    );
+    Ok(state)
+}
+
+fn write_log(out: &Path, history: &[EpochMetrics]) -> Result<()> {
+    let opt = |v: Option<f64>| v.map(|x| format!("{x:.6}")).unwrap_or_default();
+    let mut csv = String::from(
+        "epoch,train_loss,val_loss,val_geometry_accuracy,val_airloc_accuracy,val_appearance_accuracy,queries_per_second,seconds\n",
+    );
+    for m in history {
+        csv.push_str(&format!(
+            "{},{:.6},{},{},{},{},{:.1},{:.2}\n",
+            m.epoch,
+            m.train_loss,
+            opt(m.val_loss),
+            opt(m.val_geometry_accuracy),
+            opt(m.val_airloc_accuracy),
+            opt(m.val_appearance_accuracy),
+            m.queries_per_second,
+            m.seconds
+        ));
+    }
+    write_atomic(&out.join("log.csv"), csv.as_bytes())?;
+    Ok(())
+}
+
+fn plot(out: &Path, history: &[EpochMetrics]) -> Result<()> {
+    use airloc_infer::plot::{Panel, line_panels};
+    let series = |name: &str, f: &dyn Fn(&EpochMetrics) -> Option<f64>| {
+        let pts: Vec<(f64, f64)> = history
+            .iter()
+            .filter_map(|m| f(m).map(|v| (m.epoch as f64, v)))
+            .collect();
+        (!pts.is_empty()).then(|| (name.to_string(), pts))
+    };
+    let loss = Panel {
+        title: "room-matching loss",
+        y_label: "loss",
+        series: [
+            series("train", &|m| Some(m.train_loss)),
+            series("validation", &|m| m.val_loss),
+        ]
+        .into_iter()
+        .flatten()
+        .collect(),
+    };
+    let acc = Panel {
+        title: "validation accuracy",
+        y_label: "accuracy",
+        series: [
+            series("geometry alone", &|m| m.val_geometry_accuracy),
+            series("airloc", &|m| m.val_airloc_accuracy),
+            series("appearance", &|m| m.val_appearance_accuracy),
+        ]
+        .into_iter()
+        .flatten()
+        .collect(),
+    };
+    let panels: Vec<Panel> = [loss, acc]
+        .into_iter()
+        .filter(|p| !p.series.is_empty())
+        .collect();
+    line_panels(&panels, "epoch", &out.join("curves.png"))?;
+    Ok(())
+}
+
+/// Mean and standard deviation of each of the 12 features over the training rooms' objects.
+fn feature_stats(set: &TrainingSet) -> ([f64; 12], [f64; 12]) {
+    let (mut sum, mut sq, mut n) = ([0.0f64; 12], [0.0f64; 12], 0.0f64);
+    for room in &set.rooms {
+        for o in room.chunks_exact(12) {
+            for j in 0..12 {
+                sum[j] += o[j] as f64;
+                sq[j] += (o[j] as f64).powi(2);
+            }
+            n += 1.0;
+        }
+    }
+    let mean = sum.map(|s| s / n.max(1.0));
+    let mut std = [1.0f64; 12];
+    for j in 0..12 {
+        let var = sq[j] / n.max(1.0) - mean[j] * mean[j];
+        // A constant feature (the zero first moments) keeps its scale.
+        std[j] = if var > 1e-12 { var.sqrt() } else { 1.0 };
+    }
+    (mean, std)
+}
+
+/// The first layer's weights divided by each input's spread and its bias shifted by the mean:
+/// at initialisation the points encoder sees standardised features.
+fn standardize_first_layer(mut model: Geometry, set: &TrainingSet, device: &Device) -> Geometry {
+    let (mean, std) = feature_stats(set);
+    let layer = &mut model.points_encoder[0];
+    let [d_in, d_out] = layer.weight.dims();
+    let w = to_vec(layer.weight.val().inner());
+    let b = layer
+        .bias
+        .as_ref()
+        .map(|b| to_vec(b.val().inner()))
+        .unwrap_or_else(|| vec![0.0; d_out]);
+    let mut w2 = vec![0.0f32; d_in * d_out];
+    let mut b2 = b.clone();
+    for i in 0..d_in {
+        for o in 0..d_out {
+            let v = w[i * d_out + o] as f64 / std[i];
+            w2[i * d_out + o] = v as f32;
+            b2[o] -= (v * mean[i]) as f32;
+        }
+    }
+    layer.weight = burn::module::Param::from_tensor(tensor_from(w2, [d_in, d_out], device));
+    layer.bias = Some(burn::module::Param::from_tensor(tensor_from(
+        b2,
+        [d_out],
+        device,
+    )));
+    model
+}
+
+/// Per-element step scales `1/σ_i` of the first layer's `[12, out]` weight.
+fn first_layer_scales(set: &TrainingSet, d_out: usize, device: &Device) -> Tensor<1> {
+    let (_, std) = feature_stats(set);
+    let s: Vec<f32> = (0..12)
+        .flat_map(|i| std::iter::repeat_n((1.0 / std[i]) as f32, d_out))
+        .collect();
+    tensor_from(s, [12 * d_out], device)
+}
+
+/// Train (or resume from `resume`) with `cfg` on `train_scenes`, validating on `val_scenes`.
+pub fn train(
+    cfg: &TrainConfig,
+    train_scenes: &[SceneData],
+    val_scenes: &[SceneData],
+    resume: Option<&Path>,
+    progress: &dyn Progress,
+) -> Result<Trained> {
+    cfg.check()?;
+    let plain = device_from_name(&cfg.device)?;
+    let device = plain.clone().autodiff();
+    let set = TrainingSet::new(train_scenes, cfg.k)?;
+    let val = if val_scenes.is_empty() {
+        None
+    } else {
+        let vs = TrainingSet::new(val_scenes, cfg.k)?;
+        let queries = vs.single_image_queries();
+        Some(Validation {
+            set: vs,
+            queries,
+            scenes: val_scenes,
+        })
+    };
+    let netvlad = cfg
+        .netvlad
+        .as_ref()
+        .map(|p| NetVlad::load(p, &NetVladConfig::new(), &plain).map(|(m, _)| m))
+        .transpose()?;
+    let geometry_config = cfg.model.geometry();
+    let mut adam = Adam::new(cfg.adam);
+    let (mut model, mut ts) = match resume {
+        Some(path) => {
+            let state = StateDict::load(path)?;
+            let json = state.metadata.get(TRAIN_KEY).ok_or_else(|| {
+                TrainError::Resume(format!(
+                    "{}: not a training checkpoint (its metadata has no `{TRAIN_KEY}`)",
+                    path.display()
+                ))
+            })?;
+            let ts: TrainState = serde_json::from_str(json).map_err(|e| {
+                TrainError::Resume(format!("{}: `{TRAIN_KEY}`: {e}", path.display()))
+            })?;
+            if ts.model != cfg.model {
+                return Err(TrainError::Resume(format!(
+                    "{}: trained with widths {:?}, the configuration asks for {:?}",
+                    path.display(),
+                    ts.model,
+                    cfg.model
+                )));
+            }
+            if ts.epoch >= cfg.epochs {
+                return Err(TrainError::Resume(format!(
+                    "{}: already at epoch {} of {}: raise --epochs to continue",
+                    path.display(),
+                    ts.epoch,
+                    cfg.epochs
+                )));
+            }
+            let model = geometry_config.init_from_state(&state, &device)?;
+            adam.load_moments(&state, &parameter_sizes(&model), &device)?;
+            adam.step = ts.step;
+            (model, ts)
+        }
+        None => {
+            device.seed(cfg.seed);
+            let mut model = geometry_config.init(&device);
+            if cfg.standardize {
+                model = standardize_first_layer(model, &set, &device);
+            }
+            let ts = TrainState {
+                epoch: 0,
+                step: 0,
+                seed: cfg.seed,
+                best_epoch: None,
+                best_score: f64::NEG_INFINITY,
+                model: cfg.model.clone(),
+                history: Vec::new(),
+            };
+            (model, ts)
+        }
+    };
+    if cfg.standardize {
+        adam.scales = vec![(
+            0,
+            first_layer_scales(&set, model.points_encoder[0].weight.dims()[1], &plain),
+        )];
+    }
+    std::fs::create_dir_all(&cfg.out)
+        .map_err(|e| TrainError::Config(format!("{}: {e}", cfg.out.display())))?;
+    write_atomic(&cfg.out.join("config.toml"), cfg.to_toml().as_bytes())?;
+
+    let room_refs: Vec<&[f32]> = set.rooms.iter().map(Vec::as_slice).collect();
+    let rooms = RoomBatch::new(&room_refs, &device)?;
+    let margins = Margins {
+        positive: cfg.positive_margin,
+        negative: cfg.negative_margin,
+    };
+    let batches = set.image_count().div_ceil(cfg.batch);
+    progress.start(ts.epoch + 1, cfg.epochs, batches);
+    let best_path = cfg.out.join("best.bpk");
+    let exported = cfg.out.join("best.safetensors");
+    for epoch in ts.epoch + 1..=cfg.epochs {
+        let start = Instant::now();
+        let queries = set.epoch_queries(epoch_seed(ts.seed, epoch));
+        let mut total = 0.0f64;
+        let mut count = 0usize;
+        for (b, chunk) in queries.chunks(cfg.batch).enumerate() {
+            let batch = RoomBatch::new(&features_of(chunk), &device)?;
+            let conns = connections(set.room_count(), chunk, &device);
+            let loss =
+                room_matching_loss(model.forward(&rooms), model.forward(&batch), conns, margins);
+            let value = to_vec(loss.clone())[0];
+            if !value.is_finite() {
+                return Err(TrainError::NonFinite {
+                    epoch,
+                    batch: b + 1,
+                    loss: value,
+                });
+            }
+            let grads = loss.backward();
+            model = adam.step(model, &grads);
+            total += value as f64 * chunk.len() as f64;
+            count += chunk.len();
+            progress.batch(epoch, b + 1, value);
+        }
+        let train_seconds = start.elapsed().as_secs_f64();
+        let plain_model = model.valid();
+        let (val_loss, geo, airloc, appearance) = match &val {
+            Some(v) => {
+                let (l, g, a, p) = validate(cfg, &plain_model, v, netvlad.as_ref(), &plain)?;
+                (Some(l), Some(g), a, p)
+            }
+            None => (None, None, None, None),
+        };
+        let metrics = EpochMetrics {
+            epoch,
+            train_loss: total / count.max(1) as f64,
+            val_loss,
+            val_geometry_accuracy: geo,
+            val_airloc_accuracy: airloc,
+            val_appearance_accuracy: appearance,
+            queries_per_second: count as f64 / train_seconds.max(1e-9),
+            seconds: start.elapsed().as_secs_f64(),
+        };
+        // The best by validation accuracy (airloc when NetVLAD is given, else geometry alone);
+        // without validation, the latest.
+        let score = airloc.or(geo).unwrap_or(epoch as f64);
+        let is_best = score > ts.best_score;
+        ts.epoch = epoch;
+        ts.step = adam.step;
+        ts.history.push(metrics.clone());
+        if is_best {
+            ts.best_score = score;
+            ts.best_epoch = Some(epoch);
+        }
+        let state = checkpoint_state(&plain_model, &adam, &ts)?;
+        state.save_burnpack(cfg.out.join(format!("epoch_{epoch:03}.bpk")))?;
+        if cfg.keep_last > 0 && epoch > cfg.keep_last {
+            let old = cfg
+                .out
+                .join(format!("epoch_{:03}.bpk", epoch - cfg.keep_last));
+            let _ = std::fs::remove_file(old);
+        }
+        if is_best {
+            state.save_burnpack(&best_path)?;
+            plain_model.save(&exported)?;
+        }
+        write_log(&cfg.out, &ts.history)?;
+        // A plot that cannot be drawn (no font) does not stop training.
+        if let Err(e) = plot(&cfg.out, &ts.history) {
+            eprintln!("warning: {e}");
+        }
+        progress.epoch(&metrics);
+    }
+    Ok(Trained {
+        best_epoch: ts.best_epoch.unwrap_or(ts.epoch),
+        best: best_path,
+        exported,
+        history: ts.history,
+        rooms: set.room_count(),
+        images: set.image_count(),
+    })
+}

@@ -1,0 +1,186 @@
+//! Training end to end on a tiny generated world with a small geometry module: resume is exact,
+//! bad input is refused with a message, and nothing saved is lost.
+
+use std::path::Path;
+
+use airloc_data::scene::SceneData;
+use airloc_data::synth::{self, WorldConfig};
+use airloc_train::TrainError;
+use airloc_train::config::{ModelWidths, TrainConfig};
+use airloc_train::training::{Silent, train};
+
+fn world(dir: &Path) -> (Vec<SceneData>, Vec<SceneData>) {
+    let w = synth::generate(dir, &WorldConfig::tiny(3), &|_, _| {}).unwrap();
+    let cache = synth::cache_dir(dir);
+    let load = |names: &[String]| -> Vec<SceneData> {
+        names
+            .iter()
+            .map(|s| SceneData::load_cache(&airloc_data::scene::cache_path(&cache, s)).unwrap())
+            .collect()
+    };
+    (load(&w.train_scenes), load(&w.test_scenes))
+}
+
+fn config(out: &Path, train: &[SceneData], val: &[SceneData], epochs: usize) -> TrainConfig {
+    TrainConfig {
+        scenes: train.iter().map(|s| s.scene.clone()).collect(),
+        val_scenes: val.iter().map(|s| s.scene.clone()).collect(),
+        epochs,
+        batch: 4,
+        seed: 11,
+        out: out.to_path_buf(),
+        keep_last: 0,
+        adam: airloc_train::adam::AdamSettings {
+            lr: 1e-3,
+            ..Default::default()
+        },
+        model: ModelWidths {
+            points_encoder_dims: vec![12, 16, 32],
+            hidden_dim: 24,
+            nheads: 3,
+            nout: 40,
+        },
+        ..TrainConfig::default()
+    }
+}
+
+fn weights(path: &Path) -> Vec<(String, Vec<f32>)> {
+    let s = airloc_model::state::StateDict::load(path).unwrap();
+    s.tensors.into_iter().map(|(k, e)| (k, e.data)).collect()
+}
+
+#[test]
+fn resuming_continues_exactly() {
+    let dir = tempfile::tempdir().unwrap();
+    let (tr, val) = world(&dir.path().join("world"));
+    let straight = dir.path().join("straight");
+    let a = train(&config(&straight, &tr, &val, 3), &tr, &val, None, &Silent).unwrap();
+    assert_eq!(a.history.len(), 3);
+    assert!(
+        a.history
+            .iter()
+            .all(|m| m.train_loss.is_finite() && m.val_geometry_accuracy.is_some())
+    );
+
+    let split = dir.path().join("split");
+    train(&config(&split, &tr, &val, 1), &tr, &val, None, &Silent).unwrap();
+    let b = train(
+        &config(&split, &tr, &val, 3),
+        &tr,
+        &val,
+        Some(&split.join("epoch_001.bpk")),
+        &Silent,
+    )
+    .unwrap();
+    // Same weights and moments after epoch 3, same metrics for every epoch.
+    assert_eq!(
+        weights(&straight.join("epoch_003.bpk")),
+        weights(&split.join("epoch_003.bpk"))
+    );
+    for (x, y) in a.history.iter().zip(&b.history) {
+        assert_eq!(x.train_loss, y.train_loss, "epoch {}", x.epoch);
+        assert_eq!(x.val_loss, y.val_loss);
+    }
+    let log = std::fs::read_to_string(split.join("log.csv")).unwrap();
+    assert_eq!(log.lines().count(), 4, "{log}");
+    // The best checkpoint loads as a geometry module for evaluation, in both formats.
+    let d = airloc_model::Device::flex();
+    for f in [a.best.clone(), a.exported.clone()] {
+        let g = airloc_model::Geometry::load(&f, &airloc_model::GeometryConfig::new(), &d).unwrap();
+        assert_eq!(g.config().nout, 40);
+    }
+    assert!(straight.join("curves.png").is_file());
+}
+
+#[test]
+fn resuming_with_other_widths_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let (tr, val) = world(&dir.path().join("world"));
+    let out = dir.path().join("run");
+    train(&config(&out, &tr, &val, 1), &tr, &val, None, &Silent).unwrap();
+    let mut other = config(&out, &tr, &val, 2);
+    other.model.hidden_dim = 32;
+    let err = train(&other, &tr, &val, Some(&out.join("epoch_001.bpk")), &Silent).unwrap_err();
+    assert!(matches!(err, TrainError::Resume(_)), "{err}");
+    assert!(
+        err.to_string().contains("epoch_001.bpk") && err.to_string().contains("widths"),
+        "{err}"
+    );
+}
+
+#[test]
+fn a_non_finite_loss_stops_with_epoch_and_batch_and_keeps_the_best() {
+    let dir = tempfile::tempdir().unwrap();
+    let (tr, val) = world(&dir.path().join("world"));
+    let out = dir.path().join("run");
+    train(&config(&out, &tr, &val, 1), &tr, &val, None, &Silent).unwrap();
+    let best = std::fs::read(out.join("best.bpk")).unwrap();
+    // A learning rate of 1e38 turns the weights infinite after one step: the loss of the
+    // second batch of epoch 2 is not finite.
+    let mut wild = config(&out, &tr, &val, 2);
+    wild.adam.lr = 1e38;
+    let err = train(&wild, &tr, &val, Some(&out.join("epoch_001.bpk")), &Silent).unwrap_err();
+    match &err {
+        TrainError::NonFinite { epoch, batch, .. } => assert_eq!((*epoch, *batch), (2, 2)),
+        other => panic!("expected a non-finite loss, got {other}"),
+    }
+    assert!(err.to_string().contains("epoch 2, batch 2"), "{err}");
+    assert_eq!(std::fs::read(out.join("best.bpk")).unwrap(), best);
+    assert!(!out.join("epoch_002.bpk").exists());
+}
+
+#[test]
+fn bad_configurations_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let (tr, val) = world(&dir.path().join("world"));
+    // No rooms with 5 or more objects.
+    let mut empty = tr.clone();
+    for r in &mut empty[0].rooms {
+        for (_, img) in &mut r.images {
+            img.objects.truncate(2);
+        }
+    }
+    let err = train(
+        &config(dir.path(), &empty, &val, 1),
+        &empty,
+        &val,
+        None,
+        &Silent,
+    )
+    .unwrap_err();
+    assert!(
+        err.to_string().contains("no rooms with 5 or more objects"),
+        "{err}"
+    );
+    // An unknown field in the TOML file.
+    let toml = dir.path().join("bad.toml");
+    std::fs::write(&toml, "epochs = 3\nlearning_rate = 0.1\n").unwrap();
+    let err = TrainConfig::from_toml_file(&toml).unwrap_err().to_string();
+    assert!(
+        err.contains("bad.toml") && err.contains("learning_rate"),
+        "{err}"
+    );
+    // The shipped configuration parses and carries the release's optimiser.
+    let shipped = TrainConfig::from_toml_file(
+        &Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/train_geometry.toml"),
+    )
+    .unwrap();
+    assert_eq!(
+        (
+            shipped.adam.lr,
+            shipped.adam.eps,
+            shipped.batch,
+            shipped.epochs
+        ),
+        (1e-4, 1e-8, 16, 35)
+    );
+    // The same scene for training and validation.
+    let mut c = config(dir.path(), &tr, &val, 1);
+    c.val_scenes = c.scenes.clone();
+    assert!(
+        c.check()
+            .unwrap_err()
+            .to_string()
+            .contains("both a training and a validation scene")
+    );
+}
