@@ -432,9 +432,14 @@ pub fn train(
             queries_per_second: count as f64 / train_seconds.max(1e-9),
             seconds: start.elapsed().as_secs_f64(),
         };
-        // The best by validation accuracy (airloc when NetVLAD is given, else geometry alone);
-        // without validation, the latest.
-        let score = airloc.or(geo).unwrap_or(epoch as f64);
+        // The best by validation accuracy: airloc's when NetVLAD is given, ties broken by the
+        // geometry embedding's (then the earlier epoch); geometry alone without NetVLAD; without
+        // validation, the latest.
+        let score = match (airloc, geo) {
+            (Some(a), Some(g)) => a + 1e-3 * g,
+            (None, Some(g)) => g,
+            _ => epoch as f64,
+        };
         let is_best = score > ts.best_score;
         ts.epoch = epoch;
         ts.step = adam.step;
