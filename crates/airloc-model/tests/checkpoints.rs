@@ -110,7 +110,7 @@ fn bad_files_give_errors_that_name_them() {
     // A checkpoint of another module: the key that is missing is named.
     let err = NetVlad::load(fixture("gcn_small.pth"), &NetVladConfig::new(), &d).unwrap_err();
     match err {
-        ModelError::MissingKey { key, .. } => assert_eq!(key, "netvlad.conv.weight"),
+        ModelError::MissingKey { key, .. } => assert_eq!(key, "netvlad.centroids"),
         other => panic!("expected a missing key, got {other}"),
     }
 
