@@ -41,3 +41,16 @@ pub fn device_from_name(name: &str) -> Result<Device> {
         ))),
     }
 }
+
+/// The wgpu device if an adapter answers a one-sum probe, else `None` (wgpu panics when no
+/// adapter exists; the probe catches that).
+pub fn wgpu_if_available() -> Option<Device> {
+    std::panic::catch_unwind(|| {
+        let d = device_from_name("wgpu").ok()?;
+        let t = burn::tensor::Tensor::<1>::from_floats([1.0, 2.0], &d);
+        let v: f32 = t.sum().into_scalar();
+        (v == 3.0).then_some(d)
+    })
+    .ok()
+    .flatten()
+}

@@ -92,7 +92,7 @@ fn run(device: &Device) {
         model = adam.step(model, &grads);
     }
     let after = model.to_state();
-    let mut checked = 0;
+    let (mut checked, mut worst) = (0, 0.0f32);
     for (key, expected) in train
         .tensors
         .iter()
@@ -110,9 +110,10 @@ fn run(device: &Device) {
             .map(|(a, b)| (a - b).abs())
             .fold(0.0f32, f32::max);
         assert!(e <= 1e-5, "after3 {name}: {e}");
+        worst = worst.max(e);
         checked += 1;
     }
-    eprintln!("after3: {checked} tensors within 1e-5");
+    eprintln!("after3: {checked} tensors, largest |ours - release| {worst:.2e}");
     assert!(checked >= 20);
 }
 
@@ -125,4 +126,12 @@ fn three_adam_steps_match_the_release_on_flex() {
 #[allow(deprecated)]
 fn three_adam_steps_match_the_release_on_ndarray() {
     run(&Device::ndarray().autodiff());
+}
+
+#[test]
+fn three_adam_steps_match_the_release_on_wgpu() {
+    match airloc_model::wgpu_if_available() {
+        Some(d) => run(&d.autodiff()),
+        None => eprintln!("no wgpu adapter: skipped"),
+    }
 }

@@ -50,21 +50,13 @@ pub fn read_f32(file: &str, key: &str) -> (Vec<f32>, Vec<usize>) {
     (d.into_iter().map(|v| v as f32).collect(), s)
 }
 
-/// The wgpu device if an adapter answers, else `None` (the caller reports the skip).
+/// The wgpu device if an adapter answers, else `None` (the skip is reported).
 pub fn wgpu() -> Option<Device> {
-    let probe = std::panic::catch_unwind(|| {
-        let d = airloc_model::device_from_name("wgpu").ok()?;
-        let t = burn::tensor::Tensor::<1>::from_floats([1.0, 2.0], &d);
-        let v: f32 = t.sum().into_scalar();
-        (v == 3.0).then_some(d)
-    });
-    match probe {
-        Ok(Some(d)) => Some(d),
-        _ => {
-            eprintln!("no wgpu adapter: the wgpu comparison is skipped");
-            None
-        }
+    let d = airloc_model::wgpu_if_available();
+    if d.is_none() {
+        eprintln!("no wgpu adapter: the wgpu comparison is skipped");
     }
+    d
 }
 
 #[allow(deprecated)]

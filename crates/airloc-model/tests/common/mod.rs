@@ -33,21 +33,13 @@ pub fn entry<'a>(s: &'a StateDict, key: &str) -> &'a airloc_model::state::Entry 
 #[allow(unused_imports)]
 pub use airloc_model::parity::max_abs_diff;
 
-/// The wgpu device if an adapter answers, else `None` (the test then reports the skip).
+/// The wgpu device if an adapter answers, else `None` (the skip is reported).
 pub fn wgpu() -> Option<Device> {
-    let probe = std::panic::catch_unwind(|| {
-        let d = airloc_model::device_from_name("wgpu").ok()?;
-        let t = burn::tensor::Tensor::<1>::from_floats([1.0, 2.0], &d);
-        let v: f32 = t.sum().into_scalar();
-        (v == 3.0).then_some(d)
-    });
-    match probe {
-        Ok(Some(d)) => Some(d),
-        _ => {
-            eprintln!("no wgpu adapter: wgpu parity skipped");
-            None
-        }
+    let d = airloc_model::wgpu_if_available();
+    if d.is_none() {
+        eprintln!("no wgpu adapter: wgpu parity skipped");
     }
+    d
 }
 
 #[allow(deprecated)]
