@@ -1,6 +1,7 @@
 //! `airloc`: a thin command line over the AirLoc crates.
 
 mod dataset;
+mod quickstart;
 mod reloc;
 mod train;
 
@@ -54,6 +55,9 @@ enum Command {
     /// Initialise NetVLAD without the release's weights.
     #[command(subcommand)]
     Netvlad(train::NetvladCommand),
+    /// From nothing to the paper's tables on the synthetic world: generate, k-means NetVLAD,
+    /// train the geometry module, evaluate every method.
+    Quickstart(quickstart::QuickstartArgs),
 }
 
 #[derive(Subcommand)]
@@ -88,6 +92,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Eval(args) => reloc::run_eval(args)?,
         Command::Train(args) => train::run_train(args)?,
         Command::Netvlad(cmd) => train::run_netvlad(cmd)?,
+        Command::Quickstart(args) => quickstart::run(args)?,
         Command::Parity { fixtures, device } => {
             let dir = fixtures.unwrap_or_else(parity::default_fixtures);
             let gpu = device == "wgpu";

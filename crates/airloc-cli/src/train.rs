@@ -69,9 +69,33 @@ pub enum NetvladCommand {
     },
 }
 
-struct Bars {
+pub struct Bars {
     epochs: ProgressBar,
     batches: ProgressBar,
+}
+
+impl Bars {
+    /// An epoch bar and a batch bar.
+    pub fn new(epochs: usize) -> Bars {
+        let multi = MultiProgress::new();
+        let style = |t: &str| {
+            ProgressStyle::with_template(t)
+                .unwrap_or_else(|_| ProgressStyle::default_bar())
+                .progress_chars("=> ")
+        };
+        Bars {
+            epochs: multi.add(ProgressBar::new(epochs as u64).with_style(style(
+                "epochs  [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta} {msg}",
+            ))),
+            batches: multi
+                .add(ProgressBar::new(1).with_style(style("batches [{bar:30}] {pos}/{len} {msg}"))),
+        }
+    }
+
+    pub fn finish(&self) {
+        self.batches.finish_and_clear();
+        self.epochs.finish();
+    }
 }
 
 impl Progress for Bars {
@@ -157,24 +181,11 @@ pub fn run_train(a: TrainArgs) -> Result<()> {
     };
     let train_scenes = load(&cfg.scenes)?;
     let val_scenes = load(&cfg.val_scenes)?;
-    let multi = MultiProgress::new();
-    let style = |t: &str| {
-        ProgressStyle::with_template(t)
-            .unwrap_or_else(|_| ProgressStyle::default_bar())
-            .progress_chars("=> ")
-    };
-    let bars = Bars {
-        epochs: multi.add(ProgressBar::new(cfg.epochs as u64).with_style(style(
-            "epochs  [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta} {msg}",
-        ))),
-        batches: multi
-            .add(ProgressBar::new(1).with_style(style("batches [{bar:30}] {pos}/{len} {msg}"))),
-    };
+    let bars = Bars::new(cfg.epochs);
     let start = Instant::now();
     let done =
         train(&cfg, &train_scenes, &val_scenes, a.resume.as_deref(), &bars).context("training")?;
-    bars.batches.finish_and_clear();
-    bars.epochs.finish();
+    bars.finish();
     let qps: f64 = done
         .history
         .iter()

@@ -242,3 +242,49 @@ fn unknown_scenes_and_bad_weights_fail_with_a_message() {
         text(&o)
     );
 }
+
+#[test]
+fn the_quickstart_runs_end_to_end_and_reuses_its_work() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |s: &str| dir.path().join(s).display().to_string();
+    let args = [
+        "quickstart",
+        "--size",
+        "tiny",
+        "--data",
+        &p("world"),
+        "--checkpoints",
+        &p("ck"),
+        "--results",
+        &p("results"),
+    ];
+    let o = airloc(&args);
+    assert!(o.status.success(), "{}", text(&o));
+    let out = text(&o);
+    assert!(
+        out.contains("Accuracy (%), as Table I") && out.contains("as Table VI"),
+        "{out}"
+    );
+    let v: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(dir.path().join("results/quickstart-tiny.json")).unwrap(),
+    )
+    .unwrap();
+    let methods: Vec<&str> = v["results"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["method"].as_str().unwrap())
+        .collect();
+    for m in ["airloc", "appearance", "netvlad", "netvlad-mean"] {
+        assert!(methods.contains(&m), "{m}");
+    }
+    assert!(
+        dir.path()
+            .join("ck/geometry-tiny/best.safetensors")
+            .is_file()
+    );
+    // A second run reuses the world, NetVLAD and the trained module.
+    let o = airloc(&args);
+    assert!(o.status.success(), "{}", text(&o));
+    assert_eq!(text(&o).matches("reusing").count(), 3, "{}", text(&o));
+}

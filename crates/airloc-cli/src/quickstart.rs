@@ -1,0 +1,192 @@
+//! `airloc quickstart`: from nothing to the paper's tables on the embedded synthetic world,
+//! reusing whatever an earlier run left: world, k-means NetVLAD, trained geometry module.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use airloc_data::scene::{SceneData, cache_path};
+use airloc_data::synth::{self, WorldConfig};
+use airloc_infer::eval::EvalOptions;
+use airloc_infer::{Encoders, Method, evaluate};
+use airloc_model::{Geometry, GeometryConfig, NetVlad, NetVladConfig, device_from_name};
+use airloc_train::config::TrainConfig;
+use airloc_train::kmeans::{KMeans, init_netvlad};
+use airloc_train::training::train;
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+
+/// The training settings of the quickstart (see the file for why they differ from the release's).
+const TRAIN_CONFIG: &str = include_str!("../../../configs/train_geometry_synthetic.toml");
+
+#[derive(Args)]
+pub struct QuickstartArgs {
+    /// `default` (the embedded world: 4 + 2 buildings of 8 rooms) or `tiny` (1 + 1 buildings of
+    /// 3 rooms, 3 epochs: a smoke test).
+    #[arg(long, default_value = "default")]
+    pub size: String,
+    #[arg(long, default_value = "datasets/synthetic")]
+    pub data: PathBuf,
+    #[arg(long, default_value = "checkpoints")]
+    pub checkpoints: PathBuf,
+    #[arg(long, default_value = "results")]
+    pub results: PathBuf,
+    /// Training epochs (default: the configuration's 25; tiny: 3).
+    #[arg(long)]
+    pub epochs: Option<usize>,
+    /// flex (default), ndarray or wgpu.
+    #[arg(long, default_value = "flex")]
+    pub device: String,
+}
+
+fn step(n: usize, what: &str) {
+    println!("\n[{n}/4] {what}");
+}
+
+pub fn run(a: QuickstartArgs) -> Result<()> {
+    let start = Instant::now();
+    let (world_config, epochs, ks) = match a.size.as_str() {
+        "default" => (
+            WorldConfig::default(),
+            a.epochs.unwrap_or(25),
+            vec![1, 2, 3, 5, 10],
+        ),
+        "tiny" => (WorldConfig::tiny(7), a.epochs.unwrap_or(3), vec![1, 2, 3]),
+        other => bail!("--size: unknown size `{other}`: expected default or tiny"),
+    };
+    let device = device_from_name(&a.device)?;
+
+    // 1. The world, unless the same one is there already.
+    step(1, "synthetic world");
+    let world = match synth::read_world(&a.data) {
+        Ok(w) if w.config == world_config => {
+            println!("reusing {}", a.data.display());
+            w
+        }
+        _ => {
+            let rooms = (world_config.train_buildings + world_config.test_buildings)
+                * world_config.rooms_per_building;
+            let pb = ProgressBar::new(rooms as u64).with_style(
+                ProgressStyle::with_template("rooms [{bar:40}] {pos}/{len} {elapsed_precise}")
+                    .unwrap_or_else(|_| ProgressStyle::default_bar()),
+            );
+            let w = synth::generate(&a.data, &world_config, &|n, _| pb.set_position(n as u64))?;
+            pb.finish_and_clear();
+            println!(
+                "generated {} in {:.1} s",
+                a.data.display(),
+                start.elapsed().as_secs_f64()
+            );
+            w
+        }
+    };
+    let cache = synth::cache_dir(&a.data);
+    let load = |names: &[String]| -> Result<Vec<SceneData>> {
+        names
+            .iter()
+            .map(|s| Ok(SceneData::load_cache(&cache_path(&cache, s))?))
+            .collect()
+    };
+    let train_scenes = load(&world.train_scenes)?;
+    let test_scenes = load(&world.test_scenes)?;
+
+    // 2. NetVLAD by k-means over the training buildings' database descriptors.
+    step(2, "NetVLAD from k-means centroids");
+    let suffix = if a.size == "tiny" { "-tiny" } else { "" };
+    let netvlad_path = a.checkpoints.join(format!("netvlad-kmeans{suffix}.bpk"));
+    let netvlad = if netvlad_path.is_file() {
+        println!("reusing {}", netvlad_path.display());
+        NetVlad::load(&netvlad_path, &NetVladConfig::new(), &device)?.0
+    } else {
+        let t = Instant::now();
+        let (m, c) = init_netvlad(
+            &train_scenes,
+            world_config.database_images,
+            KMeans::default(),
+            &device,
+        )?;
+        m.save(&c, &netvlad_path)?;
+        println!(
+            "wrote {} in {:.1} s",
+            netvlad_path.display(),
+            t.elapsed().as_secs_f64()
+        );
+        m
+    };
+
+    // 3. The geometry module.
+    step(3, "training the geometry module");
+    let mut cfg: TrainConfig =
+        toml::from_str(TRAIN_CONFIG).context("the built-in training configuration")?;
+    cfg.data = a.data.clone();
+    cfg.scenes = world.train_scenes.clone();
+    cfg.val_scenes = world.test_scenes.clone();
+    cfg.netvlad = Some(netvlad_path.clone());
+    cfg.epochs = epochs;
+    cfg.device = a.device.clone();
+    cfg.out = a.checkpoints.join(format!("geometry{suffix}"));
+    let best = cfg.out.join("best.bpk");
+    let log = cfg.out.join("log.csv");
+    let done = std::fs::read_to_string(&log)
+        .map(|l| l.lines().count() == epochs + 1)
+        .unwrap_or(false);
+    if best.is_file()
+        && done
+        && std::fs::read_to_string(cfg.out.join("config.toml"))
+            .ok()
+            .as_deref()
+            == Some(cfg.to_toml().as_str())
+    {
+        println!("reusing {}", best.display());
+    } else {
+        let t = Instant::now();
+        let bars = crate::train::Bars::new(epochs);
+        let trained = train(&cfg, &train_scenes, &test_scenes, None, &bars)?;
+        bars.finish();
+        println!(
+            "trained {} epochs in {:.1} s; best epoch {} ({})",
+            trained.history.len(),
+            t.elapsed().as_secs_f64(),
+            trained.best_epoch,
+            best.display()
+        );
+    }
+    let geometry = Geometry::load(&best, &GeometryConfig::new(), &device)?;
+
+    // 4. Every method with these weights, on the held-out buildings.
+    step(4, "evaluation on the held-out buildings");
+    let enc = Encoders::new(device.clone(), netvlad, Some(geometry), None);
+    let opts = EvalOptions {
+        ks,
+        methods: vec![
+            Method::Airloc,
+            Method::Appearance,
+            Method::Netvlad,
+            Method::NetvladMean,
+        ],
+        query_images: 1,
+        t_diffs: vec![0.1, 0.01, 0.05, 0.2, 0.35, 0.5],
+        ws: vec![10.0, 1.0, 5.0, 20.0, 50.0],
+    };
+    let total: usize = test_scenes.iter().map(|s| s.queries.len()).sum::<usize>() * opts.ks.len();
+    let pb = ProgressBar::new(total as u64).with_style(
+        ProgressStyle::with_template("queries [{bar:40}] {pos}/{len} {elapsed_precise}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let report = evaluate(&enc, &test_scenes, &opts, &|d, _| pb.set_position(d as u64))?;
+    pb.finish_and_clear();
+    crate::reloc::print_report(&report, &opts);
+    let json = a.results.join(format!("quickstart{suffix}.json"));
+    let png = a.results.join(format!("quickstart{suffix}_pr.png"));
+    airloc_model::state::write_atomic(&json, &serde_json::to_vec_pretty(&report)?)?;
+    println!("wrote {}", json.display());
+    match airloc_infer::plot::pr_curves(&report, &png) {
+        Ok(()) => println!("wrote {}", png.display()),
+        Err(e) => eprintln!("warning: {e}"),
+    }
+    println!(
+        "\nquickstart done in {:.1} s",
+        start.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
