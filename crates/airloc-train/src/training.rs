@@ -227,6 +227,47 @@ fn plot(out: &Path, history: &[EpochMetrics]) -> Result<()> {
     Ok(())
 }
 
+/// torch's default initialisation of every layer (weights and biases uniform in
+/// `±1/sqrt(fan_in)`) drawn from a generator of our own, seeded: the backend's global generator
+/// is shared by every thread, so two runs in one process would not start alike.
+fn seeded_init(model: Geometry, seed: u64, device: &Device) -> Geometry {
+    use burn::module::{ModuleMapper, Param};
+    use rand::rngs::ChaCha8Rng;
+    use rand::{RngExt, SeedableRng};
+    struct Init<'a> {
+        rng: ChaCha8Rng,
+        fan_in: usize,
+        device: &'a Device,
+    }
+    impl ModuleMapper for Init<'_> {
+        fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            let (id, tensor, mapper) = param.consume();
+            let dims = tensor.dims();
+            // burn's Linear weight is [in, out] and the attention vectors are [hidden, 1]: the
+            // first axis is the fan-in; a bias takes the fan-in of the weight before it.
+            if D >= 2 {
+                self.fan_in = dims[0];
+            }
+            let bound = 1.0 / (self.fan_in.max(1) as f64).sqrt();
+            let n: usize = dims.iter().product();
+            let values: Vec<f32> = (0..n)
+                .map(|_| self.rng.random_range(-bound..bound) as f32)
+                .collect();
+            drop(tensor);
+            Param::from_mapped_value(
+                id,
+                tensor_from(values, dims, self.device).require_grad(),
+                mapper,
+            )
+        }
+    }
+    model.map(&mut Init {
+        rng: ChaCha8Rng::seed_from_u64(seed ^ 0x6765_6f6d_6574_7279),
+        fan_in: 1,
+        device,
+    })
+}
+
 /// Mean and standard deviation of each of the 12 features over the training rooms' objects.
 fn feature_stats(set: &TrainingSet) -> ([f64; 12], [f64; 12]) {
     let (mut sum, mut sq, mut n) = ([0.0f64; 12], [0.0f64; 12], 0.0f64);
@@ -352,8 +393,7 @@ pub fn train(
             (model, ts)
         }
         None => {
-            device.seed(cfg.seed);
-            let mut model = geometry_config.init(&device);
+            let mut model = seeded_init(geometry_config.init(&device), cfg.seed, &device);
             if cfg.standardize {
                 model = standardize_first_layer(model, &set, &device);
             }
