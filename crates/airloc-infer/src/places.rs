@@ -49,20 +49,11 @@ fn mean_groups(rows: Tensor<2>, sizes: &[usize], device: &Device) -> Tensor<2> {
         return rows;
     }
     let [_, d] = rows.dims();
-    let data = to_vec(rows);
-    let mut out = vec![0.0f32; sizes.len() * d];
-    let mut start = 0;
-    for (g, &s) in sizes.iter().enumerate() {
-        let acc = &mut out[g * d..(g + 1) * d];
-        for r in start..start + s {
-            for (a, v) in acc.iter_mut().zip(&data[r * d..(r + 1) * d]) {
-                *a += v;
-            }
-        }
-        let n = s.max(1) as f32;
-        acc.iter_mut().for_each(|a| *a /= n);
-        start += s;
+    let mut offsets = vec![0];
+    for &n in sizes {
+        offsets.push(offsets[offsets.len() - 1] + n);
     }
+    let out = crate::matching::mean_rows(&to_vec(rows), &offsets, d);
     tensor_from(out, [sizes.len(), d], device)
 }
 
