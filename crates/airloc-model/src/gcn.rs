@@ -1,12 +1,14 @@
 //! The GCN object-encoder baseline (paper Table I, "GCN"; REFERENCE.md section 5).
 
 use burn::config::Config;
-use burn::module::{Module, Param, RunningState};
+use burn::module::Module;
 use burn::nn::{BatchNorm, Linear};
 use burn::tensor::activation::{leaky_relu, relu, softmax};
 use burn::tensor::{Device, Tensor};
 
-use crate::nn::{l2_normalize, linear, linear_from_state, linear_to_state, tensor_from};
+use crate::nn::{
+    bn_from_state, fresh_bn, l2_normalize, linear, linear_from_state, linear_to_state, tensor_from,
+};
 use crate::state::StateDict;
 use crate::{ModelError, Result};
 
@@ -70,28 +72,6 @@ pub struct Gcn {
     pub alpha: f64,
 }
 
-fn batch_norm(gamma: Tensor<1>, beta: Tensor<1>, mean: Tensor<1>, var: Tensor<1>) -> BatchNorm {
-    BatchNorm {
-        gamma: Param::from_tensor(gamma),
-        beta: Param::from_tensor(beta),
-        training: Param::from_bool(true),
-        running_mean: RunningState::new(mean),
-        running_var: RunningState::new(var),
-        momentum: 0.1,
-        epsilon: 1e-5,
-    }
-}
-
-fn bn_from_state(s: &StateDict, prefix: &str, n: usize, device: &Device) -> Result<BatchNorm> {
-    let t = |k: &str| s.tensor(&format!("{prefix}.{k}"), [n], device);
-    Ok(batch_norm(
-        t("weight")?,
-        t("bias")?,
-        t("running_mean")?,
-        t("running_var")?,
-    ))
-}
-
 fn bn_to_state(s: &mut StateDict, prefix: &str, bn: &BatchNorm) {
     s.insert(format!("{prefix}.weight"), bn.gamma.val());
     s.insert(format!("{prefix}.bias"), bn.beta.val());
@@ -105,15 +85,6 @@ fn bn_to_state(s: &mut StateDict, prefix: &str, bn: &BatchNorm) {
             data: vec![0.0],
         },
     );
-}
-
-fn fresh_bn(n: usize, device: &Device) -> BatchNorm {
-    batch_norm(
-        Tensor::ones([n], device),
-        Tensor::zeros([n], device),
-        Tensor::zeros([n], device),
-        Tensor::ones([n], device),
-    )
 }
 
 impl GcnConfig {

@@ -5,6 +5,7 @@
 //! - [`geometry`]: the geometry module, a graph attention network over object differences;
 //! - [`gcn`]: the GCN object-encoder baseline;
 //! - [`loss`]: the room-matching loss;
+//! - [`superpoint`]: the SuperPoint keypoint front end (detector and descriptor heads);
 //! - [`state`]: reading `.pth`, safetensors and burnpack checkpoints, and writing the last two.
 //!
 //! Every module takes a [`burn::tensor::Device`]; nothing assumes a backend.
@@ -19,6 +20,7 @@ pub mod netvlad;
 pub mod nn;
 pub mod parity;
 pub mod state;
+pub mod superpoint;
 
 pub use error::{ModelError, Result};
 pub use features::geometric_features;
@@ -26,6 +28,7 @@ pub use gcn::{Gcn, GcnConfig};
 pub use geometry::{Geometry, GeometryConfig};
 pub use netvlad::{NetVlad, NetVladConfig};
 pub use state::StateDict;
+pub use superpoint::{ExtractOptions, SuperPoint, SuperPointConfig};
 
 pub use burn::tensor::Device;
 

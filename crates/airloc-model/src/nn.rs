@@ -1,7 +1,7 @@
 //! Small building blocks shared by the modules, each matching one torch function exactly.
 
-use burn::module::Param;
-use burn::nn::{Linear, LinearConfig};
+use burn::module::{Param, RunningState};
+use burn::nn::{BatchNorm, Linear, LinearConfig};
 use burn::tensor::{Device, Tensor, TensorData};
 
 use crate::Result;
@@ -79,4 +79,38 @@ pub fn unsort_rows(parts: Vec<Tensor<2>>, order: &[usize], device: &Device) -> T
     let index =
         Tensor::<1, burn::tensor::Int>::from_data(TensorData::new(inverse, [order.len()]), device);
     sorted.select(0, index)
+}
+
+/// A BatchNorm from its four tensors (torch eps 1e-5, momentum 0.1).
+pub fn batch_norm(gamma: Tensor<1>, beta: Tensor<1>, mean: Tensor<1>, var: Tensor<1>) -> BatchNorm {
+    BatchNorm {
+        gamma: Param::from_tensor(gamma),
+        beta: Param::from_tensor(beta),
+        training: Param::from_bool(true),
+        running_mean: RunningState::new(mean),
+        running_var: RunningState::new(var),
+        momentum: 0.1,
+        epsilon: 1e-5,
+    }
+}
+
+/// A BatchNorm from torch keys `<prefix>.{weight,bias,running_mean,running_var}`.
+pub fn bn_from_state(s: &StateDict, prefix: &str, n: usize, device: &Device) -> Result<BatchNorm> {
+    let t = |k: &str| s.tensor(&format!("{prefix}.{k}"), [n], device);
+    Ok(batch_norm(
+        t("weight")?,
+        t("bias")?,
+        t("running_mean")?,
+        t("running_var")?,
+    ))
+}
+
+/// A BatchNorm at identity: gamma 1, beta 0, running mean 0, variance 1.
+pub fn fresh_bn(n: usize, device: &Device) -> BatchNorm {
+    batch_norm(
+        Tensor::ones([n], device),
+        Tensor::zeros([n], device),
+        Tensor::zeros([n], device),
+        Tensor::ones([n], device),
+    )
 }

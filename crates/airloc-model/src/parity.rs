@@ -197,3 +197,122 @@ pub fn all(dir: &Path, device: &Device, gpu: bool) -> Result<Vec<Check>> {
     out.push(gcn(dir, device, t4)?);
     Ok(out)
 }
+
+/// Two keypoints whose release probabilities differ by less than this are a tie: a 2-ulp
+/// difference at 0.04, below what any reordering of the convolutions' f32 sums preserves.
+pub const ORDER_TIE: f32 = 1e-8;
+
+/// SuperPoint with `superpoint_dataparallel.pth` on `superpoint_image.png` (given decoded, grey
+/// `height x width`) at the fixture's reduced resize and recorded threshold.
+pub fn superpoint(
+    dir: &Path,
+    grey: &[u8],
+    size: [usize; 2],
+    device: &Device,
+    path: crate::superpoint::DescriptorPath,
+    tolerance: [f32; 2],
+) -> Result<Vec<Check>> {
+    let model = crate::SuperPoint::load(dir.join("superpoint_dataparallel.pth"), device)?;
+    let manifest_path = dir.join("superpoint_manifest.json");
+    let text =
+        std::fs::read_to_string(&manifest_path).map_err(|e| ModelError::io(&manifest_path, e))?;
+    let manifest: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| ModelError::Format {
+            path: manifest_path.clone(),
+            message: format!("not JSON: {e}"),
+        })?;
+    let field = |keys: &[&str]| -> Result<f64> {
+        keys.iter()
+            .try_fold(&manifest, |v, k| v.get(k))
+            .and_then(|v| v.as_f64())
+            .ok_or_else(|| ModelError::Format {
+                path: manifest_path.clone(),
+                message: format!("missing number `{}`", keys.join(".")),
+            })
+    };
+    let o = crate::ExtractOptions::new()
+        .with_min_size(field(&["preprocess", "min_size"])? as usize)
+        .with_max_size(field(&["preprocess", "max_size"])? as usize)
+        .with_threshold(field(&["threshold"])?)
+        .with_nms_radius(field(&["nms_dist"])? as usize)
+        .with_border(field(&["border_remove"])? as usize);
+    let x = model.extract(grey, size[0], size[1], &o, path, device)?;
+    let c = cases(dir, "superpoint_cases.safetensors")?;
+    let expected: Vec<[i64; 2]> = entry(&c, "points")?
+        .data
+        .chunks_exact(2)
+        .map(|p| [p[0] as i64, p[1] as i64])
+        .collect();
+    // Each of our keypoints' place in the release's list, by position.
+    let place: Vec<Option<usize>> = x
+        .keypoints
+        .points
+        .iter()
+        .map(|p| expected.iter().position(|e| e == p))
+        .collect();
+    let missing = place.iter().filter(|p| p.is_none()).count()
+        + expected.len().abs_diff(x.keypoints.points.len());
+    // Order: the largest gap in the release's own probabilities between two keypoints we order
+    // differently (0 when the order is identical; a near-tie below f32 noise otherwise).
+    let release_prob = &entry(&c, "prob")?.data;
+    let pw = x.input.padded[1];
+    let score = |k: usize| {
+        let d = x.detections[k];
+        release_prob[d.row * pw + d.col]
+    };
+    let mut order_gap = 0.0f32;
+    for i in 0..place.len() {
+        for j in i + 1..place.len() {
+            if let (Some(a), Some(b)) = (place[i], place[j])
+                && a > b
+            {
+                order_gap = order_gap.max((score(i) - score(j)).abs());
+            }
+        }
+    }
+    // Descriptors compared keypoint by keypoint, by position.
+    let dim = x.keypoints.descs.len() / x.keypoints.points.len().max(1);
+    let release_descs = &entry(&c, "point_descs")?.data;
+    let mut desc_error = if missing == 0 { 0.0f32 } else { f32::INFINITY };
+    for (k, p) in place.iter().enumerate() {
+        if let Some(e) = p {
+            desc_error = desc_error.max(max_abs_diff(
+                &x.keypoints.descs[k * dim..(k + 1) * dim],
+                &release_descs[e * dim..(e + 1) * dim],
+            ));
+        }
+    }
+    let [t_input, t] = tolerance;
+    let check = |name: &str, ours: &[f32], key: &str, tolerance: f32| -> Result<Check> {
+        Ok(Check {
+            name: format!("superpoint {name}"),
+            max_error: max_abs_diff(ours, &entry(&c, key)?.data),
+            tolerance,
+        })
+    };
+    Ok(vec![
+        check("input", &x.input.data, "input", t_input)?,
+        check("logits", &x.semi, "semi", t)?,
+        check("probability", &x.prob, "prob", t)?,
+        check("raw descriptors", &x.desc_raw, "desc_raw", t)?,
+        Check {
+            name: format!(
+                "superpoint keypoints, {}/{} (error: missing)",
+                x.keypoints.points.len(),
+                expected.len()
+            ),
+            max_error: missing as f32,
+            tolerance: 0.0,
+        },
+        Check {
+            name: "superpoint keypoint order (error: tie gap)".into(),
+            max_error: order_gap,
+            tolerance: ORDER_TIE,
+        },
+        Check {
+            name: format!("superpoint keypoint descs ({path:?})"),
+            max_error: desc_error,
+            tolerance: t,
+        },
+    ])
+}
