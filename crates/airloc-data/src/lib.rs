@@ -8,6 +8,7 @@
 
 pub mod assemble;
 pub mod error;
+pub mod photo;
 pub mod pickle;
 pub mod pickle_write;
 pub mod reloc;

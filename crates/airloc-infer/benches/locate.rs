@@ -4,87 +4,21 @@
 //! Weights are freshly initialised at the release's widths (the cost does not depend on them).
 
 use airloc_data::assemble::{Place, assemble_place};
-use airloc_data::reloc::{ImageObjects, RawObject};
+use airloc_data::reloc::ImageObjects;
 use airloc_infer::matching::{appearance_scores, geometry_scores};
-use airloc_infer::places::{PlaceSet, Wants};
-use airloc_infer::{Encoders, Ensemble, Method, RoomDatabase, SceneDatabase, locate};
-use airloc_model::{Device, GeometryConfig, NetVladConfig};
-use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
-
-const KEYPOINTS: usize = 60;
-
-struct Rng(u64);
-impl Rng {
-    fn next(&mut self) -> f32 {
-        self.0 = self
-            .0
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        (self.0 >> 40) as f32 / (1u64 << 24) as f32
-    }
-}
-
-/// An image of `z` objects with 60 keypoints each: unit descriptors, positions in 1080 x 1920.
-fn image(rng: &mut Rng, z: usize, name: String) -> ImageObjects {
-    let objects = (0..z)
-        .map(|o| {
-            let mut descs = Vec::with_capacity(KEYPOINTS * 256);
-            for _ in 0..KEYPOINTS {
-                let d: Vec<f32> = (0..256).map(|_| rng.next() - 0.5).collect();
-                let n = d.iter().map(|v| v * v).sum::<f32>().sqrt();
-                descs.extend(d.iter().map(|v| v / n));
-            }
-            let (cy, cx) = (rng.next() * 1000.0, rng.next() * 1800.0);
-            let points = (0..KEYPOINTS)
-                .map(|_| [cy + rng.next() * 80.0, cx + rng.next() * 120.0])
-                .collect();
-            RawObject {
-                id: o.to_string(),
-                points,
-                descs,
-            }
-        })
-        .collect();
-    ImageObjects { name, objects }
-}
+use airloc_infer::places::PlaceSet;
+use airloc_infer::workload::{Lcg as Rng, image};
+use airloc_infer::{Encoders, Ensemble, Method, RoomDatabase, locate, workload};
+use airloc_model::Device;
 
 fn encoders() -> Encoders {
-    let d = Device::flex();
-    let mut rng = Rng(99);
-    let centroids: Vec<f32> = (0..32 * 256).map(|_| rng.next() - 0.5).collect();
-    let netvlad = NetVladConfig::new()
-        .init_from_centroids(&centroids, &d)
-        .unwrap();
-    Encoders::new(
-        d.clone(),
-        netvlad,
-        Some(GeometryConfig::new().init(&d)),
-        None,
-    )
+    workload::encoders(Device::flex()).unwrap()
 }
 
 fn database(enc: &Encoders, rooms: usize, z: usize) -> RoomDatabase {
-    let mut rng = Rng(rooms as u64 * 31 + z as u64);
-    let images: Vec<ImageObjects> = (0..rooms)
-        .map(|r| image(&mut rng, z, format!("room{r}/0")))
-        .collect();
-    let places: Vec<Place> = images
-        .iter()
-        .enumerate()
-        .map(|(r, img)| assemble_place(&format!("bench_b_room{r}"), &[img], vec![0]))
-        .collect();
-    let wants = Wants {
-        geometry: true,
-        ..Wants::default()
-    };
-    let scene = SceneDatabase::from_places(enc, "bench", "b", &places, &[], wants).unwrap();
-    RoomDatabase {
-        k: 1,
-        fingerprints: enc.fingerprints.clone(),
-        wants,
-        scenes: vec![scene],
-    }
+    workload::database(enc, rooms, z).unwrap()
 }
+use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
 
 fn stages(c: &mut Criterion) {
     let enc = encoders();

@@ -7,12 +7,14 @@
 //! - [`matching`]: appearance and geometry scores, the ensemble (REFERENCE.md section 7);
 //! - [`methods`]: AirLoc and the baselines of Tables I and II;
 //! - [`pr`]: precision-recall, PR-AUC, F1; [`eval`]: the tables; [`locate`]: one query;
-//! - [`plot`]: PR curves and training curves as PNG.
+//! - [`plot`]: PR curves and training curves as PNG;
+//! - [`extract`]: SuperPoint keypoints of photos, and the objects of a photo with its mask.
 
 pub mod database;
 pub mod encoders;
 pub mod error;
 pub mod eval;
+pub mod extract;
 mod kernel;
 pub mod locate;
 pub mod matching;
@@ -20,6 +22,7 @@ pub mod methods;
 pub mod places;
 pub mod plot;
 pub mod pr;
+pub mod workload;
 
 pub use database::{QuerySet, RoomDatabase, SceneDatabase};
 pub use encoders::{Encoders, Fingerprints};

@@ -79,6 +79,31 @@ fn epoch_seed(seed: u64, epoch: usize) -> u64 {
     seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ (epoch as u64).wrapping_mul(0xD1B5_4A32_D192_ED03)
 }
 
+/// One Adam step of the room-matching loss (eq. 6): a batch of queries against every training
+/// room. Returns the model after the step and the batch's loss; a non-finite loss leaves the
+/// model as it was.
+pub fn training_step(
+    model: Geometry,
+    adam: &mut Adam,
+    rooms: &RoomBatch,
+    batch: &RoomBatch,
+    connections: Tensor<2>,
+    margins: Margins,
+) -> (Geometry, f32) {
+    let loss = room_matching_loss(
+        model.forward(rooms),
+        model.forward(batch),
+        connections,
+        margins,
+    );
+    let value = to_vec(loss.clone())[0];
+    if !value.is_finite() {
+        return (model, value);
+    }
+    let grads = loss.backward();
+    (adam.step(model, &grads), value)
+}
+
 fn features_of(samples: &[Sample]) -> Vec<&[f32]> {
     samples.iter().map(|s| s.features.as_slice()).collect()
 }
@@ -437,9 +462,8 @@ pub fn train(
         for (b, chunk) in queries.chunks(cfg.batch).enumerate() {
             let batch = RoomBatch::new(&features_of(chunk), &device)?;
             let conns = connections(set.room_count(), chunk, &device);
-            let loss =
-                room_matching_loss(model.forward(&rooms), model.forward(&batch), conns, margins);
-            let value = to_vec(loss.clone())[0];
+            let value;
+            (model, value) = training_step(model, &mut adam, &rooms, &batch, conns, margins);
             if !value.is_finite() {
                 return Err(TrainError::NonFinite {
                     epoch,
@@ -447,8 +471,6 @@ pub fn train(
                     loss: value,
                 });
             }
-            let grads = loss.backward();
-            model = adam.step(model, &grads);
             total += value as f64 * chunk.len() as f64;
             count += chunk.len();
             progress.batch(epoch, b + 1, value);

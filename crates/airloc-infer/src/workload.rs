@@ -1,0 +1,85 @@
+//! Synthetic workloads of a given size for benchmarks (`cargo bench`, `airloc bench`): random
+//! objects, freshly initialised encoders at the release's widths, databases of N rooms. The cost
+//! of every stage depends on sizes only, not on the weights' values.
+
+use airloc_data::assemble::{Place, assemble_place};
+use airloc_data::reloc::{DESC_DIM, ImageObjects, RawObject};
+use airloc_model::{Device, GeometryConfig, NetVladConfig};
+
+use crate::places::Wants;
+use crate::{Encoders, Result, RoomDatabase, SceneDatabase};
+
+/// Keypoints per object in every workload.
+pub const KEYPOINTS: usize = 60;
+
+/// A small deterministic generator (the workloads need no statistical quality).
+#[derive(Debug, Clone)]
+pub struct Lcg(pub u64);
+
+impl Lcg {
+    /// Uniform in [0, 1).
+    pub fn next(&mut self) -> f32 {
+        self.0 = self
+            .0
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (self.0 >> 40) as f32 / (1u64 << 24) as f32
+    }
+}
+
+/// An image of `z` objects with 60 keypoints each: unit descriptors, positions in 1080 x 1920.
+pub fn image(rng: &mut Lcg, z: usize, name: String) -> ImageObjects {
+    let objects = (0..z)
+        .map(|o| {
+            let mut descs = Vec::with_capacity(KEYPOINTS * DESC_DIM);
+            for _ in 0..KEYPOINTS {
+                let d: Vec<f32> = (0..DESC_DIM).map(|_| rng.next() - 0.5).collect();
+                let n = d.iter().map(|v| v * v).sum::<f32>().sqrt();
+                descs.extend(d.iter().map(|v| v / n));
+            }
+            let (cy, cx) = (rng.next() * 1000.0, rng.next() * 1800.0);
+            let points = (0..KEYPOINTS)
+                .map(|_| [cy + rng.next() * 80.0, cx + rng.next() * 120.0])
+                .collect();
+            RawObject {
+                id: o.to_string(),
+                points,
+                descs,
+            }
+        })
+        .collect();
+    ImageObjects { name, objects }
+}
+
+/// NetVLAD from random centroids and a fresh geometry module, release widths, on `device`.
+pub fn encoders(device: Device) -> Result<Encoders> {
+    let mut rng = Lcg(99);
+    let centroids: Vec<f32> = (0..32 * DESC_DIM).map(|_| rng.next() - 0.5).collect();
+    let netvlad = NetVladConfig::new().init_from_centroids(&centroids, &device)?;
+    let geometry = GeometryConfig::new().init(&device);
+    Ok(Encoders::new(device, netvlad, Some(geometry), None))
+}
+
+/// A one-building database of `rooms` rooms, one image of `z` objects each, geometry included.
+pub fn database(enc: &Encoders, rooms: usize, z: usize) -> Result<RoomDatabase> {
+    let mut rng = Lcg(rooms as u64 * 31 + z as u64);
+    let images: Vec<ImageObjects> = (0..rooms)
+        .map(|r| image(&mut rng, z, format!("room{r}/0")))
+        .collect();
+    let places: Vec<Place> = images
+        .iter()
+        .enumerate()
+        .map(|(r, img)| assemble_place(&format!("bench_b_room{r}"), &[img], vec![0]))
+        .collect();
+    let wants = Wants {
+        geometry: true,
+        ..Wants::default()
+    };
+    let scene = SceneDatabase::from_places(enc, "bench", "b", &places, &[], wants)?;
+    Ok(RoomDatabase {
+        k: 1,
+        fingerprints: enc.fingerprints.clone(),
+        wants,
+        scenes: vec![scene],
+    })
+}
