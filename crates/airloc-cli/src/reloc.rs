@@ -74,11 +74,22 @@ pub struct LocateArgs {
     #[arg(long)]
     pub db: PathBuf,
     /// The query's keypoints file (`points/<id>.pkl`); twice for a pair.
-    #[arg(long, required = true)]
+    #[arg(long, required_unless_present = "image", conflicts_with = "image")]
     pub points: Vec<PathBuf>,
     /// Its instance mask (`<id>_instance-seg.png`); one per --points.
-    #[arg(long, required = true)]
+    #[arg(long, requires = "points")]
     pub mask: Vec<PathBuf>,
+    /// A photo instead (PNG or JPEG): keypoints computed here with SuperPoint; twice for a pair.
+    #[arg(long, requires_all = ["seg", "superpoint"])]
+    pub image: Vec<PathBuf>,
+    /// The photo's instance segmentation (single-channel, the photo's size); one per --image.
+    #[arg(long, requires = "image")]
+    pub seg: Vec<PathBuf>,
+    /// SuperPoint weights for --image (the release's `points_model.pth`).
+    #[arg(long)]
+    pub superpoint: Option<PathBuf>,
+    #[command(flatten)]
+    pub superpoint_settings: crate::extract::SuperPointArgs,
     #[command(flatten)]
     pub weights: Weights,
     /// airloc, appearance, netvlad, netvlad-mean, gcn or gcn-mean.
@@ -207,16 +218,37 @@ pub fn run_locate(a: LocateArgs) -> Result<()> {
             a.mask.len()
         );
     }
+    if a.image.len() != a.seg.len() {
+        bail!(
+            "--image and --seg come in pairs: {} photos, {} masks",
+            a.image.len(),
+            a.seg.len()
+        );
+    }
     let method = Method::parse(&a.method)?;
     let enc = a.weights.load()?;
     let db = RoomDatabase::load(&a.db, &enc.device)?;
     db.check_encoders(&enc, &a.db)?;
-    let images = a
-        .points
-        .iter()
-        .zip(&a.mask)
-        .map(|(p, m)| read_image(p, m, p.display().to_string()))
-        .collect::<std::result::Result<Vec<_>, _>>()?;
+    let start = Instant::now();
+    let images = match &a.superpoint {
+        Some(weights) if !a.image.is_empty() => {
+            let x = a
+                .superpoint_settings
+                .extractor(weights, &a.weights.device)?;
+            a.image
+                .iter()
+                .zip(&a.seg)
+                .map(|(p, m)| x.objects(p, m))
+                .collect::<std::result::Result<Vec<_>, _>>()?
+        }
+        _ => a
+            .points
+            .iter()
+            .zip(&a.mask)
+            .map(|(p, m)| read_image(p, m, p.display().to_string()))
+            .collect::<std::result::Result<Vec<_>, _>>()?,
+    };
+    let keypoints_ms = start.elapsed().as_secs_f64() * 1e3;
     let start = Instant::now();
     let ens = Ensemble {
         t_diff: a.t_diff,
@@ -227,6 +259,9 @@ pub fn run_locate(a: LocateArgs) -> Result<()> {
     if a.json {
         println!("{}", serde_json::to_string_pretty(&answer)?);
         return Ok(());
+    }
+    if !a.image.is_empty() {
+        println!("keypoints and objects from the photo: {keypoints_ms:.0} ms");
     }
     println!(
         "{} objects; method {}; geometry {}{}; {:.1} ms",

@@ -1,0 +1,117 @@
+//! `airloc extract`: SuperPoint keypoints of a folder of photos, in the release's layout.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use airloc_data::photo::{photos_in, write_points_file};
+use airloc_infer::extract::Extractor;
+use airloc_model::device_from_name;
+use airloc_model::superpoint::{DescriptorPath, ExtractOptions};
+use anyhow::{Context, Result};
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+
+/// SuperPoint settings shared by `extract` and `locate --image`.
+#[derive(Args, Clone)]
+pub struct SuperPointArgs {
+    /// Keypoint probability threshold.
+    #[arg(long, default_value_t = 0.15)]
+    pub threshold: f64,
+    /// The shorter side is resized to this...
+    #[arg(long, default_value_t = 480)]
+    pub min_size: usize,
+    /// ...unless the longer side would pass this.
+    #[arg(long, default_value_t = 640)]
+    pub max_size: usize,
+    /// Non-maximum suppression radius (pixels of the resized image).
+    #[arg(long, default_value_t = 4)]
+    pub nms_radius: usize,
+    /// Border removed (pixels of the resized image).
+    #[arg(long, default_value_t = 4)]
+    pub border: usize,
+    /// Upsample the whole descriptor map (the release's way; slower, same result).
+    #[arg(long)]
+    pub dense: bool,
+}
+
+impl SuperPointArgs {
+    pub fn extractor(&self, weights: &std::path::Path, device: &str) -> Result<Extractor> {
+        let options = ExtractOptions::new()
+            .with_threshold(self.threshold)
+            .with_min_size(self.min_size)
+            .with_max_size(self.max_size)
+            .with_nms_radius(self.nms_radius)
+            .with_border(self.border);
+        let mut x = Extractor::load(weights, options, device_from_name(device)?)
+            .with_context(|| format!("loading SuperPoint weights {}", weights.display()))?;
+        if self.dense {
+            x.path = DescriptorPath::Dense;
+        }
+        Ok(x)
+    }
+}
+
+#[derive(Args)]
+pub struct ExtractArgs {
+    /// Folder of photos: the release's `raw_data` (`<id>_rgb.png`), or any PNG / JPEG files.
+    #[arg(long)]
+    pub images: PathBuf,
+    /// SuperPoint weights (the release's `points_model.pth`).
+    #[arg(long)]
+    pub weights: PathBuf,
+    /// Where `<id>.pkl` files go (default: `points/` beside the images folder).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Recompute files that already exist (default: keep them).
+    #[arg(long)]
+    pub overwrite: bool,
+    #[command(flatten)]
+    pub superpoint: SuperPointArgs,
+    /// flex (default), ndarray or wgpu.
+    #[arg(long, default_value = "flex")]
+    pub device: String,
+}
+
+pub fn run(a: ExtractArgs) -> Result<()> {
+    let photos = photos_in(&a.images)?;
+    let out = match &a.out {
+        Some(o) => o.clone(),
+        None => a
+            .images
+            .canonicalize()
+            .with_context(|| format!("{}", a.images.display()))?
+            .parent()
+            .map(|p| p.join("points"))
+            .unwrap_or_else(|| PathBuf::from("points")),
+    };
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    let x = a.superpoint.extractor(&a.weights, &a.device)?;
+    let bar = ProgressBar::new(photos.len() as u64).with_style(
+        ProgressStyle::with_template("{bar:40} {pos}/{len} images, {per_sec}, ETA {eta} {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let start = Instant::now();
+    let (mut done, mut kept, mut points) = (0usize, 0usize, 0usize);
+    for (id, photo) in &photos {
+        let target = out.join(format!("{id}.pkl"));
+        if target.exists() && !a.overwrite {
+            kept += 1;
+            bar.inc(1);
+            continue;
+        }
+        let k = x.keypoints(photo)?;
+        write_points_file(&target, &k.points, &k.descs)?;
+        points += k.points.len();
+        done += 1;
+        bar.set_message(format!("{} keypoints in {id}", k.points.len()));
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let secs = start.elapsed().as_secs_f64();
+    println!(
+        "{done} images extracted ({points} keypoints, {:.2} s per image), {kept} already there: {}",
+        if done > 0 { secs / done as f64 } else { 0.0 },
+        out.display()
+    );
+    Ok(())
+}
