@@ -145,6 +145,17 @@ impl SceneDatabase {
         device: &Device,
     ) -> Self {
         let index = ObjectIndex::new(rooms.objects.clone(), &rooms.offsets, device);
+        Self::with_index(dataset, scene, rooms, skipped, index, device)
+    }
+
+    fn with_index(
+        dataset: String,
+        scene: String,
+        rooms: PlaceSet,
+        skipped: Vec<(String, usize)>,
+        index: ObjectIndex,
+        device: &Device,
+    ) -> Self {
         let gcn_index = rooms
             .gcn
             .clone()
@@ -272,7 +283,7 @@ impl RoomDatabase {
 
     /// Read a database written by [`RoomDatabase::save`].
     pub fn load(path: &Path, device: &Device) -> Result<Self> {
-        let state = StateDict::load(path)?;
+        let mut state = StateDict::load(path)?;
         let json = state.metadata.get(DATABASE_KEY).ok_or_else(|| {
             InferError::database(
                 path,
@@ -294,14 +305,15 @@ impl RoomDatabase {
         for s in header.scenes {
             let objects: usize = s.rooms.iter().map(|r| r.objects).sum();
             let n = s.rooms.len();
-            let tensor = |name: &str, rows: usize| -> Result<Tensor<2>> {
+            // Each tensor's data moves out of the file's dict: nothing database-sized is copied.
+            let mut take = |name: &str, rows: usize| -> Result<(Vec<f32>, [usize; 2])> {
                 let key = format!("{}/{name}", s.scene);
                 let e = state
                     .tensors
-                    .get(&key)
+                    .remove(&key)
                     .ok_or_else(|| InferError::database(path, format!("missing tensor `{key}`")))?;
                 match e.shape[..] {
-                    [r, d] if r == rows => Ok(tensor_from(e.data.clone(), [r, d], device)),
+                    [r, d] if r == rows => Ok((e.data, [r, d])),
                     _ => Err(InferError::database(
                         path,
                         format!(
@@ -311,26 +323,35 @@ impl RoomDatabase {
                     )),
                 }
             };
+            let mut tensor = |name: &str, rows: usize| -> Result<Tensor<2>> {
+                let (data, shape) = take(name, rows)?;
+                Ok(tensor_from(data, shape, device))
+            };
             let features = to_vec(tensor("features", objects)?);
             let mut offsets = vec![0];
             for r in &s.rooms {
                 offsets.push(offsets[offsets.len() - 1] + r.objects);
             }
+            let geometry = header.geometry.then(|| tensor("geometry", n)).transpose()?;
+            let image_vlad = header
+                .image_vlad
+                .then(|| tensor("image_vlad", n))
+                .transpose()?;
+            let gcn = header.gcn.then(|| tensor("gcn", objects)).transpose()?;
+            let (object_rows, shape) = take("objects", objects)?;
+            let index = ObjectIndex::from_rows(&object_rows, shape[1], &offsets, device);
             let rooms = PlaceSet {
                 keys: s.rooms.iter().map(|r| r.key.clone()).collect(),
                 images: s.rooms.iter().map(|r| r.images.clone()).collect(),
                 offsets,
-                objects: tensor("objects", objects)?,
+                objects: tensor_from(object_rows, shape, device),
                 features,
-                geometry: header.geometry.then(|| tensor("geometry", n)).transpose()?,
-                image_vlad: header
-                    .image_vlad
-                    .then(|| tensor("image_vlad", n))
-                    .transpose()?,
-                gcn: header.gcn.then(|| tensor("gcn", objects)).transpose()?,
+                geometry,
+                image_vlad,
+                gcn,
             };
-            scenes.push(SceneDatabase::indexed(
-                s.dataset, s.scene, rooms, s.skipped, device,
+            scenes.push(SceneDatabase::with_index(
+                s.dataset, s.scene, rooms, s.skipped, index, device,
             ));
         }
         Ok(RoomDatabase {

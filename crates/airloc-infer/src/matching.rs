@@ -35,7 +35,10 @@ impl Scores {
 /// Built once per database.
 #[derive(Debug, Clone)]
 pub struct ObjectIndex {
-    padded: Tensor<2>,
+    /// `[R*Z, D]` unit rows on the device; on CPU devices only [`ObjectIndex::host`] is kept
+    /// and the device matrix is made when a batch needs the general product.
+    padded: Option<Tensor<2>>,
+    dim: usize,
     /// `[R*Z, 1]`: 0 for a real object, [`PAD`] for padding.
     bias: Tensor<2>,
     rooms: usize,
@@ -78,6 +81,10 @@ impl ObjectIndex {
                 bias[r * zmax + z] = 0.0;
             }
         }
+        let [_, dim] = objects.dims();
+        if is_host(device) {
+            return Self::from_rows(&to_vec(objects), dim, offsets, device);
+        }
         let unit = l2_normalize(objects, 1);
         let padded = if rooms == 0 {
             unit
@@ -87,14 +94,52 @@ impl ObjectIndex {
                 Tensor::<1, Int>::from_data(TensorData::new(index, [rooms * zmax]), device),
             )
         };
-        let host = is_host(device).then(|| std::sync::Arc::new(to_vec(padded.clone())));
         ObjectIndex {
-            padded,
+            padded: Some(padded),
+            dim,
             bias: tensor_from(bias, [rooms * zmax, 1], device),
             rooms,
             zmax,
             counts: (0..rooms).map(|r| offsets[r + 1] - offsets[r]).collect(),
-            host,
+            host: None,
+        }
+    }
+
+    /// From row-major object rows `[O, dim]`. On CPU devices the padded unit rows are laid out
+    /// on the host only (as [`l2_normalize`] computes them); elsewhere as [`ObjectIndex::new`].
+    pub fn from_rows(rows: &[f32], dim: usize, offsets: &[usize], device: &Device) -> ObjectIndex {
+        if !is_host(device) {
+            let n = rows.len() / dim.max(1);
+            return Self::new(
+                tensor_from(rows.to_vec(), [n, dim], device),
+                offsets,
+                device,
+            );
+        }
+        let rooms = offsets.len().saturating_sub(1);
+        let counts: Vec<usize> = (0..rooms).map(|r| offsets[r + 1] - offsets[r]).collect();
+        let zmax = counts.iter().copied().max().unwrap_or(1).max(1);
+        let mut padded = vec![0.0f32; rooms * zmax * dim];
+        let mut bias = vec![PAD; rooms * zmax];
+        for r in 0..rooms {
+            for (z, o) in (offsets[r]..offsets[r + 1]).enumerate() {
+                let src = &rows[o * dim..(o + 1) * dim];
+                let norm = src.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
+                let at = (r * zmax + z) * dim;
+                for (d, v) in padded[at..at + dim].iter_mut().zip(src) {
+                    *d = v / norm;
+                }
+                bias[r * zmax + z] = 0.0;
+            }
+        }
+        ObjectIndex {
+            padded: None,
+            dim,
+            bias: tensor_from(bias, [rooms * zmax, 1], device),
+            rooms,
+            zmax,
+            counts,
+            host: Some(std::sync::Arc::new(padded)),
         }
     }
 
@@ -141,6 +186,11 @@ pub fn appearance_scores(
         };
     }
     let mut data = vec![0.0f32; r * nq];
+    let padded = match (&index.padded, &index.host) {
+        (Some(p), _) => p.clone(),
+        (None, Some(h)) => tensor_from(h.to_vec(), [r * z, index.dim], device),
+        (None, None) => Tensor::zeros([r * z, index.dim], device),
+    };
     let per_chunk = (SIMILARITY_BUDGET / (r * z).max(1)).max(1);
     let mut q0 = 0;
     while q0 < nq && r > 0 {
@@ -152,7 +202,7 @@ pub fn appearance_scores(
         let (o0, o1) = (offsets[q0], offsets[q1]);
         let no = o1 - o0;
         let q = unit.clone().slice([o0..o1]).transpose(); // [D, O_q]: small
-        let sims = index.padded.clone().matmul(q) + index.bias.clone(); // [R*Z, O_q]
+        let sims = padded.clone().matmul(q) + index.bias.clone(); // [R*Z, O_q]
         let best = sims.reshape([r, z, no]).max_dim(1).reshape([r, no]); // [R, O_q]
         let mut inc = vec![0.0f32; no * (q1 - q0)];
         for (qi, qq) in (q0..q1).enumerate() {

@@ -133,31 +133,72 @@ impl StateDict {
         Ok(dict)
     }
 
+    /// Tensors are read one at a time from the file (the crate's reader wants the whole file in
+    /// memory: a 74 MB database would be held twice while it loads).
     fn read_safetensors(path: &Path) -> Result<Self> {
-        let bytes = fs::read(path).map_err(|e| ModelError::io(path, e))?;
+        use std::io::{Read, Seek, SeekFrom};
         let bad = |message: String| ModelError::Format {
             path: path.to_path_buf(),
             message,
         };
-        let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
-            .map_err(|e| bad(format!("cannot read as safetensors: {e}")))?;
-        let st = safetensors::SafeTensors::deserialize(&bytes)
-            .map_err(|e| bad(format!("cannot read as safetensors: {e}")))?;
+        let mut file = fs::File::open(path).map_err(|e| ModelError::io(path, e))?;
+        let size = file.metadata().map_err(|e| ModelError::io(path, e))?.len();
+        let mut len = [0u8; 8];
+        file.read_exact(&mut len)
+            .map_err(|e| ModelError::io(path, e))?;
+        let n = u64::from_le_bytes(len);
+        if n > 100_000_000 || 8 + n > size {
+            return Err(bad(format!(
+                "cannot read as safetensors: header length {n} in a {size}-byte file"
+            )));
+        }
+        let mut header = vec![0u8; n as usize];
+        file.read_exact(&mut header)
+            .map_err(|e| ModelError::io(path, e))?;
+        let meta: safetensors::tensor::Metadata = serde_json::from_slice(&header)
+            .map_err(|e| bad(format!("cannot read as safetensors: header: {e}")))?;
+        let data_start = 8 + n;
         let mut dict = Self::new(path);
         if let Some(m) = meta.metadata() {
             dict.metadata = m.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
         }
-        for (name, view) in st.tensors() {
-            let data = decode_le(view.dtype(), view.data()).ok_or_else(|| {
-                bad(format!(
+        let mut chunk = vec![0u8; 1 << 20];
+        for (name, info) in meta.tensors() {
+            let (b, e) = info.data_offsets;
+            let numel: usize = info.shape.iter().product();
+            let width = info.dtype.bitsize() / 8;
+            if e < b || data_start + e as u64 > size || e - b != numel * width {
+                return Err(bad(format!(
+                    "tensor `{name}`: offsets {b}..{e} do not hold {numel} values of {:?} in a {size}-byte file",
+                    info.dtype
+                )));
+            }
+            file.seek(SeekFrom::Start(data_start + b as u64))
+                .map_err(|e| ModelError::io(path, e))?;
+            let mut data = Vec::with_capacity(numel);
+            let mut left = e - b;
+            while left > 0 {
+                let take = left.min(chunk.len() / width * width);
+                file.read_exact(&mut chunk[..take])
+                    .map_err(|e| ModelError::io(path, e))?;
+                data.extend(decode_le(info.dtype, &chunk[..take]).ok_or_else(|| {
+                    bad(format!(
+                        "tensor `{name}` has dtype {:?}; expected f32",
+                        info.dtype
+                    ))
+                })?);
+                left -= take;
+            }
+            if numel == 0 && decode_le(info.dtype, &[]).is_none() {
+                return Err(bad(format!(
                     "tensor `{name}` has dtype {:?}; expected f32",
-                    view.dtype()
-                ))
-            })?;
+                    info.dtype
+                )));
+            }
             dict.tensors.insert(
                 name,
                 Entry {
-                    shape: view.shape().to_vec(),
+                    shape: info.shape.clone(),
                     data,
                 },
             );

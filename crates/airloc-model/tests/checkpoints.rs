@@ -107,6 +107,30 @@ fn bad_files_give_errors_that_name_them() {
         assert!(err.to_string().contains(&format!("cut{cut}.pth")), "{err}");
     }
 
+    // A truncated safetensors file (tensors are read one at a time from the file).
+    let good = dir.path().join("good.safetensors");
+    StateDict::load(fixture("netvlad.pth"))
+        .unwrap()
+        .save_safetensors(&good)
+        .unwrap();
+    let st = fs::read(&good).unwrap();
+    assert_eq!(
+        StateDict::load(&good).unwrap().tensors.len(),
+        StateDict::load(fixture("netvlad.pth"))
+            .unwrap()
+            .tensors
+            .len()
+    );
+    for cut in [12, 200, st.len() / 2, st.len() - 4] {
+        let truncated = dir.path().join(format!("cut{cut}.safetensors"));
+        fs::write(&truncated, &st[..cut]).unwrap();
+        let err = StateDict::load(&truncated).unwrap_err();
+        assert!(
+            err.to_string().contains(&format!("cut{cut}.safetensors")),
+            "{err}"
+        );
+    }
+
     // A checkpoint of another module: the key that is missing is named.
     let err = NetVlad::load(fixture("gcn_small.pth"), &NetVladConfig::new(), &d).unwrap_err();
     match err {
