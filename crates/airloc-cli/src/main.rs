@@ -54,8 +54,9 @@ enum Command {
     Extract(extract::ExtractArgs),
     /// Evaluate methods on a dataset: the paper's Tables I, II, III, V and VI.
     Eval(reloc::EvalArgs),
-    /// Train the geometry module with the room-matching loss.
-    Train(train::TrainArgs),
+    /// Train the geometry module with the room-matching loss (`airloc train objects`: an object
+    /// encoder with the object-matching loss).
+    Train(train::TrainCommand),
     /// Initialise NetVLAD without the release's weights.
     #[command(subcommand)]
     Netvlad(train::NetvladCommand),
@@ -102,7 +103,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Locate(args) => reloc::run_locate(args)?,
         Command::Extract(args) => extract::run(args)?,
         Command::Eval(args) => reloc::run_eval(args)?,
-        Command::Train(args) => train::run_train(args)?,
+        Command::Train(args) => train::run(args)?,
         Command::Netvlad(cmd) => train::run_netvlad(cmd)?,
         Command::Quickstart(args) => quickstart::run(args)?,
         Command::Bench(args) => bench::run(args)?,

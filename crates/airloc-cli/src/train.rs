@@ -6,12 +6,67 @@ use std::time::Instant;
 use airloc_model::device_from_name;
 use airloc_train::config::TrainConfig;
 use airloc_train::kmeans::{KMeans, init_netvlad};
+use airloc_train::objects::{
+    ObjectEncoder, ObjectEpochMetrics, ObjectProgress, ObjectTrainConfig, train_objects,
+};
 use airloc_train::training::{EpochMetrics, Progress, train};
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
 use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
 
 use crate::dataset::load_scene;
+
+/// `airloc train [flags]` trains the geometry module; `airloc train objects` an object encoder.
+#[derive(Args)]
+#[command(args_conflicts_with_subcommands = true)]
+pub struct TrainCommand {
+    #[command(subcommand)]
+    pub objects: Option<TrainSub>,
+    #[command(flatten)]
+    pub geometry: TrainArgs,
+}
+
+#[derive(Subcommand)]
+pub enum TrainSub {
+    /// Train an object encoder (the GCN baseline, or NetVLAD from its k-means start) with the
+    /// object-matching loss on pairs of images of one room.
+    Objects(ObjectArgs),
+}
+
+#[derive(Args)]
+pub struct ObjectArgs {
+    /// A TOML configuration (configs/train_objects.toml).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// gcn or netvlad.
+    #[arg(long)]
+    pub encoder: Option<String>,
+    #[arg(long)]
+    pub data: Option<PathBuf>,
+    #[arg(long, value_delimiter = ',')]
+    pub scenes: Vec<String>,
+    #[arg(long, value_delimiter = ',')]
+    pub val_scenes: Vec<String>,
+    /// NetVLAD to fine-tune (`--encoder netvlad`).
+    #[arg(long)]
+    pub netvlad: Option<PathBuf>,
+    #[arg(long)]
+    pub epochs: Option<usize>,
+    #[arg(long)]
+    pub lr: Option<f64>,
+    /// Image pairs per batch.
+    #[arg(long)]
+    pub batch: Option<usize>,
+    #[arg(long)]
+    pub seed: Option<u64>,
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Continue from a checkpoint written by a run of the same encoder and configuration.
+    #[arg(long)]
+    pub resume: Option<PathBuf>,
+    #[arg(long)]
+    pub device: Option<String>,
+}
 
 #[derive(Args)]
 pub struct TrainArgs {
@@ -135,6 +190,115 @@ impl Progress for Bars {
             m.seconds
         ));
     }
+}
+
+impl ObjectProgress for Bars {
+    fn start(&self, first: usize, epochs: usize, batches: usize) {
+        Progress::start(self, first, epochs, batches);
+    }
+    fn batch(&self, epoch: usize, batch: usize, loss: f32) {
+        Progress::batch(self, epoch, batch, loss);
+    }
+    fn epoch(&self, m: &ObjectEpochMetrics) {
+        self.epochs.inc(1);
+        self.batches.set_position(0);
+        let reid = m
+            .val_reid_accuracy
+            .map(|x| format!("{:.1}%", 100.0 * x))
+            .unwrap_or("-".into());
+        let val = m.val_loss.map(|v| format!("{v:.4}")).unwrap_or("-".into());
+        self.epochs.set_message(format!(
+            "train {:.4} val {val} | re-id {reid}",
+            m.train_loss
+        ));
+        self.epochs.println(format!(
+            "epoch {:>3}: train loss {:.4}, val loss {val}, val re-identification {reid}, {} pairs left out (no common instance), {:.1} pairs/s, {:.1} s",
+            m.epoch, m.train_loss, m.pairs_skipped, m.pairs_per_second, m.seconds
+        ));
+    }
+}
+
+pub fn run(cmd: TrainCommand) -> Result<()> {
+    match cmd.objects {
+        Some(TrainSub::Objects(a)) => run_objects(a),
+        None => run_train(cmd.geometry),
+    }
+}
+
+pub fn run_objects(a: ObjectArgs) -> Result<()> {
+    let mut cfg = match &a.config {
+        Some(p) => ObjectTrainConfig::from_toml_file(p)?,
+        None => ObjectTrainConfig::default(),
+    };
+    if let Some(e) = &a.encoder {
+        cfg.encoder = ObjectEncoder::parse(e)?;
+    }
+    if let Some(v) = a.data {
+        cfg.data = v;
+    }
+    if !a.scenes.is_empty() {
+        cfg.scenes = a.scenes;
+    }
+    if !a.val_scenes.is_empty() {
+        cfg.val_scenes = a.val_scenes;
+    }
+    if let Some(v) = a.netvlad {
+        cfg.netvlad = Some(v);
+    }
+    if let Some(v) = a.epochs {
+        cfg.epochs = v;
+    }
+    if let Some(v) = a.lr {
+        cfg.adam.lr = v;
+    }
+    if let Some(v) = a.batch {
+        cfg.batch = v;
+    }
+    if let Some(v) = a.seed {
+        cfg.seed = v;
+    }
+    if let Some(v) = a.out {
+        cfg.out = v;
+    }
+    if let Some(v) = a.device {
+        cfg.device = v;
+    }
+    cfg.check()?;
+    let load = |names: &[String]| -> Result<Vec<_>> {
+        names.iter().map(|s| load_scene(&cfg.data, s)).collect()
+    };
+    let train_scenes = load(&cfg.scenes)?;
+    let val_scenes = load(&cfg.val_scenes)?;
+    let bars = Bars::new(cfg.epochs);
+    let start = Instant::now();
+    let done = train_objects(&cfg, &train_scenes, &val_scenes, a.resume.as_deref(), &bars)
+        .context("training the object encoder")?;
+    bars.finish();
+    if let Some(r) = done.initial_reid {
+        println!(
+            "before training: validation re-identification {:.2}%",
+            100.0 * r
+        );
+    }
+    let best = done
+        .history
+        .iter()
+        .find(|m| m.epoch == done.best_epoch)
+        .and_then(|m| m.val_reid_accuracy)
+        .map(|x| format!(" (validation re-identification {:.2}%)", 100.0 * x))
+        .unwrap_or_default();
+    println!(
+        "trained the {} encoder {} epochs on {} images in {:.1} s; best epoch {}{best}: {} (export {}); log {}",
+        cfg.encoder.name(),
+        done.history.len(),
+        done.images,
+        start.elapsed().as_secs_f64(),
+        done.best_epoch,
+        done.best.display(),
+        done.exported.display(),
+        cfg.out.join("log.csv").display()
+    );
+    Ok(())
 }
 
 pub fn run_train(a: TrainArgs) -> Result<()> {

@@ -75,8 +75,12 @@ pub struct Gcn {
 fn bn_to_state(s: &mut StateDict, prefix: &str, bn: &BatchNorm) {
     s.insert(format!("{prefix}.weight"), bn.gamma.val());
     s.insert(format!("{prefix}.bias"), bn.beta.val());
-    s.insert(format!("{prefix}.running_mean"), bn.running_mean.value());
-    s.insert(format!("{prefix}.running_var"), bn.running_var.value());
+    // value_sync: `value()` may lag one update behind.
+    s.insert(
+        format!("{prefix}.running_mean"),
+        bn.running_mean.value_sync(),
+    );
+    s.insert(format!("{prefix}.running_var"), bn.running_var.value_sync());
     // torch keeps a 0-d counter; strict loading wants the key, its value is not used in eval.
     s.tensors.insert(
         format!("{prefix}.num_batches_tracked"),
@@ -216,14 +220,50 @@ impl GcnConfig {
     }
 }
 
-/// BatchNorm over the channel axis of `[B, N, C]` points.
-fn bn_points(bn: &BatchNorm, x: Tensor<3>) -> Tensor<3> {
+/// BatchNorm over the channel axis of `[B, N, C]` points. In training (an autodiff device, the
+/// layer trainable) each object is normalised by its own keypoints' statistics, as the release
+/// runs one object at a time; `mask` `[B, N, 1]` marks the real keypoints and the running
+/// statistics take the objects' updates in order (momentum 0.1 each, unbiased variance).
+fn bn_points(bn: &BatchNorm, x: Tensor<3>, mask: &Tensor<3>) -> Tensor<3> {
     let [b, n, c] = x.dims();
-    bn.forward(x.reshape([b * n, c])).reshape([b, n, c])
+    if !(x.device().is_autodiff() && bn.training.is_enabled()) {
+        return bn.forward(x.reshape([b * n, c])).reshape([b, n, c]);
+    }
+    let device = x.device();
+    let count = mask.clone().sum_dim(1); // [B, 1, 1]
+    let mean = (x.clone() * mask.clone()).sum_dim(1) / count.clone(); // [B, 1, C]
+    let centred = (x - mean.clone()) * mask.clone();
+    let var = centred.clone().square().sum_dim(1) / count.clone(); // biased, [B, 1, C]
+    let gamma = bn.gamma.val().reshape([1, 1, c]);
+    let beta = bn.beta.val().reshape([1, 1, c]);
+    let y = centred / (var.clone() + bn.epsilon).sqrt() * gamma + beta;
+    // Running statistics after B sequential updates: (1-m)^B r + sum_k m (1-m)^(B-1-k) v_k.
+    let m = bn.momentum;
+    let weights: Vec<f32> = (0..b)
+        .map(|k| (m * (1.0 - m).powi((b - 1 - k) as i32)) as f32)
+        .collect();
+    let w = crate::nn::tensor_from(weights, [b, 1, 1], &device);
+    let keep = (1.0 - m).powi(b as i32);
+    let unbiased = var.detach() * count.clone().detach() / (count.detach() - 1.0).clamp_min(1.0);
+    let mean_update = (mean.detach() * w.clone()).sum_dim(0).reshape([c]);
+    let var_update = (unbiased * w).sum_dim(0).reshape([c]);
+    let rm = bn.running_mean.value_sync().to_device(&device);
+    let rv = bn.running_var.value_sync().to_device(&device);
+    bn.running_mean
+        .update((rm.mul_scalar(keep) + mean_update).detach());
+    bn.running_var
+        .update((rv.mul_scalar(keep) + var_update).detach());
+    y * mask.clone()
 }
 
 impl GcnBlock {
-    fn forward(&self, x: Tensor<3>, key_bias: Tensor<3>, alpha: f64) -> Tensor<3> {
+    fn forward(
+        &self,
+        x: Tensor<3>,
+        key_bias: Tensor<3>,
+        mask: &Tensor<3>,
+        alpha: f64,
+    ) -> Tensor<3> {
         let messages = self
             .heads
             .iter()
@@ -237,8 +277,8 @@ impl GcnBlock {
             .collect();
         let m = relu(self.merge.forward(Tensor::cat(messages, 2)));
         let x = Tensor::cat(vec![x, m], 2);
-        let x = relu(bn_points(&self.bn1, self.mlp1.forward(x)));
-        relu(bn_points(&self.bn2, self.mlp2.forward(x)))
+        let x = relu(bn_points(&self.bn1, self.mlp1.forward(x), mask));
+        relu(bn_points(&self.bn2, self.mlp2.forward(x), mask))
     }
 
     fn to_state(&self, s: &mut StateDict, prefix: &str) {
@@ -269,21 +309,23 @@ impl Gcn {
     /// Object descriptors of a padded batch: positions `[B, N, 2]`, descriptors `[B, N, 256]`,
     /// `mask` `[B, N]` (1 for a real keypoint). Returns `[B, nout]`, unit rows.
     pub fn forward(&self, points: Tensor<3>, descs: Tensor<3>, mask: Tensor<2>) -> Tensor<2> {
-        let [b, n, _] = points.dims();
-        let mut p = points.reshape([b * n, 2]);
+        let [b, _, _] = points.dims();
+        let point_mask = mask.clone().unsqueeze_dim::<3>(2); // [B, N, 1]
+        let mut p = points;
         for (i, layer) in self.points_linear.iter().enumerate() {
             p = layer.forward(p);
             if let Some(bn) = self.points_bn.get(i) {
-                p = relu(bn.forward(p));
+                p = relu(bn_points(bn, p, &point_mask));
             }
         }
-        let p = l2_normalize(p, 1);
-        let [_, pw] = p.dims();
-        let x = Tensor::cat(vec![descs, p.reshape([b, n, pw])], 2);
+        let p = l2_normalize(p, 2);
+        let x = Tensor::cat(vec![descs, p], 2);
         // Padded keypoints are never attended to: a large negative bias on their columns.
         let key_bias = (mask.clone() - 1.0).mul_scalar(1e9).unsqueeze_dim::<3>(1);
-        let x = self.atten1.forward(x, key_bias.clone(), self.alpha);
-        let x = self.atten2.forward(x, key_bias, self.alpha);
+        let x = self
+            .atten1
+            .forward(x, key_bias.clone(), &point_mask, self.alpha);
+        let x = self.atten2.forward(x, key_bias, &point_mask, self.alpha);
         let x = relu(self.tran1.forward(x));
         let d = relu(
             self.feature_encoder2

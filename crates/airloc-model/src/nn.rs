@@ -7,9 +7,11 @@ use burn::tensor::{Device, Tensor, TensorData};
 use crate::Result;
 use crate::state::StateDict;
 
-/// `torch.nn.functional.normalize(x, p=2, dim)`: `x / max(|x|, 1e-12)`.
+/// `torch.nn.functional.normalize(x, p=2, dim)`: `x / max(|x|, 1e-12)`, written
+/// `sqrt(max(|x|², 1e-24))` so that a zero row (an empty NetVLAD cluster) has a zero gradient, as
+/// in torch, instead of `0 · ∞`.
 pub fn l2_normalize<const D: usize>(x: Tensor<D>, dim: usize) -> Tensor<D> {
-    let norm = x.clone().square().sum_dim(dim).sqrt().clamp_min(1e-12);
+    let norm = x.clone().square().sum_dim(dim).clamp_min(1e-24).sqrt();
     x.div(norm)
 }
 

@@ -12,6 +12,7 @@ pub mod config;
 pub mod data;
 pub mod error;
 pub mod kmeans;
+pub mod objects;
 pub mod training;
 
 pub use error::{Result, TrainError};

@@ -1,0 +1,84 @@
+//! The GCN in training mode: a padded batch normalises each object by its own keypoints (as the
+//! release, which runs one object at a time), and its running statistics equal those of the
+//! objects run one by one in the same order.
+
+use airloc_model::nn::{tensor_from, to_vec};
+use airloc_model::{Device, GcnConfig};
+use burn::tensor::Tensor;
+
+fn objects() -> Vec<(Vec<f32>, Vec<f32>)> {
+    let mut seed = 5u64;
+    let mut next = move || {
+        seed = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (seed >> 40) as f32 / (1u64 << 24) as f32
+    };
+    [6usize, 11, 4]
+        .iter()
+        .map(|&n| {
+            let p = (0..n * 2).map(|_| next() * 300.0).collect();
+            let d = (0..n * 32).map(|_| next() - 0.5).collect();
+            (p, d)
+        })
+        .collect()
+}
+
+#[test]
+fn batched_training_forward_equals_objects_one_at_a_time() {
+    let d = Device::flex().autodiff();
+    let cfg = GcnConfig::new()
+        .with_descriptor_dim(32)
+        .with_hidden_dim(24)
+        .with_nheads(2)
+        .with_nout(40);
+    let state = cfg.init(&d).unwrap().to_state();
+    let one = cfg.init_from_state(&state, &d).unwrap();
+    let batched = cfg.init_from_state(&state, &d).unwrap();
+    let objs = objects();
+    let mut singles = Vec::new();
+    for (p, x) in &objs {
+        let n = p.len() / 2;
+        singles.extend(to_vec(one.forward(
+            tensor_from(p.clone(), [1, n, 2], &d),
+            tensor_from(x.clone(), [1, n, 32], &d),
+            Tensor::ones([1, n], &d),
+        )));
+    }
+    let n = objs.iter().map(|o| o.0.len() / 2).max().unwrap();
+    let (mut pts, mut ds, mut mask) = (
+        vec![0.0; 3 * n * 2],
+        vec![0.0; 3 * n * 32],
+        vec![0.0; 3 * n],
+    );
+    for (k, (p, x)) in objs.iter().enumerate() {
+        pts[k * n * 2..k * n * 2 + p.len()].copy_from_slice(p);
+        ds[k * n * 32..k * n * 32 + x.len()].copy_from_slice(x);
+        mask[k * n..k * n + p.len() / 2].fill(1.0);
+    }
+    let out = to_vec(batched.forward(
+        tensor_from(pts, [3, n, 2], &d),
+        tensor_from(ds, [3, n, 32], &d),
+        tensor_from(mask, [3, n], &d),
+    ));
+    let worst = airloc_model::parity::max_abs_diff(&out, &singles);
+    assert!(worst < 1e-5, "batched vs one at a time: {worst}");
+    // Running statistics: the same sequence of updates.
+    let (a, b) = (one.to_state(), batched.to_state());
+    let mut compared = 0;
+    for (k, e) in &a.tensors {
+        if k.contains("running_") {
+            // Relative: positions in pixels give variances in the thousands.
+            let scale = e.data.iter().fold(1.0f32, |m, v| m.max(v.abs()));
+            let diff = airloc_model::parity::max_abs_diff(&e.data, &b.tensors[k].data) / scale;
+            assert!(diff < 1e-6, "{k}: relative {diff}");
+            compared += 1;
+        }
+    }
+    assert_eq!(compared, 2 * 6, "running mean and var of the 6 BatchNorms");
+    // And they moved from their initial values: training mode ran.
+    assert_ne!(
+        a.tensors["gcn.atten1.bn1.running_mean"].data,
+        state.tensors["gcn.atten1.bn1.running_mean"].data
+    );
+}

@@ -1,0 +1,226 @@
+//! Object-encoder training on a tiny generated world: NetVLAD fine-tuning lowers the held-out
+//! object-matching loss from its k-means start, the GCN trains and resumes exactly, bad
+//! input is refused with a message.
+
+use std::path::Path;
+
+use airloc_data::scene::SceneData;
+use airloc_data::synth::{self, WorldConfig};
+use airloc_train::kmeans::{KMeans, init_netvlad};
+use airloc_train::objects::{GcnWidths, ObjectEncoder, ObjectTrainConfig, PairSet, train_objects};
+use airloc_train::training::Silent;
+
+fn world(dir: &Path) -> (Vec<SceneData>, Vec<SceneData>) {
+    let w = synth::generate(dir, &WorldConfig::tiny(5), &|_, _| {}).unwrap();
+    let cache = synth::cache_dir(dir);
+    let load = |names: &[String]| -> Vec<SceneData> {
+        names
+            .iter()
+            .map(|s| SceneData::load_cache(&airloc_data::scene::cache_path(&cache, s)).unwrap())
+            .collect()
+    };
+    (load(&w.train_scenes), load(&w.test_scenes))
+}
+
+fn config(
+    out: &Path,
+    train: &[SceneData],
+    val: &[SceneData],
+    encoder: ObjectEncoder,
+    epochs: usize,
+) -> ObjectTrainConfig {
+    ObjectTrainConfig {
+        scenes: train.iter().map(|s| s.scene.clone()).collect(),
+        val_scenes: val.iter().map(|s| s.scene.clone()).collect(),
+        encoder,
+        epochs,
+        batch: 4,
+        out: out.to_path_buf(),
+        keep_last: 0,
+        adam: airloc_train::adam::AdamSettings {
+            lr: 1e-3,
+            ..Default::default()
+        },
+        gcn: GcnWidths {
+            points_encoder_dims: vec![2, 4, 8, 16],
+            hidden_dim: 16,
+            nheads: 2,
+            nout: 32,
+        },
+        ..ObjectTrainConfig::default()
+    }
+}
+
+fn weights(path: &Path) -> Vec<(String, Vec<f32>)> {
+    let s = airloc_model::state::StateDict::load(path).unwrap();
+    s.tensors.into_iter().map(|(k, e)| (k, e.data)).collect()
+}
+
+#[test]
+fn netvlad_fine_tuning_lowers_the_held_out_loss_from_kmeans() {
+    let dir = tempfile::tempdir().unwrap();
+    let (tr, val) = world(&dir.path().join("world"));
+    let start = dir.path().join("kmeans.bpk");
+    let (kmeans, kc) = init_netvlad(
+        &tr,
+        10,
+        KMeans {
+            clusters: 8,
+            samples: 4000,
+            seed: 1,
+            ..KMeans::default()
+        },
+        &airloc_model::Device::flex(),
+    )
+    .unwrap();
+    kmeans.save(&kc, &start).unwrap();
+    let mut cfg = config(&dir.path().join("nv"), &tr, &val, ObjectEncoder::Netvlad, 3);
+    cfg.netvlad = Some(start);
+    let done = train_objects(&cfg, &tr, &val, None, &Silent).unwrap();
+    let before = done.initial_reid.unwrap();
+    let losses: Vec<f64> = done.history.iter().map(|m| m.val_loss.unwrap()).collect();
+    let reid: Vec<f64> = done
+        .history
+        .iter()
+        .map(|m| m.val_reid_accuracy.unwrap())
+        .collect();
+    eprintln!(
+        "k-means re-identification {before:.4}; per epoch {reid:?}; held-out loss {losses:?}"
+    );
+    assert!(
+        losses[2] < losses[0],
+        "the held-out object-matching loss did not fall: {losses:?}"
+    );
+    assert!(
+        reid.iter().all(|&r| r > 0.5),
+        "re-identification collapsed: {reid:?}"
+    );
+    assert!(done.exported.is_file() && done.best.is_file());
+    // The export loads as a NetVLAD for the rest of the pipeline.
+    airloc_model::NetVlad::load(
+        &done.exported,
+        &airloc_model::NetVladConfig::new(),
+        &airloc_model::Device::flex(),
+    )
+    .unwrap();
+}
+
+#[test]
+fn gcn_training_resumes_exactly_and_refuses_the_other_encoder() {
+    let dir = tempfile::tempdir().unwrap();
+    let (tr, val) = world(&dir.path().join("world"));
+    let straight = dir.path().join("straight");
+    let a = train_objects(
+        &config(&straight, &tr, &val, ObjectEncoder::Gcn, 2),
+        &tr,
+        &val,
+        None,
+        &Silent,
+    )
+    .unwrap();
+    assert_eq!(a.history.len(), 2);
+    assert!(
+        a.history
+            .iter()
+            .all(|m| m.train_loss.is_finite() && m.val_reid_accuracy.is_some())
+    );
+    let split = dir.path().join("split");
+    train_objects(
+        &config(&split, &tr, &val, ObjectEncoder::Gcn, 1),
+        &tr,
+        &val,
+        None,
+        &Silent,
+    )
+    .unwrap();
+    let b = train_objects(
+        &config(&split, &tr, &val, ObjectEncoder::Gcn, 2),
+        &tr,
+        &val,
+        Some(&split.join("epoch_001.bpk")),
+        &Silent,
+    )
+    .unwrap();
+    assert_eq!(
+        weights(&straight.join("epoch_002.bpk")),
+        weights(&split.join("epoch_002.bpk"))
+    );
+    for (x, y) in a.history.iter().zip(&b.history) {
+        assert_eq!(
+            (x.epoch, x.train_loss, x.val_loss, x.val_reid_accuracy),
+            (y.epoch, y.train_loss, y.val_loss, y.val_reid_accuracy)
+        );
+    }
+    // The trained GCN loads for evaluation, BatchNorm running statistics included.
+    let (g, _) = airloc_model::Gcn::load(
+        &a.exported,
+        &airloc_model::GcnConfig::new(),
+        &airloc_model::Device::flex(),
+    )
+    .unwrap();
+    assert_eq!(g.output_dim(), 32);
+
+    // A GCN checkpoint resumed as NetVLAD training: refused, naming the file and both encoders.
+    let mut nv = config(&dir.path().join("nv"), &tr, &val, ObjectEncoder::Netvlad, 3);
+    nv.netvlad = Some(a.exported.clone());
+    let err = train_objects(
+        &nv,
+        &tr,
+        &val,
+        Some(&straight.join("epoch_002.bpk")),
+        &Silent,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        err.contains("epoch_002.bpk") && err.contains("gcn") && err.contains("netvlad"),
+        "{err}"
+    );
+    // A geometry checkpoint is not an object-encoder checkpoint.
+    assert!(
+        ObjectEncoder::parse("transformer")
+            .unwrap_err()
+            .to_string()
+            .contains("gcn or netvlad")
+    );
+    // NetVLAD fine-tuning without its start.
+    let no_start = config(
+        &dir.path().join("nv2"),
+        &tr,
+        &val,
+        ObjectEncoder::Netvlad,
+        1,
+    );
+    assert!(
+        train_objects(&no_start, &tr, &val, None, &Silent)
+            .unwrap_err()
+            .to_string()
+            .contains("--netvlad")
+    );
+}
+
+#[test]
+fn pairs_without_a_common_instance_are_skipped_and_counted() {
+    let dir = tempfile::tempdir().unwrap();
+    let (tr, _) = world(&dir.path().join("world"));
+    let mut set = PairSet::new(&tr);
+    let (all, skipped) = set.fixed_pairs();
+    assert_eq!(skipped, 0);
+    // Rename every instance of the first room's first image: its pairs share nothing.
+    for o in &mut set.rooms[0][0] {
+        o.id = format!("renamed-{}", o.id);
+    }
+    let (some, skipped) = set.fixed_pairs();
+    assert_eq!(
+        skipped, 2,
+        "image 0 with image 1, and the last image with image 0"
+    );
+    assert_eq!(some.len(), all.len() - 2);
+    let (epoch, skipped) = set.epoch_pairs(3);
+    assert!(
+        skipped >= 1
+            && epoch
+                .iter()
+                .all(|&(r, a, b)| !(r == 0 && (a == 0 || b == 0)))
+    );
+}
