@@ -61,7 +61,7 @@ enum Command {
     #[command(subcommand)]
     Netvlad(train::NetvladCommand),
     /// From nothing to the paper's tables on the synthetic world: generate, k-means NetVLAD,
-    /// train the geometry module, evaluate every method.
+    /// train the object encoders and the geometry module, evaluate every method.
     Quickstart(quickstart::QuickstartArgs),
     /// Time every stage (NetVLAD, geometry, locate at 20 / 100 / 1,000 rooms, a training step,
     /// a SuperPoint frame) and print a table.

@@ -1,5 +1,6 @@
 //! `airloc quickstart`: from nothing to the paper's tables on the embedded synthetic world,
-//! reusing whatever an earlier run left: world, k-means NetVLAD, trained geometry module.
+//! reusing whatever an earlier run left: world, k-means NetVLAD, trained object encoders (GCN,
+//! fine-tuned NetVLAD), trained geometry module.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -8,16 +9,56 @@ use airloc_data::scene::{SceneData, cache_path};
 use airloc_data::synth::{self, WorldConfig};
 use airloc_infer::eval::EvalOptions;
 use airloc_infer::{Encoders, Method, evaluate};
-use airloc_model::{Geometry, GeometryConfig, NetVlad, NetVladConfig, device_from_name};
+use airloc_model::loss::Margins;
+use airloc_model::{
+    Gcn, GcnConfig, Geometry, GeometryConfig, NetVlad, NetVladConfig, device_from_name,
+};
 use airloc_train::config::TrainConfig;
 use airloc_train::kmeans::{KMeans, init_netvlad};
+use airloc_train::objects::{
+    Encoder, ObjectEncoder, ObjectTrainConfig, PairSet, reidentify, train_objects,
+};
 use airloc_train::training::train;
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 
-/// The training settings of the quickstart (see the file for why they differ from the release's).
+/// The training settings of the quickstart (see the files for why they differ from the release's).
 const TRAIN_CONFIG: &str = include_str!("../../../configs/train_geometry_synthetic.toml");
+const OBJECTS_CONFIG: &str = include_str!("../../../configs/train_objects_synthetic.toml");
+
+/// Train an object encoder unless the same run finished before; returns its best checkpoint.
+fn object_encoder(
+    cfg: &ObjectTrainConfig,
+    train_scenes: &[SceneData],
+    test_scenes: &[SceneData],
+) -> Result<PathBuf> {
+    let best = cfg.out.join("best.bpk");
+    let done = std::fs::read_to_string(cfg.out.join("log.csv"))
+        .map(|l| l.lines().count() == cfg.epochs + 1)
+        .unwrap_or(false);
+    let same = std::fs::read_to_string(cfg.out.join("config.toml"))
+        .ok()
+        .as_deref()
+        == Some(cfg.to_toml().as_str());
+    if best.is_file() && done && same {
+        println!("reusing {}", best.display());
+        return Ok(best);
+    }
+    let t = Instant::now();
+    let bars = crate::train::Bars::new(cfg.epochs);
+    let trained = train_objects(cfg, train_scenes, test_scenes, None, &bars)?;
+    bars.finish();
+    println!(
+        "trained the {} encoder {} epochs in {:.1} s; best epoch {} ({})",
+        cfg.encoder.name(),
+        trained.history.len(),
+        t.elapsed().as_secs_f64(),
+        trained.best_epoch,
+        best.display()
+    );
+    Ok(best)
+}
 
 #[derive(Args)]
 pub struct QuickstartArgs {
@@ -40,7 +81,7 @@ pub struct QuickstartArgs {
 }
 
 fn step(n: usize, what: &str) {
-    println!("\n[{n}/4] {what}");
+    println!("\n[{n}/5] {what}");
 }
 
 pub fn run(a: QuickstartArgs) -> Result<()> {
@@ -114,8 +155,76 @@ pub fn run(a: QuickstartArgs) -> Result<()> {
         m
     };
 
-    // 3. The geometry module.
-    step(3, "training the geometry module");
+    // 3. Object encoders: the GCN baseline, and NetVLAD fine-tuned from k-means; the better
+    // NetVLAD (held-out re-identification) serves the appearance module.
+    step(3, "training the object encoders (GCN; NetVLAD fine-tuning)");
+    let mut ocfg: ObjectTrainConfig =
+        toml::from_str(OBJECTS_CONFIG).context("the built-in object-encoder configuration")?;
+    ocfg.data = a.data.clone();
+    ocfg.scenes = world.train_scenes.clone();
+    ocfg.val_scenes = world.test_scenes.clone();
+    ocfg.device = a.device.clone();
+    if a.size == "tiny" {
+        ocfg.epochs = 1;
+    }
+    ocfg.out = a.checkpoints.join(format!("objects_gcn{suffix}"));
+    let gcn_path = object_encoder(&ocfg, &train_scenes, &test_scenes)?;
+    ocfg.encoder = ObjectEncoder::Netvlad;
+    ocfg.netvlad = Some(netvlad_path.clone());
+    ocfg.adam.lr = 1e-4;
+    ocfg.out = a.checkpoints.join(format!("objects_netvlad{suffix}"));
+    let tuned_path = object_encoder(&ocfg, &train_scenes, &test_scenes)?;
+    let tuned = NetVlad::load(&tuned_path, &NetVladConfig::new(), &device)?.0;
+    let pairs = PairSet::new(&test_scenes);
+    let (val_pairs, _) = pairs.fixed_pairs();
+    let margins = Margins {
+        positive: ocfg.positive_margin,
+        negative: ocfg.negative_margin,
+    };
+    let reid = |m: &NetVlad| -> Result<f64> {
+        let (c, n, _) = reidentify(
+            &Encoder::Netvlad(m.clone()),
+            &pairs,
+            &val_pairs,
+            margins,
+            &device,
+        )?;
+        Ok(c as f64 / n.max(1) as f64)
+    };
+    let (r_kmeans, r_tuned) = (reid(&netvlad)?, reid(&tuned)?);
+    let gcn = Gcn::load(&gcn_path, &GcnConfig::new(), &device)?.0;
+    let r_gcn = {
+        let (c, n, _) = reidentify(
+            &Encoder::Gcn(gcn.clone()),
+            &pairs,
+            &val_pairs,
+            margins,
+            &device,
+        )?;
+        c as f64 / n.max(1) as f64
+    };
+    println!(
+        "held-out object re-identification: k-means NetVLAD {:.2}%, fine-tuned NetVLAD {:.2}%, trained GCN {:.2}%",
+        100.0 * r_kmeans,
+        100.0 * r_tuned,
+        100.0 * r_gcn
+    );
+    let netvlad = if r_tuned > r_kmeans {
+        println!(
+            "appearance uses the fine-tuned NetVLAD ({})",
+            tuned_path.display()
+        );
+        tuned
+    } else {
+        println!(
+            "appearance uses the k-means NetVLAD ({}): fine-tuning did not re-identify better",
+            netvlad_path.display()
+        );
+        netvlad
+    };
+
+    // 4. The geometry module.
+    step(4, "training the geometry module");
     let mut cfg: TrainConfig =
         toml::from_str(TRAIN_CONFIG).context("the built-in training configuration")?;
     cfg.data = a.data.clone();
@@ -153,9 +262,9 @@ pub fn run(a: QuickstartArgs) -> Result<()> {
     }
     let geometry = Geometry::load(&best, &GeometryConfig::new(), &device)?;
 
-    // 4. Every method with these weights, on the held-out buildings.
-    step(4, "evaluation on the held-out buildings");
-    let enc = Encoders::new(device.clone(), netvlad, Some(geometry), None);
+    // 5. Every method with these weights, on the held-out buildings.
+    step(5, "evaluation on the held-out buildings");
+    let enc = Encoders::new(device.clone(), netvlad, Some(geometry), Some(gcn));
     let opts = EvalOptions {
         ks,
         methods: vec![
@@ -163,6 +272,8 @@ pub fn run(a: QuickstartArgs) -> Result<()> {
             Method::Appearance,
             Method::Netvlad,
             Method::NetvladMean,
+            Method::Gcn,
+            Method::GcnMean,
         ],
         query_images: 1,
         t_diffs: vec![0.1, 0.01, 0.05, 0.2, 0.35, 0.5],

@@ -275,16 +275,26 @@ fn the_quickstart_runs_end_to_end_and_reuses_its_work() {
         .iter()
         .map(|r| r["method"].as_str().unwrap())
         .collect();
-    for m in ["airloc", "appearance", "netvlad", "netvlad-mean"] {
+    for m in [
+        "airloc",
+        "appearance",
+        "netvlad",
+        "netvlad-mean",
+        "gcn",
+        "gcn-mean",
+    ] {
         assert!(methods.contains(&m), "{m}");
     }
+    for trained in ["geometry-tiny", "objects_gcn-tiny", "objects_netvlad-tiny"] {
+        let f = dir.path().join("ck").join(trained).join("best.safetensors");
+        assert!(f.is_file(), "{}", f.display());
+    }
     assert!(
-        dir.path()
-            .join("ck/geometry-tiny/best.safetensors")
-            .is_file()
+        out.contains("held-out object re-identification") && out.contains("appearance uses the"),
+        "{out}"
     );
-    // A second run reuses the world, NetVLAD and the trained module.
+    // A second run reuses the world, NetVLAD, both object encoders and the geometry module.
     let o = airloc(&args);
     assert!(o.status.success(), "{}", text(&o));
-    assert_eq!(text(&o).matches("reusing").count(), 3, "{}", text(&o));
+    assert_eq!(text(&o).matches("reusing").count(), 5, "{}", text(&o));
 }
