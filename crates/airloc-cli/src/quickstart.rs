@@ -175,40 +175,38 @@ pub fn run(a: QuickstartArgs) -> Result<()> {
     ocfg.out = a.checkpoints.join(format!("objects_netvlad{suffix}"));
     let tuned_path = object_encoder(&ocfg, &train_scenes, &test_scenes)?;
     let tuned = NetVlad::load(&tuned_path, &NetVladConfig::new(), &device)?.0;
-    let pairs = PairSet::new(&test_scenes);
-    let (val_pairs, _) = pairs.fixed_pairs();
     let margins = Margins {
         positive: ocfg.positive_margin,
         negative: ocfg.negative_margin,
     };
-    let reid = |m: &NetVlad| -> Result<f64> {
-        let (c, n, _) = reidentify(
-            &Encoder::Netvlad(m.clone()),
-            &pairs,
-            &val_pairs,
-            margins,
-            &device,
-        )?;
-        Ok(c as f64 / n.max(1) as f64)
-    };
-    let (r_kmeans, r_tuned) = (reid(&netvlad)?, reid(&tuned)?);
     let gcn = Gcn::load(&gcn_path, &GcnConfig::new(), &device)?.0;
-    let r_gcn = {
-        let (c, n, _) = reidentify(
-            &Encoder::Gcn(gcn.clone()),
-            &pairs,
-            &val_pairs,
-            margins,
-            &device,
-        )?;
-        c as f64 / n.max(1) as f64
-    };
-    println!(
-        "held-out object re-identification: k-means NetVLAD {:.2}%, fine-tuned NetVLAD {:.2}%, trained GCN {:.2}%",
-        100.0 * r_kmeans,
-        100.0 * r_tuned,
-        100.0 * r_gcn
-    );
+    let encoders = [
+        ("k-means NetVLAD", Encoder::Netvlad(netvlad.clone())),
+        ("fine-tuned NetVLAD", Encoder::Netvlad(tuned.clone())),
+        ("trained GCN", Encoder::Gcn(gcn.clone())),
+    ];
+    // Re-identification on the held-out and on the training buildings: the gap is overfitting.
+    let mut reid = [[0.0f64; 3]; 2];
+    for (row, scenes) in [&test_scenes, &train_scenes].into_iter().enumerate() {
+        let pairs = PairSet::new(scenes);
+        let (fixed, _) = pairs.fixed_pairs();
+        for (col, (_, e)) in encoders.iter().enumerate() {
+            let (c, n, _) = reidentify(e, &pairs, &fixed, margins, &device)?;
+            reid[row][col] = c as f64 / n.max(1) as f64;
+        }
+    }
+    for (row, which) in ["held-out", "training"].into_iter().enumerate() {
+        let parts: Vec<String> = encoders
+            .iter()
+            .zip(reid[row])
+            .map(|((name, _), r)| format!("{name} {:.2}%", 100.0 * r))
+            .collect();
+        println!(
+            "{which} buildings, object re-identification: {}",
+            parts.join(", ")
+        );
+    }
+    let (r_kmeans, r_tuned) = (reid[0][0], reid[0][1]);
     let netvlad = if r_tuned > r_kmeans {
         println!(
             "appearance uses the fine-tuned NetVLAD ({})",

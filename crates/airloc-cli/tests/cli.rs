@@ -290,7 +290,8 @@ fn the_quickstart_runs_end_to_end_and_reuses_its_work() {
         assert!(f.is_file(), "{}", f.display());
     }
     assert!(
-        out.contains("held-out object re-identification") && out.contains("appearance uses the"),
+        out.contains("held-out buildings, object re-identification")
+            && out.contains("appearance uses the"),
         "{out}"
     );
     // A second run reuses the world, NetVLAD, both object encoders and the geometry module.

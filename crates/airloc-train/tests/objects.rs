@@ -176,7 +176,7 @@ fn gcn_training_resumes_exactly_and_refuses_the_other_encoder() {
         err.contains("epoch_002.bpk") && err.contains("gcn") && err.contains("netvlad"),
         "{err}"
     );
-    // A geometry checkpoint is not an object-encoder checkpoint.
+    // An encoder name that does not exist.
     assert!(
         ObjectEncoder::parse("transformer")
             .unwrap_err()
