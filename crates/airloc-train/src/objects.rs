@@ -772,15 +772,14 @@ pub fn train_objects(
             ts.best_epoch = Some(epoch);
         }
         let state = checkpoint_state(&plain_enc, &adam, &ts, cfg)?;
-        state.save_burnpack(cfg.out.join(format!("epoch_{epoch:03}.bpk")))?;
-        if cfg.keep_last > 0 && epoch > cfg.keep_last {
-            let old = cfg
-                .out
-                .join(format!("epoch_{:03}.bpk", epoch - cfg.keep_last));
-            let _ = std::fs::remove_file(old);
-        }
+        crate::training::save_epoch(
+            &cfg.out,
+            epoch,
+            cfg.keep_last,
+            &state,
+            is_best.then_some(&best_path),
+        )?;
         if is_best {
-            state.save_burnpack(&best_path)?;
             // The export: the release's keys, no optimiser state.
             let mut export = plain_enc.to_state();
             export

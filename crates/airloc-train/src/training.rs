@@ -190,6 +190,25 @@ fn checkpoint_state(model: &Geometry, adam: &Adam, ts: &TrainState) -> Result<St
     Ok(state)
 }
 
+/// Write `epoch_NNN.bpk`, drop the one `keep_last` epochs older (0 keeps all), and copy the
+/// state to `best` when the epoch is the best so far.
+pub(crate) fn save_epoch(
+    out: &Path,
+    epoch: usize,
+    keep_last: usize,
+    state: &StateDict,
+    best: Option<&PathBuf>,
+) -> Result<()> {
+    state.save_burnpack(out.join(format!("epoch_{epoch:03}.bpk")))?;
+    if keep_last > 0 && epoch > keep_last {
+        let _ = std::fs::remove_file(out.join(format!("epoch_{:03}.bpk", epoch - keep_last)));
+    }
+    if let Some(best) = best {
+        state.save_burnpack(best)?;
+    }
+    Ok(())
+}
+
 fn write_log(out: &Path, history: &[EpochMetrics]) -> Result<()> {
     let opt = |v: Option<f64>| v.map(|x| format!("{x:.6}")).unwrap_or_default();
     let mut csv = String::from(
@@ -511,15 +530,14 @@ pub fn train(
             ts.best_epoch = Some(epoch);
         }
         let state = checkpoint_state(&plain_model, &adam, &ts)?;
-        state.save_burnpack(cfg.out.join(format!("epoch_{epoch:03}.bpk")))?;
-        if cfg.keep_last > 0 && epoch > cfg.keep_last {
-            let old = cfg
-                .out
-                .join(format!("epoch_{:03}.bpk", epoch - cfg.keep_last));
-            let _ = std::fs::remove_file(old);
-        }
+        save_epoch(
+            &cfg.out,
+            epoch,
+            cfg.keep_last,
+            &state,
+            is_best.then_some(&best_path),
+        )?;
         if is_best {
-            state.save_burnpack(&best_path)?;
             plain_model.save(&exported)?;
         }
         write_log(&cfg.out, &ts.history)?;
