@@ -63,7 +63,7 @@ fn object_encoder(
 #[derive(Args)]
 pub struct QuickstartArgs {
     /// `default` (the embedded world: 4 + 2 buildings of 8 rooms) or `tiny` (1 + 1 buildings of
-    /// 3 rooms, 3 epochs: a smoke test).
+    /// 3 rooms, 3 geometry epochs and 1 object-encoder epoch: a smoke test).
     #[arg(long, default_value = "default")]
     pub size: String,
     #[arg(long, default_value = "datasets/synthetic")]
@@ -72,7 +72,7 @@ pub struct QuickstartArgs {
     pub checkpoints: PathBuf,
     #[arg(long, default_value = "results")]
     pub results: PathBuf,
-    /// Training epochs (default: the configuration's 25; tiny: 3).
+    /// Geometry training epochs (default: the configuration's 25; tiny: 3).
     #[arg(long)]
     pub epochs: Option<usize>,
     /// flex (default), ndarray or wgpu.
