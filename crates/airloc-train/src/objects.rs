@@ -2,7 +2,7 @@
 //! initialisation) with the object-matching loss: two images of one room, the objects that share
 //! an instance id are the positives, every other pair a negative.
 
-use std::collections::BTreeSet;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -383,11 +383,24 @@ pub fn reidentify(
     margins: Margins,
     device: &Device,
 ) -> Result<(usize, usize, f64)> {
+    // Every image the pairs name, encoded once, in batched calls over all their objects.
+    let mut slot: BTreeMap<(usize, usize), usize> = BTreeMap::new();
+    for &(r, a, b) in pairs {
+        for i in [a, b] {
+            let next = slot.len();
+            slot.entry((r, i)).or_insert(next);
+        }
+    }
+    let mut images: Vec<&[TrainObject]> = vec![&[]; slot.len()];
+    for (&(r, i), &k) in &slot {
+        images[k] = &set.rooms[r][i];
+    }
+    let encoded = enc.encode_images(&images, device)?;
     let (mut correct, mut asked, mut loss) = (0usize, 0usize, 0.0f64);
     for &(r, a, b) in pairs {
         let (ia, ib) = (&set.rooms[r][a], &set.rooms[r][b]);
-        let mut enc_ab = enc.encode_images(&[ia, ib], device)?;
-        let (ob, oa) = (enc_ab.remove(1), enc_ab.remove(0));
+        let oa = encoded[slot[&(r, a)]].clone();
+        let ob = encoded[slot[&(r, b)]].clone();
         let s = to_vec(oa.clone().matmul(ob.clone().transpose()));
         loss += to_vec(object_matching_loss(oa, ob, ia, ib, margins, device))[0] as f64;
         for (i, x) in ia.iter().enumerate() {
