@@ -2,7 +2,8 @@
 //! errors (non-zero exit, a message naming the file or field, nothing already written lost).
 
 use std::path::PathBuf;
-use std::process::{Command, Output};
+mod common;
+use common::{airloc, text};
 
 fn parity(name: &str) -> String {
     airloc_model::parity::default_fixtures()
@@ -18,21 +19,6 @@ fn reloc() -> PathBuf {
             PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures/reloc110-mini")
         }
     }
-}
-
-fn airloc(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_airloc"))
-        .args(args)
-        .output()
-        .expect("the binary runs")
-}
-
-fn text(o: &Output) -> String {
-    format!(
-        "{}{}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    )
 }
 
 #[test]

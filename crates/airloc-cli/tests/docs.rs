@@ -2,17 +2,11 @@
 //! docs/CLI.md is what the binary prints as its reference.
 
 use std::path::PathBuf;
-use std::process::Command;
+mod common;
+use common::airloc;
 
 fn workspace() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
-
-fn airloc(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_airloc"))
-        .args(args)
-        .output()
-        .expect("the binary runs")
 }
 
 /// `airloc <word> [<word>]` in the README's code: fenced blocks and inline `code` spans.

@@ -2,28 +2,14 @@
 //! `points/<id>.pkl`, `airloc locate --image --seg` answers from a photo, bad input is refused.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+mod common;
+use common::{airloc, text};
 
 use airloc_data::reloc::read_points_file;
 use airloc_model::state::StateDict;
 
 fn parity(name: &str) -> PathBuf {
     airloc_model::parity::default_fixtures().join(name)
-}
-
-fn airloc(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_airloc"))
-        .args(args)
-        .output()
-        .expect("the binary runs")
-}
-
-fn text(o: &Output) -> String {
-    format!(
-        "{}{}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    )
 }
 
 fn s(p: &Path) -> &str {

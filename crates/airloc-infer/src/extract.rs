@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use airloc_data::photo::{read_grey, read_mask_for};
+use airloc_data::photo::{GreyImage, read_grey, read_mask_for};
 use airloc_data::reloc::{ImageObjects, group_by_mask};
 use airloc_model::Device;
 use airloc_model::superpoint::{DescriptorPath, ExtractOptions, Keypoints, SuperPoint};
@@ -40,6 +40,11 @@ impl Extractor {
     /// Keypoints of one photo, `(row, col)` in its own pixels, strongest first.
     pub fn keypoints(&self, photo: &Path) -> Result<Keypoints> {
         let grey = read_grey(photo)?;
+        self.extract(photo, &grey)
+    }
+
+    /// SuperPoint on a grey photo already read; errors name the photo.
+    fn extract(&self, photo: &Path, grey: &GreyImage) -> Result<Keypoints> {
         let x = self
             .model
             .extract(
@@ -59,26 +64,15 @@ impl Extractor {
     pub fn objects(&self, photo: &Path, mask: &Path) -> Result<ImageObjects> {
         let grey = read_grey(photo)?;
         let mask_img = read_mask_for(mask, grey.height, grey.width)?;
-        let x = self
-            .model
-            .extract(
-                &grey.pixels,
-                grey.height,
-                grey.width,
-                &self.options,
-                self.path,
-                &self.device,
-            )
-            .map_err(|e| InferError::Input(format!("{}: {e}", photo.display())))?;
-        let points: Vec<[f32; 2]> = x
-            .keypoints
+        let keypoints = self.extract(photo, &grey)?;
+        let points: Vec<[f32; 2]> = keypoints
             .points
             .iter()
             .map(|p| [p[0] as f32, p[1] as f32])
             .collect();
         Ok(ImageObjects {
             name: photo.display().to_string(),
-            objects: group_by_mask(&mask_img, mask, &points, &x.keypoints.descs)?,
+            objects: group_by_mask(&mask_img, mask, &points, &keypoints.descs)?,
         })
     }
 }

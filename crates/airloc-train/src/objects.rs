@@ -228,25 +228,10 @@ impl PairSet {
     /// common instance are left out and counted.
     pub fn epoch_pairs(&self, seed: u64) -> (Vec<Pair>, usize) {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let mut pairs = Vec::new();
-        let mut skipped = 0;
-        for (r, images) in self.rooms.iter().enumerate() {
-            let n = images.len();
-            if n < 2 {
-                continue;
-            }
-            for a in 0..n {
-                let mut b = rng.random_range(0..n - 1);
-                if b >= a {
-                    b += 1;
-                }
-                if self.shares_an_instance((r, a, b)) {
-                    pairs.push((r, a, b));
-                } else {
-                    skipped += 1;
-                }
-            }
-        }
+        let (mut pairs, skipped) = self.pairs_with(|a, n| {
+            let b = rng.random_range(0..n - 1);
+            if b >= a { b + 1 } else { b }
+        });
         for i in (1..pairs.len()).rev() {
             let j = rng.random_range(0..=i);
             pairs.swap(i, j);
@@ -256,6 +241,12 @@ impl PairSet {
 
     /// Deterministic pairs for validation: each image with the next of its room (wrapping).
     pub fn fixed_pairs(&self) -> (Vec<Pair>, usize) {
+        self.pairs_with(|a, n| (a + 1) % n)
+    }
+
+    /// Each image `a` of every room of `n >= 2` images with image `partner(a, n)`, in order;
+    /// pairs with no common instance are left out and counted.
+    fn pairs_with(&self, mut partner: impl FnMut(usize, usize) -> usize) -> (Vec<Pair>, usize) {
         let mut pairs = Vec::new();
         let mut skipped = 0;
         for (r, images) in self.rooms.iter().enumerate() {
@@ -264,7 +255,7 @@ impl PairSet {
                 continue;
             }
             for a in 0..n {
-                let p = (r, a, (a + 1) % n);
+                let p = (r, a, partner(a, n));
                 if self.shares_an_instance(p) {
                     pairs.push(p);
                 } else {

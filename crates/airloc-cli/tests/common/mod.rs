@@ -1,0 +1,21 @@
+//! Helpers the binary's tests share.
+#![allow(dead_code)]
+
+use std::process::{Command, Output};
+
+/// Run the `airloc` binary built for these tests.
+pub fn airloc(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_airloc"))
+        .args(args)
+        .output()
+        .expect("the binary runs")
+}
+
+/// Its stdout and stderr, for messages and assertions.
+pub fn text(o: &Output) -> String {
+    format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    )
+}
