@@ -18,7 +18,7 @@ use clap::Args;
 
 #[derive(Args)]
 pub struct BenchArgs {
-    /// flex (default), ndarray or wgpu.
+    /// flex (default), ndarray, or wgpu (in a build with `--features wgpu`).
     #[arg(long, default_value = "flex")]
     pub device: String,
     /// Seconds to spend on each measurement (at least 3 runs each).

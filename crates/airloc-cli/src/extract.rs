@@ -67,7 +67,7 @@ pub struct ExtractArgs {
     pub overwrite: bool,
     #[command(flatten)]
     pub superpoint: SuperPointArgs,
-    /// flex (default), ndarray or wgpu.
+    /// flex (default), ndarray, or wgpu (in a build with `--features wgpu`).
     #[arg(long, default_value = "flex")]
     pub device: String,
 }

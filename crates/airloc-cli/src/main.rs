@@ -35,7 +35,7 @@ enum Command {
         /// The fixture folder (default: $AIRLOC_PARITY_FIXTURES or ../shared/fixtures/parity).
         #[arg(long)]
         fixtures: Option<PathBuf>,
-        /// flex, ndarray or wgpu.
+        /// flex, ndarray, or wgpu (in a build with `--features wgpu`).
         #[arg(long, default_value = "flex")]
         device: String,
     },

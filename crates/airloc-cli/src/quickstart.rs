@@ -75,7 +75,7 @@ pub struct QuickstartArgs {
     /// Geometry training epochs (default: the configuration's 25; tiny: 3).
     #[arg(long)]
     pub epochs: Option<usize>,
-    /// flex (default), ndarray or wgpu.
+    /// flex (default), ndarray, or wgpu (in a build with `--features wgpu`).
     #[arg(long, default_value = "flex")]
     pub device: String,
 }

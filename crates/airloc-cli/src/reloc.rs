@@ -27,7 +27,7 @@ pub struct Weights {
     /// GCN encoder weights (needed by `gcn`, `gcn-mean`).
     #[arg(long)]
     pub gcn: Option<PathBuf>,
-    /// flex (default), ndarray or wgpu.
+    /// flex (default), ndarray, or wgpu (in a build with `--features wgpu`).
     #[arg(long, default_value = "flex")]
     pub device: String,
 }

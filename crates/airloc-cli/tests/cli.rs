@@ -229,6 +229,40 @@ fn unknown_scenes_and_bad_weights_fail_with_a_message() {
     );
 }
 
+/// Without the `wgpu` feature `--device wgpu` says how to get it, exits non-zero, writes nothing.
+#[cfg(not(feature = "wgpu"))]
+#[test]
+fn wgpu_without_the_feature_says_how_to_build_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("eval.json");
+    let o = airloc(&[
+        "eval",
+        "--data",
+        &reloc().display().to_string(),
+        "--methods",
+        "appearance",
+        "--netvlad",
+        &parity("netvlad.pth"),
+        "--device",
+        "wgpu",
+        "--json",
+        &out.display().to_string(),
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        text(&o).contains("device `wgpu`") && text(&o).contains("--features wgpu"),
+        "{}",
+        text(&o)
+    );
+    assert!(!out.exists());
+    let o = airloc(&["parity", "--device", "wgpu"]);
+    assert!(
+        !o.status.success() && text(&o).contains("--features wgpu"),
+        "{}",
+        text(&o)
+    );
+}
+
 #[test]
 fn the_quickstart_runs_end_to_end_and_reuses_its_work() {
     let dir = tempfile::tempdir().unwrap();

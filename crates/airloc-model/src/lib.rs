@@ -32,21 +32,31 @@ pub use superpoint::{ExtractOptions, SuperPoint, SuperPointConfig};
 
 pub use burn::tensor::Device;
 
-/// Parse a device name: `flex` (default), `ndarray`, `wgpu`.
+/// Whether this build has the wgpu backend (cargo feature `wgpu`).
+pub const WGPU_BUILT: bool = cfg!(feature = "wgpu");
+
+/// Parse a device name: `flex` (default), `ndarray`, `wgpu` (with the `wgpu` feature).
 pub fn device_from_name(name: &str) -> Result<Device> {
     match name {
         "flex" | "cpu" => Ok(Device::flex()),
         #[allow(deprecated)]
         "ndarray" => Ok(Device::ndarray()),
+        #[cfg(feature = "wgpu")]
         "wgpu" => Ok(Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)),
+        #[cfg(not(feature = "wgpu"))]
+        "wgpu" => Err(ModelError::Input(
+            "device `wgpu`: this build has no wgpu backend; rebuild with `--features wgpu` \
+             (e.g. `cargo build --release -p airloc-cli --features wgpu`), or use flex or ndarray"
+                .into(),
+        )),
         other => Err(ModelError::Input(format!(
             "unknown device `{other}`: expected flex, ndarray or wgpu"
         ))),
     }
 }
 
-/// The wgpu device if an adapter answers a one-sum probe, else `None` (wgpu panics when no
-/// adapter exists; the probe catches that).
+/// The wgpu device if this build has wgpu and an adapter answers a one-sum probe, else `None`
+/// (wgpu panics when no adapter exists; the probe catches that).
 pub fn wgpu_if_available() -> Option<Device> {
     std::panic::catch_unwind(|| {
         let d = device_from_name("wgpu").ok()?;
@@ -56,4 +66,24 @@ pub fn wgpu_if_available() -> Option<Device> {
     })
     .ok()
     .flatten()
+}
+
+/// For tests and checks that compare against wgpu: the device as `wgpu_if_available`, a skip
+/// (reported, naming `what`) when there is none, and a panic instead when the environment sets
+/// `AIRLOC_REQUIRE_WGPU` (CI's wgpu step), so a skipped comparison cannot pass there.
+pub fn wgpu_or_skip(what: &str) -> Option<Device> {
+    let d = wgpu_if_available();
+    if d.is_none() {
+        let why = if WGPU_BUILT {
+            "no wgpu adapter answered"
+        } else {
+            "this build has no wgpu feature"
+        };
+        assert!(
+            std::env::var_os("AIRLOC_REQUIRE_WGPU").is_none(),
+            "AIRLOC_REQUIRE_WGPU is set but {why}: {what} cannot run"
+        );
+        eprintln!("{why}: {what} skipped");
+    }
+    d
 }

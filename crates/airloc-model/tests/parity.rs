@@ -63,6 +63,7 @@ fn parity_holds_on_ndarray() {
     );
 }
 
+#[cfg(feature = "wgpu")]
 #[test]
 fn parity_holds_on_wgpu() {
     let Some(d) = wgpu() else { return };

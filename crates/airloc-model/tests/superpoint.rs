@@ -52,6 +52,7 @@ fn superpoint_matches_the_release_on_ndarray() {
     assert_all(&run(&d, DescriptorPath::Sparse, [1e-5, 1e-4]));
 }
 
+#[cfg(feature = "wgpu")]
 #[test]
 fn superpoint_matches_the_release_on_wgpu() {
     if let Some(d) = wgpu() {

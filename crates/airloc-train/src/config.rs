@@ -67,7 +67,7 @@ pub struct TrainConfig {
     pub w: f32,
     /// Where checkpoints, the log and the plot go.
     pub out: PathBuf,
-    /// flex, ndarray or wgpu.
+    /// flex, ndarray, or wgpu (in a build with `--features wgpu`).
     pub device: String,
     /// Standardise the raw pixel features for the first layer: its initial weights and bias
     /// absorb the training features' mean and spread, and its Adam steps are scaled by the

@@ -128,10 +128,10 @@ fn three_adam_steps_match_the_release_on_ndarray() {
     run(&Device::ndarray().autodiff());
 }
 
+#[cfg(feature = "wgpu")]
 #[test]
 fn three_adam_steps_match_the_release_on_wgpu() {
-    match airloc_model::wgpu_if_available() {
-        Some(d) => run(&d.autodiff()),
-        None => eprintln!("no wgpu adapter: skipped"),
+    if let Some(d) = airloc_model::wgpu_or_skip("three Adam steps on wgpu") {
+        run(&d.autodiff());
     }
 }

@@ -50,13 +50,9 @@ pub fn read_f32(file: &str, key: &str) -> (Vec<f32>, Vec<usize>) {
     (d.into_iter().map(|v| v as f32).collect(), s)
 }
 
-/// The wgpu device if an adapter answers, else `None` (the skip is reported).
+/// The wgpu device, or `None` when this build or machine has none (see `wgpu_or_skip`).
 pub fn wgpu() -> Option<Device> {
-    let d = airloc_model::wgpu_if_available();
-    if d.is_none() {
-        eprintln!("no wgpu adapter: the wgpu comparison is skipped");
-    }
-    d
+    airloc_model::wgpu_or_skip("the wgpu comparison")
 }
 
 #[allow(deprecated)]

@@ -33,13 +33,9 @@ pub fn entry<'a>(s: &'a StateDict, key: &str) -> &'a airloc_model::state::Entry 
 #[allow(unused_imports)]
 pub use airloc_model::parity::max_abs_diff;
 
-/// The wgpu device if an adapter answers, else `None` (the skip is reported).
+/// The wgpu device, or `None` when this build or machine has none (see `wgpu_or_skip`).
 pub fn wgpu() -> Option<Device> {
-    let d = airloc_model::wgpu_if_available();
-    if d.is_none() {
-        eprintln!("no wgpu adapter: wgpu parity skipped");
-    }
-    d
+    airloc_model::wgpu_or_skip("wgpu parity")
 }
 
 #[allow(deprecated)]
