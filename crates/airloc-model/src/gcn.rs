@@ -359,7 +359,7 @@ impl Gcn {
         let mut order: Vec<usize> = (0..objects.len()).collect();
         order.sort_by_key(|&i| objects[i].0.len());
         let mut parts = Vec::new();
-        for chunk in order.chunks(64) {
+        for chunk in crate::nn::padded_chunks(&order, |i| objects[i].0.len() / 2, 64) {
             let n = chunk
                 .iter()
                 .map(|&i| objects[i].0.len() / 2)

@@ -34,7 +34,7 @@ pub struct NetVlad {
     pub centroids: Param<Tensor<2>>,
 }
 
-/// Objects per padded batch when encoding many objects.
+/// The most objects per padded batch when encoding many objects.
 const CHUNK: usize = 256;
 
 impl NetVladConfig {
@@ -136,7 +136,7 @@ impl NetVlad {
         let mut order: Vec<usize> = (0..objects.len()).collect();
         order.sort_by_key(|&i| objects[i].len());
         let mut parts = Vec::new();
-        for chunk in order.chunks(CHUNK) {
+        for chunk in crate::nn::padded_chunks(&order, |i| objects[i].len() / d, CHUNK) {
             let n = chunk
                 .iter()
                 .map(|&i| objects[i].len() / d)

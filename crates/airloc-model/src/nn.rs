@@ -70,6 +70,31 @@ pub fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
         .unwrap_or_default()
 }
 
+/// Consecutive groups of `order` (sorted by ascending length) to pad and run together: at most
+/// `max` objects each, and the padded rows (count x longest) at most 1/8 above the real rows,
+/// so that padding costs little while most groups stay large.
+pub fn padded_chunks<'a>(
+    order: &'a [usize],
+    len: impl Fn(usize) -> usize,
+    max: usize,
+) -> Vec<&'a [usize]> {
+    let mut chunks = Vec::new();
+    let (mut start, mut real) = (0, 0);
+    for (at, &i) in order.iter().enumerate() {
+        let n = len(i);
+        let count = at - start + 1;
+        if count > 1 && (count > max || 8 * count * n > 9 * (real + n)) {
+            chunks.push(&order[start..at]);
+            (start, real) = (at, 0);
+        }
+        real += n;
+    }
+    if start < order.len() {
+        chunks.push(&order[start..]);
+    }
+    chunks
+}
+
 /// Rows computed in `order` (chunks of a length-sorted batch), concatenated and put back in the
 /// callers' order: row `order[k]` of the result is row `k` of the concatenation.
 pub fn unsort_rows(parts: Vec<Tensor<2>>, order: &[usize], device: &Device) -> Tensor<2> {
@@ -115,4 +140,39 @@ pub fn fresh_bn(n: usize, device: &Device) -> BatchNorm {
         Tensor::zeros([n], device),
         Tensor::ones([n], device),
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::padded_chunks;
+
+    #[test]
+    fn padded_chunks_cover_the_order_within_the_padding_bound() {
+        // Lengths of a skewed object population, sorted as the encoders sort them.
+        let mut lens: Vec<usize> = (0..300)
+            .map(|i| 4 + (i * i * 7919) % 500 / (1 + i % 9))
+            .collect();
+        lens.sort();
+        let order: Vec<usize> = (0..lens.len()).collect();
+        let chunks = padded_chunks(&order, |i| lens[i], 64);
+        let joined: Vec<usize> = chunks.iter().flat_map(|c| c.iter().copied()).collect();
+        assert_eq!(joined, order, "every object once, in order");
+        let (mut padded, mut real) = (0, 0);
+        for c in &chunks {
+            assert!(!c.is_empty() && c.len() <= 64);
+            let longest = lens[*c.last().unwrap()];
+            let sum: usize = c.iter().map(|&i| lens[i]).sum();
+            assert!(c.len() == 1 || 8 * c.len() * longest <= 9 * sum, "{c:?}");
+            (padded, real) = (padded + c.len() * longest, real + sum);
+        }
+        // Far fewer groups than objects: the bound still lets most groups grow.
+        assert!(chunks.len() < order.len() / 3, "{} groups", chunks.len());
+        assert!(padded * 8 <= real * 9);
+        // One chunk of 64 would have padded far more.
+        let fixed: usize = order
+            .chunks(64)
+            .map(|c| c.len() * lens[*c.last().unwrap()])
+            .sum();
+        assert!(fixed > padded, "{fixed} vs {padded}");
+    }
 }
