@@ -19,7 +19,7 @@ use rand::{RngExt, SeedableRng};
 use serde::{Deserialize, Serialize};
 
 use crate::adam::{Adam, AdamSettings, parameter_sizes};
-use crate::training::TRAIN_KEY;
+use crate::training::{RunState, TRAIN_KEY};
 use crate::{Result, TrainError};
 
 /// Which object encoder to train.
@@ -432,13 +432,9 @@ impl ObjectProgress for crate::training::Silent {}
 #[derive(Debug, Clone, Serialize, Deserialize)]
 struct ObjectTrainState {
     encoder: ObjectEncoder,
-    epoch: usize,
-    step: u64,
-    seed: u64,
-    best_epoch: Option<usize>,
-    best_score: f64,
+    #[serde(flatten)]
+    run: RunState<ObjectEpochMetrics>,
     gcn: Option<GcnWidths>,
-    history: Vec<ObjectEpochMetrics>,
 }
 
 /// The outcome of a run.
@@ -663,30 +659,25 @@ pub fn train_objects(
                     cfg.gcn
                 )));
             }
-            if ts.epoch >= cfg.epochs {
+            if ts.run.epoch >= cfg.epochs {
                 return Err(TrainError::Resume(format!(
                     "{}: already at epoch {} of {}: raise --epochs to continue",
                     path.display(),
-                    ts.epoch,
+                    ts.run.epoch,
                     cfg.epochs
                 )));
             }
             let enc = resumed_encoder(cfg, path, &state, &device)?;
             adam.load_moments(&state, &enc.parameter_sizes(), &device)?;
-            adam.step = ts.step;
+            adam.step = ts.run.step;
             (enc, ts)
         }
         None => (
             fresh_encoder(cfg, &device)?,
             ObjectTrainState {
                 encoder: cfg.encoder,
-                epoch: 0,
-                step: 0,
-                seed: cfg.seed,
-                best_epoch: None,
-                best_score: f64::NEG_INFINITY,
+                run: RunState::new(cfg.seed),
                 gcn: (cfg.encoder == ObjectEncoder::Gcn).then(|| cfg.gcn.clone()),
-                history: Vec::new(),
             },
         ),
     };
@@ -694,24 +685,24 @@ pub fn train_objects(
         .map_err(|e| TrainError::Config(format!("{}: {e}", cfg.out.display())))?;
     write_atomic(&cfg.out.join("config.toml"), cfg.to_toml().as_bytes())?;
     // The starting encoder's validation re-identification (k-means NetVLAD, or a fresh GCN).
-    let initial_reid = match (&val, ts.epoch) {
+    let initial_reid = match (&val, ts.run.epoch) {
         (Some((v, vp)), 0) => {
             let (c, n, _) = reidentify(&enc.valid(cfg, &plain)?, v, vp, margins, &plain)?;
             Some(c as f64 / n.max(1) as f64)
         }
         _ => None,
     };
-    let (first_pairs, _) = set.epoch_pairs(epoch_seed(ts.seed, ts.epoch + 1));
+    let (first_pairs, _) = set.epoch_pairs(epoch_seed(ts.run.seed, ts.run.epoch + 1));
     progress.start(
-        ts.epoch + 1,
+        ts.run.epoch + 1,
         cfg.epochs,
         first_pairs.len().div_ceil(cfg.batch),
     );
     let best_path = cfg.out.join("best.bpk");
     let exported = cfg.out.join("best.safetensors");
-    for epoch in ts.epoch + 1..=cfg.epochs {
+    for epoch in ts.run.epoch + 1..=cfg.epochs {
         let start = Instant::now();
-        let (pairs, skipped) = set.epoch_pairs(epoch_seed(ts.seed, epoch));
+        let (pairs, skipped) = set.epoch_pairs(epoch_seed(ts.run.seed, epoch));
         if pairs.is_empty() {
             return Err(TrainError::Config(format!(
                 "no training pair shares an instance ({skipped} pairs left out): nothing to learn from"
@@ -767,14 +758,7 @@ pub fn train_objects(
         // The best by validation re-identification (then the earlier epoch); without
         // validation, the latest.
         let score = reid.unwrap_or(epoch as f64);
-        let is_best = score > ts.best_score;
-        ts.epoch = epoch;
-        ts.step = adam.step;
-        ts.history.push(metrics.clone());
-        if is_best {
-            ts.best_score = score;
-            ts.best_epoch = Some(epoch);
-        }
+        let is_best = ts.run.record(epoch, adam.step, &metrics, score);
         let state = checkpoint_state(&plain_enc, &adam, &ts, cfg)?;
         crate::training::save_epoch(
             &cfg.out,
@@ -794,18 +778,18 @@ pub fn train_objects(
                 .insert(CONFIG_KEY.into(), config_json(&plain_enc, cfg));
             export.save_safetensors(&exported)?;
         }
-        write_log(&cfg.out, &ts.history)?;
-        if let Err(e) = plot(&cfg.out, &ts.history) {
+        write_log(&cfg.out, &ts.run.history)?;
+        if let Err(e) = plot(&cfg.out, &ts.run.history) {
             eprintln!("warning: {e}");
         }
         progress.epoch(&metrics);
     }
     Ok(TrainedObjects {
         initial_reid,
-        best_epoch: ts.best_epoch.unwrap_or(ts.epoch),
+        best_epoch: ts.run.best(),
         best: best_path,
         exported,
-        history: ts.history,
+        history: ts.run.history,
         images: set.image_count(),
     })
 }

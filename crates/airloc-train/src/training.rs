@@ -52,15 +52,54 @@ pub trait Progress {
 pub struct Silent;
 impl Progress for Silent {}
 
+/// Where a run stands, in every checkpoint of geometry and object-encoder training (its keys sit
+/// at the top level of the saved JSON).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub(crate) struct RunState<M> {
+    pub epoch: usize,
+    pub step: u64,
+    pub seed: u64,
+    pub best_epoch: Option<usize>,
+    pub best_score: f64,
+    pub history: Vec<M>,
+}
+
+impl<M: Clone> RunState<M> {
+    pub fn new(seed: u64) -> Self {
+        RunState {
+            epoch: 0,
+            step: 0,
+            seed,
+            best_epoch: None,
+            best_score: f64::NEG_INFINITY,
+            history: Vec::new(),
+        }
+    }
+
+    /// Record a finished epoch and its score; true when the score is the best so far.
+    pub fn record(&mut self, epoch: usize, step: u64, metrics: &M, score: f64) -> bool {
+        let is_best = score > self.best_score;
+        self.epoch = epoch;
+        self.step = step;
+        self.history.push(metrics.clone());
+        if is_best {
+            self.best_score = score;
+            self.best_epoch = Some(epoch);
+        }
+        is_best
+    }
+
+    /// The best epoch, or the last when none scored.
+    pub fn best(&self) -> usize {
+        self.best_epoch.unwrap_or(self.epoch)
+    }
+}
+
 #[derive(Debug, Clone, Serialize, Deserialize)]
 struct TrainState {
-    epoch: usize,
-    step: u64,
-    seed: u64,
-    best_epoch: Option<usize>,
-    best_score: f64,
+    #[serde(flatten)]
+    run: RunState<EpochMetrics>,
     model: ModelWidths,
-    history: Vec<EpochMetrics>,
 }
 
 /// The outcome of a run.
@@ -423,17 +462,17 @@ pub fn train(
                     cfg.model
                 )));
             }
-            if ts.epoch >= cfg.epochs {
+            if ts.run.epoch >= cfg.epochs {
                 return Err(TrainError::Resume(format!(
                     "{}: already at epoch {} of {}: raise --epochs to continue",
                     path.display(),
-                    ts.epoch,
+                    ts.run.epoch,
                     cfg.epochs
                 )));
             }
             let model = geometry_config.init_from_state(&state, &device)?;
             adam.load_moments(&state, &parameter_sizes(&model), &device)?;
-            adam.step = ts.step;
+            adam.step = ts.run.step;
             (model, ts)
         }
         None => {
@@ -442,13 +481,8 @@ pub fn train(
                 model = standardize_first_layer(model, &set, &device);
             }
             let ts = TrainState {
-                epoch: 0,
-                step: 0,
-                seed: cfg.seed,
-                best_epoch: None,
-                best_score: f64::NEG_INFINITY,
+                run: RunState::new(cfg.seed),
                 model: cfg.model.clone(),
-                history: Vec::new(),
             };
             (model, ts)
         }
@@ -470,12 +504,12 @@ pub fn train(
         negative: cfg.negative_margin,
     };
     let batches = set.image_count().div_ceil(cfg.batch);
-    progress.start(ts.epoch + 1, cfg.epochs, batches);
+    progress.start(ts.run.epoch + 1, cfg.epochs, batches);
     let best_path = cfg.out.join("best.bpk");
     let exported = cfg.out.join("best.safetensors");
-    for epoch in ts.epoch + 1..=cfg.epochs {
+    for epoch in ts.run.epoch + 1..=cfg.epochs {
         let start = Instant::now();
-        let queries = set.epoch_queries(epoch_seed(ts.seed, epoch));
+        let queries = set.epoch_queries(epoch_seed(ts.run.seed, epoch));
         let mut total = 0.0f64;
         let mut count = 0usize;
         for (b, chunk) in queries.chunks(cfg.batch).enumerate() {
@@ -521,14 +555,7 @@ pub fn train(
             (None, Some(g)) => g,
             _ => epoch as f64,
         };
-        let is_best = score > ts.best_score;
-        ts.epoch = epoch;
-        ts.step = adam.step;
-        ts.history.push(metrics.clone());
-        if is_best {
-            ts.best_score = score;
-            ts.best_epoch = Some(epoch);
-        }
+        let is_best = ts.run.record(epoch, adam.step, &metrics, score);
         let state = checkpoint_state(&plain_model, &adam, &ts)?;
         save_epoch(
             &cfg.out,
@@ -540,18 +567,18 @@ pub fn train(
         if is_best {
             plain_model.save(&exported)?;
         }
-        write_log(&cfg.out, &ts.history)?;
+        write_log(&cfg.out, &ts.run.history)?;
         // A plot that cannot be drawn (no font) does not stop training.
-        if let Err(e) = plot(&cfg.out, &ts.history) {
+        if let Err(e) = plot(&cfg.out, &ts.run.history) {
             eprintln!("warning: {e}");
         }
         progress.epoch(&metrics);
     }
     Ok(Trained {
-        best_epoch: ts.best_epoch.unwrap_or(ts.epoch),
+        best_epoch: ts.run.best(),
         best: best_path,
         exported,
-        history: ts.history,
+        history: ts.run.history,
         rooms: set.room_count(),
         images: set.image_count(),
     })
