@@ -32,7 +32,8 @@ struct Cli {
 enum Command {
     /// Compare this build against the release's outputs in a parity fixture folder.
     Parity {
-        /// The fixture folder (default: $AIRLOC_PARITY_FIXTURES or ../shared/fixtures/parity).
+        /// The fixture folder (default: $AIRLOC_PARITY_FIXTURES, else the repository's
+        /// tests/fixtures/parity).
         #[arg(long)]
         fixtures: Option<PathBuf>,
         /// flex, ndarray, or wgpu (in a build with `--features wgpu`).
@@ -109,7 +110,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Bench(args) => bench::run(args)?,
         Command::CliReference => print!("{}", cli_reference()),
         Command::Parity { fixtures, device } => {
-            let dir = fixtures.unwrap_or_else(parity::default_fixtures);
+            let dir = fixtures.unwrap_or_else(airloc_model::fixtures::parity);
             let gpu = device == "wgpu";
             let device = device_from_name(&device)?;
             let mut checks = parity::all(&dir, &device, gpu)

@@ -6,19 +6,14 @@ mod common;
 use common::{airloc, text};
 
 fn parity(name: &str) -> String {
-    airloc_model::parity::default_fixtures()
+    airloc_model::fixtures::parity()
         .join(name)
         .display()
         .to_string()
 }
 
 fn reloc() -> PathBuf {
-    match std::env::var_os("AIRLOC_RELOC_FIXTURE") {
-        Some(p) => PathBuf::from(p),
-        None => {
-            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures/reloc110-mini")
-        }
-    }
+    airloc_model::fixtures::reloc_mini()
 }
 
 #[test]

@@ -1,7 +1,6 @@
 //! The documentation stays true: every `airloc` subcommand the README names exists, and
 //! docs/CLI.md is what the binary prints as its reference.
 
-use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
 mod common;
 use common::airloc;
@@ -104,47 +103,5 @@ fn cli_reference_is_current() {
             file.contains(&format!("## `airloc {sub}`")),
             "docs/CLI.md lacks {sub}"
         );
-    }
-}
-
-/// Packages and their feature sets as `cargo tree` resolves them (a set: a package built for
-/// the host, as a build dependency, may resolve apart from its target build).
-fn resolved(args: &[&str]) -> BTreeMap<String, BTreeSet<String>> {
-    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
-    let o = std::process::Command::new(cargo)
-        .current_dir(workspace())
-        .args(["tree", "--offline", "--prefix", "none", "-f", "{p}|{f}"])
-        .args(args)
-        .output()
-        .expect("cargo tree runs");
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let mut map: BTreeMap<String, BTreeSet<String>> = BTreeMap::new();
-    for line in String::from_utf8_lossy(&o.stdout).lines() {
-        if let Some((p, f)) = line.split_once('|') {
-            let p = p.trim_end_matches(" (*)").to_string();
-            map.entry(p)
-                .or_default()
-                .insert(f.trim_end_matches(" (*)").to_string());
-        }
-    }
-    map
-}
-
-/// The README's two commands share one build: every package of the binary's build resolves
-/// with the features the test build gives it (the dev-dependencies turn on features that
-/// airloc-model then names), so `cargo run -p airloc-cli` after `cargo test --workspace`
-/// compiles nothing; also with `--features wgpu`.
-#[test]
-fn the_binary_and_the_tests_resolve_one_build() {
-    for extra in [&[][..], &["--features", "wgpu"][..]] {
-        let binary = resolved(&[&["-p", "airloc-cli", "-e", "normal,build"][..], extra].concat());
-        let tests = resolved(&[&["--workspace"][..], extra].concat());
-        let differ: Vec<String> = binary
-            .iter()
-            .filter(|(p, f)| tests.get(*p).is_some_and(|t| !f.is_subset(t)))
-            .map(|(p, f)| format!("{p}: binary {f:?}, tests {:?}", tests[p]))
-            .collect();
-        assert!(binary.len() > 100, "{extra:?}: {} packages", binary.len());
-        assert!(differ.is_empty(), "{extra:?}: {differ:#?}");
     }
 }

@@ -6,25 +6,44 @@ mod common;
 use common::{airloc, text};
 
 use airloc_data::reloc::read_points_file;
+use airloc_model::parity::max_abs_diff;
 use airloc_model::state::StateDict;
 
 fn parity(name: &str) -> PathBuf {
-    airloc_model::parity::default_fixtures().join(name)
+    airloc_model::fixtures::parity().join(name)
 }
 
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
 
-/// The fixture's reduced resize and recorded threshold.
-const FIXTURE_SETTINGS: [&str; 6] = [
-    "--min-size",
-    "120",
-    "--max-size",
-    "160",
-    "--threshold",
-    "0.0411166287958622",
-];
+/// The SuperPoint settings the fixture was written with (`superpoint_manifest.json`): its
+/// resize bounds and detection threshold, as `extract` / `locate` flags.
+fn fixture_settings() -> Vec<String> {
+    let path = parity("superpoint_manifest.json");
+    let m: serde_json::Value = serde_json::from_slice(&std::fs::read(&path).unwrap())
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let number = |v: &serde_json::Value, key: &str| {
+        v.as_f64()
+            .unwrap_or_else(|| panic!("{}: `{key}` is not a number", path.display()))
+    };
+    let pre = &m["preprocess"];
+    vec![
+        "--min-size".into(),
+        (number(&pre["min_size"], "preprocess.min_size") as u64).to_string(),
+        "--max-size".into(),
+        (number(&pre["max_size"], "preprocess.max_size") as u64).to_string(),
+        "--threshold".into(),
+        // Printed with all its digits: the threshold must reach the binary exactly.
+        format!("{:?}", number(&m["threshold"], "threshold")),
+    ]
+}
+
+/// Height and width of the fixture's photo.
+fn photo_size() -> (u32, u32) {
+    let img = image::open(parity("superpoint_image.png")).unwrap();
+    (img.height(), img.width())
+}
 
 fn write_stripes_mask(path: &Path, height: u32, width: u32, stripes: u32, flip: bool) {
     let img = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_fn(width, height, |x, _| {
@@ -41,10 +60,12 @@ fn extract_writes_the_release_keypoints_in_the_release_layout() {
     std::fs::create_dir_all(&raw).unwrap();
     std::fs::copy(parity("superpoint_image.png"), raw.join("0_rgb.png")).unwrap();
     // Files that are not `_rgb` photos are left alone when `_rgb` photos exist.
-    write_stripes_mask(&raw.join("0_instance-seg.png"), 150, 200, 6, false);
+    let (h, w) = photo_size();
+    write_stripes_mask(&raw.join("0_instance-seg.png"), h, w, 6, false);
     let weights = parity("superpoint_dataparallel.pth");
+    let settings = fixture_settings();
     let mut args = vec!["extract", "--images", s(&raw), "--weights", s(&weights)];
-    args.extend(FIXTURE_SETTINGS);
+    args.extend(settings.iter().map(String::as_str));
     let o = airloc(&args);
     assert!(o.status.success(), "{}", text(&o));
     let out = dir.path().join("room/points");
@@ -55,14 +76,16 @@ fn extract_writes_the_release_keypoints_in_the_release_layout() {
     let expected = &cases.tensors["points"].data;
     let expected_descs = &cases.tensors["point_descs"].data;
     assert_eq!(points.len(), expected.len() / 2);
+    assert!(!points.is_empty(), "the fixture's photo gives keypoints");
     // Same positions (order within the fixture's one near-tie aside), same descriptors.
     for (k, p) in points.iter().enumerate() {
         let e = (0..expected.len() / 2)
             .find(|&e| expected[2 * e] == p[0] && expected[2 * e + 1] == p[1])
             .unwrap_or_else(|| panic!("keypoint {p:?} is not the release's"));
-        let worst = (0..256)
-            .map(|c| (descs[k * 256 + c] - expected_descs[e * 256 + c]).abs())
-            .fold(0.0f32, f32::max);
+        let worst = max_abs_diff(
+            &descs[k * 256..(k + 1) * 256],
+            &expected_descs[e * 256..(e + 1) * 256],
+        );
         assert!(worst <= 1e-4, "keypoint {k}: descriptor error {worst}");
     }
     // A second run keeps the file; --overwrite rewrites it.
@@ -87,6 +110,8 @@ fn locate_answers_from_a_photo_and_its_segmentation() {
         .to_luma8();
     let flipped = image::imageops::flip_horizontal(&src);
     let weights = parity("superpoint_dataparallel.pth");
+    let settings = fixture_settings();
+    let (h, w) = (src.height(), src.width());
     for (room, img, flip) in [("plain", &src, false), ("mirror", &flipped, true)] {
         let raw = data.join(format!(
             "database_raw/synthetic/building/rooms/{room}/raw_data"
@@ -94,16 +119,10 @@ fn locate_answers_from_a_photo_and_its_segmentation() {
         std::fs::create_dir_all(&raw).unwrap();
         for id in 0..2 {
             img.save(raw.join(format!("{id}_rgb.png"))).unwrap();
-            write_stripes_mask(
-                &raw.join(format!("{id}_instance-seg.png")),
-                150,
-                200,
-                6,
-                flip,
-            );
+            write_stripes_mask(&raw.join(format!("{id}_instance-seg.png")), h, w, 6, flip);
         }
         let mut args = vec!["extract", "--images", s(&raw), "--weights", s(&weights)];
-        args.extend(FIXTURE_SETTINGS);
+        args.extend(settings.iter().map(String::as_str));
         let o = airloc(&args);
         assert!(o.status.success(), "{}", text(&o));
     }
@@ -140,7 +159,7 @@ fn locate_answers_from_a_photo_and_its_segmentation() {
         s(&weights),
         "--json",
     ];
-    args.extend(FIXTURE_SETTINGS);
+    args.extend(settings.iter().map(String::as_str));
     let o = airloc(&args);
     assert!(o.status.success(), "{}", text(&o));
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
@@ -155,7 +174,7 @@ fn locate_answers_from_a_photo_and_its_segmentation() {
     let small = dir.path().join("small.png");
     write_stripes_mask(&small, 100, 100, 6, false);
     let rgb = dir.path().join("rgb.png");
-    image::RgbImage::new(200, 150).save(&rgb).unwrap();
+    image::RgbImage::new(w, h).save(&rgb).unwrap();
     let junk = dir.path().join("junk.png");
     std::fs::write(&junk, b"not a png").unwrap();
     for (p, m, w, says) in [

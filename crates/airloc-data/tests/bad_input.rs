@@ -11,12 +11,7 @@ use airloc_data::scene::SceneData;
 use airloc_data::synth::write_mask_png;
 
 fn fixture() -> PathBuf {
-    match std::env::var_os("AIRLOC_RELOC_FIXTURE") {
-        Some(p) => PathBuf::from(p),
-        None => {
-            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures/reloc110-mini")
-        }
-    }
+    airloc_model::fixtures::reloc_mini()
 }
 
 fn copy_dir(from: &Path, to: &Path) {

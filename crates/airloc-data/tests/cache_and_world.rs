@@ -8,12 +8,7 @@ use airloc_data::scene::{SceneData, cache_path};
 use airloc_data::synth::{self, WorldConfig};
 
 fn fixture() -> PathBuf {
-    match std::env::var_os("AIRLOC_RELOC_FIXTURE") {
-        Some(p) => PathBuf::from(p),
-        None => {
-            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures/reloc110-mini")
-        }
-    }
+    airloc_model::fixtures::reloc_mini()
 }
 
 #[test]

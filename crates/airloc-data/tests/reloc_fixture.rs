@@ -1,4 +1,4 @@
-//! The reader against `shared/fixtures/reloc110-mini` (written by torch and Pillow).
+//! The reader against `tests/fixtures/reloc110-mini` (written by torch and Pillow).
 //!
 //! The expected values below were read from the fixture files by an independent reader
 //! (Python's pickle machinery with stand-ins for torch's rebuild functions, and a zlib PNG
@@ -10,12 +10,7 @@ use airloc_data::assemble::{self, MIN_KEYPOINTS_EXCLUSIVE, MIN_OBJECTS_EXCLUSIVE
 use airloc_data::reloc;
 
 fn fixture() -> PathBuf {
-    match std::env::var_os("AIRLOC_RELOC_FIXTURE") {
-        Some(p) => PathBuf::from(p),
-        None => {
-            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures/reloc110-mini")
-        }
-    }
+    airloc_model::fixtures::reloc_mini()
 }
 
 /// (scene, room, image id, keypoints, [(instance id, keypoints)]).

@@ -33,13 +33,7 @@ fn matrix(key: &str) -> Scores {
     }
 }
 
-fn max_diff(a: &[f32], b: &[f32]) -> f32 {
-    assert_eq!(a.len(), b.len());
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f32::max)
-}
+use airloc_model::parity::{max_abs_diff as max_diff, max_abs_diff_f64};
 
 fn appearance_on(device: &Device) -> Scores {
     let (db, db_off, d) = stack("db", 6);
@@ -122,16 +116,12 @@ fn precision_recall_curve_and_auc_match_the_release() {
     let curve = precision_recall(&scores.data, &positive);
     let (expected, shape) = read_f64(FILE, "pr_curve");
     assert_eq!(shape, vec![201, 2]);
-    let mut worst = 0.0f64;
-    for (i, p) in curve.points.iter().enumerate() {
-        worst = worst
-            .max((p[0] - expected[2 * i]).abs())
-            .max((p[1] - expected[2 * i + 1]).abs());
-    }
+    let ours: Vec<f64> = curve.points.iter().flat_map(|p| [p[0], p[1]]).collect();
+    let worst = max_abs_diff_f64(&ours, &expected);
     assert!(worst <= 1e-12, "pr_curve differs by {worst}");
     let (auc, _) = read_f64(FILE, "pr_auc");
     eprintln!("PR-AUC ours {} release {}", curve.auc, auc[0]);
-    assert!((curve.auc - auc[0]).abs() <= 1e-12);
+    assert!(max_abs_diff_f64(&[curve.auc], &auc) <= 1e-12);
 }
 
 #[test]

@@ -6,6 +6,7 @@
 //! - [`gcn`]: the GCN object-encoder baseline;
 //! - [`loss`]: the room-matching loss;
 //! - [`superpoint`]: the SuperPoint keypoint front end (detector and descriptor heads);
+//! - [`fixtures`]: where the tests find the release's outputs;
 //! - [`state`]: reading `.pth`, safetensors and burnpack checkpoints, and writing the last two.
 //!
 //! Every module takes a [`burn::tensor::Device`]; nothing assumes a backend.
@@ -13,6 +14,7 @@
 pub mod checkpoint;
 pub mod error;
 pub mod features;
+pub mod fixtures;
 pub mod gcn;
 pub mod geometry;
 pub mod loss;

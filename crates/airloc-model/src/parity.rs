@@ -1,7 +1,7 @@
-//! Checks against the release's outputs in a parity fixture folder (`shared/fixtures/parity`).
+//! Checks against the release's outputs in a parity fixture folder ([`crate::fixtures::parity`]).
 //! The integration tests assert on these numbers; `airloc parity` prints them.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use burn::tensor::Device;
 
@@ -26,14 +26,6 @@ impl Check {
     }
 }
 
-/// `AIRLOC_PARITY_FIXTURES`, else `<workspace>/../shared/fixtures/parity`.
-pub fn default_fixtures() -> PathBuf {
-    match std::env::var_os("AIRLOC_PARITY_FIXTURES") {
-        Some(p) => PathBuf::from(p),
-        None => PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures/parity"),
-    }
-}
-
 fn cases(dir: &Path, name: &str) -> Result<StateDict> {
     StateDict::load(dir.join(name))
 }
@@ -45,18 +37,48 @@ fn entry<'a>(s: &'a StateDict, key: &str) -> Result<&'a Entry> {
     })
 }
 
-/// Largest absolute difference of two equally long slices (infinite if the lengths differ).
+/// Largest absolute difference of two slices: infinite when their lengths differ or either
+/// holds a NaN or an infinity, so a comparison against it cannot pass on bad numbers. Every
+/// test that compares against a reference goes through this (or [`max_abs_diff_f64`],
+/// [`max_rel_diff`]).
 pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+    let worst = max_abs_diff_f64(
+        &a.iter().map(|&v| v as f64).collect::<Vec<_>>(),
+        &b.iter().map(|&v| v as f64).collect::<Vec<_>>(),
+    );
+    // Differences of f32 values are exact in f64; rounding back keeps the f32 answer.
+    worst as f32
+}
+
+/// [`max_abs_diff`] in f64.
+pub fn max_abs_diff_f64(a: &[f64], b: &[f64]) -> f64 {
     if a.len() != b.len() {
+        return f64::INFINITY;
+    }
+    a.iter().zip(b).fold(0.0, |m, (x, y)| {
+        let d = (x - y).abs();
+        if d.is_finite() {
+            m.max(d)
+        } else {
+            f64::INFINITY
+        }
+    })
+}
+
+/// [`max_abs_diff`] relative to the largest magnitude in the reference `b` (infinite where
+/// `b` holds a non-finite value).
+pub fn max_rel_diff(a: &[f32], b: &[f32]) -> f32 {
+    let scale = b.iter().fold(0.0f32, |m, v| {
+        if v.is_finite() {
+            m.max(v.abs())
+        } else {
+            f32::INFINITY
+        }
+    });
+    if !scale.is_finite() {
         return f32::INFINITY;
     }
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(
-            0.0,
-            |m, d| if d.is_nan() { f32::INFINITY } else { m.max(d) },
-        )
+    max_abs_diff(a, b) / scale.max(f32::MIN_POSITIVE)
 }
 
 /// NetVLAD on `netvlad_cases.safetensors` with the checkpoint `file`.
@@ -107,12 +129,7 @@ pub fn features(dir: &Path, tolerance: f32) -> Result<Check> {
         }
         for f in 0..12 {
             let col = |v: &[f32]| v.iter().skip(f).step_by(12).copied().collect::<Vec<_>>();
-            let (e, g) = (col(expected), col(&got));
-            let scale = e
-                .iter()
-                .fold(0.0f32, |m, v| m.max(v.abs()))
-                .max(f32::MIN_POSITIVE);
-            worst = worst.max(max_abs_diff(&e, &g) / scale);
+            worst = worst.max(max_rel_diff(&col(&got), &col(expected)));
         }
     }
     Ok(Check {

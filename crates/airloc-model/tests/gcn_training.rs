@@ -69,8 +69,7 @@ fn batched_training_forward_equals_objects_one_at_a_time() {
     for (k, e) in &a.tensors {
         if k.contains("running_") {
             // Relative: positions in pixels give variances in the thousands.
-            let scale = e.data.iter().fold(1.0f32, |m, v| m.max(v.abs()));
-            let diff = airloc_model::parity::max_abs_diff(&e.data, &b.tensors[k].data) / scale;
+            let diff = airloc_model::parity::max_rel_diff(&b.tensors[k].data, &e.data);
             assert!(diff < 1e-6, "{k}: relative {diff}");
             compared += 1;
         }

@@ -105,12 +105,14 @@ fn sparse_descriptors_equal_the_dense_map() {
         })
         .collect();
     let sparse = superpoint::sample_descriptors(&raw, dim, hc, wc, &points);
-    let mut worst = 0.0f32;
-    for (k, p) in points.iter().enumerate() {
-        for c in 0..dim {
-            worst = worst.max((sparse[k * dim + c] - dense[c * h * w + p.row * w + p.col]).abs());
-        }
-    }
+    let dense_at: Vec<f32> = points
+        .iter()
+        .flat_map(|p| {
+            let dense = &dense;
+            (0..dim).map(move |c| dense[c * h * w + p.row * w + p.col])
+        })
+        .collect();
+    let worst = airloc_model::parity::max_abs_diff(&sparse, &dense_at);
     assert!(worst < 1e-6, "sparse vs dense: {worst}");
 }
 

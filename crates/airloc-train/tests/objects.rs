@@ -145,6 +145,8 @@ fn gcn_training_resumes_exactly_and_refuses_the_other_encoder() {
         weights(&straight.join("epoch_002.bpk")),
         weights(&split.join("epoch_002.bpk"))
     );
+    assert_eq!(a.history.len(), b.history.len(), "epochs in both histories");
+    assert!(!a.history.is_empty());
     for (x, y) in a.history.iter().zip(&b.history) {
         assert_eq!(
             (x.epoch, x.train_loss, x.val_loss, x.val_reid_accuracy),

@@ -77,6 +77,8 @@ fn resuming_continues_exactly() {
         weights(&straight.join("epoch_003.bpk")),
         weights(&split.join("epoch_003.bpk"))
     );
+    assert_eq!(a.history.len(), b.history.len(), "epochs in both histories");
+    assert!(!a.history.is_empty());
     for (x, y) in a.history.iter().zip(&b.history) {
         assert_eq!(x.train_loss, y.train_loss, "epoch {}", x.epoch);
         assert_eq!(x.val_loss, y.val_loss);

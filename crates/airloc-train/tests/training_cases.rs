@@ -10,7 +10,7 @@ use airloc_model::{Device, Geometry, GeometryConfig};
 use airloc_train::adam::{Adam, AdamSettings, gradients_of};
 
 fn fixtures() -> std::path::PathBuf {
-    airloc_model::parity::default_fixtures()
+    airloc_model::fixtures::parity()
 }
 
 fn features(cases: &StateDict, prefix: &str, n: usize) -> Vec<Vec<f32>> {
@@ -23,15 +23,7 @@ fn features(cases: &StateDict, prefix: &str, n: usize) -> Vec<Vec<f32>> {
         .collect()
 }
 
-fn rel_err(ours: &[f32], theirs: &[f32]) -> f32 {
-    assert_eq!(ours.len(), theirs.len());
-    let scale = theirs.iter().fold(0.0f32, |m, v| m.max(v.abs())).max(1e-30);
-    ours.iter()
-        .zip(theirs)
-        .map(|(a, b)| (a - b).abs())
-        .fold(0.0, f32::max)
-        / scale
-}
+use airloc_model::parity::{max_abs_diff, max_rel_diff as rel_err};
 
 fn run(device: &Device) {
     let train = StateDict::load(fixtures().join("training_cases.safetensors")).unwrap();
@@ -103,12 +95,7 @@ fn run(device: &Device) {
             .tensors
             .get(name)
             .unwrap_or_else(|| panic!("no weight {name}"));
-        let e = ours
-            .data
-            .iter()
-            .zip(&expected.data)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0.0f32, f32::max);
+        let e = max_abs_diff(&ours.data, &expected.data);
         assert!(e <= 1e-5, "after3 {name}: {e}");
         worst = worst.max(e);
         checked += 1;

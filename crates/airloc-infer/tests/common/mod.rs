@@ -3,19 +3,36 @@
 
 use std::path::PathBuf;
 
+use airloc_data::scene::SceneData;
 use airloc_model::Device;
 
 pub fn parity_dir() -> PathBuf {
-    airloc_model::parity::default_fixtures()
+    airloc_model::fixtures::parity()
 }
 
 pub fn reloc_dir() -> PathBuf {
-    match std::env::var_os("AIRLOC_RELOC_FIXTURE") {
-        Some(p) => PathBuf::from(p),
-        None => {
-            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures/reloc110-mini")
-        }
-    }
+    airloc_model::fixtures::reloc_mini()
+}
+
+/// Every scene of the fixture (those with a query file), in name order.
+pub fn scenes() -> Vec<SceneData> {
+    let dir = reloc_dir().join("data");
+    let mut names: Vec<String> = std::fs::read_dir(&dir)
+        .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
+        .filter_map(|e| {
+            let name = e.ok()?.file_name().into_string().ok()?;
+            name.strip_suffix(".pkl").map(str::to_string)
+        })
+        .collect();
+    names.sort();
+    assert!(
+        names.len() >= 2,
+        "the pooled protocol needs two scenes or more"
+    );
+    names
+        .iter()
+        .map(|s| SceneData::read_release(&reloc_dir(), s).expect("reloc110-mini reads"))
+        .collect()
 }
 
 /// A tensor of a safetensors file as f64 (whatever its dtype), with its shape.

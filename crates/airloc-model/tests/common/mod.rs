@@ -7,7 +7,7 @@ use airloc_model::Device;
 use airloc_model::state::StateDict;
 
 pub fn fixtures() -> PathBuf {
-    airloc_model::parity::default_fixtures()
+    airloc_model::fixtures::parity()
 }
 
 pub fn fixture(name: &str) -> PathBuf {
