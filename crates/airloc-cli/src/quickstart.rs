@@ -273,9 +273,9 @@ pub fn run(a: QuickstartArgs) -> Result<()> {
             Method::Gcn,
             Method::GcnMean,
         ],
-        query_images: 1,
         t_diffs: vec![0.1, 0.01, 0.05, 0.2, 0.35, 0.5],
         ws: vec![10.0, 1.0, 5.0, 20.0, 50.0],
+        ..EvalOptions::default()
     };
     let total: usize = test_scenes.iter().map(|s| s.queries.len()).sum::<usize>() * opts.ks.len();
     let pb = ProgressBar::new(total as u64).with_style(

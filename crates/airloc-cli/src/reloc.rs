@@ -5,7 +5,7 @@ use std::time::Instant;
 
 use airloc_data::reloc::read_image;
 use airloc_data::scene::SceneData;
-use airloc_infer::eval::{EvalOptions, Report, ResultRow};
+use airloc_infer::eval::{EvalOptions, Report, ResultRow, Scope};
 use airloc_infer::methods::wants_of;
 use airloc_infer::{Encoders, Ensemble, Method, RoomDatabase, evaluate, locate};
 use airloc_model::device_from_name;
@@ -95,7 +95,7 @@ pub struct LocateArgs {
     /// airloc, appearance, netvlad, netvlad-mean, gcn or gcn-mean.
     #[arg(long, default_value = "airloc")]
     pub method: String,
-    /// Only rooms of this scene.
+    /// Only rooms of this scene (default: every room of the database, all its buildings).
     #[arg(long)]
     pub scene: Option<String>,
     #[arg(long, default_value_t = 0.1)]
@@ -126,6 +126,10 @@ pub struct EvalArgs {
     pub methods: Vec<String>,
     #[command(flatten)]
     pub weights: Weights,
+    /// Which rooms each query is scored against: `all` (the release's protocol: the rooms of
+    /// every evaluated scene in one list) or `building` (only its own building's rooms).
+    #[arg(long, default_value = "all", value_parser = parse_scope)]
+    pub scope: Scope,
     /// Images per query: 1, or 2 for pairs.
     #[arg(long, default_value_t = 1)]
     pub query_images: usize,
@@ -141,6 +145,10 @@ pub struct EvalArgs {
     /// Write the PR curves as PNG here.
     #[arg(long)]
     pub plot: Option<PathBuf>,
+}
+
+fn parse_scope(s: &str) -> std::result::Result<Scope, String> {
+    Scope::parse(s).map_err(|e| e.to_string())
 }
 
 fn scenes_or_all(data: &Path, scenes: &[String]) -> Result<Vec<String>> {
@@ -311,6 +319,7 @@ fn methods_of(names: &[String], enc: &Encoders) -> Result<Vec<Method>> {
 pub fn run_eval(a: EvalArgs) -> Result<()> {
     let enc = a.weights.load()?;
     let opts = EvalOptions {
+        scope: a.scope,
         ks: a.k.clone(),
         methods: methods_of(&a.methods, &enc)?,
         query_images: a.query_images,
@@ -409,8 +418,10 @@ fn sweep(
 /// The paper's tables: accuracy (Table I), PR-AUC (Table II), best F1; sweeps (Tables V, VI).
 pub fn print_report(r: &Report, opts: &EvalOptions) {
     println!(
-        "scenes {}; {} image(s) per query; airloc at T_diff {} and w {}",
+        "scenes {}; scope {}: {}; {} image(s) per query; airloc at T_diff {} and w {}",
         r.scenes.join(", "),
+        r.scope.name(),
+        r.scope.describe(),
         r.query_images,
         opts.t_diffs[0],
         opts.ws[0]
@@ -425,10 +436,15 @@ pub fn print_report(r: &Report, opts: &EvalOptions) {
         format!("{:.2} ({:.2}/{:.2})", row.f1, row.precision, row.recall)
     });
     table(
-        "queries evaluated / left out / with geometry",
+        "queries asked (of a left-out room) / left out / with geometry",
         r,
         opts,
-        &|row| format!("{}/{}/{}", row.queries, row.skipped, row.used_geometry),
+        &|row| {
+            format!(
+                "{}({})/{}/{}",
+                row.queries, row.room_missing, row.skipped, row.used_geometry
+            )
+        },
     );
     if opts.methods.contains(&Method::Airloc) {
         if opts.t_diffs.len() > 1 {
@@ -465,7 +481,7 @@ pub fn print_report(r: &Report, opts: &EvalOptions) {
         || !s.queries_room_missing.is_empty()
     {
         println!(
-            "left out: {} database rooms (4 objects or fewer), {} queries (4 objects or fewer), {} queries whose room the database left out",
+            "left out: {} database rooms (4 objects or fewer), {} queries (4 objects or fewer); asked and counted as misses: {} queries whose room the database left out",
             s.rooms.len(),
             s.queries_few_objects.len(),
             s.queries_room_missing.len()

@@ -170,6 +170,23 @@ impl SceneDatabase {
         }
     }
 
+    /// The rooms of every database in `dbs` as one database: the list the release scores a
+    /// query against (REFERENCE.md section 7). Its scene is the scenes' names joined by `+`.
+    pub fn pooled(dbs: Vec<SceneDatabase>, device: &Device) -> Result<Self> {
+        if dbs.len() == 1 {
+            return Ok(dbs.into_iter().next().expect("one database"));
+        }
+        let name = |f: &dyn Fn(&SceneDatabase) -> &str| {
+            let mut names: Vec<&str> = dbs.iter().map(f).collect();
+            names.dedup();
+            names.join("+")
+        };
+        let (dataset, scene) = (name(&|d| &d.dataset), name(&|d| &d.scene));
+        let skipped = dbs.iter().flat_map(|d| d.skipped.clone()).collect();
+        let rooms = PlaceSet::concat(dbs.into_iter().map(|d| d.rooms).collect())?;
+        Ok(Self::indexed(dataset, scene, rooms, skipped, device))
+    }
+
     /// Index of the room with key `key`.
     pub fn room_index(&self, key: &str) -> Option<usize> {
         self.rooms.keys.iter().position(|k| k == key)

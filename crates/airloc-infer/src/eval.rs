@@ -14,9 +14,54 @@ use crate::methods::{Method, geometry_columns, raw_scores, wants_of};
 use crate::pr::{PrCurve, precision_recall};
 use crate::{InferError, Result};
 
+/// Which rooms a query is scored against.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Scope {
+    /// The release's protocol (`eval_airloc.py`): the rooms of all evaluated scenes form one
+    /// list and every query is scored against all of them.
+    #[default]
+    All,
+    /// Each scene's queries against the rooms of their own building only.
+    Building,
+}
+
+impl Scope {
+    pub const ALL: [Scope; 2] = [Scope::All, Scope::Building];
+
+    /// The name used on the command line and in reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            Scope::All => "all",
+            Scope::Building => "building",
+        }
+    }
+
+    /// What the scope means, for reports.
+    pub fn describe(self) -> &'static str {
+        match self {
+            Scope::All => {
+                "every query against the rooms of all evaluated scenes (the release's protocol)"
+            }
+            Scope::Building => "each query against the rooms of its own building",
+        }
+    }
+
+    pub fn parse(s: &str) -> Result<Scope> {
+        Scope::ALL
+            .into_iter()
+            .find(|m| m.name() == s.trim())
+            .ok_or_else(|| {
+                InferError::Input(format!("unknown scope `{s}`: expected all or building"))
+            })
+    }
+}
+
 /// What to evaluate.
 #[derive(Debug, Clone)]
 pub struct EvalOptions {
+    /// Which rooms each query is scored against.
+    pub scope: Scope,
     /// Database images per room.
     pub ks: Vec<usize>,
     pub methods: Vec<Method>,
@@ -31,6 +76,7 @@ pub struct EvalOptions {
 impl Default for EvalOptions {
     fn default() -> Self {
         EvalOptions {
+            scope: Scope::All,
             ks: vec![1],
             methods: vec![Method::Airloc, Method::Appearance],
             query_images: 1,
@@ -47,10 +93,14 @@ pub struct ResultRow {
     pub k: usize,
     pub t_diff: Option<f32>,
     pub w: Option<f32>,
-    /// Queries evaluated.
+    /// Queries asked (accuracy = correct / queries), those of a room the database left out
+    /// included.
     pub queries: usize,
-    /// Queries left out: 4 objects or fewer, or a room the database left out.
+    /// Queries left out: 4 objects or fewer (the release skips them).
     pub skipped: usize,
+    /// Queries asked whose room the database left out (4 objects or fewer in its K images):
+    /// each is a miss, and its PR column holds no positive.
+    pub room_missing: usize,
     pub used_geometry: usize,
     pub accuracy: f64,
     pub pr_auc: f64,
@@ -70,14 +120,14 @@ pub struct Timing {
     pub overall: f64,
 }
 
-/// What was left out, by reason.
+/// What was left out, and the queries of left-out rooms.
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct Skipped {
     /// `(K, room, objects)`: database rooms with 4 objects or fewer.
     pub rooms: Vec<(usize, String, usize)>,
-    /// `(room, objects)`: queries with 4 objects or fewer.
+    /// `(room, objects)`: queries with 4 objects or fewer, not asked.
     pub queries_few_objects: Vec<(String, usize)>,
-    /// `(K, room)`: queries whose room the database left out.
+    /// `(K, room)`: queries asked whose room the database left out (each a miss).
     pub queries_room_missing: Vec<(usize, String)>,
 }
 
@@ -87,6 +137,7 @@ pub struct Report {
     pub results: Vec<ResultRow>,
     pub timing_ms_per_query: Timing,
     pub device: String,
+    pub scope: Scope,
     pub scenes: Vec<String>,
     pub query_images: usize,
     pub skipped: Skipped,
@@ -111,18 +162,23 @@ struct Acc {
     correct: usize,
     queries: usize,
     skipped: usize,
+    room_missing: usize,
     used_geometry: usize,
     scores: Vec<f32>,
     positive: Vec<bool>,
 }
 
 impl Acc {
-    fn add(&mut self, answer: usize, truth: usize, scores: &[f32], used_geometry: bool) {
+    /// One query asked: its answer, its true room (`None`: the database left it out, a miss
+    /// whose column holds no positive), its PR scores.
+    fn add(&mut self, answer: usize, truth: Option<usize>, scores: &[f32], used_geometry: bool) {
         self.queries += 1;
-        self.correct += (answer == truth) as usize;
+        self.correct += (Some(answer) == truth) as usize;
+        self.room_missing += truth.is_none() as usize;
         self.used_geometry += used_geometry as usize;
         self.scores.extend_from_slice(scores);
-        self.positive.extend((0..scores.len()).map(|r| r == truth));
+        self.positive
+            .extend((0..scores.len()).map(|r| Some(r) == truth));
     }
 }
 
@@ -169,8 +225,9 @@ fn check(enc: &Encoders, opts: &EvalOptions, scenes: &[SceneData]) -> Result<()>
     Ok(())
 }
 
-/// Evaluate `opts.methods` on `scenes`: each scene's queries against the database of its own
-/// building, pooled over scenes. `progress(done, total)` counts query images.
+/// Evaluate `opts.methods` on `scenes` under `opts.scope`: every query against the rooms of
+/// all scenes (the release's protocol) or of its own building. `progress(done, total)` counts
+/// query images.
 pub fn evaluate(
     enc: &Encoders,
     scenes: &[SceneData],
@@ -201,22 +258,55 @@ pub fn evaluate(
     );
     let (mut encoded, mut matched) = (0usize, 0usize);
 
-    for scene in scenes {
+    // The databases, built once per K: per scene, or pooled over the scenes.
+    let mut databases: Vec<Vec<SceneDatabase>> = Vec::with_capacity(opts.ks.len());
+    for &k in &opts.ks {
+        let per_scene = scenes
+            .iter()
+            .map(|scene| {
+                SceneDatabase::build(enc, scene, k, wants).map_err(|e| match e {
+                    InferError::Data(d) => InferError::Input(format!("K = {k}: {d}")),
+                    other => other,
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        for db in &per_scene {
+            skipped
+                .rooms
+                .extend(db.skipped.iter().map(|(r, n)| (k, r.clone(), *n)));
+            if db.rooms.is_empty() && opts.scope == Scope::Building {
+                return Err(InferError::Input(format!(
+                    "K = {k}: no room of scene {} has 5 or more objects, so its queries have nothing to be scored against",
+                    db.scene
+                )));
+            }
+        }
+        if per_scene.iter().all(|db| db.rooms.is_empty()) {
+            return Err(InferError::Input(format!(
+                "K = {k}: no room of the evaluated scenes has 5 or more objects"
+            )));
+        }
+        databases.push(match opts.scope {
+            Scope::Building => per_scene,
+            Scope::All => vec![SceneDatabase::pooled(per_scene, &enc.device)?],
+        });
+    }
+
+    // Queries one scene at a time: a scene's query set is the large part.
+    for (scene_index, scene) in scenes.iter().enumerate() {
         let queries = QuerySet::build(enc, scene, opts.query_images, wants)?;
         node += queries.node_encoding;
         encoded += queries.places.len();
         skipped
             .queries_few_objects
             .extend(queries.skipped.iter().cloned());
+        let few = queries.skipped.len();
         let q = &queries.places;
-        for &k in &opts.ks {
-            let db = SceneDatabase::build(enc, scene, k, wants).map_err(|e| match e {
-                InferError::Data(d) => InferError::Input(format!("K = {k}: {d}")),
-                other => other,
-            })?;
-            skipped
-                .rooms
-                .extend(db.skipped.iter().map(|(r, n)| (k, r.clone(), *n)));
+        for (k_index, &k) in opts.ks.iter().enumerate() {
+            let db = match opts.scope {
+                Scope::Building => &databases[k_index][scene_index],
+                Scope::All => &databases[k_index][0],
+            };
             // The true room of each query, or None when the database left it out.
             let truth: Vec<Option<usize>> = q.keys.iter().map(|key| db.room_index(key)).collect();
             for (i, t) in truth.iter().enumerate() {
@@ -224,14 +314,12 @@ pub fn evaluate(
                     skipped.queries_room_missing.push((k, q.keys[i].clone()));
                 }
             }
-            let few = queries.skipped.len();
-            let missing = truth.iter().filter(|t| t.is_none()).count();
             let mut appearance = None;
             for &method in &opts.methods {
                 let start = Instant::now();
                 let raw = match (&appearance, method) {
                     (Some(r), Method::Airloc | Method::Appearance) => Clone::clone(r),
-                    _ => raw_scores(method, &db, q, enc)?,
+                    _ => raw_scores(method, db, q, enc)?,
                 };
                 let first_appearance =
                     appearance.is_none() && matches!(method, Method::Airloc | Method::Appearance);
@@ -240,18 +328,16 @@ pub fn evaluate(
                     matched += q.len();
                 }
                 if method == Method::Airloc {
-                    let (geo, t) = geometry_columns(&db, q, enc, &raw, t_max)?;
+                    let (geo, t) = geometry_columns(db, q, enc, &raw, t_max)?;
                     geometry_time += t;
                     for (e_i, e) in ensembles.iter().enumerate() {
                         let start = Instant::now();
                         let key = (method, k, Some((e.t_diff.to_bits(), e.w.to_bits())));
                         let acc = accs.entry(key).or_default();
-                        acc.skipped += few + missing;
+                        acc.skipped += few;
                         for (i, t) in truth.iter().enumerate() {
-                            if let Some(t) = t {
-                                let d = e.decide(&raw.column(i), geo[i].as_deref());
-                                acc.add(d.room, *t, &d.scores, d.used_geometry);
-                            }
+                            let d = e.decide(&raw.column(i), geo[i].as_deref());
+                            acc.add(d.room, *t, &d.scores, d.used_geometry);
                         }
                         // Decision time of the first setting: what one query costs.
                         if e_i == 0 {
@@ -260,12 +346,10 @@ pub fn evaluate(
                     }
                 } else {
                     let acc = accs.entry((method, k, None)).or_default();
-                    acc.skipped += few + missing;
+                    acc.skipped += few;
                     for (i, t) in truth.iter().enumerate() {
-                        if let Some(t) = t {
-                            let col = raw.column(i);
-                            acc.add(argmax(&col), *t, &method.pr_scores(&col), false);
-                        }
+                        let col = raw.column(i);
+                        acc.add(argmax(&col), *t, &method.pr_scores(&col), false);
                     }
                 }
                 if matches!(method, Method::Airloc | Method::Appearance) {
@@ -295,6 +379,7 @@ pub fn evaluate(
                 w: ens.map(|(_, w)| f32::from_bits(w)),
                 queries: acc.queries,
                 skipped: acc.skipped,
+                room_missing: acc.room_missing,
                 used_geometry: acc.used_geometry,
                 accuracy: acc.correct as f64 / acc.queries.max(1) as f64,
                 pr_auc: curve.auc,
@@ -309,6 +394,7 @@ pub fn evaluate(
         results,
         timing_ms_per_query: timing,
         device: format!("{:?}", enc.device),
+        scope: opts.scope,
         scenes: scenes.iter().map(|s| s.scene.clone()).collect(),
         query_images: opts.query_images,
         skipped,

@@ -27,7 +27,7 @@ pub mod workload;
 pub use database::{QuerySet, RoomDatabase, SceneDatabase};
 pub use encoders::{Encoders, Fingerprints};
 pub use error::{InferError, Result};
-pub use eval::{EvalOptions, Report, evaluate};
+pub use eval::{EvalOptions, Report, Scope, evaluate};
 pub use locate::{Located, locate};
 pub use matching::Ensemble;
 pub use methods::Method;

@@ -78,6 +78,49 @@ impl PlaceSet {
             [self.offsets[p] * GEOMETRIC_FEATURES..self.offsets[p + 1] * GEOMETRIC_FEATURES]
     }
 
+    /// The places of `sets` in order, as one set (their rooms' keys are distinct: they carry
+    /// the scene). What every set has is kept; what one lacks is dropped.
+    pub fn concat(sets: Vec<PlaceSet>) -> Result<PlaceSet> {
+        let mut sets = sets;
+        if sets.iter().any(|s| !s.is_empty()) {
+            sets.retain(|s| !s.is_empty());
+        }
+        match sets.len() {
+            0 => return Err(InferError::Input("no places to put together".into())),
+            1 => return Ok(sets.remove(0)),
+            _ => {}
+        }
+        let (has_geometry, has_vlad, has_gcn) = (
+            sets.iter().all(|s| s.geometry.is_some()),
+            sets.iter().all(|s| s.image_vlad.is_some()),
+            sets.iter().all(|s| s.gcn.is_some()),
+        );
+        let mut out = PlaceSet {
+            keys: Vec::new(),
+            images: Vec::new(),
+            offsets: vec![0],
+            objects: Tensor::cat(sets.iter().map(|s| s.objects.clone()).collect(), 0),
+            features: Vec::new(),
+            geometry: None,
+            image_vlad: None,
+            gcn: None,
+        };
+        let cat = |f: &dyn Fn(&PlaceSet) -> Option<Tensor<2>>| -> Tensor<2> {
+            Tensor::cat(sets.iter().filter_map(f).collect(), 0)
+        };
+        out.geometry = has_geometry.then(|| cat(&|s| s.geometry.clone()));
+        out.image_vlad = has_vlad.then(|| cat(&|s| s.image_vlad.clone()));
+        out.gcn = has_gcn.then(|| cat(&|s| s.gcn.clone()));
+        for s in sets {
+            let base = out.offsets[out.offsets.len() - 1];
+            out.offsets.extend(s.offsets[1..].iter().map(|o| base + o));
+            out.keys.extend(s.keys);
+            out.images.extend(s.images);
+            out.features.extend(s.features);
+        }
+        Ok(out)
+    }
+
     /// NetVLAD object descriptors of `places` (every view of every object in one batched call),
     /// then what `wants` adds; `images[p]` are place `p`'s images (read for `image_vlad` only).
     pub fn encode(

@@ -4,7 +4,7 @@ mod common;
 
 use airloc_data::reloc::{read_image, room_dir};
 use airloc_data::scene::SceneData;
-use airloc_infer::eval::EvalOptions;
+use airloc_infer::eval::{EvalOptions, Scope};
 use airloc_infer::methods::wants_of;
 use airloc_infer::{
     Encoders, Ensemble, InferError, Method, RoomDatabase, SceneDatabase, evaluate, locate,
@@ -23,14 +23,17 @@ fn encoders() -> Encoders {
     .unwrap()
 }
 
-fn scene(name: &str) -> SceneData {
-    SceneData::read_release(&reloc_dir(), name).unwrap()
+/// The fixture's last scene.
+fn one_scene() -> SceneData {
+    scenes().pop().unwrap()
 }
 
+/// `locate` on every query of a saved database answers as `evaluate` counts, in both scopes:
+/// all rooms of the database (the release's protocol) or the query's own building's.
 #[test]
 fn a_saved_database_answers_as_the_evaluation_does() {
     let enc = encoders();
-    let scenes = vec![scene("Mg6CBVoZT28"), scene("oCRb3CgUXcf")];
+    let scenes = scenes();
     let wants = wants_of(&Method::ALL);
     let db = RoomDatabase::build(&enc, &scenes, 2, wants).unwrap();
     let dir = tempfile::tempdir().unwrap();
@@ -41,63 +44,59 @@ fn a_saved_database_answers_as_the_evaluation_does() {
     assert_eq!(loaded.k, 2);
     assert_eq!(loaded.room_count(), db.room_count());
 
-    let opts = EvalOptions {
-        ks: vec![2],
-        methods: Method::ALL.to_vec(),
-        ..EvalOptions::default()
-    };
-    let report = evaluate(&enc, &scenes, &opts, &|_, _| {}).unwrap();
-    for method in Method::ALL {
-        let mut correct = 0;
-        let mut asked = 0;
-        let mut geometry = 0;
-        for s in &scenes {
-            for q in &s.queries {
-                let Ok(a) = locate(
-                    &loaded,
-                    &enc,
-                    &[q.image.clone()],
-                    method,
-                    Ensemble::default(),
-                    Some(&s.scene),
-                ) else {
-                    continue; // 4 objects or fewer: counted as left out by the evaluation
-                };
-                let Some(_) = loaded
-                    .scenes
-                    .iter()
-                    .find(|d| d.scene == s.scene)
-                    .and_then(|d| d.room_index(&q.room_key))
-                else {
-                    continue;
-                };
-                asked += 1;
-                correct += (a.ranked[0].room == q.room_key) as usize;
-                geometry += a.used_geometry as usize;
+    for scope in Scope::ALL {
+        let opts = EvalOptions {
+            scope,
+            ks: vec![2],
+            methods: Method::ALL.to_vec(),
+            ..EvalOptions::default()
+        };
+        let report = evaluate(&enc, &scenes, &opts, &|_, _| {}).unwrap();
+        for method in Method::ALL {
+            let (mut correct, mut asked, mut geometry) = (0, 0, 0);
+            for s in &scenes {
+                let only = (scope == Scope::Building).then_some(s.scene.as_str());
+                for q in &s.queries {
+                    let Ok(a) = locate(
+                        &loaded,
+                        &enc,
+                        &[q.image.clone()],
+                        method,
+                        Ensemble::default(),
+                        only,
+                    ) else {
+                        continue; // 4 objects or fewer: left out by the evaluation too
+                    };
+                    // A query whose room the database left out is asked: never correct.
+                    asked += 1;
+                    correct += (a.ranked[0].room == q.room_key) as usize;
+                    geometry += a.used_geometry as usize;
+                }
             }
+            let ens = (method == Method::Airloc).then(Ensemble::default);
+            let row = report.row(method, 2, ens).unwrap();
+            eprintln!(
+                "scope {}, {}: locate {correct}/{asked}, eval accuracy {:.4}",
+                scope.name(),
+                method.name(),
+                row.accuracy
+            );
+            assert_eq!(asked, row.queries, "{}", method.name());
+            assert_eq!(
+                correct as f64 / asked as f64,
+                row.accuracy,
+                "{}",
+                method.name()
+            );
+            assert_eq!(geometry, row.used_geometry, "{}", method.name());
         }
-        let ens = (method == Method::Airloc).then(Ensemble::default);
-        let row = report.row(method, 2, ens).unwrap();
-        eprintln!(
-            "{}: locate {correct}/{asked}, eval accuracy {:.4}",
-            method.name(),
-            row.accuracy
-        );
-        assert_eq!(asked, row.queries, "{}", method.name());
-        assert_eq!(
-            correct as f64 / asked as f64,
-            row.accuracy,
-            "{}",
-            method.name()
-        );
-        assert_eq!(geometry, row.used_geometry, "{}", method.name());
     }
 }
 
 #[test]
 fn a_database_image_located_from_its_files_finds_its_own_room() {
     let enc = encoders();
-    let s = scene("oCRb3CgUXcf");
+    let s = one_scene();
     let db = RoomDatabase::build(
         &enc,
         std::slice::from_ref(&s),
@@ -136,7 +135,7 @@ fn a_database_image_located_from_its_files_finds_its_own_room() {
 #[test]
 fn a_database_refuses_other_weights() {
     let enc = encoders();
-    let s = scene("oCRb3CgUXcf");
+    let s = one_scene();
     let db = RoomDatabase::build(
         &enc,
         std::slice::from_ref(&s),
@@ -173,7 +172,7 @@ fn a_database_refuses_other_weights() {
 #[test]
 fn bad_requests_name_what_is_wrong() {
     let enc = encoders();
-    let s = scene("oCRb3CgUXcf");
+    let s = one_scene();
     // K larger than the 3 images a room has.
     let err = SceneDatabase::build(&enc, &s, 4, Default::default())
         .unwrap_err()

@@ -7,20 +7,11 @@ mod common;
 
 use airloc_data::reloc::{ImageObjects, RawObject};
 use airloc_data::scene::SceneData;
-use airloc_infer::eval::{EvalOptions, Report};
+use airloc_infer::eval::{EvalOptions, Report, Scope};
 use airloc_infer::{Encoders, Ensemble, Method, evaluate};
 use airloc_model::nn::{tensor_from, to_vec};
 use airloc_model::{Device, geometric_features};
 use common::*;
-
-const SCENES: [&str; 2] = ["Mg6CBVoZT28", "oCRb3CgUXcf"];
-
-fn scenes() -> Vec<SceneData> {
-    SCENES
-        .iter()
-        .map(|s| SceneData::read_release(&reloc_dir(), s).expect("reloc110-mini reads"))
-        .collect()
-}
 
 fn encoders(device: Device) -> Encoders {
     let p = parity_dir();
@@ -113,6 +104,10 @@ fn unit(v: &[f64]) -> Vec<f64> {
 
 struct Expected {
     queries: usize,
+    /// Queries asked whose room the database left out.
+    room_missing: usize,
+    /// Queries left out (4 objects or fewer).
+    few_objects: usize,
     correct: usize,
     used_geometry: usize,
     auc: f64,
@@ -140,31 +135,42 @@ fn pr_auc(pairs: &[(f64, bool)]) -> f64 {
         .sum()
 }
 
-/// The whole protocol for database K and one image per query, T_diff 0.1, w 10.
-fn expected(enc: &Encoders, scenes: &[SceneData], k: u32) -> Expected {
+/// The whole protocol for database K and one image per query, T_diff 0.1, w 10: every query
+/// against the rooms of all scenes (`Scope::All`, the release's) or of its own scene.
+fn expected(enc: &Encoders, scenes: &[SceneData], k: u32, scope: Scope) -> Expected {
     let (mut queries, mut correct, mut used) = (0, 0, 0);
+    let (mut room_missing, mut few_objects) = (0, 0);
     let (mut app_correct, mut pairs, mut app_pairs) = (0, Vec::new(), Vec::new());
-    for s in scenes {
-        let rooms: Vec<Reference> = s
-            .rooms
-            .iter()
-            .map(|r| {
-                let imgs: Vec<&ImageObjects> = (0..k)
-                    .map(|id| &r.images.iter().find(|(i, _)| *i == id).unwrap().1)
-                    .collect();
-                reference_place(enc, &s.room_key(&r.name), &imgs)
-            })
-            .filter(|p| p.objects.len() > 4)
-            .collect();
+    let databases: Vec<Vec<Reference>> = scenes
+        .iter()
+        .map(|s| {
+            s.rooms
+                .iter()
+                .map(|r| {
+                    let imgs: Vec<&ImageObjects> = (0..k)
+                        .map(|id| &r.images.iter().find(|(i, _)| *i == id).unwrap().1)
+                        .collect();
+                    reference_place(enc, &s.room_key(&r.name), &imgs)
+                })
+                .filter(|p| p.objects.len() > 4)
+                .collect()
+        })
+        .collect();
+    for (si, s) in scenes.iter().enumerate() {
+        let rooms: Vec<&Reference> = match scope {
+            Scope::All => databases.iter().flatten().collect(),
+            Scope::Building => databases[si].iter().collect(),
+        };
         let room_geo: Vec<Vec<f64>> = rooms.iter().map(|r| geometry_embedding(enc, r)).collect();
         for q in &s.queries {
             let place = reference_place(enc, &q.room_key, &[&q.image]);
             if place.objects.len() <= 4 {
+                few_objects += 1;
                 continue;
             }
-            let Some(truth) = rooms.iter().position(|r| r.key == place.key) else {
-                continue;
-            };
+            // A query of a room the database left out is asked all the same: a miss.
+            let truth = rooms.iter().position(|r| r.key == place.key);
+            room_missing += truth.is_none() as usize;
             queries += 1;
             let r: Vec<f64> = rooms
                 .iter()
@@ -203,16 +209,18 @@ fn expected(enc: &Encoders, scenes: &[SceneData], k: u32) -> Expected {
                 answer = first(&combined);
                 scores = combined.iter().map(|v| v / 11.0).collect();
             }
-            correct += (answer == truth) as usize;
-            app_correct += (first(&r) == truth) as usize;
+            correct += (Some(answer) == truth) as usize;
+            app_correct += (Some(first(&r)) == truth) as usize;
             for (i, s) in scores.iter().enumerate() {
-                pairs.push((*s, i == truth));
-                app_pairs.push((rn[i], i == truth));
+                pairs.push((*s, Some(i) == truth));
+                app_pairs.push((rn[i], Some(i) == truth));
             }
         }
     }
     Expected {
         queries,
+        room_missing,
+        few_objects,
         correct,
         used_geometry: used,
         auc: pr_auc(&pairs),
@@ -221,8 +229,15 @@ fn expected(enc: &Encoders, scenes: &[SceneData], k: u32) -> Expected {
     }
 }
 
-fn engine(enc: &Encoders, scenes: &[SceneData], ks: Vec<usize>, methods: Vec<Method>) -> Report {
+fn engine(
+    enc: &Encoders,
+    scenes: &[SceneData],
+    ks: Vec<usize>,
+    methods: Vec<Method>,
+    scope: Scope,
+) -> Report {
     let opts = EvalOptions {
+        scope,
         ks,
         methods,
         ..EvalOptions::default()
@@ -230,8 +245,7 @@ fn engine(enc: &Encoders, scenes: &[SceneData], ks: Vec<usize>, methods: Vec<Met
     evaluate(enc, scenes, &opts, &|_, _| {}).expect("evaluation runs")
 }
 
-#[test]
-fn evaluation_equals_the_protocol_computed_independently() {
+fn equals_the_protocol(scope: Scope) {
     let enc = encoders(Device::flex());
     let scenes = scenes();
     let report = engine(
@@ -239,16 +253,21 @@ fn evaluation_equals_the_protocol_computed_independently() {
         &scenes,
         vec![1, 2, 3],
         vec![Method::Airloc, Method::Appearance],
+        scope,
     );
+    assert_eq!(report.scope, scope);
     for k in 1..=3u32 {
-        let e = expected(&enc, &scenes, k);
+        let e = expected(&enc, &scenes, k, scope);
         let a = report
             .row(Method::Airloc, k as usize, Some(Ensemble::default()))
             .unwrap();
         let p = report.row(Method::Appearance, k as usize, None).unwrap();
         eprintln!(
-            "K = {k}: {} queries, airloc {}/{} correct ({} with geometry), PR-AUC ours {:.6} protocol {:.6}; appearance {}/{} PR-AUC {:.6} vs {:.6}",
+            "scope {}, K = {k}: {} queries asked ({} of a left-out room), {} left out; airloc {}/{} correct ({} with geometry), PR-AUC ours {:.6} protocol {:.6}; appearance {}/{} PR-AUC {:.6} vs {:.6}",
+            scope.name(),
             a.queries,
+            a.room_missing,
+            a.skipped,
             (a.accuracy * a.queries as f64).round(),
             e.correct,
             a.used_geometry,
@@ -259,8 +278,15 @@ fn evaluation_equals_the_protocol_computed_independently() {
             p.pr_auc,
             e.appearance_auc
         );
-        assert_eq!(a.queries, e.queries, "K = {k}: queries evaluated");
         assert!(e.queries > 0);
+        for row in [a, p] {
+            assert_eq!(row.queries, e.queries, "K = {k}: queries asked");
+            assert_eq!(
+                row.room_missing, e.room_missing,
+                "K = {k}: of a left-out room"
+            );
+            assert_eq!(row.skipped, e.few_objects, "K = {k}: queries left out");
+        }
         assert_eq!(
             a.accuracy,
             e.correct as f64 / e.queries as f64,
@@ -280,23 +306,38 @@ fn evaluation_equals_the_protocol_computed_independently() {
 }
 
 #[test]
+fn evaluation_equals_the_release_protocol_computed_independently() {
+    equals_the_protocol(Scope::All);
+}
+
+#[test]
+fn building_scope_equals_the_protocol_within_each_building() {
+    equals_the_protocol(Scope::Building);
+}
+
+#[test]
 fn left_out_rooms_and_queries_are_counted() {
     let enc = encoders(Device::flex());
     let scenes = scenes();
-    let report = engine(&enc, &scenes, vec![1], vec![Method::Appearance]);
+    let report = engine(&enc, &scenes, vec![1], vec![Method::Appearance], Scope::All);
     let row = report.row(Method::Appearance, 1, None).unwrap();
     let total: usize = scenes.iter().map(|s| s.queries.len()).sum();
     let s = &report.skipped;
     assert_eq!(
-        row.queries + s.queries_few_objects.len() + s.queries_room_missing.len(),
+        row.queries + s.queries_few_objects.len(),
         total,
-        "every query is evaluated or counted as left out"
+        "every query is asked or left out for its few objects"
     );
-    assert_eq!(row.skipped, total - row.queries);
+    assert_eq!(row.skipped, s.queries_few_objects.len());
+    assert_eq!(row.room_missing, s.queries_room_missing.len());
     // Every room left out at K = 1 accounts for the queries of that room.
     for (_, room) in &s.queries_room_missing {
         assert!(s.rooms.iter().any(|(_, r, _)| r == room), "{room}");
     }
+    // A query of a left-out room is never answered correctly: the correct ones are at most the
+    // others.
+    let correct = (row.accuracy * row.queries as f64).round() as usize;
+    assert!(correct <= row.queries - row.room_missing);
 }
 
 /// Decisions identical, scores within 1e-3, on flex, ndarray and wgpu.
@@ -304,18 +345,11 @@ fn left_out_rooms_and_queries_are_counted() {
 fn results_agree_across_devices() {
     let scenes = scenes();
     let methods = vec![Method::Airloc, Method::Appearance, Method::NetvladMean];
-    let flex = engine(
-        &encoders(Device::flex()),
-        &scenes,
-        vec![1, 3],
-        methods.clone(),
-    );
-    let mut others = vec![(
-        "ndarray",
-        engine(&encoders(ndarray()), &scenes, vec![1, 3], methods.clone()),
-    )];
+    let run = |d: Device, m: Vec<Method>| engine(&encoders(d), &scenes, vec![1, 3], m, Scope::All);
+    let flex = run(Device::flex(), methods.clone());
+    let mut others = vec![("ndarray", run(ndarray(), methods.clone()))];
     if let Some(w) = wgpu() {
-        others.push(("wgpu", engine(&encoders(w), &scenes, vec![1, 3], methods)));
+        others.push(("wgpu", run(w, methods)));
     }
     for (name, other) in &others {
         assert_eq!(flex.results.len(), other.results.len());

@@ -183,15 +183,12 @@ fn validate(
         conns,
         margins,
     ))[0] as f64;
-    // Geometry alone: the best room of the query's own building.
+    // Geometry alone: the best of all validation rooms, as the release's protocol asks.
     let g = to_vec(queries.matmul(rooms.transpose())); // [Q, R]
     let r = val.set.room_count();
     let mut correct = 0;
     for (q, s) in val.queries.iter().enumerate() {
-        let scene = val.set.scene_of[s.room];
-        let best = (0..r)
-            .filter(|&i| val.set.scene_of[i] == scene)
-            .max_by(|&a, &b| g[q * r + a].total_cmp(&g[q * r + b]).then(b.cmp(&a)));
+        let best = (0..r).max_by(|&a, &b| g[q * r + a].total_cmp(&g[q * r + b]).then(b.cmp(&a)));
         correct += (best == Some(s.room)) as usize;
     }
     let geometry_acc = correct as f64 / val.queries.len().max(1) as f64;
@@ -201,9 +198,9 @@ fn validate(
             let opts = EvalOptions {
                 ks: vec![cfg.k],
                 methods: vec![Method::Airloc, Method::Appearance],
-                query_images: 1,
                 t_diffs: vec![cfg.t_diff],
                 ws: vec![cfg.w],
+                ..EvalOptions::default()
             };
             let report = evaluate(&enc, val.scenes, &opts, &|_, _| {})?;
             let acc = |m| report.row(m, cfg.k, None).map(|r| r.accuracy);
