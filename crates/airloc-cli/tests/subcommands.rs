@@ -1,0 +1,336 @@
+//! Every `airloc` subcommand not covered by cli.rs or photo.rs, end to end on a tiny generated
+//! world or the fixtures, with its outputs checked: files written and readable, values finite
+//! and in range, exports loaded back.
+
+use std::path::{Path, PathBuf};
+mod common;
+use common::{airloc, text};
+
+use airloc_data::scene::SceneData;
+use airloc_model::state::StateDict;
+use airloc_model::{Device, Geometry, GeometryConfig, NetVlad, NetVladConfig};
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+fn config(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../../configs")
+        .join(name)
+}
+
+fn ok(args: &[&str]) -> String {
+    let o = airloc(args);
+    assert!(o.status.success(), "airloc {args:?}: {}", text(&o));
+    text(&o)
+}
+
+/// The tiny world (1 training, 1 held-out building of 3 rooms) in `dir/world`.
+fn tiny_world(dir: &Path) -> PathBuf {
+    let world = dir.join("world");
+    let out = ok(&[
+        "dataset",
+        "generate",
+        "--out",
+        s(&world),
+        "--size",
+        "tiny",
+        "--seed",
+        "3",
+    ]);
+    assert!(
+        out.contains("train00") || world.join("database_raw").is_dir(),
+        "{out}"
+    );
+    world
+}
+
+/// Every value of every tensor of a checkpoint is finite.
+fn all_finite(path: &Path) -> usize {
+    let state = StateDict::load(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    for (k, e) in &state.tensors {
+        assert!(
+            e.data.iter().all(|v| v.is_finite()),
+            "{}: `{k}` holds a non-finite value",
+            path.display()
+        );
+    }
+    state.tensors.len()
+}
+
+/// The numbers of a CSV log's column `name` (after its header).
+fn column(log: &Path, name: &str) -> Vec<f64> {
+    let text = std::fs::read_to_string(log).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let i = header
+        .iter()
+        .position(|h| *h == name)
+        .unwrap_or_else(|| panic!("{}: no column `{name}` in {header:?}", log.display()));
+    lines
+        .map(|l| l.split(',').nth(i).unwrap().parse::<f64>().unwrap())
+        .collect()
+}
+
+#[test]
+fn dataset_generate_import_and_stats_agree() {
+    let dir = tempfile::tempdir().unwrap();
+    let world = tiny_world(dir.path());
+    for scene in ["train00", "test00"] {
+        let cache = world.join("cache").join(format!("{scene}.safetensors"));
+        let loaded = SceneData::load_cache(&cache).unwrap();
+        let raw = SceneData::read_release(&world, scene).unwrap();
+        assert_eq!(loaded.rooms.len(), 3, "{scene}: 3 rooms");
+        assert_eq!(loaded.queries.len(), raw.queries.len());
+    }
+    let stats = ok(&["dataset", "stats", "--data", s(&world)]);
+    assert!(
+        stats.contains("train00") && stats.contains("test00"),
+        "{stats}"
+    );
+
+    // The release's layout (the mini fixture) into a cache elsewhere: the cache reads back as
+    // the raw files do, and `stats` says the same of both.
+    let mini = airloc_model::fixtures::reloc_mini();
+    let cache = dir.path().join("mini-cache");
+    ok(&["dataset", "import", "--data", s(&mini), "--out", s(&cache)]);
+    let mut scenes: Vec<String> = std::fs::read_dir(mini.join("data"))
+        .unwrap()
+        .filter_map(|e| {
+            let n = e.ok()?.file_name().into_string().ok()?;
+            n.strip_suffix(".pkl").map(str::to_string)
+        })
+        .collect();
+    scenes.sort();
+    assert!(!scenes.is_empty());
+    for scene in &scenes {
+        let cached = SceneData::load_cache(&cache.join(format!("{scene}.safetensors"))).unwrap();
+        let raw = SceneData::read_release(&mini, scene).unwrap();
+        assert_eq!(cached.rooms.len(), raw.rooms.len(), "{scene}");
+        assert_eq!(cached.queries.len(), raw.queries.len(), "{scene}");
+    }
+    // The same table but for the load times.
+    let table = |data: &Path| -> Vec<String> {
+        ok(&["dataset", "stats", "--data", s(data)])
+            .lines()
+            .map(|l| l.split("(loaded in").next().unwrap().trim_end().to_string())
+            .collect()
+    };
+    let of_raw = table(&mini);
+    assert_eq!(of_raw.len(), scenes.len() + 1, "{of_raw:?}");
+    assert_eq!(of_raw, table(&cache));
+}
+
+#[test]
+fn netvlad_init_checkpoint_info_and_convert_round_trip() {
+    let dir = tempfile::tempdir().unwrap();
+    let world = tiny_world(dir.path());
+    let nv = dir.path().join("nv.bpk");
+    ok(&[
+        "netvlad",
+        "init",
+        "--data",
+        s(&world),
+        "--scenes",
+        "train00",
+        "--k",
+        "3",
+        "--samples",
+        "3000",
+        "--out",
+        s(&nv),
+    ]);
+    assert_eq!(all_finite(&nv), 3, "centroids, conv weight and bias");
+    let info = ok(&["checkpoint", "info", s(&nv)]);
+    assert!(info.contains("netvlad.centroids\t[32, 256]"), "{info}");
+
+    // Ours to safetensors, and the release's .pth to safetensors: same encodings after.
+    let d = Device::flex();
+    let descs: Vec<f32> = (0..40 * 256)
+        .map(|i| ((i * 7919) % 97) as f32 / 97.0 - 0.5)
+        .collect();
+    let objects = [&descs[..10 * 256], &descs[10 * 256..]];
+    let pth = airloc_model::fixtures::parity().join("netvlad.pth");
+    for source in [nv.clone(), pth] {
+        let out = dir.path().join("converted.safetensors");
+        ok(&[
+            "checkpoint",
+            "convert",
+            "--kind",
+            "netvlad",
+            s(&source),
+            s(&out),
+        ]);
+        let (a, _) = NetVlad::load(&source, &NetVladConfig::new(), &d).unwrap();
+        let (b, _) = NetVlad::load(&out, &NetVladConfig::new(), &d).unwrap();
+        let (ea, eb) = (
+            airloc_model::nn::to_vec(a.encode(&objects, &d).unwrap()),
+            airloc_model::nn::to_vec(b.encode(&objects, &d).unwrap()),
+        );
+        assert_eq!(ea.len(), 2 * 8192);
+        assert_eq!(
+            airloc_model::parity::max_abs_diff(&ea, &eb),
+            0.0,
+            "{}",
+            source.display()
+        );
+    }
+    // A checkpoint of another module is refused, naming the file.
+    let o = airloc(&[
+        "checkpoint",
+        "convert",
+        "--kind",
+        "geometry",
+        s(&nv),
+        s(&dir.path().join("no.safetensors")),
+    ]);
+    assert!(
+        !o.status.success() && text(&o).contains("nv.bpk"),
+        "{}",
+        text(&o)
+    );
+    assert!(!dir.path().join("no.safetensors").exists());
+}
+
+#[test]
+fn train_and_train_objects_write_checkpoints_that_load() {
+    let dir = tempfile::tempdir().unwrap();
+    let world = tiny_world(dir.path());
+    let nv = dir.path().join("nv.bpk");
+    ok(&[
+        "netvlad",
+        "init",
+        "--data",
+        s(&world),
+        "--scenes",
+        "train00",
+        "--k",
+        "3",
+        "--samples",
+        "3000",
+        "--out",
+        s(&nv),
+    ]);
+
+    // The geometry module, at the synthetic configuration's widths, 2 epochs.
+    let geo = dir.path().join("geometry");
+    let out = ok(&[
+        "train",
+        "--config",
+        s(&config("train_geometry_synthetic.toml")),
+        "--data",
+        s(&world),
+        "--scenes",
+        "train00",
+        "--val-scenes",
+        "test00",
+        "--netvlad",
+        s(&nv),
+        "--epochs",
+        "2",
+        "--out",
+        s(&geo),
+    ]);
+    assert!(out.contains("trained 2 epochs"), "{out}");
+    let log = geo.join("log.csv");
+    for name in ["train_loss", "val_loss"] {
+        let v = column(&log, name);
+        assert_eq!(v.len(), 2, "{name}: one row per epoch");
+        assert!(
+            v.iter().all(|x| x.is_finite() && *x >= 0.0),
+            "{name}: {v:?}"
+        );
+    }
+    assert!(all_finite(&geo.join("best.bpk")) > 10);
+    let d = Device::flex();
+    let g = Geometry::load(&geo.join("best.bpk"), &GeometryConfig::new(), &d).unwrap();
+    let exported = std::fs::read_dir(&geo)
+        .unwrap()
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .find(|p| p.extension().is_some_and(|x| x == "safetensors"))
+        .expect("an export with the release's keys");
+    let h = Geometry::load(&exported, &GeometryConfig::new(), &d).unwrap();
+    let feats: Vec<f32> = (0..6 * 12).map(|i| (i % 13) as f32 * 3.0 + 1.0).collect();
+    let room = [&feats[..]];
+    let (a, b) = (
+        airloc_model::nn::to_vec(g.embed_rooms(&room, &d).unwrap()),
+        airloc_model::nn::to_vec(h.embed_rooms(&room, &d).unwrap()),
+    );
+    assert_eq!(airloc_model::parity::max_abs_diff(&a, &b), 0.0);
+    let norm: f32 = a.iter().map(|v| v * v).sum::<f32>().sqrt();
+    assert!(
+        (norm - 1.0).abs() < 1e-4,
+        "a room embedding is a unit vector: {norm}"
+    );
+
+    // The GCN object encoder, at the synthetic configuration's widths, 1 epoch.
+    let gcn = dir.path().join("gcn");
+    let out = ok(&[
+        "train",
+        "objects",
+        "--config",
+        s(&config("train_objects_synthetic.toml")),
+        "--encoder",
+        "gcn",
+        "--data",
+        s(&world),
+        "--scenes",
+        "train00",
+        "--val-scenes",
+        "test00",
+        "--epochs",
+        "1",
+        "--out",
+        s(&gcn),
+    ]);
+    assert!(out.contains("trained the gcn encoder 1 epochs"), "{out}");
+    let acc = column(&gcn.join("log.csv"), "val_reid_accuracy");
+    assert!(acc.len() == 1 && (0.0..=1.0).contains(&acc[0]), "{acc:?}");
+    assert!(all_finite(&gcn.join("best.bpk")) > 10);
+    airloc_model::Gcn::load(&gcn.join("best.bpk"), &airloc_model::GcnConfig::new(), &d).unwrap();
+}
+
+#[test]
+fn bench_prints_a_finite_time_for_every_stage() {
+    let out = ok(&["bench", "--seconds", "0", "--no-superpoint"]);
+    let rows: Vec<&str> = out.lines().filter(|l| l.contains(" ms")).collect();
+    assert!(rows.len() >= 6, "{out}");
+    for row in rows {
+        let ms: f64 = row
+            .split_whitespace()
+            .rev()
+            .find_map(|w| w.parse().ok())
+            .unwrap_or_else(|| panic!("no number in `{row}`"));
+        assert!(ms.is_finite() && ms > 0.0, "{row}");
+    }
+}
+
+#[test]
+fn parity_passes_on_the_fixtures_and_fails_on_a_changed_output() {
+    let out = ok(&["parity"]);
+    let checks: Vec<&str> = out.lines().filter(|l| l.ends_with("ok")).collect();
+    assert!(checks.len() >= 10, "{out}");
+    assert!(!out.contains("FAILED"), "{out}");
+
+    // The same fixtures with NetVLAD's expected output moved by 1e-3: the check fails.
+    let dir = tempfile::tempdir().unwrap();
+    let src = airloc_model::fixtures::parity();
+    for e in std::fs::read_dir(&src).unwrap() {
+        let p = e.unwrap().path();
+        std::fs::copy(&p, dir.path().join(p.file_name().unwrap())).unwrap();
+    }
+    let cases = dir.path().join("netvlad_cases.safetensors");
+    let mut state = StateDict::load(&cases).unwrap();
+    let expected = state.tensors.get_mut("expected").unwrap();
+    expected.data[0] += 1e-3;
+    state.save_safetensors(&cases).unwrap();
+    let o = airloc(&["parity", "--fixtures", s(dir.path())]);
+    assert!(!o.status.success(), "{}", text(&o));
+    let t = text(&o);
+    assert!(
+        t.lines()
+            .any(|l| l.starts_with("netvlad (netvlad.pth)") && l.ends_with("FAILED")),
+        "{t}"
+    );
+}
