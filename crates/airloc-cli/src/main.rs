@@ -123,7 +123,10 @@ fn run(cli: Cli) -> Result<()> {
                     [image.height, image.width],
                     &device,
                     airloc_model::superpoint::DescriptorPath::Sparse,
-                    if gpu { [1e-5, 1e-3] } else { [1e-5, 1e-4] },
+                    {
+                        let t = parity::Tolerances::for_device(gpu);
+                        [t.superpoint_input, t.superpoint]
+                    },
                 )
                 .with_context(|| format!("SuperPoint parity against {}", dir.display()))?,
             );

@@ -16,11 +16,25 @@ fn reloc() -> PathBuf {
     airloc_model::fixtures::reloc_mini()
 }
 
+/// The fixture's scenes (those with a query file), in name order.
+fn scenes() -> Vec<String> {
+    let mut names: Vec<String> = std::fs::read_dir(reloc().join("data"))
+        .unwrap()
+        .filter_map(|e| {
+            let n = e.ok()?.file_name().into_string().ok()?;
+            n.strip_suffix(".pkl").map(str::to_string)
+        })
+        .collect();
+    names.sort();
+    names
+}
+
 #[test]
 fn build_a_database_then_locate_a_query_from_its_files() {
     let dir = tempfile::tempdir().unwrap();
     let db = dir.path().join("mini.safetensors");
     let data = reloc().display().to_string();
+    let scene = scenes().pop().expect("a scene");
     let (nv, geo) = (parity("netvlad.pth"), parity("geometry_dataparallel.pth"));
     let o = airloc(&[
         "db",
@@ -28,7 +42,7 @@ fn build_a_database_then_locate_a_query_from_its_files() {
         "--data",
         &data,
         "--scenes",
-        "oCRb3CgUXcf",
+        &scene,
         "--k",
         "1",
         "--netvlad",
@@ -41,12 +55,21 @@ fn build_a_database_then_locate_a_query_from_its_files() {
     assert!(o.status.success(), "{}", text(&o));
     let o = airloc(&["db", "info", db.to_str().unwrap()]);
     assert!(
-        o.status.success() && text(&o).contains("oCRb3CgUXcf"),
+        o.status.success() && text(&o).contains(&scene),
         "{}",
         text(&o)
     );
 
-    let room = reloc().join("database_raw/mp3d/oCRb3CgUXcf/rooms/bedroom");
+    // A room the database kept: its image 0 is located in it.
+    let saved = airloc_infer::RoomDatabase::load(&db, &airloc_model::Device::flex()).unwrap();
+    let (dataset, key) = (
+        &saved.scenes[0].dataset,
+        saved.scenes[0].rooms.keys[0].clone(),
+    );
+    let name = key
+        .strip_prefix(&format!("{dataset}_{scene}_"))
+        .expect("room keys are <dataset>_<scene>_<room>");
+    let room = reloc().join(format!("database_raw/{dataset}/{scene}/rooms/{name}"));
     let (pts, mask) = (
         room.join("points/0.pkl"),
         room.join("raw_data/0_instance-seg.png"),
@@ -67,7 +90,7 @@ fn build_a_database_then_locate_a_query_from_its_files() {
     ]);
     assert!(o.status.success(), "{}", text(&o));
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-    assert_eq!(v["ranked"][0]["room"], "mp3d_oCRb3CgUXcf_bedroom");
+    assert_eq!(v["ranked"][0]["room"], key.as_str());
 
     // Other weights than the database's: refused, naming the database.
     let o = airloc(&[
@@ -98,7 +121,7 @@ fn build_a_database_then_locate_a_query_from_its_files() {
         "--data",
         &data,
         "--scenes",
-        "oCRb3CgUXcf",
+        &scene,
         "--k",
         "9",
         "--netvlad",
@@ -187,7 +210,7 @@ fn unknown_scenes_and_bad_weights_fail_with_a_message() {
     ]);
     assert!(!o.status.success());
     assert!(
-        text(&o).contains("unknown scene `NoSuchScene`") && text(&o).contains("Mg6CBVoZT28"),
+        text(&o).contains("unknown scene `NoSuchScene`") && text(&o).contains(&scenes()[0]),
         "{}",
         text(&o)
     );

@@ -66,7 +66,8 @@ fn appearance_scores_agree_across_devices() {
         let gpu = appearance_on(&w);
         let err = max_diff(&flex.data, &gpu.data);
         eprintln!("appearance flex vs wgpu: {err:.3e}");
-        assert!(err <= 1e-3);
+        // 10x the 9.5e-7 measured on Mesa's software adapter (sums of up to 10 cosines).
+        assert!(err <= 1e-5);
     }
 }
 

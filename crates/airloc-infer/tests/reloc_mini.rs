@@ -340,7 +340,7 @@ fn left_out_rooms_and_queries_are_counted() {
     assert!(correct <= row.queries - row.room_missing);
 }
 
-/// Decisions identical, scores within 1e-3, on flex, ndarray and wgpu.
+/// Decisions and PR-AUC identical on flex, ndarray and wgpu.
 #[test]
 fn results_agree_across_devices() {
     let scenes = scenes();
@@ -367,7 +367,9 @@ fn results_agree_across_devices() {
             );
             let err = (a.pr_auc - b.pr_auc).abs();
             eprintln!("{name}: {} K={} PR-AUC differs by {err:.2e}", a.method, a.k);
-            assert!(err <= 1e-3);
+            // Measured 0 on ndarray and on Mesa's wgpu: scores differ by 1e-6 at most, and one
+            // pair crossing a threshold would move the area by far more than this.
+            assert!(err <= 1e-9);
         }
     }
 }

@@ -202,16 +202,55 @@ pub fn gcn(dir: &Path, device: &Device, tolerance: f32) -> Result<Check> {
     })
 }
 
-/// Every check of this crate at the given tolerance scale (CPU: the contract's; wgpu: 1e-3).
+/// The largest error against the release each check allows: one home for the contract.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Tolerances {
+    pub netvlad: f32,
+    /// Relative to each feature column's largest magnitude.
+    pub features: f32,
+    pub geometry: f32,
+    pub gcn: f32,
+    /// SuperPoint's preprocessed input.
+    pub superpoint_input: f32,
+    /// SuperPoint's logits, probabilities and descriptors.
+    pub superpoint: f32,
+}
+
+impl Tolerances {
+    /// flex and ndarray: the contract.
+    pub const CPU: Tolerances = Tolerances {
+        netvlad: 1e-5,
+        features: 1e-4,
+        geometry: 1e-4,
+        gcn: 1e-4,
+        superpoint_input: 1e-5,
+        superpoint: 1e-4,
+    };
+
+    /// wgpu: the CPU contract wherever wgpu's measured error is far inside it (on Mesa's
+    /// software adapter: geometry 1.5e-7, GCN 6.0e-8, SuperPoint 1.8e-6), and for NetVLAD, whose
+    /// soft assignment (alpha = 100) amplifies reordered f32 sums to 6.5e-6 there, about 8x that.
+    pub const WGPU: Tolerances = Tolerances {
+        netvlad: 5e-5,
+        ..Tolerances::CPU
+    };
+
+    /// The tolerances for a device: `gpu` for wgpu.
+    pub fn for_device(gpu: bool) -> Tolerances {
+        if gpu { Self::WGPU } else { Self::CPU }
+    }
+}
+
+/// Every check of this crate at the device's [`Tolerances`].
 pub fn all(dir: &Path, device: &Device, gpu: bool) -> Result<Vec<Check>> {
-    let (t5, t4) = if gpu { (1e-3, 1e-3) } else { (1e-5, 1e-4) };
+    let t = Tolerances::for_device(gpu);
     let mut out = vec![
-        netvlad(dir, "netvlad.pth", device, t5)?,
-        netvlad(dir, "netvlad_dataparallel.pth", device, t5)?,
-        features(dir, 1e-4)?,
+        netvlad(dir, "netvlad.pth", device, t.netvlad)?,
+        netvlad(dir, "netvlad_dataparallel.pth", device, t.netvlad)?,
+        features(dir, t.features)?,
     ];
-    out.extend(geometry(dir, device, t4)?);
-    out.push(gcn(dir, device, t4)?);
+    out.extend(geometry(dir, device, t.geometry)?);
+    out.push(gcn(dir, device, t.gcn)?);
     Ok(out)
 }
 

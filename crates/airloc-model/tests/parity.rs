@@ -3,7 +3,9 @@
 mod common;
 
 use airloc_model::Device;
-use airloc_model::parity::{self, Check};
+use airloc_model::parity::{self, Check, Tolerances};
+
+const CPU: Tolerances = Tolerances::CPU;
 use common::*;
 
 fn assert_passed(device: &str, checks: &[Check]) {
@@ -28,22 +30,25 @@ fn assert_passed(device: &str, checks: &[Check]) {
 fn netvlad_matches_the_release_on_flex() {
     let d = Device::flex();
     let checks = [
-        parity::netvlad(&fixtures(), "netvlad.pth", &d, 1e-5).unwrap(),
-        parity::netvlad(&fixtures(), "netvlad_dataparallel.pth", &d, 1e-5).unwrap(),
+        parity::netvlad(&fixtures(), "netvlad.pth", &d, CPU.netvlad).unwrap(),
+        parity::netvlad(&fixtures(), "netvlad_dataparallel.pth", &d, CPU.netvlad).unwrap(),
     ];
     assert_passed("flex", &checks);
 }
 
 #[test]
 fn geometric_features_match_the_release() {
-    assert_passed("f64", &[parity::features(&fixtures(), 1e-4).unwrap()]);
+    assert_passed(
+        "f64",
+        &[parity::features(&fixtures(), CPU.features).unwrap()],
+    );
 }
 
 #[test]
 fn geometry_matches_the_release_on_flex() {
     assert_passed(
         "flex",
-        &parity::geometry(&fixtures(), &Device::flex(), 1e-4).unwrap(),
+        &parity::geometry(&fixtures(), &Device::flex(), CPU.geometry).unwrap(),
     );
 }
 
@@ -51,7 +56,7 @@ fn geometry_matches_the_release_on_flex() {
 fn gcn_matches_the_release_on_flex() {
     assert_passed(
         "flex",
-        &[parity::gcn(&fixtures(), &Device::flex(), 1e-4).unwrap()],
+        &[parity::gcn(&fixtures(), &Device::flex(), CPU.gcn).unwrap()],
     );
 }
 

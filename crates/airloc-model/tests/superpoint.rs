@@ -4,9 +4,17 @@
 mod common;
 
 use airloc_model::Device;
-use airloc_model::parity::{self, Check};
+use airloc_model::parity::{self, Check, Tolerances};
 use airloc_model::superpoint::{self, DescriptorPath, Detection, ExtractOptions};
 use common::*;
+
+/// Input and network tolerances on the CPU backends and on wgpu.
+const SUPERPOINT_CPU: [f32; 2] = [Tolerances::CPU.superpoint_input, Tolerances::CPU.superpoint];
+#[cfg(feature = "wgpu")]
+const SUPERPOINT_WGPU: [f32; 2] = [
+    Tolerances::WGPU.superpoint_input,
+    Tolerances::WGPU.superpoint,
+];
 
 fn grey_image() -> (Vec<u8>, [usize; 2]) {
     let img = image::open(fixture("superpoint_image.png")).expect("test image decodes");
@@ -41,15 +49,19 @@ fn assert_all(checks: &[Check]) {
 
 #[test]
 fn superpoint_matches_the_release_on_flex_sparse_and_dense() {
-    assert_all(&run(&Device::flex(), DescriptorPath::Sparse, [1e-5, 1e-4]));
-    assert_all(&run(&Device::flex(), DescriptorPath::Dense, [1e-5, 1e-4]));
+    assert_all(&run(
+        &Device::flex(),
+        DescriptorPath::Sparse,
+        SUPERPOINT_CPU,
+    ));
+    assert_all(&run(&Device::flex(), DescriptorPath::Dense, SUPERPOINT_CPU));
 }
 
 #[test]
 fn superpoint_matches_the_release_on_ndarray() {
     #[allow(deprecated)]
     let d = Device::ndarray();
-    assert_all(&run(&d, DescriptorPath::Sparse, [1e-5, 1e-4]));
+    assert_all(&run(&d, DescriptorPath::Sparse, SUPERPOINT_CPU));
 }
 
 #[cfg(feature = "wgpu")]
@@ -57,7 +69,7 @@ fn superpoint_matches_the_release_on_ndarray() {
 fn superpoint_matches_the_release_on_wgpu() {
     if let Some(d) = wgpu() {
         // Same positions and order; float tolerances as the other wgpu parity tests.
-        assert_all(&run(&d, DescriptorPath::Sparse, [1e-5, 1e-3]));
+        assert_all(&run(&d, DescriptorPath::Sparse, SUPERPOINT_WGPU));
     }
 }
 
