@@ -16,17 +16,9 @@ fn reloc() -> PathBuf {
     airloc_model::fixtures::reloc_mini()
 }
 
-/// The fixture's scenes (those with a query file), in name order.
+/// The fixture's scenes.
 fn scenes() -> Vec<String> {
-    let mut names: Vec<String> = std::fs::read_dir(reloc().join("data"))
-        .unwrap()
-        .filter_map(|e| {
-            let n = e.ok()?.file_name().into_string().ok()?;
-            n.strip_suffix(".pkl").map(str::to_string)
-        })
-        .collect();
-    names.sort();
-    names
+    common::scenes_of(&reloc())
 }
 
 #[test]

@@ -46,6 +46,26 @@ fn tiny_world(dir: &Path) -> PathBuf {
     world
 }
 
+/// `airloc netvlad init` on the tiny world's training building, to `dir/nv.bpk`.
+fn kmeans_netvlad(dir: &Path, world: &Path) -> PathBuf {
+    let nv = dir.join("nv.bpk");
+    ok(&[
+        "netvlad",
+        "init",
+        "--data",
+        s(world),
+        "--scenes",
+        "train00",
+        "--k",
+        "3",
+        "--samples",
+        "3000",
+        "--out",
+        s(&nv),
+    ]);
+    nv
+}
+
 /// Every value of every tensor of a checkpoint is finite.
 fn all_finite(path: &Path) -> usize {
     let state = StateDict::load(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
@@ -95,14 +115,7 @@ fn dataset_generate_import_and_stats_agree() {
     let mini = airloc_model::fixtures::reloc_mini();
     let cache = dir.path().join("mini-cache");
     ok(&["dataset", "import", "--data", s(&mini), "--out", s(&cache)]);
-    let mut scenes: Vec<String> = std::fs::read_dir(mini.join("data"))
-        .unwrap()
-        .filter_map(|e| {
-            let n = e.ok()?.file_name().into_string().ok()?;
-            n.strip_suffix(".pkl").map(str::to_string)
-        })
-        .collect();
-    scenes.sort();
+    let scenes = common::scenes_of(&mini);
     assert!(!scenes.is_empty());
     for scene in &scenes {
         let cached = SceneData::load_cache(&cache.join(format!("{scene}.safetensors"))).unwrap();
@@ -126,21 +139,7 @@ fn dataset_generate_import_and_stats_agree() {
 fn netvlad_init_checkpoint_info_and_convert_round_trip() {
     let dir = tempfile::tempdir().unwrap();
     let world = tiny_world(dir.path());
-    let nv = dir.path().join("nv.bpk");
-    ok(&[
-        "netvlad",
-        "init",
-        "--data",
-        s(&world),
-        "--scenes",
-        "train00",
-        "--k",
-        "3",
-        "--samples",
-        "3000",
-        "--out",
-        s(&nv),
-    ]);
+    let nv = kmeans_netvlad(dir.path(), &world);
     assert_eq!(all_finite(&nv), 3, "centroids, conv weight and bias");
     let info = ok(&["checkpoint", "info", s(&nv)]);
     assert!(info.contains("netvlad.centroids\t[32, 256]"), "{info}");
@@ -197,21 +196,7 @@ fn netvlad_init_checkpoint_info_and_convert_round_trip() {
 fn train_and_train_objects_write_checkpoints_that_load() {
     let dir = tempfile::tempdir().unwrap();
     let world = tiny_world(dir.path());
-    let nv = dir.path().join("nv.bpk");
-    ok(&[
-        "netvlad",
-        "init",
-        "--data",
-        s(&world),
-        "--scenes",
-        "train00",
-        "--k",
-        "3",
-        "--samples",
-        "3000",
-        "--out",
-        s(&nv),
-    ]);
+    let nv = kmeans_netvlad(dir.path(), &world);
 
     // The geometry module, at the synthetic configuration's widths, 2 epochs.
     let geo = dir.path().join("geometry");

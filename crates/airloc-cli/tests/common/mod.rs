@@ -1,6 +1,7 @@
 //! Helpers the binary's tests share.
 #![allow(dead_code)]
 
+use std::path::Path;
 use std::process::{Command, Output};
 
 /// Run the `airloc` binary built for these tests.
@@ -18,4 +19,10 @@ pub fn text(o: &Output) -> String {
         String::from_utf8_lossy(&o.stdout),
         String::from_utf8_lossy(&o.stderr)
     )
+}
+
+/// The scenes of a dataset in the release's layout, as the library lists them.
+pub fn scenes_of(root: &Path) -> Vec<String> {
+    let scenes = airloc_data::reloc::scenes(root).unwrap_or_else(|e| panic!("{e}"));
+    scenes.into_iter().map(|(_, s)| s).collect()
 }

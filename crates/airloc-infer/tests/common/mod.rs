@@ -14,24 +14,16 @@ pub fn reloc_dir() -> PathBuf {
     airloc_model::fixtures::reloc_mini()
 }
 
-/// Every scene of the fixture (those with a query file), in name order.
+/// Every scene of the fixture, as the library lists them.
 pub fn scenes() -> Vec<SceneData> {
-    let dir = reloc_dir().join("data");
-    let mut names: Vec<String> = std::fs::read_dir(&dir)
-        .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
-        .filter_map(|e| {
-            let name = e.ok()?.file_name().into_string().ok()?;
-            name.strip_suffix(".pkl").map(str::to_string)
-        })
-        .collect();
-    names.sort();
+    let names = airloc_data::reloc::scenes(&reloc_dir()).expect("the fixture's scenes");
     assert!(
         names.len() >= 2,
         "the pooled protocol needs two scenes or more"
     );
     names
         .iter()
-        .map(|s| SceneData::read_release(&reloc_dir(), s).expect("reloc110-mini reads"))
+        .map(|(_, s)| SceneData::read_release(&reloc_dir(), s).expect("reloc110-mini reads"))
         .collect()
 }
 
