@@ -29,8 +29,6 @@ struct ImageFeatures {
 pub struct TrainingSet {
     /// Room keys, in the order of `rooms`.
     pub keys: Vec<String>,
-    /// Scene index of each room (matching is within a building).
-    pub scene_of: Vec<usize>,
     /// Each room's `Z x 12` features from its first K images.
     pub rooms: Vec<Vec<f32>>,
     /// Rooms left out (4 objects or fewer) and query images whose room is not kept.
@@ -46,19 +44,17 @@ impl TrainingSet {
     pub fn new(scenes: &[SceneData], k: usize) -> Result<TrainingSet> {
         let mut set = TrainingSet {
             keys: Vec::new(),
-            scene_of: Vec::new(),
             rooms: Vec::new(),
             skipped_rooms: Vec::new(),
             skipped_images: 0,
             images: Vec::new(),
             by_room: Vec::new(),
         };
-        for (si, scene) in scenes.iter().enumerate() {
+        for scene in scenes {
             let split = assemble::database_of(scene, k)?;
             set.skipped_rooms.extend(split.skipped);
             for p in split.places {
                 set.keys.push(p.room.clone());
-                set.scene_of.push(si);
                 set.rooms.push(p.features());
                 set.by_room.push(Vec::new());
             }
