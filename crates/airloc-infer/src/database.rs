@@ -92,28 +92,62 @@ fn room_images<'a>(scene: &'a SceneData, place: &Place) -> Result<Vec<&'a ImageO
         .collect()
 }
 
+/// The first `k` images of every room of `scene`, encoded, and the rooms left out.
+fn encode_rooms(
+    enc: &Encoders,
+    scene: &SceneData,
+    k: usize,
+    wants: Wants,
+) -> Result<(PlaceSet, Vec<(String, usize)>)> {
+    if k == 0 {
+        return Err(InferError::Input("K must be 1 or more".into()));
+    }
+    let split = assemble::database_of(scene, k)?;
+    let images = if wants.image_vlad {
+        split
+            .places
+            .iter()
+            .map(|p| room_images(scene, p))
+            .collect::<Result<Vec<_>>>()?
+    } else {
+        Vec::new()
+    };
+    let rooms = PlaceSet::encode(enc, &split.places, &images, wants)?;
+    Ok((rooms, split.skipped))
+}
+
 impl SceneDatabase {
     /// The first `k` images of every room of `scene`, encoded.
     pub fn build(enc: &Encoders, scene: &SceneData, k: usize, wants: Wants) -> Result<Self> {
-        if k == 0 {
-            return Err(InferError::Input("K must be 1 or more".into()));
-        }
-        let split = assemble::database_of(scene, k)?;
-        let images = if wants.image_vlad {
-            split
-                .places
-                .iter()
-                .map(|p| room_images(scene, p))
-                .collect::<Result<Vec<_>>>()?
-        } else {
-            Vec::new()
-        };
-        let rooms = PlaceSet::encode(enc, &split.places, &images, wants)?;
+        let (rooms, skipped) = encode_rooms(enc, scene, k, wants)?;
         Ok(Self::indexed(
             scene.dataset.clone(),
             scene.scene.clone(),
             rooms,
-            split.skipped,
+            skipped,
+            &enc.device,
+        ))
+    }
+
+    /// The rooms of all `scenes` as one database, indexed once: the list the release scores a
+    /// query against (REFERENCE.md section 7). Its scene is the scenes' names joined by `+`.
+    pub fn pooled(enc: &Encoders, scenes: &[SceneData], k: usize, wants: Wants) -> Result<Self> {
+        let (mut sets, mut skipped) = (Vec::new(), Vec::new());
+        for scene in scenes {
+            let (rooms, left_out) = encode_rooms(enc, scene, k, wants)?;
+            sets.push(rooms);
+            skipped.extend(left_out);
+        }
+        let name = |f: &dyn Fn(&SceneData) -> &str| {
+            let mut names: Vec<&str> = scenes.iter().map(f).collect();
+            names.dedup();
+            names.join("+")
+        };
+        Ok(Self::indexed(
+            name(&|s| &s.dataset),
+            name(&|s| &s.scene),
+            PlaceSet::concat(sets)?,
+            skipped,
             &enc.device,
         ))
     }
@@ -168,23 +202,6 @@ impl SceneDatabase {
             index,
             gcn_index,
         }
-    }
-
-    /// The rooms of every database in `dbs` as one database: the list the release scores a
-    /// query against (REFERENCE.md section 7). Its scene is the scenes' names joined by `+`.
-    pub fn pooled(dbs: Vec<SceneDatabase>, device: &Device) -> Result<Self> {
-        if dbs.len() == 1 {
-            return Ok(dbs.into_iter().next().expect("one database"));
-        }
-        let name = |f: &dyn Fn(&SceneDatabase) -> &str| {
-            let mut names: Vec<&str> = dbs.iter().map(f).collect();
-            names.dedup();
-            names.join("+")
-        };
-        let (dataset, scene) = (name(&|d| &d.dataset), name(&|d| &d.scene));
-        let skipped = dbs.iter().flat_map(|d| d.skipped.clone()).collect();
-        let rooms = PlaceSet::concat(dbs.into_iter().map(|d| d.rooms).collect())?;
-        Ok(Self::indexed(dataset, scene, rooms, skipped, device))
     }
 
     /// Index of the room with key `key`.

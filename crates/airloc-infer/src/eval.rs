@@ -261,35 +261,29 @@ pub fn evaluate(
     // The databases, built once per K: per scene, or pooled over the scenes.
     let mut databases: Vec<Vec<SceneDatabase>> = Vec::with_capacity(opts.ks.len());
     for &k in &opts.ks {
-        let per_scene = scenes
-            .iter()
-            .map(|scene| {
-                SceneDatabase::build(enc, scene, k, wants).map_err(|e| match e {
-                    InferError::Data(d) => InferError::Input(format!("K = {k}: {d}")),
-                    other => other,
-                })
-            })
-            .collect::<Result<Vec<_>>>()?;
-        for db in &per_scene {
+        let with_k = |e: InferError| match e {
+            InferError::Data(d) => InferError::Input(format!("K = {k}: {d}")),
+            other => other,
+        };
+        let dbs = match opts.scope {
+            Scope::Building => scenes
+                .iter()
+                .map(|scene| SceneDatabase::build(enc, scene, k, wants).map_err(with_k))
+                .collect::<Result<Vec<_>>>()?,
+            Scope::All => vec![SceneDatabase::pooled(enc, scenes, k, wants).map_err(with_k)?],
+        };
+        for db in &dbs {
             skipped
                 .rooms
                 .extend(db.skipped.iter().map(|(r, n)| (k, r.clone(), *n)));
-            if db.rooms.is_empty() && opts.scope == Scope::Building {
+            if db.rooms.is_empty() {
                 return Err(InferError::Input(format!(
-                    "K = {k}: no room of scene {} has 5 or more objects, so its queries have nothing to be scored against",
+                    "K = {k}: no room of {} has 5 or more objects, so its queries have nothing to be scored against",
                     db.scene
                 )));
             }
         }
-        if per_scene.iter().all(|db| db.rooms.is_empty()) {
-            return Err(InferError::Input(format!(
-                "K = {k}: no room of the evaluated scenes has 5 or more objects"
-            )));
-        }
-        databases.push(match opts.scope {
-            Scope::Building => per_scene,
-            Scope::All => vec![SceneDatabase::pooled(per_scene, &enc.device)?],
-        });
+        databases.push(dbs);
     }
 
     // Queries one scene at a time: a scene's query set is the large part.

@@ -84,6 +84,8 @@ impl PlaceSet {
         let mut sets = sets;
         if sets.iter().any(|s| !s.is_empty()) {
             sets.retain(|s| !s.is_empty());
+        } else {
+            sets.truncate(1);
         }
         match sets.len() {
             0 => return Err(InferError::Input("no places to put together".into())),
