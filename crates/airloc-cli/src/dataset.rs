@@ -1,11 +1,11 @@
 //! `airloc dataset`: generate the synthetic world, import Reloc110 into the native cache, stats.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Instant;
 
-use airloc_data::reloc;
 use airloc_data::scene::{SceneData, cache_path};
 use airloc_data::synth::{self, WorldConfig};
+use airloc_data::{Dataset, reloc};
 use anyhow::{Context, Result, bail};
 use clap::Subcommand;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -61,65 +61,6 @@ fn bar(len: u64, what: &str) -> ProgressBar {
     pb
 }
 
-/// The cache folder of a dataset root, or the folder itself when it holds cache files.
-pub fn cache_dir_of(data: &Path) -> PathBuf {
-    if data.join("cache").is_dir() {
-        data.join("cache")
-    } else {
-        data.to_path_buf()
-    }
-}
-
-/// Load `scene` from the cache when there is one, else from the release's layout.
-pub fn load_scene(data: &Path, scene: &str) -> Result<SceneData> {
-    let known = list_scenes(data)?;
-    if !known.iter().any(|s| s == scene) {
-        bail!(
-            "{}: unknown scene `{scene}`: the dataset has {}",
-            data.display(),
-            known.join(", ")
-        );
-    }
-    let cached = cache_path(&cache_dir_of(data), scene);
-    if cached.is_file() {
-        return Ok(SceneData::load_cache(&cached)?);
-    }
-    if data.join("database_raw").is_dir() {
-        return Ok(SceneData::read_release(data, scene)?);
-    }
-    bail!(
-        "{}: no cache file {} and no database_raw/ folder",
-        data.display(),
-        cached.display()
-    )
-}
-
-/// Scenes of a dataset: from the cache folder, else from database_raw/.
-pub fn list_scenes(data: &Path) -> Result<Vec<String>> {
-    let dir = cache_dir_of(data);
-    let mut scenes: Vec<String> = std::fs::read_dir(&dir)
-        .with_context(|| format!("reading {}", dir.display()))?
-        .filter_map(|e| e.ok())
-        .filter_map(|e| {
-            e.file_name()
-                .to_str()
-                .and_then(|n| n.strip_suffix(".safetensors"))
-                .map(str::to_string)
-        })
-        .collect();
-    if scenes.is_empty() && data.join("database_raw").is_dir() {
-        scenes = reloc::scenes(data)?.into_iter().map(|(_, s)| s).collect();
-    }
-    scenes.sort();
-    if scenes.is_empty() {
-        bail!(
-            "{}: no scenes (expected cache files or a database_raw/ folder)",
-            data.display()
-        );
-    }
-    Ok(scenes)
-}
-
 pub fn run(cmd: DatasetCommand) -> Result<()> {
     match cmd {
         DatasetCommand::Generate {
@@ -169,18 +110,15 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
             println!("imported {} scenes into {}", scenes.len(), out.display());
         }
         DatasetCommand::Stats { data, scenes } => {
-            let scenes = if scenes.is_empty() {
-                list_scenes(&data)?
-            } else {
-                scenes
-            };
+            let dataset = Dataset::open(&data)?;
+            let scenes = dataset.scenes_or_all(&scenes);
             println!(
                 "{:<16} {:>6} {:>8} {:>8} {:>14} {:>18}",
                 "scene", "rooms", "db imgs", "queries", "objects/image", "keypoints/object"
             );
             for scene in scenes {
                 let start = Instant::now();
-                let s = load_scene(&data, &scene)?;
+                let s = dataset.load(&scene)?;
                 let images: Vec<&reloc::ImageObjects> = s
                     .rooms
                     .iter()

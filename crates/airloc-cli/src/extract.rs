@@ -5,7 +5,7 @@ use std::time::Instant;
 
 use airloc_data::photo::{photos_in, write_points_file};
 use airloc_infer::extract::Extractor;
-use airloc_model::device_from_name;
+use airloc_model::Device;
 use airloc_model::superpoint::{DescriptorPath, ExtractOptions};
 use anyhow::{Context, Result};
 use clap::Args;
@@ -35,14 +35,14 @@ pub struct SuperPointArgs {
 }
 
 impl SuperPointArgs {
-    pub fn extractor(&self, weights: &std::path::Path, device: &str) -> Result<Extractor> {
+    pub fn extractor(&self, weights: &std::path::Path, device: &Device) -> Result<Extractor> {
         let options = ExtractOptions::new()
             .with_threshold(self.threshold)
             .with_min_size(self.min_size)
             .with_max_size(self.max_size)
             .with_nms_radius(self.nms_radius)
             .with_border(self.border);
-        let mut x = Extractor::load(weights, options, device_from_name(device)?)
+        let mut x = Extractor::load(weights, options, device.clone())
             .with_context(|| format!("loading SuperPoint weights {}", weights.display()))?;
         if self.dense {
             x.path = DescriptorPath::Dense;
@@ -67,12 +67,9 @@ pub struct ExtractArgs {
     pub overwrite: bool,
     #[command(flatten)]
     pub superpoint: SuperPointArgs,
-    /// flex (default), ndarray, or wgpu (in a build with `--features wgpu`).
-    #[arg(long, default_value = "flex")]
-    pub device: String,
 }
 
-pub fn run(a: ExtractArgs) -> Result<()> {
+pub fn run(a: ExtractArgs, device: &Device) -> Result<()> {
     let photos = photos_in(&a.images)?;
     let out = match &a.out {
         Some(o) => o.clone(),
@@ -85,7 +82,7 @@ pub fn run(a: ExtractArgs) -> Result<()> {
             .unwrap_or_else(|| PathBuf::from("points")),
     };
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
-    let x = a.superpoint.extractor(&a.weights, &a.device)?;
+    let x = a.superpoint.extractor(&a.weights, device)?;
     let bar = ProgressBar::new(photos.len() as u64).with_style(
         ProgressStyle::with_template("{bar:40} {pos}/{len} images, {per_sec}, ETA {eta} {msg}")
             .unwrap_or_else(|_| ProgressStyle::default_bar()),

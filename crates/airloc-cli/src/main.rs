@@ -2,6 +2,7 @@
 
 mod bench;
 mod dataset;
+mod device;
 mod extract;
 mod quickstart;
 mod reloc;
@@ -11,9 +12,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use airloc_model::state::StateDict;
-use airloc_model::{
-    Gcn, GcnConfig, Geometry, GeometryConfig, NetVlad, NetVladConfig, device_from_name, parity,
-};
+use airloc_model::{Gcn, Geometry, NetVlad, parity};
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand, ValueEnum};
 
@@ -24,6 +23,9 @@ use clap::{Parser, Subcommand, ValueEnum};
     about = "AirLoc: object-based indoor relocalization"
 )]
 struct Cli {
+    /// Where tensors live: flex (default), ndarray, or wgpu (in a build with `--features wgpu`).
+    #[arg(long, global = true, value_enum, default_value_t = device::Backend::Flex)]
+    device: device::Backend,
     #[command(subcommand)]
     command: Command,
 }
@@ -36,9 +38,6 @@ enum Command {
         /// tests/fixtures/parity).
         #[arg(long)]
         fixtures: Option<PathBuf>,
-        /// flex, ndarray, or wgpu (in a build with `--features wgpu`).
-        #[arg(long, default_value = "flex")]
-        device: String,
     },
     /// Inspect and convert checkpoints.
     #[command(subcommand)]
@@ -98,22 +97,23 @@ enum Kind {
 }
 
 fn run(cli: Cli) -> Result<()> {
+    let backend = cli.device;
+    let device = &backend.device()?;
     match cli.command {
         Command::Dataset(cmd) => dataset::run(cmd)?,
-        Command::Db(cmd) => reloc::run_db(cmd)?,
-        Command::Locate(args) => reloc::run_locate(args)?,
-        Command::Extract(args) => extract::run(args)?,
-        Command::Eval(args) => reloc::run_eval(args)?,
-        Command::Train(args) => train::run(args)?,
-        Command::Netvlad(cmd) => train::run_netvlad(cmd)?,
-        Command::Quickstart(args) => quickstart::run(args)?,
-        Command::Bench(args) => bench::run(args)?,
+        Command::Db(cmd) => reloc::run_db(cmd, device)?,
+        Command::Locate(args) => reloc::run_locate(args, device)?,
+        Command::Extract(args) => extract::run(args, device)?,
+        Command::Eval(args) => reloc::run_eval(args, device)?,
+        Command::Train(args) => train::run(args, device)?,
+        Command::Netvlad(cmd) => train::run_netvlad(cmd, device)?,
+        Command::Quickstart(args) => quickstart::run(args, device)?,
+        Command::Bench(args) => bench::run(args, backend.name(), device)?,
         Command::CliReference => print!("{}", cli_reference()),
-        Command::Parity { fixtures, device } => {
-            let dir = fixtures.unwrap_or_else(airloc_model::fixtures::parity);
-            let gpu = device == "wgpu";
-            let device = device_from_name(&device)?;
-            let mut checks = parity::all(&dir, &device, gpu)
+        Command::Parity { fixtures } => {
+            let dir = fixtures.unwrap_or_else(airloc_data::fixtures::parity);
+            let gpu = backend == device::Backend::Wgpu;
+            let mut checks = parity::all(&dir, device, gpu)
                 .with_context(|| format!("parity against {}", dir.display()))?;
             let image = airloc_data::photo::read_grey(&dir.join("superpoint_image.png"))?;
             checks.extend(
@@ -121,7 +121,7 @@ fn run(cli: Cli) -> Result<()> {
                     &dir,
                     &image.pixels,
                     [image.height, image.width],
-                    &device,
+                    device,
                     airloc_model::superpoint::DescriptorPath::Sparse,
                     {
                         let t = parity::Tolerances::for_device(gpu);
@@ -164,19 +164,10 @@ fn run(cli: Cli) -> Result<()> {
             input,
             output,
         }) => {
-            let d = device_from_name("flex")?;
             match kind {
-                Kind::Netvlad => {
-                    let (m, c) = NetVlad::load(&input, &NetVladConfig::new(), &d)?;
-                    m.save(&c, &output)?;
-                }
-                Kind::Geometry => {
-                    Geometry::load(&input, &GeometryConfig::new(), &d)?.save(&output)?
-                }
-                Kind::Gcn => {
-                    let (m, c) = Gcn::load(&input, &GcnConfig::new(), &d)?;
-                    m.save(&c, &output)?;
-                }
+                Kind::Netvlad => NetVlad::load(&input, device)?.save(&output)?,
+                Kind::Geometry => Geometry::load(&input, device)?.save(&output)?,
+                Kind::Gcn => Gcn::load(&input, device)?.save(&output)?,
             }
             println!("wrote {}", output.display());
         }

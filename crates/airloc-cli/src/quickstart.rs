@@ -5,20 +5,17 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use airloc_data::scene::{SceneData, cache_path};
+use airloc_data::Dataset;
+use airloc_data::scene::SceneData;
 use airloc_data::synth::{self, WorldConfig};
 use airloc_infer::eval::EvalOptions;
-use airloc_infer::{Encoders, Method, evaluate};
-use airloc_model::loss::Margins;
-use airloc_model::{
-    Gcn, GcnConfig, Geometry, GeometryConfig, NetVlad, NetVladConfig, device_from_name,
-};
-use airloc_train::config::TrainConfig;
+use airloc_infer::{Encoders, Ensemble, evaluate};
+use airloc_model::{Device, Gcn, Geometry, NetVlad};
+use airloc_train::config::{GeometryTrainConfig, ObjectEncoder, ObjectTrainConfig};
+use airloc_train::data::PairSet;
+use airloc_train::geometry::train_geometry;
 use airloc_train::kmeans::{KMeans, init_netvlad};
-use airloc_train::objects::{
-    Encoder, ObjectEncoder, ObjectTrainConfig, PairSet, reidentify, train_objects,
-};
-use airloc_train::training::train;
+use airloc_train::objects::{EncodesObjects, reidentify, train_objects};
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -32,22 +29,15 @@ fn object_encoder(
     cfg: &ObjectTrainConfig,
     train_scenes: &[SceneData],
     test_scenes: &[SceneData],
+    device: &Device,
 ) -> Result<PathBuf> {
-    let best = cfg.out.join("best.bpk");
-    let done = std::fs::read_to_string(cfg.out.join("log.csv"))
-        .map(|l| l.lines().count() == cfg.epochs + 1)
-        .unwrap_or(false);
-    let same = std::fs::read_to_string(cfg.out.join("config.toml"))
-        .ok()
-        .as_deref()
-        == Some(cfg.to_toml().as_str());
-    if best.is_file() && done && same {
+    if let Some(best) = cfg.run().finished() {
         println!("reusing {}", best.display());
         return Ok(best);
     }
     let t = Instant::now();
     let bars = crate::train::Bars::new(cfg.epochs);
-    let trained = train_objects(cfg, train_scenes, test_scenes, None, &bars)?;
+    let trained = train_objects(cfg, train_scenes, test_scenes, None, device, &bars)?.run;
     bars.finish();
     println!(
         "trained the {} encoder {} epochs in {:.1} s; best epoch {} ({})",
@@ -55,9 +45,9 @@ fn object_encoder(
         trained.history.len(),
         t.elapsed().as_secs_f64(),
         trained.best_epoch,
-        best.display()
+        trained.best.display()
     );
-    Ok(best)
+    Ok(trained.best)
 }
 
 #[derive(Args)]
@@ -75,16 +65,13 @@ pub struct QuickstartArgs {
     /// Geometry training epochs (default: the configuration's 25; tiny: 3).
     #[arg(long)]
     pub epochs: Option<usize>,
-    /// flex (default), ndarray, or wgpu (in a build with `--features wgpu`).
-    #[arg(long, default_value = "flex")]
-    pub device: String,
 }
 
 fn step(n: usize, what: &str) {
     println!("\n[{n}/5] {what}");
 }
 
-pub fn run(a: QuickstartArgs) -> Result<()> {
+pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
     let start = Instant::now();
     let (world_config, epochs, ks) = match a.size.as_str() {
         "default" => (
@@ -95,7 +82,6 @@ pub fn run(a: QuickstartArgs) -> Result<()> {
         "tiny" => (WorldConfig::tiny(7), a.epochs.unwrap_or(3), vec![1, 2, 3]),
         other => bail!("--size: unknown size `{other}`: expected default or tiny"),
     };
-    let device = device_from_name(&a.device)?;
 
     // 1. The world, unless the same one is there already.
     step(1, "synthetic world");
@@ -121,15 +107,9 @@ pub fn run(a: QuickstartArgs) -> Result<()> {
             w
         }
     };
-    let cache = synth::cache_dir(&a.data);
-    let load = |names: &[String]| -> Result<Vec<SceneData>> {
-        names
-            .iter()
-            .map(|s| Ok(SceneData::load_cache(&cache_path(&cache, s))?))
-            .collect()
-    };
-    let train_scenes = load(&world.train_scenes)?;
-    let test_scenes = load(&world.test_scenes)?;
+    let dataset = Dataset::open(&a.data)?;
+    let train_scenes = dataset.load_all(&world.train_scenes)?;
+    let test_scenes = dataset.load_all(&world.test_scenes)?;
 
     // 2. NetVLAD by k-means over the training buildings' database descriptors.
     step(2, "NetVLAD from k-means centroids");
@@ -137,16 +117,16 @@ pub fn run(a: QuickstartArgs) -> Result<()> {
     let netvlad_path = a.checkpoints.join(format!("netvlad-kmeans{suffix}.bpk"));
     let netvlad = if netvlad_path.is_file() {
         println!("reusing {}", netvlad_path.display());
-        NetVlad::load(&netvlad_path, &NetVladConfig::new(), &device)?.0
+        NetVlad::load(&netvlad_path, device)?
     } else {
         let t = Instant::now();
-        let (m, c) = init_netvlad(
+        let m = init_netvlad(
             &train_scenes,
             world_config.database_images,
             KMeans::default(),
-            &device,
+            device,
         )?;
-        m.save(&c, &netvlad_path)?;
+        m.save(&netvlad_path)?;
         println!(
             "wrote {} in {:.1} s",
             netvlad_path.display(),
@@ -163,27 +143,23 @@ pub fn run(a: QuickstartArgs) -> Result<()> {
     ocfg.data = a.data.clone();
     ocfg.scenes = world.train_scenes.clone();
     ocfg.val_scenes = world.test_scenes.clone();
-    ocfg.device = a.device.clone();
     if a.size == "tiny" {
         ocfg.epochs = 1;
     }
     ocfg.out = a.checkpoints.join(format!("objects_gcn{suffix}"));
-    let gcn_path = object_encoder(&ocfg, &train_scenes, &test_scenes)?;
+    let gcn_path = object_encoder(&ocfg, &train_scenes, &test_scenes, device)?;
     ocfg.encoder = ObjectEncoder::Netvlad;
     ocfg.netvlad = Some(netvlad_path.clone());
     ocfg.adam.lr = 1e-4;
     ocfg.out = a.checkpoints.join(format!("objects_netvlad{suffix}"));
-    let tuned_path = object_encoder(&ocfg, &train_scenes, &test_scenes)?;
-    let tuned = NetVlad::load(&tuned_path, &NetVladConfig::new(), &device)?.0;
-    let margins = Margins {
-        positive: ocfg.positive_margin,
-        negative: ocfg.negative_margin,
-    };
-    let gcn = Gcn::load(&gcn_path, &GcnConfig::new(), &device)?.0;
-    let encoders = [
-        ("k-means NetVLAD", Encoder::Netvlad(netvlad.clone())),
-        ("fine-tuned NetVLAD", Encoder::Netvlad(tuned.clone())),
-        ("trained GCN", Encoder::Gcn(gcn.clone())),
+    let tuned_path = object_encoder(&ocfg, &train_scenes, &test_scenes, device)?;
+    let tuned = NetVlad::load(&tuned_path, device)?;
+    let margins = ocfg.margins();
+    let gcn = Gcn::load(&gcn_path, device)?;
+    let encoders: [(&str, &dyn EncodesObjects); 3] = [
+        ("k-means NetVLAD", &netvlad),
+        ("fine-tuned NetVLAD", &tuned),
+        ("trained GCN", &gcn),
     ];
     // Re-identification on the held-out and on the training buildings: the gap is overfitting.
     let mut reid = [[0.0f64; 3]; 2];
@@ -191,7 +167,7 @@ pub fn run(a: QuickstartArgs) -> Result<()> {
         let pairs = PairSet::new(scenes);
         let (fixed, _) = pairs.fixed_pairs();
         for (col, (_, e)) in encoders.iter().enumerate() {
-            let (c, n, _) = reidentify(e, &pairs, &fixed, margins, &device)?;
+            let (c, n, _) = reidentify(*e, &pairs, &fixed, margins, device)?;
             reid[row][col] = c as f64 / n.max(1) as f64;
         }
     }
@@ -223,58 +199,47 @@ pub fn run(a: QuickstartArgs) -> Result<()> {
 
     // 4. The geometry module.
     step(4, "training the geometry module");
-    let mut cfg: TrainConfig =
+    let mut cfg: GeometryTrainConfig =
         toml::from_str(TRAIN_CONFIG).context("the built-in training configuration")?;
     cfg.data = a.data.clone();
     cfg.scenes = world.train_scenes.clone();
     cfg.val_scenes = world.test_scenes.clone();
     cfg.netvlad = Some(netvlad_path.clone());
     cfg.epochs = epochs;
-    cfg.device = a.device.clone();
     cfg.out = a.checkpoints.join(format!("geometry{suffix}"));
-    let best = cfg.out.join("best.bpk");
-    let log = cfg.out.join("log.csv");
-    let done = std::fs::read_to_string(&log)
-        .map(|l| l.lines().count() == epochs + 1)
-        .unwrap_or(false);
-    if best.is_file()
-        && done
-        && std::fs::read_to_string(cfg.out.join("config.toml"))
-            .ok()
-            .as_deref()
-            == Some(cfg.to_toml().as_str())
-    {
-        println!("reusing {}", best.display());
-    } else {
-        let t = Instant::now();
-        let bars = crate::train::Bars::new(epochs);
-        let trained = train(&cfg, &train_scenes, &test_scenes, None, &bars)?;
-        bars.finish();
-        println!(
-            "trained {} epochs in {:.1} s; best epoch {} ({})",
-            trained.history.len(),
-            t.elapsed().as_secs_f64(),
-            trained.best_epoch,
-            best.display()
-        );
-    }
-    let geometry = Geometry::load(&best, &GeometryConfig::new(), &device)?;
+    let best = match cfg.run().finished() {
+        Some(best) => {
+            println!("reusing {}", best.display());
+            best
+        }
+        None => {
+            let t = Instant::now();
+            let bars = crate::train::Bars::new(epochs);
+            let trained =
+                train_geometry(&cfg, &train_scenes, &test_scenes, None, device, &bars)?.run;
+            bars.finish();
+            println!(
+                "trained {} epochs in {:.1} s; best epoch {} ({})",
+                trained.history.len(),
+                t.elapsed().as_secs_f64(),
+                trained.best_epoch,
+                trained.best.display()
+            );
+            trained.best
+        }
+    };
+    let geometry = Geometry::load(&best, device)?;
 
     // 5. Every method with these weights, on the held-out buildings.
     step(5, "evaluation on the held-out buildings");
     let enc = Encoders::new(device.clone(), netvlad, Some(geometry), Some(gcn));
+    let ens = Ensemble::default();
     let opts = EvalOptions {
         ks,
-        methods: vec![
-            Method::Airloc,
-            Method::Appearance,
-            Method::Netvlad,
-            Method::NetvladMean,
-            Method::Gcn,
-            Method::GcnMean,
-        ],
-        t_diffs: vec![0.1, 0.01, 0.05, 0.2, 0.35, 0.5],
-        ws: vec![10.0, 1.0, 5.0, 20.0, 50.0],
+        methods: enc.methods(),
+        // The paper's ensemble first (the tables' main rows), then the sweeps of Tables V, VI.
+        t_diffs: vec![ens.t_diff, 0.01, 0.05, 0.2, 0.35, 0.5],
+        ws: vec![ens.w, 1.0, 5.0, 20.0, 50.0],
         ..EvalOptions::default()
     };
     let total: usize = test_scenes.iter().map(|s| s.queries.len()).sum::<usize>() * opts.ks.len();
@@ -287,7 +252,7 @@ pub fn run(a: QuickstartArgs) -> Result<()> {
     crate::reloc::print_report(&report, &opts);
     let json = a.results.join(format!("quickstart{suffix}.json"));
     let png = a.results.join(format!("quickstart{suffix}_pr.png"));
-    airloc_model::state::write_atomic(&json, &serde_json::to_vec_pretty(&report)?)?;
+    airloc_data::atomic::write_atomic(&json, &serde_json::to_vec_pretty(&report)?)?;
     println!("wrote {}", json.display());
     match airloc_infer::plot::pr_curves(&report, &png) {
         Ok(()) => println!("wrote {}", png.display()),

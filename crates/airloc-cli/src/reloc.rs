@@ -3,17 +3,16 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use airloc_data::Dataset;
 use airloc_data::reloc::read_image;
 use airloc_data::scene::SceneData;
 use airloc_infer::eval::{EvalOptions, Report, ResultRow, Scope};
 use airloc_infer::methods::wants_of;
 use airloc_infer::{Encoders, Ensemble, Method, RoomDatabase, evaluate, locate};
-use airloc_model::device_from_name;
+use airloc_model::Device;
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
-
-use crate::dataset::{list_scenes, load_scene};
 
 /// The weights every command takes.
 #[derive(Args, Clone)]
@@ -27,16 +26,12 @@ pub struct Weights {
     /// GCN encoder weights (needed by `gcn`, `gcn-mean`).
     #[arg(long)]
     pub gcn: Option<PathBuf>,
-    /// flex (default), ndarray, or wgpu (in a build with `--features wgpu`).
-    #[arg(long, default_value = "flex")]
-    pub device: String,
 }
 
 impl Weights {
-    pub fn load(&self) -> Result<Encoders> {
-        let device = device_from_name(&self.device)?;
+    pub fn load(&self, device: &Device) -> Result<Encoders> {
         Encoders::load(
-            device,
+            device.clone(),
             &self.netvlad,
             self.geometry.as_deref(),
             self.gcn.as_deref(),
@@ -98,9 +93,9 @@ pub struct LocateArgs {
     /// Only rooms of this scene (default: every room of the database, all its buildings).
     #[arg(long)]
     pub scene: Option<String>,
-    #[arg(long, default_value_t = 0.1)]
+    #[arg(long, default_value_t = Ensemble::default().t_diff)]
     pub t_diff: f32,
-    #[arg(long, default_value_t = 10.0)]
+    #[arg(long, default_value_t = Ensemble::default().w)]
     pub w: f32,
     /// Rooms to print.
     #[arg(long, default_value_t = 5)]
@@ -134,10 +129,10 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = 1)]
     pub query_images: usize,
     /// T_diff values, comma-separated (several: the sweep of Table V).
-    #[arg(long, value_delimiter = ',', default_value = "0.1")]
+    #[arg(long, value_delimiter = ',', default_values_t = [Ensemble::default().t_diff])]
     pub t_diff: Vec<f32>,
     /// w values, comma-separated (several: the sweep of Table VI).
-    #[arg(long, value_delimiter = ',', default_value = "10")]
+    #[arg(long, value_delimiter = ',', default_values_t = [Ensemble::default().w])]
     pub w: Vec<f32>,
     /// Write the results as JSON here.
     #[arg(long)]
@@ -151,19 +146,13 @@ fn parse_scope(s: &str) -> std::result::Result<Scope, String> {
     Scope::parse(s).map_err(|e| e.to_string())
 }
 
-fn scenes_or_all(data: &Path, scenes: &[String]) -> Result<Vec<String>> {
-    if scenes.is_empty() {
-        list_scenes(data)
-    } else {
-        Ok(scenes.to_vec())
-    }
+/// The named scenes of a dataset (all of them when none is named), loaded.
+fn load_scenes(data: &Path, names: &[String]) -> Result<Vec<SceneData>> {
+    let dataset = Dataset::open(data)?;
+    Ok(dataset.load_all(&dataset.scenes_or_all(names))?)
 }
 
-fn load_all(data: &Path, scenes: &[String]) -> Result<Vec<SceneData>> {
-    scenes.iter().map(|s| load_scene(data, s)).collect()
-}
-
-pub fn run_db(cmd: DbCommand) -> Result<()> {
+pub fn run_db(cmd: DbCommand, device: &Device) -> Result<()> {
     match cmd {
         DbCommand::Build {
             data,
@@ -172,17 +161,10 @@ pub fn run_db(cmd: DbCommand) -> Result<()> {
             weights,
             out,
         } => {
-            let enc = weights.load()?;
-            let scenes = load_all(&data, &scenes_or_all(&data, &scenes)?)?;
-            let mut methods = vec![Method::Appearance, Method::Netvlad, Method::NetvladMean];
-            if enc.geometry.is_some() {
-                methods.push(Method::Airloc);
-            }
-            if enc.gcn.is_some() {
-                methods.extend([Method::Gcn, Method::GcnMean]);
-            }
+            let enc = weights.load(device)?;
+            let scenes = load_scenes(&data, &scenes)?;
             let start = Instant::now();
-            let db = RoomDatabase::build(&enc, &scenes, k, wants_of(&methods))?;
+            let db = RoomDatabase::build(&enc, &scenes, k, wants_of(&enc.methods()))?;
             db.save(&out)?;
             for s in &db.scenes {
                 for (room, n) in &s.skipped {
@@ -198,7 +180,7 @@ pub fn run_db(cmd: DbCommand) -> Result<()> {
             );
         }
         DbCommand::Info { file } => {
-            let db = RoomDatabase::load(&file, &device_from_name("flex")?)?;
+            let db = RoomDatabase::load(&file, device)?;
             println!("K = {}", db.k);
             println!(
                 "weights: netvlad {}, geometry {}, gcn {}",
@@ -218,7 +200,7 @@ pub fn run_db(cmd: DbCommand) -> Result<()> {
     Ok(())
 }
 
-pub fn run_locate(a: LocateArgs) -> Result<()> {
+pub fn run_locate(a: LocateArgs, device: &Device) -> Result<()> {
     if a.points.len() != a.mask.len() {
         bail!(
             "--points and --mask come in pairs: {} keypoint files, {} masks",
@@ -234,15 +216,13 @@ pub fn run_locate(a: LocateArgs) -> Result<()> {
         );
     }
     let method = Method::parse(&a.method)?;
-    let enc = a.weights.load()?;
+    let enc = a.weights.load(device)?;
     let db = RoomDatabase::load(&a.db, &enc.device)?;
     db.check_encoders(&enc, &a.db)?;
     let start = Instant::now();
     let images = match &a.superpoint {
         Some(weights) if !a.image.is_empty() => {
-            let x = a
-                .superpoint_settings
-                .extractor(weights, &a.weights.device)?;
+            let x = a.superpoint_settings.extractor(weights, device)?;
             a.image
                 .iter()
                 .zip(&a.seg)
@@ -301,14 +281,7 @@ pub fn run_locate(a: LocateArgs) -> Result<()> {
 
 fn methods_of(names: &[String], enc: &Encoders) -> Result<Vec<Method>> {
     if names.is_empty() {
-        let mut m = vec![Method::Appearance, Method::Netvlad, Method::NetvladMean];
-        if enc.geometry.is_some() {
-            m.insert(0, Method::Airloc);
-        }
-        if enc.gcn.is_some() {
-            m.extend([Method::Gcn, Method::GcnMean]);
-        }
-        return Ok(m);
+        return Ok(enc.methods());
     }
     Ok(names
         .iter()
@@ -316,8 +289,8 @@ fn methods_of(names: &[String], enc: &Encoders) -> Result<Vec<Method>> {
         .collect::<std::result::Result<Vec<_>, _>>()?)
 }
 
-pub fn run_eval(a: EvalArgs) -> Result<()> {
-    let enc = a.weights.load()?;
+pub fn run_eval(a: EvalArgs, device: &Device) -> Result<()> {
+    let enc = a.weights.load(device)?;
     let opts = EvalOptions {
         scope: a.scope,
         ks: a.k.clone(),
@@ -326,8 +299,7 @@ pub fn run_eval(a: EvalArgs) -> Result<()> {
         t_diffs: a.t_diff.clone(),
         ws: a.w.clone(),
     };
-    let names = scenes_or_all(&a.data, &a.scenes)?;
-    let scenes = load_all(&a.data, &names)?;
+    let scenes = load_scenes(&a.data, &a.scenes)?;
     let total: usize = scenes.iter().map(|s| s.queries.len()).sum::<usize>() * opts.ks.len();
     let pb = ProgressBar::new(total as u64);
     pb.set_style(
@@ -351,7 +323,7 @@ pub fn run_eval(a: EvalArgs) -> Result<()> {
     );
     if let Some(path) = &a.json {
         let json = serde_json::to_vec_pretty(&report)?;
-        airloc_model::state::write_atomic(path, &json)?;
+        airloc_data::atomic::write_atomic(path, &json)?;
         println!("wrote {}", path.display());
     }
     if let Some(path) = &a.plot {
@@ -363,11 +335,7 @@ pub fn run_eval(a: EvalArgs) -> Result<()> {
 
 /// The row shown for a method in the main tables: airloc at the first T_diff and w.
 fn main_row<'a>(r: &'a Report, m: Method, k: usize, opts: &EvalOptions) -> Option<&'a ResultRow> {
-    let ens = (m == Method::Airloc).then(|| Ensemble {
-        t_diff: opts.t_diffs[0],
-        w: opts.ws[0],
-    });
-    r.row(m, k, ens)
+    r.row(m, k, (m == Method::Airloc).then(|| opts.main_ensemble()))
 }
 
 fn table(title: &str, r: &Report, opts: &EvalOptions, cell: &dyn Fn(&ResultRow) -> String) {

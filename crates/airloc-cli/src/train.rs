@@ -3,18 +3,16 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use airloc_model::device_from_name;
-use airloc_train::config::TrainConfig;
+use airloc_data::Dataset;
+use airloc_model::Device;
+use airloc_train::config::{GeometryTrainConfig, ObjectEncoder, ObjectTrainConfig};
+use airloc_train::geometry::train_geometry;
 use airloc_train::kmeans::{KMeans, init_netvlad};
-use airloc_train::objects::{
-    ObjectEncoder, ObjectEpochMetrics, ObjectProgress, ObjectTrainConfig, train_objects,
-};
-use airloc_train::training::{EpochMetrics, Progress, train};
+use airloc_train::objects::train_objects;
+use airloc_train::run::{Epoch, Measures, Progress};
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
 use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
-
-use crate::dataset::load_scene;
 
 /// `airloc train [flags]` trains the geometry module; `airloc train objects` an object encoder.
 #[derive(Args)]
@@ -33,72 +31,95 @@ pub enum TrainSub {
     Objects(ObjectArgs),
 }
 
+/// The flags both trainers take; each overrides its configuration's field.
 #[derive(Args)]
-pub struct ObjectArgs {
-    /// A TOML configuration (configs/train_objects.toml).
+pub struct RunArgs {
+    /// A TOML configuration (configs/train_geometry.toml and configs/train_objects.toml carry
+    /// the release's values).
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// gcn or netvlad.
-    #[arg(long)]
-    pub encoder: Option<String>,
     #[arg(long)]
     pub data: Option<PathBuf>,
     #[arg(long, value_delimiter = ',')]
     pub scenes: Vec<String>,
     #[arg(long, value_delimiter = ',')]
     pub val_scenes: Vec<String>,
-    /// NetVLAD to fine-tune (`--encoder netvlad`).
+    /// NetVLAD weights: frozen, for validating the full airloc method (`train`); the start to
+    /// fine-tune (`train objects --encoder netvlad`).
     #[arg(long)]
     pub netvlad: Option<PathBuf>,
     #[arg(long)]
     pub epochs: Option<usize>,
     #[arg(long)]
     pub lr: Option<f64>,
-    /// Image pairs per batch.
+    /// Queries (`train`) or image pairs (`train objects`) per batch.
     #[arg(long)]
     pub batch: Option<usize>,
     #[arg(long)]
     pub seed: Option<u64>,
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// Continue from a checkpoint written by a run of the same encoder and configuration.
+    /// Continue from a checkpoint written by a run of the same task and widths.
     #[arg(long)]
     pub resume: Option<PathBuf>,
+}
+
+/// A configuration read from `--config` (or the default) with the flags of `RunArgs` applied:
+/// both configurations name these fields alike.
+macro_rules! configure {
+    ($config:ty, $a:expr) => {{
+        let a: &RunArgs = $a;
+        let mut cfg = match &a.config {
+            Some(p) => <$config>::from_toml_file(p)?,
+            None => <$config>::default(),
+        };
+        if let Some(v) = &a.data {
+            cfg.data = v.clone();
+        }
+        if !a.scenes.is_empty() {
+            cfg.scenes = a.scenes.clone();
+        }
+        if !a.val_scenes.is_empty() {
+            cfg.val_scenes = a.val_scenes.clone();
+        }
+        if let Some(v) = &a.netvlad {
+            cfg.netvlad = Some(v.clone());
+        }
+        if let Some(v) = a.epochs {
+            cfg.epochs = v;
+        }
+        if let Some(v) = a.lr {
+            cfg.adam.lr = v;
+        }
+        if let Some(v) = a.batch {
+            cfg.batch = v;
+        }
+        if let Some(v) = a.seed {
+            cfg.seed = v;
+        }
+        if let Some(v) = &a.out {
+            cfg.out = v.clone();
+        }
+        cfg
+    }};
+}
+
+#[derive(Args)]
+pub struct ObjectArgs {
+    /// gcn or netvlad.
     #[arg(long)]
-    pub device: Option<String>,
+    pub encoder: Option<String>,
+    #[command(flatten)]
+    pub run: RunArgs,
 }
 
 #[derive(Args)]
 pub struct TrainArgs {
-    /// A TOML configuration (configs/train_geometry.toml carries the release's values).
-    #[arg(long)]
-    pub config: Option<PathBuf>,
-    #[arg(long)]
-    pub data: Option<PathBuf>,
-    #[arg(long, value_delimiter = ',')]
-    pub scenes: Vec<String>,
-    #[arg(long, value_delimiter = ',')]
-    pub val_scenes: Vec<String>,
+    /// Database images per room.
     #[arg(long)]
     pub k: Option<usize>,
-    /// Frozen NetVLAD, for validating the full airloc method.
-    #[arg(long)]
-    pub netvlad: Option<PathBuf>,
-    #[arg(long)]
-    pub epochs: Option<usize>,
-    #[arg(long)]
-    pub lr: Option<f64>,
-    #[arg(long)]
-    pub batch: Option<usize>,
-    #[arg(long)]
-    pub seed: Option<u64>,
-    #[arg(long)]
-    pub out: Option<PathBuf>,
-    /// Continue from a checkpoint written by a run of the same configuration.
-    #[arg(long)]
-    pub resume: Option<PathBuf>,
-    #[arg(long)]
-    pub device: Option<String>,
+    #[command(flatten)]
+    pub run: RunArgs,
 }
 
 #[derive(Subcommand)]
@@ -153,7 +174,7 @@ impl Bars {
     }
 }
 
-impl Progress for Bars {
+impl<M: Measures> Progress<M> for Bars {
     fn start(&self, first: usize, epochs: usize, batches: usize) {
         self.epochs.set_length(epochs as u64);
         self.epochs.set_position(first.saturating_sub(1) as u64);
@@ -163,118 +184,53 @@ impl Progress for Bars {
         self.batches.set_position(batch as u64);
         self.batches.set_message(format!("loss {loss:.4}"));
     }
-    fn epoch(&self, m: &EpochMetrics) {
+    fn epoch(&self, m: &Epoch<M>) {
         self.epochs.inc(1);
         self.batches.set_position(0);
-        let pct = |v: Option<f64>| {
-            v.map(|x| format!("{:.1}%", 100.0 * x))
-                .unwrap_or("-".into())
-        };
-        self.epochs.set_message(format!(
-            "train {:.4} val {} | geometry {} airloc {} appearance {}",
-            m.train_loss,
-            m.val_loss.map(|v| format!("{v:.4}")).unwrap_or("-".into()),
-            pct(m.val_geometry_accuracy),
-            pct(m.val_airloc_accuracy),
-            pct(m.val_appearance_accuracy)
-        ));
+        let summary = m.measured.summary();
+        self.epochs
+            .set_message(format!("train {:.4} | {summary}", m.train_loss));
         self.epochs.println(format!(
-            "epoch {:>3}: train loss {:.4}, val loss {}, val accuracy geometry {} airloc {} appearance {}, {:.0} queries/s, {:.1} s",
+            "epoch {:>3}: train loss {:.4}, {summary}, {:.1} {}/s, {:.1} s",
             m.epoch,
             m.train_loss,
-            m.val_loss.map(|v| format!("{v:.4}")).unwrap_or("-".into()),
-            pct(m.val_geometry_accuracy),
-            pct(m.val_airloc_accuracy),
-            pct(m.val_appearance_accuracy),
-            m.queries_per_second,
+            m.items_per_second,
+            M::ITEMS,
             m.seconds
         ));
     }
 }
 
-impl ObjectProgress for Bars {
-    fn start(&self, first: usize, epochs: usize, batches: usize) {
-        Progress::start(self, first, epochs, batches);
-    }
-    fn batch(&self, epoch: usize, batch: usize, loss: f32) {
-        Progress::batch(self, epoch, batch, loss);
-    }
-    fn epoch(&self, m: &ObjectEpochMetrics) {
-        self.epochs.inc(1);
-        self.batches.set_position(0);
-        let reid = m
-            .val_reid_accuracy
-            .map(|x| format!("{:.1}%", 100.0 * x))
-            .unwrap_or("-".into());
-        let val = m.val_loss.map(|v| format!("{v:.4}")).unwrap_or("-".into());
-        self.epochs.set_message(format!(
-            "train {:.4} val {val} | re-id {reid}",
-            m.train_loss
-        ));
-        self.epochs.println(format!(
-            "epoch {:>3}: train loss {:.4}, val loss {val}, val re-identification {reid}, {} pairs left out (no common instance), {:.1} pairs/s, {:.1} s",
-            m.epoch, m.train_loss, m.pairs_skipped, m.pairs_per_second, m.seconds
-        ));
-    }
-}
-
-pub fn run(cmd: TrainCommand) -> Result<()> {
+pub fn run(cmd: TrainCommand, device: &Device) -> Result<()> {
     match cmd.objects {
-        Some(TrainSub::Objects(a)) => run_objects(a),
-        None => run_train(cmd.geometry),
+        Some(TrainSub::Objects(a)) => run_objects(a, device),
+        None => run_geometry(cmd.geometry, device),
     }
 }
 
-pub fn run_objects(a: ObjectArgs) -> Result<()> {
-    let mut cfg = match &a.config {
-        Some(p) => ObjectTrainConfig::from_toml_file(p)?,
-        None => ObjectTrainConfig::default(),
-    };
+pub fn run_objects(a: ObjectArgs, device: &Device) -> Result<()> {
+    let mut cfg = configure!(ObjectTrainConfig, &a.run);
     if let Some(e) = &a.encoder {
         cfg.encoder = ObjectEncoder::parse(e)?;
     }
-    if let Some(v) = a.data {
-        cfg.data = v;
-    }
-    if !a.scenes.is_empty() {
-        cfg.scenes = a.scenes;
-    }
-    if !a.val_scenes.is_empty() {
-        cfg.val_scenes = a.val_scenes;
-    }
-    if let Some(v) = a.netvlad {
-        cfg.netvlad = Some(v);
-    }
-    if let Some(v) = a.epochs {
-        cfg.epochs = v;
-    }
-    if let Some(v) = a.lr {
-        cfg.adam.lr = v;
-    }
-    if let Some(v) = a.batch {
-        cfg.batch = v;
-    }
-    if let Some(v) = a.seed {
-        cfg.seed = v;
-    }
-    if let Some(v) = a.out {
-        cfg.out = v;
-    }
-    if let Some(v) = a.device {
-        cfg.device = v;
-    }
     cfg.check()?;
-    let load = |names: &[String]| -> Result<Vec<_>> {
-        names.iter().map(|s| load_scene(&cfg.data, s)).collect()
-    };
-    let train_scenes = load(&cfg.scenes)?;
-    let val_scenes = load(&cfg.val_scenes)?;
+    let dataset = Dataset::open(&cfg.data)?;
+    let train_scenes = dataset.load_all(&cfg.scenes)?;
+    let val_scenes = dataset.load_all(&cfg.val_scenes)?;
     let bars = Bars::new(cfg.epochs);
     let start = Instant::now();
-    let done = train_objects(&cfg, &train_scenes, &val_scenes, a.resume.as_deref(), &bars)
-        .context("training the object encoder")?;
+    let trained = train_objects(
+        &cfg,
+        &train_scenes,
+        &val_scenes,
+        a.run.resume.as_deref(),
+        device,
+        &bars,
+    )
+    .context("training the object encoder")?;
     bars.finish();
-    if let Some(r) = done.initial_reid {
+    let done = &trained.run;
+    if let Some(r) = done.initial.as_ref().and_then(|m| m.val_reid_accuracy) {
         println!(
             "before training: validation re-identification {:.2}%",
             100.0 * r
@@ -284,14 +240,14 @@ pub fn run_objects(a: ObjectArgs) -> Result<()> {
         .history
         .iter()
         .find(|m| m.epoch == done.best_epoch)
-        .and_then(|m| m.val_reid_accuracy)
+        .and_then(|m| m.measured.val_reid_accuracy)
         .map(|x| format!(" (validation re-identification {:.2}%)", 100.0 * x))
         .unwrap_or_default();
     println!(
         "trained the {} encoder {} epochs on {} images in {:.1} s; best epoch {}{best}: {} (export {}); log {}",
         cfg.encoder.name(),
         done.history.len(),
-        done.images,
+        trained.images,
         start.elapsed().as_secs_f64(),
         done.best_epoch,
         done.best.display(),
@@ -301,66 +257,35 @@ pub fn run_objects(a: ObjectArgs) -> Result<()> {
     Ok(())
 }
 
-pub fn run_train(a: TrainArgs) -> Result<()> {
-    let mut cfg = match &a.config {
-        Some(p) => TrainConfig::from_toml_file(p)?,
-        None => TrainConfig::default(),
-    };
-    if let Some(v) = a.data {
-        cfg.data = v;
-    }
-    if !a.scenes.is_empty() {
-        cfg.scenes = a.scenes;
-    }
-    if !a.val_scenes.is_empty() {
-        cfg.val_scenes = a.val_scenes;
-    }
+pub fn run_geometry(a: TrainArgs, device: &Device) -> Result<()> {
+    let mut cfg = configure!(GeometryTrainConfig, &a.run);
     if let Some(v) = a.k {
         cfg.k = v;
     }
-    if let Some(v) = a.netvlad {
-        cfg.netvlad = Some(v);
-    }
-    if let Some(v) = a.epochs {
-        cfg.epochs = v;
-    }
-    if let Some(v) = a.lr {
-        cfg.adam.lr = v;
-    }
-    if let Some(v) = a.batch {
-        cfg.batch = v;
-    }
-    if let Some(v) = a.seed {
-        cfg.seed = v;
-    }
-    if let Some(v) = a.out {
-        cfg.out = v;
-    }
-    if let Some(v) = a.device {
-        cfg.device = v;
-    }
     cfg.check()?;
-    let load = |names: &[String]| -> Result<Vec<_>> {
-        names.iter().map(|s| load_scene(&cfg.data, s)).collect()
-    };
-    let train_scenes = load(&cfg.scenes)?;
-    let val_scenes = load(&cfg.val_scenes)?;
+    let dataset = Dataset::open(&cfg.data)?;
+    let train_scenes = dataset.load_all(&cfg.scenes)?;
+    let val_scenes = dataset.load_all(&cfg.val_scenes)?;
     let bars = Bars::new(cfg.epochs);
     let start = Instant::now();
-    let done =
-        train(&cfg, &train_scenes, &val_scenes, a.resume.as_deref(), &bars).context("training")?;
+    let trained = train_geometry(
+        &cfg,
+        &train_scenes,
+        &val_scenes,
+        a.run.resume.as_deref(),
+        device,
+        &bars,
+    )
+    .context("training")?;
     bars.finish();
-    let qps: f64 = done
-        .history
-        .iter()
-        .map(|m| m.queries_per_second)
-        .sum::<f64>()
+    let done = &trained.run;
+    let qps: f64 = done.history.iter().map(|m| m.items_per_second).sum::<f64>()
         / done.history.len().max(1) as f64;
     println!(
         "trained {} epochs on {} rooms and {} query images in {:.1} s ({qps:.0} queries/s); best epoch {}: {} (export {}); log {}",
         done.history.len(),
-        done.rooms,
-        done.images,
+        trained.rooms,
+        trained.images,
         start.elapsed().as_secs_f64(),
         done.best_epoch,
         done.best.display(),
@@ -370,7 +295,7 @@ pub fn run_train(a: TrainArgs) -> Result<()> {
     Ok(())
 }
 
-pub fn run_netvlad(cmd: NetvladCommand) -> Result<()> {
+pub fn run_netvlad(cmd: NetvladCommand, device: &Device) -> Result<()> {
     match cmd {
         NetvladCommand::Init {
             data,
@@ -381,11 +306,7 @@ pub fn run_netvlad(cmd: NetvladCommand) -> Result<()> {
             seed,
             out,
         } => {
-            let device = device_from_name("flex")?;
-            let scenes = scenes
-                .iter()
-                .map(|s| load_scene(&data, s))
-                .collect::<Result<Vec<_>>>()?;
+            let scenes = Dataset::open(&data)?.load_all(&scenes)?;
             let start = Instant::now();
             let settings = KMeans {
                 clusters,
@@ -393,8 +314,8 @@ pub fn run_netvlad(cmd: NetvladCommand) -> Result<()> {
                 seed,
                 ..KMeans::default()
             };
-            let (model, config) = init_netvlad(&scenes, k, settings, &device)?;
-            model.save(&config, &out)?;
+            let model = init_netvlad(&scenes, k, settings, device)?;
+            model.save(&out)?;
             println!(
                 "k-means ({clusters} clusters, up to {samples} descriptors) in {:.1} s: {}",
                 start.elapsed().as_secs_f64(),

@@ -6,14 +6,14 @@ mod common;
 use common::{airloc, text};
 
 fn parity(name: &str) -> String {
-    airloc_model::fixtures::parity()
+    airloc_data::fixtures::parity()
         .join(name)
         .display()
         .to_string()
 }
 
 fn reloc() -> PathBuf {
-    airloc_model::fixtures::reloc_mini()
+    airloc_data::fixtures::reloc_mini()
 }
 
 /// The fixture's scenes.

@@ -10,7 +10,7 @@ use airloc_model::parity::max_abs_diff;
 use airloc_model::state::StateDict;
 
 fn parity(name: &str) -> PathBuf {
-    airloc_model::fixtures::parity().join(name)
+    airloc_data::fixtures::parity().join(name)
 }
 
 fn s(p: &Path) -> &str {

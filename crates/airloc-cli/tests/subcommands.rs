@@ -8,7 +8,7 @@ use common::{airloc, text};
 
 use airloc_data::scene::SceneData;
 use airloc_model::state::StateDict;
-use airloc_model::{Device, Geometry, GeometryConfig, NetVlad, NetVladConfig};
+use airloc_model::{Device, Geometry, NetVlad};
 
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
@@ -112,7 +112,7 @@ fn dataset_generate_import_and_stats_agree() {
 
     // The release's layout (the mini fixture) into a cache elsewhere: the cache reads back as
     // the raw files do, and `stats` says the same of both.
-    let mini = airloc_model::fixtures::reloc_mini();
+    let mini = airloc_data::fixtures::reloc_mini();
     let cache = dir.path().join("mini-cache");
     ok(&["dataset", "import", "--data", s(&mini), "--out", s(&cache)]);
     let scenes = common::scenes_of(&mini);
@@ -150,7 +150,7 @@ fn netvlad_init_checkpoint_info_and_convert_round_trip() {
         .map(|i| ((i * 7919) % 97) as f32 / 97.0 - 0.5)
         .collect();
     let objects = [&descs[..10 * 256], &descs[10 * 256..]];
-    let pth = airloc_model::fixtures::parity().join("netvlad.pth");
+    let pth = airloc_data::fixtures::parity().join("netvlad.pth");
     for source in [nv.clone(), pth] {
         let out = dir.path().join("converted.safetensors");
         ok(&[
@@ -161,8 +161,8 @@ fn netvlad_init_checkpoint_info_and_convert_round_trip() {
             s(&source),
             s(&out),
         ]);
-        let (a, _) = NetVlad::load(&source, &NetVladConfig::new(), &d).unwrap();
-        let (b, _) = NetVlad::load(&out, &NetVladConfig::new(), &d).unwrap();
+        let a = NetVlad::load(&source, &d).unwrap();
+        let b = NetVlad::load(&out, &d).unwrap();
         let (ea, eb) = (
             airloc_model::nn::to_vec(a.encode(&objects, &d).unwrap()),
             airloc_model::nn::to_vec(b.encode(&objects, &d).unwrap()),
@@ -229,13 +229,13 @@ fn train_and_train_objects_write_checkpoints_that_load() {
     }
     assert!(all_finite(&geo.join("best.bpk")) > 10);
     let d = Device::flex();
-    let g = Geometry::load(&geo.join("best.bpk"), &GeometryConfig::new(), &d).unwrap();
+    let g = Geometry::load(&geo.join("best.bpk"), &d).unwrap();
     let exported = std::fs::read_dir(&geo)
         .unwrap()
         .filter_map(|e| e.ok().map(|e| e.path()))
         .find(|p| p.extension().is_some_and(|x| x == "safetensors"))
         .expect("an export with the release's keys");
-    let h = Geometry::load(&exported, &GeometryConfig::new(), &d).unwrap();
+    let h = Geometry::load(&exported, &d).unwrap();
     let feats: Vec<f32> = (0..6 * 12).map(|i| (i % 13) as f32 * 3.0 + 1.0).collect();
     let room = [&feats[..]];
     let (a, b) = (
@@ -273,7 +273,7 @@ fn train_and_train_objects_write_checkpoints_that_load() {
     let acc = column(&gcn.join("log.csv"), "val_reid_accuracy");
     assert!(acc.len() == 1 && (0.0..=1.0).contains(&acc[0]), "{acc:?}");
     assert!(all_finite(&gcn.join("best.bpk")) > 10);
-    airloc_model::Gcn::load(&gcn.join("best.bpk"), &airloc_model::GcnConfig::new(), &d).unwrap();
+    airloc_model::Gcn::load(&gcn.join("best.bpk"), &d).unwrap();
 }
 
 #[test]
@@ -300,7 +300,7 @@ fn parity_passes_on_the_fixtures_and_fails_on_a_changed_output() {
 
     // The same fixtures with NetVLAD's expected output moved by 1e-3: the check fails.
     let dir = tempfile::tempdir().unwrap();
-    let src = airloc_model::fixtures::parity();
+    let src = airloc_data::fixtures::parity();
     for e in std::fs::read_dir(&src).unwrap() {
         let p = e.unwrap().path();
         std::fs::copy(&p, dir.path().join(p.file_name().unwrap())).unwrap();

@@ -4,7 +4,7 @@
 
 use std::path::Path;
 
-use airloc_model::features::{GEOMETRIC_FEATURES, geometric_features};
+use crate::features::{GEOMETRIC_FEATURES, geometric_features};
 
 use crate::reloc::{self, ImageObjects, QueryImage};
 use crate::scene::SceneData;

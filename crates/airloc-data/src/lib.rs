@@ -4,10 +4,20 @@
 //! - [`reloc`]: the on-disk layout, `points/<id>.pkl` + `<id>_instance-seg.png` and `data/<scene>.pkl`;
 //! - [`assemble`]: databases (first K images per room) and queries (one image or a pair);
 //! - [`scene`]: a whole scene in memory and its native cache (one safetensors file);
-//! - [`synth`]: the deterministic synthetic Reloc-like world, the embedded default.
+//! - [`dataset`]: a dataset root opened once: its scenes, each loaded from the cache or the layout;
+//! - [`synth`]: the deterministic synthetic Reloc-like world, the embedded default;
+//! - [`features`]: the 12 geometric features of an object (pure f64 arithmetic);
+//! - [`atomic`]: writing files through a temporary file and a rename;
+//! - [`fixtures`]: where the tests find the release's outputs.
+//!
+//! No deep-learning stack: the model crate builds on this one.
 
 pub mod assemble;
+pub mod atomic;
+pub mod dataset;
 pub mod error;
+pub mod features;
+pub mod fixtures;
 pub mod photo;
 pub mod pickle;
 pub mod pickle_write;
@@ -15,4 +25,6 @@ pub mod reloc;
 pub mod scene;
 pub mod synth;
 
+pub use dataset::Dataset;
 pub use error::{DataError, Result};
+pub use features::{FeatureError, GEOMETRIC_FEATURES, geometric_features};

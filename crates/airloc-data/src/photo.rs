@@ -3,9 +3,9 @@
 
 use std::path::{Path, PathBuf};
 
+use crate::atomic::write_atomic;
 use crate::pickle_write::{Py, TensorOut, dumps};
 use crate::reloc::{DESC_DIM, Mask, read_mask};
-use crate::scene::write_atomic;
 use crate::{DataError, Result};
 
 /// An 8-bit grey image, row-major.

@@ -233,7 +233,7 @@ impl SceneData {
             .collect();
         let bytes = safetensors::serialize(tensors, Some(metadata))
             .map_err(|e| DataError::invalid(path, format!("cannot serialise the cache: {e}")))?;
-        write_atomic(path, &bytes)
+        crate::atomic::write_atomic(path, &bytes)
     }
 
     /// Load a native cache file written by [`SceneData::save_cache`].
@@ -390,9 +390,4 @@ fn monotone(offsets: &[i64], end: usize) -> bool {
 /// The cache file of `scene` in `dir`.
 pub fn cache_path(dir: &Path, scene: &str) -> PathBuf {
     dir.join(format!("{scene}.safetensors"))
-}
-
-/// Write `bytes` through a sibling temporary file and a rename, so a failure loses nothing.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    airloc_model::state::write_file_atomic(path, bytes).map_err(|(p, e)| DataError::io(&p, e))
 }

@@ -25,9 +25,10 @@ use rand::{RngExt, SeedableRng};
 use rand_distr::{Distribution, Normal};
 use serde::{Deserialize, Serialize};
 
+use crate::atomic::write_atomic;
 use crate::pickle_write::{Py, TensorOut, dumps};
 use crate::reloc::{DESC_DIM, ImageObjects, QueryImage, RawObject};
-use crate::scene::{Room, SceneData, cache_path, write_atomic};
+use crate::scene::{Room, SceneData, cache_path};
 use crate::{DataError, Result};
 
 /// Image size and intrinsics of Reloc110.

@@ -11,7 +11,7 @@ use airloc_data::scene::SceneData;
 use airloc_data::synth::write_mask_png;
 
 fn fixture() -> PathBuf {
-    airloc_model::fixtures::reloc_mini()
+    airloc_data::fixtures::reloc_mini()
 }
 
 fn copy_dir(from: &Path, to: &Path) {

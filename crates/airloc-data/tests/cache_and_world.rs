@@ -8,7 +8,7 @@ use airloc_data::scene::{SceneData, cache_path};
 use airloc_data::synth::{self, WorldConfig};
 
 fn fixture() -> PathBuf {
-    airloc_model::fixtures::reloc_mini()
+    airloc_data::fixtures::reloc_mini()
 }
 
 #[test]

@@ -10,7 +10,7 @@ use airloc_data::assemble::{self, MIN_KEYPOINTS_EXCLUSIVE, MIN_OBJECTS_EXCLUSIVE
 use airloc_data::reloc;
 
 fn fixture() -> PathBuf {
-    airloc_model::fixtures::reloc_mini()
+    airloc_data::fixtures::reloc_mini()
 }
 
 /// (scene, room, image id, keypoints, [(instance id, keypoints)]).

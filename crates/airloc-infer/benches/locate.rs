@@ -7,9 +7,10 @@ use airloc_data::assemble::{Place, assemble_place};
 use airloc_data::reloc::ImageObjects;
 use airloc_infer::matching::{appearance_scores, geometry_scores};
 use airloc_infer::places::PlaceSet;
-use airloc_infer::workload::{Lcg as Rng, image};
-use airloc_infer::{Encoders, Ensemble, Method, RoomDatabase, locate, workload};
+use airloc_infer::workload::{image, locate_cases};
+use airloc_infer::{Encoders, RoomDatabase, workload};
 use airloc_model::Device;
+use airloc_model::workload::Lcg as Rng;
 
 fn encoders() -> Encoders {
     workload::encoders(Device::flex()).unwrap()
@@ -53,24 +54,8 @@ fn stages(c: &mut Criterion) {
         group.bench_function(BenchmarkId::new("geometry", &id), |b| {
             b.iter(|| geometry_scores(rooms_geo.clone(), q.embed_geometry(&enc, &[0]).unwrap()))
         });
-        for (name, t_diff) in [
-            ("locate_clear", -1.0f32),
-            ("locate_with_geometry", f32::INFINITY),
-        ] {
-            let ens = Ensemble { t_diff, w: 10.0 };
-            group.bench_function(BenchmarkId::new(name, &id), |b| {
-                b.iter(|| {
-                    locate(
-                        &db,
-                        &enc,
-                        std::slice::from_ref(&query),
-                        Method::Airloc,
-                        ens,
-                        None,
-                    )
-                    .unwrap()
-                })
-            });
+        for mut case in locate_cases(&enc, &db, rooms, z) {
+            group.bench_function(case.id.clone(), |b| b.iter(|| (case.run)()));
         }
     }
     group.finish();

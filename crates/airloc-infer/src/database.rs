@@ -4,10 +4,10 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
+use airloc_data::GEOMETRIC_FEATURES;
 use airloc_data::assemble::{self, Place};
 use airloc_data::reloc::ImageObjects;
 use airloc_data::scene::SceneData;
-use airloc_model::features::GEOMETRIC_FEATURES;
 use airloc_model::nn::{tensor_from, to_vec};
 use airloc_model::state::{Entry, StateDict};
 use burn::tensor::{Device, Tensor};

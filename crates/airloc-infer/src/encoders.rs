@@ -5,7 +5,9 @@ use std::path::Path;
 
 use airloc_model::geometry::Prepared;
 use airloc_model::state::StateDict;
-use airloc_model::{Device, Gcn, GcnConfig, Geometry, GeometryConfig, NetVlad, NetVladConfig};
+use airloc_model::{Device, Gcn, Geometry, NetVlad};
+
+use crate::methods::Method;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
@@ -78,13 +80,14 @@ impl Encoders {
         geometry: Option<&Path>,
         gcn: Option<&Path>,
     ) -> Result<Encoders> {
-        let (nv, _) = NetVlad::load(netvlad, &NetVladConfig::new(), &device)?;
-        let geo = geometry
-            .map(|p| Geometry::load(p, &GeometryConfig::new(), &device))
-            .transpose()?;
-        let gcn = gcn
-            .map(|p| Gcn::load(p, &GcnConfig::new(), &device).map(|(m, _)| m))
-            .transpose()?;
+        let nv = NetVlad::load(netvlad, &device)?;
+        let geo = geometry.map(|p| Geometry::load(p, &device)).transpose()?;
+        let gcn = gcn.map(|p| Gcn::load(p, &device)).transpose()?;
         Ok(Encoders::new(device, nv, geo, gcn))
+    }
+
+    /// The methods these weights allow ([`Method::available`]).
+    pub fn methods(&self) -> Vec<Method> {
+        Method::available(self.geometry.is_some(), self.gcn.is_some())
     }
 }

@@ -80,8 +80,8 @@ impl Default for EvalOptions {
             ks: vec![1],
             methods: vec![Method::Airloc, Method::Appearance],
             query_images: 1,
-            t_diffs: vec![0.1],
-            ws: vec![10.0],
+            t_diffs: vec![Ensemble::default().t_diff],
+            ws: vec![Ensemble::default().w],
         }
     }
 }
@@ -91,8 +91,9 @@ impl Default for EvalOptions {
 pub struct ResultRow {
     pub method: String,
     pub k: usize,
-    pub t_diff: Option<f32>,
-    pub w: Option<f32>,
+    /// The ensemble of an `airloc` row (its `t_diff`, `w` in the JSON); none for the others.
+    #[serde(flatten)]
+    pub ensemble: Option<Ensemble>,
     /// Queries asked (accuracy = correct / queries), those of a room the database left out
     /// included.
     pub queries: usize,
@@ -143,17 +144,23 @@ pub struct Report {
     pub skipped: Skipped,
 }
 
+impl EvalOptions {
+    /// The ensemble of the main tables: the first `T_diff` and `w` (the sweeps vary the rest).
+    pub fn main_ensemble(&self) -> Ensemble {
+        let paper = Ensemble::default();
+        Ensemble {
+            t_diff: self.t_diffs.first().copied().unwrap_or(paper.t_diff),
+            w: self.ws.first().copied().unwrap_or(paper.w),
+        }
+    }
+}
+
 impl Report {
     /// The row of `method` at `k` (and, for `airloc`, at `t_diff`, `w`).
     pub fn row(&self, method: Method, k: usize, ens: Option<Ensemble>) -> Option<&ResultRow> {
-        self.results.iter().find(|r| {
-            r.method == method.name()
-                && r.k == k
-                && match ens {
-                    Some(e) => r.t_diff == Some(e.t_diff) && r.w == Some(e.w),
-                    None => true,
-                }
-        })
+        self.results
+            .iter()
+            .find(|r| r.method == method.name() && r.k == k && (ens.is_none() || r.ensemble == ens))
     }
 }
 
@@ -369,8 +376,10 @@ pub fn evaluate(
             ResultRow {
                 method: method.name().to_string(),
                 k,
-                t_diff: ens.map(|(t, _)| f32::from_bits(t)),
-                w: ens.map(|(_, w)| f32::from_bits(w)),
+                ensemble: ens.map(|(t, w)| Ensemble {
+                    t_diff: f32::from_bits(t),
+                    w: f32::from_bits(w),
+                }),
                 queries: acc.queries,
                 skipped: acc.skipped,
                 room_missing: acc.room_missing,

@@ -148,7 +148,7 @@ impl ObjectIndex {
     }
 }
 
-/// Appearance scores `R[r,q] = Σ_{o_q} max_{o_r} cos(o_r, o_q)` (paper eq. 5): one matrix
+/// Appearance scores `R[r,q] = Σ_{o_q} max_{o_r} cos(o_r, o_q)` (paper eq. 3, over the cosines of eq. 2): one matrix
 /// product of every room object with the query objects, a max within each room's rows, and a
 /// sum over each query's objects (one product with the query incidence matrix). The room
 /// matrix is the left operand as stored, so nothing of the database's size is copied.
@@ -224,7 +224,7 @@ pub fn appearance_scores(
     }
 }
 
-/// Geometry scores `G[r,q] = r_r · r_q` (paper eq. 6) of unit embeddings `[R, n]`, `[Q, n]`.
+/// Geometry scores `G[r,q] = r_r · r_q` (paper eq. 8) of unit embeddings `[R, n]`, `[Q, n]`.
 pub fn geometry_scores(rooms: Tensor<2>, queries: Tensor<2>) -> Scores {
     Scores::from_tensor(rooms.matmul(queries.transpose()))
 }
@@ -296,9 +296,10 @@ pub fn gap(col: &[f32]) -> f32 {
     }
 }
 
-/// The ensemble's two settings: the appearance gap below which geometry is asked, and the
-/// weight of appearance against it.
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// The ensemble's two settings: the appearance gap below which geometry is asked (`T_diff`), and
+/// the weight `w` of appearance against it. The default is the paper's, T_diff 0.1 and w 10, and
+/// every default elsewhere is this one.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct Ensemble {
     pub t_diff: f32,
     pub w: f32,
@@ -319,7 +320,7 @@ impl Ensemble {
         gap(r) <= self.t_diff
     }
 
-    /// `w R/|R| + G/|G|` (the ensemble before the division by `1 + w`).
+    /// `w R/|R| + G/|G|` (paper eq. 9, each column normalised; before the division by `1 + w`).
     pub fn combine(&self, r: &[f32], g: &[f32]) -> Vec<f32> {
         colnorm(r)
             .iter()

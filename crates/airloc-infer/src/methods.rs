@@ -41,6 +41,19 @@ impl Method {
         Method::GcnMean,
     ];
 
+    /// The methods that weights allow, in table order: NetVLAD's always, `airloc` with geometry
+    /// weights, the GCN's with GCN weights.
+    pub fn available(geometry: bool, gcn: bool) -> Vec<Method> {
+        Method::ALL
+            .into_iter()
+            .filter(|m| match m {
+                Method::Airloc => geometry,
+                Method::Gcn | Method::GcnMean => gcn,
+                _ => true,
+            })
+            .collect()
+    }
+
     /// The name used on the command line and in reports.
     pub fn name(self) -> &'static str {
         match self {

@@ -1,9 +1,9 @@
 //! Places (database rooms or queries) encoded once: NetVLAD object descriptors (mean over an
 //! object's views), geometric features, and what the other methods need.
 
+use airloc_data::GEOMETRIC_FEATURES;
 use airloc_data::assemble::Place;
 use airloc_data::reloc::ImageObjects;
-use airloc_model::features::GEOMETRIC_FEATURES;
 use airloc_model::nn::{tensor_from, to_vec};
 use burn::tensor::{Device, Tensor};
 

@@ -116,9 +116,11 @@ pub fn pr_curves(report: &Report, path: &Path) -> Result<()> {
                     .iter()
                     .filter(|r| r.k == k && r.method == *m)
                     .min_by(|a, b| {
+                        // The paper's ensemble, or the setting nearest it.
+                        let paper = crate::Ensemble::default();
                         let d = |r: &crate::eval::ResultRow| {
-                            (r.t_diff.unwrap_or(0.1) - 0.1).abs()
-                                + (r.w.unwrap_or(10.0) - 10.0).abs() / 100.0
+                            let e = r.ensemble.unwrap_or(paper);
+                            (e.t_diff - paper.t_diff).abs() + (e.w - paper.w).abs() / 100.0
                         };
                         d(a).total_cmp(&d(b))
                     });

@@ -1,31 +1,18 @@
-//! Synthetic workloads of a given size for benchmarks (`cargo bench`, `airloc bench`): random
-//! objects, freshly initialised encoders at the release's widths, databases of N rooms. The cost
-//! of every stage depends on sizes only, not on the weights' values.
+//! Relocalization's benchmark workloads, for `cargo bench` and `airloc bench` alike (beside the
+//! model's in `airloc_model::workload`): random objects, freshly initialised encoders at the
+//! release's widths, databases of N rooms, `locate` against them. The cost of every stage
+//! depends on sizes only, not on the weights' values.
 
 use airloc_data::assemble::{Place, assemble_place};
 use airloc_data::reloc::{DESC_DIM, ImageObjects, RawObject};
+use airloc_model::workload::{Case, Lcg};
 use airloc_model::{Device, GeometryConfig, NetVladConfig};
 
 use crate::places::Wants;
-use crate::{Encoders, Result, RoomDatabase, SceneDatabase};
+use crate::{Encoders, Ensemble, Method, Result, RoomDatabase, SceneDatabase, locate};
 
 /// Keypoints per object in every workload.
 pub const KEYPOINTS: usize = 60;
-
-/// A small deterministic generator (the workloads need no statistical quality).
-#[derive(Debug, Clone)]
-pub struct Lcg(pub u64);
-
-impl Lcg {
-    /// Uniform in [0, 1).
-    pub fn next(&mut self) -> f32 {
-        self.0 = self
-            .0
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        (self.0 >> 40) as f32 / (1u64 << 24) as f32
-    }
-}
 
 /// An image of `z` objects with 60 keypoints each: unit descriptors, positions in 1080 x 1920.
 pub fn image(rng: &mut Lcg, z: usize, name: String) -> ImageObjects {
@@ -82,4 +69,40 @@ pub fn database(enc: &Encoders, rooms: usize, z: usize) -> Result<RoomDatabase> 
         wants,
         scenes: vec![scene],
     })
+}
+
+/// `locate` with the `airloc` method, one query image of `z` objects against `db` (of `rooms`
+/// rooms of `z` objects): the appearance gap clear (no geometry), and geometry asked.
+pub fn locate_cases<'a>(
+    enc: &'a Encoders,
+    db: &'a RoomDatabase,
+    rooms: usize,
+    z: usize,
+) -> Vec<Case<'a>> {
+    let query = image(&mut Lcg(7), z, "query".into());
+    let w = Ensemble::default().w;
+    [
+        ("locate_clear", "gap clear", -1.0f32),
+        ("locate_with_geometry", "geometry needed", f32::INFINITY),
+    ]
+    .into_iter()
+    .map(|(id, label, t_diff)| {
+        let query = query.clone();
+        let ens = Ensemble { t_diff, w };
+        Case::new(
+            format!("{id}/{rooms}rooms_{z}objects"),
+            format!("locate, {rooms} rooms, {label}"),
+            move || {
+                let _ = locate(
+                    db,
+                    enc,
+                    std::slice::from_ref(&query),
+                    Method::Airloc,
+                    ens,
+                    None,
+                );
+            },
+        )
+    })
+    .collect()
 }

@@ -5,12 +5,13 @@
 
 mod common;
 
+use airloc_data::geometric_features;
 use airloc_data::reloc::{ImageObjects, RawObject};
 use airloc_data::scene::SceneData;
 use airloc_infer::eval::{EvalOptions, Report, Scope};
 use airloc_infer::{Encoders, Ensemble, Method, evaluate};
+use airloc_model::Device;
 use airloc_model::nn::{tensor_from, to_vec};
-use airloc_model::{Device, geometric_features};
 use common::*;
 
 fn encoders(device: Device) -> Encoders {

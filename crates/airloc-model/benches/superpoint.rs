@@ -7,22 +7,15 @@ use std::time::Instant;
 
 use airloc_model::nn::{tensor_from, to_vec};
 use airloc_model::superpoint::{self, DescriptorPath, ExtractOptions};
+use airloc_model::workload::{superpoint_case, superpoint_frame};
 use airloc_model::{Device, SuperPointConfig};
 use criterion::{Criterion, criterion_group, criterion_main};
-
-fn frame(h: usize, w: usize) -> Vec<u8> {
-    (0..h * w)
-        .map(|i| {
-            let (r, c) = (i / w, i % w);
-            (((r / 16 + c / 16) % 2) as u8 * 160).wrapping_add(((r * 7 + c * 13) % 50) as u8)
-        })
-        .collect()
-}
 
 fn stages(d: &Device, name: &str) {
     let model = SuperPointConfig::new().init(d).unwrap();
     let (h, w) = (480, 640);
-    let input = superpoint::preprocess(&frame(h, w), h, w, &ExtractOptions::new()).unwrap();
+    let input =
+        superpoint::preprocess(&superpoint_frame(h, w), h, w, &ExtractOptions::new()).unwrap();
     let [ph, pw] = input.padded;
     let mut x = tensor_from(input.data.clone(), [1, 3, ph, pw], d);
     let _ = to_vec(model.forward(x.clone()).semi); // warm-up
@@ -97,30 +90,15 @@ fn bench(c: &mut Criterion) {
     {
         devices.push(("wgpu", g));
     }
-    let (h, w) = (480, 640);
-    let grey = frame(h, w);
-    let o = ExtractOptions::new();
     let mut group = c.benchmark_group("superpoint_480x640");
     group.sample_size(10);
     for (name, d) in &devices {
         stages(d, name);
     }
     for (name, d) in &devices {
-        let model = SuperPointConfig::new().init(d).unwrap();
-        for (label, path) in [
-            ("sparse", DescriptorPath::Sparse),
-            ("dense", DescriptorPath::Dense),
-        ] {
-            group.bench_function(format!("{name}/{label}"), |b| {
-                b.iter(|| {
-                    model
-                        .extract(&grey, h, w, &o, path, d)
-                        .unwrap()
-                        .keypoints
-                        .points
-                        .len()
-                })
-            });
+        for path in [DescriptorPath::Sparse, DescriptorPath::Dense] {
+            let mut case = superpoint_case(d, path).expect("SuperPoint");
+            group.bench_function(format!("{name}/{}", case.id), |b| b.iter(|| (case.run)()));
         }
     }
     group.finish();

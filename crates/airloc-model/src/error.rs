@@ -26,6 +26,8 @@ pub enum ModelError {
     },
     #[error("invalid input: {0}")]
     Input(String),
+    #[error(transparent)]
+    Features(#[from] airloc_data::FeatureError),
 }
 
 impl ModelError {

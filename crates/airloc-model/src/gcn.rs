@@ -10,6 +10,9 @@ use crate::nn::{
     bn_from_state, fresh_bn, l2_normalize, linear, linear_from_state, linear_to_state, tensor_from,
 };
 use crate::state::StateDict;
+use std::path::Path;
+
+use crate::checkpoint::{self, Kind, count, rows};
 use crate::{ModelError, Result};
 
 /// Widths of the GCN encoder; defaults are the release's.
@@ -405,5 +408,56 @@ impl Gcn {
             linear_to_state(&mut s, &format!("gcn.sparsification.{name}"), l);
         }
         s
+    }
+}
+
+impl GcnConfig {
+    /// This configuration with its widths read off the release's keys (alpha is kept).
+    pub fn infer_from_state(&self, state: &StateDict) -> Result<GcnConfig> {
+        let pe = |i: usize| rows(state, &format!("points_encoder.point_encoder{i}.weight"));
+        let tran1 = rows(state, "gcn.tran1.weight")?;
+        let points = pe(6)?;
+        Ok(GcnConfig {
+            descriptor_dim: tran1.saturating_sub(points),
+            points_encoder_dims: vec![2, pe(0)?, pe(3)?, points],
+            hidden_dim: rows(state, "gcn.atten1.merge.weight")?,
+            nheads: count(state, "gcn.atten1.attention_", "tranq.weight"),
+            nout: rows(state, "gcn.sparsification.feature_encoder3.weight")?,
+            alpha: self.alpha,
+        })
+    }
+}
+
+impl Gcn {
+    /// The configuration this module was built with, read off its layers.
+    pub fn config(&self) -> GcnConfig {
+        let out = |l: &Linear| l.weight.dims()[1];
+        let mut points = vec![2];
+        points.extend(self.points_linear.iter().map(out));
+        GcnConfig {
+            descriptor_dim: self.descriptor_dim(),
+            points_encoder_dims: points,
+            hidden_dim: out(&self.atten1.merge),
+            nheads: self.atten1.heads.len(),
+            nout: self.output_dim(),
+            alpha: self.alpha,
+        }
+    }
+
+    /// Save with the release's keys (`.bpk` or `.safetensors`), the configuration in the
+    /// metadata.
+    pub fn save(&self, path: impl AsRef<Path>) -> Result<()> {
+        checkpoint::save(self.to_state(), Kind::Gcn, &self.config(), path.as_ref())
+    }
+
+    /// Load the release's `.pth` (widths read off its shapes) or one of ours (its stored
+    /// configuration wins).
+    pub fn load(path: impl AsRef<Path>, device: &Device) -> Result<Gcn> {
+        let state = StateDict::load(path)?;
+        let config = match checkpoint::stored_config::<GcnConfig>(&state, Kind::Gcn)? {
+            Some(c) => c,
+            None => GcnConfig::new().infer_from_state(&state)?,
+        };
+        config.init_from_state(&state, device)
     }
 }

@@ -1,5 +1,5 @@
 //! The geometry module: a graph attention network over the differences of encoded objects
-//! (paper Sec. III-C, eqs. 2-4; REFERENCE.md section 3).
+//! (paper Sec. III-C, eqs. 4-7; REFERENCE.md section 3).
 //!
 //! Two exact forms are provided. [`Geometry::forward_edges`] follows the release literally in
 //! edge space (`E = Z(Z-1)/2` edges, `E x E` attention, `E x 4096` products).
@@ -16,9 +16,12 @@ use burn::nn::Linear;
 use burn::tensor::activation::{leaky_relu, relu};
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
-use crate::features::GEOMETRIC_FEATURES;
 use crate::nn::{l2_normalize, linear, linear_from_state, linear_to_state, tensor_from};
 use crate::state::StateDict;
+use airloc_data::GEOMETRIC_FEATURES;
+use std::path::Path;
+
+use crate::checkpoint::{self, Kind, count, rows};
 use crate::{ModelError, Result};
 
 /// Widths of the geometry module; defaults are the release's.
@@ -269,7 +272,8 @@ impl RoomBatch {
 }
 
 impl Geometry {
-    /// Points encoder then L2 over the last axis: `g = L2(MLP(f))` (paper eq. 2).
+    /// Points encoder then L2 over the last axis: `g = L2(MLP(o))` of the features `o` (paper
+    /// eqs. 4-5, whose differences `e_jk = g_j - g_k` the attention takes).
     pub fn encode_objects<const D: usize>(&self, features: Tensor<D>) -> Tensor<D> {
         let last = self.points_encoder.len() - 1;
         let mut x = features;
@@ -287,7 +291,7 @@ impl Geometry {
         self.linear.weight.dims()[1]
     }
 
-    /// One room's embedding in edge space, as the release computes it (eqs. 3-4).
+    /// One room's embedding in edge space, as the release computes it (eqs. 6-7).
     /// `features`: `[Z, 12]`, `Z >= 2`. Returns `[nout]`, unit length.
     pub fn forward_edges(&self, features: Tensor<2>) -> Tensor<1> {
         let device = features.device();
@@ -474,5 +478,51 @@ impl Geometry {
             nout: self.output_dim(),
             slope: self.slope,
         }
+    }
+}
+
+impl GeometryConfig {
+    /// This configuration with its widths read off the release's keys (the slope is kept):
+    /// a `.pth` of any width loads without being told its configuration.
+    pub fn infer_from_state(&self, state: &StateDict) -> Result<GeometryConfig> {
+        let mut dims = vec![airloc_data::GEOMETRIC_FEATURES];
+        for i in (0..).step_by(2) {
+            let key = format!("points_encoder.point_encoder{i}.weight");
+            if !state.contains(&key) {
+                break;
+            }
+            dims.push(rows(state, &key)?);
+        }
+        Ok(GeometryConfig {
+            points_encoder_dims: dims,
+            hidden_dim: rows(state, "gnn.attention_0.tran.weight")?,
+            nheads: count(state, "gnn.attention_", "tran.weight"),
+            nout: rows(state, "gnn.attn.tran.weight")?,
+            slope: self.slope,
+        })
+    }
+}
+
+impl Geometry {
+    /// Save with the release's keys (`.bpk` or `.safetensors`), the configuration in the
+    /// metadata.
+    pub fn save(&self, path: impl AsRef<Path>) -> Result<()> {
+        checkpoint::save(
+            self.to_state(),
+            Kind::Geometry,
+            &self.config(),
+            path.as_ref(),
+        )
+    }
+
+    /// Load the release's `.pth` (widths read off its shapes) or one of ours (its stored
+    /// configuration wins).
+    pub fn load(path: impl AsRef<Path>, device: &Device) -> Result<Geometry> {
+        let state = StateDict::load(path)?;
+        let config = match checkpoint::stored_config::<GeometryConfig>(&state, Kind::Geometry)? {
+            Some(c) => c,
+            None => GeometryConfig::new().infer_from_state(&state)?,
+        };
+        config.init_from_state(&state, device)
     }
 }

@@ -1,20 +1,18 @@
 //! AirLoc's networks (Aryan et al., 2023) in burn, with the release's checkpoints.
 //!
 //! - [`netvlad`]: the appearance object encoder (NetVLAD over SuperPoint descriptors);
-//! - [`features`]: the 12 geometric features of an object;
 //! - [`geometry`]: the geometry module, a graph attention network over object differences;
 //! - [`gcn`]: the GCN object-encoder baseline;
 //! - [`loss`]: the room-matching loss;
 //! - [`superpoint`]: the SuperPoint keypoint front end (detector and descriptor heads);
-//! - [`fixtures`]: where the tests find the release's outputs;
-//! - [`state`]: reading `.pth`, safetensors and burnpack checkpoints, and writing the last two.
+//! - [`state`]: reading `.pth`, safetensors and burnpack checkpoints, and writing the last two;
+//! - [`checkpoint`]: the metadata our checkpoints carry (kind, configuration);
+//! - [`workload`]: the benchmark workloads, for `cargo bench` and `airloc bench` alike.
 //!
 //! Every module takes a [`burn::tensor::Device`]; nothing assumes a backend.
 
 pub mod checkpoint;
 pub mod error;
-pub mod features;
-pub mod fixtures;
 pub mod gcn;
 pub mod geometry;
 pub mod loss;
@@ -23,9 +21,9 @@ pub mod nn;
 pub mod parity;
 pub mod state;
 pub mod superpoint;
+pub mod workload;
 
 pub use error::{ModelError, Result};
-pub use features::geometric_features;
 pub use gcn::{Gcn, GcnConfig};
 pub use geometry::{Geometry, GeometryConfig};
 pub use netvlad::{NetVlad, NetVladConfig};
@@ -37,31 +35,20 @@ pub use burn::tensor::Device;
 /// Whether this build has the wgpu backend (cargo feature `wgpu`).
 pub const WGPU_BUILT: bool = cfg!(feature = "wgpu");
 
-/// Parse a device name: `flex` (default), `ndarray`, `wgpu` (with the `wgpu` feature).
-pub fn device_from_name(name: &str) -> Result<Device> {
-    match name {
-        "flex" | "cpu" => Ok(Device::flex()),
-        #[allow(deprecated)]
-        "ndarray" => Ok(Device::ndarray()),
-        #[cfg(feature = "wgpu")]
-        "wgpu" => Ok(Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)),
-        #[cfg(not(feature = "wgpu"))]
-        "wgpu" => Err(ModelError::Input(
-            "device `wgpu`: this build has no wgpu backend; rebuild with `--features wgpu` \
-             (e.g. `cargo build --release -p airloc-cli --features wgpu`), or use flex or ndarray"
-                .into(),
-        )),
-        other => Err(ModelError::Input(format!(
-            "unknown device `{other}`: expected flex, ndarray or wgpu"
-        ))),
-    }
+/// The wgpu device when this build has the backend (cargo feature `wgpu`), else `None`. Opening
+/// it asks nothing of the adapter: see [`wgpu_if_available`].
+pub fn wgpu_device() -> Option<Device> {
+    #[cfg(feature = "wgpu")]
+    return Some(Device::wgpu(burn::tensor::DeviceKind::DefaultDevice));
+    #[cfg(not(feature = "wgpu"))]
+    None
 }
 
 /// The wgpu device if this build has wgpu and an adapter answers a one-sum probe, else `None`
 /// (wgpu panics when no adapter exists; the probe catches that).
 pub fn wgpu_if_available() -> Option<Device> {
     std::panic::catch_unwind(|| {
-        let d = device_from_name("wgpu").ok()?;
+        let d = wgpu_device()?;
         let t = burn::tensor::Tensor::<1>::from_floats([1.0, 2.0], &d);
         let v: f32 = t.sum().into_scalar();
         (v == 3.0).then_some(d)

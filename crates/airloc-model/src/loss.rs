@@ -3,7 +3,8 @@
 use burn::tensor::Tensor;
 use burn::tensor::activation::relu;
 
-/// Margins of the room-matching loss; the release's are 1.0 and 0.2.
+/// Margins of the room-matching loss; the default is the release's, 1.0 and 0.2 (the paper's ζ),
+/// and every default elsewhere is this one.
 #[derive(Debug, Clone, Copy)]
 pub struct Margins {
     pub positive: f64,
@@ -19,6 +20,7 @@ impl Default for Margins {
     }
 }
 
+/// The room-matching loss `L_r` (paper eq. 10, with the release's positive margin).
 /// `S = ref · ancᵀ`; `sum(C relu(m⁺ - S)) / sum(C) + sum((1-C) relu(S - m⁻)) / sum(1-C)`,
 /// a part with an empty mask counting 0. `reference` `[R, D]`, `anchor` `[Q, D]` (unit rows),
 /// `conns` `[R, Q]` with 1 where query q is of room r. Returns a one-element tensor.

@@ -9,6 +9,9 @@ use burn::tensor::{Device, Tensor};
 
 use crate::nn::{l2_normalize, linear_to_state, tensor_from, to_vec};
 use crate::state::StateDict;
+use std::path::Path;
+
+use crate::checkpoint::{self, Kind};
 use crate::{ModelError, Result};
 
 /// Widths of the NetVLAD encoder; defaults are the release's.
@@ -171,5 +174,62 @@ impl NetVlad {
     /// Centroids as row-major f32 (for k-means initialisation and inspection).
     pub fn centroids_vec(&self) -> Vec<f32> {
         to_vec(self.centroids.val())
+    }
+}
+
+impl NetVladConfig {
+    /// This configuration with clusters and width read off `netvlad.centroids` (alpha kept).
+    pub fn infer_from_state(&self, state: &StateDict) -> Result<NetVladConfig> {
+        let e = state
+            .tensors
+            .get("netvlad.centroids")
+            .ok_or_else(|| ModelError::MissingKey {
+                path: state.source.clone(),
+                key: "netvlad.centroids".into(),
+            })?;
+        match e.shape[..] {
+            [k, d] => Ok(NetVladConfig {
+                clusters: k,
+                dim: d,
+                alpha: self.alpha,
+            }),
+            _ => Err(ModelError::Shape {
+                path: state.source.clone(),
+                key: "netvlad.centroids".into(),
+                expected: vec![self.clusters, self.dim],
+                found: e.shape.clone(),
+            }),
+        }
+    }
+}
+
+impl NetVlad {
+    /// The configuration this module was built with (`alpha` only shapes the initialisation
+    /// from centroids, so the default is reported).
+    pub fn config(&self) -> NetVladConfig {
+        let (k, d) = self.dims();
+        NetVladConfig::new().with_clusters(k).with_dim(d)
+    }
+
+    /// Save with the release's keys (`.bpk` or `.safetensors`), the configuration in the
+    /// metadata.
+    pub fn save(&self, path: impl AsRef<Path>) -> Result<()> {
+        checkpoint::save(
+            self.to_state(),
+            Kind::NetVlad,
+            &self.config(),
+            path.as_ref(),
+        )
+    }
+
+    /// Load the release's `.pth` (widths read off its shapes) or one of ours (its stored
+    /// configuration wins).
+    pub fn load(path: impl AsRef<Path>, device: &Device) -> Result<NetVlad> {
+        let state = StateDict::load(path)?;
+        let config = match checkpoint::stored_config::<NetVladConfig>(&state, Kind::NetVlad)? {
+            Some(c) => c,
+            None => NetVladConfig::new().infer_from_state(&state)?,
+        };
+        config.init_from_state(&state, device)
     }
 }

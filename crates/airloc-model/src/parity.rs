@@ -1,4 +1,4 @@
-//! Checks against the release's outputs in a parity fixture folder ([`crate::fixtures::parity`]).
+//! Checks against the release's outputs in a parity fixture folder ([`airloc_data::fixtures::parity`]).
 //! The integration tests assert on these numbers; `airloc parity` prints them.
 
 use std::path::Path;
@@ -7,10 +7,8 @@ use burn::tensor::Device;
 
 use crate::nn::{tensor_from, to_vec};
 use crate::state::{Entry, StateDict};
-use crate::{
-    Gcn, GcnConfig, Geometry, GeometryConfig, ModelError, NetVlad, NetVladConfig, Result,
-    geometric_features,
-};
+use crate::{Gcn, Geometry, ModelError, NetVlad, Result};
+use airloc_data::geometric_features;
 
 /// One comparison: what was computed, its largest error, and the contract's tolerance.
 #[derive(Debug, Clone)]
@@ -83,7 +81,7 @@ pub fn max_rel_diff(a: &[f32], b: &[f32]) -> f32 {
 
 /// NetVLAD on `netvlad_cases.safetensors` with the checkpoint `file`.
 pub fn netvlad(dir: &Path, file: &str, device: &Device, tolerance: f32) -> Result<Check> {
-    let (model, _) = NetVlad::load(dir.join(file), &NetVladConfig::new(), device)?;
+    let model = NetVlad::load(dir.join(file), device)?;
     let c = cases(dir, "netvlad_cases.safetensors")?;
     let n = entry(&c, "expected")?.shape[0];
     let objects = (0..n)
@@ -142,11 +140,7 @@ pub fn features(dir: &Path, tolerance: f32) -> Result<Check> {
 /// Room embeddings with `geometry_dataparallel.pth`: the batched node-space form, and the
 /// literal edge-space form room by room.
 pub fn geometry(dir: &Path, device: &Device, tolerance: f32) -> Result<Vec<Check>> {
-    let model = Geometry::load(
-        dir.join("geometry_dataparallel.pth"),
-        &GeometryConfig::new(),
-        device,
-    )?;
+    let model = Geometry::load(dir.join("geometry_dataparallel.pth"), device)?;
     let c = cases(dir, "geometry_cases.safetensors")?;
     let n = rooms(&c);
     let feats = (0..n)
@@ -177,13 +171,9 @@ pub fn geometry(dir: &Path, device: &Device, tolerance: f32) -> Result<Vec<Check
     ])
 }
 
-/// The GCN encoder with `gcn_small.pth` (hidden 48, 2 heads, 96 out).
+/// The GCN encoder with `gcn_small.pth` (its widths read off the file).
 pub fn gcn(dir: &Path, device: &Device, tolerance: f32) -> Result<Check> {
-    let config = GcnConfig::new()
-        .with_hidden_dim(48)
-        .with_nheads(2)
-        .with_nout(96);
-    let (model, _) = Gcn::load(dir.join("gcn_small.pth"), &config, device)?;
+    let model = Gcn::load(dir.join("gcn_small.pth"), device)?;
     let c = cases(dir, "gcn_cases.safetensors")?;
     let n = entry(&c, "expected")?.shape[0];
     let objects = (0..n)

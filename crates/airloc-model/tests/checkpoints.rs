@@ -8,9 +8,7 @@ use airloc_model::geometry::RoomBatch;
 use airloc_model::loss::{Margins, room_matching_loss};
 use airloc_model::nn::{tensor_from, to_vec};
 use airloc_model::state::StateDict;
-use airloc_model::{
-    Device, Gcn, GcnConfig, Geometry, GeometryConfig, ModelError, NetVlad, NetVladConfig,
-};
+use airloc_model::{Device, Gcn, Geometry, GeometryConfig, ModelError, NetVlad};
 use common::*;
 
 /// The zip pin guard: zip 9.9 refuses this very file ("Invalid Central Directory header").
@@ -40,12 +38,13 @@ fn geometry_dataparallel_pth_opens() {
 #[test]
 fn a_pth_of_other_widths_loads_with_its_widths_read_off_the_keys() {
     let d = Device::flex();
-    let m = Geometry::load(fixture("geometry_small.pth"), &GeometryConfig::new(), &d).unwrap();
+    let m = Geometry::load(fixture("geometry_small.pth"), &d).unwrap();
     let c = m.config();
     // manifest.json: points_encoder_dims [12, 16, 32], hidden 24, nheads 3, nout 40.
     assert_eq!(c.points_encoder_dims, vec![12, 16, 32]);
     assert_eq!((c.hidden_dim, c.nheads, c.nout), (24, 3, 40));
-    let (g, gc) = Gcn::load(fixture("gcn_small.pth"), &GcnConfig::new(), &d).unwrap();
+    let g = Gcn::load(fixture("gcn_small.pth"), &d).unwrap();
+    let gc = g.config();
     assert_eq!(gc.points_encoder_dims, vec![2, 4, 8, 16]);
     assert_eq!(
         (gc.descriptor_dim, gc.hidden_dim, gc.nheads, gc.nout),
@@ -85,7 +84,7 @@ fn bad_files_give_errors_that_name_them() {
     let dir = tempfile::tempdir().unwrap();
     let d = Device::flex();
     let missing = dir.path().join("nope.pth");
-    let err = NetVlad::load(&missing, &NetVladConfig::new(), &d).unwrap_err();
+    let err = NetVlad::load(&missing, &d).unwrap_err();
     assert!(
         matches!(err, ModelError::Io { .. }) && err.to_string().contains("nope.pth"),
         "{err}"
@@ -93,7 +92,7 @@ fn bad_files_give_errors_that_name_them() {
 
     let text = dir.path().join("notes.pth");
     fs::write(&text, "these are not weights").unwrap();
-    let err = NetVlad::load(&text, &NetVladConfig::new(), &d).unwrap_err();
+    let err = NetVlad::load(&text, &d).unwrap_err();
     assert!(
         matches!(err, ModelError::Format { .. }) && err.to_string().contains("notes.pth"),
         "{err}"
@@ -103,7 +102,7 @@ fn bad_files_give_errors_that_name_them() {
     for cut in [10, 1000, bytes.len() / 2, bytes.len() - 30] {
         let truncated = dir.path().join(format!("cut{cut}.pth"));
         fs::write(&truncated, &bytes[..cut]).unwrap();
-        let err = Geometry::load(&truncated, &GeometryConfig::new(), &d).unwrap_err();
+        let err = Geometry::load(&truncated, &d).unwrap_err();
         assert!(err.to_string().contains(&format!("cut{cut}.pth")), "{err}");
     }
 
@@ -132,7 +131,7 @@ fn bad_files_give_errors_that_name_them() {
     }
 
     // A checkpoint of another module: the key that is missing is named.
-    let err = NetVlad::load(fixture("gcn_small.pth"), &NetVladConfig::new(), &d).unwrap_err();
+    let err = NetVlad::load(fixture("gcn_small.pth"), &d).unwrap_err();
     match err {
         ModelError::MissingKey { key, .. } => assert_eq!(key, "netvlad.centroids"),
         other => panic!("expected a missing key, got {other}"),
@@ -143,7 +142,7 @@ fn bad_files_give_errors_that_name_them() {
     s.tensors.remove("netvlad.centroids");
     let partial = dir.path().join("partial.safetensors");
     s.save_safetensors(&partial).unwrap();
-    match NetVlad::load(&partial, &NetVladConfig::new(), &d).unwrap_err() {
+    match NetVlad::load(&partial, &d).unwrap_err() {
         ModelError::MissingKey { key, path } => {
             assert_eq!(key, "netvlad.centroids");
             assert_eq!(path, partial);
@@ -158,12 +157,7 @@ fn exports_round_trip_with_the_release_keys() {
     let dir = tempfile::tempdir().unwrap();
     let d = Device::flex();
     let original = StateDict::load(fixture("geometry_dataparallel.pth")).unwrap();
-    let model = Geometry::load(
-        fixture("geometry_dataparallel.pth"),
-        &GeometryConfig::new(),
-        &d,
-    )
-    .unwrap();
+    let model = Geometry::load(fixture("geometry_dataparallel.pth"), &d).unwrap();
     for name in ["geometry.safetensors", "geometry.bpk"] {
         let path = dir.path().join(name);
         model.save(&path).unwrap();
@@ -176,32 +170,22 @@ fn exports_round_trip_with_the_release_keys() {
         for (k, e) in &original.tensors {
             assert_eq!(&back.tensors[k], e, "{name}: `{k}` differs");
         }
-        // Our file carries its configuration: it loads even when the caller's config is wrong.
-        let small = GeometryConfig::new().with_hidden_dim(24);
-        let reloaded = Geometry::load(&path, &small, &d).unwrap();
+        // Our file carries its configuration, and loads with it.
+        let reloaded = Geometry::load(&path, &d).unwrap();
         assert_eq!(reloaded.config().hidden_dim, 512);
     }
 
     let original = StateDict::load(fixture("netvlad_dataparallel.pth")).unwrap();
-    let (nv, config) = NetVlad::load(
-        fixture("netvlad_dataparallel.pth"),
-        &NetVladConfig::new(),
-        &d,
-    )
-    .unwrap();
+    let nv = NetVlad::load(fixture("netvlad_dataparallel.pth"), &d).unwrap();
     let path = dir.path().join("netvlad.safetensors");
-    nv.save(&config, &path).unwrap();
+    nv.save(&path).unwrap();
     let back = StateDict::load(&path).unwrap();
     assert_eq!(back.tensors, original.tensors);
 
-    let gcn_config = GcnConfig::new()
-        .with_hidden_dim(48)
-        .with_nheads(2)
-        .with_nout(96);
     let original = StateDict::load(fixture("gcn_small.pth")).unwrap();
-    let (gcn, config) = Gcn::load(fixture("gcn_small.pth"), &gcn_config, &d).unwrap();
+    let gcn = Gcn::load(fixture("gcn_small.pth"), &d).unwrap();
     let path = dir.path().join("gcn.bpk");
-    gcn.save(&config, &path).unwrap();
+    gcn.save(&path).unwrap();
     let back = StateDict::load(&path).unwrap();
     assert_eq!(
         back.tensors.keys().collect::<Vec<_>>(),
@@ -212,7 +196,7 @@ fn exports_round_trip_with_the_release_keys() {
             assert_eq!(&back.tensors[k], e, "gcn `{k}` differs");
         }
     }
-    let (_, stored) = Gcn::load(&path, &GcnConfig::new(), &d).unwrap();
+    let stored = Gcn::load(&path, &d).unwrap().config();
     assert_eq!((stored.hidden_dim, stored.nheads, stored.nout), (48, 2, 96));
 }
 
@@ -249,12 +233,7 @@ fn node_space_rewrite_equals_edge_space_form() {
 #[test]
 fn room_matching_loss_matches_the_release() {
     let d = Device::flex();
-    let config = GeometryConfig::new()
-        .with_points_encoder_dims(vec![12, 16, 32])
-        .with_hidden_dim(24)
-        .with_nheads(3)
-        .with_nout(40);
-    let model = Geometry::load(fixture("geometry_small.pth"), &config, &d).unwrap();
+    let model = Geometry::load(fixture("geometry_small.pth"), &d).unwrap();
     let g = cases("geometry_cases.safetensors");
     let t = cases("training_cases.safetensors");
     let db: Vec<&[f32]> = (0..4)

@@ -1,50 +1,62 @@
-//! The training configuration: a TOML file (`configs/train_geometry.toml` holds the release's
-//! values) whose every field a flag can override.
+//! The two training configurations, TOML files whose every field a flag can override:
+//! [`GeometryTrainConfig`] (`configs/train_geometry.toml` holds the release's values) and
+//! [`ObjectTrainConfig`] (`configs/train_objects.toml`). A model's widths are the model's own
+//! configuration (`GeometryConfig`, `GcnConfig`): a TOML table names the fields it changes.
 
 use std::path::{Path, PathBuf};
 
-use airloc_model::GeometryConfig;
-use serde::{Deserialize, Serialize};
+use airloc_infer::Ensemble;
+use airloc_model::loss::Margins;
+use airloc_model::{GcnConfig, GeometryConfig};
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Deserializer, Serialize};
 
 use crate::adam::AdamSettings;
+use crate::run::RunSettings;
 use crate::{Result, TrainError};
 
-/// Widths of the geometry module to train (the release's by default).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct ModelWidths {
-    pub points_encoder_dims: Vec<usize>,
-    pub hidden_dim: usize,
-    pub nheads: usize,
-    pub nout: usize,
-}
+/// What both configurations do alike with the fields they share (`epochs`, `batch`, `seed`,
+/// `keep_last`, `adam`, `out`, the margins).
+macro_rules! run_config {
+    ($config:ty) => {
+        impl $config {
+            /// Read a TOML file; unknown fields and wrong types are errors naming the file and
+            /// field.
+            pub fn from_toml_file(path: &Path) -> Result<Self> {
+                from_toml_file(path)
+            }
 
-impl Default for ModelWidths {
-    fn default() -> Self {
-        let c = GeometryConfig::new();
-        ModelWidths {
-            points_encoder_dims: c.points_encoder_dims,
-            hidden_dim: c.hidden_dim,
-            nheads: c.nheads,
-            nout: c.nout,
+            pub fn to_toml(&self) -> String {
+                toml::to_string_pretty(self).unwrap_or_default()
+            }
+
+            pub fn margins(&self) -> Margins {
+                Margins {
+                    positive: self.positive_margin,
+                    negative: self.negative_margin,
+                }
+            }
+
+            /// What the training loop needs.
+            pub fn run(&self) -> RunSettings {
+                RunSettings {
+                    epochs: self.epochs,
+                    batch: self.batch,
+                    seed: self.seed,
+                    keep_last: self.keep_last,
+                    adam: self.adam,
+                    out: self.out.clone(),
+                    config_toml: self.to_toml(),
+                }
+            }
         }
-    }
+    };
 }
 
-impl ModelWidths {
-    pub fn geometry(&self) -> GeometryConfig {
-        GeometryConfig::new()
-            .with_points_encoder_dims(self.points_encoder_dims.clone())
-            .with_hidden_dim(self.hidden_dim)
-            .with_nheads(self.nheads)
-            .with_nout(self.nout)
-    }
-}
-
-/// Everything a training run needs.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// Everything a run of the geometry module needs.
+#[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
-pub struct TrainConfig {
+pub struct GeometryTrainConfig {
     /// Dataset root (release layout) or cache folder.
     pub data: PathBuf,
     /// Training scenes.
@@ -67,8 +79,6 @@ pub struct TrainConfig {
     pub w: f32,
     /// Where checkpoints, the log and the plot go.
     pub out: PathBuf,
-    /// flex, ndarray, or wgpu (in a build with `--features wgpu`).
-    pub device: String,
     /// Standardise the raw pixel features for the first layer: its initial weights and bias
     /// absorb the training features' mean and spread, and its Adam steps are scaled by the
     /// spread, which is Adam on standardised inputs in the release's architecture (checkpoints
@@ -76,12 +86,15 @@ pub struct TrainConfig {
     pub standardize: bool,
     /// Epoch checkpoints kept besides the best (the oldest are removed; 0 keeps all).
     pub keep_last: usize,
-    pub model: ModelWidths,
+    /// The geometry module's widths (the release's by default; a table names those it changes).
+    #[serde(deserialize_with = "geometry_widths")]
+    pub model: GeometryConfig,
 }
 
-impl Default for TrainConfig {
+impl Default for GeometryTrainConfig {
     fn default() -> Self {
-        TrainConfig {
+        let (margins, ensemble) = (Margins::default(), Ensemble::default());
+        GeometryTrainConfig {
             data: PathBuf::from("datasets/synthetic"),
             scenes: Vec::new(),
             val_scenes: Vec::new(),
@@ -91,58 +104,207 @@ impl Default for TrainConfig {
             batch: 16,
             seed: 0,
             adam: AdamSettings::default(),
-            positive_margin: 1.0,
-            negative_margin: 0.2,
-            t_diff: 0.1,
-            w: 10.0,
+            positive_margin: margins.positive,
+            negative_margin: margins.negative,
+            t_diff: ensemble.t_diff,
+            w: ensemble.w,
             out: PathBuf::from("checkpoints/geometry"),
-            device: "flex".into(),
             keep_last: 3,
             standardize: false,
-            model: ModelWidths::default(),
+            model: GeometryConfig::new(),
         }
     }
 }
 
-impl TrainConfig {
-    /// Read a TOML file; unknown fields and wrong types are errors naming the file and field.
-    pub fn from_toml_file(path: &Path) -> Result<TrainConfig> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| TrainError::Config(format!("{}: {e}", path.display())))?;
-        toml::from_str(&text).map_err(|e| TrainError::Config(format!("{}: {e}", path.display())))
-    }
+run_config!(GeometryTrainConfig);
 
-    pub fn to_toml(&self) -> String {
-        toml::to_string_pretty(self).unwrap_or_default()
+impl GeometryTrainConfig {
+    pub fn ensemble(&self) -> Ensemble {
+        Ensemble {
+            t_diff: self.t_diff,
+            w: self.w,
+        }
     }
 
     /// Refuse settings that cannot train.
     pub fn check(&self) -> Result<()> {
-        let bad = |m: String| Err(TrainError::Config(m));
-        if self.scenes.is_empty() {
-            return bad("no training scenes (set `scenes` or --scenes)".into());
+        if self.k == 0 {
+            return Err(TrainError::Config(format!(
+                "k must be 1 or more, found k = {}",
+                self.k
+            )));
         }
-        if self.k == 0 || self.batch == 0 || self.epochs == 0 {
-            return bad(format!(
-                "k, batch and epochs must be 1 or more, found k = {}, batch = {}, epochs = {}",
-                self.k, self.batch, self.epochs
-            ));
-        }
-        let a = &self.adam;
-        if !(a.lr > 0.0 && a.lr.is_finite())
-            || !(0.0..1.0).contains(&a.beta1)
-            || !(0.0..1.0).contains(&a.beta2)
-            || a.eps <= 0.0
-        {
-            return bad(format!(
-                "adam: expected lr > 0, betas in [0, 1), eps > 0; found {a:?}"
-            ));
-        }
-        if let Some(s) = self.val_scenes.iter().find(|s| self.scenes.contains(s)) {
-            return bad(format!(
-                "scene `{s}` is both a training and a validation scene"
-            ));
-        }
-        Ok(())
+        check_run(
+            &self.scenes,
+            &self.val_scenes,
+            self.batch,
+            self.epochs,
+            &self.adam,
+        )
     }
+}
+
+/// Which object encoder to train.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ObjectEncoder {
+    Gcn,
+    Netvlad,
+}
+
+impl ObjectEncoder {
+    pub fn parse(name: &str) -> Result<ObjectEncoder> {
+        match name {
+            "gcn" => Ok(ObjectEncoder::Gcn),
+            "netvlad" => Ok(ObjectEncoder::Netvlad),
+            other => Err(TrainError::Config(format!(
+                "unknown encoder `{other}`: expected gcn or netvlad"
+            ))),
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            ObjectEncoder::Gcn => "gcn",
+            ObjectEncoder::Netvlad => "netvlad",
+        }
+    }
+}
+
+/// Everything a run of an object encoder needs.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ObjectTrainConfig {
+    pub data: PathBuf,
+    pub scenes: Vec<String>,
+    pub val_scenes: Vec<String>,
+    pub encoder: ObjectEncoder,
+    /// NetVLAD to start from (`--encoder netvlad`: required; the k-means initialisation).
+    pub netvlad: Option<PathBuf>,
+    pub epochs: usize,
+    /// Image pairs per batch.
+    pub batch: usize,
+    pub seed: u64,
+    pub adam: AdamSettings,
+    pub positive_margin: f64,
+    pub negative_margin: f64,
+    pub out: PathBuf,
+    /// Epoch checkpoints kept (0: all).
+    pub keep_last: usize,
+    /// The GCN's widths (the release's by default; a table names those it changes).
+    #[serde(deserialize_with = "gcn_widths")]
+    pub gcn: GcnConfig,
+}
+
+impl Default for ObjectTrainConfig {
+    fn default() -> Self {
+        let margins = Margins::default();
+        ObjectTrainConfig {
+            data: PathBuf::from("datasets/synthetic"),
+            scenes: Vec::new(),
+            val_scenes: Vec::new(),
+            encoder: ObjectEncoder::Gcn,
+            netvlad: None,
+            epochs: 10,
+            batch: 8,
+            seed: 7,
+            adam: AdamSettings::default(),
+            positive_margin: margins.positive,
+            negative_margin: margins.negative,
+            out: PathBuf::from("checkpoints/objects"),
+            keep_last: 3,
+            gcn: GcnConfig::new(),
+        }
+    }
+}
+
+run_config!(ObjectTrainConfig);
+
+impl ObjectTrainConfig {
+    /// Refuse settings that cannot train.
+    pub fn check(&self) -> Result<()> {
+        if self.encoder == ObjectEncoder::Netvlad && self.netvlad.is_none() {
+            return Err(TrainError::Config("--encoder netvlad fine-tunes a NetVLAD: give its start with --netvlad (`airloc netvlad init` makes one)".into()));
+        }
+        check_run(
+            &self.scenes,
+            &self.val_scenes,
+            self.batch,
+            self.epochs,
+            &self.adam,
+        )
+    }
+}
+
+fn from_toml_file<C: DeserializeOwned>(path: &Path) -> Result<C> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| TrainError::Config(format!("{}: {e}", path.display())))?;
+    toml::from_str(&text).map_err(|e| TrainError::Config(format!("{}: {e}", path.display())))
+}
+
+/// The checks both configurations share.
+fn check_run(
+    scenes: &[String],
+    val_scenes: &[String],
+    batch: usize,
+    epochs: usize,
+    a: &AdamSettings,
+) -> Result<()> {
+    let bad = |m: String| Err(TrainError::Config(m));
+    if scenes.is_empty() {
+        return bad("no training scenes (set `scenes` or --scenes)".into());
+    }
+    if batch == 0 || epochs == 0 {
+        return bad(format!(
+            "batch and epochs must be 1 or more, found batch = {batch}, epochs = {epochs}"
+        ));
+    }
+    if !(a.lr > 0.0 && a.lr.is_finite())
+        || !(0.0..1.0).contains(&a.beta1)
+        || !(0.0..1.0).contains(&a.beta2)
+        || a.eps <= 0.0
+    {
+        return bad(format!(
+            "adam: expected lr > 0, betas in [0, 1), eps > 0; found {a:?}"
+        ));
+    }
+    if let Some(s) = val_scenes.iter().find(|s| scenes.contains(s)) {
+        return bad(format!(
+            "scene `{s}` is both a training and a validation scene"
+        ));
+    }
+    Ok(())
+}
+
+fn geometry_widths<'de, D: Deserializer<'de>>(d: D) -> Result<GeometryConfig, D::Error> {
+    over_defaults(d, GeometryConfig::new())
+}
+
+fn gcn_widths<'de, D: Deserializer<'de>>(d: D) -> Result<GcnConfig, D::Error> {
+    over_defaults(d, GcnConfig::new())
+}
+
+/// A model configuration from a table that names only the fields it changes; a field the
+/// configuration does not have is an error naming it.
+fn over_defaults<'de, D, C>(d: D, defaults: C) -> Result<C, D::Error>
+where
+    D: Deserializer<'de>,
+    C: Serialize + DeserializeOwned,
+{
+    use serde::de::Error;
+    let given = toml::Table::deserialize(d)?;
+    let mut table = toml::Table::try_from(&defaults).map_err(D::Error::custom)?;
+    for (key, value) in given {
+        if !table.contains_key(&key) {
+            let known: Vec<&str> = table.keys().map(String::as_str).collect();
+            return Err(D::Error::custom(format!(
+                "unknown field `{key}`, expected one of {}",
+                known.join(", ")
+            )));
+        }
+        table.insert(key, value);
+    }
+    toml::Value::Table(table)
+        .try_into()
+        .map_err(D::Error::custom)
 }

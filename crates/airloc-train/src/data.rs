@@ -1,10 +1,14 @@
-//! Training data for the geometry module: the database rooms of the training scenes (first K
-//! images) and their query images, drawn in pairs each epoch as the release does (an image and
-//! another of the same room at random, seeded). Per-image object features are computed once.
+//! Training data. For the geometry module ([`TrainingSet`]): the database rooms of the training
+//! scenes (first K images) and their query images, drawn in pairs each epoch as the release does
+//! (an image and another of the same room at random, seeded); per-image object features are
+//! computed once. For the object encoders ([`PairSet`]): every image of every room, drawn in
+//! pairs of one room.
 
+use airloc_data::GEOMETRIC_FEATURES;
 use airloc_data::assemble::{self, MIN_OBJECTS_EXCLUSIVE};
 use airloc_data::scene::SceneData;
-use airloc_model::features::GEOMETRIC_FEATURES;
+use std::collections::BTreeSet;
+
 use rand::rngs::ChaCha8Rng;
 use rand::{RngExt, SeedableRng};
 
@@ -158,5 +162,107 @@ impl TrainingSet {
             })
             .filter(|s| s.features.len() / GEOMETRIC_FEATURES > MIN_OBJECTS_EXCLUSIVE)
             .collect()
+    }
+}
+
+/// One object of one image: its instance id, positions (row, col) and descriptors.
+#[derive(Debug, Clone)]
+pub struct TrainObject {
+    pub id: String,
+    pub points: Vec<f32>,
+    pub descs: Vec<f32>,
+}
+
+/// The images of every room of some scenes, objects with more than 3 keypoints only.
+#[derive(Debug, Clone)]
+pub struct PairSet {
+    /// Per room, its images (database and query), each a list of objects.
+    pub rooms: Vec<Vec<Vec<TrainObject>>>,
+}
+
+/// Two images of one room: `(room, image a, image b)`.
+pub type Pair = (usize, usize, usize);
+
+impl PairSet {
+    pub fn new(scenes: &[SceneData]) -> PairSet {
+        let mut rooms = Vec::new();
+        for s in scenes {
+            for room in &s.rooms {
+                let key = s.room_key(&room.name);
+                let objects = |img: &airloc_data::reloc::ImageObjects| -> Vec<TrainObject> {
+                    img.objects
+                        .iter()
+                        .filter(|o| o.points.len() > 3)
+                        .map(|o| TrainObject {
+                            id: o.id.clone(),
+                            points: o.points.iter().flatten().copied().collect(),
+                            descs: o.descs.clone(),
+                        })
+                        .collect()
+                };
+                let mut images: Vec<Vec<TrainObject>> =
+                    room.images.iter().map(|(_, img)| objects(img)).collect();
+                images.extend(
+                    s.queries
+                        .iter()
+                        .filter(|q| q.room_key == key)
+                        .map(|q| objects(&q.image)),
+                );
+                images.retain(|i| !i.is_empty());
+                rooms.push(images);
+            }
+        }
+        PairSet { rooms }
+    }
+
+    pub fn image_count(&self) -> usize {
+        self.rooms.iter().map(Vec::len).sum()
+    }
+
+    fn shares_an_instance(&self, (r, a, b): Pair) -> bool {
+        let ids: BTreeSet<&str> = self.rooms[r][a].iter().map(|o| o.id.as_str()).collect();
+        self.rooms[r][b].iter().any(|o| ids.contains(o.id.as_str()))
+    }
+
+    /// Each image with another of its room drawn at random (seeded), shuffled; pairs with no
+    /// common instance are left out and counted.
+    pub fn epoch_pairs(&self, seed: u64) -> (Vec<Pair>, usize) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let (mut pairs, skipped) = self.pairs_with(|a, n| {
+            let b = rng.random_range(0..n - 1);
+            if b >= a { b + 1 } else { b }
+        });
+        for i in (1..pairs.len()).rev() {
+            let j = rng.random_range(0..=i);
+            pairs.swap(i, j);
+        }
+        (pairs, skipped)
+    }
+
+    /// Deterministic pairs for validation: each image with the next of its room (wrapping).
+    pub fn fixed_pairs(&self) -> (Vec<Pair>, usize) {
+        self.pairs_with(|a, n| (a + 1) % n)
+    }
+
+    /// Each image `a` of every room of `n >= 2` images with image `partner(a, n)`, in order;
+    /// pairs with no common instance are left out and counted.
+    fn pairs_with(&self, mut partner: impl FnMut(usize, usize) -> usize) -> (Vec<Pair>, usize) {
+        let mut pairs = Vec::new();
+        let mut skipped = 0;
+        for (r, images) in self.rooms.iter().enumerate() {
+            let n = images.len();
+            if n < 2 {
+                continue;
+            }
+            for a in 0..n {
+                let p = (r, a, partner(a, n));
+                if self.shares_an_instance(p) {
+                    pairs.push(p);
+                } else {
+                    skipped += 1;
+                }
+            }
+        }
+        (pairs, skipped)
     }
 }

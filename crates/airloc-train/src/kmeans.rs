@@ -132,9 +132,9 @@ pub fn init_netvlad(
     k_images: usize,
     settings: KMeans,
     device: &Device,
-) -> Result<(NetVlad, NetVladConfig)> {
+) -> Result<NetVlad> {
     let descs = sample_descriptors(scenes, k_images, settings.samples, settings.seed);
     let centroids = kmeans(&descs, settings, device)?;
     let config = NetVladConfig::new().with_clusters(settings.clusters);
-    Ok((config.init_from_centroids(&centroids, device)?, config))
+    Ok(config.init_from_centroids(&centroids, device)?)
 }

@@ -1,18 +1,23 @@
-//! Training AirLoc's geometry module (paper Sec. III-C; REFERENCE.md section 4) and
-//! initialising NetVLAD without the release's weights.
+//! Training AirLoc (paper Sec. III-C; REFERENCE.md section 4): the geometry module with the
+//! room-matching loss, the object encoders with the object-matching loss, NetVLAD's k-means
+//! initialisation without the release's weights.
 //!
+//! - [`run`]: the one training loop (seeded epochs, resume, checkpoints, log, plot, progress)
+//!   and the [`run::Task`] each trainer plugs into it;
+//! - [`geometry`]: the geometry module's task, [`geometry::train_geometry`];
+//! - [`objects`]: the object encoders' task (GCN, NetVLAD), [`objects::train_objects`];
+//! - [`config`]: both configurations (`configs/train_*.toml`);
+//! - [`data`]: training rooms, queries and image pairs, features precomputed once;
 //! - [`adam`]: Adam as torch computes it, with resumable moments;
-//! - [`config`]: the training configuration (`configs/train_geometry.toml`);
-//! - [`data`]: training rooms and queries, features precomputed once;
-//! - [`training`]: epochs, validation, checkpoints, resume, logs and plots;
 //! - [`kmeans`]: NetVLAD's centroids from database descriptors.
 
 pub mod adam;
 pub mod config;
 pub mod data;
 pub mod error;
+pub mod geometry;
 pub mod kmeans;
 pub mod objects;
-pub mod training;
+pub mod run;
 
 pub use error::{Result, TrainError};

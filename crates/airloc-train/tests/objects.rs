@@ -6,9 +6,32 @@ use std::path::Path;
 
 use airloc_data::scene::SceneData;
 use airloc_data::synth::{self, WorldConfig};
+use airloc_model::GcnConfig;
+use airloc_train::TrainError;
+use airloc_train::config::{ObjectEncoder, ObjectTrainConfig};
+use airloc_train::data::PairSet;
 use airloc_train::kmeans::{KMeans, init_netvlad};
-use airloc_train::objects::{GcnWidths, ObjectEncoder, ObjectTrainConfig, PairSet, train_objects};
-use airloc_train::training::Silent;
+use airloc_train::objects::ObjectMeasures;
+use airloc_train::run::{Silent, Trained};
+
+/// The object-encoder trainer on flex, as `airloc train objects` runs it.
+fn train_objects(
+    cfg: &ObjectTrainConfig,
+    tr: &[SceneData],
+    val: &[SceneData],
+    resume: Option<&Path>,
+    progress: &Silent,
+) -> Result<Trained<ObjectMeasures>, TrainError> {
+    airloc_train::objects::train_objects(
+        cfg,
+        tr,
+        val,
+        resume,
+        &airloc_model::Device::flex(),
+        progress,
+    )
+    .map(|t| t.run)
+}
 
 fn world(dir: &Path) -> (Vec<SceneData>, Vec<SceneData>) {
     let w = synth::generate(dir, &WorldConfig::tiny(5), &|_, _| {}).unwrap();
@@ -41,12 +64,11 @@ fn config(
             lr: 1e-3,
             ..Default::default()
         },
-        gcn: GcnWidths {
-            points_encoder_dims: vec![2, 4, 8, 16],
-            hidden_dim: 16,
-            nheads: 2,
-            nout: 32,
-        },
+        gcn: GcnConfig::new()
+            .with_points_encoder_dims(vec![2, 4, 8, 16])
+            .with_hidden_dim(16)
+            .with_nheads(2)
+            .with_nout(32),
         ..ObjectTrainConfig::default()
     }
 }
@@ -61,7 +83,7 @@ fn netvlad_fine_tuning_lowers_the_held_out_loss_from_kmeans() {
     let dir = tempfile::tempdir().unwrap();
     let (tr, val) = world(&dir.path().join("world"));
     let start = dir.path().join("kmeans.bpk");
-    let (kmeans, kc) = init_netvlad(
+    let kmeans = init_netvlad(
         &tr,
         10,
         KMeans {
@@ -73,16 +95,20 @@ fn netvlad_fine_tuning_lowers_the_held_out_loss_from_kmeans() {
         &airloc_model::Device::flex(),
     )
     .unwrap();
-    kmeans.save(&kc, &start).unwrap();
+    kmeans.save(&start).unwrap();
     let mut cfg = config(&dir.path().join("nv"), &tr, &val, ObjectEncoder::Netvlad, 3);
     cfg.netvlad = Some(start);
     let done = train_objects(&cfg, &tr, &val, None, &Silent).unwrap();
-    let before = done.initial_reid.unwrap();
-    let losses: Vec<f64> = done.history.iter().map(|m| m.val_loss.unwrap()).collect();
+    let before = done.initial.as_ref().unwrap().val_reid_accuracy.unwrap();
+    let losses: Vec<f64> = done
+        .history
+        .iter()
+        .map(|m| m.measured.val_loss.unwrap())
+        .collect();
     let reid: Vec<f64> = done
         .history
         .iter()
-        .map(|m| m.val_reid_accuracy.unwrap())
+        .map(|m| m.measured.val_reid_accuracy.unwrap())
         .collect();
     eprintln!(
         "k-means re-identification {before:.4}; per epoch {reid:?}; held-out loss {losses:?}"
@@ -97,12 +123,7 @@ fn netvlad_fine_tuning_lowers_the_held_out_loss_from_kmeans() {
     );
     assert!(done.exported.is_file() && done.best.is_file());
     // The export loads as a NetVLAD for the rest of the pipeline.
-    airloc_model::NetVlad::load(
-        &done.exported,
-        &airloc_model::NetVladConfig::new(),
-        &airloc_model::Device::flex(),
-    )
-    .unwrap();
+    airloc_model::NetVlad::load(&done.exported, &airloc_model::Device::flex()).unwrap();
 }
 
 #[test]
@@ -122,7 +143,7 @@ fn gcn_training_resumes_exactly_and_refuses_the_other_encoder() {
     assert!(
         a.history
             .iter()
-            .all(|m| m.train_loss.is_finite() && m.val_reid_accuracy.is_some())
+            .all(|m| m.train_loss.is_finite() && m.measured.val_reid_accuracy.is_some())
     );
     let split = dir.path().join("split");
     train_objects(
@@ -149,17 +170,22 @@ fn gcn_training_resumes_exactly_and_refuses_the_other_encoder() {
     assert!(!a.history.is_empty());
     for (x, y) in a.history.iter().zip(&b.history) {
         assert_eq!(
-            (x.epoch, x.train_loss, x.val_loss, x.val_reid_accuracy),
-            (y.epoch, y.train_loss, y.val_loss, y.val_reid_accuracy)
+            (
+                x.epoch,
+                x.train_loss,
+                x.measured.val_loss,
+                x.measured.val_reid_accuracy
+            ),
+            (
+                y.epoch,
+                y.train_loss,
+                y.measured.val_loss,
+                y.measured.val_reid_accuracy
+            )
         );
     }
     // The trained GCN loads for evaluation, BatchNorm running statistics included.
-    let (g, _) = airloc_model::Gcn::load(
-        &a.exported,
-        &airloc_model::GcnConfig::new(),
-        &airloc_model::Device::flex(),
-    )
-    .unwrap();
+    let g = airloc_model::Gcn::load(&a.exported, &airloc_model::Device::flex()).unwrap();
     assert_eq!(g.output_dim(), 32);
 
     // A GCN checkpoint resumed as NetVLAD training: refused, naming the file and both encoders.

@@ -5,9 +5,30 @@ use std::path::Path;
 
 use airloc_data::scene::SceneData;
 use airloc_data::synth::{self, WorldConfig};
+use airloc_model::GeometryConfig;
 use airloc_train::TrainError;
-use airloc_train::config::{ModelWidths, TrainConfig};
-use airloc_train::training::{Silent, train};
+use airloc_train::config::GeometryTrainConfig;
+use airloc_train::geometry::{GeometryMeasures, train_geometry};
+use airloc_train::run::{Silent, Trained};
+
+/// The geometry trainer on flex, as `airloc train` runs it.
+fn train(
+    cfg: &GeometryTrainConfig,
+    tr: &[SceneData],
+    val: &[SceneData],
+    resume: Option<&Path>,
+    progress: &Silent,
+) -> Result<Trained<GeometryMeasures>, TrainError> {
+    train_geometry(
+        cfg,
+        tr,
+        val,
+        resume,
+        &airloc_model::Device::flex(),
+        progress,
+    )
+    .map(|t| t.run)
+}
 
 fn world(dir: &Path) -> (Vec<SceneData>, Vec<SceneData>) {
     let w = synth::generate(dir, &WorldConfig::tiny(3), &|_, _| {}).unwrap();
@@ -21,8 +42,13 @@ fn world(dir: &Path) -> (Vec<SceneData>, Vec<SceneData>) {
     (load(&w.train_scenes), load(&w.test_scenes))
 }
 
-fn config(out: &Path, train: &[SceneData], val: &[SceneData], epochs: usize) -> TrainConfig {
-    TrainConfig {
+fn config(
+    out: &Path,
+    train: &[SceneData],
+    val: &[SceneData],
+    epochs: usize,
+) -> GeometryTrainConfig {
+    GeometryTrainConfig {
         scenes: train.iter().map(|s| s.scene.clone()).collect(),
         val_scenes: val.iter().map(|s| s.scene.clone()).collect(),
         epochs,
@@ -34,13 +60,12 @@ fn config(out: &Path, train: &[SceneData], val: &[SceneData], epochs: usize) -> 
             lr: 1e-3,
             ..Default::default()
         },
-        model: ModelWidths {
-            points_encoder_dims: vec![12, 16, 32],
-            hidden_dim: 24,
-            nheads: 3,
-            nout: 40,
-        },
-        ..TrainConfig::default()
+        model: GeometryConfig::new()
+            .with_points_encoder_dims(vec![12, 16, 32])
+            .with_hidden_dim(24)
+            .with_nheads(3)
+            .with_nout(40),
+        ..GeometryTrainConfig::default()
     }
 }
 
@@ -59,7 +84,7 @@ fn resuming_continues_exactly() {
     assert!(
         a.history
             .iter()
-            .all(|m| m.train_loss.is_finite() && m.val_geometry_accuracy.is_some())
+            .all(|m| m.train_loss.is_finite() && m.measured.val_geometry_accuracy.is_some())
     );
 
     let split = dir.path().join("split");
@@ -81,14 +106,14 @@ fn resuming_continues_exactly() {
     assert!(!a.history.is_empty());
     for (x, y) in a.history.iter().zip(&b.history) {
         assert_eq!(x.train_loss, y.train_loss, "epoch {}", x.epoch);
-        assert_eq!(x.val_loss, y.val_loss);
+        assert_eq!(x.measured.val_loss, y.measured.val_loss);
     }
     let log = std::fs::read_to_string(split.join("log.csv")).unwrap();
     assert_eq!(log.lines().count(), 4, "{log}");
     // The best checkpoint loads as a geometry module for evaluation, in both formats.
     let d = airloc_model::Device::flex();
     for f in [a.best.clone(), a.exported.clone()] {
-        let g = airloc_model::Geometry::load(&f, &airloc_model::GeometryConfig::new(), &d).unwrap();
+        let g = airloc_model::Geometry::load(&f, &d).unwrap();
         assert_eq!(g.config().nout, 40);
     }
     assert!(straight.join("curves.png").is_file());
@@ -157,13 +182,15 @@ fn bad_configurations_are_refused() {
     // An unknown field in the TOML file.
     let toml = dir.path().join("bad.toml");
     std::fs::write(&toml, "epochs = 3\nlearning_rate = 0.1\n").unwrap();
-    let err = TrainConfig::from_toml_file(&toml).unwrap_err().to_string();
+    let err = GeometryTrainConfig::from_toml_file(&toml)
+        .unwrap_err()
+        .to_string();
     assert!(
         err.contains("bad.toml") && err.contains("learning_rate"),
         "{err}"
     );
     // The shipped configuration parses and carries the release's optimiser.
-    let shipped = TrainConfig::from_toml_file(
+    let shipped = GeometryTrainConfig::from_toml_file(
         &Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/train_geometry.toml"),
     )
     .unwrap();

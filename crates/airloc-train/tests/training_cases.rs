@@ -10,7 +10,7 @@ use airloc_model::{Device, Geometry, GeometryConfig};
 use airloc_train::adam::{Adam, AdamSettings, gradients_of};
 
 fn fixtures() -> std::path::PathBuf {
-    airloc_model::fixtures::parity()
+    airloc_data::fixtures::parity()
 }
 
 fn features(cases: &StateDict, prefix: &str, n: usize) -> Vec<Vec<f32>> {

@@ -7,11 +7,11 @@ use airloc_data::scene::SceneData;
 use airloc_model::Device;
 
 pub fn parity_dir() -> PathBuf {
-    airloc_model::fixtures::parity()
+    airloc_data::fixtures::parity()
 }
 
 pub fn reloc_dir() -> PathBuf {
-    airloc_model::fixtures::reloc_mini()
+    airloc_data::fixtures::reloc_mini()
 }
 
 /// Every scene of the fixture, as the library lists them.

@@ -7,7 +7,7 @@ use airloc_model::Device;
 use airloc_model::state::StateDict;
 
 pub fn fixtures() -> PathBuf {
-    airloc_model::fixtures::parity()
+    airloc_data::fixtures::parity()
 }
 
 pub fn fixture(name: &str) -> PathBuf {

@@ -1,6 +1,21 @@
-//! The 12 geometric features of an object (paper Sec. III-C; REFERENCE.md section 2).
+//! The 12 geometric features of an object (paper eq. 4; REFERENCE.md section 2).
 
-use crate::{ModelError, Result};
+/// Why an object has no features.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum FeatureError {
+    #[error("geometric features need at least 2 keypoints, found {0}")]
+    TooFewKeypoints(usize),
+    #[error("keypoint positions must be finite")]
+    NonFinite,
+    #[error("object {object}: {source}")]
+    Object {
+        object: usize,
+        #[source]
+        source: Box<FeatureError>,
+    },
+}
+
+type Result<T, E = FeatureError> = std::result::Result<T, E>;
 
 /// Number of geometric features per object.
 pub const GEOMETRIC_FEATURES: usize = 12;
@@ -11,17 +26,13 @@ pub const GEOMETRIC_FEATURES: usize = 12;
 pub fn geometric_features(points: &[[f64; 2]]) -> Result<[f32; GEOMETRIC_FEATURES]> {
     let n = points.len();
     if n < 2 {
-        return Err(ModelError::Input(format!(
-            "geometric features need at least 2 keypoints, found {n}"
-        )));
+        return Err(FeatureError::TooFewKeypoints(n));
     }
     if points
         .iter()
         .any(|p| !p[0].is_finite() || !p[1].is_finite())
     {
-        return Err(ModelError::Input(
-            "keypoint positions must be finite".into(),
-        ));
+        return Err(FeatureError::NonFinite);
     }
     let nf = n as f64;
     let mut out = [0.0f32; GEOMETRIC_FEATURES];
@@ -71,7 +82,10 @@ pub fn features_of_objects<'a>(
 ) -> Result<Vec<f32>> {
     let mut out = Vec::new();
     for (i, o) in objects.into_iter().enumerate() {
-        let f = geometric_features(o).map_err(|e| ModelError::Input(format!("object {i}: {e}")))?;
+        let f = geometric_features(o).map_err(|e| FeatureError::Object {
+            object: i,
+            source: Box::new(e),
+        })?;
         out.extend_from_slice(&f);
     }
     Ok(out)

@@ -1,0 +1,41 @@
+//! The one `--device` flag (global: every subcommand takes it), and the one place its name
+//! becomes a `Device`.
+
+use airloc_model::Device;
+use anyhow::{Result, bail};
+use clap::ValueEnum;
+
+/// Where tensors live.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Backend {
+    // burn's pure-Rust CPU backend, the default (plain comments: the flag's help says it all).
+    #[value(alias = "cpu")]
+    Flex,
+    Ndarray,
+    Wgpu,
+}
+
+impl Backend {
+    pub fn name(self) -> &'static str {
+        match self {
+            Backend::Flex => "flex",
+            Backend::Ndarray => "ndarray",
+            Backend::Wgpu => "wgpu",
+        }
+    }
+
+    pub fn device(self) -> Result<Device> {
+        Ok(match self {
+            Backend::Flex => Device::flex(),
+            #[allow(deprecated)]
+            Backend::Ndarray => Device::ndarray(),
+            Backend::Wgpu => match airloc_model::wgpu_device() {
+                Some(d) => d,
+                None => bail!(
+                    "device `wgpu`: this build has no wgpu backend; rebuild with `--features wgpu` \
+                     (e.g. `cargo build --release -p airloc-cli --features wgpu`), or use flex or ndarray"
+                ),
+            },
+        })
+    }
+}

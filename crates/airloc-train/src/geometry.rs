@@ -1,0 +1,488 @@
+//! Training the geometry module with the room-matching loss (paper eq. 10; REFERENCE.md
+//! section 4): batches of queries against every training room, Adam as torch. Validation
+//! measures the loss, the geometry embedding alone, and with NetVLAD the full `airloc` method.
+
+use std::ops::Range;
+use std::path::Path;
+
+use airloc_data::scene::SceneData;
+use airloc_infer::eval::EvalOptions;
+use airloc_infer::{Encoders, Method, evaluate};
+use airloc_model::checkpoint::{self, Kind};
+use airloc_model::geometry::RoomBatch;
+use airloc_model::loss::{Margins, room_matching_loss};
+use airloc_model::nn::{tensor_from, to_vec};
+use airloc_model::state::StateDict;
+use airloc_model::workload::{Case, Lcg};
+use airloc_model::{Device, Geometry, GeometryConfig, NetVlad};
+use burn::module::Module;
+use burn::tensor::Tensor;
+use serde::{Deserialize, Serialize};
+
+use crate::Result;
+use crate::adam::{Adam, AdamSettings};
+use crate::config::GeometryTrainConfig;
+use crate::data::{Sample, TrainingSet};
+use crate::run::{self, Measures, Progress, Task, Trained, cell};
+
+/// What validation measured after an epoch.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GeometryMeasures {
+    pub val_loss: Option<f64>,
+    /// Room accuracy of the geometry embedding alone on the validation queries.
+    pub val_geometry_accuracy: Option<f64>,
+    /// Accuracy of the full `airloc` method (needs NetVLAD weights) and of appearance alone.
+    pub val_airloc_accuracy: Option<f64>,
+    pub val_appearance_accuracy: Option<f64>,
+}
+
+impl Measures for GeometryMeasures {
+    const ITEMS: &'static str = "queries";
+    const COLUMNS: &'static str =
+        "val_loss,val_geometry_accuracy,val_airloc_accuracy,val_appearance_accuracy";
+    const LOSS: &'static str = "room-matching loss";
+    const ACCURACY: &'static str = "validation accuracy";
+
+    fn csv(&self) -> String {
+        format!(
+            "{},{},{},{}",
+            cell(self.val_loss),
+            cell(self.val_geometry_accuracy),
+            cell(self.val_airloc_accuracy),
+            cell(self.val_appearance_accuracy)
+        )
+    }
+
+    fn val_loss(&self) -> Option<f64> {
+        self.val_loss
+    }
+
+    fn accuracies(&self) -> Vec<(&'static str, Option<f64>)> {
+        vec![
+            ("geometry alone", self.val_geometry_accuracy),
+            ("airloc", self.val_airloc_accuracy),
+            ("appearance", self.val_appearance_accuracy),
+        ]
+    }
+
+    /// Airloc's accuracy when NetVLAD is given, ties broken by the geometry embedding's;
+    /// geometry alone without NetVLAD.
+    fn score(&self) -> Option<f64> {
+        match (self.val_airloc_accuracy, self.val_geometry_accuracy) {
+            (Some(a), Some(g)) => Some(a + 1e-3 * g),
+            (None, Some(g)) => Some(g),
+            _ => None,
+        }
+    }
+
+    fn summary(&self) -> String {
+        let pct = |v: Option<f64>| {
+            v.map(|x| format!("{:.1}%", 100.0 * x))
+                .unwrap_or("-".into())
+        };
+        format!(
+            "val loss {}, val accuracy geometry {} airloc {} appearance {}",
+            self.val_loss
+                .map(|v| format!("{v:.4}"))
+                .unwrap_or("-".into()),
+            pct(self.val_geometry_accuracy),
+            pct(self.val_airloc_accuracy),
+            pct(self.val_appearance_accuracy)
+        )
+    }
+}
+
+/// A finished run of the geometry module.
+pub struct TrainedGeometry {
+    pub run: Trained<GeometryMeasures>,
+    /// Training rooms and query images.
+    pub rooms: usize,
+    pub images: usize,
+}
+
+/// One Adam step of the room-matching loss (eq. 10): a batch of queries against every training
+/// room. Returns the model after the step and the batch's loss; a non-finite loss leaves the
+/// model as it was.
+pub fn training_step(
+    model: Geometry,
+    adam: &mut Adam,
+    rooms: &RoomBatch,
+    batch: &RoomBatch,
+    connections: Tensor<2>,
+    margins: Margins,
+) -> (Geometry, f32) {
+    let loss = room_matching_loss(
+        model.forward(rooms),
+        model.forward(batch),
+        connections,
+        margins,
+    );
+    let value = to_vec(loss.clone())[0];
+    if !value.is_finite() {
+        return (model, value);
+    }
+    let grads = loss.backward();
+    (adam.step(model, &grads), value)
+}
+
+/// The training-step benchmark (`cargo bench -p airloc-train`, `airloc bench`): one step of a
+/// batch of 16 queries against 32 rooms of 10 objects with `config`'s widths, on `device`'s
+/// autodiff form.
+pub fn step_case(
+    config: &GeometryConfig,
+    id: &str,
+    label: &str,
+    device: &Device,
+) -> Result<Case<'static>> {
+    let d = device.clone().autodiff();
+    let (rooms_n, batch_n, z) = (32usize, 16usize, 10usize);
+    let mut rng = Lcg(1);
+    let mut places =
+        |n: usize| -> Vec<Vec<f32>> { (0..n).map(|_| rng.values(z * 12, 500.0)).collect() };
+    let (r, q) = (places(rooms_n), places(batch_n));
+    let rooms = RoomBatch::new(&r.iter().map(Vec::as_slice).collect::<Vec<_>>(), &d)?;
+    let batch = RoomBatch::new(&q.iter().map(Vec::as_slice).collect::<Vec<_>>(), &d)?;
+    let mut conns = vec![0.0f32; rooms_n * batch_n];
+    for k in 0..batch_n {
+        conns[(k % rooms_n) * batch_n + k] = 1.0;
+    }
+    let mut model = Some(config.init(&d));
+    let mut adam = Adam::new(AdamSettings::default());
+    Ok(Case::new(id, label, move || {
+        if let Some(m) = model.take() {
+            let c = tensor_from(conns.clone(), [rooms_n, batch_n], &d);
+            model = Some(training_step(m, &mut adam, &rooms, &batch, c, Margins::default()).0);
+        }
+    }))
+}
+
+fn features_of(samples: &[Sample]) -> Vec<&[f32]> {
+    samples.iter().map(|s| s.features.as_slice()).collect()
+}
+
+/// `[R, Q]` with 1 where query `q` is of room `r`.
+fn connections(rooms: usize, samples: &[Sample], device: &Device) -> Tensor<2> {
+    let mut c = vec![0.0f32; rooms * samples.len()];
+    for (q, s) in samples.iter().enumerate() {
+        c[s.room * samples.len() + q] = 1.0;
+    }
+    tensor_from(c, [rooms, samples.len()], device)
+}
+
+struct Validation<'a> {
+    set: TrainingSet,
+    queries: Vec<Sample>,
+    scenes: &'a [SceneData],
+}
+
+/// The geometry module's training: the loop's [`Task`].
+struct GeometryTask<'a> {
+    cfg: &'a GeometryTrainConfig,
+    plain: Device,
+    device: Device,
+    set: TrainingSet,
+    rooms: RoomBatch,
+    val: Option<Validation<'a>>,
+    netvlad: Option<NetVlad>,
+    queries: Vec<Sample>,
+}
+
+#[derive(Serialize, Deserialize)]
+struct GeometryIdentity {
+    model: GeometryConfig,
+}
+
+impl Task for GeometryTask<'_> {
+    type Model = Geometry;
+    type Plain = Geometry;
+    type Measures = GeometryMeasures;
+    type Identity = GeometryIdentity;
+
+    fn device(&self) -> &Device {
+        &self.device
+    }
+
+    fn identity(&self) -> GeometryIdentity {
+        GeometryIdentity {
+            model: self.cfg.model.clone(),
+        }
+    }
+
+    fn refuse(&self, path: &Path, found: &GeometryIdentity) -> String {
+        format!(
+            "{}: trained with widths {:?}, the configuration asks for {:?}",
+            path.display(),
+            found.model,
+            self.cfg.model
+        )
+    }
+
+    fn fresh(&mut self) -> Result<Geometry> {
+        let model = seeded_init(
+            self.cfg.model.init(&self.device),
+            self.cfg.seed,
+            &self.device,
+        );
+        Ok(if self.cfg.standardize {
+            standardize_first_layer(model, &self.set, &self.device)
+        } else {
+            model
+        })
+    }
+
+    fn resumed(&mut self, state: &StateDict, _path: &Path) -> Result<Geometry> {
+        Ok(self.cfg.model.init_from_state(state, &self.device)?)
+    }
+
+    fn prepare(&self, model: &Geometry, adam: &mut Adam) {
+        if self.cfg.standardize {
+            let d_out = model.points_encoder[0].weight.dims()[1];
+            adam.scales = vec![(0, first_layer_scales(&self.set, d_out, &self.plain))];
+        }
+    }
+
+    fn begin_epoch(&mut self, seed: u64) -> Result<usize> {
+        self.queries = self.set.epoch_queries(seed);
+        Ok(self.queries.len())
+    }
+
+    fn step(
+        &mut self,
+        model: Geometry,
+        adam: &mut Adam,
+        items: Range<usize>,
+    ) -> Result<(Geometry, f32)> {
+        let chunk = &self.queries[items];
+        let batch = RoomBatch::new(&features_of(chunk), &self.device)?;
+        let conns = connections(self.set.room_count(), chunk, &self.device);
+        Ok(training_step(
+            model,
+            adam,
+            &self.rooms,
+            &batch,
+            conns,
+            self.cfg.margins(),
+        ))
+    }
+
+    fn plain(&self, model: &Geometry) -> Result<Geometry> {
+        Ok(model.valid())
+    }
+
+    fn measure(&self, model: &Geometry) -> Result<GeometryMeasures> {
+        let Some(val) = &self.val else {
+            return Ok(GeometryMeasures {
+                val_loss: None,
+                val_geometry_accuracy: None,
+                val_airloc_accuracy: None,
+                val_appearance_accuracy: None,
+            });
+        };
+        let device = &self.plain;
+        let rooms_refs: Vec<&[f32]> = val.set.rooms.iter().map(Vec::as_slice).collect();
+        let rooms = model.embed_rooms(&rooms_refs, device)?;
+        let queries = model.embed_rooms(&features_of(&val.queries), device)?;
+        let conns = connections(val.set.room_count(), &val.queries, device);
+        let loss = to_vec(room_matching_loss(
+            rooms.clone(),
+            queries.clone(),
+            conns,
+            self.cfg.margins(),
+        ))[0] as f64;
+        // Geometry alone: the best of all validation rooms, as the release's protocol asks.
+        let g = to_vec(queries.matmul(rooms.transpose())); // [Q, R]
+        let r = val.set.room_count();
+        let mut correct = 0;
+        for (q, s) in val.queries.iter().enumerate() {
+            let best =
+                (0..r).max_by(|&a, &b| g[q * r + a].total_cmp(&g[q * r + b]).then(b.cmp(&a)));
+            correct += (best == Some(s.room)) as usize;
+        }
+        let geometry = correct as f64 / val.queries.len().max(1) as f64;
+        let (airloc, appearance) = match &self.netvlad {
+            Some(nv) => {
+                let enc = Encoders::new(device.clone(), nv.clone(), Some(model.clone()), None);
+                let ens = self.cfg.ensemble();
+                let opts = EvalOptions {
+                    ks: vec![self.cfg.k],
+                    methods: vec![Method::Airloc, Method::Appearance],
+                    t_diffs: vec![ens.t_diff],
+                    ws: vec![ens.w],
+                    ..EvalOptions::default()
+                };
+                let report = evaluate(&enc, val.scenes, &opts, &|_, _| {})?;
+                let acc = |m| report.row(m, self.cfg.k, None).map(|r| r.accuracy);
+                (acc(Method::Airloc), acc(Method::Appearance))
+            }
+            None => (None, None),
+        };
+        Ok(GeometryMeasures {
+            val_loss: Some(loss),
+            val_geometry_accuracy: Some(geometry),
+            val_airloc_accuracy: airloc,
+            val_appearance_accuracy: appearance,
+        })
+    }
+
+    fn checkpoint(&self, model: &Geometry) -> StateDict {
+        let mut state = model.to_state();
+        checkpoint::tag(&mut state, Kind::Geometry, &model.config());
+        state
+    }
+
+    fn export(&self, model: &Geometry, path: &Path) -> Result<()> {
+        Ok(model.save(path)?)
+    }
+}
+
+/// Train the geometry module (or resume from `resume`) with `cfg` on `train_scenes`,
+/// validating on `val_scenes`, on `device` (its autodiff form for the steps).
+pub fn train_geometry(
+    cfg: &GeometryTrainConfig,
+    train_scenes: &[SceneData],
+    val_scenes: &[SceneData],
+    resume: Option<&Path>,
+    device: &Device,
+    progress: &dyn Progress<GeometryMeasures>,
+) -> Result<TrainedGeometry> {
+    cfg.check()?;
+    let autodiff = device.clone().autodiff();
+    let set = TrainingSet::new(train_scenes, cfg.k)?;
+    let val = if val_scenes.is_empty() {
+        None
+    } else {
+        let vs = TrainingSet::new(val_scenes, cfg.k)?;
+        let queries = vs.single_image_queries();
+        Some(Validation {
+            set: vs,
+            queries,
+            scenes: val_scenes,
+        })
+    };
+    let netvlad = cfg
+        .netvlad
+        .as_ref()
+        .map(|p| NetVlad::load(p, device))
+        .transpose()?;
+    let room_refs: Vec<&[f32]> = set.rooms.iter().map(Vec::as_slice).collect();
+    let rooms = RoomBatch::new(&room_refs, &autodiff)?;
+    let (room_count, images) = (set.room_count(), set.image_count());
+    let mut task = GeometryTask {
+        cfg,
+        plain: device.clone(),
+        device: autodiff,
+        set,
+        rooms,
+        val,
+        netvlad,
+        queries: Vec::new(),
+    };
+    let run = run::run(&mut task, &cfg.run(), resume, progress)?;
+    Ok(TrainedGeometry {
+        run,
+        rooms: room_count,
+        images,
+    })
+}
+
+/// torch's default initialisation of every layer (weights and biases uniform in
+/// `±1/sqrt(fan_in)`) drawn from a generator of our own, seeded: the backend's global generator
+/// is shared by every thread, so two runs in one process would not start alike.
+fn seeded_init(model: Geometry, seed: u64, device: &Device) -> Geometry {
+    use burn::module::{ModuleMapper, Param};
+    use rand::rngs::ChaCha8Rng;
+    use rand::{RngExt, SeedableRng};
+    struct Init<'a> {
+        rng: ChaCha8Rng,
+        fan_in: usize,
+        device: &'a Device,
+    }
+    impl ModuleMapper for Init<'_> {
+        fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            let (id, tensor, mapper) = param.consume();
+            let dims = tensor.dims();
+            // burn's Linear weight is [in, out] and the attention vectors are [hidden, 1]: the
+            // first axis is the fan-in; a bias takes the fan-in of the weight before it.
+            if D >= 2 {
+                self.fan_in = dims[0];
+            }
+            let bound = 1.0 / (self.fan_in.max(1) as f64).sqrt();
+            let n: usize = dims.iter().product();
+            let values: Vec<f32> = (0..n)
+                .map(|_| self.rng.random_range(-bound..bound) as f32)
+                .collect();
+            drop(tensor);
+            Param::from_mapped_value(
+                id,
+                tensor_from(values, dims, self.device).require_grad(),
+                mapper,
+            )
+        }
+    }
+    model.map(&mut Init {
+        rng: ChaCha8Rng::seed_from_u64(seed ^ 0x6765_6f6d_6574_7279),
+        fan_in: 1,
+        device,
+    })
+}
+
+/// Mean and standard deviation of each of the 12 features over the training rooms' objects.
+fn feature_stats(set: &TrainingSet) -> ([f64; 12], [f64; 12]) {
+    let (mut sum, mut sq, mut n) = ([0.0f64; 12], [0.0f64; 12], 0.0f64);
+    for room in &set.rooms {
+        for o in room.chunks_exact(12) {
+            for j in 0..12 {
+                sum[j] += o[j] as f64;
+                sq[j] += (o[j] as f64).powi(2);
+            }
+            n += 1.0;
+        }
+    }
+    let mean = sum.map(|s| s / n.max(1.0));
+    let mut std = [1.0f64; 12];
+    for j in 0..12 {
+        let var = sq[j] / n.max(1.0) - mean[j] * mean[j];
+        // A constant feature (the zero first moments) keeps its scale.
+        std[j] = if var > 1e-12 { var.sqrt() } else { 1.0 };
+    }
+    (mean, std)
+}
+
+/// The first layer's weights divided by each input's spread and its bias shifted by the mean:
+/// at initialisation the points encoder sees standardised features.
+fn standardize_first_layer(mut model: Geometry, set: &TrainingSet, device: &Device) -> Geometry {
+    let (mean, std) = feature_stats(set);
+    let layer = &mut model.points_encoder[0];
+    let [d_in, d_out] = layer.weight.dims();
+    let w = to_vec(layer.weight.val().inner());
+    let b = layer
+        .bias
+        .as_ref()
+        .map(|b| to_vec(b.val().inner()))
+        .unwrap_or_else(|| vec![0.0; d_out]);
+    let mut w2 = vec![0.0f32; d_in * d_out];
+    let mut b2 = b.clone();
+    for i in 0..d_in {
+        for o in 0..d_out {
+            let v = w[i * d_out + o] as f64 / std[i];
+            w2[i * d_out + o] = v as f32;
+            b2[o] -= (v * mean[i]) as f32;
+        }
+    }
+    layer.weight = burn::module::Param::from_tensor(tensor_from(w2, [d_in, d_out], device));
+    layer.bias = Some(burn::module::Param::from_tensor(tensor_from(
+        b2,
+        [d_out],
+        device,
+    )));
+    model
+}
+
+/// Per-element step scales `1/σ_i` of the first layer's `[12, out]` weight.
+fn first_layer_scales(set: &TrainingSet, d_out: usize, device: &Device) -> Tensor<1> {
+    let (_, std) = feature_stats(set);
+    let s: Vec<f32> = (0..12)
+        .flat_map(|i| std::iter::repeat_n((1.0 / std[i]) as f32, d_out))
+        .collect();
+    tensor_from(s, [12 * d_out], device)
+}
