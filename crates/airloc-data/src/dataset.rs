@@ -16,8 +16,9 @@ pub struct Dataset {
 }
 
 impl Dataset {
-    /// Open `root`: its scenes are the cache's files when there are any, else the release's
-    /// `database_raw/<dataset>/<scene>` folders. A root with neither is an error.
+    /// Open `root`: its scenes are the release layout's (`database_raw/<dataset>/<scene>`) and
+    /// the cache's files together, so a partial import hides nothing; the cache only makes a
+    /// scene load faster. A root with neither is an error.
     pub fn open(root: impl AsRef<Path>) -> Result<Dataset> {
         let root = root.as_ref().to_path_buf();
         let cache = if root.join("cache").is_dir() {
@@ -35,10 +36,11 @@ impl Dataset {
                     .map(str::to_string)
             })
             .collect();
-        if scenes.is_empty() && root.join("database_raw").is_dir() {
-            scenes = reloc::scenes(&root)?.into_iter().map(|(_, s)| s).collect();
+        if root.join("database_raw").is_dir() {
+            scenes.extend(reloc::scenes(&root)?.into_iter().map(|(_, s)| s));
         }
         scenes.sort();
+        scenes.dedup();
         if scenes.is_empty() {
             return Err(DataError::invalid(
                 &root,
@@ -76,8 +78,13 @@ impl Dataset {
             return Err(DataError::invalid(
                 &self.root,
                 format!(
-                    "unknown scene `{scene}`: the dataset has {}",
-                    self.scenes.join(", ")
+                    "unknown scene `{scene}`: the dataset has {}{}",
+                    self.scenes.join(", "),
+                    if self.root.join("database_raw").is_dir() {
+                        ""
+                    } else {
+                        " (a cache folder: `airloc dataset import` adds a scene from the release's layout)"
+                    }
                 ),
             ));
         }

@@ -49,3 +49,22 @@ impl DataError {
 }
 
 pub type Result<T, E = DataError> = std::result::Result<T, E>;
+
+/// The index of the first NaN or infinity in `values`, if there is one: every reader checks what
+/// it reads with this, so a bad number stops at the file it came from.
+pub fn first_non_finite<T: Copy + Into<f64>>(values: &[T]) -> Option<usize> {
+    values.iter().position(|&v| !v.into().is_finite())
+}
+
+/// The error for a non-finite value at `index` of a field whose rows are `cols` wide.
+pub fn non_finite(path: &Path, field: &str, index: usize, cols: usize, value: f64) -> DataError {
+    DataError::field(
+        path,
+        field,
+        format!(
+            "value {value} at index {index} (row {}, column {}) is not finite",
+            index / cols.max(1),
+            index % cols.max(1)
+        ),
+    )
+}

@@ -10,6 +10,7 @@ use std::collections::BTreeMap;
 use std::fs;
 use std::path::{Path, PathBuf};
 
+use crate::error::{first_non_finite, non_finite};
 use crate::pickle::{self, PickledTensor, Value};
 use crate::{DataError, Result};
 
@@ -98,11 +99,16 @@ fn tensor_field<'a>(
 
 fn positions(path: &Path, field: &str, t: &PickledTensor) -> Result<Vec<[f32; 2]>> {
     let v = t.to_f64();
-    if v.iter().any(|x| !x.is_finite() || *x < 0.0) {
+    if let Some(i) = v.iter().position(|x| !x.is_finite() || *x < 0.0) {
         return Err(DataError::field(
             path,
             field,
-            "keypoint positions must be finite and non-negative",
+            format!(
+                "keypoint positions must be finite and non-negative: value {} at index {i} (point {}, {})",
+                v[i],
+                i / 2,
+                ["row", "column"][i % 2]
+            ),
         ));
     }
     Ok(v.chunks_exact(2)
@@ -118,7 +124,11 @@ fn descriptors(path: &Path, field: &str, t: &PickledTensor) -> Result<Vec<f32>> 
             format!("expected float descriptors, found {:?}", t.dtype),
         ));
     }
-    Ok(t.to_f32())
+    let v = t.to_f32();
+    if let Some(i) = first_non_finite(&v) {
+        return Err(non_finite(path, field, i, DESC_DIM, v[i] as f64));
+    }
+    Ok(v)
 }
 
 /// `points/<id>.pkl`: `{"points": int64 N x 2 (row, col), "point_descs": f32 N x 256}`.
@@ -428,6 +438,15 @@ pub fn read_query_file(path: &Path) -> Result<Vec<QueryImage>> {
                         ));
                     }
                 };
+                if let Some(j) = first_non_finite(&vals) {
+                    return Err(non_finite(
+                        path,
+                        &f(&format!("relative_distance[{k}]")),
+                        j,
+                        3,
+                        vals[j],
+                    ));
+                }
                 relative_distance.push([vals[0], vals[1], vals[2]]);
             }
         }

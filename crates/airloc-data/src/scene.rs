@@ -19,6 +19,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use crate::error::{first_non_finite, non_finite};
 use crate::reloc::{self, DESC_DIM, ImageObjects, QueryImage, RawObject};
 use crate::{DataError, Result};
 
@@ -323,6 +324,20 @@ impl SceneData {
             return Err(bad(
                 "the cache's tensors and index disagree: the file is corrupt".into(),
             ));
+        }
+        // A flipped bit can make any float NaN: nothing non-finite leaves the cache.
+        for (name, bytes, cols) in [("points", points, 2), ("descs", descs, DESC_DIM)] {
+            // An f32 is NaN or infinite when its 8 exponent bits are all set: read in place.
+            let bad = bytes.chunks_exact(4).position(|c| {
+                u32::from_le_bytes([c[0], c[1], c[2], c[3]]) & 0x7f80_0000 == 0x7f80_0000
+            });
+            if let Some(i) = bad {
+                let v = f32s(&bytes[4 * i..4 * i + 4])[0];
+                return Err(non_finite(path, name, i, cols, v as f64));
+            }
+        }
+        if let Some(i) = first_non_finite(&rel) {
+            return Err(non_finite(path, "relative_distance", i, 3, rel[i]));
         }
         let mut scene = SceneData {
             dataset: header.dataset,

@@ -237,3 +237,250 @@ fn a_corrupted_cache_is_refused() {
         expect_err(SceneData::load_cache(&path), &["oCRb3CgUXcf.safetensors"]);
     }
 }
+
+/// A `points/<id>.pkl` of `n` keypoints at `(row, col)`s, descriptors from `desc(i)`.
+fn points_pickle(points: &[[i64; 2]], desc: impl Fn(usize) -> f32) -> Vec<u8> {
+    let flat: Vec<i64> = points.iter().flatten().copied().collect();
+    let descs: Vec<f32> = (0..points.len() * 256).map(desc).collect();
+    dumps(
+        &Py::Dict(vec![
+            (
+                Py::Str("points".into()),
+                TensorOut::i64(&flat, &[points.len(), 2]),
+            ),
+            (
+                Py::Str("point_descs".into()),
+                TensorOut::f32(&descs, &[points.len(), 256]),
+            ),
+        ]),
+        4,
+    )
+}
+
+#[test]
+fn non_finite_numbers_are_refused_where_they_are_read() {
+    let (dir, room) = scene_copy();
+    // A NaN descriptor: the file, the field and the first bad index (row, column).
+    let file = room.join("points/0.pkl");
+    fs::write(
+        &file,
+        points_pickle(&[[1, 2], [3, 4]], |i| if i == 300 { f32::NAN } else { 0.1 }),
+    )
+    .unwrap();
+    expect_err(
+        reloc::read_database_image(&room, 0),
+        &[
+            "points/0.pkl",
+            "`point_descs`",
+            "NaN at index 300",
+            "row 1, column 44",
+        ],
+    );
+    // An infinite one.
+    fs::write(
+        &file,
+        points_pickle(&[[1, 2]], |i| if i == 7 { f32::INFINITY } else { 0.1 }),
+    )
+    .unwrap();
+    expect_err(
+        reloc::read_database_image(&room, 0),
+        &["points/0.pkl", "inf at index 7"],
+    );
+    // A negative position.
+    fs::write(&file, points_pickle(&[[5, 6], [-1, 4]], |_| 0.1)).unwrap();
+    expect_err(
+        reloc::read_database_image(&room, 0),
+        &[
+            "points/0.pkl",
+            "non-negative",
+            "value -1 at index 2 (point 1, row)",
+        ],
+    );
+
+    // The query file: descriptors and relative distances.
+    let query = |descs: Vec<f32>, rel: [f64; 3]| {
+        dumps(
+            &Py::Dict(vec![(
+                Py::Str("images".into()),
+                Py::List(vec![Py::Dict(vec![
+                    (
+                        Py::Str("points".into()),
+                        Py::List(vec![TensorOut::i64(&[1, 2], &[1, 2])]),
+                    ),
+                    (
+                        Py::Str("descs".into()),
+                        Py::List(vec![TensorOut::f32(&descs, &[1, 256])]),
+                    ),
+                    (Py::Str("ids".into()), Py::List(vec![Py::Str("3".into())])),
+                    (
+                        Py::Str("room_image_name".into()),
+                        Py::List(vec![Py::Str("office".into()), Py::Str("0_rgb.png".into())]),
+                    ),
+                    (
+                        Py::Str("relative_distance".into()),
+                        Py::List(vec![Py::List(rel.iter().map(|&v| Py::Float(v)).collect())]),
+                    ),
+                ])]),
+            )]),
+            4,
+        )
+    };
+    let qfile = dir.path().join("data/q.pkl");
+    let mut descs = vec![0.1f32; 256];
+    fs::write(&qfile, query(descs.clone(), [0.0, 1.0, 2.0])).unwrap();
+    assert_eq!(reloc::read_query_file(&qfile).unwrap().len(), 1);
+    descs[255] = f32::NEG_INFINITY;
+    fs::write(&qfile, query(descs, [0.0, 1.0, 2.0])).unwrap();
+    expect_err(
+        reloc::read_query_file(&qfile),
+        &["q.pkl", "`images[0].descs[0]`", "-inf at index 255"],
+    );
+    fs::write(&qfile, query(vec![0.1; 256], [0.0, f64::NAN, 2.0])).unwrap();
+    expect_err(
+        reloc::read_query_file(&qfile),
+        &[
+            "q.pkl",
+            "`images[0].relative_distance[0]`",
+            "NaN at index 1",
+        ],
+    );
+}
+
+#[test]
+fn degenerate_objects_have_finite_features_or_are_left_out() {
+    use airloc_data::features::{FeatureError, geometric_features};
+    // Every keypoint on one pixel: no spread, one non-zero singular value; all finite.
+    let f = geometric_features(&[[40.0, 70.0]; 6]).unwrap();
+    assert!(f.iter().all(|v| v.is_finite()), "{f:?}");
+    assert_eq!((f[2], f[3], f[6], f[7], f[11]), (0.0, 0.0, 0.0, 0.0, 0.0));
+    assert!((f[10] - (6.0f32).sqrt() * (40.0f32.hypot(70.0))).abs() < 1e-3);
+    // At the origin everything is zero, still finite.
+    assert_eq!(geometric_features(&[[0.0, 0.0]; 4]).unwrap(), [0.0; 12]);
+    // One keypoint has no spread to measure.
+    assert_eq!(
+        geometric_features(&[[1.0, 1.0]]),
+        Err(FeatureError::TooFewKeypoints(1))
+    );
+    assert_eq!(
+        geometric_features(&[[1.0, f64::NAN], [2.0, 2.0]]),
+        Err(FeatureError::NonFinite)
+    );
+
+    // A place: objects of 3 keypoints or fewer are left out; two objects of one image with one
+    // instance id are one object with two views (features averaged).
+    let object = |id: &str, n: usize, at: f32| reloc::RawObject {
+        id: id.into(),
+        points: (0..n).map(|k| [at + k as f32, at]).collect(),
+        descs: vec![0.1; n * 256],
+    };
+    let image = reloc::ImageObjects {
+        name: "x".into(),
+        objects: vec![
+            object("1", 1, 5.0),
+            object("2", 3, 5.0),
+            object("3", 8, 10.0),
+            object("3", 8, 30.0),
+        ],
+    };
+    let place = assemble::assemble_place("room", &[&image], vec![0]);
+    assert_eq!(place.objects.len(), 1);
+    assert_eq!(place.objects[0].views.len(), 2);
+    assert!(place.objects[0].features.iter().all(|v| v.is_finite()));
+
+    // An image with no objects, and a room whose images have 4 objects or fewer: the room is
+    // left out of the database and counted, not an error.
+    let (dir, _) = scene_copy();
+    let mut scene = SceneData::read_release(dir.path(), "oCRb3CgUXcf").unwrap();
+    for (_, img) in &mut scene.rooms[0].images {
+        img.objects.clear();
+    }
+    for (_, img) in scene.rooms[1].images.iter_mut() {
+        img.objects.truncate(4);
+    }
+    let split = assemble::database_of(&scene, 2).unwrap();
+    let left_out: Vec<&(String, usize)> = split.skipped.iter().take(2).collect();
+    assert_eq!(left_out.len(), 2, "{:?}", split.skipped);
+    assert!(left_out[0].1 == 0 && left_out[1].1 <= 4, "{left_out:?}");
+}
+
+#[test]
+fn a_cache_whose_header_or_numbers_are_damaged_is_refused() {
+    let (dir, _) = scene_copy();
+    let scene = SceneData::read_release(dir.path(), "oCRb3CgUXcf").unwrap();
+    let path = dir.path().join("cache/oCRb3CgUXcf.safetensors");
+    scene.save_cache(&path).unwrap();
+    let good = fs::read(&path).unwrap();
+    // A header length larger than the file.
+    let mut bytes = good.clone();
+    bytes[..8].copy_from_slice(&(good.len() as u64 * 4).to_le_bytes());
+    fs::write(&path, &bytes).unwrap();
+    expect_err(SceneData::load_cache(&path), &["oCRb3CgUXcf.safetensors"]);
+    // The last descriptor's last float turned into a NaN: named, with its index.
+    let mut bytes = good.clone();
+    let n = bytes.len();
+    bytes[n - 4..].copy_from_slice(&f32::NAN.to_le_bytes());
+    fs::write(&path, &bytes).unwrap();
+    let last_is_desc = SceneData::load_cache(&path);
+    let msg = last_is_desc.expect_err("a NaN").to_string();
+    assert!(
+        msg.contains("oCRb3CgUXcf.safetensors") && msg.contains("not finite"),
+        "{msg}"
+    );
+    // Flipped bits anywhere (a deterministic sweep): an error or a scene, never a panic, and a
+    // scene that loads has only finite numbers.
+    let mut state = 0x2545_f491_4f6c_dd1du64;
+    for _ in 0..300 {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        let mut bytes = good.clone();
+        let at = (state as usize) % bytes.len();
+        bytes[at] ^= 1 << (state >> 61);
+        fs::write(&path, &bytes).unwrap();
+        if let Ok(s) = SceneData::load_cache(&path) {
+            let finite = s
+                .rooms
+                .iter()
+                .flat_map(|r| r.images.iter().map(|(_, i)| i))
+                .chain(s.queries.iter().map(|q| &q.image))
+                .flat_map(|i| i.objects.iter())
+                .all(|o| {
+                    o.descs
+                        .iter()
+                        .chain(o.points.iter().flatten())
+                        .all(|v| v.is_finite())
+                });
+            assert!(finite, "byte {at}: a non-finite value got through");
+        }
+    }
+}
+
+#[test]
+fn a_partial_import_hides_no_scene() {
+    let dir = tempfile::tempdir().unwrap();
+    copy_dir(&fixture(), dir.path());
+    let all = airloc_data::Dataset::open(dir.path())
+        .unwrap()
+        .scenes()
+        .to_vec();
+    assert!(all.len() >= 2, "{all:?}");
+    // Import only the first scene into the cache.
+    let first = SceneData::read_release(dir.path(), &all[0]).unwrap();
+    first
+        .save_cache(&airloc_data::scene::cache_path(
+            &dir.path().join("cache"),
+            &all[0],
+        ))
+        .unwrap();
+    let ds = airloc_data::Dataset::open(dir.path()).unwrap();
+    assert_eq!(ds.scenes(), all.as_slice());
+    // The other scene loads from the release's layout, and matches a fresh read.
+    let other = ds.load(&all[1]).unwrap();
+    assert_eq!(other, SceneData::read_release(dir.path(), &all[1]).unwrap());
+    // A scene that is nowhere: named, with the list.
+    let err = ds.load("NoSuchScene").unwrap_err().to_string();
+    assert!(
+        err.contains("unknown scene `NoSuchScene`") && err.contains(&all[0]),
+        "{err}"
+    );
+}

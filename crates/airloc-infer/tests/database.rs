@@ -230,3 +230,31 @@ fn bad_requests_name_what_is_wrong() {
     .to_string();
     assert!(err.contains("objects with more than 3 keypoints"), "{err}");
 }
+
+/// Bit flips in a saved database: each load gives an error or a database, never a panic, and a
+/// database that loads holds only finite numbers (a deterministic sweep).
+#[test]
+fn flipped_bits_in_a_database_never_panic() {
+    let enc = encoders();
+    let db = RoomDatabase::build(&enc, &[one_scene()], 1, wants_of(&[Method::Airloc])).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("db.safetensors");
+    db.save(&path).unwrap();
+    let good = std::fs::read(&path).unwrap();
+    let mut state = 0x853c_49e6_748f_ea9bu64;
+    for _ in 0..200 {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        let mut bytes = good.clone();
+        let at = (state as usize) % bytes.len();
+        bytes[at] ^= 1 << (state >> 61);
+        std::fs::write(&path, &bytes).unwrap();
+        if let Ok(loaded) = RoomDatabase::load(&path, &Device::flex()) {
+            for s in &loaded.scenes {
+                let v = airloc_model::nn::to_vec(s.rooms.objects.clone());
+                assert!(v.iter().all(|x| x.is_finite()), "byte {at}: NaN loaded");
+            }
+        }
+    }
+}

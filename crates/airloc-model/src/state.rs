@@ -91,6 +91,18 @@ impl StateDict {
             Format::Burnpack => Self::read_burnpack(path)?,
         };
         dict.strip_prefix("module.");
+        // Weights that are NaN or infinite would poison every score silently.
+        for (key, e) in &dict.tensors {
+            if let Some(i) = airloc_data::error::first_non_finite(&e.data) {
+                return Err(ModelError::Format {
+                    path: path.to_path_buf(),
+                    message: format!(
+                        "tensor `{key}` (shape {:?}): value {} at index {i} is not finite",
+                        e.shape, e.data[i]
+                    ),
+                });
+            }
+        }
         Ok(dict)
     }
 

@@ -258,3 +258,88 @@ fn room_matching_loss_matches_the_release() {
         "loss {loss} vs the release's {expected}"
     );
 }
+
+/// Weights that are NaN or infinite, and tensors of the right keys but absurd shapes: a clear
+/// error naming the file and the tensor, never a panic or a model that answers NaN.
+#[test]
+fn non_finite_weights_and_absurd_shapes_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = Device::flex();
+    let good = StateDict::load(fixture("netvlad.pth")).unwrap();
+    for (ext, value) in [("safetensors", f32::NAN), ("bpk", f32::INFINITY)] {
+        let mut s = good.clone();
+        s.tensors.get_mut("netvlad.centroids").unwrap().data[5] = value;
+        let path = dir.path().join(format!("bad.{ext}"));
+        match ext {
+            "bpk" => s.save_burnpack(&path).unwrap(),
+            _ => s.save_safetensors(&path).unwrap(),
+        }
+        let err = NetVlad::load(&path, &d).unwrap_err().to_string();
+        assert!(
+            err.contains(&format!("bad.{ext}"))
+                && err.contains("`netvlad.centroids`")
+                && err.contains("index 5")
+                && err.contains("not finite"),
+            "{err}"
+        );
+    }
+    // The right keys with absurd shapes: no clusters, no width, and a row too many.
+    let centroids = good.tensors["netvlad.centroids"].clone();
+    for shape in [vec![0, 256], vec![32, 0], vec![33, 256], vec![32, 256, 1]] {
+        let mut s = good.clone();
+        let n: usize = shape.iter().product();
+        s.tensors.insert(
+            "netvlad.centroids".into(),
+            airloc_model::state::Entry {
+                shape: shape.clone(),
+                data: centroids.data.iter().copied().cycle().take(n).collect(),
+            },
+        );
+        let path = dir.path().join("shape.safetensors");
+        s.save_safetensors(&path).unwrap();
+        let err = NetVlad::load(&path, &d).expect_err(&format!("{shape:?} must be refused"));
+        assert!(
+            err.to_string().contains("shape.safetensors"),
+            "{shape:?}: {err}"
+        );
+    }
+    let mut s = StateDict::load(fixture("geometry_small.pth")).unwrap();
+    s.tensors.get_mut("gnn.attn.tran.weight").unwrap().shape = vec![1, 40 * 24 * 3];
+    let path = dir.path().join("geometry.safetensors");
+    s.save_safetensors(&path).unwrap();
+    let err = Geometry::load(&path, &d).unwrap_err().to_string();
+    assert!(err.contains("geometry.safetensors"), "{err}");
+}
+
+/// Bit flips in our checkpoint formats: each load gives an error or a model, never a panic, and
+/// a model that loads has finite weights (a deterministic sweep over both formats).
+#[test]
+fn flipped_bits_in_a_checkpoint_never_panic() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = Device::flex();
+    let model = Geometry::load(fixture("geometry_small.pth"), &d).unwrap();
+    let mut state = 0x9e37_79b9_7f4a_7c15u64;
+    for ext in ["safetensors", "bpk"] {
+        let path = dir.path().join(format!("g.{ext}"));
+        model.save(&path).unwrap();
+        let good = fs::read(&path).unwrap();
+        for _ in 0..150 {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            let mut bytes = good.clone();
+            let at = (state as usize) % bytes.len();
+            bytes[at] ^= 1 << (state >> 61);
+            fs::write(&path, &bytes).unwrap();
+            if let Ok(g) = Geometry::load(&path, &d) {
+                let w = g.to_state();
+                assert!(
+                    w.tensors
+                        .values()
+                        .all(|e| e.data.iter().all(|v| v.is_finite())),
+                    "{ext}, byte {at}: non-finite weights loaded"
+                );
+            }
+        }
+    }
+}

@@ -26,3 +26,17 @@ pub fn scenes_of(root: &Path) -> Vec<String> {
     let scenes = airloc_data::reloc::scenes(root).unwrap_or_else(|e| panic!("{e}"));
     scenes.into_iter().map(|(_, s)| s).collect()
 }
+
+/// A recursive copy of a fixture folder (to break one file of it).
+pub fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        let target = to.join(e.file_name());
+        if e.file_type().unwrap().is_dir() {
+            copy_dir(&e.path(), &target);
+        } else {
+            std::fs::copy(e.path(), target).unwrap();
+        }
+    }
+}
