@@ -1,6 +1,6 @@
 //! PNG plots: precision-recall curves as the paper's Fig. 6 (one panel per K, one curve per
-//! method) and line charts for training curves. Drawn with plotters; text uses a TrueType font
-//! found on the system (`AIRLOC_FONT` names one explicitly).
+//! method) and line charts for training curves. Drawn with plotters; text uses the DejaVu Sans
+//! shipped with the binary (`AIRLOC_FONT` names another `.ttf`).
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
@@ -11,42 +11,25 @@ use plotters::style::FontStyle;
 use crate::eval::Report;
 use crate::{InferError, Result};
 
-const FONT_CANDIDATES: &[&str] = &[
-    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
-    "/usr/share/fonts/TTF/DejaVuSans.ttf",
-    "/usr/share/fonts/dejavu/DejaVuSans.ttf",
-    "/usr/share/fonts/truetype/liberation/LiberationSans-Regular.ttf",
-    "/usr/share/fonts/liberation/LiberationSans-Regular.ttf",
-    "/System/Library/Fonts/Supplemental/Arial.ttf",
-    "C:\\Windows\\Fonts\\arial.ttf",
-];
+/// DejaVu Sans, shipped with the binary so that plots render on a machine without fonts
+/// (licence: `fonts/LICENSE-DejaVu`, the Bitstream Vera licence; DejaVu's changes are public
+/// domain).
+const EMBEDDED_FONT: &[u8] = include_bytes!("../fonts/DejaVuSans.ttf");
 
-/// Register a system font as plotters' `sans-serif` once per process.
+/// Register plotters' `sans-serif` once per process: the `.ttf` that `AIRLOC_FONT` names, else
+/// the embedded DejaVu Sans.
 fn font() -> Result<()> {
     static FONT: OnceLock<std::result::Result<(), String>> = OnceLock::new();
     FONT.get_or_init(|| {
-        let mut tried: Vec<PathBuf> = Vec::new();
-        let explicit = std::env::var_os("AIRLOC_FONT").map(PathBuf::from);
-        for p in explicit
-            .into_iter()
-            .chain(FONT_CANDIDATES.iter().map(PathBuf::from))
-        {
-            if let Ok(bytes) = std::fs::read(&p) {
-                let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
-                if plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).is_ok() {
-                    return Ok(());
-                }
-            }
-            tried.push(p);
+        if let Some(p) = std::env::var_os("AIRLOC_FONT").map(PathBuf::from) {
+            let bytes =
+                std::fs::read(&p).map_err(|e| format!("AIRLOC_FONT: {}: {e}", p.display()))?;
+            let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+            return plotters::style::register_font("sans-serif", FontStyle::Normal, bytes)
+                .map_err(|_| format!("AIRLOC_FONT: {}: not a TrueType font", p.display()));
         }
-        Err(format!(
-            "no TrueType font to label the plot (tried {}); set AIRLOC_FONT to a .ttf file",
-            tried
-                .iter()
-                .map(|p| p.display().to_string())
-                .collect::<Vec<_>>()
-                .join(", ")
-        ))
+        plotters::style::register_font("sans-serif", FontStyle::Normal, EMBEDDED_FONT)
+            .map_err(|_| "the embedded font does not load".to_string())
     })
     .clone()
     .map_err(InferError::Input)
