@@ -6,9 +6,28 @@ use std::time::Instant;
 use airloc_data::scene::{SceneData, cache_path};
 use airloc_data::synth::{self, WorldConfig};
 use airloc_data::{Dataset, reloc};
-use anyhow::{Context, Result, bail};
-use clap::Subcommand;
+use anyhow::{Context, Result};
+use clap::{Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
+
+/// The synthetic world's two built-in sizes (`dataset generate`, `quickstart`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum WorldSize {
+    Default,
+    Tiny,
+}
+
+impl WorldSize {
+    pub fn config(self, seed: u64) -> WorldConfig {
+        match self {
+            WorldSize::Default => WorldConfig {
+                seed,
+                ..WorldConfig::default()
+            },
+            WorldSize::Tiny => WorldConfig::tiny(seed),
+        }
+    }
+}
 
 #[derive(Subcommand)]
 pub enum DatasetCommand {
@@ -19,9 +38,9 @@ pub enum DatasetCommand {
         out: PathBuf,
         #[arg(long, default_value_t = 7)]
         seed: u64,
-        /// `default` (4 train + 2 test buildings of 8 rooms) or `tiny` (1 + 1 of 3 rooms).
-        #[arg(long, default_value = "default")]
-        size: String,
+        /// `default`: 4 train + 2 test buildings of 8 rooms; `tiny`: 1 + 1 of 3 rooms.
+        #[arg(long, value_enum, default_value_t = WorldSize::Default)]
+        size: WorldSize,
         /// A JSON world configuration (overrides --size; --seed still applies).
         #[arg(long)]
         config: Option<PathBuf>,
@@ -69,14 +88,12 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
             size,
             config,
         } => {
-            let mut cfg = match (&config, size.as_str()) {
-                (Some(p), _) => serde_json::from_slice(
+            let mut cfg = match &config {
+                Some(p) => serde_json::from_slice(
                     &std::fs::read(p).with_context(|| format!("reading {}", p.display()))?,
                 )
                 .with_context(|| format!("{}: not a world configuration", p.display()))?,
-                (None, "default") => WorldConfig::default(),
-                (None, "tiny") => WorldConfig::tiny(seed),
-                (None, other) => bail!("--size: unknown size `{other}`: expected default or tiny"),
+                None => size.config(seed),
             };
             cfg.seed = seed;
             let rooms = (cfg.train_buildings + cfg.test_buildings) * cfg.rooms_per_building;

@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use airloc_data::Dataset;
 use airloc_data::scene::SceneData;
-use airloc_data::synth::{self, WorldConfig};
+use airloc_data::synth;
 use airloc_infer::eval::EvalOptions;
 use airloc_infer::{Encoders, Ensemble, evaluate};
 use airloc_model::{Device, Gcn, Geometry, NetVlad};
@@ -16,8 +16,10 @@ use airloc_train::data::PairSet;
 use airloc_train::geometry::train_geometry;
 use airloc_train::kmeans::{KMeans, init_netvlad};
 use airloc_train::objects::{EncodesObjects, reidentify, train_objects};
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result};
 use clap::Args;
+
+use crate::dataset::WorldSize;
 use indicatif::{ProgressBar, ProgressStyle};
 
 /// The training settings of the quickstart (see the files for why they differ from the release's).
@@ -52,10 +54,10 @@ fn object_encoder(
 
 #[derive(Args)]
 pub struct QuickstartArgs {
-    /// `default` (the embedded world: 4 + 2 buildings of 8 rooms) or `tiny` (1 + 1 buildings of
-    /// 3 rooms, 3 geometry epochs and 1 object-encoder epoch: a smoke test).
-    #[arg(long, default_value = "default")]
-    pub size: String,
+    /// `default`: the embedded world, 4 + 2 buildings of 8 rooms; `tiny`: 1 + 1 buildings of 3
+    /// rooms, 3 geometry epochs and 1 object-encoder epoch (a smoke test).
+    #[arg(long, value_enum, default_value_t = WorldSize::Default)]
+    pub size: WorldSize,
     #[arg(long, default_value = "datasets/synthetic")]
     pub data: PathBuf,
     #[arg(long, default_value = "checkpoints")]
@@ -73,14 +75,11 @@ fn step(n: usize, what: &str) {
 
 pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
     let start = Instant::now();
-    let (world_config, epochs, ks) = match a.size.as_str() {
-        "default" => (
-            WorldConfig::default(),
-            a.epochs.unwrap_or(25),
-            vec![1, 2, 3, 5, 10],
-        ),
-        "tiny" => (WorldConfig::tiny(7), a.epochs.unwrap_or(3), vec![1, 2, 3]),
-        other => bail!("--size: unknown size `{other}`: expected default or tiny"),
+    let tiny = a.size == WorldSize::Tiny;
+    let world_config = a.size.config(7);
+    let (epochs, ks) = match a.size {
+        WorldSize::Default => (a.epochs.unwrap_or(25), vec![1, 2, 3, 5, 10]),
+        WorldSize::Tiny => (a.epochs.unwrap_or(3), vec![1, 2, 3]),
     };
 
     // 1. The world, unless the same one is there already.
@@ -113,7 +112,7 @@ pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
 
     // 2. NetVLAD by k-means over the training buildings' database descriptors.
     step(2, "NetVLAD from k-means centroids");
-    let suffix = if a.size == "tiny" { "-tiny" } else { "" };
+    let suffix = if tiny { "-tiny" } else { "" };
     let netvlad_path = a.checkpoints.join(format!("netvlad-kmeans{suffix}.bpk"));
     let netvlad = if netvlad_path.is_file() {
         println!("reusing {}", netvlad_path.display());
@@ -143,7 +142,7 @@ pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
     ocfg.data = a.data.clone();
     ocfg.scenes = world.train_scenes.clone();
     ocfg.val_scenes = world.test_scenes.clone();
-    if a.size == "tiny" {
+    if tiny {
         ocfg.epochs = 1;
     }
     ocfg.out = a.checkpoints.join(format!("objects_gcn{suffix}"));

@@ -87,9 +87,8 @@ pub struct LocateArgs {
     pub superpoint_settings: crate::extract::SuperPointArgs,
     #[command(flatten)]
     pub weights: Weights,
-    /// airloc, appearance, netvlad, netvlad-mean, gcn or gcn-mean.
-    #[arg(long, default_value = "airloc")]
-    pub method: String,
+    #[arg(long, value_enum, default_value_t = Method::Airloc)]
+    pub method: Method,
     /// Only rooms of this scene (default: every room of the database, all its buildings).
     #[arg(long)]
     pub scene: Option<String>,
@@ -117,13 +116,13 @@ pub struct EvalArgs {
     #[arg(long, value_delimiter = ',', default_value = "1")]
     pub k: Vec<usize>,
     /// Comma-separated methods (default: those the given weights allow).
-    #[arg(long, value_delimiter = ',')]
-    pub methods: Vec<String>,
+    #[arg(long, value_enum, value_delimiter = ',')]
+    pub methods: Vec<Method>,
     #[command(flatten)]
     pub weights: Weights,
     /// Which rooms each query is scored against: `all` (the release's protocol: the rooms of
     /// every evaluated scene in one list) or `building` (only its own building's rooms).
-    #[arg(long, default_value = "all", value_parser = parse_scope)]
+    #[arg(long, value_enum, default_value_t = Scope::All)]
     pub scope: Scope,
     /// Images per query: 1, or 2 for pairs.
     #[arg(long, default_value_t = 1)]
@@ -140,10 +139,6 @@ pub struct EvalArgs {
     /// Write the PR curves as PNG here.
     #[arg(long)]
     pub plot: Option<PathBuf>,
-}
-
-fn parse_scope(s: &str) -> std::result::Result<Scope, String> {
-    Scope::parse(s).map_err(|e| e.to_string())
 }
 
 /// The named scenes of a dataset (all of them when none is named), loaded.
@@ -215,7 +210,7 @@ pub fn run_locate(a: LocateArgs, device: &Device) -> Result<()> {
             a.seg.len()
         );
     }
-    let method = Method::parse(&a.method)?;
+    let method = a.method;
     let enc = a.weights.load(device)?;
     let db = RoomDatabase::load(&a.db, &enc.device)?;
     db.check_encoders(&enc, &a.db)?;
@@ -279,14 +274,13 @@ pub fn run_locate(a: LocateArgs, device: &Device) -> Result<()> {
     Ok(())
 }
 
-fn methods_of(names: &[String], enc: &Encoders) -> Result<Vec<Method>> {
-    if names.is_empty() {
-        return Ok(enc.methods());
+/// The methods asked for, or those the weights allow.
+fn methods_of(asked: &[Method], enc: &Encoders) -> Vec<Method> {
+    if asked.is_empty() {
+        enc.methods()
+    } else {
+        asked.to_vec()
     }
-    Ok(names
-        .iter()
-        .map(|n| Method::parse(n))
-        .collect::<std::result::Result<Vec<_>, _>>()?)
 }
 
 pub fn run_eval(a: EvalArgs, device: &Device) -> Result<()> {
@@ -294,7 +288,7 @@ pub fn run_eval(a: EvalArgs, device: &Device) -> Result<()> {
     let opts = EvalOptions {
         scope: a.scope,
         ks: a.k.clone(),
-        methods: methods_of(&a.methods, &enc)?,
+        methods: methods_of(&a.methods, &enc),
         query_images: a.query_images,
         t_diffs: a.t_diff.clone(),
         ws: a.w.clone(),

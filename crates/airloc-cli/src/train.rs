@@ -1,5 +1,6 @@
 //! `airloc train` (the geometry module) and `airloc netvlad init` (k-means centroids).
 
+use std::io::IsTerminal;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -106,9 +107,8 @@ macro_rules! configure {
 
 #[derive(Args)]
 pub struct ObjectArgs {
-    /// gcn or netvlad.
-    #[arg(long)]
-    pub encoder: Option<String>,
+    #[arg(long, value_enum)]
+    pub encoder: Option<ObjectEncoder>,
     #[command(flatten)]
     pub run: RunArgs,
 }
@@ -190,14 +190,24 @@ impl<M: Measures> Progress<M> for Bars {
         let summary = m.measured.summary();
         self.epochs
             .set_message(format!("train {:.4} | {summary}", m.train_loss));
-        self.epochs.println(format!(
+        let line = format!(
             "epoch {:>3}: train loss {:.4}, {summary}, {:.1} {}/s, {:.1} s",
             m.epoch,
             m.train_loss,
             m.items_per_second,
             M::ITEMS,
             m.seconds
-        ));
+        );
+        // indicatif prints nothing when its output (stderr) is not a terminal, and prints to
+        // stderr: a log of stdout gets every epoch's line either way.
+        if self.epochs.is_hidden() || !std::io::stdout().is_terminal() {
+            println!("{line}");
+        } else {
+            self.epochs.println(line);
+        }
+    }
+    fn warn(&self, message: &str) {
+        self.epochs.suspend(|| eprintln!("warning: {message}"));
     }
 }
 
@@ -210,8 +220,8 @@ pub fn run(cmd: TrainCommand, device: &Device) -> Result<()> {
 
 pub fn run_objects(a: ObjectArgs, device: &Device) -> Result<()> {
     let mut cfg = configure!(ObjectTrainConfig, &a.run);
-    if let Some(e) = &a.encoder {
-        cfg.encoder = ObjectEncoder::parse(e)?;
+    if let Some(e) = a.encoder {
+        cfg.encoder = e;
     }
     cfg.check()?;
     let dataset = Dataset::open(&cfg.data)?;

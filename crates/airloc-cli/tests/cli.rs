@@ -232,8 +232,11 @@ fn unknown_scenes_and_bad_weights_fail_with_a_message() {
         "--netvlad",
         &parity("netvlad.pth"),
     ]);
+    // A value clap knows the choices of: exit status 2 and the list of methods.
     assert!(
-        !o.status.success() && text(&o).contains("unknown method `nearest`"),
+        o.status.code() == Some(2)
+            && text(&o).contains("invalid value 'nearest'")
+            && text(&o).contains("netvlad-mean"),
         "{}",
         text(&o)
     );
@@ -328,4 +331,65 @@ fn the_quickstart_runs_end_to_end_and_reuses_its_work() {
     let o = airloc(&args);
     assert!(o.status.success(), "{}", text(&o));
     assert_eq!(text(&o).matches("reusing").count(), 5, "{}", text(&o));
+}
+
+/// A NaN in one database image's descriptors (the case a new user met: `eval` used to exit 0 and
+/// score with NaN): `eval` exits non-zero naming the file, the field and the index, and the
+/// JSON it was asked for is not written.
+#[test]
+fn a_nan_descriptor_stops_eval_naming_the_file() {
+    use airloc_data::pickle_write::{Py, TensorOut, dumps};
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    common::copy_dir(&reloc(), &data);
+    let scene = scenes().pop().expect("a scene");
+    let dataset = airloc_data::reloc::dataset_of(&data, &scene).unwrap();
+    let room = airloc_data::reloc::subdirs(
+        &data
+            .join("database_raw")
+            .join(&dataset)
+            .join(&scene)
+            .join("rooms"),
+    )
+    .unwrap()
+    .remove(0);
+    let file = airloc_data::reloc::room_dir(&data, &dataset, &scene, &room).join("points/0.pkl");
+    let mut descs = vec![0.1f32; 2 * 256];
+    descs[257] = f32::NAN;
+    std::fs::write(
+        &file,
+        dumps(
+            &Py::Dict(vec![
+                (
+                    Py::Str("points".into()),
+                    TensorOut::i64(&[1, 2, 3, 4], &[2, 2]),
+                ),
+                (
+                    Py::Str("point_descs".into()),
+                    TensorOut::f32(&descs, &[2, 256]),
+                ),
+            ]),
+            4,
+        ),
+    )
+    .unwrap();
+    let json = dir.path().join("report.json");
+    let o = airloc(&[
+        "eval",
+        "--data",
+        &data.display().to_string(),
+        "--scenes",
+        &scene,
+        "--netvlad",
+        &parity("netvlad.pth"),
+        "--json",
+        &json.display().to_string(),
+    ]);
+    let t = text(&o);
+    assert!(!o.status.success(), "{t}");
+    assert!(
+        t.contains("points/0.pkl") && t.contains("`point_descs`") && t.contains("index 257"),
+        "{t}"
+    );
+    assert!(!json.exists(), "nothing is written for a failed evaluation");
 }

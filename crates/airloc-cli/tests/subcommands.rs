@@ -218,6 +218,9 @@ fn train_and_train_objects_write_checkpoints_that_load() {
         s(&geo),
     ]);
     assert!(out.contains("trained 2 epochs"), "{out}");
+    // The output is a pipe, not a terminal: one line per epoch still, as under `> log 2>&1`.
+    let epochs = |out: &str| out.lines().filter(|l| l.starts_with("epoch ")).count();
+    assert_eq!(epochs(&out), 2, "{out}");
     let log = geo.join("log.csv");
     for name in ["train_loss", "val_loss"] {
         let v = column(&log, name);
@@ -270,6 +273,7 @@ fn train_and_train_objects_write_checkpoints_that_load() {
         s(&gcn),
     ]);
     assert!(out.contains("trained the gcn encoder 1 epochs"), "{out}");
+    assert_eq!(epochs(&out), 1, "{out}");
     let acc = column(&gcn.join("log.csv"), "val_reid_accuracy");
     assert!(acc.len() == 1 && (0.0..=1.0).contains(&acc[0]), "{acc:?}");
     assert!(all_finite(&gcn.join("best.bpk")) > 10);

@@ -16,6 +16,7 @@ use crate::{InferError, Result};
 
 /// Which rooms a query is scored against.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 #[serde(rename_all = "lowercase")]
 pub enum Scope {
     /// The release's protocol (`eval_airloc.py`): the rooms of all evaluated scenes form one

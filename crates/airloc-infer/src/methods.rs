@@ -16,6 +16,7 @@ use crate::{InferError, Result};
 
 /// A relocalization method.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 pub enum Method {
     /// Appearance with geometry where the appearance gap is small (the paper's AirLoc).
     Airloc,

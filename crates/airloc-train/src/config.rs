@@ -146,6 +146,7 @@ impl GeometryTrainConfig {
 
 /// Which object encoder to train.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 #[serde(rename_all = "lowercase")]
 pub enum ObjectEncoder {
     Gcn,

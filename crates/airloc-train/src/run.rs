@@ -141,6 +141,10 @@ pub trait Progress<M> {
     fn start(&self, _first_epoch: usize, _epochs: usize, _batches: usize) {}
     fn batch(&self, _epoch: usize, _batch: usize, _loss: f32) {}
     fn epoch(&self, _metrics: &Epoch<M>) {}
+    /// Something worth saying that does not stop the run (a plot that cannot be drawn).
+    fn warn(&self, message: &str) {
+        eprintln!("warning: {message}");
+    }
 }
 
 /// No progress output.
@@ -336,7 +340,7 @@ pub fn run<T: Task>(
         write_log(&settings.out, &state.history)?;
         // A plot that cannot be drawn (no font) does not stop training.
         if let Err(e) = plot(&settings.out, &state.history) {
-            eprintln!("warning: {e}");
+            progress.warn(&e.to_string());
         }
         progress.epoch(&metrics);
     }
