@@ -19,6 +19,8 @@ pub struct BenchArgs {
     /// Leave out the SuperPoint frame (about 5 s a run on 2 cores).
     #[arg(long)]
     pub no_superpoint: bool,
+    #[command(flatten)]
+    pub json: crate::json::JsonArg,
 }
 
 /// Median wall time of `f` over at least 3 runs and about `budget` (after one warm-up run).
@@ -74,15 +76,23 @@ pub fn run(a: BenchArgs, backend: &str, device: &Device) -> Result<()> {
         );
     }
 
-    println!("| measurement ({backend}) | median | runs |");
-    println!("|---|---|---|");
-    for (name, ms, n) in rows {
-        let t = if ms >= 1000.0 {
+    let json = &a.json;
+    crate::json::say!(json, "| measurement ({backend}) | median | runs |");
+    crate::json::say!(json, "|---|---|---|");
+    for (name, ms, n) in &rows {
+        let t = if *ms >= 1000.0 {
             format!("{:.2} s", ms / 1e3)
         } else {
             format!("{ms:.2} ms")
         };
-        println!("| {name} | {t} | {n} |");
+        crate::json::say!(json, "| {name} | {t} | {n} |");
     }
+    json.write(&serde_json::json!({
+        "device": backend,
+        "rows": rows
+            .iter()
+            .map(|(name, ms, n)| serde_json::json!({"measurement": name, "median_ms": ms, "runs": n}))
+            .collect::<Vec<_>>(),
+    }))?;
     Ok(())
 }

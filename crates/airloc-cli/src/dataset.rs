@@ -8,6 +8,8 @@ use airloc_data::synth::{self, WorldConfig};
 use airloc_data::{Dataset, reloc};
 use anyhow::{Context, Result};
 use clap::{Subcommand, ValueEnum};
+
+use crate::json::{JsonArg, say};
 use indicatif::{ProgressBar, ProgressStyle};
 
 /// The synthetic world's two built-in sizes (`dataset generate`, `quickstart`).
@@ -64,6 +66,8 @@ pub enum DatasetCommand {
         data: PathBuf,
         #[arg(long, value_delimiter = ',')]
         scenes: Vec<String>,
+        #[command(flatten)]
+        json: JsonArg,
     },
 }
 
@@ -126,13 +130,20 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
             pb.finish();
             println!("imported {} scenes into {}", scenes.len(), out.display());
         }
-        DatasetCommand::Stats { data, scenes } => {
+        DatasetCommand::Stats { data, scenes, json } => {
             let dataset = Dataset::open(&data)?;
             let scenes = dataset.scenes_or_all(&scenes);
-            println!(
+            say!(
+                json,
                 "{:<16} {:>6} {:>8} {:>8} {:>14} {:>18}",
-                "scene", "rooms", "db imgs", "queries", "objects/image", "keypoints/object"
+                "scene",
+                "rooms",
+                "db imgs",
+                "queries",
+                "objects/image",
+                "keypoints/object"
             );
+            let mut rows = Vec::new();
             for scene in scenes {
                 let start = Instant::now();
                 let s = dataset.load(&scene)?;
@@ -148,17 +159,28 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
                     .flat_map(|i| i.objects.iter())
                     .map(|o| o.points.len())
                     .sum();
-                println!(
+                let row = serde_json::json!({
+                    "scene": scene,
+                    "rooms": s.rooms.len(),
+                    "database_images": s.rooms.iter().map(|r| r.images.len()).sum::<usize>(),
+                    "queries": s.queries.len(),
+                    "objects_per_image": objects as f64 / images.len().max(1) as f64,
+                    "keypoints_per_object": keypoints as f64 / objects.max(1) as f64,
+                });
+                say!(
+                    json,
                     "{:<16} {:>6} {:>8} {:>8} {:>14.2} {:>18.2}   (loaded in {:.0} ms)",
                     scene,
-                    s.rooms.len(),
-                    s.rooms.iter().map(|r| r.images.len()).sum::<usize>(),
-                    s.queries.len(),
+                    row["rooms"],
+                    row["database_images"],
+                    row["queries"],
                     objects as f64 / images.len().max(1) as f64,
                     keypoints as f64 / objects.max(1) as f64,
                     start.elapsed().as_secs_f64() * 1e3
                 );
+                rows.push(row);
             }
+            json.write(&rows)?;
         }
     }
     Ok(())

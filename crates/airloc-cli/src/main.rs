@@ -4,6 +4,7 @@ mod bench;
 mod dataset;
 mod device;
 mod extract;
+mod json;
 mod quickstart;
 mod reloc;
 mod train;
@@ -38,6 +39,8 @@ enum Command {
         /// tests/fixtures/parity).
         #[arg(long)]
         fixtures: Option<PathBuf>,
+        #[command(flatten)]
+        json: json::JsonArg,
     },
     /// Inspect and convert checkpoints.
     #[command(subcommand)]
@@ -75,7 +78,11 @@ enum Command {
 #[derive(Subcommand)]
 enum CheckpointCommand {
     /// List the tensors and metadata of a .pth, .safetensors or .bpk file.
-    Info { file: PathBuf },
+    Info {
+        file: PathBuf,
+        #[command(flatten)]
+        json: json::JsonArg,
+    },
     /// Convert a checkpoint (the release's .pth or ours) to .bpk or .safetensors with the
     /// release's key names.
     Convert {
@@ -110,7 +117,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Quickstart(args) => quickstart::run(args, device)?,
         Command::Bench(args) => bench::run(args, backend.name(), device)?,
         Command::CliReference => print!("{}", cli_reference()),
-        Command::Parity { fixtures } => {
+        Command::Parity { fixtures, json } => {
             let dir = fixtures.unwrap_or_else(airloc_data::fixtures::parity);
             let gpu = backend == device::Backend::Wgpu;
             let mut checks = parity::all(&dir, device, gpu)
@@ -130,34 +137,53 @@ fn run(cli: Cli) -> Result<()> {
                 )
                 .with_context(|| format!("SuperPoint parity against {}", dir.display()))?,
             );
-            println!(
+            json::say!(
+                json,
                 "{:<44} {:>12} {:>10}  result",
-                "check", "max error", "tolerance"
+                "check",
+                "max error",
+                "tolerance"
             );
             for c in &checks {
                 let verdict = if c.passed() { "ok" } else { "FAILED" };
-                println!(
+                json::say!(
+                    json,
                     "{:<44} {:>12.3e} {:>10.0e}  {verdict}",
-                    c.name, c.max_error, c.tolerance
+                    c.name,
+                    c.max_error,
+                    c.tolerance
                 );
             }
+            json.write(
+                &checks
+                    .iter()
+                    .map(|c| {
+                        serde_json::json!({
+                            "check": c.name, "max_error": c.max_error,
+                            "tolerance": c.tolerance, "passed": c.passed()
+                        })
+                    })
+                    .collect::<Vec<_>>(),
+            )?;
             if checks.iter().any(|c| !c.passed()) {
                 bail!("parity failed");
             }
         }
-        Command::Checkpoint(CheckpointCommand::Info { file }) => {
+        Command::Checkpoint(CheckpointCommand::Info { file, json }) => {
             let s = StateDict::load(&file)?;
             for (k, v) in &s.metadata {
-                println!("# {k} = {v}");
+                json::say!(json, "# {k} = {v}");
             }
             for (k, e) in &s.tensors {
-                println!("{k}\t{:?}", e.shape);
+                json::say!(json, "{k}\t{:?}", e.shape);
             }
-            println!(
-                "{} tensors, {} values",
-                s.tensors.len(),
-                s.tensors.values().map(|e| e.data.len()).sum::<usize>()
-            );
+            let values: usize = s.tensors.values().map(|e| e.data.len()).sum();
+            json::say!(json, "{} tensors, {values} values", s.tensors.len());
+            let shapes: std::collections::BTreeMap<&String, &Vec<usize>> =
+                s.tensors.iter().map(|(k, e)| (k, &e.shape)).collect();
+            json.write(&serde_json::json!({
+                "metadata": s.metadata, "tensors": shapes, "values": values
+            }))?;
         }
         Command::Checkpoint(CheckpointCommand::Convert {
             kind,

@@ -11,6 +11,8 @@ use airloc_infer::methods::wants_of;
 use airloc_infer::{Encoders, Ensemble, Method, RoomDatabase, evaluate, locate};
 use airloc_model::Device;
 use anyhow::{Context, Result, bail};
+
+use crate::json::{JsonArg, say};
 use clap::{Args, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 
@@ -60,7 +62,11 @@ pub enum DbCommand {
         out: PathBuf,
     },
     /// Describe a database file.
-    Info { file: PathBuf },
+    Info {
+        file: PathBuf,
+        #[command(flatten)]
+        json: JsonArg,
+    },
 }
 
 #[derive(Args)]
@@ -99,9 +105,8 @@ pub struct LocateArgs {
     /// Rooms to print.
     #[arg(long, default_value_t = 5)]
     pub top: usize,
-    /// Print JSON instead of a table.
-    #[arg(long)]
-    pub json: bool,
+    #[command(flatten)]
+    pub json: JsonArg,
 }
 
 #[derive(Args)]
@@ -133,9 +138,8 @@ pub struct EvalArgs {
     /// w values, comma-separated (several: the sweep of Table VI).
     #[arg(long, value_delimiter = ',', default_values_t = [Ensemble::default().w])]
     pub w: Vec<f32>,
-    /// Write the results as JSON here.
-    #[arg(long)]
-    pub json: Option<PathBuf>,
+    #[command(flatten)]
+    pub json: JsonArg,
     /// Write the PR curves as PNG here.
     #[arg(long)]
     pub plot: Option<PathBuf>,
@@ -174,22 +178,34 @@ pub fn run_db(cmd: DbCommand, device: &Device) -> Result<()> {
                 out.display()
             );
         }
-        DbCommand::Info { file } => {
+        DbCommand::Info { file, json } => {
             let db = RoomDatabase::load(&file, device)?;
-            println!("K = {}", db.k);
-            println!(
+            say!(json, "K = {}", db.k);
+            say!(
+                json,
                 "weights: netvlad {}, geometry {}, gcn {}",
                 db.fingerprints.netvlad,
                 db.fingerprints.geometry.as_deref().unwrap_or("-"),
                 db.fingerprints.gcn.as_deref().unwrap_or("-")
             );
-            println!(
+            say!(
+                json,
                 "{:<20} {:>6} {:>8} {:>8}",
-                "scene", "rooms", "objects", "left out"
+                "scene",
+                "rooms",
+                "objects",
+                "left out"
             );
-            for (scene, (rooms, objects, skipped)) in db.summary() {
-                println!("{scene:<20} {rooms:>6} {objects:>8} {skipped:>8}");
+            let mut scenes = Vec::new();
+            for (scene, (rooms, objects, left_out)) in db.summary() {
+                say!(json, "{scene:<20} {rooms:>6} {objects:>8} {left_out:>8}");
+                scenes.push(serde_json::json!({
+                    "scene": scene, "rooms": rooms, "objects": objects, "left_out": left_out
+                }));
             }
+            json.write(&serde_json::json!({
+                "k": db.k, "fingerprints": db.fingerprints, "scenes": scenes
+            }))?;
         }
     }
     Ok(())
@@ -239,8 +255,8 @@ pub fn run_locate(a: LocateArgs, device: &Device) -> Result<()> {
     };
     let answer = locate(&db, &enc, &images, method, ens, a.scene.as_deref())?;
     let ms = start.elapsed().as_secs_f64() * 1e3;
-    if a.json {
-        println!("{}", serde_json::to_string_pretty(&answer)?);
+    a.json.write(&answer)?;
+    if a.json.on_stdout() {
         return Ok(());
     }
     if !a.image.is_empty() {
@@ -309,22 +325,63 @@ pub fn run_eval(a: EvalArgs, device: &Device) -> Result<()> {
         pb.set_position(done as u64)
     })?;
     pb.finish_and_clear();
-    print_report(&report, &opts);
-    println!(
-        "evaluated in {:.1} s on {}",
-        start.elapsed().as_secs_f64(),
-        report.device
-    );
-    if let Some(path) = &a.json {
-        let json = serde_json::to_vec_pretty(&report)?;
-        airloc_data::atomic::write_atomic(path, &json)?;
-        println!("wrote {}", path.display());
+    if !a.json.on_stdout() {
+        print_report(&report, &opts);
+        println!(
+            "evaluated in {:.1} s on {}",
+            start.elapsed().as_secs_f64(),
+            report.device
+        );
     }
+    a.json.write(&Produced::of(&a.weights, &report)?)?;
     if let Some(path) = &a.plot {
         airloc_infer::plot::pr_curves(&report, path)?;
-        println!("wrote {}", path.display());
+        say!(a.json, "wrote {}", path.display());
     }
     Ok(())
+}
+
+/// A weights file: where it was and its SHA-256 (as `sha256sum` prints it).
+#[derive(serde::Serialize)]
+struct WeightsFile {
+    path: PathBuf,
+    sha256: String,
+}
+
+impl WeightsFile {
+    fn of(path: &Path) -> Result<WeightsFile> {
+        use sha2::{Digest, Sha256};
+        let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+        let digest = Sha256::digest(&bytes);
+        Ok(WeightsFile {
+            path: path.to_path_buf(),
+            sha256: digest.iter().map(|b| format!("{b:02x}")).collect(),
+        })
+    }
+}
+
+/// An evaluation report with what produced it: the project's version and the weights files.
+#[derive(serde::Serialize)]
+struct Produced<'a> {
+    airloc_version: &'static str,
+    netvlad: WeightsFile,
+    geometry: Option<WeightsFile>,
+    gcn: Option<WeightsFile>,
+    #[serde(flatten)]
+    report: &'a Report,
+}
+
+impl<'a> Produced<'a> {
+    fn of(w: &Weights, report: &'a Report) -> Result<Produced<'a>> {
+        let opt = |p: &Option<PathBuf>| p.as_deref().map(WeightsFile::of).transpose();
+        Ok(Produced {
+            airloc_version: env!("CARGO_PKG_VERSION"),
+            netvlad: WeightsFile::of(&w.netvlad)?,
+            geometry: opt(&w.geometry)?,
+            gcn: opt(&w.gcn)?,
+            report,
+        })
+    }
 }
 
 /// The row shown for a method in the main tables: airloc at the first T_diff and w.

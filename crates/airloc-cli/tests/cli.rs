@@ -79,8 +79,10 @@ fn build_a_database_then_locate_a_query_from_its_files() {
         "--geometry",
         &geo,
         "--json",
+        "-",
     ]);
     assert!(o.status.success(), "{}", text(&o));
+    // `--json -`: standard output carries the JSON and nothing else.
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(v["ranked"][0]["room"], key.as_str());
 
@@ -182,6 +184,23 @@ fn eval_writes_json_and_a_plot() {
     for key in ["node_encoding", "appearance", "geometry", "overall"] {
         assert!(v["timing_ms_per_query"][key].as_f64().unwrap() >= 0.0);
     }
+    // What produced it: version, weights files with their SHA-256, device, scope; and each
+    // row's whole PR curve (201 thresholds), so the plot can be redrawn from the JSON.
+    assert_eq!(v["airloc_version"], env!("CARGO_PKG_VERSION"));
+    let sha = v["netvlad"]["sha256"].as_str().unwrap();
+    assert!(
+        sha.len() == 64 && sha.chars().all(|c| c.is_ascii_hexdigit()),
+        "{sha}"
+    );
+    assert!(
+        v["netvlad"]["path"]
+            .as_str()
+            .unwrap()
+            .ends_with("netvlad.pth")
+    );
+    assert!(v["geometry"]["sha256"].is_string() && v["gcn"].is_null());
+    assert!(v["device"].is_string() && v["scope"] == "all");
+    assert_eq!(rows[0]["curve"]["points"].as_array().unwrap().len(), 201);
     let png = std::fs::read(&png).unwrap();
     assert_eq!(&png[1..4], b"PNG");
 }

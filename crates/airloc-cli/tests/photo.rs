@@ -158,6 +158,7 @@ fn locate_answers_from_a_photo_and_its_segmentation() {
         "--superpoint",
         s(&weights),
         "--json",
+        "-",
     ];
     args.extend(settings.iter().map(String::as_str));
     let o = airloc(&args);

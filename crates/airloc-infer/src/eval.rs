@@ -109,7 +109,7 @@ pub struct ResultRow {
     pub f1: f64,
     pub precision: f64,
     pub recall: f64,
-    #[serde(skip)]
+    /// The whole curve: `(precision, recall)` at the 201 thresholds, so a plot can be redrawn.
     pub curve: PrCurve,
 }
 
