@@ -10,7 +10,7 @@ use anyhow::{Context, Result};
 use clap::{Subcommand, ValueEnum};
 
 use crate::json::{JsonArg, say};
-use indicatif::{ProgressBar, ProgressStyle};
+use crate::reloc::bar;
 
 /// The synthetic world's two built-in sizes (`dataset generate`, `quickstart`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -71,19 +71,6 @@ pub enum DatasetCommand {
     },
 }
 
-fn bar(len: u64, what: &str) -> ProgressBar {
-    let pb = ProgressBar::new(len);
-    pb.set_style(
-        ProgressStyle::with_template(
-            "{msg:>10} [{bar:40}] {pos}/{len} {elapsed_precise} eta {eta}",
-        )
-        .unwrap_or_else(|_| ProgressStyle::default_bar())
-        .progress_chars("=> "),
-    );
-    pb.set_message(what.to_string());
-    pb
-}
-
 pub fn run(cmd: DatasetCommand) -> Result<()> {
     match cmd {
         DatasetCommand::Generate {
@@ -101,7 +88,7 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
             };
             cfg.seed = seed;
             let rooms = (cfg.train_buildings + cfg.test_buildings) * cfg.rooms_per_building;
-            let pb = bar(rooms as u64, "rooms");
+            let pb = bar(rooms, "rooms");
             let start = Instant::now();
             let world = synth::generate(&out, &cfg, &|n, _| pb.set_position(n as u64))?;
             pb.finish();
@@ -120,7 +107,7 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
                 scenes
             };
             let out = out.unwrap_or_else(|| data.join("cache"));
-            let pb = bar(scenes.len() as u64, "scenes");
+            let pb = bar(scenes.len(), "scenes");
             for scene in &scenes {
                 pb.set_message(scene.clone());
                 let s = SceneData::read_release(&data, scene)?;

@@ -83,17 +83,32 @@ enum CheckpointCommand {
         #[command(flatten)]
         json: json::JsonArg,
     },
-    /// Convert a checkpoint (the release's .pth or ours) to .bpk or .safetensors with the
-    /// release's key names.
+    /// Convert a checkpoint (the release's .pth or ours) to .bpk, .safetensors or a PyTorch
+    /// .pth with the release's key names.
     Convert {
         /// Which module the file holds.
         #[arg(long, value_enum)]
         kind: Kind,
         /// Input checkpoint.
         input: PathBuf,
-        /// Output file, `.bpk` or `.safetensors`.
+        /// Output file.
         output: PathBuf,
+        /// The output's format (default: from its extension). `pth` is the zip archive
+        /// `torch.save` writes, which the release's scripts `torch.load`.
+        #[arg(long, value_enum)]
+        to: Option<To>,
+        /// Prefix every key with `module.`, as the release's `DataParallel` models expect.
+        #[arg(long)]
+        data_parallel: bool,
     },
+}
+
+/// A checkpoint format to write.
+#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum To {
+    Bpk,
+    Safetensors,
+    Pth,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -189,11 +204,54 @@ fn run(cli: Cli) -> Result<()> {
             kind,
             input,
             output,
+            to,
+            data_parallel,
         }) => {
-            match kind {
-                Kind::Netvlad => NetVlad::load(&input, device)?.save(&output)?,
-                Kind::Geometry => Geometry::load(&input, device)?.save(&output)?,
-                Kind::Gcn => Gcn::load(&input, device)?.save(&output)?,
+            use airloc_model::checkpoint::{self, Kind as Module};
+            let mut state = match kind {
+                Kind::Netvlad => {
+                    let m = NetVlad::load(&input, device)?;
+                    let mut s = m.to_state();
+                    checkpoint::tag(&mut s, Module::NetVlad, &m.config());
+                    s
+                }
+                Kind::Geometry => {
+                    let m = Geometry::load(&input, device)?;
+                    let mut s = m.to_state();
+                    checkpoint::tag(&mut s, Module::Geometry, &m.config());
+                    s
+                }
+                Kind::Gcn => {
+                    let m = Gcn::load(&input, device)?;
+                    let mut s = m.to_state();
+                    checkpoint::tag(&mut s, Module::Gcn, &m.config());
+                    s
+                }
+            };
+            let to = match (to, output.extension().and_then(|e| e.to_str())) {
+                (Some(t), _) => t,
+                (None, Some("pth" | "pt")) => To::Pth,
+                (None, Some("safetensors")) => To::Safetensors,
+                (None, Some("bpk") | None) => To::Bpk,
+                (None, Some(other)) => bail!(
+                    "{}: unknown extension `.{other}`: give --to bpk, safetensors or pth",
+                    output.display()
+                ),
+            };
+            let prefix = if data_parallel { "module." } else { "" };
+            match to {
+                To::Pth => state.save_pth(&output, prefix)?,
+                To::Safetensors | To::Bpk => {
+                    state.tensors = std::mem::take(&mut state.tensors)
+                        .into_iter()
+                        .map(|(k, e)| (format!("{prefix}{k}"), e))
+                        .collect();
+                    if to == To::Bpk {
+                        state.save_burnpack(&output)?
+                    } else {
+                        state.save_safetensors(&output)?
+                    }
+                }
             }
             println!("wrote {}", output.display());
         }

@@ -162,14 +162,17 @@ pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
     ];
     // Re-identification on the held-out and on the training buildings: the gap is overfitting.
     let mut reid = [[0.0f64; 3]; 2];
+    let pb = crate::reloc::bar(6, "re-id");
     for (row, scenes) in [&test_scenes, &train_scenes].into_iter().enumerate() {
         let pairs = PairSet::new(scenes);
         let (fixed, _) = pairs.fixed_pairs();
         for (col, (_, e)) in encoders.iter().enumerate() {
             let (c, n, _) = reidentify(*e, &pairs, &fixed, margins, device)?;
             reid[row][col] = c as f64 / n.max(1) as f64;
+            pb.inc(1);
         }
     }
+    pb.finish_and_clear();
     for (row, which) in ["held-out", "training"].into_iter().enumerate() {
         let parts: Vec<String> = encoders
             .iter()

@@ -145,10 +145,34 @@ pub struct EvalArgs {
     pub plot: Option<PathBuf>,
 }
 
-/// The named scenes of a dataset (all of them when none is named), loaded.
-fn load_scenes(data: &Path, names: &[String]) -> Result<Vec<SceneData>> {
+/// A bar of `len` steps labelled `what`.
+pub fn bar(len: usize, what: &str) -> ProgressBar {
+    ProgressBar::new(len as u64)
+        .with_style(
+            ProgressStyle::with_template(
+                "{msg:>10} [{bar:40}] {pos}/{len} {elapsed_precise} eta {eta}",
+            )
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+        )
+        .with_message(what.to_string())
+}
+
+/// The named scenes of a dataset (all of them when none is named), loaded one by one with a bar.
+pub fn load_scenes(data: &Path, names: &[String]) -> Result<Vec<SceneData>> {
     let dataset = Dataset::open(data)?;
-    Ok(dataset.load_all(&dataset.scenes_or_all(names))?)
+    let names = dataset.scenes_or_all(names);
+    let pb = bar(names.len(), "loading");
+    let scenes = names
+        .iter()
+        .map(|s| {
+            let scene = dataset.load(s);
+            pb.inc(1);
+            scene
+        })
+        .collect::<std::result::Result<Vec<_>, _>>()?;
+    pb.finish_and_clear();
+    Ok(scenes)
 }
 
 pub fn run_db(cmd: DbCommand, device: &Device) -> Result<()> {
@@ -163,7 +187,15 @@ pub fn run_db(cmd: DbCommand, device: &Device) -> Result<()> {
             let enc = weights.load(device)?;
             let scenes = load_scenes(&data, &scenes)?;
             let start = Instant::now();
-            let db = RoomDatabase::build(&enc, &scenes, k, wants_of(&enc.methods()))?;
+            let pb = bar(scenes.len(), "encoding");
+            let db = RoomDatabase::build_with_progress(
+                &enc,
+                &scenes,
+                k,
+                wants_of(&enc.methods()),
+                &|done, _| pb.set_position(done as u64),
+            )?;
+            pb.finish_and_clear();
             db.save(&out)?;
             for s in &db.scenes {
                 for (room, n) in &s.skipped {

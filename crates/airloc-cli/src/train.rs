@@ -318,6 +318,10 @@ pub fn run_netvlad(cmd: NetvladCommand, device: &Device) -> Result<()> {
         } => {
             let scenes = Dataset::open(&data)?.load_all(&scenes)?;
             let start = Instant::now();
+            let spinner = ProgressBar::new_spinner().with_message(format!(
+                "k-means: {clusters} clusters over up to {samples} descriptors"
+            ));
+            spinner.enable_steady_tick(std::time::Duration::from_millis(200));
             let settings = KMeans {
                 clusters,
                 samples,
@@ -325,6 +329,7 @@ pub fn run_netvlad(cmd: NetvladCommand, device: &Device) -> Result<()> {
                 ..KMeans::default()
             };
             let model = init_netvlad(&scenes, k, settings, device)?;
+            spinner.finish_and_clear();
             model.save(&out)?;
             println!(
                 "k-means ({clusters} clusters, up to {samples} descriptors) in {:.1} s: {}",

@@ -151,16 +151,23 @@ fn netvlad_init_checkpoint_info_and_convert_round_trip() {
         .collect();
     let objects = [&descs[..10 * 256], &descs[10 * 256..]];
     let pth = airloc_data::fixtures::parity().join("netvlad.pth");
-    for source in [nv.clone(), pth] {
-        let out = dir.path().join("converted.safetensors");
-        ok(&[
+    let outputs = [
+        ("converted.safetensors", vec![]),
+        ("converted.pth", vec!["--data-parallel"]),
+        ("converted.bin", vec!["--to", "pth"]),
+    ];
+    for (source, (name, flags)) in [nv.clone(), pth.clone(), pth].into_iter().zip(outputs) {
+        let out = dir.path().join(name);
+        let mut args = vec![
             "checkpoint",
             "convert",
             "--kind",
             "netvlad",
             s(&source),
             s(&out),
-        ]);
+        ];
+        args.extend(flags);
+        ok(&args);
         let a = NetVlad::load(&source, &d).unwrap();
         let b = NetVlad::load(&out, &d).unwrap();
         let (ea, eb) = (

@@ -310,6 +310,65 @@ fn legacy_storage_bytes(dtype: DType, data: &[u8], key: u64) -> Vec<u8> {
     out
 }
 
+/// One tensor of a `torch.save` zip archive: its key in the state dict, and its storage (record
+/// `data/<storage>` of the archive), contiguous.
+#[derive(Debug, Clone)]
+pub struct ZipTensor {
+    pub key: String,
+    pub dtype: DType,
+    pub shape: Vec<usize>,
+    pub storage: String,
+}
+
+/// `data.pkl` of a `torch.save(state_dict)` zip archive (protocol 2, as torch writes it): an
+/// `OrderedDict` of `_rebuild_tensor_v2` calls whose storages are persistent ids
+/// `('storage', torch.<T>Storage, key, 'cpu', numel)`, resolved by the archive's `data/<key>`.
+pub fn torch_state_dict_pickle(tensors: &[ZipTensor]) -> Vec<u8> {
+    let mut w = Writer {
+        out: vec![0x80, 2],
+        protocol: 2,
+        memo: 0,
+        key: 0,
+    };
+    w.global("collections", "OrderedDict");
+    w.out.push(b')');
+    w.out.push(b'R');
+    w.put();
+    if !tensors.is_empty() {
+        w.out.push(b'(');
+        for t in tensors {
+            w.str(&t.key);
+            w.global("torch._utils", "_rebuild_tensor_v2");
+            w.out.push(b'(');
+            // The persistent id of the storage.
+            w.out.push(b'(');
+            w.str("storage");
+            w.global("torch", storage_class(t.dtype));
+            w.str(&t.storage);
+            w.str("cpu");
+            w.int(t.shape.iter().product::<usize>() as i64);
+            w.out.push(b't');
+            w.put();
+            w.out.push(b'Q');
+            w.int(0);
+            w.usize_tuple(&t.shape);
+            w.usize_tuple(&contiguous_stride(&t.shape));
+            w.out.push(0x89);
+            w.global("collections", "OrderedDict");
+            w.out.push(b')');
+            w.out.push(b'R');
+            w.put();
+            w.out.push(b't');
+            w.put();
+            w.out.push(b'R');
+            w.put();
+        }
+        w.out.push(b'u');
+    }
+    w.out.push(b'.');
+    w.out
+}
+
 /// `pickle.dump(value, f, protocol)` (protocols 2 to 5; 4 is what Python 3.8+ uses by default).
 pub fn dumps(value: &Py, protocol: u8) -> Vec<u8> {
     let protocol = protocol.clamp(2, 5);

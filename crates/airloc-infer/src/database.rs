@@ -213,9 +213,25 @@ impl SceneDatabase {
 impl RoomDatabase {
     /// Databases of `scenes` from their first `k` images per room.
     pub fn build(enc: &Encoders, scenes: &[SceneData], k: usize, wants: Wants) -> Result<Self> {
+        Self::build_with_progress(enc, scenes, k, wants, &|_, _| {})
+    }
+
+    /// [`RoomDatabase::build`], calling `progress(scenes done, scenes)` after each scene.
+    pub fn build_with_progress(
+        enc: &Encoders,
+        scenes: &[SceneData],
+        k: usize,
+        wants: Wants,
+        progress: &dyn Fn(usize, usize),
+    ) -> Result<Self> {
         let scenes = scenes
             .iter()
-            .map(|s| SceneDatabase::build(enc, s, k, wants))
+            .enumerate()
+            .map(|(i, s)| {
+                let db = SceneDatabase::build(enc, s, k, wants);
+                progress(i + 1, scenes.len());
+                db
+            })
             .collect::<Result<Vec<_>>>()?;
         Ok(RoomDatabase {
             k,

@@ -40,8 +40,9 @@ pub fn tag<C: serde::Serialize>(state: &mut StateDict, kind: Kind, config: &C) {
     );
 }
 
-/// Save a module's state as burnpack (`.bpk`) or safetensors (`.safetensors`), by extension,
-/// tagged with its kind and configuration. The write is atomic.
+/// Save a module's state as burnpack (`.bpk`), safetensors (`.safetensors`) or a PyTorch
+/// checkpoint (`.pth`, which has no room for the metadata), by extension, tagged with its kind
+/// and configuration. The write is atomic.
 pub fn save<C: serde::Serialize>(
     mut state: StateDict,
     kind: Kind,
@@ -52,8 +53,9 @@ pub fn save<C: serde::Serialize>(
     match path.extension().and_then(|e| e.to_str()) {
         Some("safetensors") => state.save_safetensors(path),
         Some("bpk") | None => state.save_burnpack(path),
+        Some("pth" | "pt") => state.save_pth(path, ""),
         Some(other) => Err(ModelError::Input(format!(
-            "{}: unknown checkpoint extension `.{other}`: expected .bpk or .safetensors",
+            "{}: unknown checkpoint extension `.{other}`: expected .bpk, .safetensors or .pth",
             path.display()
         ))),
     }

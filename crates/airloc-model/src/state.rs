@@ -403,6 +403,69 @@ impl StateDict {
         write_atomic(path, &out)
     }
 
+    /// Write a real PyTorch checkpoint: the zip archive `torch.save(state_dict)` writes
+    /// (`archive/data.pkl`, `archive/data/<n>`, `archive/version`; records stored, 64-byte
+    /// aligned), keys as they are with `prefix` before each (`module.` is what the release's
+    /// `DataParallel` models expect), `num_batches_tracked` as int64 as torch keeps it, every
+    /// other tensor f32. The metadata is not written: torch has no place for it. Atomic.
+    pub fn save_pth(&self, path: impl AsRef<Path>, prefix: &str) -> Result<()> {
+        use airloc_data::pickle::DType;
+        use airloc_data::pickle_write::{ZipTensor, torch_state_dict_pickle};
+        use std::io::Write;
+        let path = path.as_ref();
+        let zip_err = |e: zip::result::ZipError| ModelError::Format {
+            path: path.to_path_buf(),
+            message: format!("writing the zip archive: {e}"),
+        };
+        let io_err = |e: std::io::Error| ModelError::io(path, e);
+        let mut records = Vec::with_capacity(self.tensors.len());
+        let mut zipped = Vec::with_capacity(self.tensors.len());
+        for (i, (key, e)) in self.tensors.iter().enumerate() {
+            let counter = key.ends_with("num_batches_tracked");
+            let (dtype, bytes): (DType, Vec<u8>) = if counter {
+                let v = e
+                    .data
+                    .iter()
+                    .flat_map(|&x| (x as i64).to_le_bytes())
+                    .collect();
+                (DType::I64, v)
+            } else {
+                (
+                    DType::F32,
+                    e.data.iter().flat_map(|x| x.to_le_bytes()).collect(),
+                )
+            };
+            zipped.push(ZipTensor {
+                key: format!("{prefix}{key}"),
+                dtype,
+                shape: e.shape.clone(),
+                storage: i.to_string(),
+            });
+            records.push((i.to_string(), bytes));
+        }
+        let mut zip = zip::ZipWriter::new(std::io::Cursor::new(Vec::new()));
+        let stored = zip::write::SimpleFileOptions::default()
+            .compression_method(zip::CompressionMethod::Stored)
+            .with_alignment(64)
+            .large_file(true);
+        zip.start_file("archive/data.pkl", stored)
+            .map_err(zip_err)?;
+        zip.write_all(&torch_state_dict_pickle(&zipped))
+            .map_err(io_err)?;
+        zip.start_file("archive/byteorder", stored)
+            .map_err(zip_err)?;
+        zip.write_all(b"little").map_err(io_err)?;
+        for (name, bytes) in &records {
+            zip.start_file(format!("archive/data/{name}"), stored)
+                .map_err(zip_err)?;
+            zip.write_all(bytes).map_err(io_err)?;
+        }
+        zip.start_file("archive/version", stored).map_err(zip_err)?;
+        zip.write_all(b"3\n").map_err(io_err)?;
+        let bytes = zip.finish().map_err(zip_err)?.into_inner();
+        write_atomic(path, &bytes)
+    }
+
     /// Write as burnpack with the metadata, atomically.
     pub fn save_burnpack(&self, path: impl AsRef<Path>) -> Result<()> {
         let path = path.as_ref();

@@ -343,3 +343,55 @@ fn flipped_bits_in_a_checkpoint_never_panic() {
         }
     }
 }
+
+/// `save_pth` writes the zip archive `torch.save` writes: read back by the project's own `.pth`
+/// reader, every key and value is the release's, with or without DataParallel's `module.`.
+#[test]
+fn pth_exports_read_back_with_the_release_keys() {
+    let dir = tempfile::tempdir().unwrap();
+    for name in ["netvlad.pth", "geometry_dataparallel.pth", "gcn_small.pth"] {
+        let original = StateDict::load(fixture(name)).unwrap();
+        for prefix in ["", "module."] {
+            let path = dir.path().join(format!("{prefix}{name}"));
+            original.save_pth(&path, prefix).unwrap();
+            let bytes = fs::read(&path).unwrap();
+            assert_eq!(&bytes[..2], b"PK", "{name}: a zip archive");
+            // Our reader strips `module.` as it does for the release's DataParallel files.
+            let back = StateDict::load(&path).unwrap();
+            assert_eq!(back.tensors, original.tensors, "{name} with `{prefix}`");
+        }
+    }
+    // The prefix is in the file: the archive's pickle names `module.` keys.
+    let path = dir.path().join("module.netvlad.pth");
+    let mut archive = zip_entries(&path);
+    archive.sort();
+    assert_eq!(
+        archive,
+        [
+            "archive/byteorder",
+            "archive/data.pkl",
+            "archive/data/0",
+            "archive/data/1",
+            "archive/data/2",
+            "archive/version"
+        ]
+    );
+    let bytes = fs::read(&path).unwrap();
+    let key = b"module.netvlad.centroids";
+    assert!(bytes.windows(key.len()).any(|w| w == key));
+}
+
+/// The names of a zip archive's entries, from its central directory.
+fn zip_entries(path: &std::path::Path) -> Vec<String> {
+    let bytes = fs::read(path).unwrap();
+    let mut names = Vec::new();
+    let mut i = 0;
+    while i + 46 <= bytes.len() {
+        if bytes[i..i + 4] == [0x50, 0x4b, 0x01, 0x02] {
+            let n = u16::from_le_bytes([bytes[i + 28], bytes[i + 29]]) as usize;
+            names.push(String::from_utf8_lossy(&bytes[i + 46..i + 46 + n]).into_owned());
+        }
+        i += 1;
+    }
+    names
+}
