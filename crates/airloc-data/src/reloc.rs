@@ -272,6 +272,28 @@ pub fn room_image_ids(room_dir: &Path) -> Result<Vec<u32>> {
     Ok(ids)
 }
 
+/// Image ids of a room's masks, ascending (from `raw_data/<id>_instance-seg.png`; none when the
+/// folder is absent).
+pub fn room_mask_ids(room_dir: &Path) -> Result<Vec<u32>> {
+    let dir = room_dir.join("raw_data");
+    if !dir.is_dir() {
+        return Ok(Vec::new());
+    }
+    let mut ids = Vec::new();
+    for e in fs::read_dir(&dir).map_err(|e| DataError::io(&dir, e))? {
+        let e = e.map_err(|e| DataError::io(&dir, e))?;
+        let name = e.file_name().to_string_lossy().into_owned();
+        if let Some(id) = name
+            .strip_suffix("_instance-seg.png")
+            .and_then(|s| s.parse::<u32>().ok())
+        {
+            ids.push(id);
+        }
+    }
+    ids.sort_unstable();
+    Ok(ids)
+}
+
 /// Sorted names of the sub-folders of `dir`.
 pub fn subdirs(dir: &Path) -> Result<Vec<String>> {
     let mut out = Vec::new();

@@ -96,8 +96,24 @@ impl SceneData {
         for name in reloc::subdirs(&rooms_dir)? {
             let dir = rooms_dir.join(&name);
             let have = reloc::room_image_ids(&dir)?;
-            let ids = match first {
-                None => have,
+            let ids: Vec<u32> = match first {
+                // Every image of the room: numbered 0..n-1 by the masks and the points files
+                // together, so an image with one of its two files missing is named, not skipped.
+                None => {
+                    let masks = reloc::room_mask_ids(&dir)?;
+                    let n: u32 = have.iter().chain(&masks).max().map_or(0, |m| m + 1);
+                    if let Some(id) = (0..n).find(|id| !have.contains(id)) {
+                        return Err(DataError::invalid(
+                            &dir.join("points").join(format!("{id}.pkl")),
+                            format!(
+                                "missing: room `{name}` has images up to {} (its masks and points files are numbered 0..{})",
+                                n - 1,
+                                n - 1
+                            ),
+                        ));
+                    }
+                    (0..n).collect()
+                }
                 Some(k) => {
                     if let Some(id) = (0..k as u32).find(|id| !have.contains(id)) {
                         return Err(DataError::invalid(

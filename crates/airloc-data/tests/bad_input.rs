@@ -45,8 +45,11 @@ fn scene_copy() -> (tempfile::TempDir, PathBuf) {
     (dir, room)
 }
 
-fn expect_err<T: std::fmt::Debug>(r: airloc_data::Result<T>, must_contain: &[&str]) {
-    let msg = r.expect_err("expected an error").to_string();
+fn expect_err<T>(r: airloc_data::Result<T>, must_contain: &[&str]) {
+    let Err(e) = r else {
+        panic!("expected an error mentioning {must_contain:?}, got a value");
+    };
+    let msg = e.to_string();
     for m in must_contain {
         assert!(msg.contains(m), "error `{msg}` should mention `{m}`");
     }
@@ -185,6 +188,13 @@ fn masks_that_do_not_fit() {
 #[test]
 fn missing_files_and_folders() {
     let (dir, room) = scene_copy();
+    // An image whose points file is missing: named, for the image alone and for the scene.
+    fs::remove_file(room.join("points/1.pkl")).unwrap();
+    expect_err(reloc::read_database_image(&room, 1), &["points/1.pkl"]);
+    expect_err(
+        SceneData::read_release(dir.path(), "oCRb3CgUXcf"),
+        &["points/1.pkl"],
+    );
     fs::remove_file(room.join("raw_data/2_instance-seg.png")).unwrap();
     expect_err(
         reloc::read_database_image(&room, 2),
@@ -429,7 +439,12 @@ fn a_cache_whose_header_or_numbers_are_damaged_is_refused() {
     // Flipped bits anywhere (a deterministic sweep): an error or a scene, never a panic, and a
     // scene that loads has only finite numbers.
     let mut state = 0x2545_f491_4f6c_dd1du64;
-    for _ in 0..300 {
+    // `AIRLOC_FUZZ_CASES` runs a longer sweep.
+    let cases: usize = std::env::var("AIRLOC_FUZZ_CASES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(300);
+    for _ in 0..cases {
         state ^= state << 13;
         state ^= state >> 7;
         state ^= state << 17;

@@ -242,7 +242,12 @@ fn flipped_bits_in_a_database_never_panic() {
     db.save(&path).unwrap();
     let good = std::fs::read(&path).unwrap();
     let mut state = 0x853c_49e6_748f_ea9bu64;
-    for _ in 0..200 {
+    // `AIRLOC_FUZZ_CASES` runs a longer sweep.
+    let cases: usize = std::env::var("AIRLOC_FUZZ_CASES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(200);
+    for _ in 0..cases {
         state ^= state << 13;
         state ^= state >> 7;
         state ^= state << 17;

@@ -323,7 +323,11 @@ fn flipped_bits_in_a_checkpoint_never_panic() {
         let path = dir.path().join(format!("g.{ext}"));
         model.save(&path).unwrap();
         let good = fs::read(&path).unwrap();
-        for _ in 0..150 {
+        let cases: usize = std::env::var("AIRLOC_FUZZ_CASES")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(150);
+        for _ in 0..cases {
             state ^= state << 13;
             state ^= state >> 7;
             state ^= state << 17;
@@ -394,4 +398,37 @@ fn zip_entries(path: &std::path::Path) -> Vec<String> {
         i += 1;
     }
     names
+}
+
+/// Bit flips in the release's `.pth` (zip and pickle, read by burn-store's reader): an error or
+/// a checkpoint, never a panic (a deterministic sweep).
+#[test]
+fn flipped_bits_in_a_pth_never_panic() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = Device::flex();
+    let good = fs::read(fixture("netvlad.pth")).unwrap();
+    let path = dir.path().join("flipped.pth");
+    let cases: usize = std::env::var("AIRLOC_FUZZ_CASES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(300);
+    let mut state = 0xd1b5_4a32_d192_ed03u64;
+    for _ in 0..cases {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        let mut bytes = good.clone();
+        let at = (state as usize) % bytes.len();
+        bytes[at] ^= 1 << (state >> 61);
+        fs::write(&path, &bytes).unwrap();
+        if let Ok(m) = NetVlad::load(&path, &d) {
+            let w = m.to_state();
+            assert!(
+                w.tensors
+                    .values()
+                    .all(|e| e.data.iter().all(|v| v.is_finite())),
+                "byte {at}: non-finite weights loaded"
+            );
+        }
+    }
 }
