@@ -146,25 +146,29 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
                     .flat_map(|i| i.objects.iter())
                     .map(|o| o.points.len())
                     .sum();
-                let row = serde_json::json!({
-                    "scene": scene,
-                    "rooms": s.rooms.len(),
-                    "database_images": s.rooms.iter().map(|r| r.images.len()).sum::<usize>(),
-                    "queries": s.queries.len(),
-                    "objects_per_image": objects as f64 / images.len().max(1) as f64,
-                    "keypoints_per_object": keypoints as f64 / objects.max(1) as f64,
-                });
+                let rooms = s.rooms.len();
+                let database_images: usize = s.rooms.iter().map(|r| r.images.len()).sum();
+                let per_image = objects as f64 / images.len().max(1) as f64;
+                let per_object = keypoints as f64 / objects.max(1) as f64;
                 say!(
                     json,
                     "{:<16} {:>6} {:>8} {:>8} {:>14.2} {:>18.2}   (loaded in {:.0} ms)",
                     scene,
-                    row["rooms"],
-                    row["database_images"],
-                    row["queries"],
-                    objects as f64 / images.len().max(1) as f64,
-                    keypoints as f64 / objects.max(1) as f64,
+                    rooms,
+                    database_images,
+                    s.queries.len(),
+                    per_image,
+                    per_object,
                     start.elapsed().as_secs_f64() * 1e3
                 );
+                let row = serde_json::json!({
+                    "scene": scene,
+                    "rooms": rooms,
+                    "database_images": database_images,
+                    "queries": s.queries.len(),
+                    "objects_per_image": per_image,
+                    "keypoints_per_object": per_object,
+                });
                 rows.push(row);
             }
             json.write(&rows)?;
