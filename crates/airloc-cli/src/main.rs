@@ -12,6 +12,22 @@ mod train;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+/// Tensors come and go in large buffers: mimalloc keeps their pages for reuse where glibc's
+/// malloc unmaps them and faults fresh zeroed pages in on the next step.
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+/// `mi_option_purge_delay` in mimalloc 3 (libmimalloc-sys 0.1.49, pinned): the 16th option.
+const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
+
+/// Never hand freed pages back to the OS: a training step frees and reallocates the same large
+/// buffers, and returning them costs a page fault and a zero-fill per page on the next step (the
+/// process keeps its high-water mark instead, as glibc's would with trimming off).
+fn keep_freed_pages() {
+    // SAFETY: sets a process-wide option of the allocator; mimalloc allows it at any time.
+    unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
+}
+
 use airloc_model::state::StateDict;
 use airloc_model::{Gcn, Geometry, NetVlad, parity};
 use anyhow::{Context, Result, bail};
@@ -289,6 +305,7 @@ fn cli_reference() -> String {
 }
 
 fn main() -> ExitCode {
+    keep_freed_pages();
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
