@@ -28,3 +28,26 @@ pub fn parity() -> PathBuf {
 pub fn reloc_mini() -> PathBuf {
     from_env_or("AIRLOC_RELOC_FIXTURE", "reloc110-mini")
 }
+
+/// The fuzz sweeps' inputs: `good` with one bit flipped, `cases` times (or `$AIRLOC_FUZZ_CASES`
+/// times), at positions from a fixed xorshift sequence seeded by `seed`; each with the byte it
+/// changed.
+pub fn bit_flips(good: &[u8], cases: usize, seed: u64) -> impl Iterator<Item = (usize, Vec<u8>)> {
+    let cases = std::env::var("AIRLOC_FUZZ_CASES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(cases);
+    let mut state = seed | 1;
+    let good = good.to_vec();
+    (0..cases).map(move |_| {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        let mut bytes = good.clone();
+        let at = (state as usize) % bytes.len().max(1);
+        if let Some(b) = bytes.get_mut(at) {
+            *b ^= 1 << (state >> 61);
+        }
+        (at, bytes)
+    })
+}

@@ -256,20 +256,7 @@ pub fn read_image(points_path: &Path, mask_path: &Path, name: String) -> Result<
 
 /// Image ids of a room, ascending (from `points/<id>.pkl`).
 pub fn room_image_ids(room_dir: &Path) -> Result<Vec<u32>> {
-    let dir = room_dir.join("points");
-    let mut ids = Vec::new();
-    for e in fs::read_dir(&dir).map_err(|e| DataError::io(&dir, e))? {
-        let e = e.map_err(|e| DataError::io(&dir, e))?;
-        let name = e.file_name().to_string_lossy().into_owned();
-        if let Some(id) = name
-            .strip_suffix(".pkl")
-            .and_then(|s| s.parse::<u32>().ok())
-        {
-            ids.push(id);
-        }
-    }
-    ids.sort_unstable();
-    Ok(ids)
+    numbered_files(&room_dir.join("points"), ".pkl")
 }
 
 /// Image ids of a room's masks, ascending (from `raw_data/<id>_instance-seg.png`; none when the
@@ -279,12 +266,17 @@ pub fn room_mask_ids(room_dir: &Path) -> Result<Vec<u32>> {
     if !dir.is_dir() {
         return Ok(Vec::new());
     }
+    numbered_files(&dir, "_instance-seg.png")
+}
+
+/// The numbers `<n>` of the files `<n><suffix>` in `dir`, ascending.
+fn numbered_files(dir: &Path, suffix: &str) -> Result<Vec<u32>> {
     let mut ids = Vec::new();
-    for e in fs::read_dir(&dir).map_err(|e| DataError::io(&dir, e))? {
-        let e = e.map_err(|e| DataError::io(&dir, e))?;
+    for e in fs::read_dir(dir).map_err(|e| DataError::io(dir, e))? {
+        let e = e.map_err(|e| DataError::io(dir, e))?;
         let name = e.file_name().to_string_lossy().into_owned();
         if let Some(id) = name
-            .strip_suffix("_instance-seg.png")
+            .strip_suffix(suffix)
             .and_then(|s| s.parse::<u32>().ok())
         {
             ids.push(id);

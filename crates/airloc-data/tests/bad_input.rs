@@ -438,19 +438,7 @@ fn a_cache_whose_header_or_numbers_are_damaged_is_refused() {
     );
     // Flipped bits anywhere (a deterministic sweep): an error or a scene, never a panic, and a
     // scene that loads has only finite numbers.
-    let mut state = 0x2545_f491_4f6c_dd1du64;
-    // `AIRLOC_FUZZ_CASES` runs a longer sweep.
-    let cases: usize = std::env::var("AIRLOC_FUZZ_CASES")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(300);
-    for _ in 0..cases {
-        state ^= state << 13;
-        state ^= state >> 7;
-        state ^= state << 17;
-        let mut bytes = good.clone();
-        let at = (state as usize) % bytes.len();
-        bytes[at] ^= 1 << (state >> 61);
+    for (at, bytes) in airloc_data::fixtures::bit_flips(&good, 300, 0x2545_f491_4f6c_dd1du64) {
         fs::write(&path, &bytes).unwrap();
         if let Ok(s) = SceneData::load_cache(&path) {
             let finite = s

@@ -241,19 +241,7 @@ fn flipped_bits_in_a_database_never_panic() {
     let path = dir.path().join("db.safetensors");
     db.save(&path).unwrap();
     let good = std::fs::read(&path).unwrap();
-    let mut state = 0x853c_49e6_748f_ea9bu64;
-    // `AIRLOC_FUZZ_CASES` runs a longer sweep.
-    let cases: usize = std::env::var("AIRLOC_FUZZ_CASES")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(200);
-    for _ in 0..cases {
-        state ^= state << 13;
-        state ^= state >> 7;
-        state ^= state << 17;
-        let mut bytes = good.clone();
-        let at = (state as usize) % bytes.len();
-        bytes[at] ^= 1 << (state >> 61);
+    for (at, bytes) in airloc_data::fixtures::bit_flips(&good, 200, 0x853c_49e6_748f_ea9bu64) {
         std::fs::write(&path, &bytes).unwrap();
         if let Ok(loaded) = RoomDatabase::load(&path, &Device::flex()) {
             for s in &loaded.scenes {

@@ -318,22 +318,14 @@ fn flipped_bits_in_a_checkpoint_never_panic() {
     let dir = tempfile::tempdir().unwrap();
     let d = Device::flex();
     let model = Geometry::load(fixture("geometry_small.pth"), &d).unwrap();
-    let mut state = 0x9e37_79b9_7f4a_7c15u64;
-    for ext in ["safetensors", "bpk"] {
+    for (ext, seed) in [
+        ("safetensors", 0x9e37_79b9_7f4a_7c15u64),
+        ("bpk", 0x6a09_e667_f3bc_c908),
+    ] {
         let path = dir.path().join(format!("g.{ext}"));
         model.save(&path).unwrap();
         let good = fs::read(&path).unwrap();
-        let cases: usize = std::env::var("AIRLOC_FUZZ_CASES")
-            .ok()
-            .and_then(|v| v.parse().ok())
-            .unwrap_or(150);
-        for _ in 0..cases {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            let mut bytes = good.clone();
-            let at = (state as usize) % bytes.len();
-            bytes[at] ^= 1 << (state >> 61);
+        for (at, bytes) in airloc_data::fixtures::bit_flips(&good, 150, seed) {
             fs::write(&path, &bytes).unwrap();
             if let Ok(g) = Geometry::load(&path, &d) {
                 let w = g.to_state();
@@ -408,18 +400,7 @@ fn flipped_bits_in_a_pth_never_panic() {
     let d = Device::flex();
     let good = fs::read(fixture("netvlad.pth")).unwrap();
     let path = dir.path().join("flipped.pth");
-    let cases: usize = std::env::var("AIRLOC_FUZZ_CASES")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(300);
-    let mut state = 0xd1b5_4a32_d192_ed03u64;
-    for _ in 0..cases {
-        state ^= state << 13;
-        state ^= state >> 7;
-        state ^= state << 17;
-        let mut bytes = good.clone();
-        let at = (state as usize) % bytes.len();
-        bytes[at] ^= 1 << (state >> 61);
+    for (at, bytes) in airloc_data::fixtures::bit_flips(&good, 300, 0xd1b5_4a32_d192_ed03) {
         fs::write(&path, &bytes).unwrap();
         if let Ok(m) = NetVlad::load(&path, &d) {
             let w = m.to_state();
