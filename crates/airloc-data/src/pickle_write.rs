@@ -234,9 +234,15 @@ impl Writer {
         self.put();
         self.out.push(b'R');
         self.put();
-        self.int(t.offset as i64);
-        self.usize_tuple(&t.shape);
-        self.usize_tuple(&t.stride);
+        self.rebuild_args(t.offset, &t.shape, &t.stride);
+    }
+
+    /// The rest of `_rebuild_tensor_v2(storage, offset, size, stride, False, OrderedDict())`
+    /// after the storage (the MARK and the storage are on the stack), and the call.
+    fn rebuild_args(&mut self, offset: usize, shape: &[usize], stride: &[usize]) {
+        self.int(offset as i64);
+        self.usize_tuple(shape);
+        self.usize_tuple(stride);
         self.out.push(0x89);
         self.global("collections", "OrderedDict");
         self.out.push(b')');
@@ -350,18 +356,7 @@ pub fn torch_state_dict_pickle(tensors: &[ZipTensor]) -> Vec<u8> {
             w.out.push(b't');
             w.put();
             w.out.push(b'Q');
-            w.int(0);
-            w.usize_tuple(&t.shape);
-            w.usize_tuple(&contiguous_stride(&t.shape));
-            w.out.push(0x89);
-            w.global("collections", "OrderedDict");
-            w.out.push(b')');
-            w.out.push(b'R');
-            w.put();
-            w.out.push(b't');
-            w.put();
-            w.out.push(b'R');
-            w.put();
+            w.rebuild_args(0, &t.shape, &contiguous_stride(&t.shape));
         }
         w.out.push(b'u');
     }
