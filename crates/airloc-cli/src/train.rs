@@ -1,10 +1,11 @@
 //! `airloc train` (the geometry module) and `airloc netvlad init` (k-means centroids).
 
 use std::io::IsTerminal;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use airloc_data::Dataset;
+use airloc_data::scene::SceneData;
 use airloc_model::Device;
 use airloc_train::config::{GeometryTrainConfig, ObjectEncoder, ObjectTrainConfig};
 use airloc_train::geometry::train_geometry;
@@ -211,6 +212,16 @@ impl<M: Measures> Progress<M> for Bars {
     }
 }
 
+/// The training and the validation scenes of a dataset, loaded.
+fn split(
+    data: &Path,
+    train: &[String],
+    val: &[String],
+) -> Result<(Vec<SceneData>, Vec<SceneData>)> {
+    let dataset = Dataset::open(data)?;
+    Ok((dataset.load_all(train)?, dataset.load_all(val)?))
+}
+
 pub fn run(cmd: TrainCommand, device: &Device) -> Result<()> {
     match cmd.objects {
         Some(TrainSub::Objects(a)) => run_objects(a, device),
@@ -224,9 +235,7 @@ pub fn run_objects(a: ObjectArgs, device: &Device) -> Result<()> {
         cfg.encoder = e;
     }
     cfg.check()?;
-    let dataset = Dataset::open(&cfg.data)?;
-    let train_scenes = dataset.load_all(&cfg.scenes)?;
-    let val_scenes = dataset.load_all(&cfg.val_scenes)?;
+    let (train_scenes, val_scenes) = split(&cfg.data, &cfg.scenes, &cfg.val_scenes)?;
     let bars = Bars::new(cfg.epochs);
     let start = Instant::now();
     let trained = train_objects(
@@ -273,9 +282,7 @@ pub fn run_geometry(a: TrainArgs, device: &Device) -> Result<()> {
         cfg.k = v;
     }
     cfg.check()?;
-    let dataset = Dataset::open(&cfg.data)?;
-    let train_scenes = dataset.load_all(&cfg.scenes)?;
-    let val_scenes = dataset.load_all(&cfg.val_scenes)?;
+    let (train_scenes, val_scenes) = split(&cfg.data, &cfg.scenes, &cfg.val_scenes)?;
     let bars = Bars::new(cfg.epochs);
     let start = Instant::now();
     let trained = train_geometry(
