@@ -7,7 +7,7 @@ use airloc_infer::workload::{self, locate_cases};
 use airloc_model::superpoint::DescriptorPath;
 use airloc_model::workload::{Case, netvlad_cases, room_embedding_cases, superpoint_case};
 use airloc_model::{Device, GeometryConfig};
-use airloc_train::geometry::step_case;
+use airloc_train::geometry::{StepShape, step_case};
 use anyhow::Result;
 use clap::Args;
 
@@ -63,6 +63,11 @@ pub fn run(a: BenchArgs, backend: &str, device: &Device) -> Result<()> {
     time(
         step_case(
             &GeometryConfig::new(),
+            StepShape {
+                rooms: 32,
+                batch: 16,
+                objects: 10,
+            },
             "release_widths",
             "training step, batch 16 vs 32 rooms, release widths",
             device,

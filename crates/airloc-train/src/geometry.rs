@@ -125,17 +125,26 @@ pub fn training_step(
     (adam.step(model, &grads), value)
 }
 
+/// The shape of one training step: training rooms, queries per batch, objects per room.
+#[derive(Debug, Clone, Copy)]
+pub struct StepShape {
+    pub rooms: usize,
+    pub batch: usize,
+    pub objects: usize,
+}
+
 /// The training-step benchmark (`cargo bench -p airloc-train`, `airloc bench`): one step of a
-/// batch of 16 queries against 32 rooms of 10 objects with `config`'s widths, on `device`'s
-/// autodiff form.
+/// batch of queries against every training room, `shape`'s sizes, `config`'s widths, on
+/// `device`'s autodiff form.
 pub fn step_case(
     config: &GeometryConfig,
+    shape: StepShape,
     id: &str,
     label: &str,
     device: &Device,
 ) -> Result<Case<'static>> {
     let d = device.clone().autodiff();
-    let (rooms_n, batch_n, z) = (32usize, 16usize, 10usize);
+    let (rooms_n, batch_n, z) = (shape.rooms, shape.batch, shape.objects);
     let mut rng = Lcg(1);
     let mut places =
         |n: usize| -> Vec<Vec<f32>> { (0..n).map(|_| rng.values(z * 12, 500.0)).collect() };
