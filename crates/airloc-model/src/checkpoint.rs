@@ -90,6 +90,19 @@ pub fn stored_config<C: burn::config::Config>(state: &StateDict, kind: Kind) -> 
     }
 }
 
+/// The configuration a checkpoint was saved with if it is one of ours, else the one `infer`
+/// reads off the release's keys: what every model's `load` builds from.
+pub fn config_or_inferred<C: burn::config::Config>(
+    state: &StateDict,
+    kind: Kind,
+    infer: impl FnOnce(&StateDict) -> Result<C>,
+) -> Result<C> {
+    match stored_config::<C>(state, kind)? {
+        Some(c) => Ok(c),
+        None => infer(state),
+    }
+}
+
 /// The first axis of `key`'s shape, or a missing-key error naming the file.
 pub(crate) fn rows(state: &StateDict, key: &str) -> Result<usize> {
     let e = state

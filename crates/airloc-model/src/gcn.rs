@@ -454,10 +454,7 @@ impl Gcn {
     /// configuration wins).
     pub fn load(path: impl AsRef<Path>, device: &Device) -> Result<Gcn> {
         let state = StateDict::load(path)?;
-        let config = match checkpoint::stored_config::<GcnConfig>(&state, Kind::Gcn)? {
-            Some(c) => c,
-            None => GcnConfig::new().infer_from_state(&state)?,
-        };
-        config.init_from_state(&state, device)
+        checkpoint::config_or_inferred(&state, Kind::Gcn, |s| GcnConfig::new().infer_from_state(s))?
+            .init_from_state(&state, device)
     }
 }

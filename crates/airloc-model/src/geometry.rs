@@ -519,10 +519,9 @@ impl Geometry {
     /// configuration wins).
     pub fn load(path: impl AsRef<Path>, device: &Device) -> Result<Geometry> {
         let state = StateDict::load(path)?;
-        let config = match checkpoint::stored_config::<GeometryConfig>(&state, Kind::Geometry)? {
-            Some(c) => c,
-            None => GeometryConfig::new().infer_from_state(&state)?,
-        };
-        config.init_from_state(&state, device)
+        checkpoint::config_or_inferred(&state, Kind::Geometry, |s| {
+            GeometryConfig::new().infer_from_state(s)
+        })?
+        .init_from_state(&state, device)
     }
 }

@@ -226,10 +226,9 @@ impl NetVlad {
     /// configuration wins).
     pub fn load(path: impl AsRef<Path>, device: &Device) -> Result<NetVlad> {
         let state = StateDict::load(path)?;
-        let config = match checkpoint::stored_config::<NetVladConfig>(&state, Kind::NetVlad)? {
-            Some(c) => c,
-            None => NetVladConfig::new().infer_from_state(&state)?,
-        };
-        config.init_from_state(&state, device)
+        checkpoint::config_or_inferred(&state, Kind::NetVlad, |s| {
+            NetVladConfig::new().infer_from_state(s)
+        })?
+        .init_from_state(&state, device)
     }
 }
