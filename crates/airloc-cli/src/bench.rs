@@ -4,7 +4,7 @@
 use std::time::{Duration, Instant};
 
 use airloc_infer::workload::{self, locate_cases};
-use airloc_model::superpoint::DescriptorPath;
+use airloc_model::superpoint::{DescriptorPath, Engine};
 use airloc_model::workload::{Case, netvlad_cases, room_embedding_cases, superpoint_case};
 use airloc_model::{Device, GeometryConfig};
 use airloc_train::geometry::{StepShape, step_case};
@@ -16,7 +16,7 @@ pub struct BenchArgs {
     /// Seconds to spend on each measurement (at least 3 runs each).
     #[arg(long, default_value_t = 1.0)]
     pub seconds: f64,
-    /// Leave out the SuperPoint frame (about 5 s a run on 2 cores).
+    /// Leave out the SuperPoint frames (on 2 cores about 1 s a run on the host engine, 3 s on burn's).
     #[arg(long)]
     pub no_superpoint: bool,
     #[command(flatten)]
@@ -75,10 +75,21 @@ pub fn run(a: BenchArgs, backend: &str, device: &Device) -> Result<()> {
         budget,
     );
     if !a.no_superpoint {
-        time(
-            superpoint_case(device, DescriptorPath::Sparse)?,
-            Duration::ZERO,
-        );
+        // The device's engine; on CPU devices burn's modules too, for the comparison.
+        let mut engines = vec![Engine::for_device(device)];
+        if engines[0] == Engine::Host {
+            engines.push(Engine::Burn);
+        }
+        for engine in engines {
+            time(
+                superpoint_case(device, DescriptorPath::Sparse, engine)?,
+                if engine == Engine::Host {
+                    budget
+                } else {
+                    Duration::ZERO
+                },
+            );
+        }
     }
 
     let json = &a.json;

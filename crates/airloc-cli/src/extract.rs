@@ -105,9 +105,14 @@ pub fn run(a: ExtractArgs, device: &Device) -> Result<()> {
     }
     bar.finish_and_clear();
     let secs = start.elapsed().as_secs_f64();
+    let (fps, per) = if done > 0 {
+        (done as f64 / secs.max(1e-9), secs / done as f64)
+    } else {
+        (0.0, 0.0)
+    };
     println!(
-        "{done} images extracted ({points} keypoints, {:.2} s per image), {kept} already there: {}",
-        if done > 0 { secs / done as f64 } else { 0.0 },
+        "{done} images extracted ({points} keypoints, {fps:.2} frames/s, {per:.2} s per image, SuperPoint on the {} engine), {kept} already there: {}",
+        x.engine_name(),
         out.display()
     );
     Ok(())

@@ -154,20 +154,32 @@ fn run(cli: Cli) -> Result<()> {
             let mut checks = parity::all(&dir, device, gpu)
                 .with_context(|| format!("parity against {}", dir.display()))?;
             let image = airloc_data::photo::read_grey(&dir.join("superpoint_image.png"))?;
-            checks.extend(
-                parity::superpoint(
-                    &dir,
-                    &image.pixels,
-                    [image.height, image.width],
-                    device,
-                    airloc_model::superpoint::DescriptorPath::Sparse,
-                    {
-                        let t = parity::Tolerances::for_device(gpu);
-                        [t.superpoint_input, t.superpoint]
-                    },
-                )
-                .with_context(|| format!("SuperPoint parity against {}", dir.display()))?,
-            );
+            // Both engines where the host one runs (the default there), burn's elsewhere.
+            use airloc_model::superpoint::Engine;
+            let engines = match Engine::for_device(device) {
+                Engine::Host => vec![Engine::Host, Engine::Burn],
+                Engine::Burn => vec![Engine::Burn],
+            };
+            let t = parity::Tolerances::for_device(gpu);
+            for engine in engines {
+                checks.extend(
+                    parity::superpoint(
+                        &dir,
+                        &image.pixels,
+                        [image.height, image.width],
+                        device,
+                        airloc_model::superpoint::DescriptorPath::Sparse,
+                        engine,
+                        [t.superpoint_input, t.superpoint],
+                    )
+                    .with_context(|| {
+                        format!(
+                            "SuperPoint parity ({engine:?} engine) against {}",
+                            dir.display()
+                        )
+                    })?,
+                );
+            }
             json::say!(
                 json,
                 "{:<44} {:>12} {:>10}  result",

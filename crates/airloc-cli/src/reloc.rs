@@ -262,17 +262,22 @@ pub fn run_locate(a: LocateArgs, device: &Device) -> Result<()> {
     let enc = a.weights.load(device)?;
     let db = RoomDatabase::load(&a.db, &enc.device)?;
     db.check_encoders(&enc, &a.db)?;
-    let start = Instant::now();
-    let images = match &a.superpoint {
+    // SuperPoint's weights load before the clock starts: the time is the photos'.
+    let extractor = match &a.superpoint {
         Some(weights) if !a.image.is_empty() => {
-            let x = a.superpoint_settings.extractor(weights, device)?;
-            a.image
-                .iter()
-                .zip(&a.seg)
-                .map(|(p, m)| x.objects(p, m))
-                .collect::<std::result::Result<Vec<_>, _>>()?
+            Some(a.superpoint_settings.extractor(weights, device)?)
         }
-        _ => a
+        _ => None,
+    };
+    let start = Instant::now();
+    let images = match &extractor {
+        Some(x) => a
+            .image
+            .iter()
+            .zip(&a.seg)
+            .map(|(p, m)| x.objects(p, m))
+            .collect::<std::result::Result<Vec<_>, _>>()?,
+        None => a
             .points
             .iter()
             .zip(&a.mask)
@@ -291,8 +296,13 @@ pub fn run_locate(a: LocateArgs, device: &Device) -> Result<()> {
     if a.json.on_stdout() {
         return Ok(());
     }
-    if !a.image.is_empty() {
-        println!("keypoints and objects from the photo: {keypoints_ms:.0} ms");
+    if let Some(x) = &extractor {
+        let n = a.image.len();
+        println!(
+            "keypoints and objects from {n} photo(s): {keypoints_ms:.0} ms ({:.2} frames/s, SuperPoint on the {} engine)",
+            n as f64 / (keypoints_ms / 1e3).max(1e-9),
+            x.engine_name()
+        );
     }
     println!(
         "{} objects; method {}; geometry {}{}; {:.1} ms",

@@ -6,14 +6,14 @@ use std::path::Path;
 use airloc_data::photo::{GreyImage, read_grey, read_mask_for};
 use airloc_data::reloc::{ImageObjects, group_by_mask};
 use airloc_model::Device;
-use airloc_model::superpoint::{DescriptorPath, ExtractOptions, Keypoints, SuperPoint};
+use airloc_model::superpoint::{DescriptorPath, ExtractOptions, Keypoints, Network};
 
 use crate::{InferError, Result};
 
-/// SuperPoint with its settings, on one device.
+/// SuperPoint with its settings, on one device (the host engine on CPU devices).
 #[derive(Debug)]
 pub struct Extractor {
-    pub model: SuperPoint,
+    pub model: Network,
     pub options: ExtractOptions,
     pub path: DescriptorPath,
     pub device: Device,
@@ -30,11 +30,16 @@ impl Extractor {
             )));
         }
         Ok(Extractor {
-            model: SuperPoint::load(weights, &device)?,
+            model: Network::load(weights, &device)?,
             options,
             path: DescriptorPath::Sparse,
             device,
         })
+    }
+
+    /// Which engine runs the network, in words (`host` or `burn`).
+    pub fn engine_name(&self) -> &'static str {
+        self.model.engine().name()
     }
 
     /// Keypoints of one photo, `(row, col)` in its own pixels, strongest first.

@@ -12,6 +12,7 @@
 //! Every module takes a [`burn::tensor::Device`]; nothing assumes a backend.
 
 pub mod checkpoint;
+pub mod conv;
 pub mod error;
 pub mod gcn;
 pub mod geometry;

@@ -256,9 +256,13 @@ pub fn superpoint(
     size: [usize; 2],
     device: &Device,
     path: crate::superpoint::DescriptorPath,
+    engine: crate::superpoint::Engine,
     tolerance: [f32; 2],
 ) -> Result<Vec<Check>> {
-    let model = crate::SuperPoint::load(dir.join("superpoint_dataparallel.pth"), device)?;
+    let model = crate::superpoint::Network::new(
+        crate::SuperPoint::load(dir.join("superpoint_dataparallel.pth"), device)?,
+        engine,
+    );
     let manifest_path = dir.join("superpoint_manifest.json");
     let text =
         std::fs::read_to_string(&manifest_path).map_err(|e| ModelError::io(&manifest_path, e))?;
@@ -331,7 +335,7 @@ pub fn superpoint(
     let [t_input, t] = tolerance;
     let check = |name: &str, ours: &[f32], key: &str, tolerance: f32| -> Result<Check> {
         Ok(Check {
-            name: format!("superpoint {name}"),
+            name: format!("superpoint {}: {name}", engine.name()),
             max_error: max_abs_diff(ours, &entry(&c, key)?.data),
             tolerance,
         })
@@ -343,7 +347,8 @@ pub fn superpoint(
         check("raw descriptors", &x.desc_raw, "desc_raw", t)?,
         Check {
             name: format!(
-                "superpoint keypoints, {}/{} (error: missing)",
+                "superpoint {}: keypoints {}/{} (missing)",
+                engine.name(),
                 x.keypoints.points.len(),
                 expected.len()
             ),
@@ -351,12 +356,19 @@ pub fn superpoint(
             tolerance: 0.0,
         },
         Check {
-            name: "superpoint keypoint order (error: tie gap)".into(),
+            name: format!("superpoint {}: order (error: tie gap)", engine.name()),
             max_error: order_gap,
             tolerance: ORDER_TIE,
         },
         Check {
-            name: format!("superpoint keypoint descs ({path:?})"),
+            name: format!(
+                "superpoint {}: keypoint descs ({})",
+                engine.name(),
+                match path {
+                    crate::superpoint::DescriptorPath::Sparse => "sparse",
+                    crate::superpoint::DescriptorPath::Dense => "dense",
+                }
+            ),
             max_error: desc_error,
             tolerance: t,
         },

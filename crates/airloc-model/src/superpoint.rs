@@ -14,6 +14,7 @@ use burn::tensor::module::interpolate;
 use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
 use burn::tensor::{Device, Tensor};
 
+use crate::conv::{Epilogue, HostConv, Padded};
 use crate::nn::{bn_from_state, l2_normalize};
 use crate::state::StateDict;
 use crate::{ModelError, Result};
@@ -23,7 +24,7 @@ pub const CELL: usize = 8;
 /// VGG16 `features` indices of the convolutions kept (the file may hold 17..28; unused).
 pub const VGG_CONVS: [usize; 7] = [0, 2, 5, 7, 10, 12, 14];
 /// A 2 x 2 pooling follows these convolutions (positions in [`VGG_CONVS`]).
-const POOL_AFTER: [usize; 3] = [1, 3, 6];
+pub const POOL_AFTER: [usize; 3] = [1, 3, 6];
 
 /// Widths of the network; the defaults are the release's (VGG16's).
 #[derive(Config, Debug)]
@@ -498,8 +499,243 @@ pub struct Extraction {
     pub keypoints: Keypoints,
 }
 
-impl SuperPoint {
-    /// The release's front end for one grey image (`height x width`, row-major).
+/// Detection and descriptors from the network's two outputs (host vectors, `65 x hc x wc` and
+/// `D x hc x wc`), whichever path computed them.
+fn finish(
+    input: Preprocessed,
+    semi: Vec<f32>,
+    desc_raw: Vec<f32>,
+    dim: usize,
+    o: &ExtractOptions,
+    path: DescriptorPath,
+    device: &Device,
+) -> Result<Extraction> {
+    let [ph, pw] = input.padded;
+    let (hc, wc) = (ph / CELL, pw / CELL);
+    let cells = semi.len() / (hc * wc);
+    let semi_t = crate::nn::tensor_from(semi.clone(), [1, cells, hc, wc], device);
+    let prob = crate::nn::to_vec(keypoint_probability(semi_t));
+    let detections = detect(&prob, ph, pw, input.resized, o);
+    let descs = match path {
+        DescriptorPath::Sparse => sample_descriptors(&desc_raw, dim, hc, wc, &detections),
+        DescriptorPath::Dense => {
+            let raw = crate::nn::tensor_from(desc_raw.clone(), [1, dim, hc, wc], device);
+            // The whole map (D x H x W f32: 315 MB at 480 x 640) may exceed what a GPU
+            // adapter allocates at once; that is an error to report, not a panic.
+            let dense = dense_descriptors(raw)
+                .try_into_data()
+                .map_err(|e| {
+                    ModelError::Input(format!(
+                        "the dense descriptor map ({dim} x {ph} x {pw}) could not be computed on this device: {e:?}; the sparse path reads only the keypoints"
+                    ))
+                })?
+                .convert::<f32>()
+                .try_into_vec::<f32>()
+                .map_err(|e| ModelError::Input(format!("dense descriptor map: {e:?}")))?;
+            let plane = ph * pw;
+            let mut v = Vec::with_capacity(detections.len() * dim);
+            for d in &detections {
+                v.extend((0..dim).map(|c| dense[c * plane + d.row * pw + d.col]));
+            }
+            v
+        }
+    };
+    let points = to_original(&detections, input.resized, input.original);
+    Ok(Extraction {
+        semi,
+        prob,
+        desc_raw,
+        keypoints: Keypoints { points, descs },
+        detections,
+        input,
+    })
+}
+
+/// Which implementation runs SuperPoint's convolutions.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Engine {
+    /// burn's modules on the device ([`SuperPoint::forward`]).
+    Burn,
+    /// [`HostSuperPoint`]: host GEMMs, batch norms folded; CPU devices only.
+    Host,
+}
+
+impl Engine {
+    /// Host on the CPU backends (flex, ndarray), burn's modules elsewhere.
+    pub fn for_device(device: &Device) -> Engine {
+        #[allow(deprecated)]
+        let cpu = *device == Device::flex() || *device == Device::ndarray();
+        if cpu { Engine::Host } else { Engine::Burn }
+    }
+
+    /// `host` or `burn`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Engine::Host => "host",
+            Engine::Burn => "burn",
+        }
+    }
+}
+
+/// SuperPoint with its weights on the host, in the form [`crate::conv`] runs: each convolution
+/// one GEMM per tile with bias, ReLU and pooling fused, the two heads' 3 x 3 convolutions one
+/// 512-wide convolution, and each head's two batch norms folded into its 1 x 1 convolution
+/// (exact in real arithmetic: the release's order is conv, ReLU, BN, conv, BN).
+#[derive(Debug, Clone)]
+pub struct HostSuperPoint {
+    /// The seven VGG convolutions; ReLU follows each, pooling those of [`POOL_AFTER`].
+    pub vgg: Vec<HostConv>,
+    /// `convPa` and `convDa` stacked: 256 point channels, then 256 descriptor channels.
+    pub heads: HostConv,
+    /// `bnPb(convPb(bnPa(.)))` as one 1 x 1 convolution.
+    pub points: HostConv,
+    /// `bnDb(convDb(bnDa(.)))` as one 1 x 1 convolution.
+    pub descriptors: HostConv,
+}
+
+/// A batch norm in evaluation mode as `scale * x + shift` per channel.
+fn bn_affine(bn: &BatchNorm) -> (Vec<f64>, Vec<f64>) {
+    let v =
+        |t: Tensor<1>| -> Vec<f64> { crate::nn::to_vec(t).into_iter().map(f64::from).collect() };
+    let (gamma, beta) = (v(bn.gamma.val()), v(bn.beta.val()));
+    let (mean, var) = (v(bn.running_mean.value()), v(bn.running_var.value()));
+    let scale: Vec<f64> = gamma
+        .iter()
+        .zip(&var)
+        .map(|(g, v)| g / (v + bn.epsilon).sqrt())
+        .collect();
+    let shift = beta
+        .iter()
+        .zip(mean.iter().zip(&scale))
+        .map(|(b, (m, s))| b - m * s)
+        .collect();
+    (scale, shift)
+}
+
+fn host_conv(c: &Conv2d) -> HostConv {
+    let [c_out, c_in, k, _] = c.weight.dims();
+    HostConv {
+        c_in,
+        c_out,
+        k,
+        weight: crate::nn::to_vec(c.weight.val()),
+        bias: c
+            .bias
+            .as_ref()
+            .map(|b| crate::nn::to_vec(b.val()))
+            .unwrap_or_else(|| vec![0.0; c_out]),
+    }
+}
+
+/// `bn_after(conv(bn_before(x)))` as one 1 x 1 convolution.
+fn fold_pointwise(bn_before: &BatchNorm, conv: &Conv2d, bn_after: &BatchNorm) -> HostConv {
+    let c = host_conv(conv);
+    let (s_in, t_in) = bn_affine(bn_before);
+    let (s_out, t_out) = bn_affine(bn_after);
+    let mut weight = Vec::with_capacity(c.weight.len());
+    let mut bias = Vec::with_capacity(c.c_out);
+    for o in 0..c.c_out {
+        let row = &c.weight[o * c.c_in..(o + 1) * c.c_in];
+        let mut b = f64::from(c.bias[o]);
+        for (i, &w) in row.iter().enumerate() {
+            weight.push((s_out[o] * f64::from(w) * s_in[i]) as f32);
+            b += f64::from(w) * t_in[i];
+        }
+        bias.push((s_out[o] * b + t_out[o]) as f32);
+    }
+    HostConv { weight, bias, ..c }
+}
+
+impl HostSuperPoint {
+    /// The host form of `model`'s weights.
+    pub fn new(model: &SuperPoint) -> HostSuperPoint {
+        let (pa, da) = (host_conv(&model.conv_pa), host_conv(&model.conv_da));
+        let heads = HostConv {
+            c_in: pa.c_in,
+            c_out: pa.c_out + da.c_out,
+            k: pa.k,
+            weight: [pa.weight, da.weight].concat(),
+            bias: [pa.bias, da.bias].concat(),
+        };
+        HostSuperPoint {
+            vgg: model.vgg.iter().map(host_conv).collect(),
+            heads,
+            points: fold_pointwise(&model.bn_pa, &model.conv_pb, &model.bn_pb),
+            descriptors: fold_pointwise(&model.bn_da, &model.conv_db, &model.bn_db),
+        }
+    }
+
+    /// Descriptor width.
+    pub fn descriptor_dim(&self) -> usize {
+        self.descriptors.c_out
+    }
+
+    /// The network on one preprocessed image: detector logits `65 x H/8 x W/8` and raw
+    /// descriptors `D x H/8 x W/8`, row-major (what [`SuperPoint::forward`] computes).
+    pub fn forward(&self, input: &Preprocessed) -> (Vec<f32>, Vec<f32>) {
+        let [ph, pw] = input.padded;
+        let mut x = Padded::from_chw(&input.data, 3, ph, pw, 1);
+        for (i, c) in self.vgg.iter().enumerate() {
+            let e = Epilogue {
+                relu: true,
+                pool: POOL_AFTER.contains(&i),
+            };
+            x = c.forward(&x, e, 1);
+        }
+        let heads = self.heads.forward(
+            &x,
+            Epilogue {
+                relu: true,
+                pool: false,
+            },
+            0,
+        );
+        let semi = self.points.pointwise(&heads, 0);
+        let desc_raw = self.descriptors.pointwise(&heads, self.points.c_in);
+        (semi, desc_raw)
+    }
+}
+
+/// SuperPoint ready to run on one engine.
+#[derive(Debug, Clone)]
+pub enum Network {
+    Burn(SuperPoint),
+    Host(HostSuperPoint),
+}
+
+impl Network {
+    /// `model` on `engine`.
+    pub fn new(model: SuperPoint, engine: Engine) -> Network {
+        match engine {
+            Engine::Burn => Network::Burn(model),
+            Engine::Host => Network::Host(HostSuperPoint::new(&model)),
+        }
+    }
+
+    /// Read a checkpoint ([`SuperPoint::load`]) for [`Engine::for_device`].
+    pub fn load(path: impl AsRef<std::path::Path>, device: &Device) -> Result<Network> {
+        Ok(Network::new(
+            SuperPoint::load(path, device)?,
+            Engine::for_device(device),
+        ))
+    }
+
+    pub fn engine(&self) -> Engine {
+        match self {
+            Network::Burn(_) => Engine::Burn,
+            Network::Host(_) => Engine::Host,
+        }
+    }
+
+    pub fn descriptor_dim(&self) -> usize {
+        match self {
+            Network::Burn(m) => m.descriptor_dim(),
+            Network::Host(m) => m.descriptor_dim(),
+        }
+    }
+
+    /// The release's front end for one grey image (`height x width`, row-major); `device`
+    /// holds the tensors (on the host engine only the probability's and the dense map's).
     pub fn extract(
         &self,
         grey: &[u8],
@@ -510,45 +746,23 @@ impl SuperPoint {
         device: &Device,
     ) -> Result<Extraction> {
         let input = preprocess(grey, height, width, o)?;
-        let [ph, pw] = input.padded;
-        let x = crate::nn::tensor_from(input.data.clone(), [1, 3, ph, pw], device);
-        let out = self.forward(x);
-        let prob = crate::nn::to_vec(keypoint_probability(out.semi.clone()));
-        let detections = detect(&prob, ph, pw, input.resized, o);
-        let dim = self.descriptor_dim();
-        let (hc, wc) = (ph / CELL, pw / CELL);
-        let desc_raw = crate::nn::to_vec(out.desc_raw.clone());
-        let descs = match path {
-            DescriptorPath::Sparse => sample_descriptors(&desc_raw, dim, hc, wc, &detections),
-            DescriptorPath::Dense => {
-                // The whole map (D x H x W f32: 315 MB at 480 x 640) may exceed what a GPU
-                // adapter allocates at once; that is an error to report, not a panic.
-                let dense = dense_descriptors(out.desc_raw)
-                    .try_into_data()
-                    .map_err(|e| {
-                        ModelError::Input(format!(
-                            "the dense descriptor map ({dim} x {ph} x {pw}) could not be computed on this device: {e:?}; the sparse path reads only the keypoints"
-                        ))
-                    })?
-                    .convert::<f32>()
-                    .try_into_vec::<f32>()
-                    .map_err(|e| ModelError::Input(format!("dense descriptor map: {e:?}")))?;
-                let plane = ph * pw;
-                let mut v = Vec::with_capacity(detections.len() * dim);
-                for d in &detections {
-                    v.extend((0..dim).map(|c| dense[c * plane + d.row * pw + d.col]));
-                }
-                v
+        let (semi, desc_raw) = match self {
+            Network::Burn(m) => {
+                let [ph, pw] = input.padded;
+                let x = crate::nn::tensor_from(input.data.clone(), [1, 3, ph, pw], device);
+                let out = m.forward(x);
+                (crate::nn::to_vec(out.semi), crate::nn::to_vec(out.desc_raw))
             }
+            Network::Host(m) => m.forward(&input),
         };
-        let points = to_original(&detections, input.resized, input.original);
-        Ok(Extraction {
-            semi: crate::nn::to_vec(out.semi),
-            prob,
-            desc_raw,
-            keypoints: Keypoints { points, descs },
-            detections,
+        finish(
             input,
-        })
+            semi,
+            desc_raw,
+            self.descriptor_dim(),
+            o,
+            path,
+            device,
+        )
     }
 }

@@ -5,7 +5,7 @@
 //! locate; `airloc-train`: a training step).
 
 use crate::nn::tensor_from;
-use crate::superpoint::{DescriptorPath, ExtractOptions};
+use crate::superpoint::{DescriptorPath, Engine, ExtractOptions, Network};
 use crate::{Device, GeometryConfig, NetVladConfig, Result, SuperPointConfig};
 
 /// A small deterministic generator (the workloads need no statistical quality).
@@ -150,21 +150,26 @@ pub fn superpoint_frame(h: usize, w: usize) -> Vec<u8> {
         .collect()
 }
 
-/// SuperPoint's whole front end on one 480 x 640 frame, descriptors read sparsely (ours) or
-/// from the dense upsampled map (the release's way).
-pub fn superpoint_case(device: &Device, path: DescriptorPath) -> Result<Case<'static>> {
-    let model = SuperPointConfig::new().init(device)?;
+/// SuperPoint's whole front end on one 480 x 640 frame on `engine`, descriptors read sparsely
+/// (ours) or from the dense upsampled map (the release's way).
+pub fn superpoint_case(
+    device: &Device,
+    path: DescriptorPath,
+    engine: Engine,
+) -> Result<Case<'static>> {
+    let model = Network::new(SuperPointConfig::new().init(device)?, engine);
     let (h, w) = (480usize, 640usize);
     let grey = superpoint_frame(h, w);
     let (name, how) = match path {
         DescriptorPath::Sparse => ("sparse", "sparse descriptors"),
         DescriptorPath::Dense => ("dense", "dense descriptor map"),
     };
+    let e = engine.name();
     let d = device.clone();
     let o = ExtractOptions::new();
     Ok(Case::new(
-        name,
-        format!("SuperPoint, one 480 x 640 frame, {how}"),
+        format!("{e}_{name}"),
+        format!("SuperPoint, one 480 x 640 frame, {how}, {e} engine"),
         move || {
             let _ = model.extract(&grey, h, w, &o, path, &d);
         },

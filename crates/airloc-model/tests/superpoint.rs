@@ -5,7 +5,7 @@ mod common;
 
 use airloc_model::Device;
 use airloc_model::parity::{self, Check, Tolerances};
-use airloc_model::superpoint::{self, DescriptorPath, Detection, ExtractOptions};
+use airloc_model::superpoint::{self, DescriptorPath, Detection, Engine, ExtractOptions};
 use common::*;
 
 /// Input and network tolerances on the CPU backends and on wgpu.
@@ -23,9 +23,9 @@ fn grey_image() -> (Vec<u8>, [usize; 2]) {
     (g.into_raw(), size)
 }
 
-fn run(device: &Device, path: DescriptorPath, tol: [f32; 2]) -> Vec<Check> {
+fn run(device: &Device, path: DescriptorPath, engine: Engine, tol: [f32; 2]) -> Vec<Check> {
     let (grey, size) = grey_image();
-    let checks = parity::superpoint(&fixtures(), &grey, size, device, path, tol).unwrap();
+    let checks = parity::superpoint(&fixtures(), &grey, size, device, path, engine, tol).unwrap();
     for c in &checks {
         eprintln!(
             "{}: max error {:e} (tolerance {:e})",
@@ -48,20 +48,51 @@ fn assert_all(checks: &[Check]) {
 }
 
 #[test]
-fn superpoint_matches_the_release_on_flex_sparse_and_dense() {
+fn superpoint_matches_the_release_on_the_host_engine_sparse_and_dense() {
+    // The default on CPU devices: host GEMMs, batch norms folded, heads stacked.
+    let d = Device::flex();
+    assert_eq!(Engine::for_device(&d), Engine::Host);
     assert_all(&run(
-        &Device::flex(),
+        &d,
         DescriptorPath::Sparse,
+        Engine::Host,
         SUPERPOINT_CPU,
     ));
-    assert_all(&run(&Device::flex(), DescriptorPath::Dense, SUPERPOINT_CPU));
+    assert_all(&run(
+        &d,
+        DescriptorPath::Dense,
+        Engine::Host,
+        SUPERPOINT_CPU,
+    ));
+}
+
+#[test]
+fn superpoint_matches_the_release_on_flex_sparse_and_dense() {
+    let d = Device::flex();
+    assert_all(&run(
+        &d,
+        DescriptorPath::Sparse,
+        Engine::Burn,
+        SUPERPOINT_CPU,
+    ));
+    assert_all(&run(
+        &d,
+        DescriptorPath::Dense,
+        Engine::Burn,
+        SUPERPOINT_CPU,
+    ));
 }
 
 #[test]
 fn superpoint_matches_the_release_on_ndarray() {
     #[allow(deprecated)]
     let d = Device::ndarray();
-    assert_all(&run(&d, DescriptorPath::Sparse, SUPERPOINT_CPU));
+    assert_all(&run(
+        &d,
+        DescriptorPath::Sparse,
+        Engine::Burn,
+        SUPERPOINT_CPU,
+    ));
 }
 
 #[cfg(feature = "wgpu")]
@@ -69,7 +100,13 @@ fn superpoint_matches_the_release_on_ndarray() {
 fn superpoint_matches_the_release_on_wgpu() {
     if let Some(d) = wgpu() {
         // Same positions and order; float tolerances as the other wgpu parity tests.
-        assert_all(&run(&d, DescriptorPath::Sparse, SUPERPOINT_WGPU));
+        assert_eq!(Engine::for_device(&d), Engine::Burn);
+        assert_all(&run(
+            &d,
+            DescriptorPath::Sparse,
+            Engine::Burn,
+            SUPERPOINT_WGPU,
+        ));
     }
 }
 
