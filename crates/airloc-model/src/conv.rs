@@ -107,7 +107,7 @@ unsafe impl Sync for Shared {}
 impl HostConv {
     /// Output rows per tile: about `target` flat output columns, even when pooling.
     fn tile_rows(&self, height: usize, wp: usize, pool: bool) -> usize {
-        // Flat and measured: 512 to 65536 columns give the same frame time within 3 %.
+        // Measured on a frame: minimums of 256 to 1024 columns within 2 %; 4096, 20 % slower.
         let target = (16384 / self.c_out.max(1)).clamp(512, 4096);
         let mut rows = (target / wp).max(1);
         if pool {
