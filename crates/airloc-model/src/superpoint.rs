@@ -1,8 +1,9 @@
 //! The release's SuperPoint variant: VGG16 convolutions up to the third pooling, a detector
 //! head and a descriptor head (paper section III-A; the network of `points_model.pth`).
 //!
-//! [`SuperPoint::forward`] is the network; [`preprocess`], [`detect`] and
-//! [`sample_descriptors`] are the release's host-side steps around it.
+//! [`SuperPoint::forward`] is the network in burn and [`HostSuperPoint::forward`] the same
+//! network on host GEMMs (the default on CPU devices); [`Network::extract`] runs either with
+//! [`preprocess`], [`detect`] and [`sample_descriptors`], the release's host-side steps around it.
 
 use burn::config::Config;
 use burn::module::{Module, Param};
