@@ -112,7 +112,7 @@ pub fn run(a: ExtractArgs, device: &Device) -> Result<()> {
     };
     println!(
         "{done} images extracted ({points} keypoints, {fps:.2} frames/s, {per:.2} s per image, SuperPoint on the {} engine), {kept} already there: {}",
-        x.engine_name(),
+        x.model.engine().name(),
         out.display()
     );
     Ok(())

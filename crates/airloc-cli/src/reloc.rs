@@ -301,7 +301,7 @@ pub fn run_locate(a: LocateArgs, device: &Device) -> Result<()> {
         println!(
             "keypoints and objects from {n} photo(s): {keypoints_ms:.0} ms ({:.2} frames/s, SuperPoint on the {} engine)",
             n as f64 / (keypoints_ms / 1e3).max(1e-9),
-            x.engine_name()
+            x.model.engine().name()
         );
     }
     println!(

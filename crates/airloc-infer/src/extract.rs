@@ -37,11 +37,6 @@ impl Extractor {
         })
     }
 
-    /// Which engine runs the network, in words (`host` or `burn`).
-    pub fn engine_name(&self) -> &'static str {
-        self.model.engine().name()
-    }
-
     /// Keypoints of one photo, `(row, col)` in its own pixels, strongest first.
     pub fn keypoints(&self, photo: &Path) -> Result<Keypoints> {
         let grey = read_grey(photo)?;

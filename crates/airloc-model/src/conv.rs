@@ -3,8 +3,8 @@
 //! while the tile is in cache, and the output written straight into the next layer's padded
 //! input. [`crate::superpoint::HostSuperPoint`] runs the network on it.
 //!
-//! Layout: a [`Padded`] image is `C x (H + 2p) x (W + 2p)` with a zero border of `p` and two
-//! spare values at the end, so that a `k x k` tap at `(dy, dx)` of output position `(r, c)` is
+//! Layout: a [`Padded`] image is `C x (H + 2p) x (W + 2p)` with a zero border of `p` and `2p`
+//! spare values at the end (the last row's last tap reads `2p - 1` past the plane), so that a `k x k` tap at `(dy, dx)` of output position `(r, c)` is
 //! the flat input `(r * Wp + c) + dy * Wp + dx` (Wp = W + 2p): a contiguous run per channel.
 //! Output columns `W..Wp` of that flat grid are computed and dropped.
 
