@@ -4,7 +4,8 @@
 use std::time::{Duration, Instant};
 
 use airloc_infer::workload::{self, locate_cases};
-use airloc_model::superpoint::{DescriptorPath, Engine};
+use airloc_model::Engine;
+use airloc_model::superpoint::DescriptorPath;
 use airloc_model::workload::{Case, netvlad_cases, room_embedding_cases, superpoint_case};
 use airloc_model::{Device, GeometryConfig};
 use airloc_train::geometry::{StepShape, step_case};
@@ -60,27 +61,29 @@ pub fn run(a: BenchArgs, backend: &str, device: &Device) -> Result<()> {
             time(case, budget);
         }
     }
-    time(
-        step_case(
-            &GeometryConfig::new(),
-            StepShape {
-                rooms: 32,
-                batch: 16,
-                objects: 10,
-            },
-            "release_widths",
-            "training step, batch 16 vs 32 rooms, release widths",
-            device,
-        )?,
-        budget,
-    );
+    // The device's engine; on CPU devices burn's autodiff too, for the comparison.
+    for engine in Engine::available(device) {
+        time(
+            step_case(
+                &GeometryConfig::new(),
+                StepShape {
+                    rooms: 32,
+                    batch: 16,
+                    objects: 10,
+                },
+                "release_widths",
+                &format!(
+                    "training step, batch 16 vs 32 rooms, release widths ({})",
+                    engine.name()
+                ),
+                device,
+                engine,
+            )?,
+            budget,
+        );
+    }
     if !a.no_superpoint {
-        // The device's engine; on CPU devices burn's modules too, for the comparison.
-        let mut engines = vec![Engine::for_device(device)];
-        if engines[0] == Engine::Host {
-            engines.push(Engine::Burn);
-        }
-        for engine in engines {
+        for engine in Engine::available(device) {
             time(
                 superpoint_case(device, DescriptorPath::Sparse, engine)?,
                 if engine == Engine::Host {

@@ -39,3 +39,20 @@ impl Backend {
         })
     }
 }
+
+/// Who computes training steps (`airloc train --engine`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum EngineArg {
+    // Plain comments: the flag's help names both.
+    Host,
+    Burn,
+}
+
+impl EngineArg {
+    pub fn engine(self) -> airloc_model::Engine {
+        match self {
+            EngineArg::Host => airloc_model::Engine::Host,
+            EngineArg::Burn => airloc_model::Engine::Burn,
+        }
+    }
+}

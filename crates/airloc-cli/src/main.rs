@@ -155,11 +155,7 @@ fn run(cli: Cli) -> Result<()> {
                 .with_context(|| format!("parity against {}", dir.display()))?;
             let image = airloc_data::photo::read_grey(&dir.join("superpoint_image.png"))?;
             // Both engines where the host one runs (the default there), burn's elsewhere.
-            use airloc_model::superpoint::Engine;
-            let engines = match Engine::for_device(device) {
-                Engine::Host => vec![Engine::Host, Engine::Burn],
-                Engine::Burn => vec![Engine::Burn],
-            };
+            let engines = airloc_model::Engine::available(device);
             let t = parity::Tolerances::for_device(gpu);
             for engine in engines {
                 checks.extend(

@@ -119,6 +119,9 @@ pub struct TrainArgs {
     /// Database images per room.
     #[arg(long)]
     pub k: Option<usize>,
+    /// Who computes the steps: host (forward and backward by hand on host buffers; the default on flex and ndarray) or burn (burn's autodiff on the device; the default on wgpu). Both reproduce the release's steps
+    #[arg(long, value_enum)]
+    pub engine: Option<crate::device::EngineArg>,
     #[command(flatten)]
     pub run: RunArgs,
 }
@@ -280,6 +283,9 @@ pub fn run_geometry(a: TrainArgs, device: &Device) -> Result<()> {
     let mut cfg = configure!(GeometryTrainConfig, &a.run);
     if let Some(v) = a.k {
         cfg.k = v;
+    }
+    if let Some(e) = a.engine {
+        cfg.engine = Some(e.engine());
     }
     cfg.check()?;
     let (train_scenes, val_scenes) = split(&cfg.data, &cfg.scenes, &cfg.val_scenes)?;

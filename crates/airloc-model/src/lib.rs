@@ -2,6 +2,8 @@
 //!
 //! - [`netvlad`]: the appearance object encoder (NetVLAD over SuperPoint descriptors);
 //! - [`geometry`]: the geometry module, a graph attention network over object differences;
+//! - [`geometry_host`]: the same module forward and backward on host buffers (the CPU
+//!   training engine), over [`host`]'s matrix products;
 //! - [`gcn`]: the GCN object-encoder baseline;
 //! - [`loss`]: the room-matching loss;
 //! - [`superpoint`]: the SuperPoint keypoint front end (detector and descriptor heads);
@@ -13,9 +15,12 @@
 
 pub mod checkpoint;
 pub mod conv;
+pub mod engine;
 pub mod error;
 pub mod gcn;
 pub mod geometry;
+pub mod geometry_host;
+pub mod host;
 pub mod loss;
 pub mod netvlad;
 pub mod nn;
@@ -24,6 +29,7 @@ pub mod state;
 pub mod superpoint;
 pub mod workload;
 
+pub use engine::Engine;
 pub use error::{ModelError, Result};
 pub use gcn::{Gcn, GcnConfig};
 pub use geometry::{Geometry, GeometryConfig};

@@ -552,31 +552,7 @@ fn finish(
     })
 }
 
-/// Which implementation runs SuperPoint's convolutions.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Engine {
-    /// burn's modules on the device ([`SuperPoint::forward`]).
-    Burn,
-    /// [`HostSuperPoint`]: host GEMMs, batch norms folded; CPU devices only.
-    Host,
-}
-
-impl Engine {
-    /// Host on the CPU backends (flex, ndarray), burn's modules elsewhere.
-    pub fn for_device(device: &Device) -> Engine {
-        #[allow(deprecated)]
-        let cpu = *device == Device::flex() || *device == Device::ndarray();
-        if cpu { Engine::Host } else { Engine::Burn }
-    }
-
-    /// `host` or `burn`.
-    pub fn name(self) -> &'static str {
-        match self {
-            Engine::Host => "host",
-            Engine::Burn => "burn",
-        }
-    }
-}
+pub use crate::engine::Engine;
 
 /// SuperPoint with its weights on the host, in the form [`crate::conv`] runs: each convolution
 /// one GEMM per tile with bias, ReLU and pooling fused, the two heads' 3 x 3 convolutions one

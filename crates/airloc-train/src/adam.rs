@@ -129,6 +129,36 @@ impl Adam {
         })
     }
 
+    /// The moments on the host, per parameter in visit order (`None` before its first step).
+    pub fn host_moments(&self) -> Vec<Option<(Vec<f32>, Vec<f32>)>> {
+        self.moments
+            .iter()
+            .map(|mv| {
+                mv.as_ref()
+                    .map(|(m, v)| (to_vec(m.clone()), to_vec(v.clone())))
+            })
+            .collect()
+    }
+
+    /// Replace the moments by host values (as [`Adam::host_moments`] gives them), on `device`.
+    pub fn set_host_moments(
+        &mut self,
+        moments: &[Option<(Vec<f32>, Vec<f32>)>],
+        device: &burn::tensor::Device,
+    ) {
+        self.moments = moments
+            .iter()
+            .map(|mv| {
+                mv.as_ref().map(|(m, v)| {
+                    (
+                        tensor_from(m.clone(), [m.len()], device),
+                        tensor_from(v.clone(), [v.len()], device),
+                    )
+                })
+            })
+            .collect();
+    }
+
     /// The moments as `adam.m.<i>` / `adam.v.<i>` entries.
     pub fn to_state(&self, state: &mut StateDict) {
         for (i, mv) in self.moments.iter().enumerate() {

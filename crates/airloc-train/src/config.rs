@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use airloc_infer::Ensemble;
 use airloc_model::loss::Margins;
-use airloc_model::{GcnConfig, GeometryConfig};
+use airloc_model::{Engine, GcnConfig, GeometryConfig};
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Deserializer, Serialize};
 
@@ -89,6 +89,9 @@ pub struct GeometryTrainConfig {
     /// The geometry module's widths (the release's by default; a table names those it changes).
     #[serde(deserialize_with = "geometry_widths")]
     pub model: GeometryConfig,
+    /// Who computes the steps: `host` (forward and backward by hand on host buffers) or `burn`
+    /// (burn's autodiff on the device). Unset: host on the CPU backends, burn elsewhere.
+    pub engine: Option<Engine>,
 }
 
 impl Default for GeometryTrainConfig {
@@ -112,6 +115,7 @@ impl Default for GeometryTrainConfig {
             keep_last: 3,
             standardize: false,
             model: GeometryConfig::new(),
+            engine: None,
         }
     }
 }

@@ -14,7 +14,7 @@ use airloc_model::loss::{Margins, room_matching_loss};
 use airloc_model::nn::{tensor_from, to_vec};
 use airloc_model::state::StateDict;
 use airloc_model::workload::{Case, Lcg};
-use airloc_model::{Device, Geometry, GeometryConfig, NetVlad};
+use airloc_model::{Device, Engine, Geometry, GeometryConfig, NetVlad};
 use burn::module::Module;
 use burn::tensor::Tensor;
 use serde::{Deserialize, Serialize};
@@ -23,6 +23,7 @@ use crate::Result;
 use crate::adam::{Adam, AdamSettings};
 use crate::config::GeometryTrainConfig;
 use crate::data::{Sample, TrainingSet};
+use crate::host::HostTrainer;
 use crate::run::{self, Measures, Progress, Task, Trained, cell};
 
 /// What validation measured after an epoch.
@@ -134,14 +135,15 @@ pub struct StepShape {
 }
 
 /// The training-step benchmark (`cargo bench -p airloc-train`, `airloc bench`): one step of a
-/// batch of queries against every training room, `shape`'s sizes, `config`'s widths, on
-/// `device`'s autodiff form.
+/// batch of queries against every training room, `shape`'s sizes, `config`'s widths, by
+/// `engine` (burn: on `device`'s autodiff form).
 pub fn step_case(
     config: &GeometryConfig,
     shape: StepShape,
     id: &str,
     label: &str,
     device: &Device,
+    engine: Engine,
 ) -> Result<Case<'static>> {
     let d = device.clone().autodiff();
     let (rooms_n, batch_n, z) = (shape.rooms, shape.batch, shape.objects);
@@ -149,14 +151,24 @@ pub fn step_case(
     let mut places =
         |n: usize| -> Vec<Vec<f32>> { (0..n).map(|_| rng.values(z * 12, 500.0)).collect() };
     let (r, q) = (places(rooms_n), places(batch_n));
-    let rooms = RoomBatch::new(&r.iter().map(Vec::as_slice).collect::<Vec<_>>(), &d)?;
-    let batch = RoomBatch::new(&q.iter().map(Vec::as_slice).collect::<Vec<_>>(), &d)?;
     let mut conns = vec![0.0f32; rooms_n * batch_n];
     for k in 0..batch_n {
         conns[(k % rooms_n) * batch_n + k] = 1.0;
     }
-    let mut model = Some(config.init(&d));
     let mut adam = Adam::new(AdamSettings::default());
+    if engine == Engine::Host {
+        let mut host = HostTrainer::new(&config.init(&d), &adam)?;
+        return Ok(Case::new(id, label, move || {
+            let rooms: Vec<&[f32]> = r.iter().map(Vec::as_slice).collect();
+            let batch: Vec<&[f32]> = q.iter().map(Vec::as_slice).collect();
+            // The workload's own inputs are valid: a failure here is a bug, not bad input.
+            host.step(&mut adam, &rooms, &batch, &conns, Margins::default())
+                .expect("a host step on the benchmark's rooms");
+        }));
+    }
+    let rooms = RoomBatch::new(&r.iter().map(Vec::as_slice).collect::<Vec<_>>(), &d)?;
+    let batch = RoomBatch::new(&q.iter().map(Vec::as_slice).collect::<Vec<_>>(), &d)?;
+    let mut model = Some(config.init(&d));
     Ok(Case::new(id, label, move || {
         if let Some(m) = model.take() {
             let c = tensor_from(conns.clone(), [rooms_n, batch_n], &d);
@@ -169,13 +181,22 @@ fn features_of(samples: &[Sample]) -> Vec<&[f32]> {
     samples.iter().map(|s| s.features.as_slice()).collect()
 }
 
-/// `[R, Q]` with 1 where query `q` is of room `r`.
-fn connections(rooms: usize, samples: &[Sample], device: &Device) -> Tensor<2> {
+/// `[R, Q]` row-major with 1 where query `q` is of room `r`.
+fn connection_values(rooms: usize, samples: &[Sample]) -> Vec<f32> {
     let mut c = vec![0.0f32; rooms * samples.len()];
     for (q, s) in samples.iter().enumerate() {
         c[s.room * samples.len() + q] = 1.0;
     }
-    tensor_from(c, [rooms, samples.len()], device)
+    c
+}
+
+/// [`connection_values`] as a tensor.
+fn connections(rooms: usize, samples: &[Sample], device: &Device) -> Tensor<2> {
+    tensor_from(
+        connection_values(rooms, samples),
+        [rooms, samples.len()],
+        device,
+    )
 }
 
 struct Validation<'a> {
@@ -194,6 +215,10 @@ struct GeometryTask<'a> {
     val: Option<Validation<'a>>,
     netvlad: Option<NetVlad>,
     queries: Vec<Sample>,
+    engine: Engine,
+    /// The host engine's state during an epoch (made at the first step, written back by
+    /// `sync`).
+    host: Option<HostTrainer>,
 }
 
 #[derive(Serialize, Deserialize)]
@@ -262,6 +287,22 @@ impl Task for GeometryTask<'_> {
         items: Range<usize>,
     ) -> Result<(Geometry, f32)> {
         let chunk = &self.queries[items];
+        if self.engine == Engine::Host {
+            let host = match &mut self.host {
+                Some(h) => h,
+                None => self.host.insert(HostTrainer::new(&model, adam)?),
+            };
+            let rooms: Vec<&[f32]> = self.set.rooms.iter().map(Vec::as_slice).collect();
+            let conns = connection_values(self.set.room_count(), chunk);
+            let loss = host.step(
+                adam,
+                &rooms,
+                &features_of(chunk),
+                &conns,
+                self.cfg.margins(),
+            )?;
+            return Ok((model, loss));
+        }
         let batch = RoomBatch::new(&features_of(chunk), &self.device)?;
         let conns = connections(self.set.room_count(), chunk, &self.device);
         Ok(training_step(
@@ -272,6 +313,13 @@ impl Task for GeometryTask<'_> {
             conns,
             self.cfg.margins(),
         ))
+    }
+
+    fn sync(&mut self, model: Geometry, adam: &mut Adam) -> Result<Geometry> {
+        Ok(match &self.host {
+            Some(h) => h.sync(model, adam, &self.device),
+            None => model,
+        })
     }
 
     fn plain(&self, model: &Geometry) -> Result<Geometry> {
@@ -385,6 +433,8 @@ pub fn train_geometry(
         val,
         netvlad,
         queries: Vec::new(),
+        engine: cfg.engine.unwrap_or_else(|| Engine::for_device(device)),
+        host: None,
     };
     let run = run::run(&mut task, &cfg.run(), resume, progress)?;
     Ok(TrainedGeometry {

@@ -5,6 +5,7 @@
 //! - [`run`]: the one training loop (seeded epochs, resume, checkpoints, log, plot, progress)
 //!   and the [`run::Task`] each trainer plugs into it;
 //! - [`geometry`]: the geometry module's task, [`geometry::train_geometry`];
+//! - [`host`]: the geometry module's step on the host engine (CPU backends), same results;
 //! - [`objects`]: the object encoders' task (GCN, NetVLAD), [`objects::train_objects`];
 //! - [`config`]: both configurations (`configs/train_*.toml`);
 //! - [`data`]: training rooms, queries and image pairs, features precomputed once;
@@ -16,6 +17,7 @@ pub mod config;
 pub mod data;
 pub mod error;
 pub mod geometry;
+pub mod host;
 pub mod kmeans;
 pub mod objects;
 pub mod run;

@@ -124,6 +124,11 @@ pub trait Task {
         adam: &mut Adam,
         items: Range<usize>,
     ) -> Result<(Self::Model, f32)>;
+    /// After an epoch's steps: the model and the optimiser's moments as the steps left them
+    /// (a task whose steps keep their own state, as the host engine does, writes it back).
+    fn sync(&mut self, model: Self::Model, _adam: &mut Adam) -> Result<Self::Model> {
+        Ok(model)
+    }
     fn plain(&self, model: &Self::Model) -> Result<Self::Plain>;
     fn measure(&self, plain: &Self::Plain) -> Result<Self::Measures>;
     /// What validation says of the starting model (fresh runs only), where it is worth knowing.
@@ -306,6 +311,7 @@ pub fn run<T: Task>(
             count += n;
             progress.batch(epoch, b + 1, value);
         }
+        model = task.sync(model, &mut adam)?;
         let train_seconds = start.elapsed().as_secs_f64();
         let plain = task.plain(&model)?;
         let measured = task.measure(&plain)?;

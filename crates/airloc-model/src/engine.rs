@@ -1,0 +1,42 @@
+//! Which implementation runs a network on a device: burn's modules, or the host engines
+//! (SuperPoint's convolutions in [`crate::superpoint::HostSuperPoint`], the geometry module's
+//! training step in [`crate::geometry_host`]). Both pass the same parity tests.
+
+use burn::tensor::Device;
+use serde::{Deserialize, Serialize};
+
+/// burn's modules or a host engine.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Engine {
+    /// burn's modules on the device (and its autodiff for training).
+    Burn,
+    /// Host buffers and `gemm`, forward and backward by hand; on the CPU backends.
+    Host,
+}
+
+impl Engine {
+    /// Host on the CPU backends (flex, ndarray), burn's modules elsewhere.
+    pub fn for_device(device: &Device) -> Engine {
+        #[allow(deprecated)]
+        let cpu = *device == Device::flex() || *device == Device::ndarray();
+        if cpu { Engine::Host } else { Engine::Burn }
+    }
+
+    /// The device's engine first, then burn's where that is the host one: what the parity
+    /// checks and the benchmarks compare.
+    pub fn available(device: &Device) -> Vec<Engine> {
+        match Engine::for_device(device) {
+            Engine::Host => vec![Engine::Host, Engine::Burn],
+            Engine::Burn => vec![Engine::Burn],
+        }
+    }
+
+    /// `host` or `burn`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Engine::Host => "host",
+            Engine::Burn => "burn",
+        }
+    }
+}

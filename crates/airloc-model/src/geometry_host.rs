@@ -1,0 +1,818 @@
+//! The geometry module on host buffers, forward and backward by hand: the training engine on
+//! the CPU backends.
+//!
+//! It computes what [`Geometry::forward`] computes (the node-space form of eqs. 4-7), one graph
+//! at a time at its own size (no padding, no masks), with the products over every graph's
+//! objects (the points encoder, the head transforms `u = g W`) batched into single GEMMs. The
+//! backward pass is the chain rule through the same form. The parameters are burn's, in burn's
+//! visit order and layout (`Linear` weights `[in, out]`), so that a [`Geometry`] converts both
+//! ways without renaming and Adam's moments keep their indices.
+
+use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
+use burn::tensor::{Device, Tensor};
+use rayon::prelude::*;
+
+use crate::geometry::{Geometry, GeometryConfig, edge_pairs};
+use crate::host::{Threads, View, matmul, product};
+use crate::nn::{tensor_from, to_vec};
+use crate::{ModelError, Result};
+use airloc_data::GEOMETRIC_FEATURES;
+
+/// The geometry module's parameters as host vectors, in burn's visit order:
+/// `points_encoder[l].{weight, bias}`, then per head `tran.weight, att1, att2`, then
+/// `attn.{tran.weight, att1, att2}`, then `linear.{weight, bias}`.
+#[derive(Debug, Clone)]
+pub struct HostGeometry {
+    pub params: Vec<Vec<f32>>,
+    /// Widths of the points encoder, input first.
+    dims: Vec<usize>,
+    heads: usize,
+    hidden: usize,
+    nout: usize,
+    slope: f32,
+}
+
+/// Everything the backward pass needs from one forward pass over `G` graphs.
+pub struct Tape {
+    /// Objects per graph and the offset of each graph's first object.
+    sizes: Vec<usize>,
+    offsets: Vec<usize>,
+    /// Points encoder activations over all `N` objects: input, then each layer's output
+    /// (after its ReLU; the last without).
+    acts: Vec<Vec<f32>>,
+    /// `g`, the unit object encodings `[N, node]`, and the norms they were divided by.
+    g: Vec<f32>,
+    g_norm: Vec<f32>,
+    /// `u = g W` per head, `[H, N, D]`.
+    u: Vec<f32>,
+    graphs: Vec<GraphTape>,
+    /// `[G, H·D]`: `cᵀ X` per graph, then `[G, nout]` after `W₂`, then the linear layer's
+    /// output and its norms.
+    pooled: Vec<f32>,
+    projected: Vec<f32>,
+    y_norm: Vec<f32>,
+    /// The embeddings, `[G, nout]`, unit rows.
+    pub embeddings: Vec<f32>,
+    /// Products of weights made once per pass: `W a` per head (`[node, H]` for `att1` and
+    /// `att2`), and `W₂ a` for layer 2 (`[H·D, 2]`).
+    v1: Vec<f32>,
+    v2: Vec<f32>,
+    w2a: Vec<f32>,
+}
+
+/// One graph's intermediate values.
+struct GraphTape {
+    pairs: Vec<(usize, usize)>,
+    /// `[E, H]` logits of layer 1: `s1[e] = a1·h_e`, `s2[e] = a2·h_e`.
+    s1: Vec<f32>,
+    s2: Vec<f32>,
+    /// `[H, E, Z]`: `B_h = A_h M`.
+    b: Vec<f32>,
+    /// `[E, H·D]`: layer 1's output after its leaky ReLU.
+    x: Vec<f32>,
+    /// `[E]` each: layer 2's logits and the column means of its attention.
+    t1: Vec<f32>,
+    t2: Vec<f32>,
+    c: Vec<f32>,
+}
+
+fn leaky(v: f32, slope: f32) -> f32 {
+    if v > 0.0 { v } else { v * slope }
+}
+
+/// torch's derivative of the leaky ReLU: 1 above 0, the slope at and below.
+fn leaky_grad(v: f32, slope: f32) -> f32 {
+    if v > 0.0 { 1.0 } else { slope }
+}
+
+/// `x / max(|x|, 1e-12)` per row of `width` values (burn's and torch's `normalize`); the norms.
+fn normalize_rows(x: &[f32], width: usize) -> (Vec<f32>, Vec<f32>) {
+    let mut out = x.to_vec();
+    let mut norms = Vec::with_capacity(x.len() / width.max(1));
+    for row in out.chunks_exact_mut(width) {
+        let n = row.iter().map(|v| v * v).sum::<f32>().max(1e-24).sqrt();
+        row.iter_mut().for_each(|v| *v /= n);
+        norms.push(n);
+    }
+    (out, norms)
+}
+
+/// The gradient through [`normalize_rows`]: `(d - y (y·d)) / n`, or `d / n` where the norm was
+/// clamped.
+fn normalize_rows_backward(y: &[f32], norms: &[f32], d: &[f32], width: usize) -> Vec<f32> {
+    let mut out = d.to_vec();
+    for ((row, yr), &n) in out
+        .chunks_exact_mut(width)
+        .zip(y.chunks_exact(width))
+        .zip(norms)
+    {
+        let clamped = n <= 1e-12;
+        let dot: f32 = if clamped {
+            0.0
+        } else {
+            row.iter().zip(yr).map(|(a, b)| a * b).sum()
+        };
+        for (v, &yv) in row.iter_mut().zip(yr) {
+            *v = (*v - yv * dot) / n;
+        }
+    }
+    out
+}
+
+fn add_bias(x: &mut [f32], bias: &[f32]) {
+    for row in x.chunks_exact_mut(bias.len()) {
+        row.iter_mut().zip(bias).for_each(|(v, b)| *v += b);
+    }
+}
+
+fn column_sums(x: &[f32], width: usize) -> Vec<f32> {
+    let mut out = vec![0.0f32; width];
+    for row in x.chunks_exact(width) {
+        out.iter_mut().zip(row).for_each(|(o, v)| *o += v);
+    }
+    out
+}
+
+impl HostGeometry {
+    /// The parameters of `model`, copied to the host.
+    pub fn from_geometry(model: &Geometry) -> Result<HostGeometry> {
+        struct Collect(Vec<Vec<f32>>);
+        impl ModuleVisitor for Collect {
+            fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+                self.0.push(to_vec(param.val()));
+            }
+        }
+        let mut c = Collect(Vec::new());
+        model.visit(&mut c);
+        let cfg = model.config();
+        let host = HostGeometry {
+            params: c.0,
+            dims: cfg.points_encoder_dims.clone(),
+            heads: cfg.nheads,
+            hidden: cfg.hidden_dim,
+            nout: cfg.nout,
+            slope: cfg.slope as f32,
+        };
+        host.check_shapes()?;
+        Ok(host)
+    }
+
+    /// The widths this module was built with.
+    pub fn config(&self) -> GeometryConfig {
+        GeometryConfig {
+            points_encoder_dims: self.dims.clone(),
+            hidden_dim: self.hidden,
+            nheads: self.heads,
+            nout: self.nout,
+            slope: self.slope as f64,
+        }
+    }
+
+    /// Parameter sizes in visit order, as [`HostGeometry::params`] must hold them.
+    fn expected_sizes(&self) -> Vec<usize> {
+        let mut s = Vec::new();
+        for w in self.dims.windows(2) {
+            s.push(w[0] * w[1]);
+            s.push(w[1]);
+        }
+        let node = self.node();
+        for _ in 0..self.heads {
+            s.extend([node * self.hidden, self.hidden, self.hidden]);
+        }
+        s.extend([self.heads * self.hidden * self.nout, self.nout, self.nout]);
+        s.extend([self.nout * self.nout, self.nout]);
+        s
+    }
+
+    fn check_shapes(&self) -> Result<()> {
+        let want = self.expected_sizes();
+        let found: Vec<usize> = self.params.iter().map(Vec::len).collect();
+        if want != found || self.dims.len() < 2 || self.heads == 0 {
+            return Err(ModelError::Input(format!(
+                "the host geometry module expects parameter sizes {want:?}, found {found:?}"
+            )));
+        }
+        Ok(())
+    }
+
+    /// A [`Geometry`] on `device` holding these parameters.
+    pub fn to_geometry(&self, device: &Device) -> Geometry {
+        Self::replace(self.config().init(device), &self.params, device)
+    }
+
+    /// `template` with its parameters replaced, in visit order, by `values` (same shapes): the
+    /// gradients of [`HostGeometry::backward`] as a module, for example.
+    pub fn replace(template: Geometry, values: &[Vec<f32>], device: &Device) -> Geometry {
+        struct Fill<'a> {
+            values: &'a [Vec<f32>],
+            index: usize,
+            device: &'a Device,
+        }
+        impl ModuleMapper for Fill<'_> {
+            fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+                let (id, tensor, mapper) = param.consume();
+                let dims = tensor.dims();
+                let v = self.values[self.index].clone();
+                self.index += 1;
+                let fresh = tensor_from(v, dims, self.device);
+                let fresh = if tensor.is_require_grad() {
+                    fresh.require_grad()
+                } else {
+                    fresh
+                };
+                Param::from_mapped_value(id, fresh, mapper)
+            }
+        }
+        template.map(&mut Fill {
+            values,
+            index: 0,
+            device,
+        })
+    }
+
+    fn node(&self) -> usize {
+        *self.dims.last().unwrap_or(&GEOMETRIC_FEATURES)
+    }
+
+    fn layers(&self) -> usize {
+        self.dims.len() - 1
+    }
+
+    /// Index of head `k`'s `tran.weight`; `att1`, `att2` follow.
+    fn head(&self, k: usize) -> usize {
+        2 * self.layers() + 3 * k
+    }
+
+    /// Index of `attn.tran.weight` (`W₂`); `attn.att1`, `attn.att2`, `linear.weight`,
+    /// `linear.bias` follow.
+    fn attn(&self) -> usize {
+        2 * self.layers() + 3 * self.heads
+    }
+
+    /// Embeddings of `graphs` (each row-major `Z x 12`, `Z >= 2`), with the tape for
+    /// [`HostGeometry::backward`]. `tape.embeddings` is `[G, nout]`.
+    pub fn forward(&self, graphs: &[&[f32]]) -> Result<Tape> {
+        let f = GEOMETRIC_FEATURES;
+        let mut sizes = Vec::with_capacity(graphs.len());
+        for (k, g) in graphs.iter().enumerate() {
+            if g.len() % f != 0 || g.len() / f < 2 {
+                return Err(ModelError::Input(format!(
+                    "graph {k}: expected Z x {f} features with Z >= 2 objects, found {} values",
+                    g.len()
+                )));
+            }
+            sizes.push(g.len() / f);
+        }
+        let offsets: Vec<usize> = sizes
+            .iter()
+            .scan(0, |at, &z| {
+                let o = *at;
+                *at += z;
+                Some(o)
+            })
+            .collect();
+        let n: usize = sizes.iter().sum();
+        let (nh, dh, node, nout) = (self.heads, self.hidden, self.node(), self.nout);
+        let hd = nh * dh;
+        let p = &self.params;
+
+        // Eqs. 4-5: the points encoder over every object at once, then unit rows.
+        let mut acts = vec![graphs.concat()];
+        for l in 0..self.layers() {
+            let (d_in, d_out) = (self.dims[l], self.dims[l + 1]);
+            let mut y = product(
+                View::new(&acts[l], n, d_in),
+                View::new(&p[2 * l], d_in, d_out),
+                Threads::Pool,
+            );
+            add_bias(&mut y, &p[2 * l + 1]);
+            if l + 1 < self.layers() {
+                y.iter_mut().for_each(|v| *v = v.max(0.0));
+            }
+            acts.push(y);
+        }
+        let (g, g_norm) = normalize_rows(&acts[self.layers()], node);
+
+        // The head transforms and the logit directions pulled back to the nodes.
+        let mut u = vec![0.0f32; nh * n * dh];
+        let (mut v1, mut v2) = (vec![0.0f32; node * nh], vec![0.0f32; node * nh]);
+        for k in 0..nh {
+            let w = &p[self.head(k)];
+            matmul(
+                &mut u[k * n * dh..(k + 1) * n * dh],
+                dh,
+                View::new(&g, n, node),
+                View::new(w, node, dh),
+                false,
+                Threads::Pool,
+            );
+            for (v, a) in [
+                (&mut v1, &p[self.head(k) + 1]),
+                (&mut v2, &p[self.head(k) + 2]),
+            ] {
+                matmul(
+                    &mut v[k..],
+                    nh,
+                    View::new(w, node, dh),
+                    View::new(a, dh, 1),
+                    false,
+                    Threads::One,
+                );
+            }
+        }
+        let r1 = product(
+            View::new(&g, n, node),
+            View::new(&v1, node, nh),
+            Threads::One,
+        );
+        let r2 = product(
+            View::new(&g, n, node),
+            View::new(&v2, node, nh),
+            Threads::One,
+        );
+        let a = self.attn();
+        let mut w2a = vec![0.0f32; hd * 2];
+        for (col, att) in [(0, &p[a + 1]), (1, &p[a + 2])] {
+            matmul(
+                &mut w2a[col..],
+                2,
+                View::new(&p[a], hd, nout),
+                View::new(att, nout, 1),
+                false,
+                Threads::One,
+            );
+        }
+
+        // Eqs. 6-7 per graph.
+        let graph_tapes: Vec<GraphTape> = (0..graphs.len())
+            .into_par_iter()
+            .map(|k| self.graph_forward(sizes[k], offsets[k], n, &u, &r1, &r2, &w2a))
+            .collect();
+        let mut pooled = vec![0.0f32; graphs.len() * hd];
+        for (k, t) in graph_tapes.iter().enumerate() {
+            let e = t.pairs.len();
+            matmul(
+                &mut pooled[k * hd..(k + 1) * hd],
+                hd,
+                View::new(&t.c, 1, e),
+                View::new(&t.x, e, hd),
+                false,
+                Threads::One,
+            );
+        }
+        let gn = graphs.len();
+        let projected = product(
+            View::new(&pooled, gn, hd),
+            View::new(&p[a], hd, nout),
+            Threads::Pool,
+        );
+        let mut y = product(
+            View::new(&projected, gn, nout),
+            View::new(&p[a + 3], nout, nout),
+            Threads::Pool,
+        );
+        add_bias(&mut y, &p[a + 4]);
+        let (embeddings, y_norm) = normalize_rows(&y, nout);
+        Ok(Tape {
+            sizes,
+            offsets,
+            acts,
+            g,
+            g_norm,
+            u,
+            graphs: graph_tapes,
+            pooled,
+            projected,
+            y_norm,
+            embeddings,
+            v1,
+            v2,
+            w2a,
+        })
+    }
+
+    /// One graph of `z` objects from object `o` of the `n`: layer 1's attention (eq. 6) as
+    /// `B_h = A_h M` and `X = leaky(B_h u_h)`, layer 2's logits and column means (eq. 7).
+    #[allow(clippy::too_many_arguments)]
+    fn graph_forward(
+        &self,
+        z: usize,
+        o: usize,
+        n: usize,
+        u: &[f32],
+        r1: &[f32],
+        r2: &[f32],
+        w2a: &[f32],
+    ) -> GraphTape {
+        let (nh, dh, slope) = (self.heads, self.hidden, self.slope);
+        let hd = nh * dh;
+        let pairs = edge_pairs(z);
+        let e = pairs.len();
+        let (mut s1, mut s2) = (vec![0.0f32; e * nh], vec![0.0f32; e * nh]);
+        for (k, &(i, j)) in pairs.iter().enumerate() {
+            for h in 0..nh {
+                s1[k * nh + h] = r1[(o + j) * nh + h] - r1[(o + i) * nh + h];
+                s2[k * nh + h] = r2[(o + j) * nh + h] - r2[(o + i) * nh + h];
+            }
+        }
+        let mut b = vec![0.0f32; nh * e * z];
+        let mut x = vec![0.0f32; e * hd];
+        for h in 0..nh {
+            let bh = &mut b[h * e * z..(h + 1) * e * z];
+            for i in 0..e {
+                let row = &mut bh[i * z..(i + 1) * z];
+                let si = s2[i * nh + h];
+                for (k, &(pi, pj)) in pairs.iter().enumerate() {
+                    let av = leaky(s1[k * nh + h] + si, slope);
+                    row[pj] += av;
+                    row[pi] -= av;
+                }
+            }
+            let uh = &u[h * n * dh + o * dh..h * n * dh + (o + z) * dh];
+            matmul(
+                &mut x[h * dh..],
+                hd,
+                View::new(bh, e, z),
+                View::new(uh, z, dh),
+                false,
+                Threads::One,
+            );
+        }
+        x.iter_mut().for_each(|v| *v = leaky(*v, slope));
+        let t = product(View::new(&x, e, hd), View::new(w2a, hd, 2), Threads::One);
+        let t1: Vec<f32> = t.iter().step_by(2).copied().collect();
+        let t2: Vec<f32> = t.iter().skip(1).step_by(2).copied().collect();
+        let mut c = vec![0.0f32; e];
+        for &ti in &t2 {
+            for (cj, &tj) in c.iter_mut().zip(&t1) {
+                *cj += leaky(tj + ti, slope);
+            }
+        }
+        c.iter_mut().for_each(|v| *v /= e as f32);
+        GraphTape {
+            pairs,
+            s1,
+            s2,
+            b,
+            x,
+            t1,
+            t2,
+            c,
+        }
+    }
+
+    /// Gradients of every parameter (visit order, burn's layout) given `d_embeddings`, the
+    /// loss's gradient with respect to `tape.embeddings` (`[G, nout]`).
+    pub fn backward(&self, tape: &Tape, d_embeddings: &[f32]) -> Vec<Vec<f32>> {
+        let (nh, dh, node, nout) = (self.heads, self.hidden, self.node(), self.nout);
+        let hd = nh * dh;
+        let gn = tape.sizes.len();
+        let n: usize = tape.sizes.iter().sum();
+        let p = &self.params;
+        let a = self.attn();
+        // Every entry is assigned below.
+        let mut grads: Vec<Vec<f32>> = vec![Vec::new(); p.len()];
+
+        // The output: normalisation, `linear`, then `W₂`.
+        let dy = normalize_rows_backward(&tape.embeddings, &tape.y_norm, d_embeddings, nout);
+        grads[a + 3] = product(
+            View::new(&tape.projected, gn, nout).t(),
+            View::new(&dy, gn, nout),
+            Threads::Pool,
+        );
+        grads[a + 4] = column_sums(&dy, nout);
+        let dproj = product(
+            View::new(&dy, gn, nout),
+            View::new(&p[a + 3], nout, nout).t(),
+            Threads::Pool,
+        );
+        grads[a] = product(
+            View::new(&tape.pooled, gn, hd).t(),
+            View::new(&dproj, gn, nout),
+            Threads::Pool,
+        );
+        let dpooled = product(
+            View::new(&dproj, gn, nout),
+            View::new(&p[a], hd, nout).t(),
+            Threads::Pool,
+        );
+
+        // Per graph, back through eqs. 7 and 6 to the head transforms and the logits.
+        let back: Vec<GraphGrads> = (0..gn)
+            .into_par_iter()
+            .map(|k| {
+                self.graph_backward(
+                    &tape.graphs[k],
+                    tape.sizes[k],
+                    tape.offsets[k],
+                    n,
+                    &tape.u,
+                    &tape.w2a,
+                    &dpooled[k * hd..(k + 1) * hd],
+                )
+            })
+            .collect();
+        let mut du = vec![0.0f32; nh * n * dh];
+        let (mut dr1, mut dr2) = (vec![0.0f32; n * nh], vec![0.0f32; n * nh]);
+        let mut dw2a = vec![0.0f32; hd * 2];
+        for (k, b) in back.iter().enumerate() {
+            let (o, z) = (tape.offsets[k], tape.sizes[k]);
+            for h in 0..nh {
+                du[h * n * dh + o * dh..h * n * dh + (o + z) * dh]
+                    .copy_from_slice(&b.du[h * z * dh..(h + 1) * z * dh]);
+            }
+            dr1[o * nh..(o + z) * nh].copy_from_slice(&b.dr1);
+            dr2[o * nh..(o + z) * nh].copy_from_slice(&b.dr2);
+            dw2a.iter_mut().zip(&b.dw2a).for_each(|(s, v)| *s += v);
+        }
+
+        // Layer 2's logit directions `W₂ a`.
+        for (col, att) in [(0, a + 1), (1, a + 2)] {
+            let d: Vec<f32> = dw2a.iter().skip(col).step_by(2).copied().collect();
+            matmul(
+                &mut grads[a],
+                nout,
+                View::new(&d, hd, 1),
+                View::new(&p[att], 1, nout),
+                true,
+                Threads::One,
+            );
+            grads[att] = product(
+                View::new(&p[a], hd, nout).t(),
+                View::new(&d, hd, 1),
+                Threads::One,
+            );
+        }
+
+        // The heads: `u_h = g W_h`, `r = g (W_h a)`.
+        let g = View::new(&tape.g, n, node);
+        let dv1 = product(g.t(), View::new(&dr1, n, nh), Threads::One); // [node, H]
+        let dv2 = product(g.t(), View::new(&dr2, n, nh), Threads::One);
+        let mut dg = product(
+            View::new(&dr1, n, nh),
+            View::new(&tape.v1, node, nh).t(),
+            Threads::One,
+        );
+        matmul(
+            &mut dg,
+            node,
+            View::new(&dr2, n, nh),
+            View::new(&tape.v2, node, nh).t(),
+            true,
+            Threads::One,
+        );
+        for k in 0..nh {
+            let wi = self.head(k);
+            let duk = View::new(&du[k * n * dh..(k + 1) * n * dh], n, dh);
+            matmul(
+                &mut dg,
+                node,
+                duk,
+                View::new(&p[wi], node, dh).t(),
+                true,
+                Threads::Pool,
+            );
+            let mut dw = product(g.t(), duk, Threads::Pool);
+            for (dv, att) in [(&dv1, wi + 1), (&dv2, wi + 2)] {
+                let col: Vec<f32> = (0..node).map(|r| dv[r * nh + k]).collect();
+                matmul(
+                    &mut dw,
+                    dh,
+                    View::new(&col, node, 1),
+                    View::new(&p[att], 1, dh),
+                    true,
+                    Threads::One,
+                );
+                grads[att] = product(
+                    View::new(&p[wi], node, dh).t(),
+                    View::new(&col, node, 1),
+                    Threads::One,
+                );
+            }
+            grads[wi] = dw;
+        }
+
+        // Eqs. 4-5 backwards: the normalisation, then the points encoder.
+        let mut dy = normalize_rows_backward(&tape.g, &tape.g_norm, &dg, node);
+        for l in (0..self.layers()).rev() {
+            let (d_in, d_out) = (self.dims[l], self.dims[l + 1]);
+            if l + 1 < self.layers() {
+                for (d, &v) in dy.iter_mut().zip(&tape.acts[l + 1]) {
+                    if v <= 0.0 {
+                        *d = 0.0;
+                    }
+                }
+            }
+            grads[2 * l] = product(
+                View::new(&tape.acts[l], n, d_in).t(),
+                View::new(&dy, n, d_out),
+                Threads::Pool,
+            );
+            grads[2 * l + 1] = column_sums(&dy, d_out);
+            if l > 0 {
+                dy = product(
+                    View::new(&dy, n, d_out),
+                    View::new(&p[2 * l], d_in, d_out).t(),
+                    Threads::Pool,
+                );
+            }
+        }
+        grads
+    }
+
+    /// One graph backwards from `dpooled`, the gradient of its `cᵀ X`.
+    #[allow(clippy::too_many_arguments)]
+    fn graph_backward(
+        &self,
+        t: &GraphTape,
+        z: usize,
+        o: usize,
+        n: usize,
+        u: &[f32],
+        w2a: &[f32],
+        dpooled: &[f32],
+    ) -> GraphGrads {
+        let (nh, dh, slope) = (self.heads, self.hidden, self.slope);
+        let hd = nh * dh;
+        let e = t.pairs.len();
+        // pooled = cᵀ X: dc = X dpooled, dX = c dpooledᵀ.
+        let dc = product(
+            View::new(&t.x, e, hd),
+            View::new(dpooled, hd, 1),
+            Threads::One,
+        );
+        let mut dx = vec![0.0f32; e * hd];
+        matmul(
+            &mut dx,
+            hd,
+            View::new(&t.c, e, 1),
+            View::new(dpooled, 1, hd),
+            false,
+            Threads::One,
+        );
+        // c[j] = mean_i leaky(t1[j] + t2[i]).
+        let (mut dt1, mut dt2) = (vec![0.0f32; e], vec![0.0f32; e]);
+        for i in 0..e {
+            let mut acc = 0.0f32;
+            for j in 0..e {
+                let d = dc[j] / e as f32 * leaky_grad(t.t1[j] + t.t2[i], slope);
+                dt1[j] += d;
+                acc += d;
+            }
+            dt2[i] = acc;
+        }
+        let dt: Vec<f32> = dt1.iter().zip(&dt2).flat_map(|(a, b)| [*a, *b]).collect();
+        // t = X [W₂a1 W₂a2]: dX += dt [..]ᵀ, d(W₂a) = Xᵀ dt.
+        matmul(
+            &mut dx,
+            hd,
+            View::new(&dt, e, 2),
+            View::new(w2a, hd, 2).t(),
+            true,
+            Threads::One,
+        );
+        let dw2a = product(
+            View::new(&t.x, e, hd).t(),
+            View::new(&dt, e, 2),
+            Threads::One,
+        );
+        // X = leaky(L); X and L share their sign.
+        for (d, &v) in dx.iter_mut().zip(&t.x) {
+            *d *= leaky_grad(v, slope);
+        }
+        let mut du = vec![0.0f32; nh * z * dh];
+        let (mut ds1, mut ds2) = (vec![0.0f32; e * nh], vec![0.0f32; e * nh]);
+        let mut db = vec![0.0f32; e * z];
+        for h in 0..nh {
+            let dl = View::strided(&dx[h * dh..], e, dh, hd);
+            let bh = View::new(&t.b[h * e * z..(h + 1) * e * z], e, z);
+            let uh = View::new(&u[h * n * dh + o * dh..h * n * dh + (o + z) * dh], z, dh);
+            // L_h = B_h u_h.
+            matmul(&mut db, z, dl, uh.t(), false, Threads::One);
+            matmul(
+                &mut du[h * z * dh..(h + 1) * z * dh],
+                dh,
+                bh.t(),
+                dl,
+                false,
+                Threads::One,
+            );
+            // B_h = A_h M with A_h[i, e'] = leaky(s1[e'] + s2[i]).
+            for i in 0..e {
+                let row = &db[i * z..(i + 1) * z];
+                let si = t.s2[i * nh + h];
+                let mut acc = 0.0f32;
+                for (k, &(pi, pj)) in t.pairs.iter().enumerate() {
+                    let d = (row[pj] - row[pi]) * leaky_grad(t.s1[k * nh + h] + si, slope);
+                    ds1[k * nh + h] += d;
+                    acc += d;
+                }
+                ds2[i * nh + h] = acc;
+            }
+        }
+        // s = M r: dr = Mᵀ ds.
+        let (mut dr1, mut dr2) = (vec![0.0f32; z * nh], vec![0.0f32; z * nh]);
+        for (k, &(i, j)) in t.pairs.iter().enumerate() {
+            for h in 0..nh {
+                dr1[j * nh + h] += ds1[k * nh + h];
+                dr1[i * nh + h] -= ds1[k * nh + h];
+                dr2[j * nh + h] += ds2[k * nh + h];
+                dr2[i * nh + h] -= ds2[k * nh + h];
+            }
+        }
+        GraphGrads { du, dr1, dr2, dw2a }
+    }
+}
+
+struct GraphGrads {
+    /// `[H, Z, D]`.
+    du: Vec<f32>,
+    /// `[Z, H]` each.
+    dr1: Vec<f32>,
+    dr2: Vec<f32>,
+    /// `[H·D, 2]`.
+    dw2a: Vec<f32>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::RoomBatch;
+
+    fn rooms(sizes: &[usize]) -> Vec<Vec<f32>> {
+        let mut lcg = crate::workload::Lcg(5);
+        sizes.iter().map(|&z| lcg.values(z * 12, 50.0)).collect()
+    }
+
+    fn small() -> GeometryConfig {
+        GeometryConfig::new()
+            .with_points_encoder_dims(vec![12, 16, 24])
+            .with_hidden_dim(8)
+            .with_nheads(3)
+            .with_nout(10)
+    }
+
+    #[test]
+    fn forward_matches_the_node_space_form() {
+        let device = Device::flex();
+        let model = small().init(&device);
+        let host = HostGeometry::from_geometry(&model).unwrap();
+        let r = rooms(&[2, 5, 3, 7]);
+        let refs: Vec<&[f32]> = r.iter().map(Vec::as_slice).collect();
+        let want = to_vec(model.forward(&RoomBatch::new(&refs, &device).unwrap()));
+        let got = host.forward(&refs).unwrap().embeddings;
+        let err = crate::parity::max_abs_diff(&got, &want);
+        assert!(err < 1e-5, "{err}");
+    }
+
+    #[test]
+    fn gradients_match_burns_autodiff() {
+        let device = Device::flex().autodiff();
+        let model = small().init(&device);
+        let host = HostGeometry::from_geometry(&model).unwrap();
+        let r = rooms(&[4, 2, 6]);
+        let refs: Vec<&[f32]> = r.iter().map(Vec::as_slice).collect();
+        // A loss linear in the embeddings: sum(E ⊙ W) for a fixed W.
+        let w: Vec<f32> = (0..3 * 10)
+            .map(|i| ((i * 7 % 11) as f32 - 5.0) / 5.0)
+            .collect();
+        let emb = model.forward(&RoomBatch::new(&refs, &device).unwrap());
+        let loss = (emb * tensor_from(w.clone(), [3, 10], &device)).sum();
+        let grads = loss.backward();
+        let tape = host.forward(&refs).unwrap();
+        let ours = host.backward(&tape, &w);
+        let want = burn_grads(&model, &grads);
+        assert_eq!(ours.len(), want.len());
+        for (i, (a, b)) in ours.iter().zip(&want).enumerate() {
+            let err = crate::parity::max_rel_diff(a, b);
+            assert!(err < 1e-4, "parameter {i}: relative error {err}");
+        }
+    }
+
+    pub(crate) fn burn_grads(model: &Geometry, grads: &burn::tensor::Gradients) -> Vec<Vec<f32>> {
+        struct G<'a>(&'a burn::tensor::Gradients, Vec<Vec<f32>>);
+        impl ModuleVisitor for G<'_> {
+            fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+                let n: usize = param.val().dims().iter().product();
+                self.1.push(
+                    param
+                        .val()
+                        .grad(self.0)
+                        .map(to_vec)
+                        .unwrap_or_else(|| vec![0.0; n]),
+                );
+            }
+        }
+        let mut g = G(grads, Vec::new());
+        model.visit(&mut g);
+        g.1
+    }
+
+    #[test]
+    fn graphs_of_one_object_are_refused() {
+        let model = small().init(&Device::flex());
+        let host = HostGeometry::from_geometry(&model).unwrap();
+        let err = host.forward(&[&[0.0; 12]]).err().unwrap().to_string();
+        assert!(err.contains("Z >= 2"), "{err}");
+    }
+}

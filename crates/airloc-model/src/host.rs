@@ -1,0 +1,178 @@
+//! Matrix products on host buffers: a bounds-checked view over `gemm`, the GEMM burn's flex
+//! backend calls, for the host engines (`conv`, `geometry_host`).
+
+/// A strided `rows x cols` matrix over a slice: element `(r, c)` is `data[r * rs + c * cs]`.
+#[derive(Debug, Clone, Copy)]
+pub struct View<'a> {
+    data: &'a [f32],
+    rows: usize,
+    cols: usize,
+    rs: usize,
+    cs: usize,
+}
+
+impl<'a> View<'a> {
+    /// Row-major, `rows x cols` from the start of `data`.
+    pub fn new(data: &'a [f32], rows: usize, cols: usize) -> View<'a> {
+        View::strided(data, rows, cols, cols)
+    }
+
+    /// Row-major with `row_stride` values between rows (a block of columns of a wider matrix).
+    pub fn strided(data: &'a [f32], rows: usize, cols: usize, row_stride: usize) -> View<'a> {
+        let v = View {
+            data,
+            rows,
+            cols,
+            rs: row_stride,
+            cs: 1,
+        };
+        v.check();
+        v
+    }
+
+    /// The transpose (no copy).
+    pub fn t(self) -> View<'a> {
+        View {
+            data: self.data,
+            rows: self.cols,
+            cols: self.rows,
+            rs: self.cs,
+            cs: self.rs,
+        }
+    }
+
+    fn check(&self) {
+        if self.rows > 0 && self.cols > 0 {
+            let last = (self.rows - 1) * self.rs + (self.cols - 1) * self.cs;
+            assert!(
+                last < self.data.len(),
+                "matrix view {}x{} past its buffer",
+                self.rows,
+                self.cols
+            );
+        }
+    }
+}
+
+/// How a product runs: on the calling thread, or over rayon's pool.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Threads {
+    One,
+    Pool,
+}
+
+/// `dst = a b` (or `dst += a b` when `accumulate`), `dst` row-major with `dst_stride` values
+/// between rows.
+pub fn matmul(
+    dst: &mut [f32],
+    dst_stride: usize,
+    a: View,
+    b: View,
+    accumulate: bool,
+    threads: Threads,
+) {
+    assert_eq!(a.cols, b.rows, "inner dimensions");
+    let (m, n, k) = (a.rows, b.cols, a.cols);
+    if m == 0 || n == 0 {
+        return;
+    }
+    assert!(
+        (m - 1) * dst_stride + n <= dst.len(),
+        "product {m}x{n} past its buffer"
+    );
+    if k == 0 {
+        if !accumulate {
+            for r in 0..m {
+                dst[r * dst_stride..r * dst_stride + n].fill(0.0);
+            }
+        }
+        return;
+    }
+    let par = match threads {
+        Threads::One => gemm::Parallelism::None,
+        Threads::Pool => gemm::Parallelism::Rayon(0),
+    };
+    // SAFETY: the views and `dst` were checked to hold every element the product touches.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            dst_stride as isize,
+            accumulate,
+            a.data.as_ptr(),
+            a.cs as isize,
+            a.rs as isize,
+            b.data.as_ptr(),
+            b.cs as isize,
+            b.rs as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            par,
+        );
+    }
+}
+
+/// `a b` as a fresh row-major `rows(a) x cols(b)` buffer.
+pub fn product(a: View, b: View, threads: Threads) -> Vec<f32> {
+    let mut out = vec![0.0f32; a.rows * b.cols];
+    matmul(&mut out, b.cols, a, b, false, threads);
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn naive(a: &[f32], b: &[f32], m: usize, k: usize, n: usize) -> Vec<f32> {
+        let mut out = vec![0.0f32; m * n];
+        for i in 0..m {
+            for j in 0..n {
+                out[i * n + j] = (0..k).map(|p| a[i * k + p] * b[p * n + j]).sum();
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn products_of_views_match_the_definition() {
+        let (m, k, n) = (7, 5, 3);
+        let a: Vec<f32> = (0..m * k).map(|i| (i as f32 * 0.37).sin()).collect();
+        let b: Vec<f32> = (0..k * n).map(|i| (i as f32 * 0.91).cos()).collect();
+        let want = naive(&a, &b, m, k, n);
+        let got = product(View::new(&a, m, k), View::new(&b, k, n), Threads::One);
+        for (x, y) in got.iter().zip(&want) {
+            assert!((x - y).abs() < 1e-5);
+        }
+        // (bᵀ aᵀ)ᵀ through transposed views, accumulated twice into a strided block.
+        let at: Vec<f32> = (0..k * m).map(|i| a[(i % m) * k + i / m]).collect(); // [k, m]
+        let mut wide = vec![0.0f32; m * (n + 2)];
+        for _ in 0..2 {
+            matmul(
+                &mut wide,
+                n + 2,
+                View::new(&at, k, m).t(),
+                View::new(&b, k, n),
+                true,
+                Threads::Pool,
+            );
+        }
+        for i in 0..m {
+            for j in 0..n {
+                assert!((wide[i * (n + 2) + j] - 2.0 * want[i * n + j]).abs() < 1e-5);
+            }
+            assert_eq!(wide[i * (n + 2) + n], 0.0);
+        }
+    }
+
+    #[test]
+    #[should_panic(expected = "past its buffer")]
+    fn a_view_past_its_buffer_is_refused() {
+        View::new(&[0.0; 5], 2, 3);
+    }
+}
