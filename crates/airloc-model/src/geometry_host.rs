@@ -54,10 +54,11 @@ pub struct Tape {
     /// The embeddings, `[G, nout]`, unit rows.
     pub embeddings: Vec<f32>,
     /// Products of weights made once per pass: `W a` per head (`[node, H]` for `att1` and
-    /// `att2`), and `W₂ a` for layer 2 (`[H·D, 2]`).
+    /// `att2`), and `W₂ a` for layer 2 (`[H·D]` for `att1` and `att2`).
     v1: Vec<f32>,
     v2: Vec<f32>,
-    w2a: Vec<f32>,
+    w2a1: Vec<f32>,
+    w2a2: Vec<f32>,
 }
 
 /// One graph's intermediate values.
@@ -66,10 +67,10 @@ struct GraphTape {
     /// `[E, H]` logits of layer 1: `s1[e] = a1·h_e`, `s2[e] = a2·h_e`.
     s1: Vec<f32>,
     s2: Vec<f32>,
-    /// `[H, E, Z]`: `B_h = A_h M`.
+    /// `[H, E, Z]`: `B_h = A_h M`. Layer 1's output `X = leaky(B_h u_h)` (`[E, H·D]`, the
+    /// largest value of a pass) is not kept: the backward pass makes it again while it is in
+    /// cache, which costs less than reading it back from memory.
     b: Vec<f32>,
-    /// `[E, H·D]`: layer 1's output after its leaky ReLU.
-    x: Vec<f32>,
     /// `[E]` each: layer 2's logits and the column means of its attention.
     t1: Vec<f32>,
     t2: Vec<f32>,
@@ -117,6 +118,24 @@ fn normalize_rows_backward(y: &[f32], norms: &[f32], d: &[f32], width: usize) ->
         }
     }
     out
+}
+
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    // Eight partial sums, so that the loop vectorises.
+    let mut acc = [0.0f32; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f32 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for k in 0..8 {
+            acc[k] += x[k] * y[k];
+        }
+    }
+    acc.iter().sum::<f32>() + tail
 }
 
 fn add_bias(x: &mut [f32], bias: &[f32]) {
@@ -331,35 +350,25 @@ impl HostGeometry {
             Threads::One,
         );
         let a = self.attn();
-        let mut w2a = vec![0.0f32; hd * 2];
-        for (col, att) in [(0, &p[a + 1]), (1, &p[a + 2])] {
-            matmul(
-                &mut w2a[col..],
-                2,
+        let w2a = |att: &[f32]| {
+            product(
                 View::new(&p[a], hd, nout),
                 View::new(att, nout, 1),
-                false,
                 Threads::One,
-            );
-        }
+            )
+        };
+        let (w2a1, w2a2) = (w2a(&p[a + 1]), w2a(&p[a + 2]));
 
-        // Eqs. 6-7 per graph.
-        let graph_tapes: Vec<GraphTape> = (0..graphs.len())
+        // Eqs. 6-7 per graph, each with its own scratch for X.
+        let per_graph: Vec<(GraphTape, Vec<f32>)> = (0..graphs.len())
             .into_par_iter()
-            .map(|k| self.graph_forward(sizes[k], offsets[k], n, &u, &r1, &r2, &w2a))
+            .map_init(Vec::new, |x, k| {
+                self.graph_forward(sizes[k], offsets[k], n, &u, &r1, &r2, &w2a1, &w2a2, x)
+            })
             .collect();
-        let mut pooled = vec![0.0f32; graphs.len() * hd];
-        for (k, t) in graph_tapes.iter().enumerate() {
-            let e = t.pairs.len();
-            matmul(
-                &mut pooled[k * hd..(k + 1) * hd],
-                hd,
-                View::new(&t.c, 1, e),
-                View::new(&t.x, e, hd),
-                false,
-                Threads::One,
-            );
-        }
+        let (graph_tapes, pooled_rows): (Vec<GraphTape>, Vec<Vec<f32>>) =
+            per_graph.into_iter().unzip();
+        let pooled = pooled_rows.concat();
         let gn = graphs.len();
         let projected = product(
             View::new(&pooled, gn, hd),
@@ -387,12 +396,14 @@ impl HostGeometry {
             embeddings,
             v1,
             v2,
-            w2a,
+            w2a1,
+            w2a2,
         })
     }
 
     /// One graph of `z` objects from object `o` of the `n`: layer 1's attention (eq. 6) as
-    /// `B_h = A_h M` and `X = leaky(B_h u_h)`, layer 2's logits and column means (eq. 7).
+    /// `B_h = A_h M` and `X = leaky(B_h u_h)`, layer 2's logits and column means (eq. 7), and
+    /// the pooled `cᵀ X`. `x` is scratch.
     #[allow(clippy::too_many_arguments)]
     fn graph_forward(
         &self,
@@ -402,8 +413,10 @@ impl HostGeometry {
         u: &[f32],
         r1: &[f32],
         r2: &[f32],
-        w2a: &[f32],
-    ) -> GraphTape {
+        w2a1: &[f32],
+        w2a2: &[f32],
+        x: &mut Vec<f32>,
+    ) -> (GraphTape, Vec<f32>) {
         let (nh, dh, slope) = (self.heads, self.hidden, self.slope);
         let hd = nh * dh;
         let pairs = edge_pairs(z);
@@ -416,7 +429,6 @@ impl HostGeometry {
             }
         }
         let mut b = vec![0.0f32; nh * e * z];
-        let mut x = vec![0.0f32; e * hd];
         for h in 0..nh {
             let bh = &mut b[h * e * z..(h + 1) * e * z];
             for i in 0..e {
@@ -428,20 +440,14 @@ impl HostGeometry {
                     row[pi] -= av;
                 }
             }
-            let uh = &u[h * n * dh + o * dh..h * n * dh + (o + z) * dh];
-            matmul(
-                &mut x[h * dh..],
-                hd,
-                View::new(bh, e, z),
-                View::new(uh, z, dh),
-                false,
-                Threads::One,
-            );
         }
-        x.iter_mut().for_each(|v| *v = leaky(*v, slope));
-        let t = product(View::new(&x, e, hd), View::new(w2a, hd, 2), Threads::One);
-        let t1: Vec<f32> = t.iter().step_by(2).copied().collect();
-        let t2: Vec<f32> = t.iter().skip(1).step_by(2).copied().collect();
+        self.layer1(&b, z, e, o, n, u, x);
+        // One pass over X's rows: layer 2's logits t = X W₂a.
+        let (mut t1, mut t2) = (vec![0.0f32; e], vec![0.0f32; e]);
+        for (r, row) in x.chunks_exact(hd).enumerate() {
+            t1[r] = dot(row, w2a1);
+            t2[r] = dot(row, w2a2);
+        }
         let mut c = vec![0.0f32; e];
         for &ti in &t2 {
             for (cj, &tj) in c.iter_mut().zip(&t1) {
@@ -449,16 +455,49 @@ impl HostGeometry {
             }
         }
         c.iter_mut().for_each(|v| *v /= e as f32);
-        GraphTape {
+        let mut pooled = vec![0.0f32; hd];
+        for (row, &cr) in x.chunks_exact(hd).zip(&c) {
+            pooled.iter_mut().zip(row).for_each(|(p, v)| *p += cr * v);
+        }
+        let tape = GraphTape {
             pairs,
             s1,
             s2,
             b,
-            x,
             t1,
             t2,
             c,
+        };
+        (tape, pooled)
+    }
+
+    /// `x = leaky(B_h u_h)` for every head, `[E, H·D]`.
+    #[allow(clippy::too_many_arguments)]
+    fn layer1(
+        &self,
+        b: &[f32],
+        z: usize,
+        e: usize,
+        o: usize,
+        n: usize,
+        u: &[f32],
+        x: &mut Vec<f32>,
+    ) {
+        let (nh, dh, slope) = (self.heads, self.hidden, self.slope);
+        let hd = nh * dh;
+        x.resize(e * hd, 0.0);
+        for h in 0..nh {
+            let uh = &u[h * n * dh + o * dh..h * n * dh + (o + z) * dh];
+            matmul(
+                &mut x[h * dh..],
+                hd,
+                View::new(&b[h * e * z..(h + 1) * e * z], e, z),
+                View::new(uh, z, dh),
+                false,
+                Threads::One,
+            );
         }
+        x.iter_mut().for_each(|v| *v = leaky(*v, slope));
     }
 
     /// Gradients of every parameter (visit order, burn's layout) given `d_embeddings`, the
@@ -486,11 +525,6 @@ impl HostGeometry {
             View::new(&p[a + 3], nout, nout).t(),
             Threads::Pool,
         );
-        grads[a] = product(
-            View::new(&tape.pooled, gn, hd).t(),
-            View::new(&dproj, gn, nout),
-            Threads::Pool,
-        );
         let dpooled = product(
             View::new(&dproj, gn, nout),
             View::new(&p[a], hd, nout).t(),
@@ -500,21 +534,26 @@ impl HostGeometry {
         // Per graph, back through eqs. 7 and 6 to the head transforms and the logits.
         let back: Vec<GraphGrads> = (0..gn)
             .into_par_iter()
-            .map(|k| {
-                self.graph_backward(
-                    &tape.graphs[k],
-                    tape.sizes[k],
-                    tape.offsets[k],
-                    n,
-                    &tape.u,
-                    &tape.w2a,
-                    &dpooled[k * hd..(k + 1) * hd],
-                )
-            })
+            .map_init(
+                || (Vec::new(), Vec::new()),
+                |(x, dx), k| {
+                    self.graph_backward(
+                        &tape.graphs[k],
+                        tape.sizes[k],
+                        tape.offsets[k],
+                        n,
+                        &tape.u,
+                        (&tape.w2a1, &tape.w2a2),
+                        &dpooled[k * hd..(k + 1) * hd],
+                        x,
+                        dx,
+                    )
+                },
+            )
             .collect();
         let mut du = vec![0.0f32; nh * n * dh];
         let (mut dr1, mut dr2) = (vec![0.0f32; n * nh], vec![0.0f32; n * nh]);
-        let mut dw2a = vec![0.0f32; hd * 2];
+        let (mut dw2a1, mut dw2a2) = (vec![0.0f32; hd], vec![0.0f32; hd]);
         for (k, b) in back.iter().enumerate() {
             let (o, z) = (tape.offsets[k], tape.sizes[k]);
             for h in 0..nh {
@@ -523,23 +562,23 @@ impl HostGeometry {
             }
             dr1[o * nh..(o + z) * nh].copy_from_slice(&b.dr1);
             dr2[o * nh..(o + z) * nh].copy_from_slice(&b.dr2);
-            dw2a.iter_mut().zip(&b.dw2a).for_each(|(s, v)| *s += v);
+            dw2a1.iter_mut().zip(&b.dw2a1).for_each(|(s, v)| *s += v);
+            dw2a2.iter_mut().zip(&b.dw2a2).for_each(|(s, v)| *s += v);
         }
 
-        // Layer 2's logit directions `W₂ a`.
-        for (col, att) in [(0, a + 1), (1, a + 2)] {
-            let d: Vec<f32> = dw2a.iter().skip(col).step_by(2).copied().collect();
-            matmul(
-                &mut grads[a],
-                nout,
-                View::new(&d, hd, 1),
-                View::new(&p[att], 1, nout),
-                true,
-                Threads::One,
-            );
+        // `W₂` gets the pooled rows' products and its logit directions' `W₂ a` in one GEMM:
+        // `[pooled; d(W₂a1)ᵀ; d(W₂a2)ᵀ]ᵀ [dproj; a1ᵀ; a2ᵀ]`.
+        let lhs = [tape.pooled.as_slice(), &dw2a1, &dw2a2].concat(); // [G + 2, H·D]
+        let rhs = [dproj.as_slice(), &p[a + 1], &p[a + 2]].concat(); // [G + 2, nout]
+        grads[a] = product(
+            View::new(&lhs, gn + 2, hd).t(),
+            View::new(&rhs, gn + 2, nout),
+            Threads::Pool,
+        );
+        for (d, att) in [(&dw2a1, a + 1), (&dw2a2, a + 2)] {
             grads[att] = product(
                 View::new(&p[a], hd, nout).t(),
-                View::new(&d, hd, 1),
+                View::new(d, hd, 1),
                 Threads::One,
             );
         }
@@ -620,7 +659,8 @@ impl HostGeometry {
         grads
     }
 
-    /// One graph backwards from `dpooled`, the gradient of its `cᵀ X`.
+    /// One graph backwards from `dpooled`, the gradient of its `cᵀ X`; `x` and `dx` are
+    /// scratch.
     #[allow(clippy::too_many_arguments)]
     fn graph_backward(
         &self,
@@ -629,27 +669,17 @@ impl HostGeometry {
         o: usize,
         n: usize,
         u: &[f32],
-        w2a: &[f32],
+        (w2a1, w2a2): (&[f32], &[f32]),
         dpooled: &[f32],
+        x: &mut Vec<f32>,
+        dx: &mut Vec<f32>,
     ) -> GraphGrads {
         let (nh, dh, slope) = (self.heads, self.hidden, self.slope);
         let hd = nh * dh;
         let e = t.pairs.len();
-        // pooled = cᵀ X: dc = X dpooled, dX = c dpooledᵀ.
-        let dc = product(
-            View::new(&t.x, e, hd),
-            View::new(dpooled, hd, 1),
-            Threads::One,
-        );
-        let mut dx = vec![0.0f32; e * hd];
-        matmul(
-            &mut dx,
-            hd,
-            View::new(&t.c, e, 1),
-            View::new(dpooled, 1, hd),
-            false,
-            Threads::One,
-        );
+        self.layer1(&t.b, z, e, o, n, u, x);
+        // pooled = cᵀ X: dc = X dpooled.
+        let dc: Vec<f32> = x.chunks_exact(hd).map(|row| dot(row, dpooled)).collect();
         // c[j] = mean_i leaky(t1[j] + t2[i]).
         let (mut dt1, mut dt2) = (vec![0.0f32; e], vec![0.0f32; e]);
         for i in 0..e {
@@ -661,24 +691,18 @@ impl HostGeometry {
             }
             dt2[i] = acc;
         }
-        let dt: Vec<f32> = dt1.iter().zip(&dt2).flat_map(|(a, b)| [*a, *b]).collect();
-        // t = X [W₂a1 W₂a2]: dX += dt [..]ᵀ, d(W₂a) = Xᵀ dt.
-        matmul(
-            &mut dx,
-            hd,
-            View::new(&dt, e, 2),
-            View::new(w2a, hd, 2).t(),
-            true,
-            Threads::One,
-        );
-        let dw2a = product(
-            View::new(&t.x, e, hd).t(),
-            View::new(&dt, e, 2),
-            Threads::One,
-        );
-        // X = leaky(L); X and L share their sign.
-        for (d, &v) in dx.iter_mut().zip(&t.x) {
-            *d *= leaky_grad(v, slope);
+        // One pass over X's rows: dX = c dpooledᵀ + dt1 (W₂a1)ᵀ + dt2 (W₂a2)ᵀ through the
+        // leaky ReLU (X and its input share their sign), and d(W₂a) = Xᵀ dt.
+        dx.resize(e * hd, 0.0);
+        let (mut dw2a1, mut dw2a2) = (vec![0.0f32; hd], vec![0.0f32; hd]);
+        for (r, (xr, dr)) in x.chunks_exact(hd).zip(dx.chunks_exact_mut(hd)).enumerate() {
+            let (cr, a1, a2) = (t.c[r], dt1[r], dt2[r]);
+            for d in 0..hd {
+                let g = cr * dpooled[d] + a1 * w2a1[d] + a2 * w2a2[d];
+                dr[d] = g * leaky_grad(xr[d], slope);
+                dw2a1[d] += a1 * xr[d];
+                dw2a2[d] += a2 * xr[d];
+            }
         }
         let mut du = vec![0.0f32; nh * z * dh];
         let (mut ds1, mut ds2) = (vec![0.0f32; e * nh], vec![0.0f32; e * nh]);
@@ -720,7 +744,13 @@ impl HostGeometry {
                 dr2[i * nh + h] -= ds2[k * nh + h];
             }
         }
-        GraphGrads { du, dr1, dr2, dw2a }
+        GraphGrads {
+            du,
+            dr1,
+            dr2,
+            dw2a1,
+            dw2a2,
+        }
     }
 }
 
@@ -730,8 +760,9 @@ struct GraphGrads {
     /// `[Z, H]` each.
     dr1: Vec<f32>,
     dr2: Vec<f32>,
-    /// `[H·D, 2]`.
-    dw2a: Vec<f32>,
+    /// `[H·D]` each.
+    dw2a1: Vec<f32>,
+    dw2a2: Vec<f32>,
 }
 
 #[cfg(test)]
