@@ -110,8 +110,7 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
             let pb = bar(scenes.len(), "scenes");
             for scene in &scenes {
                 pb.set_message(scene.clone());
-                let s = SceneData::read_release(&data, scene)?;
-                s.save_cache(&cache_path(&out, scene))?;
+                SceneData::import_release(&data, scene, &cache_path(&out, scene))?;
                 pb.inc(1);
             }
             pb.finish();

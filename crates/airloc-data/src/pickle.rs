@@ -234,7 +234,14 @@ type Result<T> = std::result::Result<T, PickleError>;
 /// against pickles that reference themselves into exponential size.
 const COPY_BUDGET_FACTOR: usize = 64;
 
-struct Machine<'a> {
+/// Where a streaming read sends the items of one list: its key, and the callback that takes
+/// each item with its index (an `Err` stops the read with that message).
+type Sink<'s> = (
+    &'s str,
+    &'s mut dyn FnMut(usize, Value) -> std::result::Result<(), String>,
+);
+
+struct Machine<'a, 's> {
     data: &'a [u8],
     pos: usize,
     /// Where the current opcode started, for messages.
@@ -246,6 +253,14 @@ struct Machine<'a> {
     legacy: bool,
     /// Value nodes that memo reads may still copy.
     copy_budget: usize,
+    /// A streaming read: the list's items go to the sink instead of the list.
+    sink: Option<Sink<'s>>,
+    /// Items sent to the sink so far.
+    streamed: usize,
+    /// Memo slots below this one have been checked for large values to drop.
+    memo_checked: usize,
+    /// Memo slots whose large values were dropped after their item was streamed.
+    dropped: std::collections::HashSet<usize>,
 }
 
 /// Read one pickle from the start of `data`; returns the value and the bytes consumed.
@@ -258,6 +273,10 @@ pub fn read(data: &[u8]) -> Result<(Value, usize)> {
 /// Read a pickle that must span all of `data`.
 pub fn read_all(data: &[u8]) -> Result<Value> {
     let (v, used) = read(data)?;
+    whole(data, v, used)
+}
+
+fn whole(data: &[u8], v: Value, used: usize) -> Result<Value> {
     if used != data.len() {
         return Err(PickleError {
             offset: used,
@@ -267,7 +286,37 @@ pub fn read_all(data: &[u8]) -> Result<Value> {
     Ok(v)
 }
 
-impl<'a> Machine<'a> {
+/// Read a pickle that spans all of `data`, handing every item of the list stored under the
+/// dict key `key` to `sink` (with its index) as soon as the pickle appends it, instead of
+/// keeping it: that list is empty in the value returned. After each batch the memo forgets the
+/// large values (tensors, storages, bytes) its items created, so memory holds one batch (pickle
+/// appends up to 1,000 items at a time), not the file; a later reference to a forgotten value
+/// is an error, not a wrong value.
+pub fn read_streaming(
+    data: &[u8],
+    key: &str,
+    sink: &mut dyn FnMut(usize, Value) -> std::result::Result<(), String>,
+) -> Result<Value> {
+    let mut m = Machine::new(data, false);
+    m.sink = Some((key, sink));
+    let v = m.run()?;
+    let used = m.pos;
+    whole(data, v, used)
+}
+
+/// Bytes above which a memoised value is dropped once its item has been streamed.
+const LARGE_VALUE: usize = 1024;
+
+fn is_large(v: &Value) -> bool {
+    match v {
+        Value::Bytes(b) => b.len() > LARGE_VALUE,
+        Value::Storage(s) => s.bytes.len() > LARGE_VALUE,
+        Value::Tensor(t) => t.bytes.len() > LARGE_VALUE,
+        _ => false,
+    }
+}
+
+impl<'a, 's> Machine<'a, 's> {
     fn new(data: &'a [u8], legacy: bool) -> Self {
         Machine {
             data,
@@ -278,6 +327,10 @@ impl<'a> Machine<'a> {
             memo: Vec::new(),
             legacy,
             copy_budget: COPY_BUDGET_FACTOR * (data.len() + 1),
+            sink: None,
+            streamed: 0,
+            memo_checked: 0,
+            dropped: std::collections::HashSet::new(),
         }
     }
 
@@ -387,6 +440,7 @@ impl<'a> Machine<'a> {
             return self.err(format!("memo index {index} is too large"));
         }
         let v = self.top()?.clone();
+        self.dropped.remove(&index);
         if self.memo.len() <= index {
             self.memo.resize(index + 1, None);
         }
@@ -405,6 +459,11 @@ impl<'a> Machine<'a> {
     }
 
     fn memo_get(&mut self, index: usize) -> Result<()> {
+        if self.dropped.contains(&index) {
+            return self.err(format!(
+                "memo index {index} refers back to a large value of an item already streamed: this file needs a whole read"
+            ));
+        }
         match self.memo.get(index).cloned().flatten() {
             Some(v) => {
                 self.charge(&v)?;
@@ -439,7 +498,38 @@ impl<'a> Machine<'a> {
         }
     }
 
+    /// Whether the list on top of the stack is the streamed one: directly above its key.
+    fn appending_to_sink(&self) -> bool {
+        let Some((key, _)) = &self.sink else {
+            return false;
+        };
+        let n = self.stack.len();
+        n >= 2
+            && matches!(self.stack[n - 1], Value::List(_))
+            && matches!(&self.stack[n - 2], Value::Str(k) if &**k == *key)
+    }
+
     fn append(&mut self, items: Vec<Value>) -> Result<()> {
+        if self.appending_to_sink() {
+            let at = self.at;
+            if let Some((_, sink)) = &mut self.sink {
+                for item in items {
+                    sink(self.streamed, item).map_err(|message| PickleError {
+                        offset: at,
+                        message,
+                    })?;
+                    self.streamed += 1;
+                }
+            }
+            for i in self.memo_checked..self.memo.len() {
+                if self.memo[i].as_ref().is_some_and(is_large) {
+                    self.memo[i] = None;
+                    self.dropped.insert(i);
+                }
+            }
+            self.memo_checked = self.memo.len();
+            return Ok(());
+        }
         let at = self.at;
         match self.top()? {
             Value::List(l) => {

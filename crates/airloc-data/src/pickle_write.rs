@@ -195,12 +195,18 @@ impl Writer {
             Py::List(items) => {
                 self.out.push(b']');
                 self.put();
-                if !items.is_empty() {
-                    self.out.push(b'(');
-                    for i in items {
-                        self.value(i);
+                // As Python's pickler batches them: APPENDS of up to 1,000 items, APPEND for one.
+                for batch in items.chunks(1000) {
+                    if let [one] = batch {
+                        self.value(one);
+                        self.out.push(b'a');
+                    } else {
+                        self.out.push(b'(');
+                        for i in batch {
+                            self.value(i);
+                        }
+                        self.out.push(b'e');
                     }
-                    self.out.push(b'e');
                 }
             }
             Py::Dict(items) => {

@@ -351,127 +351,163 @@ fn list_field<'a>(path: &Path, field: &str, image: &'a Value) -> Result<&'a [Val
 /// `data/<scene>.pkl`: `{"images": [{"points", "descs", "relative_distance", "ids",
 /// "room_image_name"}, ...]}`, one list entry per instance.
 pub fn read_query_file(path: &Path) -> Result<Vec<QueryImage>> {
-    let v = read_pickle(path)?;
-    let images = match v.get("images") {
-        Some(Value::List(items)) => items,
-        Some(other) => {
-            return Err(DataError::field(
-                path,
-                "images",
-                format!("expected a list, found a {}", other.kind()),
-            ));
+    let mut out = Vec::new();
+    for_each_query(path, |q| {
+        out.push(q);
+        Ok(())
+    })?;
+    Ok(out)
+}
+
+/// [`read_query_file`] one image at a time: the file is mapped, not read, and each image goes to
+/// `f` as the pickle yields it (see [`pickle::read_streaming`]), so memory holds a batch of
+/// images, not the scene. Returns how many images there were.
+pub fn for_each_query(path: &Path, mut f: impl FnMut(QueryImage) -> Result<()>) -> Result<usize> {
+    let file = fs::File::open(path).map_err(|e| DataError::io(path, e))?;
+    // SAFETY: the map is read-only and lives only in this function; a file changed underneath
+    // gives a parse error or wrong values, never undefined behaviour in the safe code reading it.
+    let map = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| DataError::io(path, e))?;
+    let mut failed: Option<DataError> = None;
+    let mut count = 0;
+    let mut sink = |i: usize, image: Value| -> std::result::Result<(), String> {
+        match query_image(path, i, &image).and_then(&mut f) {
+            Ok(()) => {
+                count += 1;
+                Ok(())
+            }
+            Err(e) => {
+                let message = e.to_string();
+                failed = Some(e);
+                Err(message)
+            }
         }
-        None => return Err(DataError::field(path, "images", "missing")),
     };
-    let mut out = Vec::with_capacity(images.len());
-    for (i, image) in images.iter().enumerate() {
-        let f = |name: &str| format!("images[{i}].{name}");
-        if !matches!(image, Value::Dict(_)) {
-            return Err(DataError::field(
-                path,
-                format!("images[{i}]"),
-                format!("expected a dict, found a {}", image.kind()),
-            ));
-        }
-        let points = list_field(path, "points", image)
-            .map_err(|_| DataError::field(path, f("points"), "expected a list of tensors"))?;
-        let descs = list_field(path, "descs", image)
-            .map_err(|_| DataError::field(path, f("descs"), "expected a list of tensors"))?;
-        let ids = list_field(path, "ids", image)
-            .map_err(|_| DataError::field(path, f("ids"), "expected a list of str"))?;
-        if points.len() != descs.len() || points.len() != ids.len() {
-            return Err(DataError::field(
-                path,
-                format!("images[{i}]"),
-                format!(
-                    "{} points, {} descs and {} ids: one entry per instance expected",
-                    points.len(),
-                    descs.len(),
-                    ids.len()
-                ),
-            ));
-        }
-        let name = match image.get("room_image_name").and_then(|v| v.items()) {
-            Some([key, rgb, ..]) => (
-                str_field(path, &f("room_image_name[0]"), key)?,
-                str_field(path, &f("room_image_name[1]"), rgb)?,
+    let read = pickle::read_streaming(&map, "images", &mut sink);
+    if let Some(e) = failed {
+        return Err(e);
+    }
+    let v = read.map_err(|source| DataError::Pickle {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    match v.get("images") {
+        Some(Value::List(_)) => Ok(count),
+        Some(other) => Err(DataError::field(
+            path,
+            "images",
+            format!("expected a list, found a {}", other.kind()),
+        )),
+        None => Err(DataError::field(path, "images", "missing")),
+    }
+}
+
+/// Image `i` of a query file.
+fn query_image(path: &Path, i: usize, image: &Value) -> Result<QueryImage> {
+    let f = |name: &str| format!("images[{i}].{name}");
+    if !matches!(image, Value::Dict(_)) {
+        return Err(DataError::field(
+            path,
+            format!("images[{i}]"),
+            format!("expected a dict, found a {}", image.kind()),
+        ));
+    }
+    let points = list_field(path, "points", image)
+        .map_err(|_| DataError::field(path, f("points"), "expected a list of tensors"))?;
+    let descs = list_field(path, "descs", image)
+        .map_err(|_| DataError::field(path, f("descs"), "expected a list of tensors"))?;
+    let ids = list_field(path, "ids", image)
+        .map_err(|_| DataError::field(path, f("ids"), "expected a list of str"))?;
+    if points.len() != descs.len() || points.len() != ids.len() {
+        return Err(DataError::field(
+            path,
+            format!("images[{i}]"),
+            format!(
+                "{} points, {} descs and {} ids: one entry per instance expected",
+                points.len(),
+                descs.len(),
+                ids.len()
             ),
-            _ => {
-                return Err(DataError::field(
-                    path,
-                    f("room_image_name"),
-                    "expected [room_key, rgb_path]",
-                ));
-            }
-        };
-        let mut objects = Vec::with_capacity(points.len());
-        for k in 0..points.len() {
-            let p = tensor_field(path, &f(&format!("points[{k}]")), Some(&points[k]), 2)?;
-            let d = tensor_field(path, &f(&format!("descs[{k}]")), Some(&descs[k]), DESC_DIM)?;
-            if p.shape[0] != d.shape[0] {
-                return Err(DataError::field(
-                    path,
-                    f(&format!("descs[{k}]")),
-                    format!("{} descriptors for {} points", d.shape[0], p.shape[0]),
-                ));
-            }
-            objects.push(RawObject {
-                id: match &ids[k] {
-                    Value::Str(s) => s.to_string(),
-                    Value::Int(n) => n.to_string(),
-                    other => {
-                        return Err(DataError::field(
-                            path,
-                            f(&format!("ids[{k}]")),
-                            format!("expected a str, found a {}", other.kind()),
-                        ));
-                    }
-                },
-                points: positions(path, &f(&format!("points[{k}]")), p)?,
-                descs: descriptors(path, &f(&format!("descs[{k}]")), d)?,
-            });
+        ));
+    }
+    let name = match image.get("room_image_name").and_then(|v| v.items()) {
+        Some([key, rgb, ..]) => (
+            str_field(path, &f("room_image_name[0]"), key)?,
+            str_field(path, &f("room_image_name[1]"), rgb)?,
+        ),
+        _ => {
+            return Err(DataError::field(
+                path,
+                f("room_image_name"),
+                "expected [room_key, rgb_path]",
+            ));
         }
-        let mut relative_distance = Vec::new();
-        if let Some(items) = image.get("relative_distance").and_then(|v| v.items()) {
-            for (k, r) in items.iter().enumerate() {
-                let vals = match r {
-                    Value::Tensor(t) if t.numel() == 3 => t.to_f64(),
-                    Value::List(l) | Value::Tuple(l) if l.len() == 3 => l
-                        .iter()
-                        .map(|x| match x {
-                            Value::Float(f) => *f,
-                            Value::Int(n) => *n as f64,
-                            _ => f64::NAN,
-                        })
-                        .collect(),
-                    _ => {
-                        return Err(DataError::field(
-                            path,
-                            f(&format!("relative_distance[{k}]")),
-                            "expected 3 numbers",
-                        ));
-                    }
-                };
-                if let Some(j) = first_non_finite(&vals) {
-                    return Err(non_finite(
+    };
+    let mut objects = Vec::with_capacity(points.len());
+    for k in 0..points.len() {
+        let p = tensor_field(path, &f(&format!("points[{k}]")), Some(&points[k]), 2)?;
+        let d = tensor_field(path, &f(&format!("descs[{k}]")), Some(&descs[k]), DESC_DIM)?;
+        if p.shape[0] != d.shape[0] {
+            return Err(DataError::field(
+                path,
+                f(&format!("descs[{k}]")),
+                format!("{} descriptors for {} points", d.shape[0], p.shape[0]),
+            ));
+        }
+        objects.push(RawObject {
+            id: match &ids[k] {
+                Value::Str(s) => s.to_string(),
+                Value::Int(n) => n.to_string(),
+                other => {
+                    return Err(DataError::field(
                         path,
-                        &f(&format!("relative_distance[{k}]")),
-                        j,
-                        3,
-                        vals[j],
+                        f(&format!("ids[{k}]")),
+                        format!("expected a str, found a {}", other.kind()),
                     ));
                 }
-                relative_distance.push([vals[0], vals[1], vals[2]]);
-            }
-        }
-        out.push(QueryImage {
-            room_key: name.0,
-            image: ImageObjects {
-                name: name.1,
-                objects,
             },
-            relative_distance,
+            points: positions(path, &f(&format!("points[{k}]")), p)?,
+            descs: descriptors(path, &f(&format!("descs[{k}]")), d)?,
         });
     }
-    Ok(out)
+    let mut relative_distance = Vec::new();
+    if let Some(items) = image.get("relative_distance").and_then(|v| v.items()) {
+        for (k, r) in items.iter().enumerate() {
+            let vals = match r {
+                Value::Tensor(t) if t.numel() == 3 => t.to_f64(),
+                Value::List(l) | Value::Tuple(l) if l.len() == 3 => l
+                    .iter()
+                    .map(|x| match x {
+                        Value::Float(f) => *f,
+                        Value::Int(n) => *n as f64,
+                        _ => f64::NAN,
+                    })
+                    .collect(),
+                _ => {
+                    return Err(DataError::field(
+                        path,
+                        f(&format!("relative_distance[{k}]")),
+                        "expected 3 numbers",
+                    ));
+                }
+            };
+            if let Some(j) = first_non_finite(&vals) {
+                return Err(non_finite(
+                    path,
+                    &f(&format!("relative_distance[{k}]")),
+                    j,
+                    3,
+                    vals[j],
+                ));
+            }
+            relative_distance.push([vals[0], vals[1], vals[2]]);
+        }
+    }
+    Ok(QueryImage {
+        room_key: name.0,
+        image: ImageObjects {
+            name: name.1,
+            objects,
+        },
+        relative_distance,
+    })
 }

@@ -175,82 +175,38 @@ impl SceneData {
 
     /// Write the native cache file, atomically (a temporary file, then a rename).
     pub fn save_cache(&self, path: &Path) -> Result<()> {
-        let images = self.images();
-        let (mut points, mut descs, mut rel) =
-            (Vec::<u8>::new(), Vec::<u8>::new(), Vec::<u8>::new());
-        let (mut object_offsets, mut image_offsets, mut ids) = (vec![0i64], vec![0i64], Vec::new());
-        for (_, image, distances) in &images {
-            for (k, o) in image.objects.iter().enumerate() {
-                points.extend(
-                    o.points
-                        .iter()
-                        .flat_map(|p| p.iter().flat_map(|v| v.to_le_bytes())),
-                );
-                descs.extend(o.descs.iter().flat_map(|v| v.to_le_bytes()));
-                object_offsets
-                    .push(object_offsets[object_offsets.len() - 1] + o.points.len() as i64);
-                let r = distances
-                    .and_then(|d| d.get(k))
-                    .copied()
-                    .unwrap_or([0.0; 3]);
-                rel.extend(r.iter().flat_map(|v| v.to_le_bytes()));
-                ids.push(o.id.clone());
-            }
-            image_offsets.push(image_offsets[image_offsets.len() - 1] + image.objects.len() as i64);
+        let mut w = CacheWriter::new(path, &self.dataset, &self.scene)?;
+        for (meta, image, distances) in self.images() {
+            w.add(meta, image, distances)?;
         }
-        let npoints = points.len() / 8;
-        let nobjects = ids.len();
-        let oo: Vec<u8> = object_offsets
-            .iter()
-            .flat_map(|v| v.to_le_bytes())
-            .collect();
-        let io: Vec<u8> = image_offsets.iter().flat_map(|v| v.to_le_bytes()).collect();
-        use safetensors::Dtype;
-        use safetensors::tensor::TensorView;
-        fn view<'a>(
-            path: &Path,
-            dtype: Dtype,
-            shape: Vec<usize>,
-            data: &'a [u8],
-        ) -> Result<TensorView<'a>> {
-            TensorView::new(dtype, shape, data)
-                .map_err(|e| DataError::invalid(path, format!("cannot build the cache: {e}")))
+        w.finish()
+    }
+
+    /// Import `scene` from the release's layout into the cache file `path` with the query file
+    /// streamed (see [`reloc::for_each_query`]): memory holds the database images and a batch
+    /// of queries, never the scene's queries whole. Returns the number of query images.
+    pub fn import_release(root: &Path, scene: &str, path: &Path) -> Result<usize> {
+        let s = Self::read_rooms(root, scene, None)?;
+        let mut w = CacheWriter::new(path, &s.dataset, &s.scene)?;
+        for (meta, image, distances) in s.images() {
+            w.add(meta, image, distances)?;
         }
-        let tensors = vec![
-            ("points", view(path, Dtype::F32, vec![npoints, 2], &points)?),
-            (
-                "descs",
-                view(path, Dtype::F32, vec![npoints, DESC_DIM], &descs)?,
-            ),
-            (
-                "object_offsets",
-                view(path, Dtype::I64, vec![nobjects + 1], &oo)?,
-            ),
-            (
-                "image_offsets",
-                view(path, Dtype::I64, vec![images.len() + 1], &io)?,
-            ),
-            (
-                "relative_distance",
-                view(path, Dtype::F64, vec![nobjects, 3], &rel)?,
-            ),
-        ];
-        let metas: Vec<&ImageMeta> = images.iter().map(|(m, _, _)| m).collect();
-        // One metadata entry: safetensors keeps metadata in a hash map, so a single key is what
-        // makes the same scene give the same bytes.
-        let header = serde_json::json!({
-            "version": CACHE_VERSION,
-            "dataset": self.dataset,
-            "scene": self.scene,
-            "images": metas,
-            "object_ids": ids,
-        });
-        let metadata = [(CACHE_KEY.to_string(), header.to_string())]
-            .into_iter()
-            .collect();
-        let bytes = safetensors::serialize(tensors, Some(metadata))
-            .map_err(|e| DataError::invalid(path, format!("cannot serialise the cache: {e}")))?;
-        crate::atomic::write_atomic(path, &bytes)
+        let qpath = root.join("data").join(format!("{scene}.pkl"));
+        let mut n = 0;
+        if qpath.exists() {
+            reloc::for_each_query(&qpath, |q| {
+                let meta = ImageMeta {
+                    kind: "query".into(),
+                    room: q.room_key.clone(),
+                    name: q.image.name.clone(),
+                    id: n as u32,
+                };
+                n += 1;
+                w.add(meta, &q.image, Some(&q.relative_distance))
+            })?;
+        }
+        w.finish()?;
+        Ok(n)
     }
 
     /// Load a native cache file written by [`SceneData::save_cache`].
@@ -421,4 +377,189 @@ fn monotone(offsets: &[i64], end: usize) -> bool {
 /// The cache file of `scene` in `dir`.
 pub fn cache_path(dir: &Path, scene: &str) -> PathBuf {
     dir.join(format!("{scene}.safetensors"))
+}
+
+/// Writes a native cache one image at a time. Keypoints and descriptors go to two temporary
+/// files beside the target as they come; the per-object index (offsets, relative distances,
+/// ids) and the header stay in memory. [`CacheWriter::finish`] writes the safetensors header and
+/// then the data into a temporary file and renames it over the target, so a failure at any
+/// point leaves what was there.
+pub struct CacheWriter {
+    path: PathBuf,
+    dataset: String,
+    scene: String,
+    points: Spool,
+    descs: Spool,
+    npoints: usize,
+    object_offsets: Vec<i64>,
+    image_offsets: Vec<i64>,
+    rel: Vec<u8>,
+    ids: Vec<String>,
+    metas: Vec<ImageMeta>,
+}
+
+/// A temporary file written through a buffer, removed when dropped.
+struct Spool {
+    path: PathBuf,
+    out: Option<std::io::BufWriter<fs::File>>,
+}
+
+impl Spool {
+    fn new(target: &Path, what: &str) -> Result<Spool> {
+        let name = target
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let path = target.with_file_name(format!(".{name}.{what}.{}.tmp", std::process::id()));
+        let file = fs::File::create(&path).map_err(|e| DataError::io(&path, e))?;
+        Ok(Spool {
+            out: Some(std::io::BufWriter::with_capacity(1 << 20, file)),
+            path,
+        })
+    }
+
+    fn write(&mut self, bytes: &[u8]) -> Result<()> {
+        use std::io::Write;
+        match &mut self.out {
+            Some(o) => o.write_all(bytes).map_err(|e| DataError::io(&self.path, e)),
+            None => Ok(()),
+        }
+    }
+
+    /// Flush and close the file.
+    fn close(&mut self) -> Result<()> {
+        use std::io::Write;
+        match self.out.take() {
+            Some(mut o) => o.flush().map_err(|e| DataError::io(&self.path, e)),
+            None => Ok(()),
+        }
+    }
+
+    /// Copy what `other` holds to the end of this file.
+    fn append(&mut self, other: &mut Spool) -> Result<()> {
+        other.close()?;
+        let mut r = fs::File::open(&other.path).map_err(|e| DataError::io(&other.path, e))?;
+        match &mut self.out {
+            Some(o) => std::io::copy(&mut r, o)
+                .map(|_| ())
+                .map_err(|e| DataError::io(&self.path, e)),
+            None => Ok(()),
+        }
+    }
+}
+
+impl Drop for Spool {
+    fn drop(&mut self) {
+        let _ = fs::remove_file(&self.path);
+    }
+}
+
+impl CacheWriter {
+    /// A writer for the cache file `path` of `dataset`'s `scene` (its folder is created).
+    pub fn new(path: &Path, dataset: &str, scene: &str) -> Result<CacheWriter> {
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            fs::create_dir_all(dir).map_err(|e| DataError::io(dir, e))?;
+        }
+        Ok(CacheWriter {
+            path: path.to_path_buf(),
+            dataset: dataset.to_string(),
+            scene: scene.to_string(),
+            points: Spool::new(path, "points")?,
+            descs: Spool::new(path, "descs")?,
+            npoints: 0,
+            object_offsets: vec![0],
+            image_offsets: vec![0],
+            rel: Vec::new(),
+            ids: Vec::new(),
+            metas: Vec::new(),
+        })
+    }
+
+    fn add(
+        &mut self,
+        meta: ImageMeta,
+        image: &ImageObjects,
+        distances: Option<&[[f64; 3]]>,
+    ) -> Result<()> {
+        let mut buf = Vec::new();
+        for (k, o) in image.objects.iter().enumerate() {
+            buf.clear();
+            buf.extend(
+                o.points
+                    .iter()
+                    .flat_map(|p| p.iter().flat_map(|v| v.to_le_bytes())),
+            );
+            self.points.write(&buf)?;
+            buf.clear();
+            buf.extend(o.descs.iter().flat_map(|v| v.to_le_bytes()));
+            self.descs.write(&buf)?;
+            self.npoints += o.points.len();
+            self.object_offsets.push(self.npoints as i64);
+            let r = distances
+                .and_then(|d| d.get(k))
+                .copied()
+                .unwrap_or([0.0; 3]);
+            self.rel.extend(r.iter().flat_map(|v| v.to_le_bytes()));
+            self.ids.push(o.id.clone());
+        }
+        self.image_offsets.push(self.ids.len() as i64);
+        self.metas.push(meta);
+        Ok(())
+    }
+
+    /// Write the file: the header, then the tensors in the order `safetensors::serialize` puts
+    /// them (by dtype, widest first, then by name: image and object offsets, relative
+    /// distances, descriptors, points), so the bytes are what it would write.
+    pub fn finish(mut self) -> Result<()> {
+        let (np, no, ni) = (self.npoints, self.ids.len(), self.metas.len());
+        let le = |v: &[i64]| -> Vec<u8> { v.iter().flat_map(|x| x.to_le_bytes()).collect() };
+        let (oo, io) = (le(&self.object_offsets), le(&self.image_offsets));
+        // One metadata entry: a single key is what makes the same scene give the same bytes.
+        let cache = serde_json::json!({
+            "version": CACHE_VERSION,
+            "dataset": self.dataset,
+            "scene": self.scene,
+            "images": self.metas,
+            "object_ids": self.ids,
+        });
+        let metadata: std::collections::BTreeMap<&str, String> =
+            [(CACHE_KEY, cache.to_string())].into_iter().collect();
+        let mut json = format!(
+            "{{\"__metadata__\":{}",
+            serde_json::to_string(&metadata).unwrap_or_default()
+        );
+        let mut at = 0;
+        for (name, dtype, shape, n) in [
+            ("image_offsets", "I64", vec![ni + 1], io.len()),
+            ("object_offsets", "I64", vec![no + 1], oo.len()),
+            ("relative_distance", "F64", vec![no, 3], self.rel.len()),
+            ("descs", "F32", vec![np, DESC_DIM], np * DESC_DIM * 4),
+            ("points", "F32", vec![np, 2], np * 8),
+        ] {
+            json += &format!(
+                ",\"{name}\":{{\"dtype\":\"{dtype}\",\"shape\":{},\"data_offsets\":[{at},{}]}}",
+                serde_json::to_string(&shape).unwrap_or_default(),
+                at + n
+            );
+            at += n;
+        }
+        json.push('}');
+        let mut json = json.into_bytes();
+        // safetensors aligns the data to 8 bytes with trailing spaces in the header.
+        while json.len() % 8 != 0 {
+            json.push(b' ');
+        }
+        let path = self.path.clone();
+        let mut out = Spool::new(&path, "cache")?;
+        out.write(&(json.len() as u64).to_le_bytes())?;
+        out.write(&json)?;
+        out.write(&io)?;
+        out.write(&oo)?;
+        out.write(&self.rel)?;
+        out.append(&mut self.descs)?;
+        out.append(&mut self.points)?;
+        out.close()?;
+        fs::rename(&out.path, &path).map_err(|e| DataError::io(&path, e))?;
+        Ok(())
+    }
 }

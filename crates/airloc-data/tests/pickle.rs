@@ -164,3 +164,78 @@ proptest! {
         let _ = pickle::read_all(&bytes);
     }
 }
+
+fn images(n: usize) -> Py {
+    let image = |i: usize| {
+        Py::Dict(vec![
+            (Py::Str("index".into()), Py::Int(i as i64)),
+            (
+                Py::Str("descs".into()),
+                TensorOut::f32(&vec![i as f32; 300], &[300]),
+            ),
+        ])
+    };
+    Py::Dict(vec![
+        (Py::Str("version".into()), Py::Int(2)),
+        (
+            Py::Str("images".into()),
+            Py::List((0..n).map(image).collect()),
+        ),
+    ])
+}
+
+#[test]
+fn a_streamed_list_arrives_item_by_item_and_is_left_empty() {
+    // 2,500 items: three batches as Python's pickler writes them (1,000 + 1,000 + 500).
+    for protocol in 2..=5 {
+        let bytes = dumps(&images(2500), protocol);
+        let whole = pickle::read_all(&bytes).unwrap();
+        let want = whole.get("images").and_then(|v| v.items()).unwrap();
+        let mut got = Vec::new();
+        let v = pickle::read_streaming(&bytes, "images", &mut |i, item| {
+            assert_eq!(i, got.len());
+            got.push(item);
+            Ok(())
+        })
+        .unwrap();
+        assert_eq!(got.as_slice(), want, "protocol {protocol}");
+        assert_eq!(v.get("images").and_then(|v| v.items()), Some(&[][..]));
+        assert_eq!(v.get("version"), Some(&Value::Int(2)));
+        // The sink's error stops the read and is the error's message.
+        let err = pickle::read_streaming(&bytes, "images", &mut |i, _| {
+            if i == 1200 {
+                Err("stop at 1200".into())
+            } else {
+                Ok(())
+            }
+        })
+        .unwrap_err();
+        assert!(err.message.contains("stop at 1200"), "{err}");
+    }
+}
+
+#[test]
+fn a_streamed_item_referring_back_to_a_dropped_value_is_an_error() {
+    // {"images": [b, b]} where the second item is a memo reference to the first's 2,000 bytes,
+    // appended in a second batch: a whole read has both, a streaming one refuses the reference.
+    let mut p = vec![0x80, 3, b'}', b'X'];
+    p.extend_from_slice(&6u32.to_le_bytes());
+    p.extend_from_slice(b"images");
+    p.extend_from_slice(&[b']', b'(', b'B']);
+    p.extend_from_slice(&2000u32.to_le_bytes());
+    p.extend(std::iter::repeat_n(7u8, 2000));
+    p.extend_from_slice(&[b'q', 0, b'e', b'(', b'h', 0, b'e', b's', b'.']);
+    let whole = pickle::read_all(&p).unwrap();
+    assert_eq!(
+        whole.get("images").and_then(|v| v.items()).map(|v| v.len()),
+        Some(2)
+    );
+    let mut n = 0;
+    let err = pickle::read_streaming(&p, "images", &mut |_, _| {
+        n += 1;
+        Ok(())
+    })
+    .unwrap_err();
+    assert_eq!(n, 1);
+    assert!(err.message.contains("refers back"), "{err}");
+}

@@ -586,6 +586,33 @@ fn query_files_are_read_whole() {
     }
 }
 
+/// `airloc dataset import` streams the query file into the cache: the file it writes is the
+/// one a whole read of the scene writes, byte for byte.
+#[test]
+fn a_streamed_import_writes_what_a_whole_read_writes() {
+    let dir = tempfile::tempdir().unwrap();
+    for scene in ["Mg6CBVoZT28", "oCRb3CgUXcf"] {
+        let whole = dir.path().join(format!("whole/{scene}.safetensors"));
+        let streamed = dir.path().join(format!("streamed/{scene}.safetensors"));
+        let s = airloc_data::scene::SceneData::read_release(&fixture(), scene).unwrap();
+        s.save_cache(&whole).unwrap();
+        let n =
+            airloc_data::scene::SceneData::import_release(&fixture(), scene, &streamed).unwrap();
+        assert_eq!(n, s.queries.len());
+        assert!(n > 0);
+        assert_eq!(
+            std::fs::read(&whole).unwrap(),
+            std::fs::read(&streamed).unwrap(),
+            "{scene}"
+        );
+        // Nothing but the cache is left beside it.
+        let left: Vec<_> = std::fs::read_dir(streamed.parent().unwrap())
+            .unwrap()
+            .collect();
+        assert_eq!(left.len(), 1);
+    }
+}
+
 /// Objects per place by the rules: ids with more than 3 keypoints in any of the images.
 fn expected_objects(per_image: &[&[(String, usize)]]) -> Vec<String> {
     let mut ids: Vec<String> = Vec::new();
