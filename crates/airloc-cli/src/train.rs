@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use airloc_data::Dataset;
-use airloc_data::scene::SceneData;
+use airloc_data::scene::{Descriptors, SceneData};
 use airloc_model::Device;
 use airloc_train::config::{GeometryTrainConfig, ObjectEncoder, ObjectTrainConfig};
 use airloc_train::geometry::train_geometry;
@@ -216,13 +216,19 @@ impl<M: Measures> Progress<M> for Bars {
 }
 
 /// The training and the validation scenes of a dataset, loaded.
+/// The training and validation scenes; `train_descriptors` says whether training reads the
+/// training scenes' descriptors (the geometry module does not).
 fn split(
     data: &Path,
     train: &[String],
     val: &[String],
+    train_descriptors: Descriptors,
 ) -> Result<(Vec<SceneData>, Vec<SceneData>)> {
     let dataset = Dataset::open(data)?;
-    Ok((dataset.load_all(train)?, dataset.load_all(val)?))
+    Ok((
+        dataset.load_all_with(train, train_descriptors)?,
+        dataset.load_all(val)?,
+    ))
 }
 
 pub fn run(cmd: TrainCommand, device: &Device) -> Result<()> {
@@ -238,7 +244,8 @@ pub fn run_objects(a: ObjectArgs, device: &Device) -> Result<()> {
         cfg.encoder = e;
     }
     cfg.check()?;
-    let (train_scenes, val_scenes) = split(&cfg.data, &cfg.scenes, &cfg.val_scenes)?;
+    let (train_scenes, val_scenes) =
+        split(&cfg.data, &cfg.scenes, &cfg.val_scenes, Descriptors::Load)?;
     let bars = Bars::new(cfg.epochs);
     let start = Instant::now();
     let trained = train_objects(
@@ -288,7 +295,8 @@ pub fn run_geometry(a: TrainArgs, device: &Device) -> Result<()> {
         cfg.engine = Some(e.engine());
     }
     cfg.check()?;
-    let (train_scenes, val_scenes) = split(&cfg.data, &cfg.scenes, &cfg.val_scenes)?;
+    let (train_scenes, val_scenes) =
+        split(&cfg.data, &cfg.scenes, &cfg.val_scenes, Descriptors::Skip)?;
     let bars = Bars::new(cfg.epochs);
     let start = Instant::now();
     let trained = train_geometry(

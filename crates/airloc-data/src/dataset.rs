@@ -4,7 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
-use crate::scene::{SceneData, cache_path};
+use crate::scene::{Descriptors, SceneData, cache_path};
 use crate::{DataError, Result, reloc};
 
 /// A dataset root and the scenes it holds.
@@ -74,6 +74,12 @@ impl Dataset {
 
     /// Load `scene` from the cache when it has the scene, else from the release's layout.
     pub fn load(&self, scene: &str) -> Result<SceneData> {
+        self.load_with(scene, Descriptors::Load)
+    }
+
+    /// [`Dataset::load`], reading descriptors or not (a scene from the cache only; the release's
+    /// layout is read whole).
+    pub fn load_with(&self, scene: &str, descriptors: Descriptors) -> Result<SceneData> {
         if !self.scenes.iter().any(|s| s == scene) {
             return Err(DataError::invalid(
                 &self.root,
@@ -90,7 +96,7 @@ impl Dataset {
         }
         let cached = cache_path(&self.cache, scene);
         if cached.is_file() {
-            return SceneData::load_cache(&cached);
+            return SceneData::load_cache_with(&cached, descriptors);
         }
         if self.root.join("database_raw").is_dir() {
             return SceneData::read_release(&self.root, scene);
@@ -106,6 +112,18 @@ impl Dataset {
 
     /// Load each of `scenes`, in order.
     pub fn load_all(&self, scenes: &[String]) -> Result<Vec<SceneData>> {
-        scenes.iter().map(|s| self.load(s)).collect()
+        self.load_all_with(scenes, Descriptors::Load)
+    }
+
+    /// [`Dataset::load_all`], reading descriptors or not.
+    pub fn load_all_with(
+        &self,
+        scenes: &[String],
+        descriptors: Descriptors,
+    ) -> Result<Vec<SceneData>> {
+        scenes
+            .iter()
+            .map(|s| self.load_with(s, descriptors))
+            .collect()
     }
 }

@@ -65,8 +65,9 @@ pub struct Storage {
 pub struct PickledTensor {
     pub dtype: DType,
     pub shape: Vec<usize>,
-    /// Row-major little-endian elements of `dtype`.
-    pub bytes: Vec<u8>,
+    /// Row-major little-endian elements of `dtype` (shared: the memo's copy of a tensor is
+    /// not a second copy of its data).
+    pub bytes: Rc<Vec<u8>>,
 }
 
 impl PickledTensor {
@@ -288,10 +289,10 @@ fn whole(data: &[u8], v: Value, used: usize) -> Result<Value> {
 
 /// Read a pickle that spans all of `data`, handing every item of the list stored under the
 /// dict key `key` to `sink` (with its index) as soon as the pickle appends it, instead of
-/// keeping it: that list is empty in the value returned. After each batch the memo forgets the
-/// large values (tensors, storages, bytes) its items created, so memory holds one batch (pickle
-/// appends up to 1,000 items at a time), not the file; a later reference to a forgotten value
-/// is an error, not a wrong value.
+/// keeping it: that list is empty in the value returned. After each batch the memo forgets what
+/// its items created but names and numbers (tensors, storages, bytes, containers), so memory
+/// holds one batch (pickle appends up to 1,000 items at a time), not the file; a later
+/// reference to a forgotten value is an error, not a wrong value.
 pub fn read_streaming(
     data: &[u8],
     key: &str,
@@ -304,16 +305,19 @@ pub fn read_streaming(
     whole(data, v, used)
 }
 
-/// Bytes above which a memoised value is dropped once its item has been streamed.
-const LARGE_VALUE: usize = 1024;
-
-fn is_large(v: &Value) -> bool {
-    match v {
-        Value::Bytes(b) => b.len() > LARGE_VALUE,
-        Value::Storage(s) => s.bytes.len() > LARGE_VALUE,
-        Value::Tensor(t) => t.bytes.len() > LARGE_VALUE,
-        _ => false,
-    }
+/// Whether a memoised value is kept once the item that made it has been streamed: names and
+/// numbers, which later items refer back to (a class, a dict key); tensors, storages, bytes
+/// and containers belong to their item and are dropped.
+fn kept_after_streaming(v: &Value) -> bool {
+    matches!(
+        v,
+        Value::None
+            | Value::Bool(_)
+            | Value::Int(_)
+            | Value::Float(_)
+            | Value::Str(_)
+            | Value::Global(..)
+    )
 }
 
 impl<'a, 's> Machine<'a, 's> {
@@ -461,7 +465,7 @@ impl<'a, 's> Machine<'a, 's> {
     fn memo_get(&mut self, index: usize) -> Result<()> {
         if self.dropped.contains(&index) {
             return self.err(format!(
-                "memo index {index} refers back to a large value of an item already streamed: this file needs a whole read"
+                "memo index {index} refers back to a value of an item already streamed: this file needs a whole read"
             ));
         }
         match self.memo.get(index).cloned().flatten() {
@@ -522,7 +526,10 @@ impl<'a, 's> Machine<'a, 's> {
                 }
             }
             for i in self.memo_checked..self.memo.len() {
-                if self.memo[i].as_ref().is_some_and(is_large) {
+                if self.memo[i]
+                    .as_ref()
+                    .is_some_and(|v| !kept_after_streaming(v))
+                {
                     self.memo[i] = None;
                     self.dropped.insert(i);
                 }
@@ -987,7 +994,7 @@ fn rebuild_tensor(args: &[Value]) -> std::result::Result<PickledTensor, String> 
         return Ok(PickledTensor {
             dtype: storage.dtype,
             shape,
-            bytes: Vec::new(),
+            bytes: Rc::new(Vec::new()),
         });
     }
     // The furthest element the view reaches must lie inside the storage.
@@ -1034,7 +1041,7 @@ fn rebuild_tensor(args: &[Value]) -> std::result::Result<PickledTensor, String> 
     Ok(PickledTensor {
         dtype: storage.dtype,
         shape,
-        bytes,
+        bytes: Rc::new(bytes),
     })
 }
 

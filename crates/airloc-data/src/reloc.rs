@@ -367,6 +367,8 @@ pub fn for_each_query(path: &Path, mut f: impl FnMut(QueryImage) -> Result<()>) 
     // SAFETY: the map is read-only and lives only in this function; a file changed underneath
     // gives a parse error or wrong values, never undefined behaviour in the safe code reading it.
     let map = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| DataError::io(path, e))?;
+    // Read once, front to back: the kernel may read ahead and drop what was read.
+    let _ = map.advise(memmap2::Advice::Sequential);
     let mut failed: Option<DataError> = None;
     let mut count = 0;
     let mut sink = |i: usize, image: Value| -> std::result::Result<(), String> {

@@ -26,6 +26,14 @@ use crate::{DataError, Result};
 /// Version written to `airloc.cache`.
 pub const CACHE_VERSION: &str = "1";
 
+/// Whether loading a scene reads its keypoints' descriptors.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Descriptors {
+    Load,
+    /// Keypoints and instance ids only (objects' `descs` empty).
+    Skip,
+}
+
 /// One database room with its images by id.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Room {
@@ -211,6 +219,13 @@ impl SceneData {
 
     /// Load a native cache file written by [`SceneData::save_cache`].
     pub fn load_cache(path: &Path) -> Result<SceneData> {
+        Self::load_cache_with(path, Descriptors::Load)
+    }
+
+    /// [`SceneData::load_cache`], the descriptors read or left in the file (each object's
+    /// `descs` then empty): training the geometry module needs keypoints and instance ids only,
+    /// and the descriptors are most of a scene.
+    pub fn load_cache_with(path: &Path, descriptors: Descriptors) -> Result<SceneData> {
         let file = fs::File::open(path).map_err(|e| DataError::io(path, e))?;
         // SAFETY: the map is read-only and dropped before this function returns; a file changed
         // underneath would give wrong values, which the offset checks below then catch or not,
@@ -298,7 +313,11 @@ impl SceneData {
             ));
         }
         // A flipped bit can make any float NaN: nothing non-finite leaves the cache.
-        for (name, bytes, cols) in [("points", points, 2), ("descs", descs, DESC_DIM)] {
+        let checked: &[(&str, &[u8], usize)] = match descriptors {
+            Descriptors::Load => &[("points", points, 2), ("descs", descs, DESC_DIM)],
+            Descriptors::Skip => &[("points", points, 2)],
+        };
+        for &(name, bytes, cols) in checked {
             // An f32 is NaN or infinite when its 8 exponent bits are all set: read in place.
             let bad = bytes.chunks_exact(4).position(|c| {
                 u32::from_le_bytes([c[0], c[1], c[2], c[3]]) & 0x7f80_0000 == 0x7f80_0000
@@ -328,7 +347,10 @@ impl SceneData {
                             .chunks_exact(2)
                             .map(|p| [p[0], p[1]])
                             .collect(),
-                        descs: f32s(&descs[4 * DESC_DIM * p0..4 * DESC_DIM * p1]),
+                        descs: match descriptors {
+                            Descriptors::Load => f32s(&descs[4 * DESC_DIM * p0..4 * DESC_DIM * p1]),
+                            Descriptors::Skip => Vec::new(),
+                        },
                     }
                 })
                 .collect();

@@ -593,7 +593,9 @@ fn a_streamed_import_writes_what_a_whole_read_writes() {
     let dir = tempfile::tempdir().unwrap();
     for scene in ["Mg6CBVoZT28", "oCRb3CgUXcf"] {
         let whole = dir.path().join(format!("whole/{scene}.safetensors"));
-        let streamed = dir.path().join(format!("streamed/{scene}/{scene}.safetensors"));
+        let streamed = dir
+            .path()
+            .join(format!("streamed/{scene}/{scene}.safetensors"));
         let s = airloc_data::scene::SceneData::read_release(&fixture(), scene).unwrap();
         s.save_cache(&whole).unwrap();
         let n =
