@@ -32,6 +32,24 @@ fn the_cache_holds_exactly_what_the_release_files_hold() {
             q.places,
             assemble::queries(&fixture(), scene, 2).unwrap().places
         );
+        // Without descriptors: the same scene with every object's descriptors empty.
+        let lean =
+            SceneData::load_cache_with(&path, airloc_data::scene::Descriptors::Skip).unwrap();
+        let mut stripped = raw.clone();
+        for r in &mut stripped.rooms {
+            for (_, img) in &mut r.images {
+                img.objects.iter_mut().for_each(|o| o.descs.clear());
+            }
+        }
+        for q in &mut stripped.queries {
+            q.image.objects.iter_mut().for_each(|o| o.descs.clear());
+        }
+        assert_eq!(lean, stripped, "{scene}");
+        assert!(
+            raw.queries
+                .iter()
+                .any(|q| q.image.objects.iter().any(|o| !o.descs.is_empty()))
+        );
     }
 }
 
