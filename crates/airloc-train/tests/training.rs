@@ -5,7 +5,7 @@ use std::path::Path;
 
 use airloc_data::scene::SceneData;
 use airloc_data::synth::{self, WorldConfig};
-use airloc_model::GeometryConfig;
+use airloc_model::{Engine, GeometryConfig};
 use airloc_train::TrainError;
 use airloc_train::config::GeometryTrainConfig;
 use airloc_train::geometry::{GeometryMeasures, train_geometry};
@@ -74,10 +74,16 @@ fn weights(path: &Path) -> Vec<(String, Vec<f32>)> {
     s.tensors.into_iter().map(|(k, e)| (k, e.data)).collect()
 }
 
-#[test]
-fn resuming_continues_exactly() {
+/// Three epochs straight, and one epoch then a resume to three, on `engine`: the same weights,
+/// moments and metrics.
+fn resuming_continues_exactly_on(engine: Engine) {
     let dir = tempfile::tempdir().unwrap();
     let (tr, val) = world(&dir.path().join("world"));
+    let config =
+        |out: &Path, tr: &[SceneData], val: &[SceneData], epochs: usize| GeometryTrainConfig {
+            engine: Some(engine),
+            ..config(out, tr, val, epochs)
+        };
     let straight = dir.path().join("straight");
     let a = train(&config(&straight, &tr, &val, 3), &tr, &val, None, &Silent).unwrap();
     assert_eq!(a.history.len(), 3);
@@ -117,6 +123,51 @@ fn resuming_continues_exactly() {
         assert_eq!(g.config().nout, 40);
     }
     assert!(straight.join("curves.png").is_file());
+}
+
+#[test]
+fn resuming_continues_exactly_on_the_host_engine() {
+    resuming_continues_exactly_on(Engine::Host);
+}
+
+#[test]
+fn resuming_continues_exactly_on_burns_autodiff() {
+    resuming_continues_exactly_on(Engine::Burn);
+}
+
+/// A run started on one engine continues on the other: checkpoints hold the same state, and the
+/// losses follow the other engine's own run to within float rounding.
+#[test]
+fn a_run_resumes_on_the_other_engine() {
+    let dir = tempfile::tempdir().unwrap();
+    let (tr, val) = world(&dir.path().join("world"));
+    let with = |engine: Engine, out: &Path, epochs: usize| GeometryTrainConfig {
+        engine: Some(engine),
+        ..config(out, &tr, &val, epochs)
+    };
+    let host = dir.path().join("host");
+    let a = train(&with(Engine::Host, &host, 3), &tr, &val, None, &Silent).unwrap();
+    let mixed = dir.path().join("mixed");
+    train(&with(Engine::Burn, &mixed, 1), &tr, &val, None, &Silent).unwrap();
+    let b = train(
+        &with(Engine::Host, &mixed, 3),
+        &tr,
+        &val,
+        Some(&mixed.join("epoch_001.bpk")),
+        &Silent,
+    )
+    .unwrap();
+    assert_eq!(a.history.len(), b.history.len());
+    for (x, y) in a.history.iter().zip(&b.history) {
+        let d = (x.train_loss - y.train_loss).abs();
+        assert!(
+            d < 1e-4,
+            "epoch {}: {} against {}",
+            x.epoch,
+            x.train_loss,
+            y.train_loss
+        );
+    }
 }
 
 #[test]
