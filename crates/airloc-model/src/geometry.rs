@@ -217,6 +217,25 @@ pub fn edge_pairs(z: usize) -> Vec<(usize, usize)> {
         .collect()
 }
 
+/// Objects per room of rooms given as row-major `Z x 12` features; a room whose length is not
+/// a multiple of 12, or with fewer than 2 objects, is an error naming it.
+pub fn object_counts(rooms: &[&[f32]]) -> Result<Vec<usize>> {
+    let f = GEOMETRIC_FEATURES;
+    rooms
+        .iter()
+        .enumerate()
+        .map(|(r, room)| {
+            if room.len() % f != 0 || room.len() / f < 2 {
+                return Err(ModelError::Input(format!(
+                    "room {r}: expected Z x {f} features with Z >= 2 objects, found {} values",
+                    room.len()
+                )));
+            }
+            Ok(room.len() / f)
+        })
+        .collect()
+}
+
 /// A padded batch of rooms ready for [`Geometry::forward`].
 #[derive(Debug, Clone)]
 pub struct RoomBatch {
@@ -234,16 +253,7 @@ impl RoomBatch {
     /// Pad rooms given as row-major `Z_r x 12` features (each `Z_r >= 2`).
     pub fn new(rooms: &[&[f32]], device: &Device) -> Result<RoomBatch> {
         let f = GEOMETRIC_FEATURES;
-        let mut zs = Vec::with_capacity(rooms.len());
-        for (r, room) in rooms.iter().enumerate() {
-            if room.len() % f != 0 || room.len() / f < 2 {
-                return Err(ModelError::Input(format!(
-                    "room {r}: expected Z x {f} features with Z >= 2 objects, found {} values",
-                    room.len()
-                )));
-            }
-            zs.push(room.len() / f);
-        }
+        let zs = object_counts(rooms)?;
         let r = rooms.len();
         let zmax = zs.iter().copied().max().unwrap_or(2);
         let emax = zmax * (zmax - 1) / 2;

@@ -12,7 +12,7 @@ use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::tensor::{Device, Tensor};
 use rayon::prelude::*;
 
-use crate::geometry::{Geometry, GeometryConfig, edge_pairs};
+use crate::geometry::{Geometry, GeometryConfig, edge_pairs, object_counts};
 use crate::host::{Threads, View, matmul, product};
 use crate::nn::{tensor_from, to_vec};
 use crate::{ModelError, Result};
@@ -271,17 +271,7 @@ impl HostGeometry {
     /// Embeddings of `graphs` (each row-major `Z x 12`, `Z >= 2`), with the tape for
     /// [`HostGeometry::backward`]. `tape.embeddings` is `[G, nout]`.
     pub fn forward(&self, graphs: &[&[f32]]) -> Result<Tape> {
-        let f = GEOMETRIC_FEATURES;
-        let mut sizes = Vec::with_capacity(graphs.len());
-        for (k, g) in graphs.iter().enumerate() {
-            if g.len() % f != 0 || g.len() / f < 2 {
-                return Err(ModelError::Input(format!(
-                    "graph {k}: expected Z x {f} features with Z >= 2 objects, found {} values",
-                    g.len()
-                )));
-            }
-            sizes.push(g.len() / f);
-        }
+        let sizes = object_counts(graphs)?;
         let offsets: Vec<usize> = sizes
             .iter()
             .scan(0, |at, &z| {
