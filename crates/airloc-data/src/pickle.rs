@@ -249,7 +249,10 @@ struct Machine<'a, 's> {
     at: usize,
     stack: Vec<Value>,
     marks: Vec<usize>,
-    memo: Vec<Option<Value>>,
+    /// By index: a map, so that what a streaming read forgets takes no room.
+    memo: std::collections::HashMap<usize, Value>,
+    /// One past the highest memo index stored (MEMOIZE's next index).
+    memo_len: usize,
     /// Inside a legacy storage pickle, where persistent ids are expected.
     legacy: bool,
     /// Value nodes that memo reads may still copy.
@@ -258,10 +261,8 @@ struct Machine<'a, 's> {
     sink: Option<Sink<'s>>,
     /// Items sent to the sink so far.
     streamed: usize,
-    /// Memo slots below this one have been checked for large values to drop.
+    /// Memo slots below this one have been checked for values to forget.
     memo_checked: usize,
-    /// Memo slots whose large values were dropped after their item was streamed.
-    dropped: std::collections::HashSet<usize>,
 }
 
 /// Read one pickle from the start of `data`; returns the value and the bytes consumed.
@@ -328,13 +329,13 @@ impl<'a, 's> Machine<'a, 's> {
             at: 0,
             stack: Vec::new(),
             marks: Vec::new(),
-            memo: Vec::new(),
+            memo: std::collections::HashMap::new(),
+            memo_len: 0,
             legacy,
             copy_budget: COPY_BUDGET_FACTOR * (data.len() + 1),
             sink: None,
             streamed: 0,
             memo_checked: 0,
-            dropped: std::collections::HashSet::new(),
         }
     }
 
@@ -444,11 +445,8 @@ impl<'a, 's> Machine<'a, 's> {
             return self.err(format!("memo index {index} is too large"));
         }
         let v = self.top()?.clone();
-        self.dropped.remove(&index);
-        if self.memo.len() <= index {
-            self.memo.resize(index + 1, None);
-        }
-        self.memo[index] = Some(v);
+        self.memo.insert(index, v);
+        self.memo_len = self.memo_len.max(index + 1);
         Ok(())
     }
 
@@ -463,17 +461,15 @@ impl<'a, 's> Machine<'a, 's> {
     }
 
     fn memo_get(&mut self, index: usize) -> Result<()> {
-        if self.dropped.contains(&index) {
-            return self.err(format!(
-                "memo index {index} refers back to a value of an item already streamed: this file needs a whole read"
-            ));
-        }
-        match self.memo.get(index).cloned().flatten() {
+        match self.memo.get(&index).cloned() {
             Some(v) => {
                 self.charge(&v)?;
                 self.push(v);
                 Ok(())
             }
+            None if self.sink.is_some() && index < self.memo_checked => self.err(format!(
+                "memo index {index} refers back to a value of an item already streamed: this file needs a whole read"
+            )),
             None => self.err(format!("memo index {index} was never stored")),
         }
     }
@@ -525,16 +521,10 @@ impl<'a, 's> Machine<'a, 's> {
                     self.streamed += 1;
                 }
             }
-            for i in self.memo_checked..self.memo.len() {
-                if self.memo[i]
-                    .as_ref()
-                    .is_some_and(|v| !kept_after_streaming(v))
-                {
-                    self.memo[i] = None;
-                    self.dropped.insert(i);
-                }
-            }
-            self.memo_checked = self.memo.len();
+            let checked = self.memo_checked;
+            self.memo
+                .retain(|&i, v| i < checked || kept_after_streaming(v));
+            self.memo_checked = self.memo_len;
             return Ok(());
         }
         let at = self.at;
@@ -752,7 +742,7 @@ impl<'a, 's> Machine<'a, 's> {
                 }
                 0x94 => {
                     // MEMOIZE
-                    let index = self.memo.len();
+                    let index = self.memo_len;
                     self.memo_put(index)?;
                 }
                 b'q' => {
