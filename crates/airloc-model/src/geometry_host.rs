@@ -214,11 +214,6 @@ impl HostGeometry {
         Ok(())
     }
 
-    /// A [`Geometry`] on `device` holding these parameters.
-    pub fn to_geometry(&self, device: &Device) -> Geometry {
-        Self::replace(self.config().init(device), &self.params, device)
-    }
-
     /// `template` with its parameters replaced, in visit order, by `values` (same shapes): the
     /// gradients of [`HostGeometry::backward`] as a module, for example.
     pub fn replace(template: Geometry, values: &[Vec<f32>], device: &Device) -> Geometry {
