@@ -39,17 +39,22 @@ pub const FY: f64 = 960.0;
 pub const CX: f64 = 960.5;
 pub const CY: f64 = 540.4;
 
-/// Sizes and difficulty of a synthetic world.
+/// Sizes and difficulty of a synthetic world. Each difficulty knob models one thing that makes
+/// Reloc110 hard (crate README, "What makes it hard"); every method sees the same world.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default)]
 pub struct WorldConfig {
     pub seed: u64,
     /// Buildings for training and held out for testing (whole buildings, as Reloc110 holds out scenes).
     pub train_buildings: usize,
     pub test_buildings: usize,
     pub rooms_per_building: usize,
-    /// Database images per room (ids 0..n-1) and query images per room.
+    /// Database images per room (ids 0..n-1).
     pub database_images: usize,
+    /// Query images per room of a training building.
     pub query_images: usize,
+    /// Query images per room of a held-out building (the evaluation's queries).
+    pub test_query_images: usize,
     /// Objects per room, inclusive range.
     pub objects_min: usize,
     pub objects_max: usize,
@@ -58,31 +63,80 @@ pub struct WorldConfig {
     pub keypoints_max: usize,
     /// Background (wall) keypoints per room.
     pub wall_keypoints: usize,
-    /// Spread of an instance's descriptors around its category's words.
+    /// Size of the pool of local patterns (visual words) every category draws its 6 from; 0
+    /// gives each category words of its own.
+    pub texture_words: usize,
+    /// Clutter objects per view (people, bags, small things): in one image only, in front of
+    /// the room, each with keypoints near any word of the vocabulary.
+    pub clutter_objects: usize,
+    /// Keypoints on one clutter object: half this to this.
+    pub clutter_keypoints: usize,
+    /// Furniture models per category, shared by every building (perceptual aliasing: two rooms
+    /// may hold the same wardrobe).
+    pub furniture_models: usize,
+    /// Probability that a room of a type its building already has is furnished as the first
+    /// one (the same furniture models, placed anew): identical offices or bedrooms.
+    pub twin_rooms: f64,
+    /// Spread of a furniture model's descriptors around its category's words.
+    pub model_noise: f64,
+    /// Spread of an instance's descriptors around its model's.
     pub instance_noise: f64,
     /// Spread of one view's descriptors around the instance's.
     pub view_noise: f64,
     /// Probability that the detector misses a visible keypoint.
     pub dropout: f64,
+    /// Metres beyond which a keypoint is found less often, in proportion to its distance (a far
+    /// object is small in the image, and SuperPoint finds less on it); 0 turns it off.
+    pub detail_distance: f64,
+    /// Probability that the detector misses a visible object in one view (its keypoints vanish).
+    pub object_miss: f64,
+    /// Probability that the detector splits a visible object in two in one view.
+    pub object_split: f64,
+    /// Room footprints are drawn from 3.5-7 m x 3-6 m times this.
+    pub room_scale: f64,
+    /// A database camera's heading, in degrees either side of facing the room's middle.
+    pub database_yaw_spread: f64,
+    /// How far into the room a query camera may stand: 0 where database cameras stand (0.3 to
+    /// 1 m from a wall), 1 anywhere up to the room's middle (viewpoint and scale change).
+    pub query_depth: f64,
+    /// A query camera's heading, in degrees either side of facing the room's middle (database
+    /// cameras: 30); large values make queries see only part of a room.
+    pub query_yaw_spread: f64,
 }
 
 impl Default for WorldConfig {
+    /// The embedded default, calibrated so that appearance alone and whole-image NetVLAD (k-means)
+    /// score on its held-out buildings about what the paper reports on Reloc110 (crate README).
     fn default() -> Self {
         WorldConfig {
             seed: 7,
             train_buildings: 4,
-            test_buildings: 2,
-            rooms_per_building: 8,
+            test_buildings: 4,
+            rooms_per_building: 7,
             database_images: 10,
             query_images: 4,
+            test_query_images: 40,
             objects_min: 14,
             objects_max: 22,
             keypoints_min: 30,
             keypoints_max: 150,
             wall_keypoints: 60,
-            instance_noise: 0.35,
+            clutter_objects: 6,
+            clutter_keypoints: 300,
+            texture_words: 32,
+            furniture_models: 3,
+            twin_rooms: 0.3,
+            model_noise: 0.35,
+            instance_noise: 0.15,
             view_noise: 0.25,
             dropout: 0.2,
+            detail_distance: 2.0,
+            object_miss: 0.1,
+            object_split: 0.1,
+            room_scale: 1.0,
+            database_yaw_spread: 15.0,
+            query_depth: 0.4,
+            query_yaw_spread: 55.0,
         }
     }
 }
@@ -97,7 +151,17 @@ impl WorldConfig {
             rooms_per_building: 3,
             database_images: 3,
             query_images: 2,
+            test_query_images: 2,
             ..Default::default()
+        }
+    }
+
+    /// Query images per room of building `b` (training buildings first).
+    pub fn queries_of_building(&self, b: usize) -> usize {
+        if b < self.train_buildings {
+            self.query_images
+        } else {
+            self.test_query_images
         }
     }
 
@@ -109,18 +173,72 @@ impl WorldConfig {
         if self.objects_min < 1 || self.objects_min > self.objects_max {
             return bad("objects_min must be between 1 and objects_max");
         }
+        if self.objects_max >= CLUTTER_ID as usize {
+            return bad("objects_max must be below 20000");
+        }
+        if self.clutter_objects > 100 {
+            return bad("clutter_objects must be 100 or fewer");
+        }
+        if self.clutter_objects > 0 && self.clutter_keypoints < 2 {
+            return bad("clutter_keypoints must be at least 2");
+        }
         if self.keypoints_min < 4 || self.keypoints_min > self.keypoints_max {
             return bad("keypoints_min must be between 4 and keypoints_max");
         }
         if self.database_images == 0 {
             return bad("database_images must be at least 1");
         }
-        if !(0.0..1.0).contains(&self.dropout) {
-            return bad("dropout must be in [0, 1)");
+        if self.furniture_models == 0 {
+            return bad("furniture_models must be at least 1");
+        }
+        for (name, p) in [
+            ("dropout", self.dropout),
+            ("object_miss", self.object_miss),
+            ("object_split", self.object_split),
+            ("twin_rooms", self.twin_rooms),
+        ] {
+            if !(0.0..1.0).contains(&p) {
+                return bad(&format!("{name} must be in [0, 1), found {p}"));
+            }
+        }
+        if !(self.detail_distance >= 0.0 && self.detail_distance.is_finite()) {
+            return bad("detail_distance must be a finite distance of 0 or more metres");
+        }
+        if !(0.0..=1.0).contains(&self.query_depth) {
+            return bad("query_depth must be in [0, 1]");
+        }
+        for (name, v) in [
+            ("query_yaw_spread", self.query_yaw_spread),
+            ("database_yaw_spread", self.database_yaw_spread),
+        ] {
+            if !(0.0..=180.0).contains(&v) {
+                return bad(&format!("{name} must be in [0, 180] degrees, found {v}"));
+            }
+        }
+        if !(self.room_scale >= 1.0 && self.room_scale <= 4.0) {
+            return bad("room_scale must be in [1, 4]");
+        }
+        for (name, v) in [
+            ("model_noise", self.model_noise),
+            ("instance_noise", self.instance_noise),
+            ("view_noise", self.view_noise),
+        ] {
+            if !(v >= 0.0 && v.is_finite()) {
+                return bad(&format!(
+                    "{name} must be a finite value of 0 or more, found {v}"
+                ));
+            }
         }
         Ok(())
     }
 }
+
+/// Mask value of the second piece of a split object: its instance id plus this.
+const SPLIT_ID: u16 = 32768;
+/// Mask value of a view's first clutter object (the next ones follow).
+const CLUTTER_ID: u16 = 20000;
+/// Mask value painted where the detector missed an object (written as background, 0).
+const MISSED: u16 = u16::MAX;
 
 /// (name, size in metres (w, d, h), on a wall?).
 const CATEGORIES: &[(&str, [f64; 3], bool)] = &[
@@ -164,6 +282,8 @@ const WALL_WORDS: usize = 10;
 struct Vocabulary {
     /// `[category][word]` unit vectors; the last category is the wall.
     words: Vec<Vec<Vec<f32>>>,
+    /// `[category][model][word]`: the furniture catalogue every building draws from.
+    models: Vec<Vec<Vec<Vec<f32>>>>,
 }
 
 fn unit(v: &mut [f32]) {
@@ -178,25 +298,49 @@ fn gaussian_vec(rng: &mut ChaCha8Rng, n: usize, sigma: f64) -> Vec<f32> {
 }
 
 impl Vocabulary {
-    fn new(rng: &mut ChaCha8Rng) -> Self {
-        let mut words = Vec::new();
+    fn new(rng: &mut ChaCha8Rng, cfg: &WorldConfig) -> Self {
+        let random_word = |rng: &mut ChaCha8Rng| {
+            let mut v = gaussian_vec(rng, DESC_DIM, 1.0);
+            unit(&mut v);
+            v
+        };
+        // Local patterns are generic: with a shared pool, every category draws its words from
+        // it, and objects differ by which words they mix and how their model bends them.
+        let pool: Vec<Vec<f32>> = (0..cfg.texture_words).map(|_| random_word(rng)).collect();
+        let mut words: Vec<Vec<Vec<f32>>> = Vec::new();
         for c in 0..=CATEGORIES.len() {
             let n = if c == CATEGORIES.len() {
                 WALL_WORDS
             } else {
                 WORDS_PER_CATEGORY
             };
-            words.push(
-                (0..n)
-                    .map(|_| {
-                        let mut v = gaussian_vec(rng, DESC_DIM, 1.0);
-                        unit(&mut v);
-                        v
-                    })
-                    .collect(),
-            );
+            if pool.is_empty() {
+                words.push((0..n).map(|_| random_word(rng)).collect());
+            } else {
+                let mut picked: Vec<usize> = Vec::new();
+                while picked.len() < n.min(pool.len()) {
+                    let i = rng.random_range(0..pool.len());
+                    if !picked.contains(&i) {
+                        picked.push(i);
+                    }
+                }
+                words.push(picked.into_iter().map(|i| pool[i].clone()).collect());
+            }
         }
-        Vocabulary { words }
+        let models = words[..CATEGORIES.len()]
+            .iter()
+            .map(|category| {
+                (0..cfg.furniture_models)
+                    .map(|_| {
+                        category
+                            .iter()
+                            .map(|w| descriptor(rng, w, cfg.model_noise))
+                            .collect()
+                    })
+                    .collect()
+            })
+            .collect();
+        Vocabulary { words, models }
     }
 }
 
@@ -219,6 +363,8 @@ struct RoomModel {
     /// Background first (id 0, no box), then the objects.
     walls: Vec<Keypoint>,
     objects: Vec<Instance>,
+    /// `(category, furniture model)` of each object.
+    picks: Vec<(usize, usize)>,
 }
 
 fn descriptor(rng: &mut ChaCha8Rng, word: &[f32], noise: f64) -> Vec<f32> {
@@ -235,10 +381,11 @@ fn build_room(
     vocab: &Vocabulary,
     cfg: &WorldConfig,
     kind: usize,
+    twin_of: Option<&[(usize, usize)]>,
 ) -> RoomModel {
     let size = [
-        rng.random_range(3.5..7.0),
-        rng.random_range(3.0..6.0),
+        rng.random_range(3.5..7.0) * cfg.room_scale,
+        rng.random_range(3.0..6.0) * cfg.room_scale,
         rng.random_range(2.5..3.0),
     ];
     let mut walls = Vec::with_capacity(cfg.wall_keypoints);
@@ -259,10 +406,20 @@ fn build_room(
         });
     }
     let cats = ROOM_TYPES[kind].1;
-    let n = rng.random_range(cfg.objects_min..=cfg.objects_max);
-    let mut objects = Vec::with_capacity(n);
-    for k in 0..n {
-        let c = cats[rng.random_range(0..cats.len())];
+    // A twin holds its namesake's furniture (category and model), placed anew.
+    let picks: Vec<(usize, usize)> = match twin_of {
+        Some(picks) => picks.to_vec(),
+        None => (0..rng.random_range(cfg.objects_min..=cfg.objects_max))
+            .map(|_| {
+                (
+                    cats[rng.random_range(0..cats.len())],
+                    rng.random_range(0..cfg.furniture_models),
+                )
+            })
+            .collect(),
+    };
+    let mut objects = Vec::with_capacity(picks.len());
+    for (k, &(c, m)) in picks.iter().enumerate() {
         let (_, dims, on_wall) = CATEGORIES[c];
         let s: f64 = rng.random_range(0.85..1.15);
         let half = [dims[0] * s / 2.0, dims[1] * s / 2.0, dims[2] * s / 2.0];
@@ -290,8 +447,9 @@ fn build_room(
                 half[2],
             ]
         };
-        // The instance's own version of its category's words.
-        let words: Vec<Vec<f32>> = vocab.words[c]
+        // The instance's own version of its furniture model's words.
+        let model = &vocab.models[c][m];
+        let words: Vec<Vec<f32>> = model
             .iter()
             .map(|w| descriptor(rng, w, cfg.instance_noise))
             .collect();
@@ -332,6 +490,7 @@ fn build_room(
         size,
         walls,
         objects,
+        picks,
     }
 }
 
@@ -341,12 +500,43 @@ struct Camera {
     centre: [f64; 3],
 }
 
+/// Where cameras of one kind stand and look: database cameras as `DATABASE_STANCE`, queries
+/// as the world's `query_depth` and `query_yaw_spread` say.
+#[derive(Clone, Copy)]
+struct Stance {
+    /// 0: 0.3 to 1 m from a wall; 1: anywhere up to the room's middle.
+    depth: f64,
+    /// Radians either side of facing the room's middle.
+    yaw_spread: f64,
+}
+
+impl Stance {
+    fn database(cfg: &WorldConfig) -> Stance {
+        Stance {
+            depth: 0.0,
+            yaw_spread: cfg.database_yaw_spread.to_radians(),
+        }
+    }
+
+    fn query(cfg: &WorldConfig) -> Stance {
+        Stance {
+            depth: cfg.query_depth,
+            yaw_spread: cfg.query_yaw_spread.to_radians(),
+        }
+    }
+}
+
 impl Camera {
-    fn random(rng: &mut ChaCha8Rng, room: &RoomModel) -> Camera {
-        // A person photographs a room from near a wall or the door, facing into it.
+    fn random(rng: &mut ChaCha8Rng, room: &RoomModel, stance: Stance) -> Camera {
+        // A person photographs a room from near a wall or the door, facing into it; a query
+        // may stand further in and look elsewhere.
         let [w, d, _] = room.size;
-        let (along, off) = (rng.random_range(0.2..0.8), rng.random_range(0.3..1.0));
-        let (x, y) = match rng.random_range(0..4) {
+        let along = rng.random_range(0.2..0.8);
+        let wall = rng.random_range(0..4);
+        let depth_room = if wall < 2 { d } else { w } / 2.0;
+        let far = 1.0 + stance.depth * (depth_room - 1.0).max(0.0);
+        let off = rng.random_range(0.3..far);
+        let (x, y) = match wall {
             0 => (along * w, off),
             1 => (along * w, d - off),
             2 => (off, along * d),
@@ -354,7 +544,7 @@ impl Camera {
         };
         let centre = [x, y, rng.random_range(1.2..1.7)];
         let towards = (d / 2.0 - y).atan2(w / 2.0 - x);
-        let yaw: f64 = towards + rng.random_range(-0.5..0.5);
+        let yaw: f64 = towards + rng.random_range(-stance.yaw_spread..=stance.yaw_spread);
         let pitch: f64 = Normal::new(-0.12, 0.06)
             .map(|n| n.sample(rng))
             .unwrap_or(-0.12);
@@ -399,6 +589,14 @@ impl Camera {
     }
 }
 
+/// A clutter object of one view: its mask id, image box and centre in the camera frame.
+struct Clutter {
+    id: u16,
+    rows: std::ops::Range<usize>,
+    cols: std::ops::Range<usize>,
+    centre: [f64; 3],
+}
+
 /// One rendered view: the instance mask (row-major) and the objects with visible keypoints.
 struct View {
     mask: Vec<u16>,
@@ -407,7 +605,13 @@ struct View {
     relative: Vec<[f64; 3]>,
 }
 
-fn render(rng: &mut ChaCha8Rng, room: &RoomModel, cam: &Camera, cfg: &WorldConfig) -> View {
+fn render(
+    rng: &mut ChaCha8Rng,
+    vocab: &Vocabulary,
+    room: &RoomModel,
+    cam: &Camera,
+    cfg: &WorldConfig,
+) -> View {
     let mut mask = vec![0u16; WIDTH * HEIGHT];
     // Paint far to near: nearer objects cover farther ones.
     let mut order: Vec<(f64, usize)> = room
@@ -451,8 +655,54 @@ fn render(rng: &mut ChaCha8Rng, room: &RoomModel, cam: &Camera, cfg: &WorldConfi
             cmin.max(0.0) as usize,
             cmax.min(WIDTH as f64 - 1.0) as usize,
         );
+        // The detector may miss the object, or report it as two (split along its longer side).
+        let u: f64 = rng.random_range(0.0..1.0);
+        let (first, second) = if u < cfg.object_miss {
+            (MISSED, MISSED)
+        } else if u < cfg.object_miss + cfg.object_split {
+            (o.id, o.id + SPLIT_ID)
+        } else {
+            (o.id, o.id)
+        };
+        let t: f64 = rng.random_range(0.3..0.7);
+        let (split_r, split_c) = if c1 - c0 >= r1 - r0 {
+            (usize::MAX, c0 + ((c1 - c0) as f64 * t) as usize)
+        } else {
+            (r0 + ((r1 - r0) as f64 * t) as usize, usize::MAX)
+        };
         for r in r0..=r1 {
-            mask[r * WIDTH + c0..=r * WIDTH + c1].fill(o.id);
+            let row = &mut mask[r * WIDTH..(r + 1) * WIDTH];
+            if r >= split_r {
+                row[c0..=c1].fill(second);
+            } else if split_c <= c1 {
+                row[c0..split_c].fill(first);
+                row[split_c..=c1].fill(second);
+            } else {
+                row[c0..=c1].fill(first);
+            }
+        }
+    }
+    // Clutter in front of everything: people, bags, small things, in this view alone.
+    let clutter: Vec<Clutter> = (0..cfg.clutter_objects)
+        .map(|j| {
+            let (h, w) = (rng.random_range(80..400), rng.random_range(60..300));
+            let (r0, c0) = (
+                rng.random_range(0..HEIGHT - h),
+                rng.random_range(0..WIDTH - w),
+            );
+            let depth: f64 = rng.random_range(1.0..4.0);
+            let (rc, cc) = ((r0 + h / 2) as f64, (c0 + w / 2) as f64);
+            Clutter {
+                id: CLUTTER_ID + j as u16,
+                rows: r0..r0 + h,
+                cols: c0..c0 + w,
+                centre: [(cc - CX) / FX * depth, (rc - CY) / FY * depth, depth],
+            }
+        })
+        .collect();
+    for c in &clutter {
+        for r in c.rows.clone() {
+            mask[r * WIDTH + c.cols.start..r * WIDTH + c.cols.end].fill(c.id);
         }
     }
     let noise = cfg.view_noise;
@@ -465,30 +715,83 @@ fn render(rng: &mut ChaCha8Rng, room: &RoomModel, cam: &Camera, cfg: &WorldConfi
     ))
     .chain(room.objects.iter().map(|o| (o.id, &o.keypoints, o.centre)));
     for (id, keypoints, centre) in sources {
-        let mut o = RawObject {
-            id: id.to_string(),
-            points: Vec::new(),
-            descs: Vec::new(),
-        };
+        // The object as the detector reports it: one piece, or two when it was split.
+        let ids = if id == 0 { [0, 0] } else { [id, id + SPLIT_ID] };
+        let mut pieces: [(RawObject, [f64; 3]); 2] = ids.map(|i| {
+            (
+                RawObject {
+                    id: i.to_string(),
+                    points: Vec::new(),
+                    descs: Vec::new(),
+                },
+                [0.0; 3],
+            )
+        });
         for kp in keypoints {
-            let Some((row, col)) = cam.project(cam.to_camera(kp.pos)) else {
+            let c = cam.to_camera(kp.pos);
+            let Some((row, col)) = cam.project(c) else {
                 continue;
             };
             let (row, col) = (
                 row.round().min(HEIGHT as f64 - 1.0),
                 col.round().min(WIDTH as f64 - 1.0),
             );
-            if mask[row as usize * WIDTH + col as usize] != id
-                || rng.random_range(0.0..1.0) < cfg.dropout
-            {
+            let seen = mask[row as usize * WIDTH + col as usize];
+            let Some(piece) = ids.iter().position(|&i| i == seen) else {
+                continue;
+            };
+            let keep = if cfg.detail_distance > 0.0 {
+                (1.0 - cfg.dropout) * (cfg.detail_distance / c[2]).min(1.0)
+            } else {
+                1.0 - cfg.dropout
+            };
+            if rng.random_range(0.0..1.0) >= keep {
                 continue;
             }
+            let (o, sum) = &mut pieces[piece];
             o.points.push([row as f32, col as f32]);
             o.descs.extend(descriptor(rng, &kp.desc, noise));
+            (0..3).for_each(|a| sum[a] += c[a]);
+        }
+        let split = !pieces[1].0.points.is_empty() && id != 0;
+        for (k, (o, sum)) in pieces.into_iter().enumerate() {
+            if o.points.is_empty() || (id == 0 && k == 1) {
+                continue;
+            }
+            // A split piece's centre is its keypoints' mean; a whole object's is the box's.
+            relative.push(if split {
+                let n = o.points.len() as f64;
+                sum.map(|x| x / n)
+            } else {
+                cam.to_camera(centre)
+            });
+            objects.push(o);
+        }
+    }
+    for c in &clutter {
+        let mut o = RawObject {
+            id: c.id.to_string(),
+            points: Vec::new(),
+            descs: Vec::new(),
+        };
+        let n = rng.random_range(cfg.clutter_keypoints / 2..=cfg.clutter_keypoints);
+        for _ in 0..n {
+            let (row, col) = (
+                rng.random_range(c.rows.clone()),
+                rng.random_range(c.cols.clone()),
+            );
+            if mask[row * WIDTH + col] != c.id || rng.random_range(0.0..1.0) < cfg.dropout {
+                continue;
+            }
+            let category = &vocab.words[rng.random_range(0..vocab.words.len())];
+            let word = &category[rng.random_range(0..category.len())];
+            o.points.push([row as f32, col as f32]);
+            o.descs
+                .extend(descriptor(rng, word, cfg.instance_noise + cfg.view_noise));
         }
         if !o.points.is_empty() {
             objects.push(o);
-            relative.push(cam.to_camera(centre));
+            relative.push(c.centre);
         }
     }
     View {
@@ -520,7 +823,7 @@ pub fn generate(
     config.check()?;
     let total = config.train_buildings + config.test_buildings;
     let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
-    let vocab = Vocabulary::new(&mut rng);
+    let vocab = Vocabulary::new(&mut rng, config);
     let names: Vec<String> = (0..total)
         .map(|b| {
             if b < config.train_buildings {
@@ -548,7 +851,8 @@ pub fn generate(
                 let (vocab, names, seeds, done) = (&vocab, &names, &seeds, &done);
                 s.spawn(move || -> Result<()> {
                     for b in buildings {
-                        building(out, config, vocab, &names[b], seeds[b], &|| {
+                        let queries = config.queries_of_building(b);
+                        building(out, config, vocab, &names[b], seeds[b], queries, &|| {
                             let n = done.fetch_add(1, std::sync::atomic::Ordering::SeqCst) + 1;
                             progress(n, rooms_total);
                         })?;
@@ -592,12 +896,14 @@ fn building(
     vocab: &Vocabulary,
     scene: &str,
     seed: u64,
+    queries_per_room: usize,
     tick: &dyn Fn(),
 ) -> Result<()> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut counts = vec![0usize; ROOM_TYPES.len()];
     let mut rooms = Vec::new();
     let mut queries = Vec::new();
+    let mut furnished: Vec<Vec<(usize, usize)>> = vec![Vec::new(); ROOM_TYPES.len()];
     for r in 0..cfg.rooms_per_building {
         // Every type once before any repeats; repeats get a suffix, as Reloc110's "office1".
         let kind = if r < ROOM_TYPES.len() {
@@ -610,7 +916,18 @@ fn building(
             n => format!("{}{n}", ROOM_TYPES[kind].0),
         };
         counts[kind] += 1;
-        let model = build_room(&mut rng, vocab, cfg, kind);
+        // A repeated type may furnish the room as its namesake (a building's identical offices).
+        let twin = counts[kind] > 1 && rng.random_range(0.0..1.0) < cfg.twin_rooms;
+        let model = build_room(
+            &mut rng,
+            vocab,
+            cfg,
+            kind,
+            twin.then(|| furnished[kind].as_slice()),
+        );
+        if counts[kind] == 1 {
+            furnished[kind] = model.picks.clone();
+        }
         let dir = out
             .join("database_raw")
             .join(DATASET)
@@ -619,8 +936,19 @@ fn building(
             .join(&name);
         let mut images = Vec::new();
         for id in 0..cfg.database_images as u32 {
-            let cam = Camera::random(&mut rng, &model);
-            let view = render(&mut rng, &model, &cam, cfg);
+            // Whoever builds the database photographs the room, not a wall: a view that shows
+            // fewer than 5 objects is taken again (up to 20 times).
+            let mut view = None;
+            for _ in 0..20 {
+                let cam = Camera::random(&mut rng, &model, Stance::database(cfg));
+                let v = render(&mut rng, vocab, &model, &cam, cfg);
+                let enough = v.objects.len() >= 5;
+                view = Some(v);
+                if enough {
+                    break;
+                }
+            }
+            let Some(view) = view else { continue };
             write_database_image(&dir, id, &view)?;
             images.push((
                 id,
@@ -630,9 +958,9 @@ fn building(
                 },
             ));
         }
-        for q in 0..cfg.query_images {
-            let cam = Camera::random(&mut rng, &model);
-            let view = render(&mut rng, &model, &cam, cfg);
+        for q in 0..queries_per_room {
+            let cam = Camera::random(&mut rng, &model, Stance::query(cfg));
+            let view = render(&mut rng, vocab, &model, &cam, cfg);
             queries.push(QueryImage {
                 room_key: format!("{DATASET}_{scene}_{name}"),
                 image: ImageObjects {
@@ -690,7 +1018,13 @@ fn write_database_image(dir: &Path, id: u32, view: &View) -> Result<()> {
     );
     write_atomic(&dir.join("points").join(format!("{id}.pkl")), &pkl)?;
     let path = dir.join("raw_data").join(format!("{id}_instance-seg.png"));
-    write_mask_png(&path, &view.mask, WIDTH, HEIGHT)
+    // Where the detector missed an object, the mask shows background (no keypoint is there).
+    let mask: Vec<u16> = view
+        .mask
+        .iter()
+        .map(|&v| if v == MISSED { 0 } else { v })
+        .collect();
+    write_mask_png(&path, &mask, WIDTH, HEIGHT)
 }
 
 /// A 16-bit grey PNG, written atomically.

@@ -197,3 +197,74 @@ fn rooms_alias_but_remain_distinguishable() {
         "object nearest-neighbour: {right}/{total} in the true room, {same_type_wrong} in another room of its type"
     );
 }
+
+/// The difficulty rules show in what the generator writes: clutter instances of one view,
+/// split objects, database photos of at least 5 objects, more queries in held-out rooms; and
+/// a knob out of range is refused by name.
+#[test]
+fn the_difficulty_rules_show_in_the_images() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = WorldConfig {
+        train_buildings: 1,
+        test_buildings: 1,
+        rooms_per_building: 6,
+        database_images: 4,
+        query_images: 2,
+        test_query_images: 5,
+        ..WorldConfig::default()
+    };
+    let world = synth::generate(dir.path(), &cfg, &|_, _| {}).unwrap();
+    let load = |scene: &str| {
+        SceneData::load_cache(&cache_path(&synth::cache_dir(dir.path()), scene)).unwrap()
+    };
+    let (train, test) = (load(&world.train_scenes[0]), load(&world.test_scenes[0]));
+    assert_eq!(train.queries.len(), 6 * 2);
+    assert_eq!(test.queries.len(), 6 * 5);
+    let ids: Vec<u32> = test
+        .queries
+        .iter()
+        .flat_map(|q| q.image.objects.iter().map(|o| o.id.parse::<u32>().unwrap()))
+        .collect();
+    let clutter = ids.iter().filter(|&&i| (20000..20100).contains(&i)).count();
+    let split = ids.iter().filter(|&&i| i > 32768).count();
+    assert!(
+        clutter >= test.queries.len() * 3,
+        "{clutter} clutter objects"
+    );
+    assert!(split > 0, "no object was split");
+    // The database was photographed to show the room.
+    let few = test
+        .rooms
+        .iter()
+        .flat_map(|r| &r.images)
+        .filter(|(_, img)| img.objects.len() < 5)
+        .count();
+    assert_eq!(few, 0, "database images with fewer than 5 objects");
+    // Bad knobs name themselves.
+    for (bad, name) in [
+        (
+            WorldConfig {
+                object_split: 1.5,
+                ..WorldConfig::default()
+            },
+            "object_split",
+        ),
+        (
+            WorldConfig {
+                query_yaw_spread: 200.0,
+                ..WorldConfig::default()
+            },
+            "query_yaw_spread",
+        ),
+        (
+            WorldConfig {
+                furniture_models: 0,
+                ..WorldConfig::default()
+            },
+            "furniture_models",
+        ),
+    ] {
+        let e = synth::generate(dir.path(), &bad, &|_, _| {}).unwrap_err();
+        assert!(e.to_string().contains(name), "{e}");
+    }
+}
