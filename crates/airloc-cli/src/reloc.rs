@@ -431,23 +431,64 @@ fn main_row<'a>(r: &'a Report, m: Method, k: usize, opts: &EvalOptions) -> Optio
     r.row(m, k, (m == Method::Airloc).then(|| opts.main_ensemble()))
 }
 
-fn table(title: &str, r: &Report, opts: &EvalOptions, cell: &dyn Fn(&ResultRow) -> String) {
+/// Print a table of `rows` labelled `labels`, one column per K, as wide as its widest cell.
+fn print_grid(
+    title: &str,
+    corner: &str,
+    labels: &[String],
+    opts: &EvalOptions,
+    cells: &[Vec<String>],
+) {
     println!("\n{title}");
-    print!("{:<14}", "method");
+    let width = cells
+        .iter()
+        .flatten()
+        .map(|c| c.chars().count())
+        .chain([12])
+        .max()
+        .unwrap_or(12);
+    print!("{corner:<14}");
     for k in &opts.ks {
-        print!(" {:>12}", format!("K={k}"));
+        print!(" {:>width$}", format!("K={k}"));
     }
     println!();
-    for &m in &opts.methods {
-        print!("{:<14}", m.name());
-        for &k in &opts.ks {
-            let c = main_row(r, m, k, opts)
-                .map(cell)
-                .unwrap_or_else(|| "-".into());
-            print!(" {c:>12}");
+    for (label, row) in labels.iter().zip(cells) {
+        print!("{label:<14}");
+        for c in row {
+            print!(" {c:>width$}");
         }
         println!();
     }
+}
+
+fn table(title: &str, r: &Report, opts: &EvalOptions, cell: &dyn Fn(&ResultRow) -> String) {
+    let labels: Vec<String> = opts.methods.iter().map(|m| m.name().to_string()).collect();
+    let cells: Vec<Vec<String>> = opts
+        .methods
+        .iter()
+        .map(|&m| {
+            opts.ks
+                .iter()
+                .map(|&k| {
+                    main_row(r, m, k, opts)
+                        .map(cell)
+                        .unwrap_or_else(|| "-".into())
+                })
+                .collect()
+        })
+        .collect();
+    print_grid(title, "method", &labels, opts, &cells);
+}
+
+/// An accuracy with its 95 % interval, in percent: `74.14 [71.4, 76.7]`.
+fn accuracy_cell(row: &ResultRow) -> String {
+    let [lo, hi] = row.accuracy_interval;
+    format!(
+        "{:.2} [{:.1}, {:.1}]",
+        100.0 * row.accuracy,
+        100.0 * lo,
+        100.0 * hi
+    )
 }
 
 fn sweep(
@@ -457,23 +498,21 @@ fn sweep(
     values: &[(f32, f32)],
     label: &dyn Fn(f32, f32) -> String,
 ) {
-    println!("\n{title}");
-    print!("{:<14}", "");
-    for k in &opts.ks {
-        print!(" {:>12}", format!("K={k}"));
-    }
-    println!();
-    for &(t, w) in values {
-        print!("{:<14}", label(t, w));
-        for &k in &opts.ks {
-            let c = r
-                .row(Method::Airloc, k, Some(Ensemble { t_diff: t, w }))
-                .map(|row| format!("{:.2}", 100.0 * row.accuracy))
-                .unwrap_or_else(|| "-".into());
-            print!(" {c:>12}");
-        }
-        println!();
-    }
+    let labels: Vec<String> = values.iter().map(|&(t, w)| label(t, w)).collect();
+    let cells: Vec<Vec<String>> = values
+        .iter()
+        .map(|&(t, w)| {
+            opts.ks
+                .iter()
+                .map(|&k| {
+                    r.row(Method::Airloc, k, Some(Ensemble { t_diff: t, w }))
+                        .map(accuracy_cell)
+                        .unwrap_or_else(|| "-".into())
+                })
+                .collect()
+        })
+        .collect();
+    print_grid(title, "", &labels, opts, &cells);
 }
 
 /// The paper's tables: accuracy (Table I), PR-AUC (Table II), best F1; sweeps (Tables V, VI).
@@ -487,9 +526,39 @@ pub fn print_report(r: &Report, opts: &EvalOptions) {
         opts.t_diffs[0],
         opts.ws[0]
     );
-    table("Accuracy (%), as Table I", r, opts, &|row| {
-        format!("{:.2}", 100.0 * row.accuracy)
-    });
+    table(
+        "Accuracy (%) [95 % interval], as Table I",
+        r,
+        opts,
+        &accuracy_cell,
+    );
+    if opts.methods.contains(&Method::Airloc) && opts.methods.contains(&Method::Appearance) {
+        let cells = vec![
+            opts.ks
+                .iter()
+                .map(|&k| {
+                    main_row(r, Method::Airloc, k, opts)
+                        .and_then(|row| row.gain_over_appearance)
+                        .map(|g| {
+                            format!(
+                                "{:+.2} [{:+.1}, {:+.1}]",
+                                100.0 * g.gain,
+                                100.0 * g.interval[0],
+                                100.0 * g.interval[1]
+                            )
+                        })
+                        .unwrap_or_else(|| "-".into())
+                })
+                .collect(),
+        ];
+        print_grid(
+            "Geometry's gain: airloc minus appearance, points [paired 95 % interval]",
+            "",
+            &["airloc".to_string()],
+            opts,
+            &cells,
+        );
+    }
     table("PR-AUC, as Table II", r, opts, &|row| {
         format!("{:.4}", row.pr_auc)
     });

@@ -12,6 +12,7 @@ use crate::encoders::Encoders;
 use crate::matching::{Ensemble, argmax};
 use crate::methods::{Method, geometry_columns, raw_scores, wants_of};
 use crate::pr::{PrCurve, precision_recall};
+use crate::stats::{PairedGain, paired_gain, wilson_interval};
 use crate::{InferError, Result};
 
 /// Which rooms a query is scored against.
@@ -105,6 +106,12 @@ pub struct ResultRow {
     pub room_missing: usize,
     pub used_geometry: usize,
     pub accuracy: f64,
+    /// Wilson's 95 % interval of `accuracy` over the queries asked.
+    pub accuracy_interval: [f64; 2],
+    /// For an `airloc` row: its accuracy minus `appearance`'s at the same K on the same
+    /// queries, with the paired 95 % interval (what the geometry module adds).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub gain_over_appearance: Option<PairedGain>,
     pub pr_auc: f64,
     pub f1: f64,
     pub precision: f64,
@@ -172,6 +179,8 @@ struct Acc {
     skipped: usize,
     room_missing: usize,
     used_geometry: usize,
+    /// Per query asked, in order: answered right?
+    hits: Vec<bool>,
     scores: Vec<f32>,
     positive: Vec<bool>,
 }
@@ -182,6 +191,7 @@ impl Acc {
     fn add(&mut self, answer: usize, truth: Option<usize>, scores: &[f32], used_geometry: bool) {
         self.queries += 1;
         self.correct += (Some(answer) == truth) as usize;
+        self.hits.push(Some(answer) == truth);
         self.room_missing += truth.is_none() as usize;
         self.used_geometry += used_geometry as usize;
         self.scores.extend_from_slice(scores);
@@ -370,10 +380,18 @@ pub fn evaluate(
         geometry: per(geometry_time, matched),
         overall: per(node, encoded) + per(appearance_time + geometry_time + decide_time, matched),
     };
+    let appearance_hits: BTreeMap<usize, Vec<bool>> = accs
+        .iter()
+        .filter(|((m, _, _), _)| *m == Method::Appearance)
+        .map(|((_, k, _), acc)| (*k, acc.hits.clone()))
+        .collect();
     let results = accs
         .into_iter()
         .map(|((method, k, ens), acc)| {
             let curve = precision_recall(&acc.scores, &acc.positive);
+            let gain_over_appearance = (method == Method::Airloc)
+                .then(|| paired_gain(&acc.hits, appearance_hits.get(&k)?))
+                .flatten();
             ResultRow {
                 method: method.name().to_string(),
                 k,
@@ -386,6 +404,8 @@ pub fn evaluate(
                 room_missing: acc.room_missing,
                 used_geometry: acc.used_geometry,
                 accuracy: acc.correct as f64 / acc.queries.max(1) as f64,
+                accuracy_interval: wilson_interval(acc.correct, acc.queries),
+                gain_over_appearance,
                 pr_auc: curve.auc,
                 f1: curve.f1,
                 precision: curve.precision,

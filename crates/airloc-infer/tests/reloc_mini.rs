@@ -303,6 +303,20 @@ fn equals_the_protocol(scope: Scope) {
             (p.pr_auc - e.appearance_auc).abs() <= 1e-9,
             "K = {k}: appearance PR-AUC"
         );
+        // Each accuracy carries Wilson's interval; airloc carries its paired gain over
+        // appearance on the same queries.
+        for (row, correct) in [(a, e.correct), (p, e.appearance_correct)] {
+            let [lo, hi] = row.accuracy_interval;
+            assert_eq!(
+                row.accuracy_interval,
+                airloc_infer::stats::wilson_interval(correct, e.queries)
+            );
+            assert!(lo <= row.accuracy && row.accuracy <= hi && hi - lo > 0.0);
+        }
+        let g = a.gain_over_appearance.expect("airloc rows carry the gain");
+        assert!((g.gain - (a.accuracy - p.accuracy)).abs() < 1e-12);
+        assert!(g.interval[0] <= g.gain && g.gain <= g.interval[1]);
+        assert!(p.gain_over_appearance.is_none());
     }
 }
 
