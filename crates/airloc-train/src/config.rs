@@ -44,6 +44,7 @@ macro_rules! run_config {
                     batch: self.batch,
                     seed: self.seed,
                     keep_last: self.keep_last,
+                    patience: self.patience,
                     adam: self.adam,
                     out: self.out.clone(),
                     config_toml: self.to_toml(),
@@ -86,6 +87,8 @@ pub struct GeometryTrainConfig {
     pub standardize: bool,
     /// Epoch checkpoints kept besides the best (the oldest are removed; 0 keeps all).
     pub keep_last: usize,
+    /// Stop when validation has not improved for this many epochs (`epochs` is then the most).
+    pub patience: Option<usize>,
     /// The geometry module's widths (the release's by default; a table names those it changes).
     #[serde(deserialize_with = "geometry_widths")]
     pub model: GeometryConfig,
@@ -113,6 +116,7 @@ impl Default for GeometryTrainConfig {
             w: ensemble.w,
             out: PathBuf::from("checkpoints/geometry"),
             keep_last: 3,
+            patience: None,
             standardize: false,
             model: GeometryConfig::new(),
             engine: None,
@@ -196,6 +200,13 @@ pub struct ObjectTrainConfig {
     pub out: PathBuf,
     /// Epoch checkpoints kept (0: all).
     pub keep_last: usize,
+    /// Stop when validation has not improved for this many epochs (`epochs` is then the most).
+    pub patience: Option<usize>,
+    /// Query images per room in training and validation pairs (default: all).
+    pub queries_per_room: Option<usize>,
+    /// Keypoints per object in training and validation: a larger object keeps an evenly
+    /// strided subset (default: all). Evaluation always encodes every keypoint.
+    pub max_points: Option<usize>,
     /// The GCN's widths (the release's by default; a table names those it changes).
     #[serde(deserialize_with = "gcn_widths")]
     pub gcn: GcnConfig,
@@ -218,6 +229,9 @@ impl Default for ObjectTrainConfig {
             negative_margin: margins.negative,
             out: PathBuf::from("checkpoints/objects"),
             keep_last: 3,
+            patience: None,
+            queries_per_room: None,
+            max_points: None,
             gcn: GcnConfig::new(),
         }
     }
@@ -226,6 +240,14 @@ impl Default for ObjectTrainConfig {
 run_config!(ObjectTrainConfig);
 
 impl ObjectTrainConfig {
+    /// What training and validation pairs take of each room.
+    pub fn pair_limits(&self) -> crate::data::PairLimits {
+        crate::data::PairLimits {
+            queries_per_room: self.queries_per_room,
+            max_points: self.max_points,
+        }
+    }
+
     /// Refuse settings that cannot train.
     pub fn check(&self) -> Result<()> {
         if self.encoder == ObjectEncoder::Netvlad && self.netvlad.is_none() {

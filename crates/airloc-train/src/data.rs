@@ -173,6 +173,15 @@ pub struct TrainObject {
     pub descs: Vec<f32>,
 }
 
+/// What a [`PairSet`] takes of each room.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct PairLimits {
+    /// Query images per room (default: all).
+    pub queries_per_room: Option<usize>,
+    /// Keypoints per object: a larger object keeps an evenly strided subset (default: all).
+    pub max_points: Option<usize>,
+}
+
 /// The images of every room of some scenes, objects with more than 3 keypoints only.
 #[derive(Debug, Clone)]
 pub struct PairSet {
@@ -185,6 +194,11 @@ pub type Pair = (usize, usize, usize);
 
 impl PairSet {
     pub fn new(scenes: &[SceneData]) -> PairSet {
+        Self::with_limits(scenes, PairLimits::default())
+    }
+
+    /// As [`PairSet::new`], within `limits`.
+    pub fn with_limits(scenes: &[SceneData], limits: PairLimits) -> PairSet {
         let mut rooms = Vec::new();
         for s in scenes {
             for room in &s.rooms {
@@ -193,10 +207,21 @@ impl PairSet {
                     img.objects
                         .iter()
                         .filter(|o| o.points.len() > 3)
-                        .map(|o| TrainObject {
-                            id: o.id.clone(),
-                            points: o.points.iter().flatten().copied().collect(),
-                            descs: o.descs.clone(),
+                        .map(|o| {
+                            // Every `step`-th keypoint: an even subset of a large object.
+                            let step = limits
+                                .max_points
+                                .map_or(1, |m| o.points.len().div_ceil(m.max(4)));
+                            let keep: Vec<usize> = (0..o.points.len()).step_by(step).collect();
+                            let d = o.descs.len() / o.points.len();
+                            TrainObject {
+                                id: o.id.clone(),
+                                points: keep.iter().flat_map(|&i| o.points[i]).collect(),
+                                descs: keep
+                                    .iter()
+                                    .flat_map(|&i| o.descs[i * d..(i + 1) * d].iter().copied())
+                                    .collect(),
+                            }
                         })
                         .collect()
                 };
@@ -206,6 +231,7 @@ impl PairSet {
                     s.queries
                         .iter()
                         .filter(|q| q.room_key == key)
+                        .take(limits.queries_per_room.unwrap_or(usize::MAX))
                         .map(|q| objects(&q.image)),
                 );
                 images.retain(|i| !i.is_empty());

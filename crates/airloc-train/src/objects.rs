@@ -445,10 +445,10 @@ pub fn train_objects(
     progress: &dyn Progress<ObjectMeasures>,
 ) -> Result<TrainedObjects> {
     cfg.check()?;
-    let set = PairSet::new(train_scenes);
+    let set = PairSet::with_limits(train_scenes, cfg.pair_limits());
     let images = set.image_count();
     let val = (!val_scenes.is_empty()).then(|| {
-        let v = PairSet::new(val_scenes);
+        let v = PairSet::with_limits(val_scenes, cfg.pair_limits());
         let (pairs, _) = v.fixed_pairs();
         (v, pairs)
     });

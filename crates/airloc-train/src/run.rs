@@ -31,6 +31,8 @@ pub struct RunSettings {
     pub seed: u64,
     /// Epoch checkpoints kept besides the best (0 keeps all).
     pub keep_last: usize,
+    /// Stop once validation has not improved for this many epochs.
+    pub patience: Option<usize>,
     pub adam: AdamSettings,
     /// Where checkpoints, `config.toml`, the log and the plot go.
     pub out: PathBuf,
@@ -51,12 +53,18 @@ impl RunSettings {
         self.out.join(format!("epoch_{epoch:03}.bpk"))
     }
 
-    /// The best checkpoint of a run of this very configuration that reached its last epoch, if
-    /// `out` holds one.
+    /// Written when `patience` stopped the run: the epoch it stopped after.
+    fn stopped_marker(&self) -> PathBuf {
+        self.out.join("stopped_early")
+    }
+
+    /// The best checkpoint of a run of this very configuration that reached its last epoch (or
+    /// was stopped by `patience`), if `out` holds one.
     pub fn finished(&self) -> Option<PathBuf> {
         let same = std::fs::read_to_string(self.out.join("config.toml")).ok()? == self.config_toml;
         let best = self.best();
-        (same && best.is_file() && self.epoch_checkpoint(self.epochs).is_file()).then_some(best)
+        let ended = self.epoch_checkpoint(self.epochs).is_file() || self.stopped_marker().is_file();
+        (same && best.is_file() && ended).then_some(best)
     }
 }
 
@@ -273,6 +281,7 @@ pub fn run<T: Task>(
         }
         None => (task.fresh()?, RunState::new(settings.seed)),
     };
+    let _ = std::fs::remove_file(settings.stopped_marker());
     task.prepare(&model, &mut adam);
     std::fs::create_dir_all(&settings.out)
         .map_err(|e| TrainError::Config(format!("{}: {e}", settings.out.display())))?;
@@ -349,6 +358,18 @@ pub fn run<T: Task>(
             progress.warn(&e.to_string());
         }
         progress.epoch(&metrics);
+        if settings
+            .patience
+            .is_some_and(|p| epoch >= state.best() + p && epoch < settings.epochs)
+        {
+            write_atomic(&settings.stopped_marker(), epoch.to_string().as_bytes())?;
+            progress.warn(&format!(
+                "stopped after epoch {epoch}: validation has not improved for {} epochs (best: epoch {})",
+                epoch - state.best(),
+                state.best()
+            ));
+            break;
+        }
     }
     Ok(Trained {
         initial,

@@ -264,3 +264,22 @@ fn bad_configurations_are_refused() {
             .contains("both a training and a validation scene")
     );
 }
+
+/// With `patience`, a run whose validation stops improving ends early; the run counts as
+/// finished (a rerun of the same configuration reuses it) and its best is the best epoch.
+#[test]
+fn patience_stops_a_run_that_no_longer_improves() {
+    let dir = tempfile::tempdir().unwrap();
+    let (tr, val) = world(dir.path());
+    let mut cfg = config(&dir.path().join("run"), &tr, &val, 8);
+    // A step too small to move any validation accuracy: epoch 1 stays the best.
+    cfg.adam.lr = 1e-20;
+    cfg.patience = Some(2);
+    let run = train(&cfg, &tr, &val, None, &Silent).unwrap();
+    assert_eq!(run.history.len(), 3, "stopped after epoch 1 + patience");
+    assert_eq!(run.best_epoch, 1);
+    assert_eq!(cfg.run().finished(), Some(run.best.clone()));
+    // Without patience the same run goes on, and is not finished before its last epoch.
+    cfg.patience = None;
+    assert_eq!(cfg.run().finished(), None, "another configuration");
+}
