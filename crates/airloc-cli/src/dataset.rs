@@ -40,7 +40,7 @@ pub enum DatasetCommand {
         out: PathBuf,
         #[arg(long, default_value_t = 7)]
         seed: u64,
-        /// `default`: 4 train + 2 test buildings of 8 rooms; `tiny`: 1 + 1 of 3 rooms.
+        /// `default`: 4 train + 4 test buildings of 7 rooms, 40 queries per held-out room; `tiny`: 1 + 1 of 3 rooms.
         #[arg(long, value_enum, default_value_t = WorldSize::Default)]
         size: WorldSize,
         /// A JSON world configuration (overrides --size; --seed still applies).

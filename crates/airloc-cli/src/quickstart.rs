@@ -54,7 +54,7 @@ fn object_encoder(
 
 #[derive(Args)]
 pub struct QuickstartArgs {
-    /// `default`: the embedded world, 4 + 2 buildings of 8 rooms; `tiny`: 1 + 1 buildings of 3
+    /// `default`: the embedded world, 4 + 4 buildings of 7 rooms; `tiny`: 1 + 1 buildings of 3
     /// rooms, 3 geometry epochs and 1 object-encoder epoch (a smoke test).
     #[arg(long, value_enum, default_value_t = WorldSize::Default)]
     pub size: WorldSize,
@@ -67,6 +67,64 @@ pub struct QuickstartArgs {
     /// Geometry training epochs (default: the configuration's 25; tiny: 3).
     #[arg(long)]
     pub epochs: Option<usize>,
+}
+
+/// Each method's accuracy beside the paper's (Table I; appearance: the ablation's "w/o
+/// geometry" row), and whether the calibration targets hold.
+fn print_beside_paper(report: &airloc_infer::eval::Report, opts: &EvalOptions) {
+    use airloc_infer::paper;
+    println!(
+        "\nBeside the paper's Reloc110 accuracies (ours [95 % interval] / paper / difference, points)"
+    );
+    for &m in &opts.methods {
+        let cells: Vec<String> = opts
+            .ks
+            .iter()
+            .filter_map(|&k| {
+                let ours = report.row(
+                    m,
+                    k,
+                    (m == airloc_infer::Method::Airloc).then(|| opts.main_ensemble()),
+                )?;
+                let theirs = paper::accuracy(m, k)?;
+                let [lo, hi] = ours.accuracy_interval;
+                Some(format!(
+                    "K={k} {:.2} [{:.1}, {:.1}] / {theirs:.2} / {:+.2}",
+                    100.0 * ours.accuracy,
+                    100.0 * lo,
+                    100.0 * hi,
+                    100.0 * ours.accuracy - theirs
+                ))
+            })
+            .collect();
+        if !cells.is_empty() {
+            println!("  {:<13} {}", m.name(), cells.join("   "));
+        }
+    }
+    for &m in &opts.methods {
+        let Some(tol) = paper::calibration_tolerance(m) else {
+            continue;
+        };
+        let off: Vec<String> = paper::CALIBRATION_KS
+            .iter()
+            .filter_map(|&k| {
+                let d = 100.0 * report.row(m, k, None)?.accuracy - paper::accuracy(m, k)?;
+                (d.abs() > tol).then(|| format!("K={k} {d:+.2}"))
+            })
+            .collect();
+        if off.is_empty() {
+            println!(
+                "  calibration: {} within {tol} points of the paper at K = 1, 2, 3",
+                m.name()
+            );
+        } else {
+            println!(
+                "  calibration: {} further than {tol} points from the paper at {}",
+                m.name(),
+                off.join(", ")
+            );
+        }
+    }
 }
 
 fn step(n: usize, what: &str) {
@@ -134,8 +192,8 @@ pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
         m
     };
 
-    // 3. Object encoders: the GCN baseline, and NetVLAD fine-tuned from k-means; the better
-    // NetVLAD (held-out re-identification) serves the appearance module.
+    // 3. Object encoders: the GCN baseline, and NetVLAD fine-tuned from k-means (reported
+    // beside k-means; the tables use k-means).
     step(3, "training the object encoders (GCN; NetVLAD fine-tuning)");
     let mut ocfg: ObjectTrainConfig =
         toml::from_str(OBJECTS_CONFIG).context("the built-in object-encoder configuration")?;
@@ -160,11 +218,12 @@ pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
         ("fine-tuned NetVLAD", &tuned),
         ("trained GCN", &gcn),
     ];
-    // Re-identification on the held-out and on the training buildings: the gap is overfitting.
+    // Re-identification on the held-out and on the training buildings (the pairs training
+    // validates on): the gap is overfitting.
     let mut reid = [[0.0f64; 3]; 2];
     let pb = crate::reloc::bar(6, "re-id");
     for (row, scenes) in [&test_scenes, &train_scenes].into_iter().enumerate() {
-        let pairs = PairSet::new(scenes);
+        let pairs = PairSet::with_limits(scenes, ocfg.pair_limits());
         let (fixed, _) = pairs.fixed_pairs();
         for (col, (_, e)) in encoders.iter().enumerate() {
             let (c, n, _) = reidentify(*e, &pairs, &fixed, margins, device)?;
@@ -184,20 +243,13 @@ pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
             parts.join(", ")
         );
     }
-    let (r_kmeans, r_tuned) = (reid[0][0], reid[0][1]);
-    let netvlad = if r_tuned > r_kmeans {
-        println!(
-            "appearance uses the fine-tuned NetVLAD ({})",
-            tuned_path.display()
-        );
-        tuned
-    } else {
-        println!(
-            "appearance uses the k-means NetVLAD ({}): fine-tuning did not re-identify better",
-            netvlad_path.display()
-        );
-        netvlad
-    };
+    // The tables use the k-means NetVLAD, the fixed descriptor the world is calibrated with
+    // (as the paper's NetVLAD was not trained on Reloc110); fine-tuning is reported above.
+    println!(
+        "appearance and whole-image NetVLAD use the k-means NetVLAD ({}); fine-tuned: {}",
+        netvlad_path.display(),
+        tuned_path.display()
+    );
 
     // 4. The geometry module.
     step(4, "training the geometry module");
@@ -252,6 +304,7 @@ pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
     let report = evaluate(&enc, &test_scenes, &opts, &|d, _| pb.set_position(d as u64))?;
     pb.finish_and_clear();
     crate::reloc::print_report(&report, &opts);
+    print_beside_paper(&report, &opts);
     let json = a.results.join(format!("quickstart{suffix}.json"));
     let png = a.results.join(format!("quickstart{suffix}_pr.png"));
     airloc_data::atomic::write_atomic(&json, &serde_json::to_vec_pretty(&report)?)?;

@@ -158,7 +158,7 @@ fn eval_writes_json_and_a_plot() {
     assert!(o.status.success(), "{}", text(&o));
     let out = text(&o);
     assert!(
-        out.contains("Accuracy (%), as Table I") && out.contains("as Table V"),
+        out.contains("Accuracy (%) [95 % interval], as Table I") && out.contains("as Table V"),
         "{out}"
     );
     let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
@@ -174,6 +174,7 @@ fn eval_writes_json_and_a_plot() {
         "skipped",
         "used_geometry",
         "accuracy",
+        "accuracy_interval",
         "pr_auc",
         "f1",
         "precision",
@@ -314,7 +315,7 @@ fn the_quickstart_runs_end_to_end_and_reuses_its_work() {
     assert!(o.status.success(), "{}", text(&o));
     let out = text(&o);
     assert!(
-        out.contains("Accuracy (%), as Table I") && out.contains("as Table VI"),
+        out.contains("Accuracy (%) [95 % interval], as Table I") && out.contains("as Table VI"),
         "{out}"
     );
     let v: serde_json::Value = serde_json::from_slice(
@@ -337,13 +338,31 @@ fn the_quickstart_runs_end_to_end_and_reuses_its_work() {
     ] {
         assert!(methods.contains(&m), "{m}");
     }
+    // Every accuracy with its interval; airloc with geometry's gain over appearance; and the
+    // comparison with the paper's rows.
+    for r in v["results"].as_array().unwrap() {
+        let (a, iv) = (r["accuracy"].as_f64().unwrap(), &r["accuracy_interval"]);
+        let (lo, hi) = (iv[0].as_f64().unwrap(), iv[1].as_f64().unwrap());
+        assert!(lo <= a && a <= hi, "{r}");
+        assert_eq!(
+            r["method"] == "airloc",
+            r.get("gain_over_appearance").is_some(),
+            "{r}"
+        );
+    }
+    assert!(
+        out.contains("Beside the paper's Reloc110 accuracies")
+            && out.contains("Geometry's gain: airloc minus appearance")
+            && out.contains("calibration: appearance"),
+        "{out}"
+    );
     for trained in ["geometry-tiny", "objects_gcn-tiny", "objects_netvlad-tiny"] {
         let f = dir.path().join("ck").join(trained).join("best.safetensors");
         assert!(f.is_file(), "{}", f.display());
     }
     assert!(
         out.contains("held-out buildings, object re-identification")
-            && out.contains("appearance uses the"),
+            && out.contains("appearance and whole-image NetVLAD use the k-means NetVLAD"),
         "{out}"
     );
     // A second run reuses the world, NetVLAD, both object encoders and the geometry module.

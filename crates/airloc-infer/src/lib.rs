@@ -19,9 +19,11 @@ mod kernel;
 pub mod locate;
 pub mod matching;
 pub mod methods;
+pub mod paper;
 pub mod places;
 pub mod plot;
 pub mod pr;
+pub mod stats;
 pub mod workload;
 
 pub use database::{QuerySet, RoomDatabase, SceneDatabase};

@@ -117,9 +117,11 @@ fn netvlad_fine_tuning_lowers_the_held_out_loss_from_kmeans() {
         losses[2] < losses[0],
         "the held-out object-matching loss did not fall: {losses:?}"
     );
+    // Fine-tuning keeps what k-means re-identifies (the world is hard: a collapse would fall
+    // far below it).
     assert!(
-        reid.iter().all(|&r| r > 0.5),
-        "re-identification collapsed: {reid:?}"
+        reid.iter().all(|&r| r > before - 0.05),
+        "re-identification collapsed from {before}: {reid:?}"
     );
     assert!(done.exported.is_file() && done.best.is_file());
     // The export loads as a NetVLAD for the rest of the pipeline.
