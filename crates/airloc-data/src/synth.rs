@@ -5,16 +5,18 @@
 //!   A type draws its furniture from a category list, so rooms of one type look alike within
 //!   and across buildings: the perceptual aliasing AirLoc's geometry module is for.
 //! - An **object instance** is a box of its category's size, placed in the room, carrying 3D
-//!   keypoints on its faces. A keypoint's descriptor is a unit vector near one of its category's
-//!   visual words, perturbed per instance (instances of a category differ a little) and per view
-//!   (a detector never sees the same descriptor twice). The walls carry background keypoints of
-//!   shared "wall" words: instance id 0, an object like any other.
+//!   keypoints on its faces. A keypoint's descriptor is a unit vector near one of its furniture
+//!   model's words (a catalogue shared by every building, drawn from one pool of generic words),
+//!   perturbed per instance and per view (a detector never sees the same descriptor twice). The
+//!   walls carry background keypoints: instance id 0, an object like any other.
 //! - A **camera** with the Reloc110 intrinsics (fx = fy = 960, cx = 960.5, cy = 540.4,
-//!   1920 x 1080) stands where a person would (near a wall or the door, 1.2 to 1.7 m high) and
-//!   looks into the room, level give or take a few degrees.
+//!   1920 x 1080) stands where a person would (a database camera near a wall, a query further
+//!   in, 1.2 to 1.7 m high) and looks into the room, level give or take a few degrees.
 //! - **Rendering** projects every keypoint; objects are painted far to near into the instance
 //!   mask (their projected boxes), a keypoint survives when the mask shows its own instance at
-//!   its pixel (occlusion) and the detector keeps it (drop-out).
+//!   its pixel (occlusion) and the detector keeps it (drop-out, fewer with distance); the
+//!   detector also misses and splits objects, and every view has clutter of its own.
+//!   `WorldConfig`'s fields are the knobs; the crate README says what each models.
 //!
 //! Generation writes the release's layout, so the reader runs end to end, and the native cache.
 
@@ -500,7 +502,7 @@ struct Camera {
     centre: [f64; 3],
 }
 
-/// Where cameras of one kind stand and look: database cameras as `DATABASE_STANCE`, queries
+/// Where cameras of one kind stand and look: database cameras as `Stance::database`, queries
 /// as the world's `query_depth` and `query_yaw_spread` say.
 #[derive(Clone, Copy)]
 struct Stance {
