@@ -70,8 +70,9 @@ pub struct QuickstartArgs {
 }
 
 /// Each method's accuracy beside the paper's (Table I; appearance: the ablation's "w/o
-/// geometry" row), and whether the calibration targets hold.
-fn print_beside_paper(report: &airloc_infer::eval::Report, opts: &EvalOptions) {
+/// geometry" row), and whether the calibration targets hold (`calibrated`: the world is the
+/// one calibrated to them).
+fn print_beside_paper(report: &airloc_infer::eval::Report, opts: &EvalOptions, calibrated: bool) {
     use airloc_infer::paper;
     println!(
         "\nBeside the paper's Reloc110 accuracies (ours [95 % interval] / paper / difference, points)"
@@ -100,6 +101,10 @@ fn print_beside_paper(report: &airloc_infer::eval::Report, opts: &EvalOptions) {
         if !cells.is_empty() {
             println!("  {:<13} {}", m.name(), cells.join("   "));
         }
+    }
+    if !calibrated {
+        println!("  calibration: not checked, this world is not the one calibrated to the paper");
+        return;
     }
     for &m in &opts.methods {
         let Some(tol) = paper::calibration_tolerance(m) else {
@@ -304,7 +309,7 @@ pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
     let report = evaluate(&enc, &test_scenes, &opts, &|d, _| pb.set_position(d as u64))?;
     pb.finish_and_clear();
     crate::reloc::print_report(&report, &opts);
-    print_beside_paper(&report, &opts);
+    print_beside_paper(&report, &opts, !tiny);
     let json = a.results.join(format!("quickstart{suffix}.json"));
     let png = a.results.join(format!("quickstart{suffix}_pr.png"));
     airloc_data::atomic::write_atomic(&json, &serde_json::to_vec_pretty(&report)?)?;

@@ -353,7 +353,8 @@ fn the_quickstart_runs_end_to_end_and_reuses_its_work() {
     assert!(
         out.contains("Beside the paper's Reloc110 accuracies")
             && out.contains("Geometry's gain: airloc minus appearance")
-            && out.contains("calibration: appearance"),
+            && out.contains("calibration: not checked")
+            && !out.contains("calibration: appearance"),
         "{out}"
     );
     for trained in ["geometry-tiny", "objects_gcn-tiny", "objects_netvlad-tiny"] {

@@ -77,6 +77,27 @@ impl SceneData {
         format!("{}_{}_{}", self.dataset, self.scene, room)
     }
 
+    /// The same scene with only the first `n` query images of each room (in file order).
+    pub fn with_queries_per_room(&self, n: usize) -> SceneData {
+        let mut seen: std::collections::HashMap<&str, usize> = std::collections::HashMap::new();
+        let queries = self
+            .queries
+            .iter()
+            .filter(|q| {
+                let c = seen.entry(q.room_key.as_str()).or_default();
+                *c += 1;
+                *c <= n
+            })
+            .cloned()
+            .collect();
+        SceneData {
+            dataset: self.dataset.clone(),
+            scene: self.scene.clone(),
+            rooms: self.rooms.clone(),
+            queries,
+        }
+    }
+
     /// Read every database image and the query file of `scene` from the release's layout.
     /// A scene without `data/<scene>.pkl` has no queries.
     pub fn read_release(root: &Path, scene: &str) -> Result<SceneData> {

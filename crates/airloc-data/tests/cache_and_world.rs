@@ -268,3 +268,35 @@ fn the_difficulty_rules_show_in_the_images() {
         assert!(e.to_string().contains(name), "{e}");
     }
 }
+
+/// A validation subset: the first `n` query images of each room, in file order, rooms untouched.
+#[test]
+fn a_scene_keeps_the_first_queries_of_each_room() {
+    let raw = SceneData::read_release(&fixture(), "Mg6CBVoZT28").unwrap();
+    let per_room = |s: &SceneData| {
+        let mut m = std::collections::BTreeMap::<String, usize>::new();
+        for q in &s.queries {
+            *m.entry(q.room_key.clone()).or_default() += 1;
+        }
+        m
+    };
+    let all = per_room(&raw);
+    assert!(all.values().any(|&c| c > 1), "{all:?}");
+    let one = raw.with_queries_per_room(1);
+    assert_eq!(one.rooms, raw.rooms);
+    assert_eq!(
+        per_room(&one).keys().collect::<Vec<_>>(),
+        all.keys().collect::<Vec<_>>()
+    );
+    assert!(per_room(&one).values().all(|&c| c == 1));
+    // Each kept query is its room's first.
+    for q in &one.queries {
+        let first = raw
+            .queries
+            .iter()
+            .find(|r| r.room_key == q.room_key)
+            .unwrap();
+        assert_eq!(q, first);
+    }
+    assert_eq!(raw.with_queries_per_room(usize::MAX), raw);
+}

@@ -36,6 +36,32 @@ pub struct GcnConfig {
     /// Negative slope of the attention's leaky ReLU.
     #[config(default = 0.2)]
     pub alpha: f64,
+    /// Keypoints per object: a larger object is encoded from the evenly strided subset
+    /// [`kept_keypoints`] picks, the subset it was trained on (default: every keypoint, as the
+    /// release).
+    #[config(default = "None")]
+    pub max_points: Option<usize>,
+    /// Where BatchNorm takes its statistics in training (evaluation uses the running ones).
+    #[config(default = "BatchStatistics::PerObject")]
+    pub batch_statistics: BatchStatistics,
+}
+
+/// Where the GCN's BatchNorm layers take their statistics in training.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum BatchStatistics {
+    /// Each object's own keypoints, as the release, which trains one object at a time.
+    #[default]
+    PerObject,
+    /// All keypoints of the batch's objects together.
+    Batch,
+}
+
+/// The keypoints an object of `n` keypoints keeps within `max_points`: every `step`-th, the
+/// fewest steps that fit (at least 4 keypoints are kept where there are 4).
+pub fn kept_keypoints(n: usize, max_points: Option<usize>) -> Vec<usize> {
+    let step = max_points.map_or(1, |m| n.div_ceil(m.max(4)).max(1));
+    (0..n).step_by(step).collect()
 }
 
 /// One head: `q, k, v = relu(·)`, `adj = softmax_row(leaky_relu(q kᵀ))`, output `adj v`.
@@ -73,6 +99,12 @@ pub struct Gcn {
     pub location_encoder1: Linear,
     pub location_encoder2: Linear,
     pub alpha: f64,
+    /// See [`GcnConfig::max_points`].
+    #[module(skip)]
+    pub max_points: Option<usize>,
+    /// See [`GcnConfig::batch_statistics`].
+    #[module(skip)]
+    pub batch_statistics: BatchStatistics,
 }
 
 fn bn_to_state(s: &mut StateDict, prefix: &str, bn: &BatchNorm) {
@@ -143,6 +175,8 @@ impl GcnConfig {
             location_encoder1: linear(w, w, true, device),
             location_encoder2: linear(w, self.nout, true, device),
             alpha: self.alpha,
+            max_points: self.max_points,
+            batch_statistics: self.batch_statistics,
         })
     }
 
@@ -219,34 +253,47 @@ impl GcnConfig {
                 device,
             )?,
             alpha: self.alpha,
+            max_points: self.max_points,
+            batch_statistics: self.batch_statistics,
         })
     }
 }
 
 /// BatchNorm over the channel axis of `[B, N, C]` points. In training (an autodiff device, the
-/// layer trainable) each object is normalised by its own keypoints' statistics, as the release
-/// runs one object at a time; `mask` `[B, N, 1]` marks the real keypoints and the running
-/// statistics take the objects' updates in order (momentum 0.1 each, unbiased variance).
-fn bn_points(bn: &BatchNorm, x: Tensor<3>, mask: &Tensor<3>) -> Tensor<3> {
+/// layer trainable) the statistics are each object's own keypoints' (`PerObject`, as the
+/// release runs one object at a time) or all the batch's keypoints' (`Batch`); `mask`
+/// `[B, N, 1]` marks the real keypoints, and the running statistics take one update per group
+/// in order (momentum 0.1 each, unbiased variance).
+fn bn_points(
+    bn: &BatchNorm,
+    x: Tensor<3>,
+    mask: &Tensor<3>,
+    statistics: BatchStatistics,
+) -> Tensor<3> {
     let [b, n, c] = x.dims();
     if !(x.device().is_autodiff() && bn.training.is_enabled()) {
         return bn.forward(x.reshape([b * n, c])).reshape([b, n, c]);
     }
     let device = x.device();
-    let count = mask.clone().sum_dim(1); // [B, 1, 1]
-    let mean = (x.clone() * mask.clone()).sum_dim(1) / count.clone(); // [B, 1, C]
+    // Sums over each group's keypoints: [G, 1, C], G = B objects or 1 batch.
+    let (groups, sum): (usize, fn(Tensor<3>) -> Tensor<3>) = match statistics {
+        BatchStatistics::PerObject => (b, |t| t.sum_dim(1)),
+        BatchStatistics::Batch => (1, |t| t.sum_dim(1).sum_dim(0)),
+    };
+    let count = sum(mask.clone());
+    let mean = sum(x.clone() * mask.clone()) / count.clone();
     let centred = (x - mean.clone()) * mask.clone();
-    let var = centred.clone().square().sum_dim(1) / count.clone(); // biased, [B, 1, C]
+    let var = sum(centred.clone().square()) / count.clone(); // biased
     let gamma = bn.gamma.val().reshape([1, 1, c]);
     let beta = bn.beta.val().reshape([1, 1, c]);
     let y = centred / (var.clone() + bn.epsilon).sqrt() * gamma + beta;
-    // Running statistics after B sequential updates: (1-m)^B r + sum_k m (1-m)^(B-1-k) v_k.
+    // Running statistics after G sequential updates: (1-m)^G r + sum_k m (1-m)^(G-1-k) v_k.
     let m = bn.momentum;
-    let weights: Vec<f32> = (0..b)
-        .map(|k| (m * (1.0 - m).powi((b - 1 - k) as i32)) as f32)
+    let weights: Vec<f32> = (0..groups)
+        .map(|k| (m * (1.0 - m).powi((groups - 1 - k) as i32)) as f32)
         .collect();
-    let w = crate::nn::tensor_from(weights, [b, 1, 1], &device);
-    let keep = (1.0 - m).powi(b as i32);
+    let w = crate::nn::tensor_from(weights, [groups, 1, 1], &device);
+    let keep = (1.0 - m).powi(groups as i32);
     let unbiased = var.detach() * count.clone().detach() / (count.detach() - 1.0).clamp_min(1.0);
     let mean_update = (mean.detach() * w.clone()).sum_dim(0).reshape([c]);
     let var_update = (unbiased * w).sum_dim(0).reshape([c]);
@@ -266,6 +313,7 @@ impl GcnBlock {
         key_bias: Tensor<3>,
         mask: &Tensor<3>,
         alpha: f64,
+        statistics: BatchStatistics,
     ) -> Tensor<3> {
         let messages = self
             .heads
@@ -280,8 +328,8 @@ impl GcnBlock {
             .collect();
         let m = relu(self.merge.forward(Tensor::cat(messages, 2)));
         let x = Tensor::cat(vec![x, m], 2);
-        let x = relu(bn_points(&self.bn1, self.mlp1.forward(x), mask));
-        relu(bn_points(&self.bn2, self.mlp2.forward(x), mask))
+        let x = relu(bn_points(&self.bn1, self.mlp1.forward(x), mask, statistics));
+        relu(bn_points(&self.bn2, self.mlp2.forward(x), mask, statistics))
     }
 
     fn to_state(&self, s: &mut StateDict, prefix: &str) {
@@ -318,17 +366,23 @@ impl Gcn {
         for (i, layer) in self.points_linear.iter().enumerate() {
             p = layer.forward(p);
             if let Some(bn) = self.points_bn.get(i) {
-                p = relu(bn_points(bn, p, &point_mask));
+                p = relu(bn_points(bn, p, &point_mask, self.batch_statistics));
             }
         }
         let p = l2_normalize(p, 2);
         let x = Tensor::cat(vec![descs, p], 2);
         // Padded keypoints are never attended to: a large negative bias on their columns.
         let key_bias = (mask.clone() - 1.0).mul_scalar(1e9).unsqueeze_dim::<3>(1);
+        let x = self.atten1.forward(
+            x,
+            key_bias.clone(),
+            &point_mask,
+            self.alpha,
+            self.batch_statistics,
+        );
         let x = self
-            .atten1
-            .forward(x, key_bias.clone(), &point_mask, self.alpha);
-        let x = self.atten2.forward(x, key_bias, &point_mask, self.alpha);
+            .atten2
+            .forward(x, key_bias, &point_mask, self.alpha, self.batch_statistics);
         let x = relu(self.tran1.forward(x));
         let d = relu(
             self.feature_encoder2
@@ -344,7 +398,8 @@ impl Gcn {
         l2_normalize(self.feature_encoder3.forward(pooled), 1)
     }
 
-    /// Encode many objects, each `(positions N x 2, descriptors N x D)` row-major, `N >= 1`.
+    /// Encode many objects, each `(positions N x 2, descriptors N x D)` row-major, `N >= 1`
+    /// (within [`GcnConfig::max_points`] when it is set).
     pub fn encode(&self, objects: &[(&[f32], &[f32])], device: &Device) -> Result<Tensor<2>> {
         let d = self.descriptor_dim();
         for (i, (p, x)) in objects.iter().enumerate() {
@@ -359,23 +414,26 @@ impl Gcn {
         if objects.is_empty() {
             return Ok(Tensor::zeros([0, self.output_dim()], device));
         }
+        let kept: Vec<Vec<usize>> = objects
+            .iter()
+            .map(|(p, _)| kept_keypoints(p.len() / 2, self.max_points))
+            .collect();
         let mut order: Vec<usize> = (0..objects.len()).collect();
-        order.sort_by_key(|&i| objects[i].0.len());
+        order.sort_by_key(|&i| kept[i].len());
         let mut parts = Vec::new();
-        for chunk in crate::nn::padded_chunks(&order, |i| objects[i].0.len() / 2, 64) {
-            let n = chunk
-                .iter()
-                .map(|&i| objects[i].0.len() / 2)
-                .max()
-                .unwrap_or(1);
+        for chunk in crate::nn::padded_chunks(&order, |i| kept[i].len(), 64) {
+            let n = chunk.iter().map(|&i| kept[i].len()).max().unwrap_or(1);
             let c = chunk.len();
             let (mut pts, mut ds, mut mask) =
                 (vec![0.0; c * n * 2], vec![0.0; c * n * d], vec![0.0; c * n]);
             for (row, &i) in chunk.iter().enumerate() {
                 let (p, x) = objects[i];
-                pts[row * n * 2..row * n * 2 + p.len()].copy_from_slice(p);
-                ds[row * n * d..row * n * d + x.len()].copy_from_slice(x);
-                mask[row * n..row * n + p.len() / 2].fill(1.0);
+                for (slot, &k) in kept[i].iter().enumerate() {
+                    let at = row * n + slot;
+                    pts[2 * at..2 * at + 2].copy_from_slice(&p[2 * k..2 * k + 2]);
+                    ds[d * at..d * (at + 1)].copy_from_slice(&x[d * k..d * (k + 1)]);
+                    mask[at] = 1.0;
+                }
             }
             parts.push(self.forward(
                 tensor_from(pts, [c, n, 2], device),
@@ -424,6 +482,8 @@ impl GcnConfig {
             nheads: count(state, "gcn.atten1.attention_", "tranq.weight"),
             nout: rows(state, "gcn.sparsification.feature_encoder3.weight")?,
             alpha: self.alpha,
+            max_points: self.max_points,
+            batch_statistics: self.batch_statistics,
         })
     }
 }
@@ -441,6 +501,8 @@ impl Gcn {
             nheads: self.atten1.heads.len(),
             nout: self.output_dim(),
             alpha: self.alpha,
+            max_points: self.max_points,
+            batch_statistics: self.batch_statistics,
         }
     }
 

@@ -31,7 +31,7 @@ pub mod workload;
 
 pub use engine::Engine;
 pub use error::{ModelError, Result};
-pub use gcn::{Gcn, GcnConfig};
+pub use gcn::{BatchStatistics, Gcn, GcnConfig};
 pub use geometry::{Geometry, GeometryConfig};
 pub use netvlad::{NetVlad, NetVladConfig};
 pub use state::StateDict;

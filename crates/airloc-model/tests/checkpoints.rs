@@ -413,3 +413,72 @@ fn flipped_bits_in_a_pth_never_panic() {
         }
     }
 }
+
+/// A GCN trained within a keypoint limit keeps it through its checkpoint and encodes a large
+/// object from exactly the strided subset training saw; the release's files have no limit.
+#[test]
+fn a_gcns_keypoint_limit_survives_its_checkpoint_and_picks_the_training_subset() {
+    use airloc_model::GcnConfig;
+    use airloc_model::gcn::kept_keypoints;
+    let d = Device::flex();
+    let full = Gcn::load(fixture("gcn_small.pth"), &d).unwrap();
+    assert_eq!(full.config().max_points, None);
+    let state = StateDict::load(fixture("gcn_small.pth")).unwrap();
+    let limited = GcnConfig {
+        max_points: Some(8),
+        ..full.config()
+    }
+    .init_from_state(&state, &d)
+    .unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("limited.bpk");
+    limited.save(&path).unwrap();
+    let limited = Gcn::load(&path, &d).unwrap();
+    assert_eq!(limited.config().max_points, Some(8));
+
+    // A 30-keypoint object (8 kept: every 4th) and a 5-keypoint one (all kept).
+    let mut seed = 99u64;
+    let mut next = || {
+        seed = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (seed >> 33) as f32 / (1u64 << 31) as f32
+    };
+    let object = |n: usize, next: &mut dyn FnMut() -> f32| -> (Vec<f32>, Vec<f32>) {
+        let p = (0..2 * n).map(|_| 480.0 * next()).collect();
+        let x = (0..256 * n).map(|_| next() - 0.5).collect();
+        (p, x)
+    };
+    let (big, small) = (object(30, &mut next), object(5, &mut next));
+    let keep = kept_keypoints(30, Some(8));
+    assert_eq!(keep, vec![0, 4, 8, 12, 16, 20, 24, 28]);
+    let subset = (
+        keep.iter()
+            .flat_map(|&i| big.0[2 * i..2 * i + 2].to_vec())
+            .collect::<Vec<f32>>(),
+        keep.iter()
+            .flat_map(|&i| big.1[256 * i..256 * (i + 1)].to_vec())
+            .collect::<Vec<f32>>(),
+    );
+    let enc = |g: &Gcn, objs: &[(&Vec<f32>, &Vec<f32>)]| {
+        let o: Vec<(&[f32], &[f32])> = objs
+            .iter()
+            .map(|(p, x)| (p.as_slice(), x.as_slice()))
+            .collect();
+        to_vec(g.encode(&o, &d).unwrap())
+    };
+    let got = enc(&limited, &[(&big.0, &big.1), (&small.0, &small.1)]);
+    let want = enc(&full, &[(&subset.0, &subset.1), (&small.0, &small.1)]);
+    let everything = enc(&full, &[(&big.0, &big.1)]);
+    let diff = |a: &[f32], b: &[f32]| {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max)
+    };
+    assert!(diff(&got, &want) < 1e-5, "{}", diff(&got, &want));
+    assert!(
+        diff(&got[..96], &everything) > 1e-3,
+        "the limit changed nothing"
+    );
+}

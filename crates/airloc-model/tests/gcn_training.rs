@@ -81,3 +81,70 @@ fn batched_training_forward_equals_objects_one_at_a_time() {
         state.tensors["gcn.atten1.bn1.running_mean"].data
     );
 }
+
+/// `BatchStatistics::Batch`: every real keypoint of the batch in one set of statistics. The
+/// first BatchNorm's running mean moves by momentum times the mean of its input over all real
+/// keypoints; padding changes nothing; and the output differs from per-object statistics.
+#[test]
+fn batch_statistics_pool_every_real_keypoint_of_the_batch() {
+    use airloc_model::BatchStatistics;
+    let d = Device::flex().autodiff();
+    let cfg = GcnConfig::new()
+        .with_descriptor_dim(32)
+        .with_hidden_dim(24)
+        .with_nheads(2)
+        .with_nout(40);
+    let state = cfg.init(&d).unwrap().to_state();
+    let objs = objects();
+    let run = |statistics: BatchStatistics, pad: usize| {
+        let model = GcnConfig {
+            batch_statistics: statistics,
+            ..cfg.clone()
+        }
+        .init_from_state(&state, &d)
+        .unwrap();
+        let n = objs.iter().map(|o| o.0.len() / 2).max().unwrap() + pad;
+        let (mut pts, mut ds, mut mask) = (
+            vec![0.0; 3 * n * 2],
+            vec![0.0; 3 * n * 32],
+            vec![0.0; 3 * n],
+        );
+        for (k, (p, x)) in objs.iter().enumerate() {
+            pts[k * n * 2..k * n * 2 + p.len()].copy_from_slice(p);
+            ds[k * n * 32..k * n * 32 + x.len()].copy_from_slice(x);
+            mask[k * n..k * n + p.len() / 2].fill(1.0);
+        }
+        let out = to_vec(model.forward(
+            tensor_from(pts, [3, n, 2], &d),
+            tensor_from(ds, [3, n, 32], &d),
+            tensor_from(mask, [3, n], &d),
+        ));
+        (out, model.to_state())
+    };
+    let (out, after) = run(BatchStatistics::Batch, 0);
+    // Linear 2 -> 4 (torch layout [out, in]) of the mean position over all 21 keypoints.
+    let all: Vec<f32> = objs.iter().flat_map(|o| o.0.iter().copied()).collect();
+    let count = (all.len() / 2) as f32;
+    let mean_p = [
+        all.iter().step_by(2).sum::<f32>() / count,
+        all.iter().skip(1).step_by(2).sum::<f32>() / count,
+    ];
+    let w = &state.tensors["points_encoder.point_encoder0.weight"].data;
+    let b = &state.tensors["points_encoder.point_encoder0.bias"].data;
+    let expected: Vec<f32> = (0..4)
+        .map(|j| 0.1 * (w[2 * j] * mean_p[0] + w[2 * j + 1] * mean_p[1] + b[j]))
+        .collect();
+    let got = &after.tensors["points_encoder.point_encoder1.running_mean"].data;
+    let diff = airloc_model::parity::max_rel_diff(got, &expected);
+    assert!(diff < 1e-4, "{got:?} vs {expected:?}: {diff}");
+    let (padded, padded_state) = run(BatchStatistics::Batch, 7);
+    assert!(airloc_model::parity::max_abs_diff(&out, &padded) < 1e-5);
+    for (k, e) in &after.tensors {
+        if k.contains("running_") {
+            let diff = airloc_model::parity::max_rel_diff(&padded_state.tensors[k].data, &e.data);
+            assert!(diff < 1e-5, "{k}: {diff}");
+        }
+    }
+    let (per_object, _) = run(BatchStatistics::PerObject, 0);
+    assert!(airloc_model::parity::max_abs_diff(&out, &per_object) > 1e-3);
+}

@@ -89,6 +89,8 @@ pub struct GeometryTrainConfig {
     pub keep_last: usize,
     /// Stop when validation has not improved for this many epochs (`epochs` is then the most).
     pub patience: Option<usize>,
+    /// Validate on the first this many query images of each held-out room (default: all).
+    pub val_queries_per_room: Option<usize>,
     /// The geometry module's widths (the release's by default; a table names those it changes).
     #[serde(deserialize_with = "geometry_widths")]
     pub model: GeometryConfig,
@@ -117,6 +119,7 @@ impl Default for GeometryTrainConfig {
             out: PathBuf::from("checkpoints/geometry"),
             keep_last: 3,
             patience: None,
+            val_queries_per_room: None,
             standardize: false,
             model: GeometryConfig::new(),
             engine: None,
@@ -141,6 +144,11 @@ impl GeometryTrainConfig {
                 "k must be 1 or more, found k = {}",
                 self.k
             )));
+        }
+        if self.val_queries_per_room == Some(0) {
+            return Err(TrainError::Config(
+                "val_queries_per_room must be 1 or more (leave it out for all queries)".into(),
+            ));
         }
         check_run(
             &self.scenes,
@@ -205,7 +213,8 @@ pub struct ObjectTrainConfig {
     /// Query images per room in training and validation pairs (default: all).
     pub queries_per_room: Option<usize>,
     /// Keypoints per object in training and validation: a larger object keeps an evenly
-    /// strided subset (default: all). Evaluation always encodes every keypoint.
+    /// strided subset (default: all). A GCN keeps the limit in its checkpoint and encodes
+    /// within it everywhere; NetVLAD, trained so, still encodes every keypoint.
     pub max_points: Option<usize>,
     /// The GCN's widths (the release's by default; a table names those it changes).
     #[serde(deserialize_with = "gcn_widths")]
@@ -240,6 +249,14 @@ impl Default for ObjectTrainConfig {
 run_config!(ObjectTrainConfig);
 
 impl ObjectTrainConfig {
+    /// The GCN to train: `gcn`'s widths, within `max_points`.
+    pub fn gcn_config(&self) -> GcnConfig {
+        GcnConfig {
+            max_points: self.max_points,
+            ..self.gcn.clone()
+        }
+    }
+
     /// What training and validation pairs take of each room.
     pub fn pair_limits(&self) -> crate::data::PairLimits {
         crate::data::PairLimits {
@@ -252,6 +269,12 @@ impl ObjectTrainConfig {
     pub fn check(&self) -> Result<()> {
         if self.encoder == ObjectEncoder::Netvlad && self.netvlad.is_none() {
             return Err(TrainError::Config("--encoder netvlad fine-tunes a NetVLAD: give its start with --netvlad (`airloc netvlad init` makes one)".into()));
+        }
+        if self.gcn.max_points.is_some() {
+            return Err(TrainError::Config(
+                "[gcn] max_points: set `max_points` at the top level, where it limits the pairs too"
+                    .into(),
+            ));
         }
         check_run(
             &self.scenes,

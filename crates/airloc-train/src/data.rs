@@ -7,6 +7,7 @@
 use airloc_data::GEOMETRIC_FEATURES;
 use airloc_data::assemble::{self, MIN_OBJECTS_EXCLUSIVE};
 use airloc_data::scene::SceneData;
+use airloc_model::gcn::kept_keypoints;
 use std::collections::BTreeSet;
 
 use rand::rngs::ChaCha8Rng;
@@ -208,11 +209,7 @@ impl PairSet {
                         .iter()
                         .filter(|o| o.points.len() > 3)
                         .map(|o| {
-                            // Every `step`-th keypoint: an even subset of a large object.
-                            let step = limits
-                                .max_points
-                                .map_or(1, |m| o.points.len().div_ceil(m.max(4)));
-                            let keep: Vec<usize> = (0..o.points.len()).step_by(step).collect();
+                            let keep = kept_keypoints(o.points.len(), limits.max_points);
                             let d = o.descs.len() / o.points.len();
                             TrainObject {
                                 id: o.id.clone(),

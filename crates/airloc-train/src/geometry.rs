@@ -199,10 +199,10 @@ fn connections(rooms: usize, samples: &[Sample], device: &Device) -> Tensor<2> {
     )
 }
 
-struct Validation<'a> {
+struct Validation {
     set: TrainingSet,
     queries: Vec<Sample>,
-    scenes: &'a [SceneData],
+    scenes: Vec<SceneData>,
 }
 
 /// The geometry module's training: the loop's [`Task`].
@@ -212,7 +212,7 @@ struct GeometryTask<'a> {
     device: Device,
     set: TrainingSet,
     rooms: RoomBatch,
-    val: Option<Validation<'a>>,
+    val: Option<Validation>,
     netvlad: Option<NetVlad>,
     queries: Vec<Sample>,
     engine: Engine,
@@ -367,7 +367,7 @@ impl Task for GeometryTask<'_> {
                     ws: vec![ens.w],
                     ..EvalOptions::default()
                 };
-                let report = evaluate(&enc, val.scenes, &opts, &|_, _| {})?;
+                let report = evaluate(&enc, &val.scenes, &opts, &|_, _| {})?;
                 let acc = |m| report.row(m, self.cfg.k, None).map(|r| r.accuracy);
                 (acc(Method::Airloc), acc(Method::Appearance))
             }
@@ -408,12 +408,19 @@ pub fn train_geometry(
     let val = if val_scenes.is_empty() {
         None
     } else {
-        let vs = TrainingSet::new(val_scenes, cfg.k)?;
+        let scenes: Vec<SceneData> = match cfg.val_queries_per_room {
+            Some(n) => val_scenes
+                .iter()
+                .map(|s| s.with_queries_per_room(n))
+                .collect(),
+            None => val_scenes.to_vec(),
+        };
+        let vs = TrainingSet::new(&scenes, cfg.k)?;
         let queries = vs.single_image_queries();
         Some(Validation {
             set: vs,
             queries,
-            scenes: val_scenes,
+            scenes,
         })
     };
     let netvlad = cfg

@@ -107,11 +107,13 @@ impl TrainableEncoder for Gcn {
         _: &Path,
         device: &Device,
     ) -> Result<Gcn> {
-        Ok(cfg.gcn.init_from_state(state, device)?)
+        Ok(cfg.gcn_config().init_from_state(state, device)?)
     }
 
     fn plain(&self, cfg: &ObjectTrainConfig, device: &Device) -> Result<Gcn> {
-        Ok(cfg.gcn.init_from_state(&Gcn::to_state(self), device)?)
+        Ok(cfg
+            .gcn_config()
+            .init_from_state(&Gcn::to_state(self), device)?)
     }
 
     fn checkpoint(&self) -> StateDict {
@@ -327,7 +329,7 @@ impl<E: TrainableEncoder> Task for ObjectTask<'_, E> {
     fn identity(&self) -> ObjectIdentity {
         ObjectIdentity {
             encoder: E::ENCODER,
-            gcn: (E::ENCODER == ObjectEncoder::Gcn).then(|| self.cfg.gcn.clone()),
+            gcn: (E::ENCODER == ObjectEncoder::Gcn).then(|| self.cfg.gcn_config()),
         }
     }
 
@@ -344,7 +346,7 @@ impl<E: TrainableEncoder> Task for ObjectTask<'_, E> {
                 "{}: trained with GCN widths {:?}, the configuration asks for {:?}",
                 path.display(),
                 found.gcn,
-                self.cfg.gcn
+                self.cfg.gcn_config()
             )
         }
     }
@@ -482,7 +484,7 @@ pub fn train_objects(
 /// A GCN whose linear layers are drawn as torch initialises them (uniform in `±1/sqrt(fan_in)`)
 /// from a generator of our own, seeded (BatchNorm at identity): two runs start alike.
 fn seeded_gcn(cfg: &ObjectTrainConfig, device: &Device) -> Result<Gcn> {
-    let config = &cfg.gcn;
+    let config = &cfg.gcn_config();
     let mut state = config.init(device)?.to_state();
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x6763_6e5f_696e_6974);
     let linear_in = |state: &StateDict, weight: &str| -> Option<usize> {

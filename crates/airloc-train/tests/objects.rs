@@ -69,6 +69,7 @@ fn config(
             .with_hidden_dim(16)
             .with_nheads(2)
             .with_nout(32),
+        max_points: Some(16),
         ..ObjectTrainConfig::default()
     }
 }
@@ -189,6 +190,14 @@ fn gcn_training_resumes_exactly_and_refuses_the_other_encoder() {
     // The trained GCN loads for evaluation, BatchNorm running statistics included.
     let g = airloc_model::Gcn::load(&a.exported, &airloc_model::Device::flex()).unwrap();
     assert_eq!(g.output_dim(), 32);
+    // It keeps the keypoint limit it was trained within, and encodes within it.
+    assert_eq!(g.config().max_points, Some(16));
+    let mut in_table = config(&dir.path().join("t"), &tr, &val, ObjectEncoder::Gcn, 1);
+    in_table.gcn.max_points = Some(16);
+    let err = train_objects(&in_table, &tr, &val, None, &Silent)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("[gcn] max_points"), "{err}");
 
     // A GCN checkpoint resumed as NetVLAD training: refused, naming the file and both encoders.
     let mut nv = config(&dir.path().join("nv"), &tr, &val, ObjectEncoder::Netvlad, 3);

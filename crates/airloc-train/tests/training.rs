@@ -283,3 +283,26 @@ fn patience_stops_a_run_that_no_longer_improves() {
     cfg.patience = None;
     assert_eq!(cfg.run().finished(), None, "another configuration");
 }
+
+/// `val_queries_per_room` validates on each held-out room's first queries: as many as every
+/// room has gives the full validation exactly; one per room measures another set; none is refused.
+#[test]
+fn validation_can_take_the_first_queries_of_each_room() {
+    let dir = tempfile::tempdir().unwrap();
+    let (tr, val) = world(dir.path());
+    let measured = |n: Option<usize>, out: &str| {
+        let mut cfg = config(&dir.path().join(out), &tr, &val, 1);
+        cfg.val_queries_per_room = n;
+        let run = train(&cfg, &tr, &val, None, &Silent).unwrap();
+        run.history[0].measured.clone()
+    };
+    let all = measured(None, "all");
+    assert_eq!(measured(Some(10_000), "many"), all);
+    let one = measured(Some(1), "one");
+    assert_ne!(one.val_loss, all.val_loss);
+    assert!(one.val_loss.is_some_and(f64::is_finite));
+    let mut cfg = config(&dir.path().join("none"), &tr, &val, 1);
+    cfg.val_queries_per_room = Some(0);
+    let err = cfg.check().unwrap_err().to_string();
+    assert!(err.contains("val_queries_per_room"), "{err}");
+}
