@@ -6,7 +6,6 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use airloc_data::Dataset;
-use airloc_data::scene::SceneData;
 use airloc_data::synth;
 use airloc_infer::eval::EvalOptions;
 use airloc_infer::{Encoders, Ensemble, evaluate};
@@ -20,30 +19,33 @@ use anyhow::{Context, Result};
 use clap::Args;
 
 use crate::dataset::WorldSize;
-use indicatif::{ProgressBar, ProgressStyle};
+use crate::train::Bars;
+use airloc_train::run::{Measures, Trained};
+use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
 
 /// The training settings of the quickstart (see the files for why they differ from the release's).
 const TRAIN_CONFIG: &str = include_str!("../../../configs/train_geometry_synthetic.toml");
 const OBJECTS_CONFIG: &str = include_str!("../../../configs/train_objects_synthetic.toml");
 
-/// Train an object encoder unless the same run finished before; returns its best checkpoint.
-fn object_encoder(
-    cfg: &ObjectTrainConfig,
-    train_scenes: &[SceneData],
-    test_scenes: &[SceneData],
-    device: &Device,
+/// Run `train` unless the same run finished before (`finished` names its best checkpoint);
+/// returns the best checkpoint. Its bars go into `multi`, headed by `name`.
+fn train_once<M: Measures>(
+    name: &str,
+    finished: Option<PathBuf>,
+    epochs: usize,
+    multi: &MultiProgress,
+    train: impl FnOnce(&Bars) -> Result<Trained<M>>,
 ) -> Result<PathBuf> {
-    if let Some(best) = cfg.run().finished() {
+    if let Some(best) = finished {
         println!("reusing {}", best.display());
         return Ok(best);
     }
     let t = Instant::now();
-    let bars = crate::train::Bars::new(cfg.epochs);
-    let trained = train_objects(cfg, train_scenes, test_scenes, None, device, &bars)?.run;
+    let bars = Bars::within(multi, name, epochs);
+    let trained = train(&bars)?;
     bars.finish();
     println!(
-        "trained the {} encoder {} epochs in {:.1} s; best epoch {} ({})",
-        cfg.encoder.name(),
+        "trained {name} {} epochs in {:.1} s; best epoch {} ({})",
         trained.history.len(),
         t.elapsed().as_secs_f64(),
         trained.best_epoch,
@@ -197,26 +199,69 @@ pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
         m
     };
 
-    // 3. Object encoders: the GCN baseline, and NetVLAD fine-tuned from k-means (reported
-    // beside k-means; the tables use k-means).
-    step(3, "training the object encoders (GCN; NetVLAD fine-tuning)");
-    let mut ocfg: ObjectTrainConfig =
+    // 3. Three trainings on two threads, as each keeps about one core busy: the GCN baseline
+    // on one; NetVLAD fine-tuned from k-means (reported beside it; the tables use k-means),
+    // then the geometry module, on the other.
+    step(
+        3,
+        "training the GCN | NetVLAD fine-tuning, then the geometry module (side by side)",
+    );
+    let mut gcn_cfg: ObjectTrainConfig =
         toml::from_str(OBJECTS_CONFIG).context("the built-in object-encoder configuration")?;
-    ocfg.data = a.data.clone();
-    ocfg.scenes = world.train_scenes.clone();
-    ocfg.val_scenes = world.test_scenes.clone();
+    gcn_cfg.data = a.data.clone();
+    gcn_cfg.scenes = world.train_scenes.clone();
+    gcn_cfg.val_scenes = world.test_scenes.clone();
     if tiny {
-        ocfg.epochs = 1;
+        gcn_cfg.epochs = 1;
     }
-    ocfg.out = a.checkpoints.join(format!("objects_gcn{suffix}"));
-    let gcn_path = object_encoder(&ocfg, &train_scenes, &test_scenes, device)?;
-    ocfg.encoder = ObjectEncoder::Netvlad;
-    ocfg.netvlad = Some(netvlad_path.clone());
-    ocfg.adam.lr = 1e-4;
-    ocfg.out = a.checkpoints.join(format!("objects_netvlad{suffix}"));
-    let tuned_path = object_encoder(&ocfg, &train_scenes, &test_scenes, device)?;
+    gcn_cfg.out = a.checkpoints.join(format!("objects_gcn{suffix}"));
+    let mut tune_cfg = gcn_cfg.clone();
+    tune_cfg.encoder = ObjectEncoder::Netvlad;
+    tune_cfg.netvlad = Some(netvlad_path.clone());
+    tune_cfg.adam.lr = 1e-4;
+    tune_cfg.out = a.checkpoints.join(format!("objects_netvlad{suffix}"));
+    let mut cfg: GeometryTrainConfig =
+        toml::from_str(TRAIN_CONFIG).context("the built-in training configuration")?;
+    cfg.data = a.data.clone();
+    cfg.scenes = world.train_scenes.clone();
+    cfg.val_scenes = world.test_scenes.clone();
+    cfg.netvlad = Some(netvlad_path.clone());
+    cfg.epochs = epochs;
+    cfg.out = a.checkpoints.join(format!("geometry{suffix}"));
+    let multi = MultiProgress::new();
+    let (train, test) = (&train_scenes[..], &test_scenes[..]);
+    let objects = |c: &ObjectTrainConfig| {
+        train_once(
+            c.encoder.name(),
+            c.run().finished(),
+            c.epochs,
+            &multi,
+            |bars| Ok(train_objects(c, train, test, None, device, bars)?.run),
+        )
+    };
+    let (gcn_path, tuned_path, best) = std::thread::scope(|s| -> Result<_> {
+        let gcn = s.spawn(|| objects(&gcn_cfg));
+        let other = objects(&tune_cfg).and_then(|tuned| {
+            let best = train_once(
+                "geometry",
+                cfg.run().finished(),
+                cfg.epochs,
+                &multi,
+                |bars| Ok(train_geometry(&cfg, train, test, None, device, bars)?.run),
+            )?;
+            Ok((tuned, best))
+        });
+        let gcn = gcn
+            .join()
+            .map_err(|_| anyhow::anyhow!("the GCN's training thread panicked"))?;
+        let (tuned, best) = other?;
+        Ok((gcn?, tuned, best))
+    })?;
+
+    // 4. Object re-identification of the three object encoders.
+    step(4, "object re-identification");
     let tuned = NetVlad::load(&tuned_path, device)?;
-    let margins = ocfg.margins();
+    let margins = gcn_cfg.margins();
     let gcn = Gcn::load(&gcn_path, device)?;
     let encoders: [(&str, &dyn EncodesObjects); 3] = [
         ("k-means NetVLAD", &netvlad),
@@ -228,7 +273,7 @@ pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
     let mut reid = [[0.0f64; 3]; 2];
     let pb = crate::reloc::bar(6, "re-id");
     for (row, scenes) in [&test_scenes, &train_scenes].into_iter().enumerate() {
-        let pairs = PairSet::with_limits(scenes, ocfg.pair_limits());
+        let pairs = PairSet::with_limits(scenes, gcn_cfg.pair_limits());
         let (fixed, _) = pairs.fixed_pairs();
         for (col, (_, e)) in encoders.iter().enumerate() {
             let (c, n, _) = reidentify(*e, &pairs, &fixed, margins, device)?;
@@ -256,37 +301,6 @@ pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
         tuned_path.display()
     );
 
-    // 4. The geometry module.
-    step(4, "training the geometry module");
-    let mut cfg: GeometryTrainConfig =
-        toml::from_str(TRAIN_CONFIG).context("the built-in training configuration")?;
-    cfg.data = a.data.clone();
-    cfg.scenes = world.train_scenes.clone();
-    cfg.val_scenes = world.test_scenes.clone();
-    cfg.netvlad = Some(netvlad_path.clone());
-    cfg.epochs = epochs;
-    cfg.out = a.checkpoints.join(format!("geometry{suffix}"));
-    let best = match cfg.run().finished() {
-        Some(best) => {
-            println!("reusing {}", best.display());
-            best
-        }
-        None => {
-            let t = Instant::now();
-            let bars = crate::train::Bars::new(epochs);
-            let trained =
-                train_geometry(&cfg, &train_scenes, &test_scenes, None, device, &bars)?.run;
-            bars.finish();
-            println!(
-                "trained {} epochs in {:.1} s; best epoch {} ({})",
-                trained.history.len(),
-                t.elapsed().as_secs_f64(),
-                trained.best_epoch,
-                trained.best.display()
-            );
-            trained.best
-        }
-    };
     let geometry = Geometry::load(&best, device)?;
 
     // 5. Every method with these weights, on the held-out buildings.

@@ -152,14 +152,21 @@ pub enum NetvladCommand {
 pub struct Bars {
     epochs: ProgressBar,
     batches: ProgressBar,
+    /// Printed before each epoch's line (which run it is, when runs go side by side).
+    label: String,
 }
 
 impl Bars {
     /// An epoch bar and a batch bar.
     pub fn new(epochs: usize) -> Bars {
-        let multi = MultiProgress::new();
+        Bars::within(&MultiProgress::new(), "", epochs)
+    }
+
+    /// The bars of one of several runs going side by side in `multi`, their lines headed by
+    /// `label`.
+    pub fn within(multi: &MultiProgress, label: &str, epochs: usize) -> Bars {
         let style = |t: &str| {
-            ProgressStyle::with_template(t)
+            ProgressStyle::with_template(&format!("{label:<9}{t}"))
                 .unwrap_or_else(|_| ProgressStyle::default_bar())
                 .progress_chars("=> ")
         };
@@ -169,6 +176,11 @@ impl Bars {
             ))),
             batches: multi
                 .add(ProgressBar::new(1).with_style(style("batches [{bar:30}] {pos}/{len} {msg}"))),
+            label: if label.is_empty() {
+                String::new()
+            } else {
+                format!("{label}: ")
+            },
         }
     }
 
@@ -195,7 +207,8 @@ impl<M: Measures> Progress<M> for Bars {
         self.epochs
             .set_message(format!("train {:.4} | {summary}", m.train_loss));
         let line = format!(
-            "epoch {:>3}: train loss {:.4}, {summary}, {:.1} {}/s, {:.1} s",
+            "{}epoch {:>3}: train loss {:.4}, {summary}, {:.1} {}/s, {:.1} s",
+            self.label,
             m.epoch,
             m.train_loss,
             m.items_per_second,
