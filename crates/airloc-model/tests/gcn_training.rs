@@ -3,7 +3,7 @@
 //! objects run one by one in the same order.
 
 use airloc_model::nn::{tensor_from, to_vec};
-use airloc_model::{Device, GcnConfig};
+use airloc_model::{Device, Gcn, GcnConfig};
 use burn::tensor::Tensor;
 
 fn objects() -> Vec<(Vec<f32>, Vec<f32>)> {
@@ -22,6 +22,29 @@ fn objects() -> Vec<(Vec<f32>, Vec<f32>)> {
             (p, d)
         })
         .collect()
+}
+
+/// `model.forward` over `objs` as one padded batch, `pad` keypoints longer than the longest.
+fn forward_padded(model: &Gcn, objs: &[(Vec<f32>, Vec<f32>)], pad: usize, d: &Device) -> Vec<f32> {
+    let (b, n) = (
+        objs.len(),
+        objs.iter().map(|o| o.0.len() / 2).max().unwrap() + pad,
+    );
+    let (mut pts, mut ds, mut mask) = (
+        vec![0.0; b * n * 2],
+        vec![0.0; b * n * 32],
+        vec![0.0; b * n],
+    );
+    for (k, (p, x)) in objs.iter().enumerate() {
+        pts[k * n * 2..k * n * 2 + p.len()].copy_from_slice(p);
+        ds[k * n * 32..k * n * 32 + x.len()].copy_from_slice(x);
+        mask[k * n..k * n + p.len() / 2].fill(1.0);
+    }
+    to_vec(model.forward(
+        tensor_from(pts, [b, n, 2], d),
+        tensor_from(ds, [b, n, 32], d),
+        tensor_from(mask, [b, n], d),
+    ))
 }
 
 #[test]
@@ -45,22 +68,7 @@ fn batched_training_forward_equals_objects_one_at_a_time() {
             Tensor::ones([1, n], &d),
         )));
     }
-    let n = objs.iter().map(|o| o.0.len() / 2).max().unwrap();
-    let (mut pts, mut ds, mut mask) = (
-        vec![0.0; 3 * n * 2],
-        vec![0.0; 3 * n * 32],
-        vec![0.0; 3 * n],
-    );
-    for (k, (p, x)) in objs.iter().enumerate() {
-        pts[k * n * 2..k * n * 2 + p.len()].copy_from_slice(p);
-        ds[k * n * 32..k * n * 32 + x.len()].copy_from_slice(x);
-        mask[k * n..k * n + p.len() / 2].fill(1.0);
-    }
-    let out = to_vec(batched.forward(
-        tensor_from(pts, [3, n, 2], &d),
-        tensor_from(ds, [3, n, 32], &d),
-        tensor_from(mask, [3, n], &d),
-    ));
+    let out = forward_padded(&batched, &objs, 0, &d);
     let worst = airloc_model::parity::max_abs_diff(&out, &singles);
     assert!(worst < 1e-5, "batched vs one at a time: {worst}");
     // Running statistics: the same sequence of updates.
@@ -103,22 +111,7 @@ fn batch_statistics_pool_every_real_keypoint_of_the_batch() {
         }
         .init_from_state(&state, &d)
         .unwrap();
-        let n = objs.iter().map(|o| o.0.len() / 2).max().unwrap() + pad;
-        let (mut pts, mut ds, mut mask) = (
-            vec![0.0; 3 * n * 2],
-            vec![0.0; 3 * n * 32],
-            vec![0.0; 3 * n],
-        );
-        for (k, (p, x)) in objs.iter().enumerate() {
-            pts[k * n * 2..k * n * 2 + p.len()].copy_from_slice(p);
-            ds[k * n * 32..k * n * 32 + x.len()].copy_from_slice(x);
-            mask[k * n..k * n + p.len() / 2].fill(1.0);
-        }
-        let out = to_vec(model.forward(
-            tensor_from(pts, [3, n, 2], &d),
-            tensor_from(ds, [3, n, 32], &d),
-            tensor_from(mask, [3, n], &d),
-        ));
+        let out = forward_padded(&model, &objs, pad, &d);
         (out, model.to_state())
     };
     let (out, after) = run(BatchStatistics::Batch, 0);

@@ -2,6 +2,7 @@
 //! section 4): batches of queries against every training room, Adam as torch. Validation
 //! measures the loss, the geometry embedding alone, and with NetVLAD the full `airloc` method.
 
+use std::borrow::Cow;
 use std::ops::Range;
 use std::path::Path;
 
@@ -199,10 +200,11 @@ fn connections(rooms: usize, samples: &[Sample], device: &Device) -> Tensor<2> {
     )
 }
 
-struct Validation {
+struct Validation<'a> {
     set: TrainingSet,
     queries: Vec<Sample>,
-    scenes: Vec<SceneData>,
+    /// The held-out scenes, or their first queries of each room (`val_queries_per_room`).
+    scenes: Cow<'a, [SceneData]>,
 }
 
 /// The geometry module's training: the loop's [`Task`].
@@ -212,7 +214,7 @@ struct GeometryTask<'a> {
     device: Device,
     set: TrainingSet,
     rooms: RoomBatch,
-    val: Option<Validation>,
+    val: Option<Validation<'a>>,
     netvlad: Option<NetVlad>,
     queries: Vec<Sample>,
     engine: Engine,
@@ -408,12 +410,12 @@ pub fn train_geometry(
     let val = if val_scenes.is_empty() {
         None
     } else {
-        let scenes: Vec<SceneData> = match cfg.val_queries_per_room {
+        let scenes: Cow<[SceneData]> = match cfg.val_queries_per_room {
             Some(n) => val_scenes
                 .iter()
                 .map(|s| s.with_queries_per_room(n))
                 .collect(),
-            None => val_scenes.to_vec(),
+            None => Cow::Borrowed(val_scenes),
         };
         let vs = TrainingSet::new(&scenes, cfg.k)?;
         let queries = vs.single_image_queries();
