@@ -24,6 +24,15 @@ fn objects() -> Vec<(Vec<f32>, Vec<f32>)> {
         .collect()
 }
 
+/// The widths both tests train at (descriptors of 32).
+fn small() -> GcnConfig {
+    GcnConfig::new()
+        .with_descriptor_dim(32)
+        .with_hidden_dim(24)
+        .with_nheads(2)
+        .with_nout(40)
+}
+
 /// `model.forward` over `objs` as one padded batch, `pad` keypoints longer than the longest.
 fn forward_padded(model: &Gcn, objs: &[(Vec<f32>, Vec<f32>)], pad: usize, d: &Device) -> Vec<f32> {
     let (b, n) = (
@@ -50,11 +59,7 @@ fn forward_padded(model: &Gcn, objs: &[(Vec<f32>, Vec<f32>)], pad: usize, d: &De
 #[test]
 fn batched_training_forward_equals_objects_one_at_a_time() {
     let d = Device::flex().autodiff();
-    let cfg = GcnConfig::new()
-        .with_descriptor_dim(32)
-        .with_hidden_dim(24)
-        .with_nheads(2)
-        .with_nout(40);
+    let cfg = small();
     let state = cfg.init(&d).unwrap().to_state();
     let one = cfg.init_from_state(&state, &d).unwrap();
     let batched = cfg.init_from_state(&state, &d).unwrap();
@@ -97,11 +102,7 @@ fn batched_training_forward_equals_objects_one_at_a_time() {
 fn batch_statistics_pool_every_real_keypoint_of_the_batch() {
     use airloc_model::BatchStatistics;
     let d = Device::flex().autodiff();
-    let cfg = GcnConfig::new()
-        .with_descriptor_dim(32)
-        .with_hidden_dim(24)
-        .with_nheads(2)
-        .with_nout(40);
+    let cfg = small();
     let state = cfg.init(&d).unwrap().to_state();
     let objs = objects();
     let run = |statistics: BatchStatistics, pad: usize| {
