@@ -343,7 +343,7 @@ impl<E: TrainableEncoder> Task for ObjectTask<'_, E> {
             )
         } else {
             format!(
-                "{}: trained with GCN widths {:?}, the configuration asks for {:?}",
+                "{}: trained with GCN settings {:?} (widths, keypoint limit, BatchNorm statistics), the configuration asks for {:?}",
                 path.display(),
                 found.gcn,
                 self.cfg.gcn_config()
