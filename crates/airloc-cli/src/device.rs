@@ -27,13 +27,18 @@ impl Backend {
     pub fn device(self) -> Result<Device> {
         Ok(match self {
             Backend::Flex => Device::flex(),
-            #[allow(deprecated)]
-            Backend::Ndarray => Device::ndarray(),
+            Backend::Ndarray => match airloc_model::ndarray_device() {
+                Some(d) => d,
+                None => bail!(
+                    "device `ndarray`: this build has no ndarray backend; rebuild with `--features ndarray` \
+                     (e.g. `cargo build --release -p airloc-cli --features ndarray`), or use flex"
+                ),
+            },
             Backend::Wgpu => match airloc_model::wgpu_device() {
                 Some(d) => d,
                 None => bail!(
                     "device `wgpu`: this build has no wgpu backend; rebuild with `--features wgpu` \
-                     (e.g. `cargo build --release -p airloc-cli --features wgpu`), or use flex or ndarray"
+                     (e.g. `cargo build --release -p airloc-cli --features wgpu`), or use flex"
                 ),
             },
         })

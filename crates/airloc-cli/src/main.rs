@@ -40,7 +40,7 @@ use clap::{Parser, Subcommand, ValueEnum};
     about = "AirLoc: object-based indoor relocalization"
 )]
 struct Cli {
-    /// Where tensors live: flex (default), ndarray, or wgpu (in a build with `--features wgpu`).
+    /// Where tensors live: flex (default), ndarray or wgpu (in a build with `--features ndarray` or `--features wgpu`).
     #[arg(long, global = true, value_enum, default_value_t = device::Backend::Flex)]
     device: device::Backend,
     #[command(subcommand)]

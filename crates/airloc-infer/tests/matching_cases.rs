@@ -60,8 +60,9 @@ fn appearance_scores_match_the_release() {
 #[test]
 fn appearance_scores_agree_across_devices() {
     let flex = appearance_on(&Device::flex());
-    let nd = appearance_on(&ndarray());
-    assert!(max_diff(&flex.data, &nd.data) <= 1e-5);
+    if let Some(nd) = ndarray() {
+        assert!(max_diff(&flex.data, &appearance_on(&nd).data) <= 1e-5);
+    }
     if let Some(w) = wgpu() {
         let gpu = appearance_on(&w);
         let err = max_diff(&flex.data, &gpu.data);
@@ -145,7 +146,7 @@ fn one_query_at_a_time_matches_the_release_too() {
     let expected = matrix("appearance");
     let (db, db_off, d) = stack("db", 6);
     let (q, q_off, _) = stack("query", 10);
-    for device in [Device::flex(), ndarray()] {
+    for device in std::iter::once(Device::flex()).chain(ndarray()) {
         let index = ObjectIndex::new(
             tensor_from(db.clone(), [db_off[6], d], &device),
             &db_off,

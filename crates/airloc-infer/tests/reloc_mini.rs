@@ -355,14 +355,17 @@ fn left_out_rooms_and_queries_are_counted() {
     assert!(correct <= row.queries - row.room_missing);
 }
 
-/// Decisions and PR-AUC identical on flex, ndarray and wgpu.
+/// Decisions and PR-AUC identical on flex and on ndarray and wgpu where this build has them.
 #[test]
 fn results_agree_across_devices() {
     let scenes = scenes();
     let methods = vec![Method::Airloc, Method::Appearance, Method::NetvladMean];
     let run = |d: Device, m: Vec<Method>| engine(&encoders(d), &scenes, vec![1, 3], m, Scope::All);
     let flex = run(Device::flex(), methods.clone());
-    let mut others = vec![("ndarray", run(ndarray(), methods.clone()))];
+    let mut others = Vec::new();
+    if let Some(nd) = ndarray() {
+        others.push(("ndarray", run(nd, methods.clone())));
+    }
     if let Some(w) = wgpu() {
         others.push(("wgpu", run(w, methods)));
     }

@@ -18,8 +18,7 @@ pub enum Engine {
 impl Engine {
     /// Host on the CPU backends (flex, ndarray), burn's modules elsewhere.
     pub fn for_device(device: &Device) -> Engine {
-        #[allow(deprecated)]
-        let cpu = *device == Device::flex() || *device == Device::ndarray();
+        let cpu = *device == Device::flex() || Some(device) == crate::ndarray_device().as_ref();
         if cpu { Engine::Host } else { Engine::Burn }
     }
 

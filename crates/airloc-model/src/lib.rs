@@ -42,6 +42,15 @@ pub use burn::tensor::Device;
 /// Whether this build has the wgpu backend (cargo feature `wgpu`).
 pub const WGPU_BUILT: bool = cfg!(feature = "wgpu");
 
+/// The ndarray device when this build has the backend (cargo feature `ndarray`), else `None`.
+pub fn ndarray_device() -> Option<Device> {
+    #[cfg(feature = "ndarray")]
+    #[allow(deprecated)]
+    return Some(Device::ndarray());
+    #[cfg(not(feature = "ndarray"))]
+    None
+}
+
 /// The wgpu device when this build has the backend (cargo feature `wgpu`), else `None`. Opening
 /// it asks nothing of the adapter: see [`wgpu_if_available`].
 pub fn wgpu_device() -> Option<Device> {

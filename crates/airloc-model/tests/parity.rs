@@ -60,12 +60,11 @@ fn gcn_matches_the_release_on_flex() {
     );
 }
 
+#[cfg(feature = "ndarray")]
 #[test]
 fn parity_holds_on_ndarray() {
-    assert_passed(
-        "ndarray",
-        &parity::all(&fixtures(), &ndarray(), false).unwrap(),
-    );
+    let d = ndarray().unwrap();
+    assert_passed("ndarray", &parity::all(&fixtures(), &d, false).unwrap());
 }
 
 #[cfg(feature = "wgpu")]

@@ -83,6 +83,7 @@ fn superpoint_matches_the_release_on_flex_sparse_and_dense() {
     ));
 }
 
+#[cfg(feature = "ndarray")]
 #[test]
 fn superpoint_matches_the_release_on_ndarray() {
     #[allow(deprecated)]

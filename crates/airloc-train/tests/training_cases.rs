@@ -174,6 +174,7 @@ fn three_adam_steps_match_the_release_on_flex() {
     run(&Device::flex().autodiff());
 }
 
+#[cfg(feature = "ndarray")]
 #[test]
 #[allow(deprecated)]
 fn three_adam_steps_match_the_release_on_ndarray() {

@@ -38,7 +38,7 @@ pub fn wgpu() -> Option<Device> {
     airloc_model::wgpu_or_skip("wgpu parity")
 }
 
-#[allow(deprecated)]
-pub fn ndarray() -> Device {
-    Device::ndarray()
+/// The ndarray device in a build with `--features ndarray` (CI's second pass), else `None`.
+pub fn ndarray() -> Option<Device> {
+    airloc_model::ndarray_device()
 }
