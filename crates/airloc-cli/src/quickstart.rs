@@ -263,25 +263,34 @@ pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
     let tuned = NetVlad::load(&tuned_path, device)?;
     let margins = gcn_cfg.margins();
     let gcn = Gcn::load(&gcn_path, device)?;
-    let encoders: [(&str, &dyn EncodesObjects); 3] = [
+    let encoders: [(&str, &(dyn EncodesObjects + Sync)); 3] = [
         ("k-means NetVLAD", &netvlad),
         ("fine-tuned NetVLAD", &tuned),
         ("trained GCN", &gcn),
     ];
     // Re-identification on the held-out and on the training buildings (the pairs training
-    // validates on): the gap is overfitting.
-    let mut reid = [[0.0f64; 3]; 2];
+    // validates on): the gap is overfitting. Six independent jobs, on the cores.
+    let sets: Vec<(PairSet, Vec<_>)> = [&test_scenes, &train_scenes]
+        .into_iter()
+        .map(|scenes| {
+            let pairs = PairSet::with_limits(scenes, gcn_cfg.pair_limits());
+            let (fixed, _) = pairs.fixed_pairs();
+            (pairs, fixed)
+        })
+        .collect();
     let pb = crate::reloc::bar(6, "re-id");
-    for (row, scenes) in [&test_scenes, &train_scenes].into_iter().enumerate() {
-        let pairs = PairSet::with_limits(scenes, gcn_cfg.pair_limits());
-        let (fixed, _) = pairs.fixed_pairs();
-        for (col, (_, e)) in encoders.iter().enumerate() {
-            let (c, n, _) = reidentify(*e, &pairs, &fixed, margins, device)?;
-            reid[row][col] = c as f64 / n.max(1) as f64;
+    let rates =
+        airloc_infer::threads::on_threads(6, airloc_infer::threads::for_device(device), |j| {
+            let ((pairs, fixed), (_, e)) = (&sets[j / 3], encoders[j % 3]);
+            let (c, n, _) = reidentify(e, pairs, fixed, margins, device)?;
             pb.inc(1);
-        }
-    }
+            Ok::<_, anyhow::Error>(c as f64 / n.max(1) as f64)
+        })?;
     pb.finish_and_clear();
+    // The training buildings are done with: evaluation's scenes on two threads need the room.
+    drop(sets);
+    drop(train_scenes);
+    let reid: Vec<&[f64]> = rates.chunks(3).collect();
     for (row, which) in ["held-out", "training"].into_iter().enumerate() {
         let parts: Vec<String> = encoders
             .iter()

@@ -143,6 +143,10 @@ pub struct EvalArgs {
     /// Write the PR curves as PNG here.
     #[arg(long)]
     pub plot: Option<PathBuf>,
+    /// Worker threads over the scenes (default: the cores on CPU devices, one on wgpu). The
+    /// results do not depend on it.
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+    pub threads: Option<u64>,
 }
 
 /// A bar of `len` steps labelled `what`.
@@ -350,6 +354,7 @@ pub fn run_eval(a: EvalArgs, device: &Device) -> Result<()> {
         query_images: a.query_images,
         t_diffs: a.t_diff.clone(),
         ws: a.w.clone(),
+        threads: a.threads.map(|t| t as usize),
     };
     let scenes = load_scenes(&a.data, &a.scenes)?;
     let total: usize = scenes.iter().map(|s| s.queries.len()).sum::<usize>() * opts.ks.len();

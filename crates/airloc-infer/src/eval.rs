@@ -2,6 +2,7 @@
 //! best F1 per method and K, sweeps over T_diff and w, and the per-stage timing of Table III.
 
 use std::collections::BTreeMap;
+use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 use airloc_data::scene::SceneData;
@@ -73,6 +74,9 @@ pub struct EvalOptions {
     pub t_diffs: Vec<f32>,
     /// `w` values (more than one: the sweep of Table VI).
     pub ws: Vec<f32>,
+    /// Worker threads over the scenes; `None`: the cores on CPU devices, one elsewhere. The
+    /// report does not depend on it.
+    pub threads: Option<usize>,
 }
 
 impl Default for EvalOptions {
@@ -84,6 +88,7 @@ impl Default for EvalOptions {
             query_images: 1,
             t_diffs: vec![Ensemble::default().t_diff],
             ws: vec![Ensemble::default().w],
+            threads: None,
         }
     }
 }
@@ -202,6 +207,125 @@ impl Acc {
 
 type Key = (Method, usize, Option<(u32, u32)>);
 
+impl Acc {
+    /// `other`'s queries after this one's.
+    fn append(&mut self, mut other: Acc) {
+        self.correct += other.correct;
+        self.queries += other.queries;
+        self.skipped += other.skipped;
+        self.room_missing += other.room_missing;
+        self.used_geometry += other.used_geometry;
+        self.hits.append(&mut other.hits);
+        self.scores.append(&mut other.scores);
+        self.positive.append(&mut other.positive);
+    }
+}
+
+/// One scene's share of an evaluation.
+#[derive(Default)]
+struct ScenePart {
+    accs: BTreeMap<Key, Acc>,
+    skipped: Skipped,
+    node: Duration,
+    appearance_time: Duration,
+    geometry_time: Duration,
+    decide_time: Duration,
+    encoded: usize,
+    matched: usize,
+}
+
+/// What every scene of an evaluation is scored with.
+struct SceneWork<'a> {
+    enc: &'a Encoders,
+    opts: &'a EvalOptions,
+    /// Per K: one database per scene, or one pooled over the scenes.
+    databases: &'a [Vec<SceneDatabase>],
+    ensembles: &'a [Ensemble],
+    t_max: f32,
+    wants: crate::places::Wants,
+}
+
+impl SceneWork<'_> {
+    /// Every method at every K on the queries of scene `scene_index`.
+    /// `tick(n)` after each K: `n` query images done.
+    fn score_scene(
+        &self,
+        scene_index: usize,
+        scene: &SceneData,
+        tick: &(dyn Fn(usize) + Sync),
+    ) -> Result<ScenePart> {
+        let (enc, opts) = (self.enc, self.opts);
+        let mut part = ScenePart::default();
+        let queries = QuerySet::build(enc, scene, opts.query_images, self.wants)?;
+        part.node += queries.node_encoding;
+        part.encoded += queries.places.len();
+        part.skipped
+            .queries_few_objects
+            .extend(queries.skipped.iter().cloned());
+        let few = queries.skipped.len();
+        let q = &queries.places;
+        for (k_index, &k) in opts.ks.iter().enumerate() {
+            let db = match opts.scope {
+                Scope::Building => &self.databases[k_index][scene_index],
+                Scope::All => &self.databases[k_index][0],
+            };
+            // The true room of each query, or None when the database left it out.
+            let truth: Vec<Option<usize>> = q.keys.iter().map(|key| db.room_index(key)).collect();
+            for (i, t) in truth.iter().enumerate() {
+                if t.is_none() {
+                    part.skipped
+                        .queries_room_missing
+                        .push((k, q.keys[i].clone()));
+                }
+            }
+            let mut appearance = None;
+            for &method in &opts.methods {
+                let start = Instant::now();
+                let raw = match (&appearance, method) {
+                    (Some(r), Method::Airloc | Method::Appearance) => Clone::clone(r),
+                    _ => raw_scores(method, db, q, enc)?,
+                };
+                let first_appearance =
+                    appearance.is_none() && matches!(method, Method::Airloc | Method::Appearance);
+                if first_appearance {
+                    part.appearance_time += start.elapsed();
+                    part.matched += q.len();
+                }
+                if method == Method::Airloc {
+                    let (geo, t) = geometry_columns(db, q, enc, &raw, self.t_max)?;
+                    part.geometry_time += t;
+                    for (e_i, e) in self.ensembles.iter().enumerate() {
+                        let start = Instant::now();
+                        let key = (method, k, Some((e.t_diff.to_bits(), e.w.to_bits())));
+                        let acc = part.accs.entry(key).or_default();
+                        acc.skipped += few;
+                        for (i, t) in truth.iter().enumerate() {
+                            let d = e.decide(&raw.column(i), geo[i].as_deref());
+                            acc.add(d.room, *t, &d.scores, d.used_geometry);
+                        }
+                        // Decision time of the first setting: what one query costs.
+                        if e_i == 0 {
+                            part.decide_time += start.elapsed();
+                        }
+                    }
+                } else {
+                    let acc = part.accs.entry((method, k, None)).or_default();
+                    acc.skipped += few;
+                    for (i, t) in truth.iter().enumerate() {
+                        let col = raw.column(i);
+                        acc.add(argmax(&col), *t, &method.pr_scores(&col), false);
+                    }
+                }
+                if matches!(method, Method::Airloc | Method::Appearance) {
+                    appearance = Some(raw);
+                }
+            }
+            tick(scene.queries.len());
+        }
+        Ok(part)
+    }
+}
+
 fn check(enc: &Encoders, opts: &EvalOptions, scenes: &[SceneData]) -> Result<()> {
     if opts.ks.is_empty() || opts.ks.contains(&0) {
         return Err(InferError::Input(format!(
@@ -250,7 +374,7 @@ pub fn evaluate(
     enc: &Encoders,
     scenes: &[SceneData],
     opts: &EvalOptions,
-    progress: &dyn Fn(usize, usize),
+    progress: &(dyn Fn(usize, usize) + Sync),
 ) -> Result<Report> {
     check(enc, opts, scenes)?;
     let wants = wants_of(&opts.methods);
@@ -265,16 +389,7 @@ pub fn evaluate(
         .copied()
         .fold(f32::NEG_INFINITY, f32::max);
     let total: usize = scenes.iter().map(|s| s.queries.len()).sum::<usize>() * opts.ks.len();
-    let mut done = 0;
-    let mut accs: BTreeMap<Key, Acc> = BTreeMap::new();
     let mut skipped = Skipped::default();
-    let (mut node, mut appearance_time, mut geometry_time, mut decide_time) = (
-        Duration::ZERO,
-        Duration::ZERO,
-        Duration::ZERO,
-        Duration::ZERO,
-    );
-    let (mut encoded, mut matched) = (0usize, 0usize);
 
     // The databases, built once per K: per scene, or pooled over the scenes.
     let mut databases: Vec<Vec<SceneDatabase>> = Vec::with_capacity(opts.ks.len());
@@ -304,74 +419,59 @@ pub fn evaluate(
         databases.push(dbs);
     }
 
-    // Queries one scene at a time: a scene's query set is the large part.
-    for (scene_index, scene) in scenes.iter().enumerate() {
-        let queries = QuerySet::build(enc, scene, opts.query_images, wants)?;
-        node += queries.node_encoding;
-        encoded += queries.places.len();
+    // Queries one scene at a time (a scene's query set is the large part), scenes on worker
+    // threads; merged in scene order, so the report is the one a single thread gives.
+    let done = Mutex::new(0usize);
+    let tick = |n: usize| {
+        // Under the lock, so the count never goes back.
+        if let Ok(mut d) = done.lock() {
+            *d += n;
+            progress(*d, total);
+        }
+    };
+    let work = SceneWork {
+        enc,
+        opts,
+        databases: &databases,
+        ensembles: &ensembles,
+        t_max,
+        wants,
+    };
+    let threads = opts
+        .threads
+        .unwrap_or_else(|| crate::threads::for_device(&enc.device))
+        .clamp(1, scenes.len());
+    let parts = crate::threads::on_threads(scenes.len(), threads, |i| {
+        work.score_scene(i, &scenes[i], &tick)
+    })?;
+    let mut accs: BTreeMap<Key, Acc> = BTreeMap::new();
+    let mut t = ScenePart::default();
+    for part in parts {
+        for (key, acc) in part.accs {
+            accs.entry(key).or_default().append(acc);
+        }
         skipped
             .queries_few_objects
-            .extend(queries.skipped.iter().cloned());
-        let few = queries.skipped.len();
-        let q = &queries.places;
-        for (k_index, &k) in opts.ks.iter().enumerate() {
-            let db = match opts.scope {
-                Scope::Building => &databases[k_index][scene_index],
-                Scope::All => &databases[k_index][0],
-            };
-            // The true room of each query, or None when the database left it out.
-            let truth: Vec<Option<usize>> = q.keys.iter().map(|key| db.room_index(key)).collect();
-            for (i, t) in truth.iter().enumerate() {
-                if t.is_none() {
-                    skipped.queries_room_missing.push((k, q.keys[i].clone()));
-                }
-            }
-            let mut appearance = None;
-            for &method in &opts.methods {
-                let start = Instant::now();
-                let raw = match (&appearance, method) {
-                    (Some(r), Method::Airloc | Method::Appearance) => Clone::clone(r),
-                    _ => raw_scores(method, db, q, enc)?,
-                };
-                let first_appearance =
-                    appearance.is_none() && matches!(method, Method::Airloc | Method::Appearance);
-                if first_appearance {
-                    appearance_time += start.elapsed();
-                    matched += q.len();
-                }
-                if method == Method::Airloc {
-                    let (geo, t) = geometry_columns(db, q, enc, &raw, t_max)?;
-                    geometry_time += t;
-                    for (e_i, e) in ensembles.iter().enumerate() {
-                        let start = Instant::now();
-                        let key = (method, k, Some((e.t_diff.to_bits(), e.w.to_bits())));
-                        let acc = accs.entry(key).or_default();
-                        acc.skipped += few;
-                        for (i, t) in truth.iter().enumerate() {
-                            let d = e.decide(&raw.column(i), geo[i].as_deref());
-                            acc.add(d.room, *t, &d.scores, d.used_geometry);
-                        }
-                        // Decision time of the first setting: what one query costs.
-                        if e_i == 0 {
-                            decide_time += start.elapsed();
-                        }
-                    }
-                } else {
-                    let acc = accs.entry((method, k, None)).or_default();
-                    acc.skipped += few;
-                    for (i, t) in truth.iter().enumerate() {
-                        let col = raw.column(i);
-                        acc.add(argmax(&col), *t, &method.pr_scores(&col), false);
-                    }
-                }
-                if matches!(method, Method::Airloc | Method::Appearance) {
-                    appearance = Some(raw);
-                }
-            }
-            done += scene.queries.len();
-            progress(done, total);
-        }
+            .extend(part.skipped.queries_few_objects);
+        skipped
+            .queries_room_missing
+            .extend(part.skipped.queries_room_missing);
+        t.node += part.node;
+        t.appearance_time += part.appearance_time;
+        t.geometry_time += part.geometry_time;
+        t.decide_time += part.decide_time;
+        t.encoded += part.encoded;
+        t.matched += part.matched;
     }
+    let ScenePart {
+        node,
+        appearance_time,
+        geometry_time,
+        decide_time,
+        encoded,
+        matched,
+        ..
+    } = t;
 
     let per = |d: Duration, n: usize| d.as_secs_f64() * 1e3 / n.max(1) as f64;
     let timing = Timing {

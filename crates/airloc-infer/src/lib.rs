@@ -24,6 +24,7 @@ pub mod places;
 pub mod plot;
 pub mod pr;
 pub mod stats;
+pub mod threads;
 pub mod workload;
 
 pub use database::{QuerySet, RoomDatabase, SceneDatabase};

@@ -391,3 +391,30 @@ fn results_agree_across_devices() {
         }
     }
 }
+
+/// Scenes on worker threads merge into the single thread's report: every row, curve, paired
+/// gain and skip, in order, under both scopes.
+#[test]
+fn evaluation_on_threads_gives_the_single_threads_report() {
+    let enc = encoders(Device::flex());
+    let scenes = scenes();
+    assert!(scenes.len() >= 2, "the fixture needs two scenes to split");
+    for scope in Scope::ALL {
+        let report = |threads| {
+            let opts = EvalOptions {
+                scope,
+                ks: vec![1, 2],
+                methods: enc.methods(),
+                t_diffs: vec![0.1, 0.5],
+                ws: vec![10.0, 1.0],
+                threads: Some(threads),
+                ..EvalOptions::default()
+            };
+            let r = evaluate(&enc, &scenes, &opts, &|_, _| {}).expect("evaluation runs");
+            serde_json::to_value((&r.results, &r.skipped, &r.scenes)).expect("serializes")
+        };
+        let one = report(1);
+        assert_eq!(one, report(2), "{scope:?}: 2 threads");
+        assert_eq!(one, report(8), "{scope:?}: more threads than scenes");
+    }
+}
