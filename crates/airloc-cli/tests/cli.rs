@@ -296,6 +296,20 @@ fn wgpu_without_the_feature_says_how_to_build_it() {
     );
 }
 
+/// Without the `ndarray` feature `--device ndarray` says how to get it and exits non-zero.
+#[cfg(not(feature = "ndarray"))]
+#[test]
+fn ndarray_without_the_feature_says_how_to_build_it() {
+    let o = airloc(&["parity", "--device", "ndarray"]);
+    assert!(
+        o.status.code() == Some(1)
+            && text(&o).contains("device `ndarray`")
+            && text(&o).contains("--features ndarray"),
+        "{}",
+        text(&o)
+    );
+}
+
 #[test]
 fn the_quickstart_runs_end_to_end_and_reuses_its_work() {
     let dir = tempfile::tempdir().unwrap();
