@@ -208,7 +208,7 @@ impl Acc {
 type Key = (Method, usize, Option<(u32, u32)>);
 
 impl Acc {
-    /// `other`'s queries after this one's.
+    /// `other`'s queries after this one's (scenes evaluated apart, merged in order).
     fn append(&mut self, mut other: Acc) {
         self.correct += other.correct;
         self.queries += other.queries;
@@ -232,6 +232,25 @@ struct ScenePart {
     decide_time: Duration,
     encoded: usize,
     matched: usize,
+}
+
+impl ScenePart {
+    /// `other`'s scene after this one's.
+    fn append(&mut self, other: ScenePart) {
+        for (key, acc) in other.accs {
+            self.accs.entry(key).or_default().append(acc);
+        }
+        let (mine, theirs) = (&mut self.skipped, other.skipped);
+        mine.queries_few_objects.extend(theirs.queries_few_objects);
+        mine.queries_room_missing
+            .extend(theirs.queries_room_missing);
+        self.node += other.node;
+        self.appearance_time += other.appearance_time;
+        self.geometry_time += other.geometry_time;
+        self.decide_time += other.decide_time;
+        self.encoded += other.encoded;
+        self.matched += other.matched;
+    }
 }
 
 /// What every scene of an evaluation is scored with.
@@ -444,34 +463,24 @@ pub fn evaluate(
     let parts = crate::threads::on_threads(scenes.len(), threads, |i| {
         work.score_scene(i, &scenes[i], &tick)
     })?;
-    let mut accs: BTreeMap<Key, Acc> = BTreeMap::new();
-    let mut t = ScenePart::default();
+    // The databases' skipped rooms first, then each scene's skipped queries.
+    let mut all = ScenePart {
+        skipped,
+        ..ScenePart::default()
+    };
     for part in parts {
-        for (key, acc) in part.accs {
-            accs.entry(key).or_default().append(acc);
-        }
-        skipped
-            .queries_few_objects
-            .extend(part.skipped.queries_few_objects);
-        skipped
-            .queries_room_missing
-            .extend(part.skipped.queries_room_missing);
-        t.node += part.node;
-        t.appearance_time += part.appearance_time;
-        t.geometry_time += part.geometry_time;
-        t.decide_time += part.decide_time;
-        t.encoded += part.encoded;
-        t.matched += part.matched;
+        all.append(part);
     }
     let ScenePart {
+        accs,
+        skipped,
         node,
         appearance_time,
         geometry_time,
         decide_time,
         encoded,
         matched,
-        ..
-    } = t;
+    } = all;
 
     let per = |d: Duration, n: usize| d.as_secs_f64() * 1e3 / n.max(1) as f64;
     let timing = Timing {
