@@ -203,11 +203,7 @@ impl Acc {
         self.positive
             .extend((0..scores.len()).map(|r| Some(r) == truth));
     }
-}
 
-type Key = (Method, usize, Option<(u32, u32)>);
-
-impl Acc {
     /// `other`'s queries after this one's (scenes evaluated apart, merged in order).
     fn append(&mut self, mut other: Acc) {
         self.correct += other.correct;
@@ -220,6 +216,8 @@ impl Acc {
         self.positive.append(&mut other.positive);
     }
 }
+
+type Key = (Method, usize, Option<(u32, u32)>);
 
 /// One scene's share of an evaluation.
 #[derive(Default)]
