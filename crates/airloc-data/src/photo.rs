@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use crate::atomic::write_atomic;
 use crate::pickle_write::{Py, TensorOut, dumps};
-use crate::reloc::{DESC_DIM, Mask, read_mask};
+use crate::reloc::{DESC_DIM, Mask};
 use crate::{DataError, Result};
 
 /// An 8-bit grey image, row-major.
@@ -26,8 +26,14 @@ pub fn grey_of_rgb(r: u8, g: u8, b: u8) -> u8 {
 
 /// Decode a photo (PNG or JPEG; grey, RGB or with alpha, which is ignored) to grey.
 pub fn read_grey(path: &Path) -> Result<GreyImage> {
-    let img = image::ImageReader::open(path)
-        .map_err(|e| DataError::io(path, e))?
+    let bytes = std::fs::read(path).map_err(|e| DataError::io(path, e))?;
+    decode_grey(&bytes, path)
+}
+
+/// [`read_grey`] of a photo's bytes; errors name `name`.
+pub fn decode_grey(bytes: &[u8], name: &Path) -> Result<GreyImage> {
+    let path = name;
+    let img = image::ImageReader::new(std::io::Cursor::new(bytes))
         .with_guessed_format()
         .map_err(|e| DataError::io(path, e))?
         .decode()
@@ -52,7 +58,13 @@ pub fn read_grey(path: &Path) -> Result<GreyImage> {
 
 /// The instance mask of a photo: single-channel and of the photo's size.
 pub fn read_mask_for(path: &Path, height: usize, width: usize) -> Result<Mask> {
-    let mask = read_mask(path)?;
+    let bytes = std::fs::read(path).map_err(|e| DataError::io(path, e))?;
+    decode_mask_for(&bytes, path, height, width)
+}
+
+/// [`read_mask_for`] of a mask's bytes; errors name `path`.
+pub fn decode_mask_for(bytes: &[u8], path: &Path, height: usize, width: usize) -> Result<Mask> {
+    let mask = crate::reloc::decode_mask(bytes, path)?;
     if (mask.height, mask.width) != (height, width) {
         return Err(DataError::invalid(
             path,

@@ -164,8 +164,12 @@ pub fn read_points_file(path: &Path) -> Result<(Vec<[f32; 2]>, Vec<f32>)> {
 
 /// An instance-segmentation PNG, 16-bit (as the release writes) or 8-bit grey.
 pub fn read_mask(path: &Path) -> Result<Mask> {
-    let img = image::ImageReader::open(path)
-        .map_err(|e| DataError::io(path, e))?
+    decode_mask(&read_bytes(path)?, path)
+}
+
+/// [`read_mask`] of a PNG's bytes; errors name `path`.
+pub fn decode_mask(bytes: &[u8], path: &Path) -> Result<Mask> {
+    let img = image::ImageReader::new(std::io::Cursor::new(bytes))
         .with_guessed_format()
         .map_err(|e| DataError::io(path, e))?
         .decode()

@@ -3,10 +3,12 @@
 
 use std::collections::BTreeMap;
 use std::path::Path;
+use std::sync::Arc;
 
 use airloc_data::GEOMETRIC_FEATURES;
+use airloc_data::assemble::MIN_OBJECTS_EXCLUSIVE;
 use airloc_data::assemble::{self, Place};
-use airloc_data::reloc::ImageObjects;
+use airloc_data::reloc::{DESC_DIM, ImageObjects, RawObject};
 use airloc_data::scene::SceneData;
 use airloc_model::nn::{tensor_from, to_vec};
 use airloc_model::state::{Entry, StateDict};
@@ -20,8 +22,9 @@ use crate::{InferError, Result};
 
 /// Metadata key of a database file's header.
 pub const DATABASE_KEY: &str = "airloc.database";
-/// Version written to the header.
-pub const DATABASE_VERSION: u32 = 1;
+/// Version written to the header. Version 2 keeps the images each room was made from (so that
+/// a room can be re-encoded with an image more); version 1 files are read, their rooms fixed.
+pub const DATABASE_VERSION: u32 = 2;
 
 /// The database of one scene (building).
 #[derive(Debug, Clone)]
@@ -35,6 +38,8 @@ pub struct SceneDatabase {
     pub index: ObjectIndex,
     /// GCN room objects laid out for matching, when the database has them.
     pub gcn_index: Option<ObjectIndex>,
+    /// The images each room was made from, when kept (databases written to a file).
+    pub sources: Option<Vec<Arc<Vec<ImageObjects>>>>,
 }
 
 /// Databases of one or more scenes, built with one set of weights and one K.
@@ -70,6 +75,16 @@ struct RoomHeader {
     key: String,
     images: Vec<String>,
     objects: usize,
+    /// Version 2: the room's images, their objects as (instance id, keypoints) in the order of
+    /// the scene's `source_points` and `source_descs` rows.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    sources: Option<Vec<SourceHeader>>,
+}
+
+#[derive(Serialize, Deserialize)]
+struct SourceHeader {
+    name: String,
+    objects: Vec<(String, usize)>,
 }
 
 /// The images of database place `p` (its ids 0..K-1 in the scene).
@@ -92,34 +107,58 @@ fn room_images<'a>(scene: &'a SceneData, place: &Place) -> Result<Vec<&'a ImageO
         .collect()
 }
 
+/// The rooms of a scene encoded, the images of each, and the rooms left out.
+type Encoded<'a> = (PlaceSet, Vec<Vec<&'a ImageObjects>>, Vec<(String, usize)>);
+
 /// The first `k` images of every room of `scene`, encoded, and the rooms left out.
-fn encode_rooms(
+fn encode_rooms<'a>(
     enc: &Encoders,
-    scene: &SceneData,
+    scene: &'a SceneData,
     k: usize,
     wants: Wants,
-) -> Result<(PlaceSet, Vec<(String, usize)>)> {
+) -> Result<Encoded<'a>> {
     if k == 0 {
         return Err(InferError::Input("K must be 1 or more".into()));
     }
     let split = assemble::database_of(scene, k)?;
-    let images = if wants.image_vlad {
-        split
-            .places
-            .iter()
-            .map(|p| room_images(scene, p))
-            .collect::<Result<Vec<_>>>()?
+    let images = split
+        .places
+        .iter()
+        .map(|p| room_images(scene, p))
+        .collect::<Result<Vec<_>>>()?;
+    let vlad_images: &[Vec<&ImageObjects>] = if wants.image_vlad { &images } else { &[] };
+    let rooms = PlaceSet::encode(enc, &split.places, vlad_images, wants)?;
+    Ok((rooms, images, split.skipped))
+}
+
+/// A room made of `images` encoded as a database room, refused with 4 objects or fewer.
+fn encode_room(
+    enc: &Encoders,
+    wants: Wants,
+    key: &str,
+    images: &[ImageObjects],
+) -> Result<PlaceSet> {
+    let refs: Vec<&ImageObjects> = images.iter().collect();
+    let place = assemble::assemble_place(key, &refs, (0..images.len()).collect());
+    let n = place.objects.len();
+    if n <= MIN_OBJECTS_EXCLUSIVE {
+        return Err(InferError::Input(format!(
+            "room {key} would have {n} objects with more than 3 keypoints; a room needs {} or more",
+            MIN_OBJECTS_EXCLUSIVE + 1
+        )));
+    }
+    let vlad_images = if wants.image_vlad {
+        vec![refs]
     } else {
         Vec::new()
     };
-    let rooms = PlaceSet::encode(enc, &split.places, &images, wants)?;
-    Ok((rooms, split.skipped))
+    PlaceSet::encode(enc, std::slice::from_ref(&place), &vlad_images, wants)
 }
 
 impl SceneDatabase {
     /// The first `k` images of every room of `scene`, encoded.
     pub fn build(enc: &Encoders, scene: &SceneData, k: usize, wants: Wants) -> Result<Self> {
-        let (rooms, skipped) = encode_rooms(enc, scene, k, wants)?;
+        let (rooms, _, skipped) = encode_rooms(enc, scene, k, wants)?;
         Ok(Self::indexed(
             scene.dataset.clone(),
             scene.scene.clone(),
@@ -129,12 +168,144 @@ impl SceneDatabase {
         ))
     }
 
+    /// [`SceneDatabase::build`], keeping each room's images (for a file that can be updated).
+    pub fn build_keeping_images(
+        enc: &Encoders,
+        scene: &SceneData,
+        k: usize,
+        wants: Wants,
+    ) -> Result<Self> {
+        let (rooms, images, skipped) = encode_rooms(enc, scene, k, wants)?;
+        let mut db = Self::indexed(
+            scene.dataset.clone(),
+            scene.scene.clone(),
+            rooms,
+            skipped,
+            &enc.device,
+        );
+        db.sources = Some(
+            images
+                .into_iter()
+                .map(|imgs| Arc::new(imgs.into_iter().cloned().collect()))
+                .collect(),
+        );
+        Ok(db)
+    }
+
+    /// A building of one room, `key`, made of `images` (the room keys of a building are
+    /// `<dataset>_<scene>_<room>`).
+    pub fn of_room(
+        enc: &Encoders,
+        wants: Wants,
+        dataset: &str,
+        scene: &str,
+        key: &str,
+        images: Vec<ImageObjects>,
+    ) -> Result<Self> {
+        let rooms = encode_room(enc, wants, key, &images)?;
+        let mut db = Self::indexed(
+            dataset.to_string(),
+            scene.to_string(),
+            rooms,
+            Vec::new(),
+            &enc.device,
+        );
+        db.sources = Some(vec![Arc::new(images)]);
+        Ok(db)
+    }
+
+    /// This building with room `key` made of its images and `image` (a new room at the end
+    /// when there is none), the room encoded as `db build` encodes one and the building
+    /// indexed again. Refused when the building's rooms were stored without their images.
+    pub fn with_image(
+        &self,
+        enc: &Encoders,
+        wants: Wants,
+        key: &str,
+        image: ImageObjects,
+    ) -> Result<Self> {
+        let sources = self.sources.as_ref().ok_or_else(|| {
+            InferError::Input(format!(
+                "building {} was stored without its rooms' images (a version 1 database): rebuild it with `airloc db build` to add images",
+                self.scene
+            ))
+        })?;
+        let at = self.room_index(key);
+        let mut images: Vec<ImageObjects> = at.map(|p| sources[p].to_vec()).unwrap_or_default();
+        images.push(image);
+        let room = encode_room(enc, wants, key, &images)?;
+        let n = self.rooms.len();
+        let mut sources = sources.clone();
+        let parts = match at {
+            Some(p) => {
+                sources[p] = Arc::new(images);
+                [
+                    (p > 0).then(|| self.rooms.range(0..p)),
+                    Some(room),
+                    (p + 1 < n).then(|| self.rooms.range(p + 1..n)),
+                ]
+            }
+            None => {
+                sources.push(Arc::new(images));
+                [(n > 0).then(|| self.rooms.range(0..n)), Some(room), None]
+            }
+        };
+        let rooms = PlaceSet::concat(parts.into_iter().flatten().collect())?;
+        let skipped = self
+            .skipped
+            .iter()
+            .filter(|(k, _)| k != key)
+            .cloned()
+            .collect();
+        let mut db = Self::indexed(
+            self.dataset.clone(),
+            self.scene.clone(),
+            rooms,
+            skipped,
+            &enc.device,
+        );
+        db.sources = Some(sources);
+        Ok(db)
+    }
+
+    /// This building without room `key`; `None` when it was the building's last room.
+    pub fn without_room(&self, key: &str, device: &Device) -> Result<Option<Self>> {
+        let p = self.room_index(key).ok_or_else(|| {
+            InferError::Input(format!("building {} has no room {key}", self.scene))
+        })?;
+        let n = self.rooms.len();
+        let parts: Vec<PlaceSet> = [
+            (p > 0).then(|| self.rooms.range(0..p)),
+            (p + 1 < n).then(|| self.rooms.range(p + 1..n)),
+        ]
+        .into_iter()
+        .flatten()
+        .collect();
+        if parts.is_empty() {
+            return Ok(None);
+        }
+        let rooms = PlaceSet::concat(parts)?;
+        let mut db = Self::indexed(
+            self.dataset.clone(),
+            self.scene.clone(),
+            rooms,
+            self.skipped.clone(),
+            device,
+        );
+        db.sources = self.sources.as_ref().map(|s| {
+            let mut s = s.clone();
+            s.remove(p);
+            s
+        });
+        Ok(Some(db))
+    }
+
     /// The rooms of all `scenes` as one database, indexed once: the list the release scores a
     /// query against (REFERENCE.md section 7). Its scene is the scenes' names joined by `+`.
     pub fn pooled(enc: &Encoders, scenes: &[SceneData], k: usize, wants: Wants) -> Result<Self> {
         let (mut sets, mut skipped) = (Vec::new(), Vec::new());
         for scene in scenes {
-            let (rooms, left_out) = encode_rooms(enc, scene, k, wants)?;
+            let (rooms, _, left_out) = encode_rooms(enc, scene, k, wants)?;
             sets.push(rooms);
             skipped.extend(left_out);
         }
@@ -201,6 +372,7 @@ impl SceneDatabase {
             skipped,
             index,
             gcn_index,
+            sources: None,
         }
     }
 
@@ -228,7 +400,7 @@ impl RoomDatabase {
             .iter()
             .enumerate()
             .map(|(i, s)| {
-                let db = SceneDatabase::build(enc, s, k, wants);
+                let db = SceneDatabase::build_keeping_images(enc, s, k, wants);
                 progress(i + 1, scenes.len());
                 db
             })
@@ -303,6 +475,46 @@ impl RoomDatabase {
             if let Some(g) = &r.gcn {
                 put(&mut state, "gcn", g);
             }
+            let mut sources = s.sources.as_ref().map(|_| Vec::new());
+            if let Some(rooms) = &s.sources {
+                let (mut points, mut descs) = (Vec::new(), Vec::new());
+                for room in rooms.iter() {
+                    let mut headers = Vec::new();
+                    for img in room.iter() {
+                        headers.push(SourceHeader {
+                            name: img.name.clone(),
+                            objects: img
+                                .objects
+                                .iter()
+                                .map(|o| (o.id.clone(), o.points.len()))
+                                .collect(),
+                        });
+                        for o in &img.objects {
+                            points.extend(o.points.iter().flatten());
+                            descs.extend_from_slice(&o.descs);
+                        }
+                    }
+                    if let Some(v) = sources.as_mut() {
+                        v.push(headers);
+                    }
+                }
+                let n = points.len() / 2;
+                if n > 0 {
+                    for (name, data, width) in [
+                        ("source_points", points, 2),
+                        ("source_descs", descs, DESC_DIM),
+                    ] {
+                        state.tensors.insert(
+                            format!("{}/{name}", s.scene),
+                            Entry {
+                                shape: vec![n, width],
+                                data,
+                            },
+                        );
+                    }
+                }
+            }
+            let mut sources = sources.map(Vec::into_iter);
             scenes.push(SceneHeader {
                 dataset: s.dataset.clone(),
                 scene: s.scene.clone(),
@@ -311,6 +523,7 @@ impl RoomDatabase {
                         key: r.keys[p].clone(),
                         images: r.images[p].clone(),
                         objects: r.object_count(p),
+                        sources: sources.as_mut().and_then(Iterator::next),
                     })
                     .collect(),
                 skipped: s.skipped.clone(),
@@ -342,11 +555,11 @@ impl RoomDatabase {
         })?;
         let header: Header = serde_json::from_str(json)
             .map_err(|e| InferError::database(path, format!("metadata `{DATABASE_KEY}`: {e}")))?;
-        if header.version != DATABASE_VERSION {
+        if !(1..=DATABASE_VERSION).contains(&header.version) {
             return Err(InferError::database(
                 path,
                 format!(
-                    "database version {} (this build reads version {DATABASE_VERSION}): rebuild it",
+                    "database version {} (this build reads versions 1 to {DATABASE_VERSION}): rebuild it",
                     header.version
                 ),
             ));
@@ -388,6 +601,7 @@ impl RoomDatabase {
                 .then(|| tensor("image_vlad", n))
                 .transpose()?;
             let gcn = header.gcn.then(|| tensor("gcn", objects)).transpose()?;
+            let sources = read_sources(path, &s, &mut take)?;
             let (object_rows, shape) = take("objects", objects)?;
             let index = ObjectIndex::from_rows(&object_rows, shape[1], &offsets, device);
             let rooms = PlaceSet {
@@ -400,9 +614,10 @@ impl RoomDatabase {
                 image_vlad,
                 gcn,
             };
-            scenes.push(SceneDatabase::with_index(
-                s.dataset, s.scene, rooms, s.skipped, index, device,
-            ));
+            let mut scene =
+                SceneDatabase::with_index(s.dataset, s.scene, rooms, s.skipped, index, device);
+            scene.sources = sources;
+            scenes.push(scene);
         }
         Ok(RoomDatabase {
             k: header.k,
@@ -426,6 +641,76 @@ impl RoomDatabase {
             })
             .collect()
     }
+}
+
+/// The rooms' images of a scene as its header lists them and its `source_*` tensors hold
+/// them; `None` when the header lists none (a version 1 file).
+fn read_sources(
+    path: &Path,
+    s: &SceneHeader,
+    take: &mut dyn FnMut(&str, usize) -> Result<(Vec<f32>, [usize; 2])>,
+) -> Result<Option<Vec<Arc<Vec<ImageObjects>>>>> {
+    let Some(rooms) = s
+        .rooms
+        .iter()
+        .map(|r| r.sources.as_ref())
+        .collect::<Option<Vec<_>>>()
+    else {
+        return Ok(None);
+    };
+    let total: usize = rooms
+        .iter()
+        .flat_map(|r| r.iter())
+        .flat_map(|i| &i.objects)
+        .map(|o| o.1)
+        .sum();
+    let (points, descs) = if total > 0 {
+        let (p, ps) = take("source_points", total)?;
+        let (d, ds) = take("source_descs", total)?;
+        if ps[1] != 2 || ds[1] != DESC_DIM {
+            return Err(InferError::database(
+                path,
+                format!(
+                    "scene {}: source tensors are {ps:?} and {ds:?}, expected [{total}, 2] and [{total}, {DESC_DIM}]",
+                    s.scene
+                ),
+            ));
+        }
+        (p, d)
+    } else {
+        (Vec::new(), Vec::new())
+    };
+    let mut at = 0;
+    let out = rooms
+        .into_iter()
+        .map(|images| {
+            Arc::new(
+                images
+                    .iter()
+                    .map(|img| ImageObjects {
+                        name: img.name.clone(),
+                        objects: img
+                            .objects
+                            .iter()
+                            .map(|(id, n)| {
+                                let o = RawObject {
+                                    id: id.clone(),
+                                    points: points[2 * at..2 * (at + n)]
+                                        .chunks_exact(2)
+                                        .map(|c| [c[0], c[1]])
+                                        .collect(),
+                                    descs: descs[DESC_DIM * at..DESC_DIM * (at + n)].to_vec(),
+                                };
+                                at += n;
+                                o
+                            })
+                            .collect(),
+                    })
+                    .collect(),
+            )
+        })
+        .collect();
+    Ok(Some(out))
 }
 
 /// Queries of one scene, encoded.

@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use airloc_data::photo::{GreyImage, read_grey, read_mask_for};
+use airloc_data::photo::{GreyImage, decode_grey, decode_mask_for, read_grey, read_mask_for};
 use airloc_data::reloc::{ImageObjects, group_by_mask};
 use airloc_model::Device;
 use airloc_model::superpoint::{DescriptorPath, ExtractOptions, Keypoints, Network};
@@ -64,7 +64,31 @@ impl Extractor {
     pub fn objects(&self, photo: &Path, mask: &Path) -> Result<ImageObjects> {
         let grey = read_grey(photo)?;
         let mask_img = read_mask_for(mask, grey.height, grey.width)?;
-        let keypoints = self.extract(photo, &grey)?;
+        self.group(photo, &grey, &mask_img, mask)
+    }
+
+    /// [`Extractor::objects`] of a photo's and a mask's bytes (an upload); errors name
+    /// `photo_name` and `mask_name`.
+    pub fn objects_of_bytes(
+        &self,
+        photo: &[u8],
+        photo_name: &Path,
+        mask: &[u8],
+        mask_name: &Path,
+    ) -> Result<ImageObjects> {
+        let grey = decode_grey(photo, photo_name)?;
+        let mask_img = decode_mask_for(mask, mask_name, grey.height, grey.width)?;
+        self.group(photo_name, &grey, &mask_img, mask_name)
+    }
+
+    fn group(
+        &self,
+        photo: &Path,
+        grey: &GreyImage,
+        mask_img: &airloc_data::reloc::Mask,
+        mask: &Path,
+    ) -> Result<ImageObjects> {
+        let keypoints = self.extract(photo, grey)?;
         let points: Vec<[f32; 2]> = keypoints
             .points
             .iter()
@@ -72,7 +96,7 @@ impl Extractor {
             .collect();
         Ok(ImageObjects {
             name: photo.display().to_string(),
-            objects: group_by_mask(&mask_img, mask, &points, &keypoints.descs)?,
+            objects: group_by_mask(mask_img, mask, &points, &keypoints.descs)?,
         })
     }
 }

@@ -31,6 +31,6 @@ pub use database::{QuerySet, RoomDatabase, SceneDatabase};
 pub use encoders::{Encoders, Fingerprints};
 pub use error::{InferError, Result};
 pub use eval::{EvalOptions, Report, Scope, evaluate};
-pub use locate::{Located, locate};
+pub use locate::{Located, Query, locate, locate_batch};
 pub use matching::Ensemble;
 pub use methods::Method;

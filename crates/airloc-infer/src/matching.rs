@@ -59,7 +59,7 @@ const PAD: f32 = -4.0;
 
 /// Query objects up to which the host kernel beats the general matrix product (measured with
 /// `cargo bench -p airloc-infer --bench locate`).
-const HOST_KERNEL_MAX_OBJECTS: usize = 64;
+pub(crate) const HOST_KERNEL_MAX_OBJECTS: usize = 64;
 
 /// Upper bound on `query objects x padded room objects` similarities in one product.
 const SIMILARITY_BUDGET: usize = 8 << 20;

@@ -78,6 +78,25 @@ impl PlaceSet {
             [self.offsets[p] * GEOMETRIC_FEATURES..self.offsets[p + 1] * GEOMETRIC_FEATURES]
     }
 
+    /// Places `r` as a set of their own (`r` not empty).
+    pub fn range(&self, r: std::ops::Range<usize>) -> PlaceSet {
+        let (o0, o1) = (self.offsets[r.start], self.offsets[r.end]);
+        let rows = |t: &Tensor<2>, a: usize, b: usize| t.clone().slice([a..b]);
+        PlaceSet {
+            keys: self.keys[r.clone()].to_vec(),
+            images: self.images[r.clone()].to_vec(),
+            offsets: self.offsets[r.start..=r.end]
+                .iter()
+                .map(|o| o - o0)
+                .collect(),
+            objects: rows(&self.objects, o0, o1),
+            features: self.features[o0 * GEOMETRIC_FEATURES..o1 * GEOMETRIC_FEATURES].to_vec(),
+            geometry: self.geometry.as_ref().map(|g| rows(g, r.start, r.end)),
+            image_vlad: self.image_vlad.as_ref().map(|g| rows(g, r.start, r.end)),
+            gcn: self.gcn.as_ref().map(|g| rows(g, o0, o1)),
+        }
+    }
+
     /// The places of `sets` in order, as one set (their rooms' keys are distinct: they carry
     /// the scene). What every set has is kept; what one lacks is dropped.
     pub fn concat(sets: Vec<PlaceSet>) -> Result<PlaceSet> {
