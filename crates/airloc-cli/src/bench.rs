@@ -13,7 +13,10 @@ use anyhow::Result;
 use clap::Args;
 
 #[derive(Args)]
+#[command(args_conflicts_with_subcommands = true)]
 pub struct BenchArgs {
+    #[command(subcommand)]
+    pub command: Option<BenchCommand>,
     /// Seconds to spend on each measurement (at least 3 runs each).
     #[arg(long, default_value_t = 1.0)]
     pub seconds: f64,
@@ -22,6 +25,13 @@ pub struct BenchArgs {
     pub no_superpoint: bool,
     #[command(flatten)]
     pub json: crate::json::JsonArg,
+}
+
+#[derive(clap::Subcommand)]
+pub enum BenchCommand {
+    /// Drive `airloc serve` on loopback: queries/s, p50 / p99 latency and CPU at 20, 100 and
+    /// 1,000 rooms, one client, saturation and 80 % of it (a build with `--features serve`).
+    Serve(crate::serve::BenchServeArgs),
 }
 
 /// Median wall time of `f` over at least 3 runs and about `budget` (after one warm-up run).

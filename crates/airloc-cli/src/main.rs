@@ -7,6 +7,7 @@ mod extract;
 mod json;
 mod quickstart;
 mod reloc;
+mod serve;
 mod train;
 
 use std::path::PathBuf;
@@ -82,6 +83,9 @@ enum Command {
     /// From nothing to the paper's tables on the synthetic world: generate, k-means NetVLAD,
     /// train the object encoders and the geometry module, evaluate every method.
     Quickstart(quickstart::QuickstartArgs),
+    /// Serve relocalization over HTTP: databases and weights loaded once, queries batched,
+    /// rooms given images or deleted while it runs (a build with `--features serve`).
+    Serve(serve::ServeArgs),
     /// Time every stage (NetVLAD, geometry, locate at 20 / 100 / 1,000 rooms, a training step,
     /// a SuperPoint frame) and print a table.
     Bench(bench::BenchArgs),
@@ -146,7 +150,11 @@ fn run(cli: Cli) -> Result<()> {
         Command::Train(args) => train::run(args, device)?,
         Command::Netvlad(cmd) => train::run_netvlad(cmd, device)?,
         Command::Quickstart(args) => quickstart::run(args, device)?,
-        Command::Bench(args) => bench::run(args, backend.name(), device)?,
+        Command::Serve(args) => serve::run(args, device)?,
+        Command::Bench(args) => match args.command {
+            Some(bench::BenchCommand::Serve(a)) => serve::bench(a, backend.name())?,
+            None => bench::run(args, backend.name(), device)?,
+        },
         Command::CliReference => print!("{}", cli_reference()),
         Command::Parity { fixtures, json } => {
             let dir = fixtures.unwrap_or_else(airloc_data::fixtures::parity);

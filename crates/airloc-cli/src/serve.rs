@@ -1,0 +1,363 @@
+//! `airloc serve` (the relocalization service) and `airloc bench serve` (its load table). Both
+//! need a build with `--features serve`; without it they say how to get one.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+#[cfg(not(feature = "serve"))]
+use anyhow::Result;
+use clap::Args;
+
+use crate::reloc::Weights;
+
+#[derive(Args)]
+pub struct ServeArgs {
+    /// A room database (`airloc db build`); repeat for several files. New buildings go to the
+    /// first.
+    #[arg(long, required = true)]
+    pub db: Vec<PathBuf>,
+    #[command(flatten)]
+    pub weights: Weights,
+    /// SuperPoint weights: photos and masks are then accepted as multipart uploads.
+    #[arg(long)]
+    pub superpoint: Option<PathBuf>,
+    #[command(flatten)]
+    pub superpoint_settings: crate::extract::SuperPointArgs,
+    /// Address to listen on (port 0: any free port, printed).
+    #[arg(long, default_value = "127.0.0.1:8080")]
+    pub listen: SocketAddr,
+    /// A file holding the bearer token that writes need (without it, writes are refused).
+    #[arg(long)]
+    pub token_file: Option<PathBuf>,
+    /// Reads (locate, buildings, metrics) need the token too.
+    #[arg(long, requires = "token_file")]
+    pub protect_reads: bool,
+    /// Largest request body, MiB.
+    #[arg(long, default_value_t = 16)]
+    pub max_body_mib: usize,
+    /// A request not answered within this many milliseconds gets 408.
+    #[arg(long, default_value_t = 10_000)]
+    pub timeout_ms: u64,
+    /// Queries waiting at most; past it the service answers 503.
+    #[arg(long, default_value_t = 256)]
+    pub queue: usize,
+    /// Queries relocalized together at most.
+    #[arg(long, default_value_t = 32)]
+    pub max_batch: usize,
+    /// How long a batch waits for more queries after its first, milliseconds (0: it takes
+    /// what is queued and goes; under load, queries queue while a batch is answered).
+    #[arg(long, default_value_t = 0.0)]
+    pub batch_wait_ms: f64,
+    /// Threads answering batches (default: the cores on CPU devices, one on wgpu).
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+    pub workers: Option<u64>,
+    /// Rooms answered when a query does not say.
+    #[arg(long, default_value_t = 5)]
+    pub top: usize,
+}
+
+#[derive(Args)]
+pub struct BenchServeArgs {
+    /// Database sizes, rooms (10 objects of 60 keypoints each, release widths).
+    #[arg(long, value_delimiter = ',', default_value = "20,100,1000")]
+    pub rooms: Vec<usize>,
+    /// Seconds per measurement.
+    #[arg(long, default_value_t = 3.0)]
+    pub seconds: f64,
+    /// Concurrent clients at saturation and at 80 % of it.
+    #[arg(long, default_value_t = 16)]
+    pub clients: usize,
+    /// Requests per measurement at most.
+    #[arg(long, default_value_t = 20_000)]
+    pub max_requests: usize,
+    /// How long a batch waits for more queries, milliseconds (passed to `airloc serve`).
+    #[arg(long, default_value_t = 0.0)]
+    pub batch_wait_ms: f64,
+    /// Batch workers (passed to `airloc serve`; default: its default).
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+    pub workers: Option<u64>,
+    #[command(flatten)]
+    pub json: crate::json::JsonArg,
+}
+
+#[cfg(not(feature = "serve"))]
+fn missing() -> anyhow::Error {
+    anyhow::anyhow!(
+        "this build has no service; rebuild with `--features serve` \
+         (e.g. `cargo build --release -p airloc-cli --features serve`)"
+    )
+}
+
+#[cfg(not(feature = "serve"))]
+pub fn run(_: ServeArgs, _: &airloc_model::Device) -> Result<()> {
+    Err(missing())
+}
+
+#[cfg(not(feature = "serve"))]
+pub fn bench(_: BenchServeArgs, _: &str) -> Result<()> {
+    Err(missing())
+}
+
+#[cfg(feature = "serve")]
+pub use with_service::{bench, run};
+
+#[cfg(feature = "serve")]
+mod with_service {
+    use std::io::{BufRead, BufReader};
+    use std::process::{Command, Stdio};
+    use std::sync::Arc;
+    use std::time::Duration;
+
+    use airloc_infer::workload;
+    use airloc_model::Device;
+    use airloc_model::workload::Lcg;
+    use airloc_serve::api::{ImageJson, LocateRequest};
+    use airloc_serve::load::{LoadResult, drive};
+    use airloc_serve::{BatchOptions, ServeOptions, Service};
+    use anyhow::{Context, Result, bail};
+
+    use super::{BenchServeArgs, ServeArgs};
+
+    pub fn run(a: ServeArgs, device: &Device) -> Result<()> {
+        let enc = a.weights.load(device)?;
+        let extractor = a
+            .superpoint
+            .as_ref()
+            .map(|w| a.superpoint_settings.extractor(w, device))
+            .transpose()?;
+        let token = match &a.token_file {
+            Some(p) => {
+                let t = std::fs::read_to_string(p)
+                    .with_context(|| format!("reading the token file {}", p.display()))?;
+                let t = t.trim().to_string();
+                if t.len() < 16 {
+                    bail!(
+                        "{}: the token has {} characters; use 16 or more",
+                        p.display(),
+                        t.len()
+                    );
+                }
+                Some(t)
+            }
+            None => None,
+        };
+        if !(a.batch_wait_ms.is_finite() && a.batch_wait_ms >= 0.0) {
+            bail!(
+                "--batch-wait-ms must be 0 or more, found {}",
+                a.batch_wait_ms
+            );
+        }
+        let writes = token.is_some();
+        let options = ServeOptions {
+            token,
+            protect_reads: a.protect_reads,
+            max_body_bytes: a.max_body_mib << 20,
+            timeout: Duration::from_millis(a.timeout_ms),
+            batch: BatchOptions {
+                queue: a.queue,
+                max_batch: a.max_batch,
+                wait: Duration::from_secs_f64(a.batch_wait_ms / 1e3),
+                workers: a
+                    .workers
+                    .map(|w| w as usize)
+                    .unwrap_or_else(|| airloc_infer::threads::for_device(device)),
+            },
+            top: a.top,
+        };
+        let service = Service::new(a.db.clone(), enc, extractor, options)?;
+        let snap = service.store.current();
+        let (buildings, rooms) = (snap.db.scenes.len(), snap.db.room_count());
+        airloc_serve::run(service, a.listen, |addr| {
+            println!(
+                "airloc serve: listening on http://{addr} ({buildings} buildings, {rooms} rooms; writes {})",
+                if writes { "need the token" } else { "disabled (no --token-file)" }
+            );
+            use std::io::Write;
+            let _ = std::io::stdout().flush();
+        })
+        .context("serving")?;
+        Ok(())
+    }
+
+    /// `airloc serve` in a child process on a free port, and its address.
+    struct Child {
+        process: std::process::Child,
+        addr: std::net::SocketAddr,
+    }
+
+    impl Drop for Child {
+        fn drop(&mut self) {
+            let _ = self.process.kill();
+            let _ = self.process.wait();
+        }
+    }
+
+    fn spawn(args: &[String]) -> Result<Child> {
+        let exe = std::env::current_exe().context("finding this binary")?;
+        let mut process = Command::new(exe)
+            .arg("serve")
+            .args(args)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .context("starting `airloc serve`")?;
+        let out = process.stdout.take().context("the service's stdout")?;
+        let mut line = String::new();
+        BufReader::new(out).read_line(&mut line)?;
+        let addr = line
+            .split("http://")
+            .nth(1)
+            .and_then(|s| s.split_whitespace().next())
+            .and_then(|s| s.parse().ok());
+        match addr {
+            Some(addr) => Ok(Child { process, addr }),
+            None => {
+                let _ = process.kill();
+                bail!("`airloc serve` did not say where it listens: {line:?}")
+            }
+        }
+    }
+
+    pub fn bench(a: BenchServeArgs, backend: &str) -> Result<()> {
+        let dir = std::env::temp_dir().join(format!("airloc-bench-serve-{}", std::process::id()));
+        std::fs::create_dir_all(&dir)?;
+        let _cleanup = Cleanup(dir.clone());
+        let device = Device::flex();
+        let enc = workload::encoders(device.clone())?;
+        let (nv, geo) = (dir.join("netvlad.bpk"), dir.join("geometry.bpk"));
+        enc.netvlad.save(&nv)?;
+        if let Some(g) = &enc.geometry {
+            g.save(&geo)?;
+        }
+        let z = 10;
+        let query = workload::image(&mut Lcg(7), z, "query".into());
+        let mut rows: Vec<(usize, &str, &str, LoadResult)> = Vec::new();
+        let seconds = Duration::from_secs_f64(a.seconds.max(0.1));
+        for &rooms in &a.rooms {
+            let db = workload::database(&enc, rooms, z)?;
+            let path = dir.join(format!("rooms{rooms}.safetensors"));
+            db.save(&path)?;
+            drop(db);
+            let mut args: Vec<String> = Vec::new();
+            if let Some(w) = a.workers {
+                args.extend(["--workers".into(), w.to_string()]);
+            }
+            args.extend([
+                "--device".into(),
+                backend.into(),
+                "--db".into(),
+                path.display().to_string(),
+                "--netvlad".into(),
+                nv.display().to_string(),
+                "--geometry".into(),
+                geo.display().to_string(),
+                "--listen".into(),
+                "127.0.0.1:0".into(),
+                "--batch-wait-ms".into(),
+                a.batch_wait_ms.to_string(),
+            ]);
+            let child = spawn(&args)?;
+            let pid = Some(child.process.id());
+            for (mode, t_diff) in [("gap clear", -1.0f32), ("geometry needed", 1e30)] {
+                let body = Arc::new(serde_json::to_vec(&LocateRequest {
+                    images: vec![ImageJson::compact(&query)],
+                    building: None,
+                    method: None,
+                    top: Some(5),
+                    t_diff: Some(t_diff),
+                    w: None,
+                })?);
+                // Warm up: every thread and buffer the service uses once.
+                drive(
+                    child.addr,
+                    body.clone(),
+                    4,
+                    None,
+                    Duration::from_millis(300),
+                    200,
+                    None,
+                )?;
+                let one = drive(
+                    child.addr,
+                    body.clone(),
+                    1,
+                    None,
+                    seconds,
+                    a.max_requests,
+                    pid,
+                )?;
+                eprintln!(
+                    "{rooms} rooms, {mode}, 1 client: {:.0} q/s, p99 {:.2} ms",
+                    one.qps, one.p99_ms
+                );
+                let sat = drive(
+                    child.addr,
+                    body.clone(),
+                    a.clients,
+                    None,
+                    seconds,
+                    a.max_requests,
+                    pid,
+                )?;
+                eprintln!(
+                    "{rooms} rooms, {mode}, saturation: {:.0} q/s, p99 {:.2} ms",
+                    sat.qps, sat.p99_ms
+                );
+                let rate = 0.8 * sat.qps;
+                let at80 = drive(
+                    child.addr,
+                    body.clone(),
+                    a.clients,
+                    Some(rate),
+                    seconds,
+                    a.max_requests,
+                    pid,
+                )?;
+                eprintln!(
+                    "{rooms} rooms, {mode}, 80 %: {:.0} q/s, p99 {:.2} ms",
+                    at80.qps, at80.p99_ms
+                );
+                rows.push((rooms, mode, "1 client", one));
+                rows.push((rooms, mode, "saturation", sat));
+                rows.push((rooms, mode, "80 % of saturation", at80));
+            }
+        }
+        let json = &a.json;
+        crate::json::say!(
+            json,
+            "| rooms | query | load | clients | queries/s | p50 | p99 | CPU (cores) | errors |"
+        );
+        crate::json::say!(json, "|---|---|---|---|---|---|---|---|---|");
+        for (rooms, mode, load, r) in &rows {
+            crate::json::say!(
+                json,
+                "| {rooms} | {mode} | {load} | {} | {:.0} | {:.2} ms | {:.2} ms | {} | {} |",
+                r.clients,
+                r.qps,
+                r.p50_ms,
+                r.p99_ms,
+                r.cpu_cores
+                    .map(|c| format!("{c:.2}"))
+                    .unwrap_or_else(|| "-".into()),
+                r.errors
+            );
+        }
+        json.write(&serde_json::json!({
+            "device": backend,
+            "batch_wait_ms": a.batch_wait_ms,
+            "workers": a.workers,
+            "cores": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
+            "rows": rows.iter().map(|(rooms, mode, load, r)| serde_json::json!({
+                "rooms": rooms, "query": mode, "load": load, "result": r
+            })).collect::<Vec<_>>(),
+        }))?;
+        Ok(())
+    }
+
+    struct Cleanup(std::path::PathBuf);
+    impl Drop for Cleanup {
+        fn drop(&mut self) {
+            let _ = std::fs::remove_dir_all(&self.0);
+        }
+    }
+}

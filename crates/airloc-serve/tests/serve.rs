@@ -1,0 +1,547 @@
+//! The service over a real socket: answers as `airloc locate` gives them, every fault of the
+//! issue answered with a clear status and message, writes that lose nothing.
+
+mod common;
+
+use std::io::Write;
+use std::time::{Duration, Instant};
+
+use airloc_infer::{Ensemble, Method, RoomDatabase, locate};
+use airloc_model::Device;
+use airloc_serve::ServeOptions;
+use common::*;
+use serde_json::{Value, json};
+
+/// A value as JSON text reads it back (so that f32 scores compare as the wire carries them).
+fn wire(v: &impl serde::Serialize) -> Value {
+    serde_json::from_str(&serde_json::to_string(v).unwrap()).unwrap()
+}
+
+fn error_of(r: &airloc_serve::client::Reply) -> String {
+    r.json()["error"].as_str().unwrap_or_default().to_string()
+}
+
+/// Every query image of the fixture, by method and scope, answered as `locate` answers it on
+/// the same database file: the same ranking, scores, geometry decision and gap, to the bit.
+#[test]
+fn a_query_answers_as_locate_does() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("db.safetensors");
+    let scenes = scenes();
+    write_db(&scenes, &path);
+    let db = RoomDatabase::load(&path, &Device::flex()).unwrap();
+    let enc = encoders();
+    let run = start(vec![path], options(), false);
+    let mut client = run.client();
+    let (mut same, mut refused) = (0, 0);
+    for (i, q) in scenes.iter().flat_map(|s| &s.queries).enumerate() {
+        for method in [Method::Airloc, Method::Appearance, Method::Gcn] {
+            let building = (i % 2 == 1).then(|| scenes[i % scenes.len()].scene.clone());
+            let body = query_json(
+                &q.image,
+                i % 3 == 0,
+                json!({ "method": method.name(), "building": building, "top": 1000 }),
+            );
+            let r = client.json("POST", "/v1/locate", None, &body).unwrap();
+            let want = locate(
+                &db,
+                &enc,
+                std::slice::from_ref(&q.image),
+                method,
+                Ensemble::default(),
+                building.as_deref(),
+            );
+            match want {
+                Ok(want) => {
+                    assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
+                    let got = r.json();
+                    let want = wire(&want);
+                    for field in ["method", "ranked", "used_geometry", "gap", "objects"] {
+                        assert_eq!(
+                            got[field],
+                            want[field],
+                            "{field} of query {i} ({})",
+                            method.name()
+                        );
+                    }
+                    assert!(got["timing"]["total_ms"].as_f64().unwrap() > 0.0);
+                    same += 1;
+                }
+                Err(e) => {
+                    assert_eq!(r.status, 422);
+                    assert_eq!(error_of(&r), e.to_string());
+                    refused += 1;
+                }
+            }
+        }
+    }
+    eprintln!("{same} answers identical to locate's, {refused} refusals identical");
+    assert!(same > 30, "{same}");
+    // `top` cuts the ranking; the default is 5.
+    let q = &scenes[0].queries[0].image;
+    let r = run.post("/v1/locate", None, &query_json(q, true, json!({})));
+    assert_eq!(
+        r.json()["ranked"].as_array().unwrap().len(),
+        5.min(db.room_count())
+    );
+}
+
+/// Each bad request gets its status and a message that names what was wrong; the service
+/// answers the next good query as before, and its metrics count what happened.
+#[test]
+fn bad_requests_get_clear_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("db.safetensors");
+    let scenes = scenes();
+    write_db(&scenes, &path);
+    let run = start(
+        vec![path],
+        ServeOptions {
+            max_body_bytes: 4 << 20,
+            ..options()
+        },
+        false,
+    );
+    let image = &scenes[0].queries[0].image;
+    let good = query_json(image, false, json!({}));
+    let raw = |body: &[u8]| {
+        run.client()
+            .request(
+                "POST",
+                "/v1/locate",
+                &[("Content-Type", "application/json")],
+                body,
+            )
+            .unwrap()
+    };
+    let mut seen = Vec::new();
+    let mut case = |what: &str, r: airloc_serve::client::Reply, status: u16, says: &[&str]| {
+        let e = error_of(&r);
+        eprintln!("{what}: {} {e}", r.status);
+        assert_eq!(r.status, status, "{what}: {e}");
+        for s in says {
+            assert!(e.contains(s), "{what}: `{e}` should say `{s}`");
+        }
+        seen.push((what.to_string(), r.status, e));
+    };
+
+    case(
+        "malformed JSON",
+        raw(br#"{"images": [{"ids": ["#),
+        400,
+        &["malformed JSON", "EOF"],
+    );
+    case(
+        "a field of the wrong type",
+        raw(br#"{"images": 3}"#),
+        400,
+        &["malformed JSON", "expected a sequence"],
+    );
+    let mut wrong = good.clone();
+    wrong["images"][0]["descs"][1][2]
+        .as_array_mut()
+        .unwrap()
+        .pop();
+    case(
+        "a descriptor of 255 values",
+        run.post("/v1/locate", None, &wrong),
+        422,
+        &["images[0].descs[1][2]", "255 values, expected 256"],
+    );
+    case(
+        "NaN as a JSON literal",
+        raw(br#"{"images": [{"ids": ["1"], "points": [[[1, 2]]], "descs": [[[NaN]]]}]}"#),
+        400,
+        &["malformed JSON"],
+    );
+    let mut nan = query_json(image, true, json!({}));
+    {
+        use base64::Engine;
+        let mut v = image.objects[0].descs.clone();
+        v[7] = f32::NAN;
+        let bytes: Vec<u8> = v.iter().flat_map(|x| x.to_le_bytes()).collect();
+        nan["images"][0]["descs_b64"][0] =
+            json!(base64::engine::general_purpose::STANDARD.encode(bytes));
+    }
+    case(
+        "NaN in base64 descriptors",
+        run.post("/v1/locate", None, &nan),
+        422,
+        &["images[0].descs_b64[0]", "not a finite number"],
+    );
+    let mut ragged = good.clone();
+    ragged["images"][0]["ids"].as_array_mut().unwrap().pop();
+    case(
+        "fewer ids than instances",
+        run.post("/v1/locate", None, &ragged),
+        422,
+        &["images[0]", "one entry per instance"],
+    );
+    let mut unknown = good.clone();
+    unknown["building"] = json!("nowhere");
+    case(
+        "an unknown building",
+        run.post("/v1/locate", None, &unknown),
+        404,
+        &["unknown building `nowhere`", &scenes[0].scene],
+    );
+    let mut method = good.clone();
+    method["method"] = json!("magic");
+    case(
+        "an unknown method",
+        run.post("/v1/locate", None, &method),
+        422,
+        &["unknown method `magic`"],
+    );
+    let mut few = image.clone();
+    few.objects.truncate(2);
+    case(
+        "a query of 2 objects",
+        run.post("/v1/locate", None, &query_json(&few, false, json!({}))),
+        422,
+        &["AirLoc needs 5 or more"],
+    );
+    let big = vec![b' '; 5 << 20];
+    case(
+        "a 5 MiB body (limit 4 MiB)",
+        raw(&big),
+        413,
+        &["over the limit of 4194304 bytes"],
+    );
+    case(
+        "an unknown route",
+        run.get("/v2/nothing"),
+        404,
+        &["no such route"],
+    );
+    let img = airloc_serve::api::ImageJson::of(image);
+    let room = format!("/v1/buildings/{}/rooms/r1/images", scenes[0].scene);
+    case(
+        "a write without the token",
+        run.post(&room, None, &json!(img)),
+        401,
+        &["Authorization: Bearer"],
+    );
+    case(
+        "a write with a wrong token",
+        run.post(&room, Some("not-the-token-at-all"), &json!(img)),
+        401,
+        &["wrong bearer token"],
+    );
+    case(
+        "a photo without --superpoint",
+        {
+            let body = b"--b\r\nContent-Disposition: form-data; name=\"photo\"; filename=\"p.png\"\r\n\r\nx\r\n--b\r\nContent-Disposition: form-data; name=\"mask\"; filename=\"m.png\"\r\n\r\ny\r\n--b--\r\n";
+            run.client()
+                .request(
+                    "POST",
+                    "/v1/locate",
+                    &[("Content-Type", "multipart/form-data; boundary=b")],
+                    body,
+                )
+                .unwrap()
+        },
+        422,
+        &["without --superpoint"],
+    );
+
+    // Unharmed: the good query answers, health says so, the metrics counted every status.
+    assert_eq!(run.post("/v1/locate", None, &good).status, 200);
+    let h = run.get("/health").json();
+    assert_eq!(h["status"], "ok");
+    assert_eq!(
+        h["rooms"].as_u64().unwrap() as usize,
+        run.service.store.current().db.room_count()
+    );
+    let m = String::from_utf8(run.get("/metrics").body).unwrap();
+    for status in [200, 400, 401, 404, 413, 422] {
+        assert!(
+            m.contains(&format!("route=\"/v1/locate\",status=\"{status}\""))
+                || m.contains(&format!("status=\"{status}\"")),
+            "metrics lack status {status}:\n{m}"
+        );
+    }
+    assert!(m.contains("airloc_request_seconds_bucket"), "{m}");
+    assert!(m.contains("airloc_queue_depth 0"), "{m}");
+    assert_eq!(run.service.metrics.count(413), 1);
+    // A service started without a token refuses writes outright.
+    let dir2 = tempfile::tempdir().unwrap();
+    let p2 = dir2.path().join("db.safetensors");
+    write_db(&scenes[..1], &p2);
+    let open = start(vec![p2], ServeOptions::default(), false);
+    let r = open.post(&room, Some(TOKEN), &json!(img));
+    assert_eq!(r.status, 403, "{}", error_of(&r));
+    assert!(error_of(&r).contains("without --token-file"));
+}
+
+/// A client that sends half a body and stalls gets 408 after the timeout; others are answered
+/// meanwhile.
+#[test]
+fn a_slow_client_times_out_without_holding_others_up() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("db.safetensors");
+    let scenes = scenes();
+    write_db(&scenes, &path);
+    let run = start(
+        vec![path],
+        ServeOptions {
+            timeout: Duration::from_millis(800),
+            ..options()
+        },
+        false,
+    );
+    let mut slow = run.client();
+    let start = Instant::now();
+    slow.stream()
+        .write_all(b"POST /v1/locate HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: 100000\r\n\r\n{\"images\": [")
+        .unwrap();
+    let good = query_json(&scenes[0].queries[0].image, true, json!({}));
+    let r = run.post("/v1/locate", None, &good);
+    assert_eq!(r.status, 200);
+    let meanwhile = start.elapsed();
+    let r = slow.read_reply().unwrap();
+    let took = start.elapsed();
+    eprintln!(
+        "another query answered after {meanwhile:?}; the slow one got {} after {took:?}",
+        r.status
+    );
+    assert_eq!(r.status, 408);
+    assert!(error_of(&r).contains("within 800 ms"), "{}", error_of(&r));
+    assert!(meanwhile < Duration::from_millis(800), "{meanwhile:?}");
+    assert!(took >= Duration::from_millis(800), "{took:?}");
+}
+
+/// Six clients give one new room an image each at once: every write is answered, none is lost,
+/// and the file equals the database the six updates make one after the other (in the order
+/// the service answered them).
+#[test]
+fn concurrent_writes_to_one_room_lose_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("db.safetensors");
+    let scenes = scenes();
+    let before = write_db(&scenes, &path);
+    let run = start(vec![path.clone()], options(), false);
+    let building = scenes[0].scene.clone();
+    let images: Vec<_> = scenes[0]
+        .queries
+        .iter()
+        .map(|q| q.image.clone())
+        .filter(|i| i.objects.iter().filter(|o| o.points.len() > 3).count() > 4)
+        .take(6)
+        .collect();
+    assert_eq!(images.len(), 6, "the fixture has six usable query images");
+    let url = format!("/v1/buildings/{building}/rooms/shared/images");
+    let answers: Vec<Value> = std::thread::scope(|s| {
+        let handles: Vec<_> = images
+            .iter()
+            .map(|img| {
+                let (url, run) = (&url, &run);
+                s.spawn(move || {
+                    let r = run.post(
+                        url,
+                        Some(TOKEN),
+                        &json!(airloc_serve::api::ImageJson::of(img)),
+                    );
+                    assert_eq!(r.status, 200, "{}", error_of(&r));
+                    r.json()
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    // The image counts the answers report are 1..=6: each write saw the ones before it.
+    let mut order: Vec<(u64, usize)> = answers
+        .iter()
+        .enumerate()
+        .map(|(i, a)| (a["images"].as_u64().unwrap(), i))
+        .collect();
+    order.sort();
+    assert_eq!(
+        order.iter().map(|o| o.0).collect::<Vec<_>>(),
+        (1..=6).collect::<Vec<_>>()
+    );
+    // The same updates in that order, one after the other.
+    let enc = encoders();
+    let s = before
+        .scenes
+        .iter()
+        .position(|sc| sc.scene == building)
+        .unwrap();
+    let mut scene = before.scenes[s].clone();
+    let key = format!("{}_{building}_shared", scene.dataset);
+    for (_, i) in &order {
+        scene = scene
+            .with_image(&enc, before.wants, &key, images[*i].clone())
+            .unwrap();
+    }
+    let file = RoomDatabase::load(&path, &Device::flex()).unwrap();
+    let got = &file.scenes[s];
+    assert_eq!(got.rooms.keys, scene.rooms.keys);
+    assert_eq!(got.sources, scene.sources);
+    let v = |t: &burn::tensor::Tensor<2>| airloc_model::nn::to_vec(t.clone());
+    assert_eq!(v(&got.rooms.objects), v(&scene.rooms.objects));
+    assert_eq!(
+        v(got.rooms.geometry.as_ref().unwrap()),
+        v(scene.rooms.geometry.as_ref().unwrap())
+    );
+    assert_eq!(got.rooms.features, scene.rooms.features);
+    // Listed, then deleted (twice: the second is 404).
+    let list = run.get("/v1/buildings").json();
+    let b = list
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|b| b["building"] == json!(building))
+        .unwrap();
+    let room = b["rooms"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|r| r["room"] == "shared")
+        .unwrap();
+    assert_eq!(room["images"], 6);
+    let del = format!("/v1/buildings/{building}/rooms/shared");
+    let r = run
+        .client()
+        .json("DELETE", &del, Some(TOKEN), &Value::Null)
+        .unwrap();
+    assert_eq!(r.status, 200, "{}", error_of(&r));
+    let r = run
+        .client()
+        .json("DELETE", &del, Some(TOKEN), &Value::Null)
+        .unwrap();
+    assert_eq!(r.status, 404);
+    let file = RoomDatabase::load(&path, &Device::flex()).unwrap();
+    assert_eq!(file.scenes[s].rooms.keys, before.scenes[s].rooms.keys);
+    // A new building lands in the file too, and queries can be scoped to it.
+    let r = run.post(
+        "/v1/buildings/annex/rooms/lobby/images",
+        Some(TOKEN),
+        &json!(airloc_serve::api::ImageJson::of(&images[0])),
+    );
+    assert_eq!(r.status, 200, "{}", error_of(&r));
+    let q = run.post(
+        "/v1/locate",
+        None,
+        &query_json(&images[0], true, json!({"building": "annex"})),
+    );
+    assert_eq!(q.status, 200, "{}", error_of(&q));
+    assert_eq!(q.json()["ranked"][0]["room"], "airloc_annex_lobby");
+    let file = RoomDatabase::load(&path, &Device::flex()).unwrap();
+    assert!(file.scenes.iter().any(|s| s.scene == "annex"));
+}
+
+/// The database file truncated, then replaced, under a running service: queries keep their
+/// answers from memory, a reload refuses the broken file and says why, and takes the new one.
+#[test]
+fn a_database_changed_on_disk_keeps_serving_from_memory() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("db.safetensors");
+    let scenes = scenes();
+    write_db(&scenes, &path);
+    let run = start(vec![path.clone()], options(), false);
+    let q = query_json(&scenes[0].queries[0].image, true, json!({}));
+    let first = run.post("/v1/locate", None, &q).json();
+    let len = std::fs::metadata(&path).unwrap().len();
+    std::fs::OpenOptions::new()
+        .write(true)
+        .open(&path)
+        .unwrap()
+        .set_len(len / 2)
+        .unwrap();
+    let r = run.post("/v1/locate", None, &q);
+    assert_eq!(r.status, 200);
+    assert_eq!(r.json()["ranked"], first["ranked"], "answered from memory");
+    let r = run.post("/v1/reload", Some(TOKEN), &Value::Null);
+    let e = error_of(&r);
+    eprintln!("reload of a truncated file: {} {e}", r.status);
+    assert_eq!(r.status, 422);
+    assert!(
+        e.contains("reload refused") && e.contains(&path.display().to_string()),
+        "{e}"
+    );
+    assert_eq!(
+        run.post("/v1/locate", None, &q).json()["ranked"],
+        first["ranked"]
+    );
+    // Replaced by a valid database of one building: the reload takes it.
+    let one = write_db(&scenes[..1], &dir.path().join("one.safetensors"));
+    std::fs::rename(dir.path().join("one.safetensors"), &path).unwrap();
+    let r = run.post("/v1/reload", Some(TOKEN), &Value::Null);
+    assert_eq!(r.status, 200, "{}", error_of(&r));
+    assert_eq!(
+        r.json()["rooms"].as_u64().unwrap() as usize,
+        one.room_count()
+    );
+    assert_eq!(run.get("/v1/buildings").json().as_array().unwrap().len(), 1);
+}
+
+/// A photo and its mask as a multipart upload: the answer `airloc locate --image --seg` gives.
+#[test]
+fn a_photo_and_its_mask_answer_as_locate_does() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("db.safetensors");
+    let scenes = scenes();
+    write_db(&scenes, &path);
+    let photo = airloc_data::fixtures::parity().join("superpoint_image.png");
+    let (w, h) = image::image_dimensions(&photo).unwrap();
+    // A 3 x 3 grid of instances.
+    let mask = image::GrayImage::from_fn(w, h, |x, y| {
+        image::Luma([(1 + 3 * (3 * y / h) + 3 * x / w) as u8])
+    });
+    let mask_path = dir.path().join("mask.png");
+    mask.save(&mask_path).unwrap();
+    let run = start(vec![path.clone()], options(), true);
+    let x = run.service.extractor.clone().unwrap();
+    let objects = x.objects(&photo, &mask_path).unwrap();
+    let db = RoomDatabase::load(&path, &Device::flex()).unwrap();
+    let want = locate(
+        &db,
+        &encoders(),
+        &[objects],
+        Method::Airloc,
+        Ensemble::default(),
+        None,
+    );
+    let mut body = Vec::new();
+    for (name, file, bytes) in [
+        ("photo", "photo.png", std::fs::read(&photo).unwrap()),
+        ("mask", "mask.png", std::fs::read(&mask_path).unwrap()),
+        ("top", "", b"1000".to_vec()),
+    ] {
+        let filename = if file.is_empty() {
+            String::new()
+        } else {
+            format!("; filename=\"{file}\"")
+        };
+        body.extend(
+            format!("--XyZ\r\nContent-Disposition: form-data; name=\"{name}\"{filename}\r\n\r\n")
+                .bytes(),
+        );
+        body.extend(bytes);
+        body.extend(b"\r\n");
+    }
+    body.extend(b"--XyZ--\r\n");
+    let r = run
+        .client()
+        .request(
+            "POST",
+            "/v1/locate",
+            &[("Content-Type", "multipart/form-data; boundary=XyZ")],
+            &body,
+        )
+        .unwrap();
+    match want {
+        Ok(want) => {
+            assert_eq!(r.status, 200, "{}", error_of(&r));
+            let (got, want) = (r.json(), wire(&want));
+            assert_eq!(got["ranked"], want["ranked"]);
+            assert_eq!(got["used_geometry"], want["used_geometry"]);
+            assert!(got["timing"]["keypoints_ms"].as_f64().unwrap() > 0.0);
+        }
+        Err(e) => {
+            assert_eq!(r.status, 422);
+            assert_eq!(error_of(&r), e.to_string());
+        }
+    }
+}
