@@ -34,13 +34,20 @@ impl Format {
         if head.starts_with(b"BURN") || head.starts_with(&[0x4E, 0x52, 0x55, 0x42]) {
             return Ok(Format::Burnpack);
         }
+        // safetensors: u64 header length, then a JSON object within the file. First: the
+        // length's low byte may be 0x80 or the bytes `PK`, which alone would read as torch's.
+        if n >= 9 && head[8] == b'{' {
+            let len = u64::from_le_bytes([
+                head[0], head[1], head[2], head[3], head[4], head[5], head[6], head[7],
+            ]);
+            let size = file.metadata().map_err(|e| ModelError::io(path, e))?.len();
+            if len.checked_add(8).is_some_and(|end| end <= size) {
+                return Ok(Format::Safetensors);
+            }
+        }
         // zip archives (torch >= 1.6) or a legacy pickle (protocol 2 starts with 0x80 0x02).
         if head.starts_with(b"PK") || head.first() == Some(&0x80) {
             return Ok(Format::Pytorch);
-        }
-        // safetensors: u64 header length, then a JSON object.
-        if n >= 9 && head[8] == b'{' {
-            return Ok(Format::Safetensors);
         }
         Err(ModelError::Format {
             path: path.to_path_buf(),

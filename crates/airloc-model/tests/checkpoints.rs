@@ -482,3 +482,29 @@ fn a_gcns_keypoint_limit_survives_its_checkpoint_and_picks_the_training_subset()
         "the limit changed nothing"
     );
 }
+
+/// A safetensors file whose header length starts with the byte 0x80 (a legacy pickle's first
+/// byte) or the bytes `PK` (a zip's) is still read as safetensors: every header length from 0
+/// to 2 KiB, one of them each.
+#[test]
+fn safetensors_whose_header_length_looks_like_torch_still_open() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("t.safetensors");
+    let mut seen = std::collections::BTreeSet::new();
+    for pad in 0..2048 {
+        let mut s = StateDict::new(&path);
+        s.insert("w", tensor_from(vec![1.0, 2.0], [1, 2], &Device::flex()));
+        s.metadata.insert("pad".into(), "x".repeat(pad));
+        s.save_safetensors(&path).unwrap();
+        let head = fs::read(&path).unwrap();
+        let kind = match (head[0], head[1]) {
+            (0x80, _) => "0x80",
+            (b'P', b'K') => "PK",
+            _ => continue,
+        };
+        let back = StateDict::load(&path).unwrap_or_else(|e| panic!("{kind}: {e}"));
+        assert_eq!(back.tensors["w"].data, vec![1.0, 2.0]);
+        seen.insert(kind);
+    }
+    assert!(seen.contains("0x80"), "{seen:?}");
+}
