@@ -232,6 +232,7 @@ mod with_service {
         let z = 10;
         let query = workload::image(&mut Lcg(7), z, "query".into());
         let mut rows: Vec<(usize, &str, &str, LoadResult)> = Vec::new();
+        let mut memory: Vec<(usize, Option<f64>)> = Vec::new();
         let seconds = Duration::from_secs_f64(a.seconds.max(0.1));
         for &rooms in &a.rooms {
             let db = workload::database(&enc, rooms, z)?;
@@ -321,6 +322,11 @@ mod with_service {
                 rows.push((rooms, mode, "saturation", sat));
                 rows.push((rooms, mode, "80 % of saturation", at80));
             }
+            let peak = airloc_serve::load::peak_rss_mib(child.process.id());
+            if let Some(mib) = peak {
+                eprintln!("{rooms} rooms: the service's peak memory {mib:.0} MiB");
+            }
+            memory.push((rooms, peak));
         }
         let json = &a.json;
         crate::json::say!(
@@ -342,7 +348,16 @@ mod with_service {
                 r.errors
             );
         }
+        for (rooms, peak) in &memory {
+            if let Some(mib) = peak {
+                crate::json::say!(
+                    json,
+                    "the service's peak memory at {rooms} rooms: {mib:.0} MiB"
+                );
+            }
+        }
         json.write(&serde_json::json!({
+            "peak_memory_mib": memory.iter().map(|(r, m)| serde_json::json!({"rooms": r, "mib": m})).collect::<Vec<_>>(),
             "device": backend,
             "batch_wait_ms": a.batch_wait_ms,
             "workers": a.workers,

@@ -441,7 +441,7 @@ async fn add_image(
         photo_objects(&s, &up).await?.0.remove(0)
     } else {
         let body = body_bytes(&s, req).await?;
-        let image: ImageJson = parse(&body)?;
+        let image = one_image(parse(&body)?)?;
         image
             .to_objects("image", &format!("{room}/upload"))
             .map_err(unprocessable)?
@@ -451,6 +451,27 @@ async fn add_image(
         .await
         .map_err(|e| ApiError(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))??;
     Ok(Json(info).into_response())
+}
+
+/// A database image's JSON: an image, or a query body of one image (`{"images": [image]}`).
+fn one_image(mut v: serde_json::Value) -> Result<ImageJson, ApiError> {
+    if let Some(images) = v.get_mut("images") {
+        let mut images: Vec<ImageJson> = serde_json::from_value(images.take()).map_err(|e| {
+            ApiError(
+                StatusCode::BAD_REQUEST,
+                format!("malformed JSON: images: {e}"),
+            )
+        })?;
+        if images.len() != 1 {
+            return Err(unprocessable(format!(
+                "images: a database image is one image, found {}",
+                images.len()
+            )));
+        }
+        return Ok(images.remove(0));
+    }
+    serde_json::from_value(v)
+        .map_err(|e| ApiError(StatusCode::BAD_REQUEST, format!("malformed JSON: {e}")))
 }
 
 /// `DELETE /v1/buildings/{b}/rooms/{r}`.
