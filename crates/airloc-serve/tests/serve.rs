@@ -545,3 +545,74 @@ fn a_photo_and_its_mask_answer_as_locate_does() {
         }
     }
 }
+
+/// Past the queue's bound a query is refused at once with 503 and `Retry-After`, not queued
+/// without end; the queries taken are answered.
+#[test]
+fn a_full_queue_answers_503() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("db.safetensors");
+    let scenes = scenes();
+    write_db(&scenes, &path);
+    let run = start(
+        vec![path],
+        ServeOptions {
+            batch: airloc_serve::BatchOptions {
+                queue: 1,
+                max_batch: 1,
+                wait: Duration::ZERO,
+                workers: 1,
+            },
+            ..options()
+        },
+        false,
+    );
+    let body = query_json(&scenes[0].queries[0].image, true, json!({}));
+    let replies: Vec<_> = std::thread::scope(|s| {
+        let hs: Vec<_> = (0..24)
+            .map(|_| s.spawn(|| run.post("/v1/locate", None, &body)))
+            .collect();
+        hs.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    let ok = replies.iter().filter(|r| r.status == 200).count();
+    let busy: Vec<_> = replies.iter().filter(|r| r.status == 503).collect();
+    eprintln!(
+        "24 queries at once, queue 1: {ok} answered, {} refused",
+        busy.len()
+    );
+    assert_eq!(ok + busy.len(), 24);
+    assert!(
+        ok >= 1 && !busy.is_empty(),
+        "{ok} answered, {} refused",
+        busy.len()
+    );
+    assert_eq!(busy[0].header("retry-after"), Some("1"));
+    assert!(
+        error_of(busy[0]).contains("queue is full"),
+        "{}",
+        error_of(busy[0])
+    );
+}
+
+/// With `protect_reads`, queries and listings need the token too; health stays open.
+#[test]
+fn protected_reads_need_the_token() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("db.safetensors");
+    let scenes = scenes();
+    write_db(&scenes[..1], &path);
+    let run = start(
+        vec![path],
+        ServeOptions {
+            protect_reads: true,
+            ..options()
+        },
+        false,
+    );
+    let body = query_json(&scenes[0].queries[0].image, true, json!({}));
+    assert_eq!(run.post("/v1/locate", None, &body).status, 401);
+    assert_eq!(run.post("/v1/locate", Some(TOKEN), &body).status, 200);
+    assert_eq!(run.get("/v1/buildings").status, 401);
+    assert_eq!(run.get("/metrics").status, 401);
+    assert_eq!(run.get("/health").status, 200);
+}
