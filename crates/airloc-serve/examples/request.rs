@@ -13,7 +13,7 @@ fn main() -> ExitCode {
     let mut args: Vec<String> = std::env::args().skip(1).collect();
     let lists = args.iter().any(|a| a == "--lists");
     args.retain(|a| a != "--lists");
-    if args.is_empty() || args.len() % 2 != 0 || args.len() > 4 {
+    if args.is_empty() || !args.len().is_multiple_of(2) || args.len() > 4 {
         eprintln!("usage: request [--lists] POINTS.pkl MASK.png [POINTS.pkl MASK.png]");
         return ExitCode::FAILURE;
     }

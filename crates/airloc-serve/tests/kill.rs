@@ -36,9 +36,11 @@ fn serve_child() {
     .expect("serves");
 }
 
+/// The child and where it listens; the caller kills it and waits for it.
+#[allow(clippy::zombie_processes)]
 fn spawn(db: &Path, addr_file: &Path) -> (Child, std::net::SocketAddr) {
     let _ = std::fs::remove_file(addr_file);
-    let child = Command::new(std::env::current_exe().unwrap())
+    let mut child = Command::new(std::env::current_exe().unwrap())
         .args(["serve_child", "--exact", "--ignored", "--nocapture"])
         .env(DB, db)
         .env(ADDR, addr_file)
@@ -51,10 +53,11 @@ fn spawn(db: &Path, addr_file: &Path) -> (Child, std::net::SocketAddr) {
         {
             return (child, addr);
         }
-        assert!(
-            start.elapsed() < Duration::from_secs(60),
-            "the child never listened"
-        );
+        if start.elapsed() > Duration::from_secs(60) {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("the child never listened");
+        }
         std::thread::sleep(Duration::from_millis(20));
     }
 }

@@ -616,3 +616,74 @@ fn protected_reads_need_the_token() {
     assert_eq!(run.get("/metrics").status, 401);
     assert_eq!(run.get("/health").status, 200);
 }
+
+/// Two database files, a building each: queries rank the rooms of both as one database holding
+/// both would, a write rewrites only its building's file, and a building in both files is
+/// refused at start, naming the file.
+#[test]
+fn several_database_files_serve_as_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let scenes = scenes();
+    let (a, b) = (
+        dir.path().join("a.safetensors"),
+        dir.path().join("b.safetensors"),
+    );
+    write_db(&scenes[..1], &a);
+    write_db(&scenes[1..2], &b);
+    let both = write_db(&scenes[..2], &dir.path().join("both.safetensors"));
+    let run = start(vec![a.clone(), b.clone()], options(), false);
+    let enc = encoders();
+    for q in scenes.iter().flat_map(|s| s.queries.iter().take(3)) {
+        let r = run.post(
+            "/v1/locate",
+            None,
+            &query_json(&q.image, true, json!({"top": 1000})),
+        );
+        match locate(
+            &both,
+            &enc,
+            std::slice::from_ref(&q.image),
+            Method::Airloc,
+            Ensemble::default(),
+            None,
+        ) {
+            Ok(want) => assert_eq!(r.json()["ranked"], wire(&want)["ranked"]),
+            Err(e) => assert_eq!(error_of(&r), e.to_string()),
+        }
+    }
+    let list = run.get("/v1/buildings").json();
+    let files: Vec<&str> = list
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|b| b["file"].as_str().unwrap())
+        .collect();
+    assert_eq!(files, vec![a.to_str().unwrap(), b.to_str().unwrap()]);
+    let before_a = std::fs::read(&a).unwrap();
+    let url = format!("/v1/buildings/{}/rooms/added/images", scenes[1].scene);
+    let img = airloc_serve::api::ImageJson::of(&scenes[1].queries[0].image);
+    assert_eq!(run.post(&url, Some(TOKEN), &json!(img)).status, 200);
+    assert_eq!(
+        std::fs::read(&a).unwrap(),
+        before_a,
+        "the other building's file is untouched"
+    );
+    let b_now = RoomDatabase::load(&b, &Device::flex()).unwrap();
+    assert!(
+        b_now.scenes[0]
+            .rooms
+            .keys
+            .iter()
+            .any(|k| k.ends_with("_added"))
+    );
+    drop(run);
+    let twice = airloc_serve::Service::new(vec![a.clone(), a.clone()], encoders(), None, options());
+    let e = twice
+        .err()
+        .expect("a building in two files is refused")
+        .to_string();
+    assert!(
+        e.contains("also in another database file") && e.contains("a.safetensors"),
+        "{e}"
+    );
+}
