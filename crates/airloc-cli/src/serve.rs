@@ -278,46 +278,26 @@ mod with_service {
                     200,
                     None,
                 )?;
-                let one = drive(
-                    child.addr,
-                    body.clone(),
-                    1,
-                    None,
-                    seconds,
-                    a.max_requests,
-                    pid,
-                )?;
-                eprintln!(
-                    "{rooms} rooms, {mode}, 1 client: {:.0} q/s, p99 {:.2} ms",
-                    one.qps, one.p99_ms
-                );
-                let sat = drive(
-                    child.addr,
-                    body.clone(),
-                    a.clients,
-                    None,
-                    seconds,
-                    a.max_requests,
-                    pid,
-                )?;
-                eprintln!(
-                    "{rooms} rooms, {mode}, saturation: {:.0} q/s, p99 {:.2} ms",
-                    sat.qps, sat.p99_ms
-                );
-                let rate = 0.8 * sat.qps;
-                let at80 = drive(
-                    child.addr,
-                    body.clone(),
-                    a.clients,
-                    Some(rate),
-                    seconds,
-                    a.max_requests,
-                    pid,
-                )?;
-                eprintln!(
-                    "{rooms} rooms, {mode}, 80 %: {:.0} q/s, p99 {:.2} ms",
-                    at80.qps, at80.p99_ms
-                );
+                // One client back to back, then all of them, then all at 80 % of that rate.
+                let run = |label: &str, clients: usize, rate: Option<f64>| {
+                    let r = drive(
+                        child.addr,
+                        body.clone(),
+                        clients,
+                        rate,
+                        seconds,
+                        a.max_requests,
+                        pid,
+                    )?;
+                    eprintln!(
+                        "{rooms} rooms, {mode}, {label}: {:.0} q/s, p99 {:.2} ms",
+                        r.qps, r.p99_ms
+                    );
+                    anyhow::Ok(r)
+                };
+                let one = run("1 client", 1, None)?;
+                let sat = run("saturation", a.clients, None)?;
+                let at80 = run("80 %", a.clients, Some(0.8 * sat.qps))?;
                 rows.push((rooms, mode, "1 client", one));
                 rows.push((rooms, mode, "saturation", sat));
                 rows.push((rooms, mode, "80 % of saturation", at80));

@@ -376,6 +376,17 @@ impl SceneDatabase {
         }
     }
 
+    /// The key of room `room` of this building: `<dataset>_<scene>_<room>`, as
+    /// [`SceneData::room_key`] makes it.
+    pub fn room_key(&self, room: &str) -> String {
+        format!("{}_{}_{room}", self.dataset, self.scene)
+    }
+
+    /// The room's name in a key [`SceneDatabase::room_key`] made (the key itself otherwise).
+    pub fn room_name<'a>(&self, key: &'a str) -> &'a str {
+        key.strip_prefix(&self.room_key("")).unwrap_or(key)
+    }
+
     /// Index of the room with key `key`.
     pub fn room_index(&self, key: &str) -> Option<usize> {
         self.rooms.keys.iter().position(|k| k == key)
@@ -475,46 +486,10 @@ impl RoomDatabase {
             if let Some(g) = &r.gcn {
                 put(&mut state, "gcn", g);
             }
-            let mut sources = s.sources.as_ref().map(|_| Vec::new());
-            if let Some(rooms) = &s.sources {
-                let (mut points, mut descs) = (Vec::new(), Vec::new());
-                for room in rooms.iter() {
-                    let mut headers = Vec::new();
-                    for img in room.iter() {
-                        headers.push(SourceHeader {
-                            name: img.name.clone(),
-                            objects: img
-                                .objects
-                                .iter()
-                                .map(|o| (o.id.clone(), o.points.len()))
-                                .collect(),
-                        });
-                        for o in &img.objects {
-                            points.extend(o.points.iter().flatten());
-                            descs.extend_from_slice(&o.descs);
-                        }
-                    }
-                    if let Some(v) = sources.as_mut() {
-                        v.push(headers);
-                    }
-                }
-                let n = points.len() / 2;
-                if n > 0 {
-                    for (name, data, width) in [
-                        ("source_points", points, 2),
-                        ("source_descs", descs, DESC_DIM),
-                    ] {
-                        state.tensors.insert(
-                            format!("{}/{name}", s.scene),
-                            Entry {
-                                shape: vec![n, width],
-                                data,
-                            },
-                        );
-                    }
-                }
-            }
-            let mut sources = sources.map(Vec::into_iter);
+            let mut sources = s
+                .sources
+                .as_ref()
+                .map(|rooms| put_sources(&mut state, &s.scene, rooms).into_iter());
             scenes.push(SceneHeader {
                 dataset: s.dataset.clone(),
                 scene: s.scene.clone(),
@@ -641,6 +616,53 @@ impl RoomDatabase {
             })
             .collect()
     }
+}
+
+/// Write the rooms' images of `scene` as its `source_points` and `source_descs` rows; each
+/// room's header entries, in that order.
+fn put_sources(
+    state: &mut StateDict,
+    scene: &str,
+    rooms: &[Arc<Vec<ImageObjects>>],
+) -> Vec<Vec<SourceHeader>> {
+    let (mut points, mut descs) = (Vec::new(), Vec::new());
+    let headers = rooms
+        .iter()
+        .map(|room| {
+            room.iter()
+                .map(|img| {
+                    for o in &img.objects {
+                        points.extend(o.points.iter().flatten());
+                        descs.extend_from_slice(&o.descs);
+                    }
+                    SourceHeader {
+                        name: img.name.clone(),
+                        objects: img
+                            .objects
+                            .iter()
+                            .map(|o| (o.id.clone(), o.points.len()))
+                            .collect(),
+                    }
+                })
+                .collect()
+        })
+        .collect();
+    let n = points.len() / 2;
+    if n > 0 {
+        for (name, data, width) in [
+            ("source_points", points, 2),
+            ("source_descs", descs, DESC_DIM),
+        ] {
+            state.tensors.insert(
+                format!("{scene}/{name}"),
+                Entry {
+                    shape: vec![n, width],
+                    data,
+                },
+            );
+        }
+    }
+    headers
 }
 
 /// The rooms' images of a scene as its header lists them and its `source_*` tensors hold

@@ -3,7 +3,6 @@
 mod common;
 
 use airloc_data::reloc::{read_image, room_dir};
-use airloc_data::scene::SceneData;
 use airloc_infer::eval::{EvalOptions, Scope};
 use airloc_infer::methods::wants_of;
 use airloc_infer::{
@@ -11,22 +10,6 @@ use airloc_infer::{
 };
 use airloc_model::{Device, NetVladConfig};
 use common::*;
-
-fn encoders() -> Encoders {
-    let p = parity_dir();
-    Encoders::load(
-        Device::flex(),
-        &p.join("netvlad.pth"),
-        Some(&p.join("geometry_dataparallel.pth")),
-        Some(&p.join("gcn_small.pth")),
-    )
-    .unwrap()
-}
-
-/// The fixture's last scene.
-fn one_scene() -> SceneData {
-    scenes().pop().unwrap()
-}
 
 /// `locate` on every query of a saved database answers as `evaluate` counts, in both scopes:
 /// all rooms of the database (the release's protocol) or the query's own building's.

@@ -3,27 +3,11 @@
 
 mod common;
 
-use airloc_data::scene::SceneData;
 use airloc_infer::methods::wants_of;
-use airloc_infer::{Encoders, Ensemble, Method, Query, RoomDatabase, locate, locate_batch};
+use airloc_infer::{Ensemble, Method, Query, RoomDatabase, locate, locate_batch};
 use airloc_model::Device;
 use airloc_model::nn::to_vec;
 use common::*;
-
-fn encoders() -> Encoders {
-    let p = parity_dir();
-    Encoders::load(
-        Device::flex(),
-        &p.join("netvlad.pth"),
-        Some(&p.join("geometry_dataparallel.pth")),
-        Some(&p.join("gcn_small.pth")),
-    )
-    .unwrap()
-}
-
-fn one_scene() -> SceneData {
-    scenes().pop().unwrap()
-}
 
 fn max_diff(a: &[f32], b: &[f32]) -> f32 {
     assert_eq!(a.len(), b.len());

@@ -305,16 +305,24 @@ async fn photo_objects(
         .zip(up.masks.iter().cloned())
         .collect();
     let start = Instant::now();
-    let objects = tokio::task::spawn_blocking(move || {
+    let objects = blocking(move || {
         pairs
             .iter()
             .map(|((pn, p), (mn, m))| x.objects_of_bytes(p, Path::new(pn), m, Path::new(mn)))
             .collect::<Result<Vec<_>, InferError>>()
     })
-    .await
-    .map_err(|e| ApiError(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?
+    .await?
     .map_err(unprocessable)?;
     Ok((objects, start.elapsed()))
+}
+
+/// `f` on tokio's blocking threads (encoding, SuperPoint, file writes), off the async ones.
+async fn blocking<T: Send + 'static>(
+    f: impl FnOnce() -> T + Send + 'static,
+) -> Result<T, ApiError> {
+    tokio::task::spawn_blocking(f)
+        .await
+        .map_err(|e| ApiError(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))
 }
 
 /// `POST /v1/locate`: keypoints as JSON, or photos and masks as multipart.
@@ -447,9 +455,7 @@ async fn add_image(
             .map_err(unprocessable)?
     };
     let store = s.store.clone();
-    let info = tokio::task::spawn_blocking(move || store.add_image(&building, &room, image))
-        .await
-        .map_err(|e| ApiError(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))??;
+    let info = blocking(move || store.add_image(&building, &room, image)).await??;
     Ok(Json(info).into_response())
 }
 
@@ -482,9 +488,7 @@ async fn delete_room(
 ) -> Result<Response, ApiError> {
     authorize(&s, &headers, true)?;
     let store = s.store.clone();
-    let key = tokio::task::spawn_blocking(move || store.delete_room(&building, &room))
-        .await
-        .map_err(|e| ApiError(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))??;
+    let key = blocking(move || store.delete_room(&building, &room)).await??;
     Ok(Json(serde_json::json!({ "deleted": key })).into_response())
 }
 
@@ -492,14 +496,11 @@ async fn delete_room(
 async fn reload(State(s): Shared, headers: HeaderMap) -> Result<Response, ApiError> {
     authorize(&s, &headers, true)?;
     let store = s.store.clone();
-    let rooms = tokio::task::spawn_blocking(move || store.reload())
-        .await
-        .map_err(|e| ApiError(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?
-        .map_err(|e| {
-            unprocessable(format!(
-                "reload refused, still serving the databases in memory: {e}"
-            ))
-        })?;
+    let rooms = blocking(move || store.reload()).await?.map_err(|e| {
+        unprocessable(format!(
+            "reload refused, still serving the databases in memory: {e}"
+        ))
+    })?;
     Ok(Json(serde_json::json!({ "rooms": rooms })).into_response())
 }
 

@@ -44,11 +44,6 @@ pub struct Store {
     enc: Arc<Encoders>,
 }
 
-fn room_name<'a>(db: &SceneDatabase, key: &'a str) -> &'a str {
-    key.strip_prefix(&format!("{}_{}_", db.dataset, db.scene))
-        .unwrap_or(key)
-}
-
 /// Read `files` and check they fit `enc` and each other.
 fn load(files: &[PathBuf], enc: &Encoders) -> Result<Snapshot, StoreError> {
     let file_err = |e: InferError| StoreError::File(e.to_string());
@@ -171,7 +166,7 @@ impl Store {
         let (s, key) = match at {
             Some(s) => {
                 let scene = &snap.db.scenes[s];
-                let key = format!("{}_{}_{room}", scene.dataset, scene.scene);
+                let key = scene.room_key(room);
                 snap.db.scenes[s] = scene
                     .with_image(&self.enc, wants, &key, image)
                     .map_err(refused)?;
@@ -210,7 +205,7 @@ impl Store {
             .position(|s| s.scene == building)
             .ok_or_else(|| StoreError::NotFound(unknown_building(&snap, building)))?;
         let scene = &snap.db.scenes[s];
-        let key = format!("{}_{}_{room}", scene.dataset, scene.scene);
+        let key = scene.room_key(room);
         if scene.room_index(&key).is_none() {
             return Err(StoreError::NotFound(format!(
                 "building {building} has no room {room}"
@@ -268,7 +263,7 @@ impl Store {
 fn room_info(s: &SceneDatabase, key: &str) -> Option<RoomInfo> {
     let p = s.room_index(key)?;
     Some(RoomInfo {
-        room: room_name(s, key).to_string(),
+        room: s.room_name(key).to_string(),
         key: key.to_string(),
         images: s.rooms.images[p].len(),
         objects: s.rooms.object_count(p),

@@ -68,3 +68,20 @@ pub fn wgpu() -> Option<Device> {
 pub fn ndarray() -> Option<Device> {
     airloc_model::ndarray_device()
 }
+
+/// The parity weights (NetVLAD, geometry, GCN) on flex.
+pub fn encoders() -> airloc_infer::Encoders {
+    let p = parity_dir();
+    airloc_infer::Encoders::load(
+        Device::flex(),
+        &p.join("netvlad.pth"),
+        Some(&p.join("geometry_dataparallel.pth")),
+        Some(&p.join("gcn_small.pth")),
+    )
+    .unwrap()
+}
+
+/// The fixture's last scene.
+pub fn one_scene() -> SceneData {
+    scenes().pop().unwrap()
+}
