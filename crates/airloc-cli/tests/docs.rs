@@ -105,3 +105,74 @@ fn cli_reference_is_current() {
         );
     }
 }
+
+/// Every `docs/<file>` the README, the crates' READMEs, the configs and the sources name, and
+/// the spec they cite by name (REFERENCE.md, the paper), is in the repository; the spec is the
+/// master copy's bytes (`docs/SHA256SUMS`).
+#[test]
+fn every_document_cited_is_in_the_repository() {
+    use sha2::{Digest, Sha256};
+    let root = workspace();
+    let mut files = vec![root.join("README.md"), root.join("tests/README.md")];
+    let mut stack = vec![root.join("crates"), root.join("configs")];
+    while let Some(dir) = stack.pop() {
+        for e in std::fs::read_dir(&dir).unwrap().flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                stack.push(p);
+            } else if p
+                .extension()
+                .is_some_and(|x| x == "rs" || x == "md" || x == "toml")
+            {
+                files.push(p);
+            }
+        }
+    }
+    let mut cited = std::collections::BTreeSet::new();
+    for f in &files {
+        let text = std::fs::read_to_string(f).unwrap_or_default();
+        if text.contains("REFERENCE.md") {
+            cited.insert("docs/REFERENCE.md".to_string());
+        }
+        if text.contains("airloc-paper.tex") {
+            cited.insert("docs/airloc-paper.tex".to_string());
+        }
+        for (i, _) in text.match_indices("docs/") {
+            let name: String = text[i..]
+                .chars()
+                .take_while(|c| c.is_ascii_alphanumeric() || "/._-".contains(*c))
+                .collect();
+            let name = name.trim_end_matches(['.', '/']).to_string();
+            if name
+                .rsplit('/')
+                .next()
+                .is_some_and(|leaf| leaf.contains('.'))
+            {
+                cited.insert(name);
+            }
+        }
+    }
+    assert!(
+        cited.contains("docs/REFERENCE.md"),
+        "nothing cites the spec?"
+    );
+    for name in &cited {
+        assert!(
+            root.join(name).is_file(),
+            "{name} is cited but not in the repository"
+        );
+    }
+    let sums = std::fs::read_to_string(root.join("docs/SHA256SUMS")).expect("docs/SHA256SUMS");
+    let mut checked = 0;
+    for line in sums.lines() {
+        let (sum, name) = line.split_once("  ").expect("sha256sum's format");
+        let bytes = std::fs::read(root.join("docs").join(name)).expect(name);
+        let digest: String = Sha256::digest(&bytes)
+            .iter()
+            .map(|b| format!("{b:02x}"))
+            .collect();
+        assert_eq!(digest, sum, "docs/{name} is not the master copy's bytes");
+        checked += 1;
+    }
+    assert_eq!(checked, 2, "docs/SHA256SUMS lists the spec and the paper");
+}
