@@ -441,24 +441,33 @@ pub struct CacheWriter {
     metas: Vec<ImageMeta>,
 }
 
-/// A temporary file written through a buffer, removed when dropped.
+/// A temporary file beside its target written through a buffer, removed when dropped unless
+/// persisted.
 struct Spool {
     path: PathBuf,
     out: Option<std::io::BufWriter<fs::File>>,
+    tmp: Option<tempfile::TempPath>,
 }
 
 impl Spool {
     fn new(target: &Path, what: &str) -> Result<Spool> {
-        let name = target
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_default();
-        let path = target.with_file_name(format!(".{name}.{what}.{}.tmp", std::process::id()));
-        let file = fs::File::create(&path).map_err(|e| DataError::io(&path, e))?;
+        let tmp = crate::atomic::temp_beside(target, what, ".tmp")
+            .map_err(|(p, e)| DataError::io(&p, e))?;
+        let (file, tmp) = tmp.into_parts();
         Ok(Spool {
             out: Some(std::io::BufWriter::with_capacity(1 << 20, file)),
-            path,
+            path: tmp.to_path_buf(),
+            tmp: Some(tmp),
         })
+    }
+
+    /// Closed and renamed onto `target` ([`crate::atomic::persist`]).
+    fn persist(mut self, target: &Path) -> Result<()> {
+        self.close()?;
+        match self.tmp.take() {
+            Some(tmp) => crate::atomic::persist(tmp, target).map_err(|(p, e)| DataError::io(&p, e)),
+            None => Ok(()),
+        }
     }
 
     fn write(&mut self, bytes: &[u8]) -> Result<()> {
@@ -488,12 +497,6 @@ impl Spool {
                 .map_err(|e| DataError::io(&self.path, e)),
             None => Ok(()),
         }
-    }
-}
-
-impl Drop for Spool {
-    fn drop(&mut self) {
-        let _ = fs::remove_file(&self.path);
     }
 }
 
@@ -601,8 +604,6 @@ impl CacheWriter {
         out.write(&self.rel)?;
         out.append(&mut self.descs)?;
         out.append(&mut self.points)?;
-        out.close()?;
-        fs::rename(&out.path, &path).map_err(|e| DataError::io(&path, e))?;
-        Ok(())
+        out.persist(&path)
     }
 }

@@ -3,6 +3,8 @@
 //! shipped with the binary (`AIRLOC_FONT` names another `.ttf`).
 
 use std::path::{Path, PathBuf};
+
+use airloc_data::atomic::TempPath;
 use std::sync::OnceLock;
 
 use plotters::prelude::*;
@@ -39,20 +41,17 @@ fn err(path: &Path, e: impl std::fmt::Display) -> InferError {
     InferError::Input(format!("{}: cannot draw the plot: {e}", path.display()))
 }
 
-/// Write to a temporary sibling and rename, so a failed plot leaves the old file.
-fn tmp_of(path: &Path) -> PathBuf {
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    path.with_file_name(format!(".{name}.{}.tmp.png", std::process::id()))
+/// A temporary sibling (plotters writes by path, picking PNG by the suffix) that [`finish`]
+/// renames over `path`, so a failed plot leaves the old file ([`airloc_data::atomic`]).
+fn tmp_of(path: &Path) -> Result<TempPath> {
+    airloc_data::atomic::temp_beside(path, "", ".tmp.png")
+        .map(|t| t.into_temp_path())
+        .map_err(|(p, e)| InferError::Input(format!("{}: {e}", p.display())))
 }
 
-fn finish(tmp: &Path, path: &Path) -> Result<()> {
-    std::fs::rename(tmp, path).map_err(|e| {
-        let _ = std::fs::remove_file(tmp);
-        InferError::Input(format!("{}: {e}", path.display()))
-    })
+fn finish(tmp: TempPath, path: &Path) -> Result<()> {
+    airloc_data::atomic::persist(tmp, path)
+        .map_err(|(p, e)| InferError::Input(format!("{}: {e}", p.display())))
 }
 
 /// Precision over recall, one panel per K and one curve per method (for `airloc`, the
@@ -67,7 +66,7 @@ pub fn pr_curves(report: &Report, path: &Path) -> Result<()> {
             "nothing to plot: the report is empty".into(),
         ));
     }
-    let tmp = tmp_of(path);
+    let tmp = tmp_of(path)?;
     {
         let width = 480 * ks.len() as u32;
         let root = BitMapBackend::new(&tmp, (width, 520)).into_drawing_area();
@@ -131,7 +130,7 @@ pub fn pr_curves(report: &Report, path: &Path) -> Result<()> {
         }
         root.present().map_err(|e| err(path, e))?;
     }
-    finish(&tmp, path)
+    finish(tmp, path)
 }
 
 /// One panel of line series sharing an x axis.
@@ -147,7 +146,7 @@ pub fn line_panels(panels: &[Panel<'_>], x_label: &str, path: &Path) -> Result<(
     if panels.is_empty() {
         return Err(InferError::Input("nothing to plot".into()));
     }
-    let tmp = tmp_of(path);
+    let tmp = tmp_of(path)?;
     {
         let root = BitMapBackend::new(&tmp, (520 * panels.len() as u32, 420)).into_drawing_area();
         root.fill(&WHITE).map_err(|e| err(path, e))?;
@@ -202,5 +201,5 @@ pub fn line_panels(panels: &[Panel<'_>], x_label: &str, path: &Path) -> Result<(
         }
         root.present().map_err(|e| err(path, e))?;
     }
-    finish(&tmp, path)
+    finish(tmp, path)
 }

@@ -296,10 +296,10 @@ pub fn unknown_building(snap: &Snapshot, building: &str) -> String {
     )
 }
 
-/// Remove `.<name>.<digits>.tmp` beside `file`: what `write_atomic` leaves when killed before
-/// its rename.
+/// Remove the temporary siblings of `file` that `write_atomic` leaves when killed before its
+/// rename ([`airloc_data::atomic::is_left_temporary`]).
 pub fn remove_stale_temporaries(file: &Path) -> usize {
-    let (Some(dir), Some(name)) = (file.parent(), file.file_name()) else {
+    let Some(dir) = file.parent() else {
         return 0;
     };
     let dir = if dir.as_os_str().is_empty() {
@@ -307,18 +307,15 @@ pub fn remove_stale_temporaries(file: &Path) -> usize {
     } else {
         dir
     };
-    let prefix = format!(".{}.", name.to_string_lossy());
     let Ok(entries) = std::fs::read_dir(dir) else {
         return 0;
     };
     let mut removed = 0;
     for e in entries.flatten() {
         let n = e.file_name().to_string_lossy().into_owned();
-        let stale = n
-            .strip_prefix(&prefix)
-            .and_then(|r| r.strip_suffix(".tmp"))
-            .is_some_and(|pid| !pid.is_empty() && pid.bytes().all(|b| b.is_ascii_digit()));
-        if stale && std::fs::remove_file(e.path()).is_ok() {
+        if airloc_data::atomic::is_left_temporary(file, &n)
+            && std::fs::remove_file(e.path()).is_ok()
+        {
             removed += 1;
         }
     }
