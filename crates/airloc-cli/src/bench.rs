@@ -8,7 +8,7 @@ use airloc_model::Engine;
 use airloc_model::superpoint::DescriptorPath;
 use airloc_model::workload::{Case, netvlad_cases, room_embedding_cases, superpoint_case};
 use airloc_model::{Device, GeometryConfig};
-use airloc_train::geometry::{StepShape, step_case};
+use airloc_train::workload::{StepShape, step_case};
 use anyhow::Result;
 use clap::Args;
 

@@ -10,6 +10,7 @@ mod reloc;
 mod serve;
 mod train;
 
+use airloc_model::Checkpoint;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -152,19 +153,18 @@ fn run(cli: Cli) -> Result<()> {
         Command::Quickstart(args) => quickstart::run(args, device)?,
         Command::Serve(args) => serve::run(args, device)?,
         Command::Bench(args) => match args.command {
-            Some(bench::BenchCommand::Serve(a)) => serve::bench(a, backend.name())?,
+            Some(bench::BenchCommand::Serve(a)) => serve::bench(a, backend.name(), device)?,
             None => bench::run(args, backend.name(), device)?,
         },
         Command::CliReference => print!("{}", cli_reference()),
         Command::Parity { fixtures, json } => {
             let dir = fixtures.unwrap_or_else(airloc_data::fixtures::parity);
-            let gpu = backend == device::Backend::Wgpu;
-            let mut checks = parity::all(&dir, device, gpu)
+            let mut checks = parity::all(&dir, device)
                 .with_context(|| format!("parity against {}", dir.display()))?;
             let image = airloc_data::photo::read_grey(&dir.join("superpoint_image.png"))?;
             // Both engines where the host one runs (the default there), burn's elsewhere.
             let engines = airloc_model::Engine::available(device);
-            let t = parity::Tolerances::for_device(gpu);
+            let t = parity::Tolerances::for_device(device);
             for engine in engines {
                 checks.extend(
                     parity::superpoint(
@@ -239,26 +239,10 @@ fn run(cli: Cli) -> Result<()> {
             to,
             data_parallel,
         }) => {
-            use airloc_model::checkpoint::{self, Kind as Module};
             let mut state = match kind {
-                Kind::Netvlad => {
-                    let m = NetVlad::load(&input, device)?;
-                    let mut s = m.to_state();
-                    checkpoint::tag(&mut s, Module::NetVlad, &m.config());
-                    s
-                }
-                Kind::Geometry => {
-                    let m = Geometry::load(&input, device)?;
-                    let mut s = m.to_state();
-                    checkpoint::tag(&mut s, Module::Geometry, &m.config());
-                    s
-                }
-                Kind::Gcn => {
-                    let m = Gcn::load(&input, device)?;
-                    let mut s = m.to_state();
-                    checkpoint::tag(&mut s, Module::Gcn, &m.config());
-                    s
-                }
+                Kind::Netvlad => NetVlad::load(&input, device)?.tagged_state(),
+                Kind::Geometry => Geometry::load(&input, device)?.tagged_state(),
+                Kind::Gcn => Gcn::load(&input, device)?.tagged_state(),
             };
             let to = match (to, output.extension().and_then(|e| e.to_str())) {
                 (Some(t), _) => t,

@@ -2,13 +2,14 @@
 //! reusing whatever an earlier run left: world, k-means NetVLAD, trained object encoders (GCN,
 //! fine-tuned NetVLAD), trained geometry module.
 
+use airloc_model::Checkpoint;
 use std::path::PathBuf;
 use std::time::Instant;
 
 use airloc_data::Dataset;
 use airloc_data::synth;
 use airloc_infer::eval::EvalOptions;
-use airloc_infer::{Encoders, Ensemble, evaluate};
+use airloc_infer::{Encoders, Ensemble, Method, evaluate};
 use airloc_model::{Device, Gcn, Geometry, NetVlad};
 use airloc_train::config::{GeometryTrainConfig, ObjectEncoder, ObjectTrainConfig};
 use airloc_train::data::PairSet;
@@ -84,11 +85,7 @@ fn print_beside_paper(report: &airloc_infer::eval::Report, opts: &EvalOptions, c
             .ks
             .iter()
             .filter_map(|&k| {
-                let ours = report.row(
-                    m,
-                    k,
-                    (m == airloc_infer::Method::Airloc).then(|| opts.main_ensemble()),
-                )?;
+                let ours = report.row(m, k, m.facts().geometry.then(|| opts.main_ensemble()))?;
                 let theirs = paper::accuracy(m, k)?;
                 let [lo, hi] = ours.accuracy_interval;
                 Some(format!(
@@ -318,10 +315,12 @@ pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
     let ens = Ensemble::default();
     let opts = EvalOptions {
         ks,
-        methods: enc.methods(),
+        methods: Method::available(&enc),
         // The paper's ensemble first (the tables' main rows), then the sweeps of Tables V, VI.
-        t_diffs: vec![ens.t_diff, 0.01, 0.05, 0.2, 0.35, 0.5],
-        ws: vec![ens.w, 1.0, 5.0, 20.0, 50.0],
+        ensembles: Ensemble::grid(
+            &[ens.t_diff, 0.01, 0.05, 0.2, 0.35, 0.5],
+            &[ens.w, 1.0, 5.0, 20.0, 50.0],
+        ),
         ..EvalOptions::default()
     };
     let total: usize = test_scenes.iter().map(|s| s.queries.len()).sum::<usize>() * opts.ks.len();

@@ -196,7 +196,7 @@ pub fn run_db(cmd: DbCommand, device: &Device) -> Result<()> {
                 &enc,
                 &scenes,
                 k,
-                wants_of(&enc.methods()),
+                wants_of(&Method::available(&enc)),
                 &|done, _| pb.set_position(done as u64),
             )?;
             pb.finish_and_clear();
@@ -264,7 +264,7 @@ pub fn run_locate(a: LocateArgs, device: &Device) -> Result<()> {
     }
     let method = a.method;
     let enc = a.weights.load(device)?;
-    let db = RoomDatabase::load(&a.db, &enc.device)?;
+    let db = RoomDatabase::load(&a.db, enc.device())?;
     db.check_encoders(&enc, &a.db)?;
     // SuperPoint's weights load before the clock starts: the time is the photos'.
     let extractor = match &a.superpoint {
@@ -290,10 +290,7 @@ pub fn run_locate(a: LocateArgs, device: &Device) -> Result<()> {
     };
     let keypoints_ms = start.elapsed().as_secs_f64() * 1e3;
     let start = Instant::now();
-    let ens = Ensemble {
-        t_diff: a.t_diff,
-        w: a.w,
-    };
+    let ens = Ensemble::with(Some(a.t_diff), Some(a.w)).map_err(anyhow::Error::msg)?;
     let answer = locate(&db, &enc, &images, method, ens, a.scene.as_deref())?;
     let ms = start.elapsed().as_secs_f64() * 1e3;
     a.json.write(&answer)?;
@@ -339,7 +336,7 @@ pub fn run_locate(a: LocateArgs, device: &Device) -> Result<()> {
 /// The methods asked for, or those the weights allow.
 fn methods_of(asked: &[Method], enc: &Encoders) -> Vec<Method> {
     if asked.is_empty() {
-        enc.methods()
+        Method::available(enc)
     } else {
         asked.to_vec()
     }
@@ -352,8 +349,7 @@ pub fn run_eval(a: EvalArgs, device: &Device) -> Result<()> {
         ks: a.k.clone(),
         methods: methods_of(&a.methods, &enc),
         query_images: a.query_images,
-        t_diffs: a.t_diff.clone(),
-        ws: a.w.clone(),
+        ensembles: Ensemble::grid(&a.t_diff, &a.w),
         threads: a.threads.map(|t| t as usize),
     };
     let scenes = load_scenes(&a.data, &a.scenes)?;
@@ -433,7 +429,7 @@ impl<'a> Produced<'a> {
 
 /// The row shown for a method in the main tables: airloc at the first T_diff and w.
 fn main_row<'a>(r: &'a Report, m: Method, k: usize, opts: &EvalOptions) -> Option<&'a ResultRow> {
-    r.row(m, k, (m == Method::Airloc).then(|| opts.main_ensemble()))
+    r.row(m, k, m.facts().geometry.then(|| opts.main_ensemble()))
 }
 
 /// Print a table of `rows` labelled `labels`, one column per K, as wide as its widest cell.
@@ -500,17 +496,17 @@ fn sweep(
     title: &str,
     r: &Report,
     opts: &EvalOptions,
-    values: &[(f32, f32)],
-    label: &dyn Fn(f32, f32) -> String,
+    values: &[Ensemble],
+    label: &dyn Fn(Ensemble) -> String,
 ) {
-    let labels: Vec<String> = values.iter().map(|&(t, w)| label(t, w)).collect();
+    let labels: Vec<String> = values.iter().map(|&e| label(e)).collect();
     let cells: Vec<Vec<String>> = values
         .iter()
-        .map(|&(t, w)| {
+        .map(|&e| {
             opts.ks
                 .iter()
                 .map(|&k| {
-                    r.row(Method::Airloc, k, Some(Ensemble { t_diff: t, w }))
+                    r.row(Method::Airloc, k, Some(e))
                         .map(accuracy_cell)
                         .unwrap_or_else(|| "-".into())
                 })
@@ -528,8 +524,8 @@ pub fn print_report(r: &Report, opts: &EvalOptions) {
         r.scope.name(),
         r.scope.describe(),
         r.query_images,
-        opts.t_diffs[0],
-        opts.ws[0]
+        opts.main_ensemble().t_diff,
+        opts.main_ensemble().w
     );
     table(
         "Accuracy (%) [95 % interval], as Table I",
@@ -582,26 +578,31 @@ pub fn print_report(r: &Report, opts: &EvalOptions) {
         },
     );
     if opts.methods.contains(&Method::Airloc) {
-        if opts.t_diffs.len() > 1 {
-            let w = opts.ws[0];
-            let v: Vec<(f32, f32)> = opts.t_diffs.iter().map(|&t| (t, w)).collect();
+        let main = opts.main_ensemble();
+        let by_t = opts.sweep(true);
+        if by_t.len() > 1 {
             sweep(
-                &format!("airloc accuracy (%) by T_diff at w = {w}, as Table V"),
+                &format!(
+                    "airloc accuracy (%) by T_diff at w = {}, as Table V",
+                    main.w
+                ),
                 r,
                 opts,
-                &v,
-                &|t, _| format!("T_diff={t}"),
+                &by_t,
+                &|e| format!("T_diff={}", e.t_diff),
             );
         }
-        if opts.ws.len() > 1 {
-            let t = opts.t_diffs[0];
-            let v: Vec<(f32, f32)> = opts.ws.iter().map(|&w| (t, w)).collect();
+        let by_w = opts.sweep(false);
+        if by_w.len() > 1 {
             sweep(
-                &format!("airloc accuracy (%) by w at T_diff = {t}, as Table VI"),
+                &format!(
+                    "airloc accuracy (%) by w at T_diff = {}, as Table VI",
+                    main.t_diff
+                ),
                 r,
                 opts,
-                &v,
-                &|_, w| format!("w={w}"),
+                &by_w,
+                &|e| format!("w={}", e.w),
             );
         }
     }

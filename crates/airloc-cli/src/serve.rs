@@ -94,7 +94,7 @@ pub fn run(_: ServeArgs, _: &airloc_model::Device) -> Result<()> {
 }
 
 #[cfg(not(feature = "serve"))]
-pub fn bench(_: BenchServeArgs, _: &str) -> Result<()> {
+pub fn bench(_: BenchServeArgs, _: &str, _: &airloc_model::Device) -> Result<()> {
     Err(missing())
 }
 
@@ -218,15 +218,15 @@ mod with_service {
         }
     }
 
-    pub fn bench(a: BenchServeArgs, backend: &str) -> Result<()> {
+    /// The service on `backend` (`device`, which also builds the workload's databases).
+    pub fn bench(a: BenchServeArgs, backend: &str, device: &Device) -> Result<()> {
         let dir = std::env::temp_dir().join(format!("airloc-bench-serve-{}", std::process::id()));
         std::fs::create_dir_all(&dir)?;
         let _cleanup = Cleanup(dir.clone());
-        let device = Device::flex();
         let enc = workload::encoders(device.clone())?;
         let (nv, geo) = (dir.join("netvlad.bpk"), dir.join("geometry.bpk"));
-        enc.netvlad.save(&nv)?;
-        if let Some(g) = &enc.geometry {
+        enc.netvlad().save(&nv)?;
+        if let Some(g) = enc.geometry() {
             g.save(&geo)?;
         }
         let z = 10;

@@ -1,5 +1,6 @@
 //! `airloc train` (the geometry module) and `airloc netvlad init` (k-means centroids).
 
+use airloc_model::Checkpoint;
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::time::Instant;

@@ -2,6 +2,7 @@
 //! world or the fixtures, with its outputs checked: files written and readable, values finite
 //! and in range, exports loaded back.
 
+use airloc_model::Checkpoint;
 use std::path::{Path, PathBuf};
 mod common;
 use common::{airloc, text};
@@ -239,7 +240,7 @@ fn train_and_train_objects_write_checkpoints_that_load() {
     }
     assert!(all_finite(&geo.join("best.bpk")) > 10);
     let d = Device::flex();
-    let g = Geometry::load(&geo.join("best.bpk"), &d).unwrap();
+    let g = Geometry::load(geo.join("best.bpk"), &d).unwrap();
     let exported = std::fs::read_dir(&geo)
         .unwrap()
         .filter_map(|e| e.ok().map(|e| e.path()))
@@ -284,7 +285,7 @@ fn train_and_train_objects_write_checkpoints_that_load() {
     let acc = column(&gcn.join("log.csv"), "val_reid_accuracy");
     assert!(acc.len() == 1 && (0.0..=1.0).contains(&acc[0]), "{acc:?}");
     assert!(all_finite(&gcn.join("best.bpk")) > 10);
-    airloc_model::Gcn::load(&gcn.join("best.bpk"), &d).unwrap();
+    airloc_model::Gcn::load(gcn.join("best.bpk"), &d).unwrap();
 }
 
 #[test]

@@ -8,7 +8,7 @@
 //! - [`synth`]: the deterministic synthetic Reloc-like world, the embedded default;
 //! - [`features`]: the 12 geometric features of an object (pure f64 arithmetic);
 //! - [`atomic`]: writing files through a temporary file and a rename;
-//! - [`fixtures`]: where the tests find the release's outputs.
+//! - `fixtures` (feature `testkit`): where the tests find the release's outputs.
 //!
 //! No deep-learning stack: the model crate builds on this one.
 
@@ -17,6 +17,7 @@ pub mod atomic;
 pub mod dataset;
 pub mod error;
 pub mod features;
+#[cfg(any(test, feature = "testkit"))]
 pub mod fixtures;
 pub mod photo;
 pub mod pickle;

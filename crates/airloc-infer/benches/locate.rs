@@ -48,7 +48,7 @@ fn stages(c: &mut Criterion) {
             })
         });
         group.bench_function(BenchmarkId::new("appearance", &id), |b| {
-            b.iter(|| appearance_scores(&s.index, q.objects.clone(), &q.offsets, &enc.device))
+            b.iter(|| appearance_scores(&s.index, q.objects.clone(), &q.offsets, enc.device()))
         });
         let rooms_geo = s.rooms.geometry.clone().unwrap();
         group.bench_function(BenchmarkId::new("geometry", &id), |b| {
@@ -83,7 +83,7 @@ fn batched(c: &mut Criterion) {
                     &db.scenes[0].index,
                     q.objects.clone(),
                     &q.offsets,
-                    &enc.device,
+                    enc.device(),
                 )
             })
         });

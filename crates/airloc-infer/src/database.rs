@@ -164,7 +164,7 @@ impl SceneDatabase {
             scene.scene.clone(),
             rooms,
             skipped,
-            &enc.device,
+            enc.device(),
         ))
     }
 
@@ -181,7 +181,7 @@ impl SceneDatabase {
             scene.scene.clone(),
             rooms,
             skipped,
-            &enc.device,
+            enc.device(),
         );
         db.sources = Some(
             images
@@ -208,7 +208,7 @@ impl SceneDatabase {
             scene.to_string(),
             rooms,
             Vec::new(),
-            &enc.device,
+            enc.device(),
         );
         db.sources = Some(vec![Arc::new(images)]);
         Ok(db)
@@ -262,7 +262,7 @@ impl SceneDatabase {
             self.scene.clone(),
             rooms,
             skipped,
-            &enc.device,
+            enc.device(),
         );
         db.sources = Some(sources);
         Ok(db)
@@ -319,7 +319,7 @@ impl SceneDatabase {
             name(&|s| &s.scene),
             PlaceSet::concat(sets)?,
             skipped,
-            &enc.device,
+            enc.device(),
         ))
     }
 
@@ -338,7 +338,7 @@ impl SceneDatabase {
             scene.to_string(),
             rooms,
             Vec::new(),
-            &enc.device,
+            enc.device(),
         ))
     }
 
@@ -418,7 +418,7 @@ impl RoomDatabase {
             .collect::<Result<Vec<_>>>()?;
         Ok(RoomDatabase {
             k,
-            fingerprints: enc.fingerprints.clone(),
+            fingerprints: enc.fingerprints().clone(),
             wants,
             scenes,
         })
@@ -433,7 +433,7 @@ impl RoomDatabase {
     /// method needs).
     pub fn check_encoders(&self, enc: &Encoders, source: &Path) -> Result<()> {
         let mine = &self.fingerprints;
-        let theirs = &enc.fingerprints;
+        let theirs = enc.fingerprints();
         if mine.netvlad != theirs.netvlad {
             return Err(InferError::database(
                 source,

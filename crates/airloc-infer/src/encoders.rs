@@ -5,9 +5,8 @@ use std::path::Path;
 
 use airloc_model::geometry::Prepared;
 use airloc_model::state::StateDict;
-use airloc_model::{Device, Gcn, Geometry, NetVlad};
+use airloc_model::{Checkpoint, Device, Gcn, Geometry, NetVlad};
 
-use crate::methods::Method;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
@@ -39,15 +38,17 @@ pub fn fingerprint(state: &StateDict) -> String {
         .collect()
 }
 
-/// NetVLAD (always), the geometry module and the GCN encoder (when a method needs them).
+/// NetVLAD (always), the geometry module and the GCN encoder (when a method needs them), on one
+/// device. Read through its accessors: what is derived from the weights (fingerprints, the
+/// geometry module's weight products) is made once, in [`Encoders::new`], and cannot go stale.
 pub struct Encoders {
-    pub device: Device,
-    pub netvlad: NetVlad,
-    pub geometry: Option<Geometry>,
-    pub gcn: Option<Gcn>,
+    device: Device,
+    netvlad: NetVlad,
+    geometry: Option<Geometry>,
+    gcn: Option<Gcn>,
     /// The geometry module's weight products, made once.
-    pub(crate) prepared: Option<Prepared>,
-    pub fingerprints: Fingerprints,
+    prepared: Option<Prepared>,
+    fingerprints: Fingerprints,
 }
 
 impl Encoders {
@@ -86,8 +87,27 @@ impl Encoders {
         Ok(Encoders::new(device, nv, geo, gcn))
     }
 
-    /// The methods these weights allow ([`Method::available`]).
-    pub fn methods(&self) -> Vec<Method> {
-        Method::available(self.geometry.is_some(), self.gcn.is_some())
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    pub fn netvlad(&self) -> &NetVlad {
+        &self.netvlad
+    }
+
+    pub fn geometry(&self) -> Option<&Geometry> {
+        self.geometry.as_ref()
+    }
+
+    pub fn gcn(&self) -> Option<&Gcn> {
+        self.gcn.as_ref()
+    }
+
+    pub(crate) fn prepared(&self) -> Option<&Prepared> {
+        self.prepared.as_ref()
+    }
+
+    pub fn fingerprints(&self) -> &Fingerprints {
+        &self.fingerprints
     }
 }

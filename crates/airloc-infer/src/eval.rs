@@ -10,9 +10,10 @@ use serde::Serialize;
 
 use crate::database::{QuerySet, SceneDatabase};
 use crate::encoders::Encoders;
-use crate::matching::{Ensemble, argmax};
-use crate::methods::{Method, geometry_columns, raw_scores, wants_of};
+use crate::matching::Ensemble;
+use crate::methods::{Method, wants_of};
 use crate::pr::{PrCurve, precision_recall};
+use crate::score::{Batch, Batching, Scorer};
 use crate::stats::{PairedGain, paired_gain, wilson_interval};
 use crate::{InferError, Result};
 
@@ -70,10 +71,9 @@ pub struct EvalOptions {
     pub methods: Vec<Method>,
     /// Images per query: 1, or 2 for pairs.
     pub query_images: usize,
-    /// `T_diff` values (more than one: the sweep of Table V).
-    pub t_diffs: Vec<f32>,
-    /// `w` values (more than one: the sweep of Table VI).
-    pub ws: Vec<f32>,
+    /// The ensembles `airloc` is decided at: the first is the main tables' (more: the sweeps
+    /// of Tables V and VI, see [`Ensemble::grid`]).
+    pub ensembles: Vec<Ensemble>,
     /// Worker threads over the scenes; `None`: the cores on CPU devices, one elsewhere. The
     /// report does not depend on it.
     pub threads: Option<usize>,
@@ -86,8 +86,7 @@ impl Default for EvalOptions {
             ks: vec![1],
             methods: vec![Method::Airloc, Method::Appearance],
             query_images: 1,
-            t_diffs: vec![Ensemble::default().t_diff],
-            ws: vec![Ensemble::default().w],
+            ensembles: vec![Ensemble::default()],
             threads: None,
         }
     }
@@ -158,13 +157,27 @@ pub struct Report {
 }
 
 impl EvalOptions {
-    /// The ensemble of the main tables: the first `T_diff` and `w` (the sweeps vary the rest).
+    /// The ensemble of the main tables: the first (the paper's when none is given).
     pub fn main_ensemble(&self) -> Ensemble {
-        let paper = Ensemble::default();
-        Ensemble {
-            t_diff: self.t_diffs.first().copied().unwrap_or(paper.t_diff),
-            w: self.ws.first().copied().unwrap_or(paper.w),
+        self.ensembles.first().copied().unwrap_or_default()
+    }
+
+    /// The sweep of Table V (`T_diff` varied at the main `w`) or VI (`w` at the main
+    /// `T_diff`): the ensembles that share the main one's other setting, in order.
+    pub fn sweep(&self, over_t_diff: bool) -> Vec<Ensemble> {
+        let main = self.main_ensemble();
+        let mut out: Vec<Ensemble> = Vec::new();
+        for &e in &self.ensembles {
+            let keeps = if over_t_diff {
+                e.w.total_cmp(&main.w).is_eq()
+            } else {
+                e.t_diff.total_cmp(&main.t_diff).is_eq()
+            };
+            if keeps && !out.contains(&e) {
+                out.push(e);
+            }
         }
+        out
     }
 }
 
@@ -217,7 +230,7 @@ impl Acc {
     }
 }
 
-type Key = (Method, usize, Option<(u32, u32)>);
+type Key = (Method, usize, Option<Ensemble>);
 
 /// One scene's share of an evaluation.
 #[derive(Default)]
@@ -258,11 +271,18 @@ struct SceneWork<'a> {
     /// Per K: one database per scene, or one pooled over the scenes.
     databases: &'a [Vec<SceneDatabase>],
     ensembles: &'a [Ensemble],
-    t_max: f32,
     wants: crate::places::Wants,
 }
 
 impl SceneWork<'_> {
+    /// The widest `T_diff`: a query is embedded once if any ensemble asks its geometry.
+    fn t_max(&self) -> f32 {
+        self.ensembles
+            .iter()
+            .map(|e| e.t_diff)
+            .fold(f32::NEG_INFINITY, f32::max)
+    }
+
     /// Every method at every K on the queries of scene `scene_index`.
     /// `tick(n)` after each K: `n` query images done.
     fn score_scene(
@@ -295,46 +315,35 @@ impl SceneWork<'_> {
                         .push((k, q.keys[i].clone()));
                 }
             }
-            let mut appearance = None;
+            let mut scorer = Scorer::new(enc, Batch::one_list(db, q, Batching::Together));
+            let within = vec![self.t_max(); q.len()];
             for &method in &opts.methods {
-                let start = Instant::now();
-                let raw = match (&appearance, method) {
-                    (Some(r), Method::Airloc | Method::Appearance) => Clone::clone(r),
-                    _ => raw_scores(method, db, q, enc)?,
-                };
-                let first_appearance =
-                    appearance.is_none() && matches!(method, Method::Airloc | Method::Appearance);
-                if first_appearance {
-                    part.appearance_time += start.elapsed();
+                let scored = scorer.score(method, &within)?;
+                if let Some(t) = scored.raw_time.filter(|_| method.reports_gap()) {
+                    part.appearance_time += t;
                     part.matched += q.len();
                 }
-                if method == Method::Airloc {
-                    let (geo, t) = geometry_columns(db, q, enc, &raw, self.t_max)?;
-                    part.geometry_time += t;
-                    for (e_i, e) in self.ensembles.iter().enumerate() {
-                        let start = Instant::now();
-                        let key = (method, k, Some((e.t_diff.to_bits(), e.w.to_bits())));
-                        let acc = part.accs.entry(key).or_default();
-                        acc.skipped += few;
-                        for (i, t) in truth.iter().enumerate() {
-                            let d = e.decide(&raw.column(i), geo[i].as_deref());
-                            acc.add(d.room, *t, &d.scores, d.used_geometry);
-                        }
-                        // Decision time of the first setting: what one query costs.
-                        if e_i == 0 {
-                            part.decide_time += start.elapsed();
-                        }
-                    }
+                if method.facts().geometry {
+                    part.geometry_time += scored.geometry_time;
+                }
+                // Only `airloc` is decided at every ensemble; its rows are keyed by each.
+                let ensembles: Vec<Option<Ensemble>> = if method.facts().geometry {
+                    self.ensembles.iter().copied().map(Some).collect()
                 } else {
-                    let acc = part.accs.entry((method, k, None)).or_default();
+                    vec![None]
+                };
+                for (e_i, e) in ensembles.into_iter().enumerate() {
+                    let start = Instant::now();
+                    let acc = part.accs.entry((method, k, e)).or_default();
                     acc.skipped += few;
                     for (i, t) in truth.iter().enumerate() {
-                        let col = raw.column(i);
-                        acc.add(argmax(&col), *t, &method.pr_scores(&col), false);
+                        let d = scored.decide(i, e.unwrap_or_default());
+                        acc.add(d.room, *t, &d.scores, d.used_geometry);
                     }
-                }
-                if matches!(method, Method::Airloc | Method::Appearance) {
-                    appearance = Some(raw);
+                    // Decision time of the first setting of airloc: what one query costs.
+                    if e_i == 0 && method.facts().geometry {
+                        part.decide_time += start.elapsed();
+                    }
                 }
             }
             tick(scene.queries.len());
@@ -359,24 +368,14 @@ fn check(enc: &Encoders, opts: &EvalOptions, scenes: &[SceneData]) -> Result<()>
             opts.query_images
         )));
     }
-    if opts.methods.contains(&Method::Airloc) {
-        if enc.geometry.is_none() {
-            return Err(InferError::Input(
-                "the airloc method needs geometry weights (--geometry)".into(),
-            ));
+    for m in &opts.methods {
+        m.check_weights(enc)?;
+        if m.facts().geometry && opts.ensembles.is_empty() {
+            return Err(InferError::Input(format!(
+                "{} needs an ensemble (a T_diff and a w)",
+                m.name()
+            )));
         }
-        if opts.t_diffs.is_empty() || opts.ws.is_empty() {
-            return Err(InferError::Input("airloc needs a T_diff and a w".into()));
-        }
-    }
-    let gcn = opts
-        .methods
-        .iter()
-        .any(|m| matches!(m, Method::Gcn | Method::GcnMean));
-    if gcn && enc.gcn.is_none() {
-        return Err(InferError::Input(
-            "the gcn and gcn-mean methods need GCN weights (--gcn)".into(),
-        ));
     }
     if scenes.is_empty() {
         return Err(InferError::Input("no scenes to evaluate".into()));
@@ -395,16 +394,6 @@ pub fn evaluate(
 ) -> Result<Report> {
     check(enc, opts, scenes)?;
     let wants = wants_of(&opts.methods);
-    let ensembles: Vec<Ensemble> = opts
-        .t_diffs
-        .iter()
-        .flat_map(|&t_diff| opts.ws.iter().map(move |&w| Ensemble { t_diff, w }))
-        .collect();
-    let t_max = opts
-        .t_diffs
-        .iter()
-        .copied()
-        .fold(f32::NEG_INFINITY, f32::max);
     let total: usize = scenes.iter().map(|s| s.queries.len()).sum::<usize>() * opts.ks.len();
     let mut skipped = Skipped::default();
 
@@ -446,17 +435,23 @@ pub fn evaluate(
             progress(*d, total);
         }
     };
+    // Each ensemble once, in the order given (a repeated one would count its queries twice).
+    let mut ensembles: Vec<Ensemble> = Vec::with_capacity(opts.ensembles.len());
+    for &e in &opts.ensembles {
+        if !ensembles.contains(&e) {
+            ensembles.push(e);
+        }
+    }
     let work = SceneWork {
         enc,
         opts,
         databases: &databases,
         ensembles: &ensembles,
-        t_max,
         wants,
     };
     let threads = opts
         .threads
-        .unwrap_or_else(|| crate::threads::for_device(&enc.device))
+        .unwrap_or_else(|| crate::threads::for_device(enc.device()))
         .clamp(1, scenes.len());
     let parts = crate::threads::on_threads(scenes.len(), threads, |i| {
         work.score_scene(i, &scenes[i], &tick)
@@ -496,16 +491,15 @@ pub fn evaluate(
         .into_iter()
         .map(|((method, k, ens), acc)| {
             let curve = precision_recall(&acc.scores, &acc.positive);
-            let gain_over_appearance = (method == Method::Airloc)
+            let gain_over_appearance = method
+                .facts()
+                .geometry
                 .then(|| paired_gain(&acc.hits, appearance_hits.get(&k)?))
                 .flatten();
             ResultRow {
                 method: method.name().to_string(),
                 k,
-                ensemble: ens.map(|(t, w)| Ensemble {
-                    t_diff: f32::from_bits(t),
-                    w: f32::from_bits(w),
-                }),
+                ensemble: ens,
                 queries: acc.queries,
                 skipped: acc.skipped,
                 room_missing: acc.room_missing,
@@ -524,7 +518,7 @@ pub fn evaluate(
     Ok(Report {
         results,
         timing_ms_per_query: timing,
-        device: format!("{:?}", enc.device),
+        device: format!("{:?}", enc.device()),
         scope: opts.scope,
         scenes: scenes.iter().map(|s| s.scene.clone()).collect(),
         query_images: opts.query_images,

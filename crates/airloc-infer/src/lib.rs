@@ -5,8 +5,10 @@
 //! - [`places`]: database rooms and queries encoded (NetVLAD objects, features, extras);
 //! - [`database`]: [`RoomDatabase`] (K images per room; saved and loaded) and [`QuerySet`];
 //! - [`matching`]: appearance and geometry scores, the ensemble (REFERENCE.md section 7);
-//! - [`methods`]: AirLoc and the baselines of Tables I and II;
-//! - [`pr`]: precision-recall, PR-AUC, F1; [`eval`]: the tables; [`locate`]: one query;
+//! - [`methods`]: AirLoc and the baselines of Tables I and II, each method's facts in one table;
+//! - [`score`]: the one scoring path (raw scores, geometry where asked, a decision per
+//!   ensemble) under [`eval`] (the tables) and [`locate`] (queries from a saved database);
+//! - [`pr`]: precision-recall, PR-AUC, F1;
 //! - [`plot`]: PR curves and training curves as PNG;
 //! - [`extract`]: SuperPoint keypoints of photos, and the objects of a photo with its mask.
 
@@ -23,8 +25,10 @@ pub mod paper;
 pub mod places;
 pub mod plot;
 pub mod pr;
+pub mod score;
 pub mod stats;
 pub mod threads;
+#[cfg(any(test, feature = "testkit"))]
 pub mod workload;
 
 pub use database::{QuerySet, RoomDatabase, SceneDatabase};

@@ -1,4 +1,5 @@
-//! Answering one query (an image or a pair) from a saved database.
+//! Answering queries (an image or a pair each) from a saved database, through the one scoring
+//! path ([`crate::score`]).
 
 use airloc_data::assemble::{self, MIN_OBJECTS_EXCLUSIVE, Place};
 use airloc_data::reloc::ImageObjects;
@@ -6,10 +7,10 @@ use serde::Serialize;
 
 use crate::database::RoomDatabase;
 use crate::encoders::Encoders;
-use crate::matching::geometry_scores;
-use crate::matching::{Ensemble, HOST_KERNEL_MAX_OBJECTS, gap};
-use crate::methods::{Method, raw_scores};
-use crate::places::{PlaceSet, Wants};
+use crate::matching::Ensemble;
+use crate::methods::Method;
+use crate::places::PlaceSet;
+use crate::score::{Batch, Batching, Scorer};
 use crate::{InferError, Result};
 
 /// One room in the ranking.
@@ -100,34 +101,23 @@ fn check(db: &RoomDatabase, q: &Query) -> Result<Checked> {
             known.join(", ")
         )));
     }
-    let method = q.method;
-    let have = db.wants;
-    let wants = query_wants(method);
+    let (wants, have) = (q.method.wants(), db.wants);
     if (wants.image_vlad && !have.image_vlad)
         || (wants.gcn && !have.gcn)
-        || (method == Method::Airloc && !have.geometry)
+        || (wants.geometry && !have.geometry)
     {
         return Err(InferError::Input(format!(
             "the database was built without what `{}` needs: rebuild it with --methods {}",
-            method.name(),
-            method.name()
+            q.method.name(),
+            q.method.name()
         )));
     }
     Ok(Checked { place, scenes })
 }
 
-/// What a query of `method` computes besides its NetVLAD objects.
-fn query_wants(method: Method) -> Wants {
-    Wants {
-        image_vlad: method == Method::Netvlad,
-        gcn: matches!(method, Method::Gcn | Method::GcnMean),
-        geometry: false,
-    }
-}
-
-/// Answer `queries` together: the NetVLAD of all their objects in one batch, then appearance
-/// scores for groups of queries with one pass over each building's rooms. A query's answer is
-/// the one [`locate`] gives it alone, but for the NetVLAD padding of the batch (rounding).
+/// Answer `queries` together: per method, the NetVLAD of all their objects in one batch, then
+/// the scoring path with [`Batching::Alone`], so a query's answer is the one [`locate`] gives it
+/// alone, but for the NetVLAD padding of the batch (rounding).
 pub fn locate_batch(db: &RoomDatabase, enc: &Encoders, queries: &[Query]) -> Vec<Result<Located>> {
     let mut out: Vec<Option<Result<Located>>> = queries.iter().map(|_| None).collect();
     let mut checked: Vec<Option<Checked>> = Vec::with_capacity(queries.len());
@@ -141,22 +131,22 @@ pub fn locate_batch(db: &RoomDatabase, enc: &Encoders, queries: &[Query]) -> Vec
         }
     }
     for method in Method::ALL {
-        let group: Vec<usize> = (0..queries.len())
-            .filter(|&i| checked[i].is_some() && queries[i].method == method)
+        let group: Vec<(usize, &Checked)> = (0..queries.len())
+            .filter(|&i| queries[i].method == method)
+            .filter_map(|i| Some((i, checked[i].as_ref()?)))
             .collect();
         if group.is_empty() {
             continue;
         }
-        let answers = locate_group(db, enc, queries, &checked, &group, method);
-        match answers {
+        match locate_group(db, enc, queries, &group, method) {
             Ok(answers) => {
-                for (i, a) in group.iter().zip(answers) {
-                    out[*i] = Some(a);
+                for ((i, _), a) in group.iter().zip(answers) {
+                    out[*i] = Some(Ok(a));
                 }
             }
             Err(e) => {
                 let msg = e.to_string();
-                for i in group {
+                for (i, _) in group {
                     out[i] = Some(Err(InferError::Input(msg.clone())));
                 }
             }
@@ -167,122 +157,66 @@ pub fn locate_batch(db: &RoomDatabase, enc: &Encoders, queries: &[Query]) -> Vec
         .collect()
 }
 
-/// The queries `group` (all of `method`) encoded as one set and answered.
+/// The queries `group` (all of `method`) encoded as one set, scored and ranked.
 fn locate_group(
     db: &RoomDatabase,
     enc: &Encoders,
     queries: &[Query],
-    checked: &[Option<Checked>],
-    group: &[usize],
+    group: &[(usize, &Checked)],
     method: Method,
-) -> Result<Vec<Result<Located>>> {
-    let chosen: Vec<&Checked> = group.iter().filter_map(|&i| checked[i].as_ref()).collect();
-    let places: Vec<Place> = chosen.iter().map(|c| c.place.clone()).collect();
-    let wants = query_wants(method);
+) -> Result<Vec<Located>> {
+    let places: Vec<Place> = group.iter().map(|(_, c)| c.place.clone()).collect();
+    let wants = method.query_wants();
     let images: Vec<Vec<&ImageObjects>> = if wants.image_vlad {
         group
             .iter()
-            .map(|&i| queries[i].images.iter().collect())
+            .map(|&(i, _)| queries[i].images.iter().collect())
             .collect()
     } else {
         Vec::new()
     };
     let q = PlaceSet::encode(enc, &places, &images, wants)?;
-    // Raw scores per query and scene. Queries go through the appearance product in runs of at
-    // most HOST_KERNEL_MAX_OBJECTS objects: on CPU devices the host kernel, whose every score is
-    // the one a query alone gets.
-    let n = group.len();
-    let mut raw: Vec<Vec<Option<Vec<f32>>>> = vec![vec![None; db.scenes.len()]; n];
-    let mut a = 0;
-    while a < n {
-        let mut b = a + 1;
-        while b < n && q.offsets[b + 1] - q.offsets[a] <= HOST_KERNEL_MAX_OBJECTS {
-            b += 1;
-        }
-        let sub = if a == 0 && b == n {
-            q.clone()
-        } else {
-            q.range(a..b)
-        };
-        let mut scenes: Vec<usize> = (a..b)
-            .flat_map(|j| chosen[j].scenes.iter().copied())
-            .collect();
-        scenes.sort_unstable();
-        scenes.dedup();
-        for s in scenes {
-            let scores = raw_scores(method, &db.scenes[s], &sub, enc)?;
-            for j in a..b {
-                if chosen[j].scenes.contains(&s) {
-                    raw[j][s] = Some(scores.column(j - a));
-                }
-            }
-        }
-        a = b;
-    }
-    let mut answers = Vec::with_capacity(n);
-    for (j, c) in chosen.iter().enumerate() {
-        let ensemble = queries[group[j]].ensemble;
-        let mut r = Vec::new();
-        let mut names = Vec::new();
-        for &s in &c.scenes {
-            r.extend(raw[j][s].take().unwrap_or_default());
-            let sc = &db.scenes[s];
-            names.extend(sc.rooms.keys.iter().map(|k| (sc.scene.clone(), k.clone())));
-        }
-        answers.push(rank(db, enc, &q, j, c, method, ensemble, r, names));
-    }
-    Ok(answers)
-}
-
-/// Query `j` of `q` ranked from its raw scores, geometry asked where appearance is ambiguous.
-#[allow(clippy::too_many_arguments)]
-fn rank(
-    db: &RoomDatabase,
-    enc: &Encoders,
-    q: &PlaceSet,
-    j: usize,
-    c: &Checked,
-    method: Method,
-    ensemble: Ensemble,
-    raw: Vec<f32>,
-    names: Vec<(String, String)>,
-) -> Result<Located> {
-    let (scores, used_geometry) = match method {
-        // The query's geometry embedding is computed only when its appearance gap is small.
-        Method::Airloc if ensemble.ambiguous(&raw) => {
-            let embedding = q.embed_geometry(enc, &[j])?;
-            let mut geo = Vec::with_capacity(raw.len());
-            for &s in &c.scenes {
-                let rooms = db.scenes[s].rooms.geometry.clone().ok_or_else(|| {
-                    InferError::Input("the database has no room geometry embeddings".into())
-                })?;
-                geo.extend(geometry_scores(rooms, embedding.clone()).column(0));
-            }
-            let d = ensemble.decide(&raw, Some(&geo));
-            (d.scores, d.used_geometry)
-        }
-        m => (m.pr_scores(&raw), false),
+    let batch = Batch {
+        databases: db.scenes.iter().collect(),
+        queries: &q,
+        against: group.iter().map(|(_, c)| c.scenes.clone()).collect(),
+        batching: Batching::Alone,
     };
-    let mut order: Vec<usize> = (0..raw.len()).collect();
-    let key: &[f32] = if method == Method::Airloc && used_geometry {
-        &scores
-    } else {
-        &raw
-    };
-    order.sort_by(|&a, &b| key[b].total_cmp(&key[a]).then(a.cmp(&b)));
-    Ok(Located {
-        method: method.name().to_string(),
-        ranked: order
-            .into_iter()
-            .map(|i| RankedRoom {
-                scene: names[i].0.clone(),
-                room: names[i].1.clone(),
-                score: scores[i],
-                raw: raw[i],
-            })
-            .collect(),
-        used_geometry,
-        gap: matches!(method, Method::Airloc | Method::Appearance).then(|| gap(&raw)),
-        objects: c.place.objects.len(),
-    })
+    let ensembles: Vec<Ensemble> = group.iter().map(|&(i, _)| queries[i].ensemble).collect();
+    let within: Vec<f32> = ensembles.iter().map(|e| e.t_diff).collect();
+    let scored = Scorer::new(enc, batch).score(method, &within)?;
+    Ok(group
+        .iter()
+        .enumerate()
+        .map(|(j, (_, c))| {
+            let names: Vec<(&str, &str)> = c
+                .scenes
+                .iter()
+                .flat_map(|&s| {
+                    let sc = &db.scenes[s];
+                    sc.rooms
+                        .keys
+                        .iter()
+                        .map(|k| (sc.scene.as_str(), k.as_str()))
+                })
+                .collect();
+            let d = scored.decide(j, ensembles[j]);
+            Located {
+                method: method.name().to_string(),
+                ranked: scored
+                    .ranking(j, &d)
+                    .into_iter()
+                    .map(|r| RankedRoom {
+                        scene: names[r].0.to_string(),
+                        room: names[r].1.to_string(),
+                        score: d.scores[r],
+                        raw: scored.raw[j][r],
+                    })
+                    .collect(),
+                used_geometry: d.used_geometry,
+                gap: scored.gap(j),
+                objects: c.place.objects.len(),
+            }
+        })
+        .collect())
 }

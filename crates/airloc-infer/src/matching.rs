@@ -1,5 +1,6 @@
 //! Room scores and the appearance + geometry ensemble (paper Sec. III-D; REFERENCE.md section 7).
 
+use airloc_model::Engine;
 use airloc_model::nn::{l2_normalize, tensor_from, to_vec};
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
@@ -48,10 +49,9 @@ pub struct ObjectIndex {
     host: Option<std::sync::Arc<Vec<f32>>>,
 }
 
-/// Flex and ndarray run on this CPU: the host kernel serves them.
+/// The CPU devices (the host engine's, [`Engine::for_device`]): the host kernel serves them.
 fn is_host(device: &Device) -> bool {
-    let name = format!("{device:?}");
-    name.contains("Flex") || name.contains("NdArray")
+    Engine::for_device(device) == Engine::Host
 }
 
 /// Below any cosine similarity: a padding row never wins the max.
@@ -298,8 +298,11 @@ pub fn gap(col: &[f32]) -> f32 {
 
 /// The ensemble's two settings: the appearance gap below which geometry is asked (`T_diff`), and
 /// the weight `w` of appearance against it. The default is the paper's, T_diff 0.1 and w 10, and
-/// every default elsewhere is this one.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+/// every default elsewhere is this one. Carried whole by configurations, options, results and
+/// the service; equal, ordered and hashed by value (bit for bit, `total_cmp` order), so it keys
+/// results itself.
+#[derive(Debug, Clone, Copy, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct Ensemble {
     pub t_diff: f32,
     pub w: f32,
@@ -314,7 +317,61 @@ impl Default for Ensemble {
     }
 }
 
+impl PartialEq for Ensemble {
+    fn eq(&self, other: &Self) -> bool {
+        self.cmp(other).is_eq()
+    }
+}
+
+impl Eq for Ensemble {}
+
+impl PartialOrd for Ensemble {
+    fn partial_cmp(&self, other: &Self) -> Option<std::cmp::Ordering> {
+        Some(self.cmp(other))
+    }
+}
+
+impl Ord for Ensemble {
+    fn cmp(&self, other: &Self) -> std::cmp::Ordering {
+        self.t_diff
+            .total_cmp(&other.t_diff)
+            .then(self.w.total_cmp(&other.w))
+    }
+}
+
+impl std::hash::Hash for Ensemble {
+    fn hash<H: std::hash::Hasher>(&self, h: &mut H) {
+        (self.t_diff.to_bits(), self.w.to_bits()).hash(h);
+    }
+}
+
 impl Ensemble {
+    /// The paper's ensemble with the settings given replacing its own; both must be finite.
+    pub fn with(t_diff: Option<f32>, w: Option<f32>) -> Result<Ensemble, String> {
+        let paper = Ensemble::default();
+        let e = Ensemble {
+            t_diff: t_diff.unwrap_or(paper.t_diff),
+            w: w.unwrap_or(paper.w),
+        };
+        if e.t_diff.is_finite() && e.w.is_finite() {
+            Ok(e)
+        } else {
+            Err(format!(
+                "t_diff and w must be finite numbers, found {} and {}",
+                e.t_diff, e.w
+            ))
+        }
+    }
+
+    /// Every `T_diff` with every `w`, `T_diff` first (the first of each: the main ensemble,
+    /// first in the list; the others: the sweeps of Tables V and VI).
+    pub fn grid(t_diffs: &[f32], ws: &[f32]) -> Vec<Ensemble> {
+        t_diffs
+            .iter()
+            .flat_map(|&t_diff| ws.iter().map(move |&w| Ensemble { t_diff, w }))
+            .collect()
+    }
+
     /// Does a query with this appearance column need geometry?
     pub fn ambiguous(&self, r: &[f32]) -> bool {
         gap(r) <= self.t_diff

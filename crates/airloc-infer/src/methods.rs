@@ -1,17 +1,12 @@
-//! The relocalization methods of the paper's Tables I and II, as raw room scores per query.
+//! The relocalization methods of the paper's Tables I and II, each stated once in [`FACTS`]:
+//! what it scores rooms by, what it needs, how its scores are read, and the paper's row.
+//! Adding a method is a variant here, its row of [`FACTS`], and (for a new kind of score) a
+//! branch of [`crate::score::raw_scores`].
 
-use std::time::{Duration, Instant};
-
-use airloc_model::nn::to_vec;
-use burn::tensor::Tensor;
 use serde::Serialize;
 
-use crate::database::SceneDatabase;
 use crate::encoders::Encoders;
-use crate::matching::{
-    Ensemble, Scores, appearance_scores, colnorm, geometry_scores, mean_rows, one_minus_distance,
-};
-use crate::places::{PlaceSet, Wants};
+use crate::places::Wants;
 use crate::{InferError, Result};
 
 /// A relocalization method.
@@ -32,39 +27,142 @@ pub enum Method {
     GcnMean,
 }
 
-impl Method {
-    pub const ALL: [Method; 6] = [
-        Method::Airloc,
-        Method::Appearance,
-        Method::Netvlad,
-        Method::NetvladMean,
-        Method::Gcn,
-        Method::GcnMean,
-    ];
+/// The raw `rooms x queries` score a method ranks by.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Raw {
+    /// `Σ_{o_q} max_{o_r} cos` over NetVLAD objects (paper eq. 3).
+    Appearance,
+    /// The same over GCN objects.
+    GcnObjects,
+    /// `1 - |a_r - b_q|` of whole-image NetVLAD vectors.
+    ImageVlad,
+    /// `1 - |a_r - b_q|` of the mean NetVLAD object vectors.
+    NetvladMean,
+    /// `1 - |a_r - b_q|` of the mean GCN object vectors.
+    GcnMean,
+}
 
-    /// The methods that weights allow, in table order: NetVLAD's always, `airloc` with geometry
-    /// weights, the GCN's with GCN weights.
-    pub fn available(geometry: bool, gcn: bool) -> Vec<Method> {
-        Method::ALL
-            .into_iter()
-            .filter(|m| match m {
-                Method::Airloc => geometry,
-                Method::Gcn | Method::GcnMean => gcn,
-                _ => true,
-            })
-            .collect()
+impl Raw {
+    /// Computed from GCN object descriptors (so it needs GCN weights).
+    pub fn uses_gcn(self) -> bool {
+        matches!(self, Raw::GcnObjects | Raw::GcnMean)
+    }
+}
+
+/// Everything the code knows about one method.
+#[derive(Debug, Clone, Copy)]
+pub struct Facts {
+    pub method: Method,
+    /// On the command line, in the API and in reports.
+    pub name: &'static str,
+    pub raw: Raw,
+    /// Asks the geometry module where the appearance gap is within T_diff (paper eq. 9): needs
+    /// geometry weights, and the database keeps its rooms' embeddings.
+    pub geometry: bool,
+    /// Its score columns are normalised over rooms for precision/recall (object matching sums
+    /// grow with the objects; `1 - distance` is already bounded).
+    pub normalises: bool,
+    /// The paper's row in Table I (for `appearance`, Table IV's "w/o geometry"): its label and
+    /// accuracies in percent at K = 1, 2, 3, 5, 10 (as many as it published).
+    pub paper_row: &'static str,
+    pub paper: &'static [f64],
+    /// How close the synthetic world is held to the paper at K = 1, 2, 3 (points), for the
+    /// methods it is calibrated with.
+    pub calibration: Option<f64>,
+}
+
+/// The methods, in table order.
+pub const FACTS: [Facts; 6] = [
+    Facts {
+        method: Method::Airloc,
+        name: "airloc",
+        raw: Raw::Appearance,
+        geometry: true,
+        normalises: true,
+        paper_row: "AirLoc",
+        paper: &[75.35, 87.26, 91.75, 94.35, 98.32],
+        calibration: None,
+    },
+    Facts {
+        method: Method::Appearance,
+        name: "appearance",
+        raw: Raw::Appearance,
+        geometry: false,
+        normalises: true,
+        paper_row: "AirLoc w/o geometry",
+        paper: &[74.14, 85.86, 90.97],
+        calibration: Some(3.0),
+    },
+    Facts {
+        method: Method::Netvlad,
+        name: "netvlad",
+        raw: Raw::ImageVlad,
+        geometry: false,
+        normalises: false,
+        paper_row: "NetVLAD",
+        paper: &[58.01, 74.16, 79.89, 90.02, 95.37],
+        calibration: Some(5.0),
+    },
+    Facts {
+        method: Method::NetvladMean,
+        name: "netvlad-mean",
+        raw: Raw::NetvladMean,
+        geometry: false,
+        normalises: false,
+        paper_row: "Baseline 1",
+        paper: &[40.64, 61.55, 69.88, 78.69, 84.81],
+        calibration: None,
+    },
+    Facts {
+        method: Method::Gcn,
+        name: "gcn",
+        raw: Raw::GcnObjects,
+        geometry: false,
+        normalises: true,
+        paper_row: "GCN",
+        paper: &[61.31, 76.57, 86.30, 91.61, 96.62],
+        calibration: None,
+    },
+    Facts {
+        method: Method::GcnMean,
+        name: "gcn-mean",
+        raw: Raw::GcnMean,
+        geometry: false,
+        normalises: false,
+        paper_row: "Baseline 2",
+        paper: &[41.31, 49.14, 51.65, 61.67, 65.64],
+        calibration: None,
+    },
+];
+
+// `Method::facts` indexes FACTS by the variant: the rows are in the enum's order.
+const _: () = {
+    let mut i = 0;
+    while i < FACTS.len() {
+        assert!(FACTS[i].method as usize == i);
+        i += 1;
+    }
+};
+
+impl Method {
+    pub const ALL: [Method; 6] = {
+        let mut all = [Method::Airloc; 6];
+        let mut i = 0;
+        while i < FACTS.len() {
+            all[i] = FACTS[i].method;
+            i += 1;
+        }
+        all
+    };
+
+    /// This method's row of [`FACTS`].
+    pub fn facts(self) -> &'static Facts {
+        &FACTS[self as usize]
     }
 
     /// The name used on the command line and in reports.
     pub fn name(self) -> &'static str {
-        match self {
-            Method::Airloc => "airloc",
-            Method::Appearance => "appearance",
-            Method::Netvlad => "netvlad",
-            Method::NetvladMean => "netvlad-mean",
-            Method::Gcn => "gcn",
-            Method::GcnMean => "gcn-mean",
-        }
+        self.facts().name
     }
 
     pub fn parse(s: &str) -> Result<Method> {
@@ -80,29 +178,64 @@ impl Method {
             })
     }
 
-    /// What the database needs for this method.
+    /// The weights it needs beside NetVLAD's: `(geometry, gcn)`.
+    pub fn needs_weights(self) -> (bool, bool) {
+        let f = self.facts();
+        (f.geometry, f.raw.uses_gcn())
+    }
+
+    /// The methods that `enc`'s weights allow, in table order.
+    pub fn available(enc: &Encoders) -> Vec<Method> {
+        let (geometry, gcn) = (enc.geometry().is_some(), enc.gcn().is_some());
+        Method::ALL
+            .into_iter()
+            .filter(|m| {
+                let (g, c) = m.needs_weights();
+                (!g || geometry) && (!c || gcn)
+            })
+            .collect()
+    }
+
+    /// An error naming the weights this method lacks in `enc`, if it lacks any.
+    pub fn check_weights(self, enc: &Encoders) -> Result<()> {
+        let (g, c) = self.needs_weights();
+        if g && enc.geometry().is_none() {
+            return Err(InferError::Input(format!(
+                "the {} method needs geometry weights (--geometry)",
+                self.name()
+            )));
+        }
+        if c && enc.gcn().is_none() {
+            return Err(InferError::Input(format!(
+                "the {} method needs GCN weights (--gcn)",
+                self.name()
+            )));
+        }
+        Ok(())
+    }
+
+    /// What a database needs for this method.
     pub fn wants(self) -> Wants {
+        let f = self.facts();
         Wants {
-            geometry: self == Method::Airloc,
-            image_vlad: self == Method::Netvlad,
-            gcn: matches!(self, Method::Gcn | Method::GcnMean),
+            geometry: f.geometry,
+            image_vlad: f.raw == Raw::ImageVlad,
+            gcn: f.raw.uses_gcn(),
         }
     }
 
-    /// Does a score column of this method get normalised over rooms for precision/recall?
-    /// (Object matching sums grow with the objects; `1 - distance` is already bounded.)
-    pub fn normalises(self) -> bool {
-        matches!(self, Method::Airloc | Method::Appearance | Method::Gcn)
+    /// What a query of this method computes besides its NetVLAD objects (its geometry is
+    /// embedded on demand, when its appearance gap asks for it).
+    pub fn query_wants(self) -> Wants {
+        Wants {
+            geometry: false,
+            ..self.wants()
+        }
     }
 
-    /// The scores precision/recall is measured on, from a raw column (not for `airloc`, whose
-    /// scores depend on the ensemble: see [`Ensemble::decide`]).
-    pub fn pr_scores(self, raw: &[f32]) -> Vec<f32> {
-        if self.normalises() {
-            colnorm(raw)
-        } else {
-            raw.to_vec()
-        }
+    /// Is the appearance gap `top1 - top2` part of its answer?
+    pub fn reports_gap(self) -> bool {
+        self.facts().raw == Raw::Appearance
     }
 }
 
@@ -116,84 +249,4 @@ pub fn wants_of(methods: &[Method]) -> Wants {
             gcn: a.gcn || w.gcn,
         }
     })
-}
-
-fn need<'a, T>(x: Option<&'a T>, what: &str) -> Result<&'a T> {
-    x.ok_or_else(|| InferError::Input(format!("{what} were not computed for this database or query (build the database with the method's weights)")))
-}
-
-fn rows(t: &Tensor<2>) -> (Vec<f32>, usize) {
-    let [_, d] = t.dims();
-    (to_vec(t.clone()), d)
-}
-
-/// Raw `rooms x queries` scores of `method` (for `airloc`: the appearance scores).
-pub fn raw_scores(
-    method: Method,
-    db: &SceneDatabase,
-    q: &PlaceSet,
-    enc: &Encoders,
-) -> Result<Scores> {
-    let dev = &enc.device;
-    Ok(match method {
-        Method::Airloc | Method::Appearance => {
-            appearance_scores(&db.index, q.objects.clone(), &q.offsets, dev)
-        }
-        Method::Gcn => appearance_scores(
-            need(db.gcn_index.as_ref(), "GCN room objects")?,
-            need(q.gcn.as_ref(), "GCN query objects")?.clone(),
-            &q.offsets,
-            dev,
-        ),
-        Method::Netvlad => {
-            let (a, d) = rows(need(db.rooms.image_vlad.as_ref(), "whole-image vectors")?);
-            let (b, _) = rows(need(q.image_vlad.as_ref(), "whole-image query vectors")?);
-            one_minus_distance(&a, &b, d)
-        }
-        Method::NetvladMean | Method::GcnMean => {
-            let (ra, rb) = if method == Method::NetvladMean {
-                (&db.rooms.objects, &q.objects)
-            } else {
-                (
-                    need(db.rooms.gcn.as_ref(), "GCN room objects")?,
-                    need(q.gcn.as_ref(), "GCN query objects")?,
-                )
-            };
-            let (a, d) = rows(ra);
-            let (b, _) = rows(rb);
-            one_minus_distance(
-                &mean_rows(&a, &db.rooms.offsets, d),
-                &mean_rows(&b, &q.offsets, d),
-                d,
-            )
-        }
-    })
-}
-
-/// Geometry columns `G[:, q]` for the queries whose appearance gap is at most `t_max`
-/// (`None` for the others), and the time it took: only those queries are embedded.
-pub fn geometry_columns(
-    db: &SceneDatabase,
-    q: &PlaceSet,
-    enc: &Encoders,
-    appearance: &Scores,
-    t_max: f32,
-) -> Result<(Vec<Option<Vec<f32>>>, Duration)> {
-    let start = Instant::now();
-    let probe = Ensemble {
-        t_diff: t_max,
-        w: 0.0,
-    };
-    let which: Vec<usize> = (0..appearance.queries)
-        .filter(|&i| probe.ambiguous(&appearance.column(i)))
-        .collect();
-    let mut cols = vec![None; appearance.queries];
-    if !which.is_empty() {
-        let rooms = need(db.rooms.geometry.as_ref(), "room geometry embeddings")?;
-        let g = geometry_scores(rooms.clone(), q.embed_geometry(enc, &which)?);
-        for (k, &i) in which.iter().enumerate() {
-            cols[i] = Some(g.column(k));
-        }
-    }
-    Ok((cols, start.elapsed()))
 }

@@ -157,7 +157,7 @@ impl PlaceSet {
 
     /// The NetVLAD object descriptors and features alone (the paper's node encoding).
     pub fn encode_objects(enc: &Encoders, places: &[Place]) -> Result<PlaceSet> {
-        let device = &enc.device;
+        let device = enc.device();
         let mut offsets = vec![0];
         let mut views: Vec<&[f32]> = Vec::new();
         let mut view_counts = Vec::new();
@@ -170,7 +170,7 @@ impl PlaceSet {
             }
             offsets.push(offsets[offsets.len() - 1] + p.objects.len());
         }
-        let objects = mean_groups(enc.netvlad.encode(&views, device)?, &view_counts, device);
+        let objects = mean_groups(enc.netvlad().encode(&views, device)?, &view_counts, device);
         Ok(PlaceSet {
             keys: places.iter().map(|p| p.room.clone()).collect(),
             images: places.iter().map(|p| p.images.clone()).collect(),
@@ -191,7 +191,7 @@ impl PlaceSet {
         images: &[Vec<&ImageObjects>],
         wants: Wants,
     ) -> Result<()> {
-        let device = &enc.device;
+        let device = enc.device();
         if wants.geometry && self.geometry.is_none() {
             let all: Vec<usize> = (0..self.len()).collect();
             self.geometry = Some(self.embed_geometry(enc, &all)?);
@@ -217,15 +217,14 @@ impl PlaceSet {
             let refs: Vec<&[f32]> = whole.iter().map(Vec::as_slice).collect();
             let sizes: Vec<usize> = images.iter().map(Vec::len).collect();
             self.image_vlad = Some(mean_groups(
-                enc.netvlad.encode(&refs, device)?,
+                enc.netvlad().encode(&refs, device)?,
                 &sizes,
                 device,
             ));
         }
         if wants.gcn && self.gcn.is_none() {
             let gcn = enc
-                .gcn
-                .as_ref()
+                .gcn()
                 .ok_or_else(|| InferError::Input("the gcn methods need --gcn weights".into()))?;
             let views: Vec<&airloc_data::assemble::View> = places
                 .iter()
@@ -254,13 +253,13 @@ impl PlaceSet {
     /// Geometry embeddings `[which.len(), nout]` of the places `which` (for queries, only those
     /// whose appearance gap calls for geometry).
     pub fn embed_geometry(&self, enc: &Encoders, which: &[usize]) -> Result<Tensor<2>> {
-        let geo = enc.geometry.as_ref().ok_or_else(|| {
+        let geo = enc.geometry().ok_or_else(|| {
             InferError::Input("the airloc method needs --geometry weights".into())
         })?;
         let rooms: Vec<&[f32]> = which.iter().map(|&p| self.place_features(p)).collect();
-        Ok(match &enc.prepared {
-            Some(prep) => geo.embed_rooms_with(prep, &rooms, &enc.device)?,
-            None => geo.embed_rooms(&rooms, &enc.device)?,
+        Ok(match enc.prepared() {
+            Some(prep) => geo.embed_rooms_with(prep, &rooms, enc.device())?,
+            None => geo.embed_rooms(&rooms, enc.device())?,
         })
     }
 }

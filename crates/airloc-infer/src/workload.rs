@@ -65,7 +65,7 @@ pub fn database(enc: &Encoders, rooms: usize, z: usize) -> Result<RoomDatabase> 
     let scene = SceneDatabase::from_places(enc, "bench", "b", &places, &[], wants)?;
     Ok(RoomDatabase {
         k: 1,
-        fingerprints: enc.fingerprints.clone(),
+        fingerprints: enc.fingerprints().clone(),
         wants,
         scenes: vec![scene],
     })

@@ -139,7 +139,7 @@ fn a_database_refuses_other_weights() {
     // Fresh weights (the release's initialisation from the same centroids) are not.
     let cfg = NetVladConfig::new();
     let fresh = cfg
-        .init_from_centroids(&enc.netvlad.centroids_vec(), &Device::flex())
+        .init_from_centroids(&enc.netvlad().centroids_vec(), &Device::flex())
         .unwrap();
     let other = Encoders::new(Device::flex(), fresh, None, None);
     let err = db

@@ -49,9 +49,9 @@ fn reference_place(enc: &Encoders, key: &str, images: &[&ImageObjects]) -> Refer
             let mut feat = [0.0f64; 12];
             for v in views {
                 let n = v.points.len();
-                let out = to_vec(enc.netvlad.forward(
-                    tensor_from(v.descs.clone(), [1, n, 256], &enc.device),
-                    tensor_from(vec![1.0; n], [1, n], &enc.device),
+                let out = to_vec(enc.netvlad().forward(
+                    tensor_from(v.descs.clone(), [1, n, 256], enc.device()),
+                    tensor_from(vec![1.0; n], [1, n], enc.device()),
                 ));
                 for (a, b) in vlad.iter_mut().zip(out) {
                     *a += b as f64;
@@ -84,8 +84,8 @@ fn geometry_embedding(enc: &Encoders, place: &Reference) -> Vec<f64> {
         .iter()
         .flat_map(|(_, f)| f.iter().map(|v| *v as f32))
         .collect();
-    let g = enc.geometry.as_ref().unwrap();
-    to_vec(g.forward_edges(tensor_from(feats, [z, 12], &enc.device)))
+    let g = enc.geometry().unwrap();
+    to_vec(g.forward_edges(tensor_from(feats, [z, 12], enc.device())))
         .into_iter()
         .map(f64::from)
         .collect()
@@ -404,9 +404,8 @@ fn evaluation_on_threads_gives_the_single_threads_report() {
             let opts = EvalOptions {
                 scope,
                 ks: vec![1, 2],
-                methods: enc.methods(),
-                t_diffs: vec![0.1, 0.5],
-                ws: vec![10.0, 1.0],
+                methods: Method::available(&enc),
+                ensembles: Ensemble::grid(&[0.1, 0.5], &[10.0, 1.0]),
                 threads: Some(threads),
                 ..EvalOptions::default()
             };
@@ -417,4 +416,39 @@ fn evaluation_on_threads_gives_the_single_threads_report() {
         assert_eq!(one, report(2), "{scope:?}: 2 threads");
         assert_eq!(one, report(8), "{scope:?}: more threads than scenes");
     }
+}
+
+/// An ensemble named twice is evaluated once: its row counts each query once, as when named
+/// once (results are keyed by the ensemble itself).
+#[test]
+fn an_ensemble_given_twice_counts_its_queries_once() {
+    let enc = encoders(Device::flex());
+    let scenes = scenes();
+    let report = |ensembles: Vec<Ensemble>| {
+        let opts = EvalOptions {
+            methods: vec![Method::Airloc, Method::Appearance],
+            ensembles,
+            threads: Some(1),
+            ..EvalOptions::default()
+        };
+        evaluate(&enc, &scenes, &opts, &|_, _| {}).expect("evaluation runs")
+    };
+    let paper = Ensemble::default();
+    let once = report(vec![paper]);
+    let twice = report(vec![paper, Ensemble { t_diff: 0.5, w: 1.0 }, paper]);
+    let row = |r: &Report| {
+        let row = r.row(Method::Airloc, 1, Some(paper)).expect("the airloc row");
+        (row.queries, row.accuracy, row.used_geometry)
+    };
+    assert!(row(&once).0 > 0);
+    assert_eq!(row(&once), row(&twice));
+    assert_eq!(
+        twice
+            .results
+            .iter()
+            .filter(|r| r.method == "airloc")
+            .count(),
+        2,
+        "one row per distinct ensemble"
+    );
 }

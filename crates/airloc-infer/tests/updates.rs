@@ -96,7 +96,7 @@ fn rooms_deleted_one_by_one_leave_the_others() {
     let mut scene = db.scenes[0].clone();
     let keys = scene.rooms.keys.clone();
     for (i, key) in keys.iter().enumerate() {
-        match scene.without_room(key, &enc.device).unwrap() {
+        match scene.without_room(key, enc.device()).unwrap() {
             Some(next) => {
                 assert_eq!(next.rooms.keys, keys[i + 1..].to_vec());
                 assert_eq!(next.sources.as_ref().unwrap().len(), keys.len() - i - 1);
@@ -110,7 +110,7 @@ fn rooms_deleted_one_by_one_leave_the_others() {
         }
     }
     let err = db.scenes[0]
-        .without_room("no_such_room", &enc.device)
+        .without_room("no_such_room", enc.device())
         .unwrap_err();
     assert!(err.to_string().contains("no_such_room"), "{err}");
 }

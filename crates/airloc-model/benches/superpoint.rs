@@ -6,11 +6,10 @@
 
 use std::time::Instant;
 
-use airloc_model::conv::{Epilogue, Padded};
+use airloc_model::host::conv::{Epilogue, Padded};
+use airloc_model::host::superpoint::HostSuperPoint;
 use airloc_model::nn::{tensor_from, to_vec};
-use airloc_model::superpoint::{
-    self, DescriptorPath, Engine, ExtractOptions, HostSuperPoint, POOL_AFTER,
-};
+use airloc_model::superpoint::{self, DescriptorPath, Engine, ExtractOptions, POOL_AFTER};
 use airloc_model::workload::{superpoint_case, superpoint_frame};
 use airloc_model::{Device, SuperPointConfig};
 use burn::tensor::activation::relu;

@@ -4,8 +4,52 @@
 
 use std::path::Path;
 
+use burn::tensor::Device;
+
 use crate::state::StateDict;
 use crate::{ModelError, Result};
+
+/// A module saved and loaded as a checkpoint: its state with the release's keys, its
+/// configuration, and how to build it from both. `save`, `load` and `tagged_state` are the same
+/// for every model.
+pub trait Checkpoint: Sized {
+    /// The kind stored under [`KIND_KEY`].
+    const KIND: Kind;
+    type Config: burn::config::Config;
+
+    /// The module's state with the release's keys.
+    fn to_state(&self) -> StateDict;
+
+    /// The configuration this module was built with.
+    fn config(&self) -> Self::Config;
+
+    /// The configuration read off the release's keys and shapes (a `.pth` carries none).
+    fn infer_config(state: &StateDict) -> Result<Self::Config>;
+
+    /// The module of `config` with `state`'s values.
+    fn from_state(config: &Self::Config, state: &StateDict, device: &Device) -> Result<Self>;
+
+    /// [`Checkpoint::to_state`] tagged with the kind and the configuration.
+    fn tagged_state(&self) -> StateDict {
+        let mut state = self.to_state();
+        tag(&mut state, Self::KIND, &self.config());
+        state
+    }
+
+    /// Save with the release's keys (`.bpk`, `.safetensors` or `.pth` by extension), the kind
+    /// and configuration in the metadata. The write is atomic.
+    fn save(&self, path: impl AsRef<Path>) -> Result<()> {
+        save(self.to_state(), Self::KIND, &self.config(), path.as_ref())
+    }
+
+    /// Load the release's `.pth` (widths read off its shapes) or one of ours (its stored
+    /// configuration wins).
+    fn load(path: impl AsRef<Path>, device: &Device) -> Result<Self> {
+        let state = StateDict::load(path)?;
+        let config = config_or_inferred(&state, Self::KIND, Self::infer_config)?;
+        Self::from_state(&config, &state, device)
+    }
+}
 
 /// Metadata key naming the module a checkpoint holds.
 pub const KIND_KEY: &str = "airloc.kind";

@@ -1,6 +1,6 @@
 //! Which implementation runs a network on a device: burn's modules, or the host engines
-//! (SuperPoint's convolutions in [`crate::superpoint::HostSuperPoint`], the geometry module's
-//! training step in [`crate::geometry_host`]). Both pass the same parity tests.
+//! (SuperPoint's convolutions in [`crate::host::superpoint::HostSuperPoint`], the geometry module's
+//! training step in [`crate::host::geometry`]). Both pass the same parity tests.
 
 use burn::tensor::Device;
 use serde::{Deserialize, Serialize};

@@ -10,9 +10,8 @@ use crate::nn::{
     bn_from_state, fresh_bn, l2_normalize, linear, linear_from_state, linear_to_state, tensor_from,
 };
 use crate::state::StateDict;
-use std::path::Path;
 
-use crate::checkpoint::{self, Kind, count, rows};
+use crate::checkpoint::{Checkpoint, Kind, count, rows};
 use crate::{ModelError, Result};
 
 /// Widths of the GCN encoder; defaults are the release's.
@@ -443,30 +442,6 @@ impl Gcn {
         }
         Ok(crate::nn::unsort_rows(parts, &order, device))
     }
-
-    /// The release's keys.
-    pub fn to_state(&self) -> StateDict {
-        let mut s = StateDict::default();
-        for (k, l) in [0, 3, 6].iter().zip(&self.points_linear) {
-            linear_to_state(&mut s, &format!("points_encoder.point_encoder{k}"), l);
-        }
-        for (k, bn) in [1, 4].iter().zip(&self.points_bn) {
-            bn_to_state(&mut s, &format!("points_encoder.point_encoder{k}"), bn);
-        }
-        self.atten1.to_state(&mut s, "gcn.atten1");
-        self.atten2.to_state(&mut s, "gcn.atten2");
-        linear_to_state(&mut s, "gcn.tran1", &self.tran1);
-        for (name, l) in [
-            ("feature_encoder1", &self.feature_encoder1),
-            ("feature_encoder2", &self.feature_encoder2),
-            ("feature_encoder3", &self.feature_encoder3),
-            ("location_encoder1", &self.location_encoder1),
-            ("location_encoder2", &self.location_encoder2),
-        ] {
-            linear_to_state(&mut s, &format!("gcn.sparsification.{name}"), l);
-        }
-        s
-    }
 }
 
 impl GcnConfig {
@@ -488,9 +463,36 @@ impl GcnConfig {
     }
 }
 
-impl Gcn {
+impl Checkpoint for Gcn {
+    const KIND: Kind = Kind::Gcn;
+    type Config = GcnConfig;
+
+    /// The release's keys.
+    fn to_state(&self) -> StateDict {
+        let mut s = StateDict::default();
+        for (k, l) in [0, 3, 6].iter().zip(&self.points_linear) {
+            linear_to_state(&mut s, &format!("points_encoder.point_encoder{k}"), l);
+        }
+        for (k, bn) in [1, 4].iter().zip(&self.points_bn) {
+            bn_to_state(&mut s, &format!("points_encoder.point_encoder{k}"), bn);
+        }
+        self.atten1.to_state(&mut s, "gcn.atten1");
+        self.atten2.to_state(&mut s, "gcn.atten2");
+        linear_to_state(&mut s, "gcn.tran1", &self.tran1);
+        for (name, l) in [
+            ("feature_encoder1", &self.feature_encoder1),
+            ("feature_encoder2", &self.feature_encoder2),
+            ("feature_encoder3", &self.feature_encoder3),
+            ("location_encoder1", &self.location_encoder1),
+            ("location_encoder2", &self.location_encoder2),
+        ] {
+            linear_to_state(&mut s, &format!("gcn.sparsification.{name}"), l);
+        }
+        s
+    }
+
     /// The configuration this module was built with, read off its layers.
-    pub fn config(&self) -> GcnConfig {
+    fn config(&self) -> GcnConfig {
         let out = |l: &Linear| l.weight.dims()[1];
         let mut points = vec![2];
         points.extend(self.points_linear.iter().map(out));
@@ -506,17 +508,11 @@ impl Gcn {
         }
     }
 
-    /// Save with the release's keys (`.bpk` or `.safetensors`), the configuration in the
-    /// metadata.
-    pub fn save(&self, path: impl AsRef<Path>) -> Result<()> {
-        checkpoint::save(self.to_state(), Kind::Gcn, &self.config(), path.as_ref())
+    fn infer_config(state: &StateDict) -> Result<GcnConfig> {
+        GcnConfig::new().infer_from_state(state)
     }
 
-    /// Load the release's `.pth` (widths read off its shapes) or one of ours (its stored
-    /// configuration wins).
-    pub fn load(path: impl AsRef<Path>, device: &Device) -> Result<Gcn> {
-        let state = StateDict::load(path)?;
-        checkpoint::config_or_inferred(&state, Kind::Gcn, |s| GcnConfig::new().infer_from_state(s))?
-            .init_from_state(&state, device)
+    fn from_state(config: &GcnConfig, state: &StateDict, device: &Device) -> Result<Gcn> {
+        config.init_from_state(state, device)
     }
 }

@@ -19,9 +19,8 @@ use burn::tensor::{Device, Int, Tensor, TensorData};
 use crate::nn::{l2_normalize, linear, linear_from_state, linear_to_state, tensor_from};
 use crate::state::StateDict;
 use airloc_data::GEOMETRIC_FEATURES;
-use std::path::Path;
 
-use crate::checkpoint::{self, Kind, count, rows};
+use crate::checkpoint::{Checkpoint, Kind, count, rows};
 use crate::{ModelError, Result};
 
 /// Widths of the geometry module; defaults are the release's.
@@ -449,46 +448,6 @@ impl Geometry {
         }
         Ok(crate::nn::unsort_rows(parts, &order, device))
     }
-
-    /// The release's keys, duplicates included (`layers.*`, `attns.*`), so that the release's
-    /// `load_state_dict` (strict) accepts the file.
-    pub fn to_state(&self) -> StateDict {
-        let mut s = StateDict::default();
-        for (i, l) in self.points_encoder.iter().enumerate() {
-            linear_to_state(&mut s, &format!("points_encoder.point_encoder{}", 2 * i), l);
-            linear_to_state(&mut s, &format!("points_encoder.layers.{}", 2 * i), l);
-        }
-        for (k, h) in self.heads.iter().enumerate() {
-            h.to_state(&mut s, &format!("gnn.attention_{k}"));
-            h.to_state(&mut s, &format!("gnn.attns.{k}"));
-        }
-        self.attn.to_state(&mut s, "gnn.attn");
-        linear_to_state(&mut s, "gnn.linear", &self.linear);
-        s
-    }
-
-    /// The configuration this module was built with (read off its shapes).
-    pub fn config(&self) -> GeometryConfig {
-        let mut dims: Vec<usize> = self
-            .points_encoder
-            .iter()
-            .map(|l| l.weight.dims()[0])
-            .collect();
-        if let Some(l) = self.points_encoder.last() {
-            dims.push(l.weight.dims()[1]);
-        }
-        GeometryConfig {
-            points_encoder_dims: dims,
-            hidden_dim: self
-                .heads
-                .first()
-                .map(|h| h.tran.weight.dims()[1])
-                .unwrap_or(0),
-            nheads: self.heads.len(),
-            nout: self.output_dim(),
-            slope: self.slope,
-        }
-    }
 }
 
 impl GeometryConfig {
@@ -513,25 +472,55 @@ impl GeometryConfig {
     }
 }
 
-impl Geometry {
-    /// Save with the release's keys (`.bpk` or `.safetensors`), the configuration in the
-    /// metadata.
-    pub fn save(&self, path: impl AsRef<Path>) -> Result<()> {
-        checkpoint::save(
-            self.to_state(),
-            Kind::Geometry,
-            &self.config(),
-            path.as_ref(),
-        )
+impl Checkpoint for Geometry {
+    const KIND: Kind = Kind::Geometry;
+    type Config = GeometryConfig;
+
+    /// The release's keys, duplicates included (`layers.*`, `attns.*`), so that the release's
+    /// `load_state_dict` (strict) accepts the file.
+    fn to_state(&self) -> StateDict {
+        let mut s = StateDict::default();
+        for (i, l) in self.points_encoder.iter().enumerate() {
+            linear_to_state(&mut s, &format!("points_encoder.point_encoder{}", 2 * i), l);
+            linear_to_state(&mut s, &format!("points_encoder.layers.{}", 2 * i), l);
+        }
+        for (k, h) in self.heads.iter().enumerate() {
+            h.to_state(&mut s, &format!("gnn.attention_{k}"));
+            h.to_state(&mut s, &format!("gnn.attns.{k}"));
+        }
+        self.attn.to_state(&mut s, "gnn.attn");
+        linear_to_state(&mut s, "gnn.linear", &self.linear);
+        s
     }
 
-    /// Load the release's `.pth` (widths read off its shapes) or one of ours (its stored
-    /// configuration wins).
-    pub fn load(path: impl AsRef<Path>, device: &Device) -> Result<Geometry> {
-        let state = StateDict::load(path)?;
-        checkpoint::config_or_inferred(&state, Kind::Geometry, |s| {
-            GeometryConfig::new().infer_from_state(s)
-        })?
-        .init_from_state(&state, device)
+    /// The configuration this module was built with (read off its shapes).
+    fn config(&self) -> GeometryConfig {
+        let mut dims: Vec<usize> = self
+            .points_encoder
+            .iter()
+            .map(|l| l.weight.dims()[0])
+            .collect();
+        if let Some(l) = self.points_encoder.last() {
+            dims.push(l.weight.dims()[1]);
+        }
+        GeometryConfig {
+            points_encoder_dims: dims,
+            hidden_dim: self
+                .heads
+                .first()
+                .map(|h| h.tran.weight.dims()[1])
+                .unwrap_or(0),
+            nheads: self.heads.len(),
+            nout: self.output_dim(),
+            slope: self.slope,
+        }
+    }
+
+    fn infer_config(state: &StateDict) -> Result<GeometryConfig> {
+        GeometryConfig::new().infer_from_state(state)
+    }
+
+    fn from_state(config: &GeometryConfig, state: &StateDict, device: &Device) -> Result<Geometry> {
+        config.init_from_state(state, device)
     }
 }

@@ -2,33 +2,36 @@
 //!
 //! - [`netvlad`]: the appearance object encoder (NetVLAD over SuperPoint descriptors);
 //! - [`geometry`]: the geometry module, a graph attention network over object differences;
-//! - [`geometry_host`]: the same module forward and backward on host buffers (the CPU
-//!   training engine), over [`host`]'s matrix products;
+//! - [`host`]: the host engines on the CPU devices: matrix products over `gemm`, SuperPoint's
+//!   convolutions and network, the geometry module forward and backward by hand;
 //! - [`gcn`]: the GCN object-encoder baseline;
 //! - [`loss`]: the room-matching loss;
 //! - [`superpoint`]: the SuperPoint keypoint front end (detector and descriptor heads);
 //! - [`state`]: reading `.pth`, safetensors and burnpack checkpoints, and writing the last two;
-//! - [`checkpoint`]: the metadata our checkpoints carry (kind, configuration);
-//! - [`workload`]: the benchmark workloads, for `cargo bench` and `airloc bench` alike.
+//! - [`checkpoint`]: the [`Checkpoint`] trait every model saves and loads through, and the
+//!   metadata our checkpoints carry (kind, configuration);
+//! - `parity` and `workload` (feature `testkit`): the checks against the release's outputs
+//!   and the benchmark workloads, for the tests, `cargo bench`, `airloc parity` and `airloc bench`.
 //!
 //! Every module takes a [`burn::tensor::Device`]; nothing assumes a backend.
 
 pub mod checkpoint;
-pub mod conv;
 pub mod engine;
 pub mod error;
 pub mod gcn;
 pub mod geometry;
-pub mod geometry_host;
 pub mod host;
 pub mod loss;
 pub mod netvlad;
 pub mod nn;
+#[cfg(any(test, feature = "testkit"))]
 pub mod parity;
 pub mod state;
 pub mod superpoint;
+#[cfg(any(test, feature = "testkit"))]
 pub mod workload;
 
+pub use checkpoint::Checkpoint;
 pub use engine::Engine;
 pub use error::{ModelError, Result};
 pub use gcn::{BatchStatistics, Gcn, GcnConfig};
@@ -73,6 +76,7 @@ pub fn wgpu_if_available() -> Option<Device> {
     .flatten()
 }
 
+#[cfg(any(test, feature = "testkit"))]
 /// For tests and checks that compare against wgpu: the device as `wgpu_if_available`, a skip
 /// (reported, naming `what`) when there is none, and a panic instead when the environment sets
 /// `AIRLOC_REQUIRE_WGPU` (CI's wgpu step), so a skipped comparison cannot pass there.

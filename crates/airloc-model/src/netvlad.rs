@@ -9,9 +9,8 @@ use burn::tensor::{Device, Tensor};
 
 use crate::nn::{l2_normalize, linear_to_state, tensor_from, to_vec};
 use crate::state::StateDict;
-use std::path::Path;
 
-use crate::checkpoint::{self, Kind};
+use crate::checkpoint::{Checkpoint, Kind};
 use crate::{ModelError, Result};
 
 /// Widths of the NetVLAD encoder; defaults are the release's.
@@ -159,18 +158,6 @@ impl NetVlad {
         Ok(crate::nn::unsort_rows(parts, &order, device))
     }
 
-    /// The release's keys, with the 1x1 conv weight as `[K, D, 1, 1]`.
-    pub fn to_state(&self) -> StateDict {
-        let (k, d) = self.dims();
-        let mut s = StateDict::default();
-        linear_to_state(&mut s, "netvlad.conv", &self.assign);
-        if let Some(e) = s.tensors.get_mut("netvlad.conv.weight") {
-            e.shape = vec![k, d, 1, 1];
-        }
-        s.insert("netvlad.centroids", self.centroids.val());
-        s
-    }
-
     /// Centroids as row-major f32 (for k-means initialisation and inspection).
     pub fn centroids_vec(&self) -> Vec<f32> {
         to_vec(self.centroids.val())
@@ -203,32 +190,34 @@ impl NetVladConfig {
     }
 }
 
-impl NetVlad {
+impl Checkpoint for NetVlad {
+    const KIND: Kind = Kind::NetVlad;
+    type Config = NetVladConfig;
+
+    /// The release's keys, with the 1x1 conv weight as `[K, D, 1, 1]`.
+    fn to_state(&self) -> StateDict {
+        let (k, d) = self.dims();
+        let mut s = StateDict::default();
+        linear_to_state(&mut s, "netvlad.conv", &self.assign);
+        if let Some(e) = s.tensors.get_mut("netvlad.conv.weight") {
+            e.shape = vec![k, d, 1, 1];
+        }
+        s.insert("netvlad.centroids", self.centroids.val());
+        s
+    }
+
     /// The configuration this module was built with (`alpha` only shapes the initialisation
     /// from centroids, so the default is reported).
-    pub fn config(&self) -> NetVladConfig {
+    fn config(&self) -> NetVladConfig {
         let (k, d) = self.dims();
         NetVladConfig::new().with_clusters(k).with_dim(d)
     }
 
-    /// Save with the release's keys (`.bpk` or `.safetensors`), the configuration in the
-    /// metadata.
-    pub fn save(&self, path: impl AsRef<Path>) -> Result<()> {
-        checkpoint::save(
-            self.to_state(),
-            Kind::NetVlad,
-            &self.config(),
-            path.as_ref(),
-        )
+    fn infer_config(state: &StateDict) -> Result<NetVladConfig> {
+        NetVladConfig::new().infer_from_state(state)
     }
 
-    /// Load the release's `.pth` (widths read off its shapes) or one of ours (its stored
-    /// configuration wins).
-    pub fn load(path: impl AsRef<Path>, device: &Device) -> Result<NetVlad> {
-        let state = StateDict::load(path)?;
-        checkpoint::config_or_inferred(&state, Kind::NetVlad, |s| {
-            NetVladConfig::new().infer_from_state(s)
-        })?
-        .init_from_state(&state, device)
+    fn from_state(config: &NetVladConfig, state: &StateDict, device: &Device) -> Result<NetVlad> {
+        config.init_from_state(state, device)
     }
 }

@@ -7,7 +7,7 @@ use burn::tensor::Device;
 
 use crate::nn::{tensor_from, to_vec};
 use crate::state::{Entry, StateDict};
-use crate::{Gcn, Geometry, ModelError, NetVlad, Result};
+use crate::{Checkpoint, Gcn, Geometry, ModelError, NetVlad, Result};
 use airloc_data::geometric_features;
 
 /// One comparison: what was computed, its largest error, and the contract's tolerance.
@@ -225,15 +225,19 @@ impl Tolerances {
         ..Tolerances::CPU
     };
 
-    /// The tolerances for a device: `gpu` for wgpu.
-    pub fn for_device(gpu: bool) -> Tolerances {
-        if gpu { Self::WGPU } else { Self::CPU }
+    /// The tolerances for a device: the CPU contract where the host engine runs
+    /// ([`crate::Engine::for_device`]), wgpu's elsewhere.
+    pub fn for_device(device: &Device) -> Tolerances {
+        match crate::Engine::for_device(device) {
+            crate::Engine::Host => Self::CPU,
+            crate::Engine::Burn => Self::WGPU,
+        }
     }
 }
 
 /// Every check of this crate at the device's [`Tolerances`].
-pub fn all(dir: &Path, device: &Device, gpu: bool) -> Result<Vec<Check>> {
-    let t = Tolerances::for_device(gpu);
+pub fn all(dir: &Path, device: &Device) -> Result<Vec<Check>> {
+    let t = Tolerances::for_device(device);
     let mut out = vec![
         netvlad(dir, "netvlad.pth", device, t.netvlad)?,
         netvlad(dir, "netvlad_dataparallel.pth", device, t.netvlad)?,

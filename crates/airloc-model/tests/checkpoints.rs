@@ -2,6 +2,7 @@
 
 mod common;
 
+use airloc_model::Checkpoint;
 use std::fs;
 
 use airloc_model::geometry::RoomBatch;

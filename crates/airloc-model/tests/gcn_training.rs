@@ -2,6 +2,7 @@
 //! release, which runs one object at a time), and its running statistics equal those of the
 //! objects run one by one in the same order.
 
+use airloc_model::Checkpoint;
 use airloc_model::nn::{tensor_from, to_vec};
 use airloc_model::{Device, Gcn, GcnConfig};
 use burn::tensor::Tensor;

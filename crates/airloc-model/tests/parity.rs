@@ -64,12 +64,12 @@ fn gcn_matches_the_release_on_flex() {
 #[test]
 fn parity_holds_on_ndarray() {
     let d = ndarray().unwrap();
-    assert_passed("ndarray", &parity::all(&fixtures(), &d, false).unwrap());
+    assert_passed("ndarray", &parity::all(&fixtures(), &d).unwrap());
 }
 
 #[cfg(feature = "wgpu")]
 #[test]
 fn parity_holds_on_wgpu() {
     let Some(d) = wgpu() else { return };
-    assert_passed("wgpu", &parity::all(&fixtures(), &d, true).unwrap());
+    assert_passed("wgpu", &parity::all(&fixtures(), &d).unwrap());
 }

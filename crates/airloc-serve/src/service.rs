@@ -378,14 +378,7 @@ async fn locate(State(s): Shared, headers: HeaderMap, req: Request) -> Result<Re
         Some(m) => Method::parse(m).map_err(unprocessable)?,
         None => Method::Airloc,
     };
-    let d = Ensemble::default();
-    let ensemble = Ensemble {
-        t_diff: request.t_diff.unwrap_or(d.t_diff),
-        w: request.w.unwrap_or(d.w),
-    };
-    if !(ensemble.t_diff.is_finite() && ensemble.w.is_finite()) {
-        return Err(unprocessable("t_diff and w must be finite numbers"));
-    }
+    let ensemble = Ensemble::with(request.t_diff, request.w).map_err(unprocessable)?;
     if let Some(b) = &request.building {
         let snap = s.store.current();
         if !snap.db.scenes.iter().any(|sc| &sc.scene == b) {

@@ -50,7 +50,7 @@ fn load(files: &[PathBuf], enc: &Encoders) -> Result<Snapshot, StoreError> {
     let mut merged: Option<RoomDatabase> = None;
     let (mut owner, mut ks) = (Vec::new(), Vec::new());
     for (i, path) in files.iter().enumerate() {
-        let db = RoomDatabase::load(path, &enc.device).map_err(file_err)?;
+        let db = RoomDatabase::load(path, enc.device()).map_err(file_err)?;
         db.check_encoders(enc, path).map_err(file_err)?;
         ks.push(db.k);
         match &mut merged {
@@ -213,7 +213,7 @@ impl Store {
         }
         let f = snap.owner[s];
         match scene
-            .without_room(&key, &self.enc.device)
+            .without_room(&key, self.enc.device())
             .map_err(|e| StoreError::Refused(e.to_string()))?
         {
             Some(rest) => snap.db.scenes[s] = rest,

@@ -1,6 +1,6 @@
 //! One training step of the geometry module (forward over every training room and a batch of
 //! queries, room-matching loss, backward, Adam): the workload
-//! `airloc_train::geometry::step_case`, which `airloc bench` times too (batch 16 vs 32 rooms).
+//! `airloc_train::workload::step_case`, which `airloc bench` times too (batch 16 vs 32 rooms).
 //! At the release's widths for batches of 16, 64 and 256 queries against 22 and 90 rooms
 //! (Reloc110's training split has about 90), and at the synthetic configuration's widths, on
 //! the host engine and on burn's autodiff (flex).
@@ -15,7 +15,7 @@ use std::time::Instant;
 
 use airloc_model::{Device, Engine, GeometryConfig};
 use airloc_train::config::GeometryTrainConfig;
-use airloc_train::geometry::{StepShape, step_case};
+use airloc_train::workload::{StepShape, step_case};
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 
 struct Counting;

@@ -75,9 +75,9 @@ pub struct GeometryTrainConfig {
     pub adam: AdamSettings,
     pub positive_margin: f64,
     pub negative_margin: f64,
-    /// The ensemble used when validating `airloc`.
-    pub t_diff: f32,
-    pub w: f32,
+    /// The ensemble used when validating `airloc` (a TOML table `[ensemble]` with `t_diff`
+    /// and `w`; unset: the paper's).
+    pub ensemble: Ensemble,
     /// Where checkpoints, the log and the plot go.
     pub out: PathBuf,
     /// Standardise the raw pixel features for the first layer: its initial weights and bias
@@ -114,8 +114,7 @@ impl Default for GeometryTrainConfig {
             adam: AdamSettings::default(),
             positive_margin: margins.positive,
             negative_margin: margins.negative,
-            t_diff: ensemble.t_diff,
-            w: ensemble.w,
+            ensemble,
             out: PathBuf::from("checkpoints/geometry"),
             keep_last: 3,
             patience: None,
@@ -130,13 +129,6 @@ impl Default for GeometryTrainConfig {
 run_config!(GeometryTrainConfig);
 
 impl GeometryTrainConfig {
-    pub fn ensemble(&self) -> Ensemble {
-        Ensemble {
-            t_diff: self.t_diff,
-            w: self.w,
-        }
-    }
-
     /// Refuse settings that cannot train.
     pub fn check(&self) -> Result<()> {
         if self.k == 0 {

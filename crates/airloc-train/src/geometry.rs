@@ -9,22 +9,20 @@ use std::path::Path;
 use airloc_data::scene::SceneData;
 use airloc_infer::eval::EvalOptions;
 use airloc_infer::{Encoders, Method, evaluate};
-use airloc_model::checkpoint::{self, Kind};
-use airloc_model::geometry::RoomBatch;
-use airloc_model::loss::{Margins, room_matching_loss};
+use airloc_model::Checkpoint;
+use airloc_model::loss::room_matching_loss;
 use airloc_model::nn::{tensor_from, to_vec};
 use airloc_model::state::StateDict;
-use airloc_model::workload::{Case, Lcg};
 use airloc_model::{Device, Engine, Geometry, GeometryConfig, NetVlad};
 use burn::module::Module;
 use burn::tensor::Tensor;
 use serde::{Deserialize, Serialize};
 
 use crate::Result;
-use crate::adam::{Adam, AdamSettings};
+use crate::adam::Adam;
 use crate::config::GeometryTrainConfig;
 use crate::data::{Sample, TrainingSet};
-use crate::host::HostTrainer;
+use crate::engine::{GeometrySteps, steps_for};
 use crate::run::{self, Measures, Progress, Task, Trained, cell};
 
 /// What validation measured after an epoch.
@@ -102,82 +100,6 @@ pub struct TrainedGeometry {
     pub images: usize,
 }
 
-/// One Adam step of the room-matching loss (eq. 10): a batch of queries against every training
-/// room. Returns the model after the step and the batch's loss; a non-finite loss leaves the
-/// model as it was.
-pub fn training_step(
-    model: Geometry,
-    adam: &mut Adam,
-    rooms: &RoomBatch,
-    batch: &RoomBatch,
-    connections: Tensor<2>,
-    margins: Margins,
-) -> (Geometry, f32) {
-    let loss = room_matching_loss(
-        model.forward(rooms),
-        model.forward(batch),
-        connections,
-        margins,
-    );
-    let value = to_vec(loss.clone())[0];
-    if !value.is_finite() {
-        return (model, value);
-    }
-    let grads = loss.backward();
-    (adam.step(model, &grads), value)
-}
-
-/// The shape of one training step: training rooms, queries per batch, objects per room.
-#[derive(Debug, Clone, Copy)]
-pub struct StepShape {
-    pub rooms: usize,
-    pub batch: usize,
-    pub objects: usize,
-}
-
-/// The training-step benchmark (`cargo bench -p airloc-train`, `airloc bench`): one step of a
-/// batch of queries against every training room, `shape`'s sizes, `config`'s widths, by
-/// `engine` (burn: on `device`'s autodiff form).
-pub fn step_case(
-    config: &GeometryConfig,
-    shape: StepShape,
-    id: &str,
-    label: &str,
-    device: &Device,
-    engine: Engine,
-) -> Result<Case<'static>> {
-    let d = device.clone().autodiff();
-    let (rooms_n, batch_n, z) = (shape.rooms, shape.batch, shape.objects);
-    let mut rng = Lcg(1);
-    let mut places =
-        |n: usize| -> Vec<Vec<f32>> { (0..n).map(|_| rng.values(z * 12, 500.0)).collect() };
-    let (r, q) = (places(rooms_n), places(batch_n));
-    let mut conns = vec![0.0f32; rooms_n * batch_n];
-    for k in 0..batch_n {
-        conns[(k % rooms_n) * batch_n + k] = 1.0;
-    }
-    let mut adam = Adam::new(AdamSettings::default());
-    if engine == Engine::Host {
-        let mut host = HostTrainer::new(&config.init(&d), &adam)?;
-        return Ok(Case::new(id, label, move || {
-            let rooms: Vec<&[f32]> = r.iter().map(Vec::as_slice).collect();
-            let batch: Vec<&[f32]> = q.iter().map(Vec::as_slice).collect();
-            // The workload's own inputs are valid: a failure here is a bug, not bad input.
-            host.step(&mut adam, &rooms, &batch, &conns, Margins::default())
-                .expect("a host step on the benchmark's rooms");
-        }));
-    }
-    let rooms = RoomBatch::new(&r.iter().map(Vec::as_slice).collect::<Vec<_>>(), &d)?;
-    let batch = RoomBatch::new(&q.iter().map(Vec::as_slice).collect::<Vec<_>>(), &d)?;
-    let mut model = Some(config.init(&d));
-    Ok(Case::new(id, label, move || {
-        if let Some(m) = model.take() {
-            let c = tensor_from(conns.clone(), [rooms_n, batch_n], &d);
-            model = Some(training_step(m, &mut adam, &rooms, &batch, c, Margins::default()).0);
-        }
-    }))
-}
-
 fn features_of(samples: &[Sample]) -> Vec<&[f32]> {
     samples.iter().map(|s| s.features.as_slice()).collect()
 }
@@ -213,14 +135,11 @@ struct GeometryTask<'a> {
     plain: Device,
     device: Device,
     set: TrainingSet,
-    rooms: RoomBatch,
     val: Option<Validation<'a>>,
     netvlad: Option<NetVlad>,
     queries: Vec<Sample>,
-    engine: Engine,
-    /// The host engine's state during an epoch (made at the first step, written back by
-    /// `sync`).
-    host: Option<HostTrainer>,
+    /// Who computes the steps, chosen once ([`crate::engine::steps_for`]).
+    steps: Box<dyn GeometrySteps>,
 }
 
 #[derive(Serialize, Deserialize)]
@@ -289,39 +208,13 @@ impl Task for GeometryTask<'_> {
         items: Range<usize>,
     ) -> Result<(Geometry, f32)> {
         let chunk = &self.queries[items];
-        if self.engine == Engine::Host {
-            let host = match &mut self.host {
-                Some(h) => h,
-                None => self.host.insert(HostTrainer::new(&model, adam)?),
-            };
-            let rooms: Vec<&[f32]> = self.set.rooms.iter().map(Vec::as_slice).collect();
-            let conns = connection_values(self.set.room_count(), chunk);
-            let loss = host.step(
-                adam,
-                &rooms,
-                &features_of(chunk),
-                &conns,
-                self.cfg.margins(),
-            )?;
-            return Ok((model, loss));
-        }
-        let batch = RoomBatch::new(&features_of(chunk), &self.device)?;
-        let conns = connections(self.set.room_count(), chunk, &self.device);
-        Ok(training_step(
-            model,
-            adam,
-            &self.rooms,
-            &batch,
-            conns,
-            self.cfg.margins(),
-        ))
+        let conns = connection_values(self.set.room_count(), chunk);
+        self.steps
+            .step(model, adam, &features_of(chunk), &conns, self.cfg.margins())
     }
 
     fn sync(&mut self, model: Geometry, adam: &mut Adam) -> Result<Geometry> {
-        Ok(match &self.host {
-            Some(h) => h.sync(model, adam, &self.device),
-            None => model,
-        })
+        Ok(self.steps.sync(model, adam))
     }
 
     fn plain(&self, model: &Geometry) -> Result<Geometry> {
@@ -361,12 +254,10 @@ impl Task for GeometryTask<'_> {
         let (airloc, appearance) = match &self.netvlad {
             Some(nv) => {
                 let enc = Encoders::new(device.clone(), nv.clone(), Some(model.clone()), None);
-                let ens = self.cfg.ensemble();
                 let opts = EvalOptions {
                     ks: vec![self.cfg.k],
                     methods: vec![Method::Airloc, Method::Appearance],
-                    t_diffs: vec![ens.t_diff],
-                    ws: vec![ens.w],
+                    ensembles: vec![self.cfg.ensemble],
                     ..EvalOptions::default()
                 };
                 let report = evaluate(&enc, &val.scenes, &opts, &|_, _| {})?;
@@ -384,9 +275,7 @@ impl Task for GeometryTask<'_> {
     }
 
     fn checkpoint(&self, model: &Geometry) -> StateDict {
-        let mut state = model.to_state();
-        checkpoint::tag(&mut state, Kind::Geometry, &model.config());
-        state
+        model.tagged_state()
     }
 
     fn export(&self, model: &Geometry, path: &Path) -> Result<()> {
@@ -431,19 +320,18 @@ pub fn train_geometry(
         .map(|p| NetVlad::load(p, device))
         .transpose()?;
     let room_refs: Vec<&[f32]> = set.rooms.iter().map(Vec::as_slice).collect();
-    let rooms = RoomBatch::new(&room_refs, &autodiff)?;
+    let engine = cfg.engine.unwrap_or_else(|| Engine::for_device(device));
+    let steps = steps_for(engine, &room_refs, &autodiff)?;
     let (room_count, images) = (set.room_count(), set.image_count());
     let mut task = GeometryTask {
         cfg,
         plain: device.clone(),
         device: autodiff,
         set,
-        rooms,
         val,
         netvlad,
         queries: Vec::new(),
-        engine: cfg.engine.unwrap_or_else(|| Engine::for_device(device)),
-        host: None,
+        steps,
     };
     let run = run::run(&mut task, &cfg.run(), resume, progress)?;
     Ok(TrainedGeometry {

@@ -1,9 +1,10 @@
 //! The geometry module's training step on the host engine: forward and backward by hand
-//! ([`HostGeometry`]), the room-matching loss and its gradient, and Adam as torch computes it,
+//! ([`HostGeometry`]), the room-matching loss and its gradient
+//! ([`airloc_model::loss::room_matching_loss_and_gradient`]), and Adam as torch computes it,
 //! over flat host buffers. Rooms and queries go through one batched forward pass.
 
-use airloc_model::geometry_host::HostGeometry;
-use airloc_model::loss::Margins;
+use airloc_model::host::geometry::HostGeometry;
+use airloc_model::loss::{Margins, room_matching_loss_and_gradient};
 use airloc_model::nn::to_vec;
 use airloc_model::{Device, Geometry};
 
@@ -11,71 +12,6 @@ use rayon::prelude::*;
 
 use crate::Result;
 use crate::adam::Adam;
-
-/// The room-matching loss (paper eq. 10, as [`airloc_model::loss::room_matching_loss`]) of
-/// `reference` `[R, D]` against `anchor` `[Q, D]` with `conns` `[R, Q]`, and its gradient with
-/// respect to both (`[R, D]` then `[Q, D]`, one buffer).
-pub fn room_matching_loss_and_gradient(
-    reference: &[f32],
-    anchor: &[f32],
-    conns: &[f32],
-    dim: usize,
-    m: Margins,
-) -> (f32, Vec<f32>) {
-    let (r, q) = (reference.len() / dim, anchor.len() / dim);
-    let (mp, mn) = (m.positive as f32, m.negative as f32);
-    let positives: f32 = conns.iter().sum();
-    let negatives: f32 = conns.iter().map(|c| 1.0 - c).sum();
-    let (cp, cn) = (positives.max(1.0), negatives.max(1.0));
-    let (mut pos, mut neg) = (0.0f32, 0.0f32);
-    let mut ds = vec![0.0f32; r * q];
-    for i in 0..r {
-        let ri = &reference[i * dim..(i + 1) * dim];
-        for j in 0..q {
-            let s: f32 = ri
-                .iter()
-                .zip(&anchor[j * dim..(j + 1) * dim])
-                .map(|(a, b)| a * b)
-                .sum();
-            let c = conns[i * q + j];
-            // As torch's relu, a NaN similarity makes the loss NaN.
-            if s.is_nan() {
-                pos = f32::NAN;
-            }
-            if mp - s > 0.0 {
-                pos += c * (mp - s);
-                ds[i * q + j] -= c / cp;
-            }
-            if s - mn > 0.0 {
-                neg += (1.0 - c) * (s - mn);
-                ds[i * q + j] += (1.0 - c) / cn;
-            }
-        }
-    }
-    let mut grad = vec![0.0f32; (r + q) * dim];
-    let (dref, danc) = grad.split_at_mut(r * dim);
-    for i in 0..r {
-        for j in 0..q {
-            let d = ds[i * q + j];
-            if d == 0.0 {
-                continue;
-            }
-            let (ri, aj) = (
-                &reference[i * dim..(i + 1) * dim],
-                &anchor[j * dim..(j + 1) * dim],
-            );
-            dref[i * dim..(i + 1) * dim]
-                .iter_mut()
-                .zip(aj)
-                .for_each(|(g, a)| *g += d * a);
-            danc[j * dim..(j + 1) * dim]
-                .iter_mut()
-                .zip(ri)
-                .for_each(|(g, a)| *g += d * a);
-        }
-    }
-    (pos / cp + neg / cn, grad)
-}
 
 /// The trained state on the host: the parameters and Adam's moments. The step count, the
 /// settings and the step scales stay in the [`Adam`] each step is given.
@@ -229,52 +165,5 @@ impl AdamConstants {
                 }
             }
         }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use airloc_model::loss::room_matching_loss;
-    use airloc_model::nn::tensor_from;
-
-    #[test]
-    fn the_loss_and_its_gradient_match_burns() {
-        let device = Device::flex().autodiff();
-        let (r, q, d) = (3, 4, 5);
-        let unit = |n: usize, seed: usize| -> Vec<f32> {
-            let mut v: Vec<f32> = (0..n * d)
-                .map(|i| ((i * 7 + seed * 13) % 17) as f32 - 8.0)
-                .collect();
-            for row in v.chunks_exact_mut(d) {
-                let norm = row.iter().map(|x| x * x).sum::<f32>().sqrt();
-                row.iter_mut().for_each(|x| *x /= norm);
-            }
-            v
-        };
-        let (reference, anchor) = (unit(r, 1), unit(q, 2));
-        let conns: Vec<f32> = (0..r * q).map(|i| (i % 5 == 0) as u8 as f32).collect();
-        let (loss, grad) =
-            room_matching_loss_and_gradient(&reference, &anchor, &conns, d, Margins::default());
-        let rt = tensor_from(reference.clone(), [r, d], &device).require_grad();
-        let at = tensor_from(anchor.clone(), [q, d], &device).require_grad();
-        let l = room_matching_loss(
-            rt.clone(),
-            at.clone(),
-            tensor_from(conns.clone(), [r, q], &device),
-            Margins::default(),
-        );
-        let want = to_vec(l.clone())[0];
-        let g = l.backward();
-        let mut want_grad = to_vec(rt.grad(&g).unwrap());
-        want_grad.extend(to_vec(at.grad(&g).unwrap()));
-        assert!((loss - want).abs() < 1e-6, "{loss} {want}");
-        assert!(airloc_model::parity::max_abs_diff(&grad, &want_grad) < 1e-6);
-
-        let mut broken = anchor.clone();
-        broken[3] = f32::NAN;
-        let (nan, _) =
-            room_matching_loss_and_gradient(&reference, &broken, &conns, d, Margins::default());
-        assert!(nan.is_nan());
     }
 }

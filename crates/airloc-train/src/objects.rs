@@ -8,7 +8,7 @@ use std::ops::Range;
 use std::path::Path;
 
 use airloc_data::scene::SceneData;
-use airloc_model::checkpoint::{self, Kind};
+use airloc_model::Checkpoint;
 use airloc_model::loss::{Margins, room_matching_loss};
 use airloc_model::nn::{l2_normalize, tensor_from, to_vec};
 use airloc_model::state::StateDict;
@@ -77,8 +77,8 @@ impl EncodesObjects for Gcn {
 }
 
 /// An object encoder the trainer can train: how it starts, resumes and leaves the autodiff
-/// device.
-pub trait TrainableEncoder: EncodesObjects + Module + Sized {
+/// device; saved and loaded as a [`Checkpoint`].
+pub trait TrainableEncoder: EncodesObjects + Module + Checkpoint {
     const ENCODER: ObjectEncoder;
     fn fresh(cfg: &ObjectTrainConfig, device: &Device) -> Result<Self>;
     fn resumed(
@@ -89,9 +89,6 @@ pub trait TrainableEncoder: EncodesObjects + Module + Sized {
     ) -> Result<Self>;
     /// The encoder on the plain device, BatchNorm running statistics synchronised.
     fn plain(&self, cfg: &ObjectTrainConfig, device: &Device) -> Result<Self>;
-    /// The tensors, tagged with the kind and configuration.
-    fn checkpoint(&self) -> StateDict;
-    fn save(&self, path: &Path) -> Result<()>;
 }
 
 impl TrainableEncoder for Gcn {
@@ -114,16 +111,6 @@ impl TrainableEncoder for Gcn {
         Ok(cfg
             .gcn_config()
             .init_from_state(&Gcn::to_state(self), device)?)
-    }
-
-    fn checkpoint(&self) -> StateDict {
-        let mut state = Gcn::to_state(self);
-        checkpoint::tag(&mut state, Kind::Gcn, &self.config());
-        state
-    }
-
-    fn save(&self, path: &Path) -> Result<()> {
-        Ok(Gcn::save(self, path)?)
     }
 }
 
@@ -151,16 +138,6 @@ impl TrainableEncoder for NetVlad {
 
     fn plain(&self, _: &ObjectTrainConfig, _: &Device) -> Result<NetVlad> {
         Ok(self.valid())
-    }
-
-    fn checkpoint(&self) -> StateDict {
-        let mut state = NetVlad::to_state(self);
-        checkpoint::tag(&mut state, Kind::NetVlad, &self.config());
-        state
-    }
-
-    fn save(&self, path: &Path) -> Result<()> {
-        Ok(NetVlad::save(self, path)?)
     }
 }
 
@@ -428,11 +405,11 @@ impl<E: TrainableEncoder> Task for ObjectTask<'_, E> {
     }
 
     fn checkpoint(&self, enc: &E) -> StateDict {
-        enc.checkpoint()
+        enc.tagged_state()
     }
 
     fn export(&self, enc: &E, path: &Path) -> Result<()> {
-        enc.save(path)
+        Ok(Checkpoint::save(enc, path)?)
     }
 }
 

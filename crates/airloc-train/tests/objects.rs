@@ -2,6 +2,7 @@
 //! object-matching loss from its k-means start, the GCN trains and resumes exactly, bad
 //! input is refused with a message.
 
+use airloc_model::Checkpoint;
 use std::path::Path;
 
 use airloc_data::scene::SceneData;

@@ -1,6 +1,7 @@
 //! Training end to end on a tiny generated world with a small geometry module: resume is exact,
 //! bad input is refused with a message, and nothing saved is lost.
 
+use airloc_model::Checkpoint;
 use std::path::Path;
 
 use airloc_data::scene::SceneData;
@@ -254,6 +255,20 @@ fn bad_configurations_are_refused() {
         ),
         (1e-4, 1e-8, 16, 35)
     );
+    // The ensemble is one table: the shipped file's is the paper's; a partial table keeps the
+    // paper's other setting; the flat keys of earlier files are refused by name.
+    assert_eq!(shipped.ensemble, airloc_infer::Ensemble::default());
+    std::fs::write(&toml, "[ensemble]\nt_diff = 0.3\n").unwrap();
+    let partial = GeometryTrainConfig::from_toml_file(&toml).unwrap();
+    assert_eq!(
+        (partial.ensemble.t_diff, partial.ensemble.w),
+        (0.3, airloc_infer::Ensemble::default().w)
+    );
+    std::fs::write(&toml, "t_diff = 0.3\n").unwrap();
+    let err = GeometryTrainConfig::from_toml_file(&toml)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("bad.toml") && err.contains("t_diff"), "{err}");
     // The same scene for training and validation.
     let mut c = config(dir.path(), &tr, &val, 1);
     c.val_scenes = c.scenes.clone();

@@ -3,8 +3,9 @@
 //! weights after three steps (manifest.json, `training_cases.safetensors`), with burn's
 //! autodiff on every backend and with the host engine.
 
+use airloc_model::Checkpoint;
 use airloc_model::geometry::RoomBatch;
-use airloc_model::geometry_host::HostGeometry;
+use airloc_model::host::geometry::HostGeometry;
 use airloc_model::loss::{Margins, room_matching_loss};
 use airloc_model::nn::{tensor_from, to_vec};
 use airloc_model::state::StateDict;

@@ -1,7 +1,7 @@
 //! Convolutions of one image on host buffers, for the CPU backends: each layer is one GEMM per
 //! tile of output rows over a reused im2col buffer, with bias, ReLU and 2 x 2 max pooling done
 //! while the tile is in cache, and the output written straight into the next layer's padded
-//! input. [`crate::superpoint::HostSuperPoint`] runs the network on it.
+//! input. [`crate::host::superpoint::HostSuperPoint`] runs the network on it.
 //!
 //! Layout: a [`Padded`] image is `C x (H + 2p) x (W + 2p)` with a zero border of `p` and `2p`
 //! spare values at the end (the last row's last tap reads `2p - 1` past the plane), so that a `k x k` tap at `(dy, dx)` of output position `(r, c)` is

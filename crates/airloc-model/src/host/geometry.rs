@@ -12,6 +12,7 @@ use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::tensor::{Device, Tensor};
 use rayon::prelude::*;
 
+use crate::Checkpoint;
 use crate::geometry::{Geometry, GeometryConfig, edge_pairs, object_counts};
 use crate::host::{Threads, View, matmul, product};
 use crate::nn::{tensor_from, to_vec};

@@ -1,5 +1,12 @@
-//! Matrix products on host buffers: a bounds-checked view over `gemm`, the GEMM burn's flex
-//! backend calls, for the host engines (`conv`, `geometry_host`).
+//! The host engines: the networks on host buffers over `gemm` (the GEMM burn's flex backend
+//! calls), on the CPU devices ([`crate::Engine::Host`]). Here, matrix products over a
+//! bounds-checked strided [`View`]; [`conv`], SuperPoint's convolutions as tiled im2col + GEMM;
+//! [`superpoint`], the network on them; [`geometry`], the geometry module forward and backward
+//! by hand (the training engine).
+
+pub mod conv;
+pub mod geometry;
+pub mod superpoint;
 
 /// A strided `rows x cols` matrix over a slice: element `(r, c)` is `data[r * rs + c * cs]`.
 #[derive(Debug, Clone, Copy)]

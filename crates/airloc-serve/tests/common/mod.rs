@@ -7,7 +7,7 @@ use std::sync::Arc;
 
 use airloc_data::scene::SceneData;
 use airloc_infer::methods::wants_of;
-use airloc_infer::{Encoders, RoomDatabase};
+use airloc_infer::{Encoders, Method, RoomDatabase};
 use airloc_model::Device;
 use airloc_serve::client::{Client, Reply};
 use airloc_serve::{ServeOptions, Service};
@@ -37,7 +37,8 @@ pub fn scenes() -> Vec<SceneData> {
 /// A K = 1 database of `scenes` for every method the weights allow, written to `path`.
 pub fn write_db(scenes: &[SceneData], path: &Path) -> RoomDatabase {
     let enc = encoders();
-    let db = RoomDatabase::build(&enc, scenes, 1, wants_of(&enc.methods())).expect("db builds");
+    let db = RoomDatabase::build(&enc, scenes, 1, wants_of(&Method::available(&enc)))
+        .expect("db builds");
     db.save(path).expect("db saves");
     db
 }

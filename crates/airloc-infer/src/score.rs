@@ -1,0 +1,298 @@
+//! The one scoring path. A batch of queries is scored against room lists by one method: raw
+//! scores, then, for a method that asks geometry, the geometry column of each query whose
+//! appearance gap is within the widest T_diff it will be decided at; then one
+//! [`Decision`] per query and ensemble. [`crate::locate_batch`] (and through it the service)
+//! and [`crate::evaluate`] both score through [`Scorer`].
+
+use std::collections::BTreeMap;
+use std::time::{Duration, Instant};
+
+use airloc_model::nn::to_vec;
+use burn::tensor::Tensor;
+
+use crate::database::SceneDatabase;
+use crate::encoders::Encoders;
+use crate::matching::{
+    Decision, Ensemble, HOST_KERNEL_MAX_OBJECTS, Scores, appearance_scores, argmax, colnorm, gap,
+    geometry_scores, mean_rows, one_minus_distance,
+};
+use crate::methods::{Method, Raw};
+use crate::places::PlaceSet;
+use crate::{InferError, Result};
+
+/// How a batch goes through the products.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Batching {
+    /// Every query's scores are the ones it gets alone: the appearance product in runs of at
+    /// most [`HOST_KERNEL_MAX_OBJECTS`] query objects (on CPU devices the host kernel, exact per
+    /// query), the geometry embedding one query at a time. `locate_batch` and the service.
+    Alone,
+    /// One appearance product and one geometry embedding for the whole batch: `evaluate`.
+    Together,
+}
+
+fn need<'a, T>(x: Option<&'a T>, what: &str) -> Result<&'a T> {
+    x.ok_or_else(|| InferError::Input(format!("{what} were not computed for this database or query (build the database with the method's weights)")))
+}
+
+fn rows(t: &Tensor<2>) -> (Vec<f32>, usize) {
+    let [_, d] = t.dims();
+    (to_vec(t.clone()), d)
+}
+
+/// Raw `rooms x queries` scores of kind `raw` of `q` against `db`'s rooms.
+pub fn raw_scores(raw: Raw, db: &SceneDatabase, q: &PlaceSet, enc: &Encoders) -> Result<Scores> {
+    let dev = enc.device();
+    Ok(match raw {
+        Raw::Appearance => appearance_scores(&db.index, q.objects.clone(), &q.offsets, dev),
+        Raw::GcnObjects => appearance_scores(
+            need(db.gcn_index.as_ref(), "GCN room objects")?,
+            need(q.gcn.as_ref(), "GCN query objects")?.clone(),
+            &q.offsets,
+            dev,
+        ),
+        Raw::ImageVlad => {
+            let (a, d) = rows(need(db.rooms.image_vlad.as_ref(), "whole-image vectors")?);
+            let (b, _) = rows(need(q.image_vlad.as_ref(), "whole-image query vectors")?);
+            one_minus_distance(&a, &b, d)
+        }
+        Raw::NetvladMean | Raw::GcnMean => {
+            let (ra, rb) = if raw == Raw::NetvladMean {
+                (&db.rooms.objects, &q.objects)
+            } else {
+                (
+                    need(db.rooms.gcn.as_ref(), "GCN room objects")?,
+                    need(q.gcn.as_ref(), "GCN query objects")?,
+                )
+            };
+            let (a, d) = rows(ra);
+            let (b, _) = rows(rb);
+            one_minus_distance(
+                &mean_rows(&a, &db.rooms.offsets, d),
+                &mean_rows(&b, &q.offsets, d),
+                d,
+            )
+        }
+    })
+}
+
+/// A batch of queries and the rooms each is scored against.
+pub struct Batch<'a> {
+    /// The room lists.
+    pub databases: Vec<&'a SceneDatabase>,
+    pub queries: &'a PlaceSet,
+    /// Per query, the databases it is scored against: its rooms are theirs, in this order.
+    pub against: Vec<Vec<usize>>,
+    pub batching: Batching,
+}
+
+impl<'a> Batch<'a> {
+    /// Every query against the rooms of `db`.
+    pub fn one_list(db: &'a SceneDatabase, queries: &'a PlaceSet, batching: Batching) -> Self {
+        Batch {
+            databases: vec![db],
+            queries,
+            against: vec![vec![0]; queries.len()],
+            batching,
+        }
+    }
+
+    fn runs(&self) -> Vec<std::ops::Range<usize>> {
+        let (n, off) = (self.queries.len(), &self.queries.offsets);
+        let mut runs = Vec::new();
+        let mut a = 0;
+        while a < n {
+            let mut b = a + 1;
+            while b < n
+                && (self.batching == Batching::Together
+                    || off[b + 1] - off[a] <= HOST_KERNEL_MAX_OBJECTS)
+            {
+                b += 1;
+            }
+            runs.push(a..b);
+            a = b;
+        }
+        runs
+    }
+
+    /// Per query, its column of raw scores of kind `raw`.
+    fn raw_columns(&self, raw: Raw, enc: &Encoders) -> Result<Vec<Vec<f32>>> {
+        let n = self.queries.len();
+        let mut parts: Vec<BTreeMap<usize, Vec<f32>>> = vec![BTreeMap::new(); n];
+        for run in self.runs() {
+            let sub = if run.start == 0 && run.end == n {
+                self.queries.clone()
+            } else {
+                self.queries.range(run.clone())
+            };
+            let mut dbs: Vec<usize> = run
+                .clone()
+                .flat_map(|j| self.against[j].iter().copied())
+                .collect();
+            dbs.sort_unstable();
+            dbs.dedup();
+            for d in dbs {
+                let scores = raw_scores(raw, self.databases[d], &sub, enc)?;
+                for j in run.clone() {
+                    if self.against[j].contains(&d) {
+                        parts[j].insert(d, scores.column(j - run.start));
+                    }
+                }
+            }
+        }
+        Ok(self.concatenated(parts))
+    }
+
+    /// Each query's columns joined in the order of its databases.
+    fn concatenated(&self, mut parts: Vec<BTreeMap<usize, Vec<f32>>>) -> Vec<Vec<f32>> {
+        self.against
+            .iter()
+            .zip(&mut parts)
+            .map(|(dbs, p)| {
+                dbs.iter()
+                    .flat_map(|d| p.remove(d).unwrap_or_default())
+                    .collect()
+            })
+            .collect()
+    }
+
+    /// Geometry columns `G[:, q]` of the queries `which`, against their rooms.
+    fn geometry_columns(&self, which: &[usize], enc: &Encoders) -> Result<Vec<Vec<f32>>> {
+        let mut parts: Vec<BTreeMap<usize, Vec<f32>>> = vec![BTreeMap::new(); self.queries.len()];
+        let groups: Vec<Vec<usize>> = match self.batching {
+            Batching::Alone => which.iter().map(|&i| vec![i]).collect(),
+            Batching::Together if which.is_empty() => Vec::new(),
+            Batching::Together => vec![which.to_vec()],
+        };
+        for group in groups {
+            let embedding = self.queries.embed_geometry(enc, &group)?;
+            let mut dbs: Vec<usize> = group
+                .iter()
+                .flat_map(|&j| self.against[j].iter().copied())
+                .collect();
+            dbs.sort_unstable();
+            dbs.dedup();
+            for d in dbs {
+                let rooms = need(
+                    self.databases[d].rooms.geometry.as_ref(),
+                    "room geometry embeddings",
+                )?;
+                let g = geometry_scores(rooms.clone(), embedding.clone());
+                for (k, &j) in group.iter().enumerate() {
+                    if self.against[j].contains(&d) {
+                        parts[j].insert(d, g.column(k));
+                    }
+                }
+            }
+        }
+        let mut cols = self.concatenated(parts);
+        Ok(which
+            .iter()
+            .map(|&i| std::mem::take(&mut cols[i]))
+            .collect())
+    }
+}
+
+/// A batch scored by one method.
+#[derive(Debug, Clone)]
+pub struct Scored {
+    pub method: Method,
+    /// Per query, its raw score for each of its rooms (for `airloc`: the appearance sums).
+    pub raw: Vec<Vec<f32>>,
+    /// Per query, its geometry column where its appearance gap asked for one.
+    pub geometry: Vec<Option<Vec<f32>>>,
+    /// The raw scores' time, when they were computed for this method (not reused).
+    pub raw_time: Option<Duration>,
+    pub geometry_time: Duration,
+}
+
+impl Scored {
+    /// Query `i`'s answer under `ensemble` (which only `airloc` reads), with the scores
+    /// precision/recall is measured on.
+    pub fn decide(&self, i: usize, ensemble: Ensemble) -> Decision {
+        let raw = &self.raw[i];
+        let f = self.method.facts();
+        if f.geometry {
+            return ensemble.decide(raw, self.geometry[i].as_deref());
+        }
+        Decision {
+            room: argmax(raw),
+            used_geometry: false,
+            scores: if f.normalises {
+                colnorm(raw)
+            } else {
+                raw.clone()
+            },
+        }
+    }
+
+    /// Query `i`'s rooms, best first, for decision `d`: by the ensemble's scores where geometry
+    /// was used, else by the raw scores; ties to the earlier room.
+    pub fn ranking(&self, i: usize, d: &Decision) -> Vec<usize> {
+        let key: &[f32] = if d.used_geometry {
+            &d.scores
+        } else {
+            &self.raw[i]
+        };
+        let mut order: Vec<usize> = (0..key.len()).collect();
+        order.sort_by(|&a, &b| key[b].total_cmp(&key[a]).then(a.cmp(&b)));
+        order
+    }
+
+    /// The appearance gap `top1 - top2` of query `i`, for the methods that report it.
+    pub fn gap(&self, i: usize) -> Option<f32> {
+        self.method.reports_gap().then(|| gap(&self.raw[i]))
+    }
+}
+
+/// Scores a batch by one method after another, computing each kind of raw score once.
+pub struct Scorer<'a> {
+    enc: &'a Encoders,
+    batch: Batch<'a>,
+    raw: BTreeMap<Raw, Vec<Vec<f32>>>,
+}
+
+impl<'a> Scorer<'a> {
+    pub fn new(enc: &'a Encoders, batch: Batch<'a>) -> Self {
+        Scorer {
+            enc,
+            batch,
+            raw: BTreeMap::new(),
+        }
+    }
+
+    /// `method`'s scores; for a method that asks geometry, the geometry columns of the queries
+    /// whose appearance gap is at most `within[i]` (the widest T_diff query `i` is decided at).
+    pub fn score(&mut self, method: Method, within: &[f32]) -> Result<Scored> {
+        let f = method.facts();
+        let start = Instant::now();
+        let raw_time = if self.raw.contains_key(&f.raw) {
+            None
+        } else {
+            let cols = self.batch.raw_columns(f.raw, self.enc)?;
+            self.raw.insert(f.raw, cols);
+            Some(start.elapsed())
+        };
+        let raw = self.raw.get(&f.raw).cloned().unwrap_or_default();
+        let start = Instant::now();
+        let mut geometry = vec![None; raw.len()];
+        if f.geometry {
+            let which: Vec<usize> = (0..raw.len())
+                .filter(|&i| within.get(i).is_some_and(|&t| gap(&raw[i]) <= t))
+                .collect();
+            for (i, col) in which
+                .iter()
+                .zip(self.batch.geometry_columns(&which, self.enc)?)
+            {
+                geometry[*i] = Some(col);
+            }
+        }
+        Ok(Scored {
+            method,
+            raw,
+            geometry,
+            raw_time,
+            geometry_time: start.elapsed(),
+        })
+    }
+}
