@@ -109,7 +109,7 @@ mod with_service {
     use std::time::Duration;
 
     use airloc_infer::workload;
-    use airloc_model::Device;
+    use airloc_model::{Checkpoint, Device};
     use airloc_model::workload::Lcg;
     use airloc_serve::api::{ImageJson, LocateRequest};
     use airloc_serve::load::{LoadResult, drive};
