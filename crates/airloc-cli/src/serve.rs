@@ -109,8 +109,8 @@ mod with_service {
     use std::time::Duration;
 
     use airloc_infer::workload;
-    use airloc_model::{Checkpoint, Device};
     use airloc_model::workload::Lcg;
+    use airloc_model::{Checkpoint, Device};
     use airloc_serve::api::{ImageJson, LocateRequest};
     use airloc_serve::load::{LoadResult, drive};
     use airloc_serve::{BatchOptions, ServeOptions, Service};

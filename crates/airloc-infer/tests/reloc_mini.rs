@@ -435,9 +435,18 @@ fn an_ensemble_given_twice_counts_its_queries_once() {
     };
     let paper = Ensemble::default();
     let once = report(vec![paper]);
-    let twice = report(vec![paper, Ensemble { t_diff: 0.5, w: 1.0 }, paper]);
+    let twice = report(vec![
+        paper,
+        Ensemble {
+            t_diff: 0.5,
+            w: 1.0,
+        },
+        paper,
+    ]);
     let row = |r: &Report| {
-        let row = r.row(Method::Airloc, 1, Some(paper)).expect("the airloc row");
+        let row = r
+            .row(Method::Airloc, 1, Some(paper))
+            .expect("the airloc row");
         (row.queries, row.accuracy, row.used_geometry)
     };
     assert!(row(&once).0 > 0);
