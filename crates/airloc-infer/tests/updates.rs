@@ -9,13 +9,8 @@ use airloc_model::Device;
 use airloc_model::nn::to_vec;
 use common::*;
 
-fn max_diff(a: &[f32], b: &[f32]) -> f32 {
-    assert_eq!(a.len(), b.len());
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f32::max)
-}
+// The project's NaN-safe comparison: infinite on a NaN, an infinity or a length mismatch.
+use airloc_model::parity::max_abs_diff as max_diff;
 
 /// A database keeps its rooms' images through a save; a room given its second image is the
 /// room a K = 2 build makes (NetVLAD batched differently: rounding), and the file written

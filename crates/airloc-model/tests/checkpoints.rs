@@ -471,12 +471,8 @@ fn a_gcns_keypoint_limit_survives_its_checkpoint_and_picks_the_training_subset()
     let got = enc(&limited, &[(&big.0, &big.1), (&small.0, &small.1)]);
     let want = enc(&full, &[(&subset.0, &subset.1), (&small.0, &small.1)]);
     let everything = enc(&full, &[(&big.0, &big.1)]);
-    let diff = |a: &[f32], b: &[f32]| {
-        a.iter()
-            .zip(b)
-            .map(|(x, y)| (x - y).abs())
-            .fold(0.0f32, f32::max)
-    };
+    // NaN-safe, and infinite on a length mismatch (a zip would hide one).
+    let diff = airloc_model::parity::max_abs_diff;
     assert!(diff(&got, &want) < 1e-5, "{}", diff(&got, &want));
     assert!(
         diff(&got[..96], &everything) > 1e-3,

@@ -332,13 +332,8 @@ mod tests {
         pooled
     }
 
-    fn worst(a: &[f32], b: &[f32]) -> f32 {
-        assert_eq!(a.len(), b.len());
-        a.iter()
-            .zip(b)
-            .map(|(x, y)| (x - y).abs())
-            .fold(0.0, f32::max)
-    }
+    // The project's NaN-safe comparison: infinite on a NaN, an infinity or a length mismatch.
+    use crate::parity::max_abs_diff as worst;
 
     #[test]
     fn tiled_convolutions_equal_the_definition() {
