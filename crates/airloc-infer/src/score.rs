@@ -5,6 +5,7 @@
 //! and [`crate::evaluate`] both score through [`Scorer`].
 
 use std::collections::BTreeMap;
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use airloc_model::nn::to_vec;
@@ -197,8 +198,9 @@ impl<'a> Batch<'a> {
 #[derive(Debug, Clone)]
 pub struct Scored {
     pub method: Method,
-    /// Per query, its raw score for each of its rooms (for `airloc`: the appearance sums).
-    pub raw: Vec<Vec<f32>>,
+    /// Per query, its raw score for each of its rooms (for `airloc`: the appearance sums);
+    /// shared with the other methods of the same raw score, not copied.
+    pub raw: Arc<Vec<Vec<f32>>>,
     /// Per query, its geometry column where its appearance gap asked for one.
     pub geometry: Vec<Option<Vec<f32>>>,
     /// The raw scores' time, when they were computed for this method (not reused).
@@ -249,7 +251,7 @@ impl Scored {
 pub struct Scorer<'a> {
     enc: &'a Encoders,
     batch: Batch<'a>,
-    raw: BTreeMap<Raw, Vec<Vec<f32>>>,
+    raw: BTreeMap<Raw, Arc<Vec<Vec<f32>>>>,
 }
 
 impl<'a> Scorer<'a> {
@@ -270,7 +272,7 @@ impl<'a> Scorer<'a> {
             None
         } else {
             let cols = self.batch.raw_columns(f.raw, self.enc)?;
-            self.raw.insert(f.raw, cols);
+            self.raw.insert(f.raw, Arc::new(cols));
             Some(start.elapsed())
         };
         let raw = self.raw.get(&f.raw).cloned().unwrap_or_default();
