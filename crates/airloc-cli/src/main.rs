@@ -174,7 +174,7 @@ fn run(cli: Cli) -> Result<()> {
                         device,
                         airloc_model::superpoint::DescriptorPath::Sparse,
                         engine,
-                        [t.superpoint_input, t.superpoint],
+                        t,
                     )
                     .with_context(|| {
                         format!(

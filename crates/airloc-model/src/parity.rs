@@ -192,34 +192,47 @@ pub fn gcn(dir: &Path, device: &Device, tolerance: f32) -> Result<Check> {
     })
 }
 
-/// The largest error against the release each check allows: one home for the contract.
+/// The largest error against the release each check allows: one home for the contract. Each
+/// sits at 8x to 20x the largest error measured on flex, ndarray and wgpu (`airloc parity
+/// --device D`, 2026-12-18, AMD EPYC with AVX2, wgpu on Mesa's software adapter), NetVLAD
+/// closer, so that a regression of 100x fails. The measured errors are flex's unless named.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Tolerances {
+    /// Measured 6.6e-6 (6.5e-6 on wgpu): the soft assignment (alpha = 100) amplifies
+    /// reordered f32 sums; kept at the 1e-5 it has always been.
     pub netvlad: f32,
-    /// Relative to each feature column's largest magnitude.
+    /// Relative to each feature column's largest magnitude; measured 0 (f64 throughout).
     pub features: f32,
+    /// Measured 1.3e-7 (node space, 1.4e-7 on ndarray, 1.5e-7 on wgpu), 1.3e-7 (edge space).
     pub geometry: f32,
+    /// Measured 6.0e-8 on all three.
     pub gcn: f32,
-    /// SuperPoint's preprocessed input.
+    /// SuperPoint's preprocessed input in [0, 1]; measured 1.2e-7 (an ulp at 1).
     pub superpoint_input: f32,
-    /// SuperPoint's logits, probabilities and descriptors.
-    pub superpoint: f32,
+    /// SuperPoint's logits; measured 6.6e-7 (host engine), 1.4e-6 (burn), 1.8e-6 (wgpu).
+    pub superpoint_logits: f32,
+    /// SuperPoint's probabilities; measured 1.9e-8 (host), 5.6e-8 (burn).
+    pub superpoint_probability: f32,
+    /// SuperPoint's raw and sampled descriptors; measured 1.2e-7 (host), 1.8e-7 (burn), 2.2e-7
+    /// (wgpu).
+    pub superpoint_descriptors: f32,
 }
 
 impl Tolerances {
     /// flex and ndarray: the contract.
     pub const CPU: Tolerances = Tolerances {
         netvlad: 1e-5,
-        features: 1e-4,
-        geometry: 1e-4,
-        gcn: 1e-4,
-        superpoint_input: 1e-5,
-        superpoint: 1e-4,
+        features: 1e-6,
+        geometry: 2e-6,
+        gcn: 1e-6,
+        superpoint_input: 1e-6,
+        superpoint_logits: 2e-5,
+        superpoint_probability: 1e-6,
+        superpoint_descriptors: 2e-6,
     };
 
-    /// wgpu: the CPU contract wherever wgpu's measured error is far inside it (on Mesa's
-    /// software adapter: geometry 1.5e-7, GCN 6.0e-8, SuperPoint 1.8e-6), and for NetVLAD, whose
-    /// soft assignment (alpha = 100) amplifies reordered f32 sums to 6.5e-6 there, about 8x that.
+    /// wgpu: the CPU contract, and for NetVLAD about 8x the 6.5e-6 measured on Mesa's software
+    /// adapter, whose reordered sums move with the adapter.
     pub const WGPU: Tolerances = Tolerances {
         netvlad: 5e-5,
         ..Tolerances::CPU
@@ -248,9 +261,12 @@ pub fn all(dir: &Path, device: &Device) -> Result<Vec<Check>> {
     Ok(out)
 }
 
-/// Two keypoints whose release probabilities differ by less than this are a tie: a 2-ulp
-/// difference at 0.04, below what any reordering of the convolutions' f32 sums preserves.
-pub const ORDER_TIE: f32 = 1e-8;
+/// Two keypoints ordered by our probabilities, each within `error` of the release's, can swap
+/// only where the release's probabilities differ by at most twice that: the tie allowance of
+/// the order check follows from the probability error measured, never a constant below it.
+pub fn order_tie(probability_error: f32) -> f32 {
+    2.0 * probability_error
+}
 
 /// SuperPoint with `superpoint_dataparallel.pth` on `superpoint_image.png` (given decoded, grey
 /// `height x width`) at the fixture's reduced resize and recorded threshold.
@@ -261,7 +277,7 @@ pub fn superpoint(
     device: &Device,
     path: crate::superpoint::DescriptorPath,
     engine: crate::superpoint::Engine,
-    tolerance: [f32; 2],
+    t: Tolerances,
 ) -> Result<Vec<Check>> {
     let model = crate::superpoint::Network::new(
         crate::SuperPoint::load(dir.join("superpoint_dataparallel.pth"), device)?,
@@ -304,8 +320,9 @@ pub fn superpoint(
         .iter()
         .map(|p| expected.iter().position(|e| e == p))
         .collect();
-    let missing = place.iter().filter(|p| p.is_none()).count()
-        + expected.len().abs_diff(x.keypoints.points.len());
+    // One to one: a keypoint of ours matched twice would hide one of the release's.
+    let matched: std::collections::BTreeSet<usize> = place.iter().flatten().copied().collect();
+    let missing = (expected.len() - matched.len()) + (x.keypoints.points.len() - matched.len());
     // Order: the largest gap in the release's own probabilities between two keypoints we order
     // differently (0 when the order is identical; a near-tie below f32 noise otherwise).
     let release_prob = &entry(&c, "prob")?.data;
@@ -336,7 +353,6 @@ pub fn superpoint(
             ));
         }
     }
-    let [t_input, t] = tolerance;
     let check = |name: &str, ours: &[f32], key: &str, tolerance: f32| -> Result<Check> {
         Ok(Check {
             name: format!("superpoint {}: {name}", engine.name()),
@@ -344,11 +360,18 @@ pub fn superpoint(
             tolerance,
         })
     };
+    let probability = check("probability", &x.prob, "prob", t.superpoint_probability)?;
+    let tie = order_tie(probability.max_error);
     Ok(vec![
-        check("input", &x.input.data, "input", t_input)?,
-        check("logits", &x.semi, "semi", t)?,
-        check("probability", &x.prob, "prob", t)?,
-        check("raw descriptors", &x.desc_raw, "desc_raw", t)?,
+        check("input", &x.input.data, "input", t.superpoint_input)?,
+        check("logits", &x.semi, "semi", t.superpoint_logits)?,
+        probability,
+        check(
+            "raw descriptors",
+            &x.desc_raw,
+            "desc_raw",
+            t.superpoint_descriptors,
+        )?,
         Check {
             name: format!(
                 "superpoint {}: keypoints {}/{} (missing)",
@@ -360,9 +383,12 @@ pub fn superpoint(
             tolerance: 0.0,
         },
         Check {
-            name: format!("superpoint {}: order (error: tie gap)", engine.name()),
+            name: format!(
+                "superpoint {}: order (swap gap; 2x prob. error)",
+                engine.name()
+            ),
             max_error: order_gap,
-            tolerance: ORDER_TIE,
+            tolerance: tie,
         },
         Check {
             name: format!(
@@ -374,7 +400,7 @@ pub fn superpoint(
                 }
             ),
             max_error: desc_error,
-            tolerance: t,
+            tolerance: t.superpoint_descriptors,
         },
     ])
 }

@@ -8,13 +8,10 @@ use airloc_model::parity::{self, Check, Tolerances};
 use airloc_model::superpoint::{self, DescriptorPath, Detection, Engine, ExtractOptions};
 use common::*;
 
-/// Input and network tolerances on the CPU backends and on wgpu.
-const SUPERPOINT_CPU: [f32; 2] = [Tolerances::CPU.superpoint_input, Tolerances::CPU.superpoint];
+/// The tolerances on the CPU backends and on wgpu.
+const SUPERPOINT_CPU: Tolerances = Tolerances::CPU;
 #[cfg(feature = "wgpu")]
-const SUPERPOINT_WGPU: [f32; 2] = [
-    Tolerances::WGPU.superpoint_input,
-    Tolerances::WGPU.superpoint,
-];
+const SUPERPOINT_WGPU: Tolerances = Tolerances::WGPU;
 
 fn grey_image() -> (Vec<u8>, [usize; 2]) {
     let img = image::open(fixture("superpoint_image.png")).expect("test image decodes");
@@ -23,7 +20,7 @@ fn grey_image() -> (Vec<u8>, [usize; 2]) {
     (g.into_raw(), size)
 }
 
-fn run(device: &Device, path: DescriptorPath, engine: Engine, tol: [f32; 2]) -> Vec<Check> {
+fn run(device: &Device, path: DescriptorPath, engine: Engine, tol: Tolerances) -> Vec<Check> {
     let (grey, size) = grey_image();
     let checks = parity::superpoint(&fixtures(), &grey, size, device, path, engine, tol).unwrap();
     for c in &checks {
