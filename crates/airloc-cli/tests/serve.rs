@@ -136,8 +136,8 @@ fn the_service_answers_as_locate_does() {
             assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
             let (got, want): (serde_json::Value, serde_json::Value) =
                 (r.json(), serde_json::from_slice(&o.stdout).unwrap());
-            for field in ["method", "ranked", "used_geometry", "gap", "objects"] {
-                assert_eq!(got[field], want[field], "{field} for {}", pts.display());
+            if let Err(e) = airloc_infer::locate::same_answer(&got, &want) {
+                panic!("{}: {e}", pts.display());
             }
             compared += 1;
         }

@@ -424,6 +424,67 @@ impl RoomDatabase {
         })
     }
 
+    /// The first way `self` differs from `other`, if any: K, contents, and per scene the room
+    /// keys, images, offsets, left-out rooms, source images, features and every tensor, to the
+    /// bit. What a reader of the file would see; fingerprints are left to
+    /// [`RoomDatabase::check_encoders`].
+    pub fn difference(&self, other: &RoomDatabase) -> Option<String> {
+        fn bits(t: Option<&Tensor<2>>) -> Option<Vec<u32>> {
+            t.map(|t| to_vec(t.clone()).iter().map(|x| x.to_bits()).collect())
+        }
+        if (self.k, self.wants) != (other.k, other.wants) {
+            return Some(format!(
+                "K {} and {:?} against K {} and {:?}",
+                self.k, self.wants, other.k, other.wants
+            ));
+        }
+        if self.scenes.len() != other.scenes.len() {
+            return Some(format!(
+                "{} buildings against {}",
+                self.scenes.len(),
+                other.scenes.len()
+            ));
+        }
+        for (a, b) in self.scenes.iter().zip(&other.scenes) {
+            let (x, y) = (&a.rooms, &b.rooms);
+            let differs = [
+                ("building", (&a.dataset, &a.scene) != (&b.dataset, &b.scene)),
+                ("room keys", x.keys != y.keys),
+                ("images", x.images != y.images),
+                ("offsets", x.offsets != y.offsets),
+                ("left-out rooms", a.skipped != b.skipped),
+                ("source images", a.sources != b.sources),
+                (
+                    "features",
+                    x.features
+                        .iter()
+                        .map(|v| v.to_bits())
+                        .ne(y.features.iter().map(|v| v.to_bits())),
+                ),
+                ("objects", bits(Some(&x.objects)) != bits(Some(&y.objects))),
+                (
+                    "geometry",
+                    bits(x.geometry.as_ref()) != bits(y.geometry.as_ref()),
+                ),
+                (
+                    "image VLADs",
+                    bits(x.image_vlad.as_ref()) != bits(y.image_vlad.as_ref()),
+                ),
+                ("GCN rows", bits(x.gcn.as_ref()) != bits(y.gcn.as_ref())),
+            ];
+            if let Some((what, _)) = differs.iter().find(|d| d.1) {
+                return Some(format!(
+                    "building {}: {what} differ ({} rooms: {:?} against {:?})",
+                    a.scene,
+                    x.len(),
+                    x.keys,
+                    y.keys
+                ));
+            }
+        }
+        None
+    }
+
     /// Rooms kept over all scenes.
     pub fn room_count(&self) -> usize {
         self.scenes.iter().map(|s| s.rooms.len()).sum()

@@ -220,3 +220,58 @@ fn locate_group(
         })
         .collect())
 }
+
+/// Two answers as the wire carries them ([`Located`] as JSON), compared number by number: the
+/// same method, rooms, decision and object count, and every score the same finite number. A
+/// NaN, which serde writes as `null`, fails here even where both sides hold one; so does a
+/// gap missing from a method that reports one ([`Method::reports_gap`]).
+#[cfg(feature = "testkit")]
+pub fn same_answer(
+    got: &serde_json::Value,
+    want: &serde_json::Value,
+) -> std::result::Result<(), String> {
+    let number = |v: &serde_json::Value, what: &str| -> std::result::Result<f64, String> {
+        v.as_f64()
+            .filter(|x| x.is_finite())
+            .ok_or_else(|| format!("{what}: {v} is not a finite number"))
+    };
+    for field in ["method", "used_geometry", "objects"] {
+        if got[field] != want[field] || got[field].is_null() {
+            return Err(format!("{field}: {} against {}", got[field], want[field]));
+        }
+    }
+    let method = want["method"]
+        .as_str()
+        .and_then(|m| Method::parse(m).ok())
+        .ok_or_else(|| format!("method: {} is not a method", want["method"]))?;
+    if method.reports_gap() || !got["gap"].is_null() || !want["gap"].is_null() {
+        let (g, w) = (
+            number(&got["gap"], "gap")?,
+            number(&want["gap"], "expected gap")?,
+        );
+        if g.to_bits() != w.to_bits() {
+            return Err(format!("gap: {g} against {w}"));
+        }
+    }
+    let (Some(g), Some(w)) = (got["ranked"].as_array(), want["ranked"].as_array()) else {
+        return Err("ranked: not a list".into());
+    };
+    if g.len() != w.len() {
+        return Err(format!("ranked: {} rooms against {}", g.len(), w.len()));
+    }
+    for (i, (g, w)) in g.iter().zip(w).enumerate() {
+        for key in ["scene", "room"] {
+            if g[key] != w[key] || !g[key].is_string() {
+                return Err(format!("ranked[{i}].{key}: {} against {}", g[key], w[key]));
+            }
+        }
+        for key in ["score", "raw"] {
+            let what = format!("ranked[{i}].{key}");
+            let (a, b) = (number(&g[key], &what)?, number(&w[key], &what)?);
+            if a.to_bits() != b.to_bits() {
+                return Err(format!("{what}: {a} against {b}"));
+            }
+        }
+    }
+    Ok(())
+}

@@ -91,6 +91,10 @@ fn a_kill_mid_update_leaves_the_old_or_the_new_database() {
     let body = json!(airloc_serve::api::ImageJson::of(&image));
     let mut mid_update = 0;
     let mut temporaries = 0;
+    let mut total_acked = 0;
+    let enc = encoders();
+    let mut expected = RoomDatabase::load(&db, &Device::flex()).unwrap();
+    let mut expected_grown = 0;
     for round in 0..8u64 {
         let before = grown(&db);
         let (mut child, addr) = spawn(&db, &addr_file);
@@ -110,10 +114,11 @@ fn a_kill_mid_update_leaves_the_old_or_the_new_database() {
         let writer = {
             let (acked, body) = (acked.clone(), body.clone());
             let url = format!("/v1/buildings/{building}/rooms/grow/images");
+            // Ends when the kill cuts the connection; any answer but 200 before that is a
+            // failure of the test (the join below passes it on).
             std::thread::spawn(move || {
-                let Ok(mut c) = airloc_serve::client::Client::connect(addr) else {
-                    return;
-                };
+                let mut c = airloc_serve::client::Client::connect(addr)
+                    .expect("the writer connects to the restarted service");
                 while let Ok(r) = c.json("POST", &url, Some(TOKEN), &body) {
                     assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
                     acked.fetch_add(1, Ordering::SeqCst);
@@ -134,9 +139,12 @@ fn a_kill_mid_update_leaves_the_old_or_the_new_database() {
         let at_kill = acked.load(Ordering::SeqCst);
         child.kill().expect("SIGKILL");
         let _ = child.wait();
-        let _ = writer.join();
+        writer
+            .join()
+            .expect("the writer connected and every answer before the kill was 200");
         let acked = acked.load(Ordering::SeqCst);
         let after = grown(&db);
+        total_acked += acked;
         temporaries += has_temporary(dir.path()) as usize;
         eprintln!(
             "round {round}: {before} images before, {acked} writes answered ({at_kill} when killed), {after} in the file after the kill"
@@ -147,7 +155,20 @@ fn a_kill_mid_update_leaves_the_old_or_the_new_database() {
             "{before} + {acked} vs {after}"
         );
         mid_update += (after == before + acked + 1) as usize;
+        // And nothing else changed: the file is the start with `after` copies of the image
+        // added to room `grow`, every room's tensors to the bit.
+        let file = RoomDatabase::load(&db, &Device::flex()).unwrap();
+        while expected_grown < after {
+            let s = &mut expected.scenes[0];
+            let key = format!("{}_{building}_grow", s.dataset);
+            *s = s
+                .with_image(&enc, expected.wants, &key, image.clone())
+                .unwrap();
+            expected_grown += 1;
+        }
+        assert_same_database(&file, &expected, &format!("round {round}"));
     }
+    assert!(total_acked > 0, "no write was answered in 8 rounds");
     eprintln!(
         "{mid_update} of 8 kills fell after a write reached the disk but before its answer; \
          {temporaries} kills left a temporary file (killed mid-write)"

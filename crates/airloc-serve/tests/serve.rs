@@ -17,6 +17,13 @@ fn wire(v: &impl serde::Serialize) -> Value {
     serde_json::from_str(&serde_json::to_string(v).unwrap()).unwrap()
 }
 
+/// Two answers the same, number by number ([`airloc_infer::locate::same_answer`]).
+fn same_answer(got: &Value, want: &Value, what: &str) {
+    if let Err(e) = airloc_infer::locate::same_answer(got, want) {
+        panic!("{what}: {e}");
+    }
+}
+
 fn error_of(r: &airloc_serve::client::Reply) -> String {
     r.json()["error"].as_str().unwrap_or_default().to_string()
 }
@@ -56,14 +63,7 @@ fn a_query_answers_as_locate_does() {
                     assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
                     let got = r.json();
                     let want = wire(&want);
-                    for field in ["method", "ranked", "used_geometry", "gap", "objects"] {
-                        assert_eq!(
-                            got[field],
-                            want[field],
-                            "{field} of query {i} ({})",
-                            method.name()
-                        );
-                    }
+                    same_answer(&got, &want, &format!("query {i} ({})", method.name()));
                     assert!(got["timing"]["total_ms"].as_f64().unwrap() > 0.0);
                     same += 1;
                 }
@@ -254,13 +254,26 @@ fn bad_requests_get_clear_errors() {
         run.service.store.current().db.room_count()
     );
     let m = String::from_utf8(run.get("/metrics").body).unwrap();
-    for status in [200, 400, 401, 404, 413, 422] {
-        assert!(
-            m.contains(&format!("route=\"/v1/locate\",status=\"{status}\""))
-                || m.contains(&format!("status=\"{status}\"")),
-            "metrics lack status {status}:\n{m}"
+    // Each status counted as often as a case above received it, over every route.
+    let counted = |status: u16| -> u64 {
+        m.lines()
+            .filter(|l| {
+                l.starts_with("airloc_requests_total{")
+                    && l.contains(&format!("status=\"{status}\""))
+            })
+            .map(|l| l.rsplit(' ').next().unwrap().parse::<u64>().unwrap())
+            .sum()
+    };
+    for status in [400, 401, 404, 413, 422] {
+        let sent = seen.iter().filter(|c| c.1 == status).count() as u64;
+        assert!(sent > 0, "no case got {status}");
+        assert_eq!(
+            counted(status),
+            sent,
+            "status {status} in the metrics:\n{m}"
         );
     }
+    assert!(counted(200) >= 1, "{m}");
     assert!(m.contains("airloc_request_seconds_bucket"), "{m}");
     assert!(m.contains("airloc_queue_depth 0"), "{m}");
     assert_eq!(run.service.metrics.count(413), 1);
@@ -375,16 +388,9 @@ fn concurrent_writes_to_one_room_lose_nothing() {
             .unwrap();
     }
     let file = RoomDatabase::load(&path, &Device::flex()).unwrap();
-    let got = &file.scenes[s];
-    assert_eq!(got.rooms.keys, scene.rooms.keys);
-    assert_eq!(got.sources, scene.sources);
-    let v = |t: &burn::tensor::Tensor<2>| airloc_model::nn::to_vec(t.clone());
-    assert_eq!(v(&got.rooms.objects), v(&scene.rooms.objects));
-    assert_eq!(
-        v(got.rooms.geometry.as_ref().unwrap()),
-        v(scene.rooms.geometry.as_ref().unwrap())
-    );
-    assert_eq!(got.rooms.features, scene.rooms.features);
+    let mut want = before.clone();
+    want.scenes[s] = scene;
+    assert_same_database(&file, &want, "six concurrent writes");
     // Listed, then deleted (twice: the second is 404).
     let list = run.get("/v1/buildings").json();
     let b = list
@@ -451,7 +457,7 @@ fn a_database_changed_on_disk_keeps_serving_from_memory() {
         .unwrap();
     let r = run.post("/v1/locate", None, &q);
     assert_eq!(r.status, 200);
-    assert_eq!(r.json()["ranked"], first["ranked"], "answered from memory");
+    same_answer(&r.json(), &first, "answered from memory");
     let r = run.post("/v1/reload", Some(TOKEN), &Value::Null);
     let e = error_of(&r);
     eprintln!("reload of a truncated file: {} {e}", r.status);
@@ -460,9 +466,10 @@ fn a_database_changed_on_disk_keeps_serving_from_memory() {
         e.contains("reload refused") && e.contains(&path.display().to_string()),
         "{e}"
     );
-    assert_eq!(
-        run.post("/v1/locate", None, &q).json()["ranked"],
-        first["ranked"]
+    same_answer(
+        &run.post("/v1/locate", None, &q).json(),
+        &first,
+        "after the refused reload",
     );
     // Replaced by a valid database of one building: the reload takes it.
     let one = write_db(&scenes[..1], &dir.path().join("one.safetensors"));
@@ -535,8 +542,7 @@ fn a_photo_and_its_mask_answer_as_locate_does() {
         Ok(want) => {
             assert_eq!(r.status, 200, "{}", error_of(&r));
             let (got, want) = (r.json(), wire(&want));
-            assert_eq!(got["ranked"], want["ranked"]);
-            assert_eq!(got["used_geometry"], want["used_geometry"]);
+            same_answer(&got, &want, "multipart");
             assert!(got["timing"]["keypoints_ms"].as_f64().unwrap() > 0.0);
         }
         Err(e) => {
@@ -647,7 +653,7 @@ fn several_database_files_serve_as_one() {
             Ensemble::default(),
             None,
         ) {
-            Ok(want) => assert_eq!(r.json()["ranked"], wire(&want)["ranked"]),
+            Ok(want) => same_answer(&r.json(), &wire(&want), "two files"),
             Err(e) => assert_eq!(error_of(&r), e.to_string()),
         }
     }

@@ -145,3 +145,10 @@ pub fn query_json(
     }
     v
 }
+
+/// Two databases hold the same rooms, every tensor to the bit ([`RoomDatabase::difference`]).
+pub fn assert_same_database(got: &RoomDatabase, want: &RoomDatabase, what: &str) {
+    if let Some(d) = got.difference(want) {
+        panic!("{what}: {d}");
+    }
+}
