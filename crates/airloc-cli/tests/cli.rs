@@ -3,7 +3,7 @@
 
 use std::path::PathBuf;
 mod common;
-use common::{airloc, text};
+use common::{airloc, failed, text};
 
 fn parity(name: &str) -> String {
     airloc_data::fixtures::parity()
@@ -100,7 +100,7 @@ fn build_a_database_then_locate_a_query_from_its_files() {
         "--geometry",
         &parity("geometry_small.pth"),
     ]);
-    assert!(!o.status.success());
+    failed(&o, 1);
     assert!(
         text(&o).contains("mini.safetensors") && text(&o).contains("geometry weights"),
         "{}",
@@ -123,9 +123,10 @@ fn build_a_database_then_locate_a_query_from_its_files() {
         "--out",
         db.to_str().unwrap(),
     ]);
-    assert!(!o.status.success());
+    failed(&o, 1);
     assert!(
-        text(&o).contains("K = 9") || text(&o).contains("image 3"),
+        text(&o).contains("a database of K = 9 needs images 0..8")
+            && text(&o).contains("is missing"),
         "{}",
         text(&o)
     );
@@ -220,7 +221,7 @@ fn unknown_scenes_and_bad_weights_fail_with_a_message() {
         "--netvlad",
         &parity("netvlad.pth"),
     ]);
-    assert!(!o.status.success());
+    failed(&o, 1);
     assert!(
         text(&o).contains("unknown scene `NoSuchScene`") && text(&o).contains(&scenes()[0]),
         "{}",
@@ -237,7 +238,7 @@ fn unknown_scenes_and_bad_weights_fail_with_a_message() {
         "--geometry",
         &parity("netvlad.pth"),
     ]);
-    assert!(!o.status.success());
+    failed(&o, 1);
     assert!(
         text(&o).contains("netvlad.pth") && text(&o).contains("missing key"),
         "{}",
@@ -253,10 +254,9 @@ fn unknown_scenes_and_bad_weights_fail_with_a_message() {
         &parity("netvlad.pth"),
     ]);
     // A value clap knows the choices of: exit status 2 and the list of methods.
+    failed(&o, 2);
     assert!(
-        o.status.code() == Some(2)
-            && text(&o).contains("invalid value 'nearest'")
-            && text(&o).contains("netvlad-mean"),
+        text(&o).contains("invalid value 'nearest'") && text(&o).contains("netvlad-mean"),
         "{}",
         text(&o)
     );
@@ -281,7 +281,7 @@ fn wgpu_without_the_feature_says_how_to_build_it() {
         "--json",
         &out.display().to_string(),
     ]);
-    assert!(!o.status.success());
+    failed(&o, 1);
     assert!(
         text(&o).contains("device `wgpu`") && text(&o).contains("--features wgpu"),
         "{}",
@@ -289,11 +289,7 @@ fn wgpu_without_the_feature_says_how_to_build_it() {
     );
     assert!(!out.exists());
     let o = airloc(&["parity", "--device", "wgpu"]);
-    assert!(
-        !o.status.success() && text(&o).contains("--features wgpu"),
-        "{}",
-        text(&o)
-    );
+    assert!(failed(&o, 1).contains("--features wgpu"), "{}", text(&o));
 }
 
 /// Without the `ndarray` feature `--device ndarray` says how to get it and exits non-zero.
@@ -301,10 +297,9 @@ fn wgpu_without_the_feature_says_how_to_build_it() {
 #[test]
 fn ndarray_without_the_feature_says_how_to_build_it() {
     let o = airloc(&["parity", "--device", "ndarray"]);
+    failed(&o, 1);
     assert!(
-        o.status.code() == Some(1)
-            && text(&o).contains("device `ndarray`")
-            && text(&o).contains("--features ndarray"),
+        text(&o).contains("device `ndarray`") && text(&o).contains("--features ndarray"),
         "{}",
         text(&o)
     );
@@ -438,8 +433,7 @@ fn a_nan_descriptor_stops_eval_naming_the_file() {
         "--json",
         &json.display().to_string(),
     ]);
-    let t = text(&o);
-    assert!(!o.status.success(), "{t}");
+    let t = failed(&o, 1);
     assert!(
         t.contains("points/0.pkl") && t.contains("`point_descs`") && t.contains("index 257"),
         "{t}"

@@ -3,7 +3,7 @@
 
 use std::path::{Path, PathBuf};
 mod common;
-use common::{airloc, text};
+use common::{airloc, failed, text};
 
 use airloc_data::reloc::read_points_file;
 use airloc_model::parity::max_abs_diff;
@@ -197,13 +197,11 @@ fn locate_answers_from_a_photo_and_its_segmentation() {
             "--superpoint",
             s(w),
         ]);
-        let t = text(&o);
-        assert!(!o.status.success(), "accepted: {t}");
+        let t = failed(&o, 1);
         assert!(t.contains(says), "expected `{says}` in: {t}");
         let named = [p, m, w]
             .iter()
             .any(|f| t.contains(f.file_name().unwrap().to_str().unwrap()));
         assert!(named, "no file named in: {t}");
-        assert!(!t.contains("panicked"), "{t}");
     }
 }

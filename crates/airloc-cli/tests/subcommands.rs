@@ -5,7 +5,7 @@
 use airloc_model::Checkpoint;
 use std::path::{Path, PathBuf};
 mod common;
-use common::{airloc, text};
+use common::{airloc, failed, text};
 
 use airloc_data::scene::SceneData;
 use airloc_model::state::StateDict;
@@ -103,7 +103,10 @@ fn dataset_generate_import_and_stats_agree() {
         let loaded = SceneData::load_cache(&cache).unwrap();
         let raw = SceneData::read_release(&world, scene).unwrap();
         assert_eq!(loaded.rooms.len(), 3, "{scene}: 3 rooms");
-        assert_eq!(loaded.queries.len(), raw.queries.len());
+        assert_eq!(
+            loaded, raw,
+            "{scene}: the cache against the files written beside it"
+        );
     }
     let stats = ok(&["dataset", "stats", "--data", s(&world)]);
     assert!(
@@ -121,8 +124,12 @@ fn dataset_generate_import_and_stats_agree() {
     for scene in &scenes {
         let cached = SceneData::load_cache(&cache.join(format!("{scene}.safetensors"))).unwrap();
         let raw = SceneData::read_release(&mini, scene).unwrap();
-        assert_eq!(cached.rooms.len(), raw.rooms.len(), "{scene}");
-        assert_eq!(cached.queries.len(), raw.queries.len(), "{scene}");
+        assert!(!raw.rooms.is_empty() && !raw.queries.is_empty(), "{scene}");
+        // Every room, image, object, keypoint and descriptor, value for value.
+        assert_eq!(
+            cached, raw,
+            "{scene}: the cache against the release's files"
+        );
     }
     // The same table but for the load times.
     let table = |data: &Path| -> Vec<String> {
@@ -192,11 +199,7 @@ fn netvlad_init_checkpoint_info_and_convert_round_trip() {
         s(&nv),
         s(&dir.path().join("no.safetensors")),
     ]);
-    assert!(
-        !o.status.success() && text(&o).contains("nv.bpk"),
-        "{}",
-        text(&o)
-    );
+    assert!(failed(&o, 1).contains("nv.bpk"), "{}", text(&o));
     assert!(!dir.path().join("no.safetensors").exists());
 }
 
@@ -323,8 +326,7 @@ fn parity_passes_on_the_fixtures_and_fails_on_a_changed_output() {
     expected.data[0] += 1e-3;
     state.save_safetensors(&cases).unwrap();
     let o = airloc(&["parity", "--fixtures", s(dir.path())]);
-    assert!(!o.status.success(), "{}", text(&o));
-    let t = text(&o);
+    let t = failed(&o, 1);
     assert!(
         t.lines()
             .any(|l| l.starts_with("netvlad (netvlad.pth)") && l.ends_with("FAILED")),

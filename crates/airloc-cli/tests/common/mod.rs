@@ -40,3 +40,12 @@ pub fn copy_dir(from: &Path, to: &Path) {
         }
     }
 }
+
+/// A run that failed as a user's mistake must: exit status `code` (1 for bad input, 2 for a
+/// usage error; a panic exits 101) and no panic message. Returns its text.
+pub fn failed(o: &Output, code: i32) -> String {
+    let t = text(o);
+    assert_eq!(o.status.code(), Some(code), "exit status, with: {t}");
+    assert!(!t.contains("panicked"), "a panic: {t}");
+    t
+}
