@@ -31,12 +31,20 @@ pub fn reloc_mini() -> PathBuf {
 
 /// The fuzz sweeps' inputs: `good` with one bit flipped, `cases` times (or `$AIRLOC_FUZZ_CASES`
 /// times), at positions from a fixed xorshift sequence seeded by `seed`; each with the byte it
-/// changed.
+/// changed. A sweep that would flip nothing fails the test that asked for it: an empty
+/// `good`, and `$AIRLOC_FUZZ_CASES` set to 0 or to something not a count, are refused.
 pub fn bit_flips(good: &[u8], cases: usize, seed: u64) -> impl Iterator<Item = (usize, Vec<u8>)> {
-    let cases = std::env::var("AIRLOC_FUZZ_CASES")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(cases);
+    let cases = match std::env::var("AIRLOC_FUZZ_CASES") {
+        Ok(v) => match v.trim().parse::<usize>() {
+            Ok(n) if n > 0 => n,
+            _ => panic!("AIRLOC_FUZZ_CASES={v:?}: expected a count of bit flips above 0"),
+        },
+        Err(_) => cases,
+    };
+    assert!(
+        cases > 0 && !good.is_empty(),
+        "a bit-flip sweep that flips nothing"
+    );
     let mut state = seed | 1;
     let good = good.to_vec();
     (0..cases).map(move |_| {

@@ -67,9 +67,26 @@ fn truncated_and_corrupted_pickles() {
     let mut flipped = bytes.clone();
     flipped[6100] ^= 0xff; // inside the first storage's legacy header
     fs::write(&file, &flipped).unwrap();
-    let r = reloc::read_points_file(&file);
-    if let Err(e) = &r {
-        assert!(e.to_string().contains("points/1.pkl"));
+    // Refused naming the file, or read as the file was before the flip (the byte carried no
+    // number); anything else is a silent corruption.
+    match reloc::read_points_file(&file) {
+        Err(e) => assert!(e.to_string().contains("points/1.pkl"), "{e}"),
+        Ok(read) => {
+            let original = dir.path().join("original.pkl");
+            fs::write(&original, &bytes).unwrap();
+            let want = reloc::read_points_file(&original).unwrap();
+            let bits = |(p, d): &(Vec<[f32; 2]>, Vec<f32>)| {
+                (
+                    p.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>(),
+                    d.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+                )
+            };
+            assert_eq!(
+                bits(&read),
+                bits(&want),
+                "a flipped header byte changed the numbers"
+            );
+        }
     }
     // Never a partial database: the room with the broken file fails the whole scene.
     fs::write(&file, &bytes[..100]).unwrap();
@@ -294,7 +311,12 @@ fn non_finite_numbers_are_refused_where_they_are_read() {
     .unwrap();
     expect_err(
         reloc::read_database_image(&room, 0),
-        &["points/0.pkl", "inf at index 7"],
+        &[
+            "points/0.pkl",
+            "`point_descs`",
+            "inf at index 7",
+            "row 0, column 7",
+        ],
     );
     // A negative position.
     fs::write(&file, points_pickle(&[[5, 6], [-1, 4]], |_| 0.1)).unwrap();
@@ -432,10 +454,26 @@ fn a_cache_whose_header_or_numbers_are_damaged_is_refused() {
     fs::write(&path, &bytes).unwrap();
     let last_is_desc = SceneData::load_cache(&path);
     let msg = last_is_desc.expect_err("a NaN").to_string();
-    assert!(
-        msg.contains("oCRb3CgUXcf.safetensors") && msg.contains("not finite"),
-        "{msg}"
-    );
+    // The tensor whose data ends the file, and its last element's index.
+    let st = safetensors::SafeTensors::deserialize(&good).unwrap();
+    let end = |v: &safetensors::tensor::TensorView| {
+        v.data().as_ptr() as usize + v.data().len() - good.as_ptr() as usize
+    };
+    let (name, last) = st
+        .tensors()
+        .into_iter()
+        .max_by_key(|(_, v)| end(v))
+        .unwrap();
+    assert_eq!(end(&last), good.len());
+    let index = last.data().len() / 4 - 1;
+    for says in [
+        "oCRb3CgUXcf.safetensors".to_string(),
+        name.clone(),
+        format!("value NaN at index {index}"),
+        "not finite".into(),
+    ] {
+        assert!(msg.contains(&says), "`{says}` in: {msg}");
+    }
     // Flipped bits anywhere (a deterministic sweep): an error or a scene, never a panic, and a
     // scene that loads has only finite numbers.
     for (at, bytes) in airloc_data::fixtures::bit_flips(&good, 300, 0x2545_f491_4f6c_dd1du64) {

@@ -6,7 +6,13 @@
 
 use std::path::PathBuf;
 
-use airloc_data::assemble::{self, MIN_KEYPOINTS_EXCLUSIVE, MIN_OBJECTS_EXCLUSIVE};
+use airloc_data::assemble;
+
+/// The release's thresholds, written as REFERENCE.md section 6 gives them (not the crate's
+/// constants, so that a wrong constant fails here): an object counts with more than 3
+/// keypoints, a room or query with more than 4 objects.
+const MIN_KEYPOINTS_EXCLUSIVE: usize = 3;
+const MIN_OBJECTS_EXCLUSIVE: usize = 4;
 use airloc_data::reloc;
 
 fn fixture() -> PathBuf {

@@ -57,19 +57,29 @@ fn appearance_scores_match_the_release() {
     assert!(err <= 1e-5, "appearance differs by {err}");
 }
 
+/// Only in a build with another device to compare with (a test that compares nothing does
+/// not count as passed).
+#[cfg(any(feature = "ndarray", feature = "wgpu"))]
 #[test]
 fn appearance_scores_agree_across_devices() {
     let flex = appearance_on(&Device::flex());
+    let mut compared = 0;
     if let Some(nd) = ndarray() {
         assert!(max_diff(&flex.data, &appearance_on(&nd).data) <= 1e-5);
+        compared += 1;
     }
     if let Some(w) = wgpu() {
+        compared += 1;
         let gpu = appearance_on(&w);
         let err = max_diff(&flex.data, &gpu.data);
         eprintln!("appearance flex vs wgpu: {err:.3e}");
         // 10x the 9.5e-7 measured on Mesa's software adapter (sums of up to 10 cosines).
         assert!(err <= 1e-5);
     }
+    assert!(
+        compared > 0 || cfg!(not(feature = "ndarray")),
+        "no device compared"
+    );
 }
 
 #[test]

@@ -257,6 +257,9 @@ fn equals_the_protocol(scope: Scope) {
         scope,
     );
     assert_eq!(report.scope, scope);
+    // The branches the comparison exists for must be taken at some K: geometry deciding a
+    // query, and a query whose room was left out of the database.
+    let (mut with_geometry, mut of_missing_rooms) = (0, 0);
     for k in 1..=3u32 {
         let e = expected(&enc, &scenes, k, scope);
         let a = report
@@ -297,6 +300,8 @@ fn equals_the_protocol(scope: Scope) {
             a.used_geometry, e.used_geometry,
             "K = {k}: queries with geometry"
         );
+        with_geometry += a.used_geometry;
+        of_missing_rooms += a.room_missing;
         assert!((a.pr_auc - e.auc).abs() <= 1e-9, "K = {k}: airloc PR-AUC");
         assert_eq!(p.accuracy, e.appearance_correct as f64 / e.queries as f64);
         assert!(
@@ -318,6 +323,14 @@ fn equals_the_protocol(scope: Scope) {
         assert!(g.interval[0] <= g.gain && g.gain <= g.interval[1]);
         assert!(p.gain_over_appearance.is_none());
     }
+    assert!(
+        with_geometry > 0,
+        "no query at any K was decided by geometry"
+    );
+    assert!(
+        of_missing_rooms > 0,
+        "no query at any K was of a left-out room"
+    );
 }
 
 #[test]
@@ -355,7 +368,9 @@ fn left_out_rooms_and_queries_are_counted() {
     assert!(correct <= row.queries - row.room_missing);
 }
 
-/// Decisions and PR-AUC identical on flex and on ndarray and wgpu where this build has them.
+/// Decisions and PR-AUC identical on flex and on ndarray and wgpu where this build has them
+/// (only built where there is another device to compare with).
+#[cfg(any(feature = "ndarray", feature = "wgpu"))]
 #[test]
 fn results_agree_across_devices() {
     let scenes = scenes();
@@ -369,6 +384,10 @@ fn results_agree_across_devices() {
     if let Some(w) = wgpu() {
         others.push(("wgpu", run(w, methods)));
     }
+    assert!(
+        !others.is_empty() || cfg!(not(feature = "ndarray")),
+        "no device compared"
+    );
     for (name, other) in &others {
         assert_eq!(flex.results.len(), other.results.len());
         for (a, b) in flex.results.iter().zip(&other.results) {

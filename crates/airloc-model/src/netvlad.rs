@@ -175,10 +175,17 @@ impl NetVladConfig {
                 key: "netvlad.centroids".into(),
             })?;
         match e.shape[..] {
-            [k, d] => Ok(NetVladConfig {
+            [k, d] if k > 0 && d > 0 => Ok(NetVladConfig {
                 clusters: k,
                 dim: d,
                 alpha: self.alpha,
+            }),
+            [_, _] => Err(ModelError::Format {
+                path: state.source.clone(),
+                message: format!(
+                    "key `netvlad.centroids` has shape {:?}: expected [clusters, width], both above 0",
+                    e.shape
+                ),
             }),
             _ => Err(ModelError::Shape {
                 path: state.source.clone(),

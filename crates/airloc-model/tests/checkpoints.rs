@@ -3,6 +3,7 @@
 mod common;
 
 use airloc_model::Checkpoint;
+use std::collections::BTreeMap;
 use std::fs;
 
 use airloc_model::geometry::RoomBatch;
@@ -286,7 +287,24 @@ fn non_finite_weights_and_absurd_shapes_are_refused() {
     }
     // The right keys with absurd shapes: no clusters, no width, and a row too many.
     let centroids = good.tensors["netvlad.centroids"].clone();
-    for shape in [vec![0, 256], vec![32, 0], vec![33, 256], vec![32, 256, 1]] {
+    // Each names the file and the tensor found wrong: the centroids themselves, or (a row too
+    // many) the conv weight that no longer agrees with them, with both shapes.
+    for (shape, says) in [
+        (vec![0, 256], vec!["`netvlad.centroids`", "[0, 256]"]),
+        (vec![32, 0], vec!["`netvlad.centroids`", "[32, 0]"]),
+        (
+            vec![33, 256],
+            vec![
+                "`netvlad.conv.weight`",
+                "[32, 256, 1, 1]",
+                "[33, 256, 1, 1]",
+            ],
+        ),
+        (
+            vec![32, 256, 1],
+            vec!["`netvlad.centroids`", "[32, 256, 1]"],
+        ),
+    ] {
         let mut s = good.clone();
         let n: usize = shape.iter().product();
         s.tensors.insert(
@@ -299,17 +317,20 @@ fn non_finite_weights_and_absurd_shapes_are_refused() {
         let path = dir.path().join("shape.safetensors");
         s.save_safetensors(&path).unwrap();
         let err = NetVlad::load(&path, &d).expect_err(&format!("{shape:?} must be refused"));
-        assert!(
-            err.to_string().contains("shape.safetensors"),
-            "{shape:?}: {err}"
-        );
+        let err = err.to_string();
+        for s in std::iter::once(&"shape.safetensors").chain(&says) {
+            assert!(err.contains(s), "{shape:?}: `{s}` in: {err}");
+        }
     }
     let mut s = StateDict::load(fixture("geometry_small.pth")).unwrap();
     s.tensors.get_mut("gnn.attn.tran.weight").unwrap().shape = vec![1, 40 * 24 * 3];
     let path = dir.path().join("geometry.safetensors");
     s.save_safetensors(&path).unwrap();
     let err = Geometry::load(&path, &d).unwrap_err().to_string();
-    assert!(err.contains("geometry.safetensors"), "{err}");
+    assert!(
+        err.contains("geometry.safetensors") && err.contains("gnn.attn.tran.weight"),
+        "the file and the tensor: {err}"
+    );
 }
 
 /// Bit flips in our checkpoint formats: each load gives an error or a model, never a panic, and
@@ -482,13 +503,13 @@ fn a_gcns_keypoint_limit_survives_its_checkpoint_and_picks_the_training_subset()
 
 /// A safetensors file whose header length starts with the byte 0x80 (a legacy pickle's first
 /// byte) or the bytes `PK` (a zip's) is still read as safetensors: every header length from 0
-/// to 2 KiB, one of them each.
+/// to 2 KiB, and those around 0x4B50 (19,280: the little-endian length whose bytes are `PK`).
 #[test]
 fn safetensors_whose_header_length_looks_like_torch_still_open() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("t.safetensors");
     let mut seen = std::collections::BTreeSet::new();
-    for pad in 0..2048 {
+    for pad in (0..2048).chain(19_000..19_400) {
         let mut s = StateDict::new(&path);
         s.insert("w", tensor_from(vec![1.0, 2.0], [1, 2], &Device::flex()));
         s.metadata.insert("pad".into(), "x".repeat(pad));
@@ -503,5 +524,271 @@ fn safetensors_whose_header_length_looks_like_torch_still_open() {
         assert_eq!(back.tensors["w"].data, vec![1.0, 2.0]);
         seen.insert(kind);
     }
-    assert!(seen.contains("0x80"), "{seen:?}");
+    assert!(seen.contains("0x80") && seen.contains("PK"), "{seen:?}");
+}
+
+/// A pickle value, as far as a torch state dict needs: read by the small machine below, which
+/// shares nothing with the project's readers (burn-store's for `.pth`, airloc-data's pickles).
+#[derive(Debug, Clone, PartialEq)]
+enum Pk {
+    Mark,
+    None,
+    Bool(bool),
+    Int(i64),
+    Str(String),
+    Global(String),
+    Tuple(Vec<Pk>),
+    Dict(Vec<(Pk, Pk)>),
+    Pers(Box<Pk>),
+    Call(Box<Pk>, Box<Pk>),
+}
+
+/// The protocol-2 opcodes `torch.save` writes for a state dict.
+fn unpickle(b: &[u8]) -> Pk {
+    let (mut stack, mut memo, mut i) = (Vec::<Pk>::new(), BTreeMap::<u32, Pk>::new(), 0usize);
+    let take = |i: &mut usize, n: usize| {
+        let s = &b[*i..*i + n];
+        *i += n;
+        s
+    };
+    let u32_at = |s: &[u8]| u32::from_le_bytes([s[0], s[1], s[2], s[3]]);
+    let pop_mark = |stack: &mut Vec<Pk>| {
+        let at = stack.iter().rposition(|v| *v == Pk::Mark).expect("a mark");
+        let items = stack.split_off(at + 1);
+        stack.pop();
+        items
+    };
+    loop {
+        let op = b[i];
+        i += 1;
+        match op {
+            0x80 => i += 1,
+            b'}' => stack.push(Pk::Dict(Vec::new())),
+            b')' => stack.push(Pk::Tuple(Vec::new())),
+            b'(' => stack.push(Pk::Mark),
+            b'N' => stack.push(Pk::None),
+            0x88 => stack.push(Pk::Bool(true)),
+            0x89 => stack.push(Pk::Bool(false)),
+            b'K' => stack.push(Pk::Int(take(&mut i, 1)[0] as i64)),
+            b'M' => {
+                let s = take(&mut i, 2);
+                stack.push(Pk::Int(u16::from_le_bytes([s[0], s[1]]) as i64))
+            }
+            b'J' => stack.push(Pk::Int(u32_at(take(&mut i, 4)) as i32 as i64)),
+            b'X' => {
+                let n = u32_at(take(&mut i, 4)) as usize;
+                stack.push(Pk::Str(
+                    String::from_utf8(take(&mut i, n).to_vec()).unwrap(),
+                ))
+            }
+            b'c' => {
+                let mut parts = Vec::new();
+                for _ in 0..2 {
+                    let end = i + b[i..].iter().position(|&c| c == b'\n').unwrap();
+                    parts.push(String::from_utf8(b[i..end].to_vec()).unwrap());
+                    i = end + 1;
+                }
+                stack.push(Pk::Global(parts.join(".")))
+            }
+            b'q' => {
+                let k = take(&mut i, 1)[0] as u32;
+                memo.insert(k, stack.last().unwrap().clone());
+            }
+            b'r' => {
+                let k = u32_at(take(&mut i, 4));
+                memo.insert(k, stack.last().unwrap().clone());
+            }
+            b'h' => stack.push(memo[&(take(&mut i, 1)[0] as u32)].clone()),
+            b'j' => stack.push(memo[&u32_at(take(&mut i, 4))].clone()),
+            b't' => {
+                let items = pop_mark(&mut stack);
+                stack.push(Pk::Tuple(items))
+            }
+            0x85..=0x87 => {
+                let n = (op - 0x84) as usize;
+                let items = stack.split_off(stack.len() - n);
+                stack.push(Pk::Tuple(items))
+            }
+            b'Q' => {
+                let id = stack.pop().unwrap();
+                stack.push(Pk::Pers(Box::new(id)))
+            }
+            b'R' => {
+                let args = stack.pop().unwrap();
+                let f = stack.pop().unwrap();
+                // An empty OrderedDict is a dict for what follows.
+                stack.push(match (&f, &args) {
+                    (Pk::Global(g), Pk::Tuple(a))
+                        if g == "collections.OrderedDict" && a.is_empty() =>
+                    {
+                        Pk::Dict(Vec::new())
+                    }
+                    _ => Pk::Call(Box::new(f), Box::new(args)),
+                })
+            }
+            b'u' => {
+                let items = pop_mark(&mut stack);
+                let Some(Pk::Dict(d)) = stack.last_mut() else {
+                    panic!("SETITEMS on a non-dict")
+                };
+                for kv in items.chunks_exact(2) {
+                    d.push((kv[0].clone(), kv[1].clone()));
+                }
+            }
+            b'.' => return stack.pop().unwrap(),
+            other => panic!(
+                "opcode {other:#04x} at byte {} is not one torch writes here",
+                i - 1
+            ),
+        }
+    }
+}
+
+/// Per key: (storage dtype, elements, offset, size, stride, requires_grad) and the storage's
+/// record name, from a state dict's `data.pkl`.
+type Layout = BTreeMap<String, ((String, i64, i64, Vec<i64>, Vec<i64>, bool), String)>;
+
+fn torch_layout(pkl: &[u8]) -> Layout {
+    let ints = |v: &Pk| match v {
+        Pk::Tuple(t) => t
+            .iter()
+            .map(|x| match x {
+                Pk::Int(n) => *n,
+                o => panic!("{o:?}"),
+            })
+            .collect::<Vec<_>>(),
+        o => panic!("{o:?}"),
+    };
+    let Pk::Dict(items) = unpickle(pkl) else {
+        panic!("data.pkl is not a dict")
+    };
+    items
+        .into_iter()
+        .map(|(k, v)| {
+            let Pk::Str(key) = k else { panic!("{k:?}") };
+            let Pk::Call(f, args) = v else {
+                panic!("{key}: not a rebuilt tensor")
+            };
+            assert_eq!(
+                *f,
+                Pk::Global("torch._utils._rebuild_tensor_v2".into()),
+                "{key}"
+            );
+            let Pk::Tuple(a) = *args else { panic!("{key}") };
+            let Pk::Pers(id) = &a[0] else {
+                panic!("{key}: no storage")
+            };
+            let Pk::Tuple(id) = &**id else {
+                panic!("{key}")
+            };
+            let (Pk::Str(tag), Pk::Global(dtype), Pk::Str(record), Pk::Str(loc), Pk::Int(numel)) =
+                (&id[0], &id[1], &id[2], &id[3], &id[4])
+            else {
+                panic!("{key}: storage id {id:?}")
+            };
+            assert_eq!((tag.as_str(), loc.as_str()), ("storage", "cpu"), "{key}");
+            let Pk::Int(offset) = a[1] else {
+                panic!("{key}")
+            };
+            let Pk::Bool(grad) = a[4] else {
+                panic!("{key}")
+            };
+            (
+                key,
+                (
+                    (
+                        dtype.clone(),
+                        *numel,
+                        offset,
+                        ints(&a[2]),
+                        ints(&a[3]),
+                        grad,
+                    ),
+                    record.clone(),
+                ),
+            )
+        })
+        .collect()
+}
+
+/// `save_pth` lays its archive out as `torch.save` did the release-format fixtures (written by
+/// torch): read with the `zip` crate and the pickle machine above, not the project's readers.
+/// The same `byteorder` and `version` records, every record stored uncompressed and its data
+/// 64-byte aligned, and per key the same storage type, element count, offset, size, stride and
+/// flag in `data.pkl`, and storage bytes identical to torch's.
+#[test]
+fn pth_exports_are_laid_out_as_torch_lays_them_out() {
+    use std::io::Read;
+    let dir = tempfile::tempdir().unwrap();
+    for name in ["netvlad.pth", "geometry_dataparallel.pth", "gcn_small.pth"] {
+        let ours = dir.path().join(name);
+        StateDict::load(fixture(name))
+            .unwrap()
+            .save_pth(
+                &ours,
+                if name.contains("dataparallel") {
+                    "module."
+                } else {
+                    ""
+                },
+            )
+            .unwrap();
+        let open = |p: &std::path::Path| zip::ZipArchive::new(fs::File::open(p).unwrap()).unwrap();
+        let (mut a, mut t) = (open(&ours), open(&fixture(name)));
+        let folder = |z: &zip::ZipArchive<fs::File>| {
+            let first = z.file_names().next().unwrap().unwrap().to_string();
+            first.split('/').next().unwrap().to_string()
+        };
+        let (fa, ft) = (folder(&a), folder(&t));
+        let read = |z: &mut zip::ZipArchive<fs::File>, entry: &str, aligned: bool| {
+            let mut f = z
+                .by_name(entry)
+                .unwrap_or_else(|e| panic!("{name}: {entry}: {e}"));
+            assert_eq!(
+                f.compression(),
+                zip::CompressionMethod::Stored,
+                "{name}: {entry}"
+            );
+            if aligned {
+                assert_eq!(
+                    f.data_start().unwrap() % 64,
+                    0,
+                    "{name}: {entry} not 64-aligned"
+                );
+            }
+            let mut v = Vec::new();
+            f.read_to_end(&mut v).unwrap();
+            v
+        };
+        for rec in ["byteorder", "version"] {
+            assert_eq!(
+                read(&mut a, &format!("{fa}/{rec}"), false),
+                read(&mut t, &format!("{ft}/{rec}"), false),
+                "{name}: {rec}"
+            );
+        }
+        let la = torch_layout(&read(&mut a, &format!("{fa}/data.pkl"), false));
+        let lt = torch_layout(&read(&mut t, &format!("{ft}/data.pkl"), false));
+        assert!(!lt.is_empty(), "{name}: torch's file holds tensors");
+        assert_eq!(
+            la.keys().collect::<Vec<_>>(),
+            lt.keys().collect::<Vec<_>>(),
+            "{name}: keys"
+        );
+        for (key, (layout, record)) in &la {
+            let (want, torch_record) = &lt[key];
+            assert_eq!(layout, want, "{name}: {key}");
+            let bytes = read(&mut a, &format!("{fa}/data/{record}"), true);
+            assert_eq!(
+                bytes,
+                read(&mut t, &format!("{ft}/data/{torch_record}"), true),
+                "{name}: {key}'s storage"
+            );
+            assert_eq!(
+                bytes.len() as i64,
+                layout.1 * 4 * (1 + (layout.0 == "torch.LongStorage") as i64),
+                "{name}: {key}"
+            );
+        }
+    }
 }

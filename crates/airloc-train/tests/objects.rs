@@ -101,7 +101,9 @@ fn netvlad_fine_tuning_lowers_the_held_out_loss_from_kmeans() {
     let mut cfg = config(&dir.path().join("nv"), &tr, &val, ObjectEncoder::Netvlad, 3);
     cfg.netvlad = Some(start);
     let done = train_objects(&cfg, &tr, &val, None, &Silent).unwrap();
-    let before = done.initial.as_ref().unwrap().val_reid_accuracy.unwrap();
+    let initial = done.initial.as_ref().unwrap();
+    let before = initial.val_reid_accuracy.unwrap();
+    let kmeans_loss = initial.val_loss.unwrap();
     let losses: Vec<f64> = done
         .history
         .iter()
@@ -113,11 +115,13 @@ fn netvlad_fine_tuning_lowers_the_held_out_loss_from_kmeans() {
         .map(|m| m.measured.val_reid_accuracy.unwrap())
         .collect();
     eprintln!(
-        "k-means re-identification {before:.4}; per epoch {reid:?}; held-out loss {losses:?}"
+        "k-means re-identification {before:.4}; per epoch {reid:?}; held-out loss {kmeans_loss:.4} at k-means, {losses:?} per epoch"
     );
+    // Below the k-means start, measured on the same held-out pairs before the first step.
+    let last = *losses.last().unwrap();
     assert!(
-        losses[2] < losses[0],
-        "the held-out object-matching loss did not fall: {losses:?}"
+        last < kmeans_loss,
+        "the held-out object-matching loss did not fall from k-means' {kmeans_loss}: {losses:?}"
     );
     // Fine-tuning keeps what k-means re-identifies (the world is hard: a collapse would fall
     // far below it).

@@ -294,9 +294,23 @@ fn patience_stops_a_run_that_no_longer_improves() {
     assert_eq!(run.history.len(), 3, "stopped after epoch 1 + patience");
     assert_eq!(run.best_epoch, 1);
     assert_eq!(cfg.run().finished(), Some(run.best.clone()));
-    // Without patience the same run goes on, and is not finished before its last epoch.
+    // Without patience the same run goes on to its last epoch, from the same best epoch.
     cfg.patience = None;
     assert_eq!(cfg.run().finished(), None, "another configuration");
+    let all = train(&cfg, &tr, &val, None, &Silent).unwrap();
+    assert_eq!(all.history.len(), 8, "every epoch without patience");
+    assert_eq!(all.best_epoch, 1);
+    assert_eq!(
+        all.history[..3]
+            .iter()
+            .map(|h| h.measured.clone())
+            .collect::<Vec<_>>(),
+        run.history
+            .iter()
+            .map(|h| h.measured.clone())
+            .collect::<Vec<_>>(),
+        "the first three epochs are the stopped run's"
+    );
 }
 
 /// `val_queries_per_room` validates on each held-out room's first queries: as many as every
