@@ -32,6 +32,10 @@ pub enum BenchCommand {
     /// Drive `airloc serve` on loopback: queries/s, p50 / p99 latency and CPU at 20, 100 and
     /// 1,000 rooms, one client, saturation and 80 % of it (a build with `--features serve`).
     Serve(crate::serve::BenchServeArgs),
+    /// `airloc serve` under queries and room writes, SIGKILLed and restarted every few seconds:
+    /// fails unless every write answered 200 is in the file after each kill, and nothing else;
+    /// reports memory and p99 (a build with `--features serve`).
+    Soak(crate::soak::SoakArgs),
 }
 
 /// Median wall time of `f` over at least 3 runs and about `budget` (after one warm-up run).

@@ -8,6 +8,7 @@ mod json;
 mod quickstart;
 mod reloc;
 mod serve;
+mod soak;
 mod train;
 
 use airloc_model::Checkpoint;
@@ -154,6 +155,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Serve(args) => serve::run(args, device)?,
         Command::Bench(args) => match args.command {
             Some(bench::BenchCommand::Serve(a)) => serve::bench(a, backend.name(), device)?,
+            Some(bench::BenchCommand::Soak(a)) => soak::run(a, backend.name(), device)?,
             None => bench::run(args, backend.name(), device)?,
         },
         Command::CliReference => print!("{}", cli_reference()),

@@ -81,7 +81,7 @@ pub struct BenchServeArgs {
 }
 
 #[cfg(not(feature = "serve"))]
-fn missing() -> anyhow::Error {
+pub(crate) fn missing() -> anyhow::Error {
     anyhow::anyhow!(
         "this build has no service; rebuild with `--features serve` \
          (e.g. `cargo build --release -p airloc-cli --features serve`)"
@@ -98,6 +98,8 @@ pub fn bench(_: BenchServeArgs, _: &str, _: &airloc_model::Device) -> Result<()>
     Err(missing())
 }
 
+#[cfg(feature = "serve")]
+pub(crate) use with_service::{Cleanup, spawn};
 #[cfg(feature = "serve")]
 pub use with_service::{bench, run};
 
@@ -179,10 +181,11 @@ mod with_service {
         Ok(())
     }
 
-    /// `airloc serve` in a child process on a free port, and its address.
-    struct Child {
-        process: std::process::Child,
-        addr: std::net::SocketAddr,
+    /// `airloc serve` in a child process on a free port, and its address; dropped, it is
+    /// killed (SIGKILL) and waited for.
+    pub(crate) struct Child {
+        pub(crate) process: std::process::Child,
+        pub(crate) addr: std::net::SocketAddr,
     }
 
     impl Drop for Child {
@@ -192,7 +195,7 @@ mod with_service {
         }
     }
 
-    fn spawn(args: &[String]) -> Result<Child> {
+    pub(crate) fn spawn(args: &[String]) -> Result<Child> {
         let exe = std::env::current_exe().context("finding this binary")?;
         let mut process = Command::new(exe)
             .arg("serve")
@@ -349,7 +352,7 @@ mod with_service {
         Ok(())
     }
 
-    struct Cleanup(std::path::PathBuf);
+    pub(crate) struct Cleanup(pub(crate) std::path::PathBuf);
     impl Drop for Cleanup {
         fn drop(&mut self) {
             let _ = std::fs::remove_dir_all(&self.0);

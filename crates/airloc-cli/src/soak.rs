@@ -1,0 +1,639 @@
+//! `airloc bench soak`: `airloc serve` under queries from several clients and room writes (add
+//! an image, delete the room, add again), SIGKILLed and restarted every few seconds. After
+//! every kill the database file must hold each write answered 200, and nothing else: the
+//! rooms' tensors are compared to the bit with the same writes made here, in order. The first
+//! part of the run has no kills, and watches the service's resident memory and p99 latency.
+
+use clap::Args;
+
+#[derive(Args)]
+pub struct SoakArgs {
+    /// Minutes to run.
+    #[arg(long, default_value_t = 1.0)]
+    pub minutes: f64,
+    /// Seconds between kills, on average (each drawn from half to one and a half of it).
+    #[arg(long, default_value_t = 3.0)]
+    pub kill_every: f64,
+    /// The share of the run at its start without kills, in which memory and latency are watched.
+    #[arg(long, default_value_t = 0.3)]
+    pub steady_share: f64,
+    /// Clients sending queries back to back.
+    #[arg(long, default_value_t = 4)]
+    pub clients: usize,
+    /// Rooms in the database besides the one written to (10 objects of 60 keypoints each).
+    #[arg(long, default_value_t = 20)]
+    pub rooms: usize,
+    #[command(flatten)]
+    pub json: crate::json::JsonArg,
+}
+
+#[cfg(not(feature = "serve"))]
+pub fn run(_: SoakArgs, _: &str, _: &airloc_model::Device) -> anyhow::Result<()> {
+    Err(crate::serve::missing())
+}
+
+#[cfg(feature = "serve")]
+pub use with_service::run;
+
+#[cfg(feature = "serve")]
+mod with_service {
+    use std::collections::BTreeMap;
+    use std::net::SocketAddr;
+    use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+    use std::sync::{Arc, Mutex};
+    use std::time::{Duration, Instant};
+
+    use airloc_data::reloc::ImageObjects;
+    use airloc_infer::database::SceneDatabase;
+    use airloc_infer::places::Wants;
+    use airloc_infer::{RoomDatabase, workload};
+    use airloc_model::workload::Lcg;
+    use airloc_model::{Checkpoint, Device};
+    use airloc_serve::api::{ImageJson, LocateRequest};
+    use airloc_serve::client::Client;
+    use anyhow::{Context, Result, bail};
+
+    use super::SoakArgs;
+    use crate::serve::{Cleanup, spawn};
+
+    const TOKEN: &str = "airloc-soak-token-0123456789";
+    /// The written room holds 0 to this many images: adds until full, then a delete.
+    const FULL: usize = 3;
+
+    /// The writes answered and the one in flight, if any (its outcome is settled after a kill
+    /// by reading the file).
+    #[derive(Default)]
+    struct Ledger {
+        /// Images in the written room after the last write answered 200.
+        images: usize,
+        /// The room's images if the write in flight took effect.
+        in_flight: Option<usize>,
+        answered: u64,
+        /// Writes in flight at a kill: found in the file, and not.
+        landed_unanswered: u64,
+        dropped_unanswered: u64,
+    }
+
+    struct Shared {
+        addr: Mutex<Option<SocketAddr>>,
+        stop: AtomicBool,
+        /// The writer starts no write while set (a kill is being checked).
+        paused: AtomicBool,
+        /// The writer is between writes.
+        writer_idle: AtomicBool,
+        ledger: Mutex<Ledger>,
+        /// (seconds since the start, milliseconds) of every query answered 200.
+        latencies: Mutex<Vec<(f64, f64)>>,
+        statuses: Mutex<BTreeMap<u16, u64>>,
+        refused_writes: Mutex<Vec<String>>,
+        connection_errors: AtomicU64,
+        start: Instant,
+    }
+
+    fn current(shared: &Shared) -> Option<SocketAddr> {
+        *shared.addr.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    fn rss_mib(pid: u32) -> Option<f64> {
+        let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+        let line = status.lines().find(|l| l.starts_with("VmRSS:"))?;
+        let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+        Some(kb / 1024.0)
+    }
+
+    fn p99(mut v: Vec<f64>) -> Option<f64> {
+        if v.is_empty() {
+            return None;
+        }
+        v.sort_by(f64::total_cmp);
+        let i = ((0.99 * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1;
+        Some(v[i])
+    }
+
+    fn query_client(shared: &Shared, bodies: &[Vec<u8>], seed: u64) {
+        let mut rng = Lcg(seed);
+        let mut client: Option<(SocketAddr, Client)> = None;
+        while !shared.stop.load(Ordering::SeqCst) {
+            let Some(addr) = current(shared) else {
+                std::thread::sleep(Duration::from_millis(5));
+                continue;
+            };
+            if client.as_ref().is_none_or(|(a, _)| *a != addr) {
+                match Client::connect(addr) {
+                    Ok(c) => client = Some((addr, c)),
+                    Err(_) => {
+                        shared.connection_errors.fetch_add(1, Ordering::SeqCst);
+                        client = None;
+                        std::thread::sleep(Duration::from_millis(5));
+                        continue;
+                    }
+                }
+            }
+            let Some((_, c)) = client.as_mut() else {
+                continue;
+            };
+            let body = &bodies[(rng.next() * bodies.len() as f32) as usize % bodies.len()];
+            let t = Instant::now();
+            match c.request(
+                "POST",
+                "/v1/locate",
+                &[("Content-Type", "application/json")],
+                body,
+            ) {
+                Ok(r) => {
+                    let ms = t.elapsed().as_secs_f64() * 1e3;
+                    *shared
+                        .statuses
+                        .lock()
+                        .unwrap_or_else(|e| e.into_inner())
+                        .entry(r.status)
+                        .or_default() += 1;
+                    if r.status == 200 {
+                        let at = shared.start.elapsed().as_secs_f64();
+                        shared
+                            .latencies
+                            .lock()
+                            .unwrap_or_else(|e| e.into_inner())
+                            .push((at, ms));
+                    }
+                }
+                Err(_) => {
+                    shared.connection_errors.fetch_add(1, Ordering::SeqCst);
+                    client = None;
+                }
+            }
+        }
+    }
+
+    fn writer(shared: &Shared, written: &[ImageObjects]) {
+        let url = "/v1/buildings/b/rooms/soak";
+        let mut client: Option<(SocketAddr, Client)> = None;
+        while !shared.stop.load(Ordering::SeqCst) {
+            let addr = current(shared);
+            let unsettled = shared
+                .ledger
+                .lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .in_flight
+                .is_some();
+            if shared.paused.load(Ordering::SeqCst) || unsettled || addr.is_none() {
+                shared.writer_idle.store(true, Ordering::SeqCst);
+                std::thread::sleep(Duration::from_millis(2));
+                continue;
+            }
+            shared.writer_idle.store(false, Ordering::SeqCst);
+            if shared.paused.load(Ordering::SeqCst) {
+                continue;
+            }
+            let Some(addr) = addr else { continue };
+            if client.as_ref().is_none_or(|(a, _)| *a != addr) {
+                client = Client::connect(addr).ok().map(|c| (addr, c));
+            }
+            let Some((_, c)) = client.as_mut() else {
+                std::thread::sleep(Duration::from_millis(5));
+                continue;
+            };
+            let images = {
+                let mut l = shared.ledger.lock().unwrap_or_else(|e| e.into_inner());
+                let next = if l.images < FULL { l.images + 1 } else { 0 };
+                l.in_flight = Some(next);
+                l.images
+            };
+            let reply = if images < FULL {
+                let body = serde_json::json!(ImageJson::of(&written[images]));
+                c.json("POST", &format!("{url}/images"), Some(TOKEN), &body)
+            } else {
+                c.json("DELETE", url, Some(TOKEN), &serde_json::Value::Null)
+            };
+            let mut l = shared.ledger.lock().unwrap_or_else(|e| e.into_inner());
+            match reply {
+                Ok(r) if r.status == 200 => {
+                    l.images = l.in_flight.take().unwrap_or(l.images);
+                    l.answered += 1;
+                }
+                Ok(r) => {
+                    // A refused write changed nothing; it is a failure of the soak.
+                    l.in_flight = None;
+                    shared
+                        .refused_writes
+                        .lock()
+                        .unwrap_or_else(|e| e.into_inner())
+                        .push(format!(
+                            "{}: {}",
+                            r.status,
+                            String::from_utf8_lossy(&r.body)
+                        ));
+                }
+                // Cut by a kill: left in flight, settled from the file.
+                Err(_) => client = None,
+            }
+        }
+        shared.writer_idle.store(true, Ordering::SeqCst);
+    }
+
+    pub fn run(a: SoakArgs, backend: &str, device: &Device) -> Result<()> {
+        if !(a.minutes.is_finite() && a.minutes > 0.0) {
+            bail!("--minutes must be above 0, found {}", a.minutes);
+        }
+        if !(a.kill_every.is_finite() && a.kill_every >= 0.2) {
+            bail!(
+                "--kill-every must be 0.2 seconds or more, found {}",
+                a.kill_every
+            );
+        }
+        if !(0.0..1.0).contains(&a.steady_share) {
+            bail!("--steady-share must be in [0, 1), found {}", a.steady_share);
+        }
+        if a.clients == 0 || a.rooms == 0 {
+            bail!("--clients and --rooms must be 1 or more");
+        }
+        let dir = std::env::temp_dir().join(format!("airloc-soak-{}", std::process::id()));
+        std::fs::create_dir_all(&dir)?;
+        let _cleanup = Cleanup(dir.clone());
+        let enc = workload::encoders(device.clone())?;
+        let (nv, geo, token) = (
+            dir.join("netvlad.bpk"),
+            dir.join("geometry.bpk"),
+            dir.join("token"),
+        );
+        enc.netvlad().save(&nv)?;
+        enc.geometry()
+            .context("the workload has a geometry module")?
+            .save(&geo)?;
+        std::fs::write(&token, TOKEN)?;
+        // One building of `rooms` rooms that keeps its images, so that rooms can be written.
+        let wants = Wants {
+            geometry: true,
+            ..Wants::default()
+        };
+        let z = 10;
+        let mut rng = Lcg(2026);
+        let mut scene = SceneDatabase::of_room(
+            &enc,
+            wants,
+            "bench",
+            "b",
+            "bench_b_room0",
+            vec![workload::image(&mut rng, z, "room0/0".into())],
+        )?;
+        for r in 1..a.rooms {
+            let img = workload::image(&mut rng, z, format!("room{r}/0"));
+            scene = scene.with_image(&enc, wants, &format!("bench_b_room{r}"), img)?;
+        }
+        let start_db = RoomDatabase {
+            k: 1,
+            fingerprints: enc.fingerprints().clone(),
+            wants,
+            scenes: vec![scene],
+        };
+        let path = dir.join("db.safetensors");
+        start_db.save(&path)?;
+        // The file the service must leave with the written room at each of its sizes.
+        let written: Vec<ImageObjects> = (0..FULL)
+            .map(|i| workload::image(&mut rng, z, format!("soak/{i}")))
+            .collect();
+        let mut states = vec![start_db];
+        for img in &written {
+            let mut next = states[states.len() - 1].clone();
+            next.scenes[0] = next.scenes[0].with_image(&enc, wants, "bench_b_soak", img.clone())?;
+            states.push(next);
+        }
+        let bodies: Vec<Vec<u8>> = (0..8)
+            .map(|i| {
+                serde_json::to_vec(&LocateRequest {
+                    images: vec![ImageJson::compact(&workload::image(
+                        &mut rng,
+                        z,
+                        format!("query{i}"),
+                    ))],
+                    building: None,
+                    method: None,
+                    top: Some(5),
+                    t_diff: None,
+                    w: None,
+                })
+            })
+            .collect::<std::result::Result<_, _>>()?;
+        let args: Vec<String> = [
+            "--device",
+            backend,
+            "--db",
+            &path.display().to_string(),
+            "--netvlad",
+            &nv.display().to_string(),
+            "--geometry",
+            &geo.display().to_string(),
+            "--listen",
+            "127.0.0.1:0",
+            "--token-file",
+            &token.display().to_string(),
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+
+        let shared = Arc::new(Shared {
+            addr: Mutex::new(None),
+            stop: AtomicBool::new(false),
+            paused: AtomicBool::new(false),
+            writer_idle: AtomicBool::new(true),
+            ledger: Mutex::new(Ledger::default()),
+            latencies: Mutex::new(Vec::new()),
+            statuses: Mutex::new(BTreeMap::new()),
+            refused_writes: Mutex::new(Vec::new()),
+            connection_errors: AtomicU64::new(0),
+            start: Instant::now(),
+        });
+        let total = Duration::from_secs_f64(a.minutes * 60.0);
+        let steady = total.mul_f64(a.steady_share);
+        let bar = indicatif::ProgressBar::new(total.as_secs());
+        bar.set_style(
+            indicatif::ProgressStyle::with_template("soak {bar:30} {pos}/{len} s  {msg}")
+                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        );
+
+        let first = spawn(&args)?;
+        *shared.addr.lock().unwrap_or_else(|e| e.into_inner()) = Some(first.addr);
+        let mut child = Some(first);
+        let bodies = Arc::new(bodies);
+        let written = Arc::new(written);
+        let mut threads = Vec::new();
+        for c in 0..a.clients {
+            let (shared, bodies) = (shared.clone(), bodies.clone());
+            threads.push(std::thread::spawn(move || {
+                query_client(&shared, &bodies, 17 + c as u64)
+            }));
+        }
+        {
+            let (shared, written) = (shared.clone(), written.clone());
+            threads.push(std::thread::spawn(move || writer(&shared, &written)));
+        }
+
+        // Memory and latency while nothing is killed: a sample every half second.
+        let mut rss: Vec<(f64, f64)> = Vec::new();
+        let mut failures: Vec<String> = Vec::new();
+        let mut kills = 0u64;
+        let mut restart_ms: Vec<f64> = Vec::new();
+        let mut life_end_rss: Vec<f64> = Vec::new();
+        let mut next_kill =
+            steady + Duration::from_secs_f64(a.kill_every * (0.5 + rng.next() as f64));
+        while shared.start.elapsed() < total {
+            std::thread::sleep(Duration::from_millis(100));
+            let now = shared.start.elapsed();
+            bar.set_position(now.as_secs());
+            let pid = child.as_ref().map(|c| c.process.id());
+            if now < steady
+                && rss.last().is_none_or(|(t, _)| now.as_secs_f64() - t >= 0.5)
+                && let Some(m) = pid.and_then(rss_mib)
+            {
+                rss.push((now.as_secs_f64(), m));
+            }
+            if now < next_kill {
+                continue;
+            }
+            // A kill: no new write begins; SIGKILL; the write it cut settles from the file.
+            shared.paused.store(true, Ordering::SeqCst);
+            if let Some(m) = pid.and_then(rss_mib) {
+                life_end_rss.push(m);
+            }
+            *shared.addr.lock().unwrap_or_else(|e| e.into_inner()) = None;
+            drop(child.take());
+            kills += 1;
+            let waited = Instant::now();
+            while !shared.writer_idle.load(Ordering::SeqCst) {
+                if waited.elapsed() > Duration::from_secs(60) {
+                    bail!("the writer did not return within 60 s of a kill");
+                }
+                std::thread::sleep(Duration::from_millis(1));
+            }
+            let file = RoomDatabase::load(&path, &Device::flex())
+                .with_context(|| format!("kill {kills}: the file no longer loads"))?;
+            {
+                let mut l = shared.ledger.lock().unwrap_or_else(|e| e.into_inner());
+                let candidates: Vec<usize> = std::iter::once(l.images).chain(l.in_flight).collect();
+                match candidates
+                    .iter()
+                    .find(|&&n| states[n].difference(&file).is_none())
+                {
+                    Some(&n) => {
+                        if l.in_flight.is_some() {
+                            if n == l.images {
+                                l.dropped_unanswered += 1;
+                            } else {
+                                l.landed_unanswered += 1;
+                            }
+                        }
+                        l.images = n;
+                        l.in_flight = None;
+                    }
+                    None => {
+                        let d = states[l.images].difference(&file).unwrap_or_default();
+                        failures.push(format!(
+                            "kill {kills}: the file is neither the {} image(s) answered nor the write in flight: {d}",
+                            l.images
+                        ));
+                        break;
+                    }
+                }
+            }
+            let restarted = Instant::now();
+            let next = spawn(&args)?;
+            restart_ms.push(restarted.elapsed().as_secs_f64() * 1e3);
+            *shared.addr.lock().unwrap_or_else(|e| e.into_inner()) = Some(next.addr);
+            child = Some(next);
+            shared.paused.store(false, Ordering::SeqCst);
+            next_kill = shared.start.elapsed()
+                + Duration::from_secs_f64(a.kill_every * (0.5 + rng.next() as f64));
+            let l = shared.ledger.lock().unwrap_or_else(|e| e.into_inner());
+            bar.set_message(format!(
+                "{kills} kills, {} writes answered, nothing lost",
+                l.answered
+            ));
+        }
+        shared.stop.store(true, Ordering::SeqCst);
+        if let Some(m) = child.as_ref().and_then(|c| rss_mib(c.process.id())) {
+            life_end_rss.push(m);
+        }
+        drop(child.take());
+        for t in threads {
+            if t.join().is_err() {
+                failures.push("a client thread panicked".into());
+            }
+        }
+        bar.finish_and_clear();
+        // The file after the last life: what was answered, or that plus the write in flight.
+        let file = RoomDatabase::load(&path, &Device::flex()).context("the file after the run")?;
+        let l = shared.ledger.lock().unwrap_or_else(|e| e.into_inner());
+        if failures.is_empty()
+            && std::iter::once(l.images)
+                .chain(l.in_flight)
+                .all(|n| states[n].difference(&file).is_some())
+        {
+            failures.push(format!(
+                "the file after the run does not hold the {} image(s) answered",
+                l.images
+            ));
+        }
+        failures.extend(
+            shared
+                .refused_writes
+                .lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .iter()
+                .map(|w| format!("a write was refused: {w}")),
+        );
+
+        let latencies = shared
+            .latencies
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .clone();
+        let statuses = shared
+            .statuses
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .clone();
+        let ok = statuses.get(&200).copied().unwrap_or(0);
+        // p99 over the steady part's first and last fifths (after a 2 s warm-up).
+        let warm = 2.0f64.min(steady.as_secs_f64() / 2.0);
+        let steady_s = steady.as_secs_f64();
+        let fifth = (steady_s - warm) / 5.0;
+        let window = |from: f64, to: f64| {
+            p99(latencies
+                .iter()
+                .filter(|(t, _)| *t >= from && *t < to)
+                .map(|(_, ms)| *ms)
+                .collect())
+        };
+        let (p99_first, p99_last) = if fifth > 0.0 {
+            (
+                window(warm, warm + fifth),
+                window(steady_s - fifth, steady_s),
+            )
+        } else {
+            (None, None)
+        };
+        let p99_kills = window(steady_s, f64::INFINITY);
+        // Memory after a third of the steady part (allocators and thread pools settle in the
+        // first tens of seconds), against its end.
+        let rss_warm = steady_s / 3.0;
+        let after_warm: Vec<f64> = rss
+            .iter()
+            .filter(|(t, _)| *t >= rss_warm)
+            .map(|r| r.1)
+            .collect();
+        let (rss_start, rss_end) = (after_warm.first().copied(), after_warm.last().copied());
+        let others: u64 = statuses
+            .iter()
+            .filter(|(s, _)| **s != 200)
+            .map(|(_, n)| n)
+            .sum();
+        let fmt = |v: Option<f64>, unit: &str| {
+            v.map(|x| format!("{x:.1} {unit}"))
+                .unwrap_or_else(|| "-".into())
+        };
+        let elapsed = shared.start.elapsed().as_secs_f64();
+        restart_ms.sort_by(f64::total_cmp);
+        let restart_median = restart_ms.get(restart_ms.len() / 2).copied();
+        let json = &a.json;
+        crate::json::say!(
+            json,
+            "soak of {:.1} min on {backend}, {} cores, {} rooms + the written one, {} query clients:",
+            elapsed / 60.0,
+            std::thread::available_parallelism()
+                .map(|n| n.get())
+                .unwrap_or(1),
+            a.rooms,
+            a.clients
+        );
+        crate::json::say!(
+            json,
+            "  queries answered 200: {ok} ({:.0}/s); other statuses: {}; connections cut or refused at kills: {}",
+            ok as f64 / elapsed,
+            if others == 0 {
+                "none".to_string()
+            } else {
+                format!(
+                    "{:?}",
+                    statuses
+                        .iter()
+                        .filter(|(s, _)| **s != 200)
+                        .collect::<Vec<_>>()
+                )
+            },
+            shared.connection_errors.load(Ordering::SeqCst)
+        );
+        crate::json::say!(
+            json,
+            "  writes answered 200: {}; kills: {kills} (restart {} ms median); writes in flight at a kill: {} in the file, {} not",
+            l.answered,
+            restart_median.map_or("-".into(), |m| format!("{m:.0}")),
+            l.landed_unanswered,
+            l.dropped_unanswered
+        );
+        crate::json::say!(
+            json,
+            "  lost or unexpected: {}",
+            if failures.is_empty() {
+                "nothing (every file after a kill was the writes answered, or those and the one in flight)".to_string()
+            } else {
+                failures.join("; ")
+            }
+        );
+        crate::json::say!(
+            json,
+            "  service memory (RSS) without kills: {} at {rss_warm:.0} s, {} at {steady_s:.0} s; at the end of each later life: {}",
+            fmt(rss_start, "MiB"),
+            fmt(rss_end, "MiB"),
+            if life_end_rss.len() > 1 {
+                let v = &life_end_rss[1..];
+                format!(
+                    "{:.1} to {:.1} MiB",
+                    v.iter().copied().fold(f64::INFINITY, f64::min),
+                    v.iter().copied().fold(0.0, f64::max)
+                )
+            } else {
+                "-".into()
+            }
+        );
+        crate::json::say!(
+            json,
+            "  p99 latency without kills: {} in its first fifth, {} in its last; {} with kills",
+            fmt(p99_first, "ms"),
+            fmt(p99_last, "ms"),
+            fmt(p99_kills, "ms")
+        );
+        json.write(&serde_json::json!({
+            "minutes": elapsed / 60.0,
+            "device": backend,
+            "rooms": a.rooms,
+            "clients": a.clients,
+            "queries_ok": ok,
+            "other_statuses": statuses.iter().filter(|(s, _)| **s != 200).map(|(s, n)| (s.to_string(), *n)).collect::<BTreeMap<_, _>>(),
+            "connection_errors": shared.connection_errors.load(Ordering::SeqCst),
+            "writes_ok": l.answered,
+            "kills": kills,
+            "in_flight_landed": l.landed_unanswered,
+            "in_flight_dropped": l.dropped_unanswered,
+            "failures": failures,
+            "rss_mib_steady": rss,
+            "rss_mib_life_end": life_end_rss,
+            "p99_ms_steady_first": p99_first,
+            "p99_ms_steady_last": p99_last,
+            "p99_ms_with_kills": p99_kills,
+        }))?;
+        if !failures.is_empty() {
+            bail!(
+                "the soak found {} failure(s): {}",
+                failures.len(),
+                failures.join("; ")
+            );
+        }
+        if kills == 0 {
+            bail!(
+                "the run ended before its first kill: give it more --minutes or a smaller --steady-share"
+            );
+        }
+        Ok(())
+    }
+}
