@@ -559,6 +559,58 @@ pub fn print_report(r: &Report, opts: &EvalOptions) {
             opts,
             &cells,
         );
+        // The same gain beside what no geometry and a perfect one give, on the same queries.
+        let row = |k: usize| main_row(r, Method::Airloc, k, opts);
+        let line = |f: &dyn Fn(&ResultRow) -> Option<String>| -> Vec<String> {
+            opts.ks
+                .iter()
+                .map(|&k| row(k).and_then(f).unwrap_or_else(|| "-".into()))
+                .collect()
+        };
+        let cells = vec![
+            line(&|x| {
+                x.gain_over_appearance
+                    .map(|g| format!("{} won / {} lost", g.won, g.lost))
+            }),
+            line(&|x| {
+                x.null_gain
+                    .map(|n| format!("{:+.2} / {:+.2}", 100.0 * n.mean, 100.0 * n.p95))
+            }),
+            line(&|x| x.ceiling_gain.map(|c| format!("{:+.2}", 100.0 * c))),
+        ];
+        print_grid(
+            &format!(
+                "Geometry's gain against a null (room embeddings shuffled, {} draws: mean / 95th percentile) and the ceiling (the true room whenever within T_diff), points",
+                airloc_infer::eval::NULL_DRAWS
+            ),
+            "",
+            &[
+                "queries".to_string(),
+                "null".to_string(),
+                "ceiling".to_string(),
+            ],
+            opts,
+            &cells,
+        );
+    }
+    if opts.methods.contains(&Method::Geometry) {
+        let cells = vec![
+            opts.ks
+                .iter()
+                .map(|&k| {
+                    main_row(r, Method::Geometry, k, opts)
+                        .map(|x| format!("{} vs {:.2}", accuracy_cell(x), 100.0 * x.chance))
+                        .unwrap_or_else(|| "-".into())
+                })
+                .collect(),
+        ];
+        print_grid(
+            "Geometry alone: accuracy (%) [95 % interval] against chance (%)",
+            "",
+            &["geometry".to_string()],
+            opts,
+            &cells,
+        );
     }
     table("PR-AUC, as Table II", r, opts, &|row| {
         format!("{:.4}", row.pr_auc)

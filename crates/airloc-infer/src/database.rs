@@ -473,13 +473,12 @@ impl RoomDatabase {
                 ("GCN rows", bits(x.gcn.as_ref()) != bits(y.gcn.as_ref())),
             ];
             if let Some((what, _)) = differs.iter().find(|d| d.1) {
-                return Some(format!(
-                    "building {}: {what} differ ({} rooms: {:?} against {:?})",
-                    a.scene,
-                    x.len(),
-                    x.keys,
-                    y.keys
-                ));
+                let rooms = if x.keys == y.keys {
+                    format!("the same {} rooms", x.len())
+                } else {
+                    format!("rooms {:?} against {:?}", x.keys, y.keys)
+                };
+                return Some(format!("building {}: {what} differ ({rooms})", a.scene));
             }
         }
         None

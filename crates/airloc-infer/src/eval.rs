@@ -116,12 +116,54 @@ pub struct ResultRow {
     /// queries, with the paired 95 % interval (what the geometry module adds).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub gain_over_appearance: Option<PairedGain>,
+    /// For an `airloc` row: the gain over appearance of a geometry that knows nothing, the
+    /// room embeddings shuffled among the rooms ([`NULL_DRAWS`] draws). A gain inside its
+    /// spread is no gain.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub null_gain: Option<NullGain>,
+    /// For an `airloc` row: the gain over appearance of a perfect geometry, one that picks the
+    /// true room whenever its appearance score is within `T_diff` of the best (what the
+    /// ensemble can reach).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub ceiling_gain: Option<f64>,
+    /// The accuracy of a room drawn at random: the mean of one over the rooms each query is
+    /// scored against.
+    pub chance: f64,
     pub pr_auc: f64,
     pub f1: f64,
     pub precision: f64,
     pub recall: f64,
     /// The whole curve: `(precision, recall)` at the 201 thresholds, so a plot can be redrawn.
     pub curve: PrCurve,
+}
+
+/// Draws of the shuffled-geometry null per `airloc` row.
+pub const NULL_DRAWS: usize = 200;
+
+/// The gain over appearance of a geometry of shuffled room embeddings, over its draws.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct NullGain {
+    pub mean: f64,
+    /// The 95th percentile: a real gain above it is unlikely to be a null's.
+    pub p95: f64,
+    pub draws: usize,
+}
+
+/// `n` indices shuffled by splitmix64 from `seed` (Fisher-Yates).
+fn shuffled(n: usize, seed: u64) -> Vec<usize> {
+    let mut state = seed;
+    let mut next = || {
+        state = state.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = state;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    };
+    let mut v: Vec<usize> = (0..n).collect();
+    for i in (1..n).rev() {
+        v.swap(i, (next() % (i as u64 + 1)) as usize);
+    }
+    v
 }
 
 /// Milliseconds per query of each stage of the `airloc` method (paper Table III).
@@ -199,6 +241,11 @@ struct Acc {
     used_geometry: usize,
     /// Per query asked, in order: answered right?
     hits: Vec<bool>,
+    /// For `airloc`: the same under the perfect geometry, and under each null draw.
+    ceiling_hits: Vec<bool>,
+    null_hits: Vec<Vec<bool>>,
+    /// The sum over queries of one over their rooms.
+    chance: f64,
     scores: Vec<f32>,
     positive: Vec<bool>,
 }
@@ -208,6 +255,7 @@ impl Acc {
     /// whose column holds no positive), its PR scores.
     fn add(&mut self, answer: usize, truth: Option<usize>, scores: &[f32], used_geometry: bool) {
         self.queries += 1;
+        self.chance += 1.0 / scores.len().max(1) as f64;
         self.correct += (Some(answer) == truth) as usize;
         self.hits.push(Some(answer) == truth);
         self.room_missing += truth.is_none() as usize;
@@ -225,6 +273,15 @@ impl Acc {
         self.room_missing += other.room_missing;
         self.used_geometry += other.used_geometry;
         self.hits.append(&mut other.hits);
+        self.ceiling_hits.append(&mut other.ceiling_hits);
+        self.chance += other.chance;
+        if self.null_hits.is_empty() {
+            self.null_hits = std::mem::take(&mut other.null_hits);
+        } else {
+            for (mine, theirs) in self.null_hits.iter_mut().zip(&mut other.null_hits) {
+                mine.append(theirs);
+            }
+        }
         self.scores.append(&mut other.scores);
         self.positive.append(&mut other.positive);
     }
@@ -339,6 +396,53 @@ impl SceneWork<'_> {
                     for (i, t) in truth.iter().enumerate() {
                         let d = scored.decide(i, e.unwrap_or_default());
                         acc.add(d.room, *t, &d.scores, d.used_geometry);
+                    }
+                    if let Some(e) = e {
+                        acc.ceiling_hits
+                            .extend(truth.iter().enumerate().map(|(i, t)| {
+                                let r = &scored.raw[i];
+                                match t {
+                                    Some(t) if e.ambiguous(r) => {
+                                        let best =
+                                            r.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                                        best - r[*t] <= e.t_diff
+                                    }
+                                    Some(t) => crate::matching::argmax(r) == *t,
+                                    None => false,
+                                }
+                            }));
+                        // The null: each draw gives every query of this database list the
+                        // geometry column of a fixed shuffle of its rooms.
+                        let rooms = db.rooms.len();
+                        // One shuffle per draw of each database list (the pooled one is shared).
+                        let list = match opts.scope {
+                            Scope::All => 0,
+                            Scope::Building => scene_index as u64,
+                        };
+                        let draws: Vec<Vec<bool>> = (0..NULL_DRAWS)
+                            .map(|draw| {
+                                let seed = ((draw as u64) << 32) ^ ((k as u64) << 16) ^ list;
+                                let perm = shuffled(rooms, seed);
+                                truth
+                                    .iter()
+                                    .enumerate()
+                                    .map(|(i, t)| {
+                                        let g = scored.geometry[i].as_ref().map(|g| {
+                                            perm.iter().map(|&p| g[p]).collect::<Vec<f32>>()
+                                        });
+                                        let d = e.decide(&scored.raw[i], g.as_deref());
+                                        Some(d.room) == *t
+                                    })
+                                    .collect()
+                            })
+                            .collect();
+                        if acc.null_hits.is_empty() {
+                            acc.null_hits = draws;
+                        } else {
+                            for (mine, mut theirs) in acc.null_hits.iter_mut().zip(draws) {
+                                mine.append(&mut theirs);
+                            }
+                        }
                     }
                     // Decision time of the first setting of airloc: what one query costs.
                     if e_i == 0 && method.facts().geometry {
@@ -491,11 +595,29 @@ pub fn evaluate(
         .into_iter()
         .map(|((method, k, ens), acc)| {
             let curve = precision_recall(&acc.scores, &acc.positive);
-            let gain_over_appearance = method
-                .facts()
-                .geometry
-                .then(|| paired_gain(&acc.hits, appearance_hits.get(&k)?))
-                .flatten();
+            let appearance = appearance_hits.get(&k).filter(|_| method.facts().geometry);
+            let gain_over_appearance = appearance.and_then(|a| paired_gain(&acc.hits, a));
+            let rate = |hits: &[bool]| {
+                hits.iter().filter(|&&h| h).count() as f64 / hits.len().max(1) as f64
+            };
+            let ceiling_gain = appearance
+                .filter(|a| a.len() == acc.ceiling_hits.len())
+                .map(|a| rate(&acc.ceiling_hits) - rate(a));
+            let null_gain = appearance
+                .filter(|a| {
+                    acc.null_hits.iter().all(|d| d.len() == a.len()) && !acc.null_hits.is_empty()
+                })
+                .map(|a| {
+                    let mut gains: Vec<f64> =
+                        acc.null_hits.iter().map(|d| rate(d) - rate(a)).collect();
+                    gains.sort_by(f64::total_cmp);
+                    let n = gains.len();
+                    NullGain {
+                        mean: gains.iter().sum::<f64>() / n as f64,
+                        p95: gains[((0.95 * n as f64).ceil() as usize).clamp(1, n) - 1],
+                        draws: n,
+                    }
+                });
             ResultRow {
                 method: method.name().to_string(),
                 k,
@@ -507,6 +629,9 @@ pub fn evaluate(
                 accuracy: acc.correct as f64 / acc.queries.max(1) as f64,
                 accuracy_interval: wilson_interval(acc.correct, acc.queries),
                 gain_over_appearance,
+                null_gain,
+                ceiling_gain,
+                chance: acc.chance / acc.queries.max(1) as f64,
                 pr_auc: curve.auc,
                 f1: curve.f1,
                 precision: curve.precision,

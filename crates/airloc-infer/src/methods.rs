@@ -25,6 +25,9 @@ pub enum Method {
     Gcn,
     /// The mean of the GCN object vectors (Baseline 2).
     GcnMean,
+    /// Rooms ranked by the geometry module alone, `G = r_r · r_q` (paper eq. 8): not a row of
+    /// the paper, the measure of what the geometry module learnt.
+    Geometry,
 }
 
 /// The raw `rooms x queries` score a method ranks by.
@@ -40,12 +43,19 @@ pub enum Raw {
     NetvladMean,
     /// `1 - |a_r - b_q|` of the mean GCN object vectors.
     GcnMean,
+    /// `r_r · r_q` of the geometry module's room embeddings (paper eq. 8).
+    Geometry,
 }
 
 impl Raw {
     /// Computed from GCN object descriptors (so it needs GCN weights).
     pub fn uses_gcn(self) -> bool {
         matches!(self, Raw::GcnObjects | Raw::GcnMean)
+    }
+
+    /// Computed from the geometry module's room embeddings.
+    pub fn uses_geometry(self) -> bool {
+        self == Raw::Geometry
     }
 }
 
@@ -72,7 +82,7 @@ pub struct Facts {
 }
 
 /// The methods, in table order.
-pub const FACTS: [Facts; 6] = [
+pub const FACTS: [Facts; 7] = [
     Facts {
         method: Method::Airloc,
         name: "airloc",
@@ -133,6 +143,16 @@ pub const FACTS: [Facts; 6] = [
         paper: &[41.31, 49.14, 51.65, 61.67, 65.64],
         calibration: None,
     },
+    Facts {
+        method: Method::Geometry,
+        name: "geometry",
+        raw: Raw::Geometry,
+        geometry: false,
+        normalises: false,
+        paper_row: "geometry alone (not in the paper)",
+        paper: &[],
+        calibration: None,
+    },
 ];
 
 // `Method::facts` indexes FACTS by the variant: the rows are in the enum's order.
@@ -145,8 +165,8 @@ const _: () = {
 };
 
 impl Method {
-    pub const ALL: [Method; 6] = {
-        let mut all = [Method::Airloc; 6];
+    pub const ALL: [Method; FACTS.len()] = {
+        let mut all = [Method::Airloc; FACTS.len()];
         let mut i = 0;
         while i < FACTS.len() {
             all[i] = FACTS[i].method;
@@ -181,7 +201,7 @@ impl Method {
     /// The weights it needs beside NetVLAD's: `(geometry, gcn)`.
     pub fn needs_weights(self) -> (bool, bool) {
         let f = self.facts();
-        (f.geometry, f.raw.uses_gcn())
+        (f.geometry || f.raw.uses_geometry(), f.raw.uses_gcn())
     }
 
     /// The methods that `enc`'s weights allow, in table order.
@@ -218,7 +238,7 @@ impl Method {
     pub fn wants(self) -> Wants {
         let f = self.facts();
         Wants {
-            geometry: f.geometry,
+            geometry: f.geometry || f.raw.uses_geometry(),
             image_vlad: f.raw == Raw::ImageVlad,
             gcn: f.raw.uses_gcn(),
         }

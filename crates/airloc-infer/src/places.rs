@@ -254,7 +254,10 @@ impl PlaceSet {
     /// whose appearance gap calls for geometry).
     pub fn embed_geometry(&self, enc: &Encoders, which: &[usize]) -> Result<Tensor<2>> {
         let geo = enc.geometry().ok_or_else(|| {
-            InferError::Input("the airloc method needs --geometry weights".into())
+            InferError::Input(
+                "geometry embeddings need --geometry weights (the airloc and geometry methods)"
+                    .into(),
+            )
         })?;
         let rooms: Vec<&[f32]> = which.iter().map(|&p| self.place_features(p)).collect();
         Ok(match enc.prepared() {

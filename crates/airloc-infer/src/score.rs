@@ -57,6 +57,10 @@ pub fn raw_scores(raw: Raw, db: &SceneDatabase, q: &PlaceSet, enc: &Encoders) ->
             let (b, _) = rows(need(q.image_vlad.as_ref(), "whole-image query vectors")?);
             one_minus_distance(&a, &b, d)
         }
+        Raw::Geometry => geometry_scores(
+            need(db.rooms.geometry.as_ref(), "room geometry embeddings")?.clone(),
+            q.embed_geometry(enc, &(0..q.len()).collect::<Vec<_>>())?,
+        ),
         Raw::NetvladMean | Raw::GcnMean => {
             let (ra, rb) = if raw == Raw::NetvladMean {
                 (&db.rooms.objects, &q.objects)
@@ -119,6 +123,10 @@ impl<'a> Batch<'a> {
     /// Per query, its column of raw scores of kind `raw`.
     fn raw_columns(&self, raw: Raw, enc: &Encoders) -> Result<Vec<Vec<f32>>> {
         let n = self.queries.len();
+        if raw == Raw::Geometry {
+            // Embedded as the ensemble embeds a query (alone, or the batch together).
+            return self.geometry_columns(&(0..n).collect::<Vec<_>>(), enc);
+        }
         let mut parts: Vec<BTreeMap<usize, Vec<f32>>> = vec![BTreeMap::new(); n];
         for run in self.runs() {
             let sub = if run.start == 0 && run.end == n {

@@ -103,6 +103,9 @@ fn unit(v: &[f64]) -> Vec<f64> {
     v.iter().map(|x| x / n).collect()
 }
 
+/// Two geometry scores closer than this are a tie at f32 precision (unit vectors' dot products).
+const GEOMETRY_TIE: f64 = 1e-5;
+
 struct Expected {
     queries: usize,
     /// Queries asked whose room the database left out.
@@ -114,6 +117,14 @@ struct Expected {
     auc: f64,
     appearance_correct: usize,
     appearance_auc: f64,
+    /// Rooms ranked by `r_r · r_q` alone: queries surely and possibly correct (ties within
+    /// [`GEOMETRY_TIE`]).
+    geometry_correct: [usize; 2],
+    /// A perfect geometry: the true room whenever the query is ambiguous and the truth's
+    /// appearance is within T_diff of the best.
+    ceiling_correct: usize,
+    /// The sum over queries of one over their rooms.
+    chance: f64,
 }
 
 fn pr_auc(pairs: &[(f64, bool)]) -> f64 {
@@ -142,6 +153,8 @@ fn expected(enc: &Encoders, scenes: &[SceneData], k: u32, scope: Scope) -> Expec
     let (mut queries, mut correct, mut used) = (0, 0, 0);
     let (mut room_missing, mut few_objects) = (0, 0);
     let (mut app_correct, mut pairs, mut app_pairs) = (0, Vec::new(), Vec::new());
+    let mut geometry_correct = [0, 0];
+    let (mut ceiling_correct, mut chance) = (0, 0.0);
     let databases: Vec<Vec<Reference>> = scenes
         .iter()
         .map(|s| {
@@ -193,6 +206,28 @@ fn expected(enc: &Encoders, scenes: &[SceneData], k: u32, scope: Scope) -> Expec
             sorted.sort_by(|a, b| b.total_cmp(a));
             let gap = sorted[0] - sorted[1];
             let rn = unit(&r);
+            let qg = geometry_embedding(enc, &place);
+            let g: Vec<f64> = room_geo
+                .iter()
+                .map(|rg| rg.iter().zip(&qg).map(|(a, b)| a * b).sum())
+                .collect();
+            // The parity weights embed rooms alike (cosines of 0.9999999), so rooms within f32's
+            // reach of the best are ties: correct for sure when the truth leads by more, possibly
+            // when it is among them.
+            let best = g.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+            if let Some(t) = truth {
+                let lead = g
+                    .iter()
+                    .enumerate()
+                    .all(|(i, v)| i == t || g[t] - v > GEOMETRY_TIE);
+                geometry_correct[0] += lead as usize;
+                geometry_correct[1] += (g[t] >= best - GEOMETRY_TIE) as usize;
+            }
+            chance += 1.0 / rooms.len() as f64;
+            ceiling_correct += match truth {
+                Some(t) if gap <= 0.1 => sorted[0] - r[t] <= 0.1,
+                t => t == Some(first(&r)),
+            } as usize;
             let scores: Vec<f64>;
             let answer;
             if gap > 0.1 {
@@ -200,11 +235,6 @@ fn expected(enc: &Encoders, scenes: &[SceneData], k: u32, scope: Scope) -> Expec
                 scores = rn.clone();
             } else {
                 used += 1;
-                let qg = geometry_embedding(enc, &place);
-                let g: Vec<f64> = room_geo
-                    .iter()
-                    .map(|rg| rg.iter().zip(&qg).map(|(a, b)| a * b).sum())
-                    .collect();
                 let gn = unit(&g);
                 let combined: Vec<f64> = rn.iter().zip(&gn).map(|(a, b)| 10.0 * a + b).collect();
                 answer = first(&combined);
@@ -227,6 +257,9 @@ fn expected(enc: &Encoders, scenes: &[SceneData], k: u32, scope: Scope) -> Expec
         auc: pr_auc(&pairs),
         appearance_correct: app_correct,
         appearance_auc: pr_auc(&app_pairs),
+        geometry_correct,
+        ceiling_correct,
+        chance,
     }
 }
 
@@ -253,7 +286,7 @@ fn equals_the_protocol(scope: Scope) {
         &enc,
         &scenes,
         vec![1, 2, 3],
-        vec![Method::Airloc, Method::Appearance],
+        vec![Method::Airloc, Method::Appearance, Method::Geometry],
         scope,
     );
     assert_eq!(report.scope, scope);
@@ -318,10 +351,41 @@ fn equals_the_protocol(scope: Scope) {
             );
             assert!(lo <= row.accuracy && row.accuracy <= hi && hi - lo > 0.0);
         }
+        // The ceiling and chance as the protocol computes them; the null's draws all counted.
+        let ceiling = a.ceiling_gain.expect("airloc rows carry the ceiling");
+        let want = (e.ceiling_correct as f64 - e.appearance_correct as f64) / e.queries as f64;
+        assert!(
+            (ceiling - want).abs() < 1e-12,
+            "K = {k}: ceiling {ceiling} against {want}"
+        );
+        for row in [a, p] {
+            assert!(
+                (row.chance - e.chance / e.queries as f64).abs() < 1e-12,
+                "K = {k}: chance"
+            );
+        }
+        let null = a.null_gain.expect("airloc rows carry the null");
+        assert_eq!(null.draws, airloc_infer::eval::NULL_DRAWS);
+        assert!(
+            -1.0 <= null.mean && null.mean <= null.p95 && null.p95 <= 1.0,
+            "{null:?}"
+        );
+        assert!(p.null_gain.is_none() && p.ceiling_gain.is_none());
         let g = a.gain_over_appearance.expect("airloc rows carry the gain");
         assert!((g.gain - (a.accuracy - p.accuracy)).abs() < 1e-12);
         assert!(g.interval[0] <= g.gain && g.gain <= g.interval[1]);
         assert!(p.gain_over_appearance.is_none());
+        // Geometry alone: the same queries, each the room of the largest `r_r · r_q`.
+        let g = report.row(Method::Geometry, k as usize, None).unwrap();
+        assert_eq!(g.queries, e.queries, "K = {k}: geometry's queries");
+        let correct = (g.accuracy * g.queries as f64).round() as usize;
+        let [lo, hi] = e.geometry_correct;
+
+        assert!(
+            lo <= correct && correct <= hi,
+            "K = {k}: geometry alone {correct} correct, the protocol {lo} to {hi}"
+        );
+        assert_eq!(g.used_geometry, 0);
     }
     assert!(
         with_geometry > 0,
@@ -479,4 +543,60 @@ fn an_ensemble_given_twice_counts_its_queries_once() {
         2,
         "one row per distinct ensemble"
     );
+}
+
+/// `geometry` ranks a building's rooms by `r_r · r_q` alone: for every query, every room's score
+/// is the dot product of the embeddings computed independently (to f32's reach), best first.
+#[test]
+fn geometry_alone_scores_rooms_by_their_embeddings() {
+    let enc = encoders(Device::flex());
+    let scenes = scenes();
+    let db = airloc_infer::RoomDatabase::build(&enc, &scenes, 1, Method::Geometry.wants()).unwrap();
+    let mut checked = 0;
+    for s in &scenes {
+        let rooms: Vec<(String, Vec<f64>)> = s
+            .rooms
+            .iter()
+            .map(|r| {
+                let img = &r.images.iter().find(|(i, _)| *i == 0).unwrap().1;
+                reference_place(&enc, &s.room_key(&r.name), &[img])
+            })
+            .filter(|p| p.objects.len() > 4)
+            .map(|p| (p.key.clone(), geometry_embedding(&enc, &p)))
+            .collect();
+        for q in &s.queries {
+            let place = reference_place(&enc, &q.room_key, &[&q.image]);
+            if place.objects.len() <= 4 {
+                continue;
+            }
+            let got = airloc_infer::locate(
+                &db,
+                &enc,
+                std::slice::from_ref(&q.image),
+                Method::Geometry,
+                Ensemble::default(),
+                Some(&s.scene),
+            )
+            .unwrap();
+            assert_eq!(got.ranked.len(), rooms.len());
+            assert!(!got.used_geometry && got.gap.is_none());
+            let qg = geometry_embedding(&enc, &place);
+            for (i, r) in got.ranked.iter().enumerate() {
+                let (_, rg) = rooms.iter().find(|(k, _)| *k == r.room).unwrap();
+                let dot: f64 = rg.iter().zip(&qg).map(|(a, b)| a * b).sum();
+                assert!(
+                    (r.raw as f64 - dot).abs() <= GEOMETRY_TIE && r.score == r.raw,
+                    "{}: room {} scored {} against {dot}",
+                    q.image.name,
+                    r.room,
+                    r.raw
+                );
+                if i > 0 {
+                    assert!(got.ranked[i - 1].raw >= r.raw, "best first");
+                }
+            }
+            checked += 1;
+        }
+    }
+    assert!(checked > 0);
 }
