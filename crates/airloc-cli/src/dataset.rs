@@ -130,6 +130,7 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
                 "keypoints/object"
             );
             let mut rows = Vec::new();
+            let mut layouts = Vec::new();
             for scene in scenes {
                 let start = Instant::now();
                 let s = dataset.load(&scene)?;
@@ -160,6 +161,7 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
                     per_object,
                     start.elapsed().as_secs_f64() * 1e3
                 );
+                let layout = airloc_data::layout::LayoutSignal::of(&s);
                 let row = serde_json::json!({
                     "scene": scene,
                     "rooms": rooms,
@@ -167,10 +169,46 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
                     "queries": s.queries.len(),
                     "objects_per_image": per_image,
                     "keypoints_per_object": per_object,
+                    "layout": layout,
                 });
                 rows.push(row);
+                layouts.push((scene, layout));
             }
-            json.write(&rows)?;
+            let pooled = airloc_data::layout::LayoutSignal::pooled(
+                &layouts.iter().map(|(_, l)| l.clone()).collect::<Vec<_>>(),
+            );
+            say!(
+                json,
+                "\nLayout signal without learning: own room against the building's others by the objects' 12 features and by their pairwise differences (AUC; 0.5 is none) [95 % interval over queries]; an instance's features across two views (Pearson r)"
+            );
+            say!(
+                json,
+                "{:<16} {:>8} {:>22} {:>22} {:>12} {:>10}",
+                "scene",
+                "queries",
+                "objects AUC",
+                "pairs AUC",
+                "r(column)",
+                "mean r"
+            );
+            let auc = |m: f64, [lo, hi]: [f64; 2]| format!("{m:.3} [{lo:.3}, {hi:.3}]");
+            for (scene, l) in layouts
+                .iter()
+                .map(|(s, l)| (s.as_str(), l))
+                .chain([("all", &pooled)])
+            {
+                say!(
+                    json,
+                    "{:<16} {:>8} {:>22} {:>22} {:>12.3} {:>10.3}",
+                    scene,
+                    l.queries,
+                    auc(l.objects_auc, l.objects_interval),
+                    auc(l.pairs_auc, l.pairs_interval),
+                    l.horizontal_correlation(),
+                    l.mean_view_correlation()
+                );
+            }
+            json.write(&serde_json::json!({ "scenes": rows, "layout": pooled }))?;
         }
     }
     Ok(())

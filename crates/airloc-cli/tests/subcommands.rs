@@ -139,7 +139,22 @@ fn dataset_generate_import_and_stats_agree() {
             .collect()
     };
     let of_raw = table(&mini);
-    assert_eq!(of_raw.len(), scenes.len() + 1, "{of_raw:?}");
+    // A row per scene in the counts, and in the layout signal's table with the pooled row.
+    for scene in scenes.iter().map(String::as_str).chain(["all"]) {
+        let rows = of_raw
+            .iter()
+            .filter(|l| l.starts_with(&format!("{scene} ")))
+            .count();
+        assert_eq!(
+            rows,
+            if scene == "all" { 1 } else { 2 },
+            "{scene}: {of_raw:?}"
+        );
+    }
+    assert!(
+        of_raw.iter().any(|l| l.starts_with("Layout signal")),
+        "{of_raw:?}"
+    );
     assert_eq!(of_raw, table(&cache));
 }
 
