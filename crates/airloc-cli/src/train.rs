@@ -43,10 +43,16 @@ pub struct RunArgs {
     pub config: Option<PathBuf>,
     #[arg(long)]
     pub data: Option<PathBuf>,
+    /// Training buildings (comma-separated).
     #[arg(long, value_delimiter = ',')]
     pub scenes: Vec<String>,
+    /// Validation buildings, held out of training (default: the last training building, when
+    /// there are two or more; never a building a table reports).
     #[arg(long, value_delimiter = ',')]
     pub val_scenes: Vec<String>,
+    /// Train on every training building and validate on none.
+    #[arg(long, conflicts_with = "val_scenes")]
+    pub no_val: bool,
     /// NetVLAD weights: frozen, for validating the full airloc method (`train`); the start to
     /// fine-tune (`train objects --encoder netvlad`).
     #[arg(long)]
@@ -103,8 +109,25 @@ macro_rules! configure {
         if let Some(v) = &a.out {
             cfg.out = v.clone();
         }
+        hold_out(&mut cfg.scenes, &mut cfg.val_scenes, a.no_val);
         cfg
     }};
+}
+
+/// Without validation buildings, the last of two or more training buildings is held out for
+/// validation (and said so), unless `--no-val`.
+fn hold_out(scenes: &mut Vec<String>, val: &mut Vec<String>, no_val: bool) {
+    if no_val {
+        val.clear();
+    } else if val.is_empty()
+        && scenes.len() >= 2
+        && let Some(v) = scenes.pop()
+    {
+        eprintln!(
+            "validating on training building {v}, held out of training (choose with --val-scenes; --no-val trains on all)"
+        );
+        val.push(v);
+    }
 }
 
 #[derive(Args)]

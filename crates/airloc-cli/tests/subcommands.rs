@@ -218,6 +218,72 @@ fn netvlad_init_checkpoint_info_and_convert_round_trip() {
     assert!(!dir.path().join("no.safetensors").exists());
 }
 
+/// Without `--val-scenes`, the last of the training buildings is held out for validation and
+/// said so; `--no-val` trains on all and validates on none.
+#[test]
+fn train_holds_out_a_training_building_for_validation() {
+    let dir = tempfile::tempdir().unwrap();
+    let world = tiny_world(dir.path());
+    let nv = kmeans_netvlad(dir.path(), &world);
+    // The synthetic configuration without its validation buildings.
+    let cfg = dir.path().join("no_val.toml");
+    let toml = std::fs::read_to_string(config("train_geometry_synthetic.toml")).unwrap();
+    let kept: Vec<&str> = toml
+        .lines()
+        .filter(|l| !l.starts_with("val_scenes"))
+        .collect();
+    std::fs::write(&cfg, kept.join("\n")).unwrap();
+    let run = |out: &str, extra: &[&str]| {
+        let out = dir.path().join(out);
+        let mut args = vec![
+            "train",
+            "--config",
+            s(&cfg),
+            "--data",
+            s(&world),
+            "--scenes",
+            "train00,test00",
+            "--netvlad",
+            s(&nv),
+            "--epochs",
+            "1",
+            "--out",
+            s(&out),
+        ];
+        args.extend_from_slice(extra);
+        let o = airloc(&args);
+        assert!(o.status.success(), "{}", text(&o));
+        // The log's val_loss cells (empty without validation).
+        let log = std::fs::read_to_string(out.join("log.csv")).unwrap();
+        let mut lines = log.lines();
+        let i = lines
+            .next()
+            .unwrap()
+            .split(',')
+            .position(|h| h == "val_loss")
+            .unwrap();
+        let cells: Vec<String> = lines
+            .map(|l| l.split(',').nth(i).unwrap().to_string())
+            .collect();
+        (text(&o), cells)
+    };
+    let (said, val) = run("held", &[]);
+    assert!(
+        said.contains("validating on training building test00, held out of training"),
+        "{said}"
+    );
+    assert!(
+        val.len() == 1 && val[0].parse::<f64>().is_ok_and(f64::is_finite),
+        "{val:?}"
+    );
+    let (said, val) = run("all", &["--no-val"]);
+    assert!(!said.contains("validating on"), "{said}");
+    assert!(
+        val.len() == 1 && val.iter().all(|v| v.is_empty()),
+        "no validation: {val:?}"
+    );
+}
+
 #[test]
 fn train_and_train_objects_write_checkpoints_that_load() {
     let dir = tempfile::tempdir().unwrap();
