@@ -51,6 +51,7 @@ mod with_service {
     use airloc_model::{Checkpoint, Device};
     use airloc_serve::api::{ImageJson, LocateRequest};
     use airloc_serve::client::Client;
+    use airloc_serve::load::{percentile, rss_mib};
     use anyhow::{Context, Result, bail};
 
     use super::SoakArgs;
@@ -94,20 +95,9 @@ mod with_service {
         *shared.addr.lock().unwrap_or_else(|e| e.into_inner())
     }
 
-    fn rss_mib(pid: u32) -> Option<f64> {
-        let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
-        let line = status.lines().find(|l| l.starts_with("VmRSS:"))?;
-        let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
-        Some(kb / 1024.0)
-    }
-
     fn p99(mut v: Vec<f64>) -> Option<f64> {
-        if v.is_empty() {
-            return None;
-        }
         v.sort_by(f64::total_cmp);
-        let i = ((0.99 * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1;
-        Some(v[i])
+        (!v.is_empty()).then(|| percentile(&v, 0.99))
     }
 
     fn query_client(shared: &Shared, bodies: &[Vec<u8>], seed: u64) {
