@@ -467,18 +467,26 @@ fn table(title: &str, r: &Report, opts: &EvalOptions, cell: &dyn Fn(&ResultRow) 
     let cells: Vec<Vec<String>> = opts
         .methods
         .iter()
-        .map(|&m| {
-            opts.ks
-                .iter()
-                .map(|&k| {
-                    main_row(r, m, k, opts)
-                        .map(cell)
-                        .unwrap_or_else(|| "-".into())
-                })
-                .collect()
-        })
+        .map(|&m| main_cells(r, opts, m, &|x| Some(cell(x))))
         .collect();
     print_grid(title, "method", &labels, opts, &cells);
+}
+
+/// One cell per K of `method`'s main row (`-` where it has none or `cell` gives none).
+fn main_cells(
+    r: &Report,
+    opts: &EvalOptions,
+    method: Method,
+    cell: &dyn Fn(&ResultRow) -> Option<String>,
+) -> Vec<String> {
+    opts.ks
+        .iter()
+        .map(|&k| {
+            main_row(r, method, k, opts)
+                .and_then(cell)
+                .unwrap_or_else(|| "-".into())
+        })
+        .collect()
 }
 
 /// An accuracy with its 95 % interval, in percent: `74.14 [71.4, 76.7]`.
@@ -534,24 +542,18 @@ pub fn print_report(r: &Report, opts: &EvalOptions) {
         &accuracy_cell,
     );
     if opts.methods.contains(&Method::Airloc) && opts.methods.contains(&Method::Appearance) {
-        let cells = vec![
-            opts.ks
-                .iter()
-                .map(|&k| {
-                    main_row(r, Method::Airloc, k, opts)
-                        .and_then(|row| row.gain_over_appearance)
-                        .map(|g| {
-                            format!(
-                                "{:+.2} [{:+.1}, {:+.1}]",
-                                100.0 * g.gain,
-                                100.0 * g.interval[0],
-                                100.0 * g.interval[1]
-                            )
-                        })
-                        .unwrap_or_else(|| "-".into())
-                })
-                .collect(),
-        ];
+        let airloc =
+            |f: &dyn Fn(&ResultRow) -> Option<String>| main_cells(r, opts, Method::Airloc, f);
+        let cells = vec![airloc(&|x| {
+            x.gain_over_appearance.map(|g| {
+                format!(
+                    "{:+.2} [{:+.1}, {:+.1}]",
+                    100.0 * g.gain,
+                    100.0 * g.interval[0],
+                    100.0 * g.interval[1]
+                )
+            })
+        })];
         print_grid(
             "Geometry's gain: airloc minus appearance, points [paired 95 % interval]",
             "",
@@ -560,23 +562,16 @@ pub fn print_report(r: &Report, opts: &EvalOptions) {
             &cells,
         );
         // The same gain beside what no geometry and a perfect one give, on the same queries.
-        let row = |k: usize| main_row(r, Method::Airloc, k, opts);
-        let line = |f: &dyn Fn(&ResultRow) -> Option<String>| -> Vec<String> {
-            opts.ks
-                .iter()
-                .map(|&k| row(k).and_then(f).unwrap_or_else(|| "-".into()))
-                .collect()
-        };
         let cells = vec![
-            line(&|x| {
+            airloc(&|x| {
                 x.gain_over_appearance
                     .map(|g| format!("{} won / {} lost", g.won, g.lost))
             }),
-            line(&|x| {
+            airloc(&|x| {
                 x.null_gain
                     .map(|n| format!("{:+.2} / {:+.2}", 100.0 * n.mean, 100.0 * n.p95))
             }),
-            line(&|x| x.ceiling_gain.map(|c| format!("{:+.2}", 100.0 * c))),
+            airloc(&|x| x.ceiling_gain.map(|c| format!("{:+.2}", 100.0 * c))),
         ];
         print_grid(
             &format!(
@@ -594,16 +589,9 @@ pub fn print_report(r: &Report, opts: &EvalOptions) {
         );
     }
     if opts.methods.contains(&Method::Geometry) {
-        let cells = vec![
-            opts.ks
-                .iter()
-                .map(|&k| {
-                    main_row(r, Method::Geometry, k, opts)
-                        .map(|x| format!("{} vs {:.2}", accuracy_cell(x), 100.0 * x.chance))
-                        .unwrap_or_else(|| "-".into())
-                })
-                .collect(),
-        ];
+        let cells = vec![main_cells(r, opts, Method::Geometry, &|x| {
+            Some(format!("{} vs {:.2}", accuracy_cell(x), 100.0 * x.chance))
+        })];
         print_grid(
             "Geometry alone: accuracy (%) [95 % interval] against chance (%)",
             "",
