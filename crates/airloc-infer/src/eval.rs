@@ -116,9 +116,9 @@ pub struct ResultRow {
     /// queries, with the paired 95 % interval (what the geometry module adds).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub gain_over_appearance: Option<PairedGain>,
-    /// For an `airloc` row: the gain over appearance of a geometry that knows nothing, the
-    /// room embeddings shuffled among the rooms ([`NULL_DRAWS`] draws). A gain inside its
-    /// spread is no gain.
+    /// For an `airloc` row of the main ensemble: the gain over appearance of a geometry that
+    /// knows nothing, the room embeddings shuffled among the rooms ([`NULL_DRAWS`] draws). A
+    /// gain inside its spread is no gain.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub null_gain: Option<NullGain>,
     /// For an `airloc` row: the gain over appearance of a perfect geometry, one that picks the
@@ -397,6 +397,11 @@ impl SceneWork<'_> {
                         let d = scored.decide(i, e.unwrap_or_default());
                         acc.add(d.room, *t, &d.scores, d.used_geometry);
                     }
+                    // Decision time of the first setting of airloc: what one query costs (the
+                    // reports below are not part of it).
+                    if e_i == 0 && method.facts().geometry {
+                        part.decide_time += start.elapsed();
+                    }
                     if let Some(e) = e {
                         acc.ceiling_hits
                             .extend(truth.iter().enumerate().map(|(i, t)| {
@@ -411,8 +416,11 @@ impl SceneWork<'_> {
                                     None => false,
                                 }
                             }));
-                        // The null: each draw gives every query of this database list the
-                        // geometry column of a fixed shuffle of its rooms.
+                    }
+                    // The null, for the main ensemble (the sweeps need none): each draw gives
+                    // every query of this database list the geometry column of a fixed shuffle
+                    // of its rooms.
+                    if let Some(e) = e.filter(|_| e_i == 0) {
                         let rooms = db.rooms.len();
                         // One shuffle per draw of each database list (the pooled one is shared).
                         let list = match opts.scope {
@@ -443,10 +451,6 @@ impl SceneWork<'_> {
                                 mine.append(&mut theirs);
                             }
                         }
-                    }
-                    // Decision time of the first setting of airloc: what one query costs.
-                    if e_i == 0 && method.facts().geometry {
-                        part.decide_time += start.elapsed();
                     }
                 }
             }
