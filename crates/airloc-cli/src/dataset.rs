@@ -40,7 +40,7 @@ pub enum DatasetCommand {
         out: PathBuf,
         #[arg(long, default_value_t = 7)]
         seed: u64,
-        /// `default`: 4 train + 4 test buildings of 7 rooms, 40 queries per held-out room; `tiny`: 1 + 1 of 3 rooms.
+        /// `default`: 4 train + 4 test + 1 validation buildings of 7 rooms, 40 queries per held-out room; `tiny`: 1 + 1 + 1 of 3 rooms.
         #[arg(long, value_enum, default_value_t = WorldSize::Default)]
         size: WorldSize,
         /// A JSON world configuration (overrides --size; --seed still applies).
@@ -87,15 +87,16 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
                 None => size.config(seed),
             };
             cfg.seed = seed;
-            let rooms = (cfg.train_buildings + cfg.test_buildings) * cfg.rooms_per_building;
+            let rooms = cfg.buildings() * cfg.rooms_per_building;
             let pb = bar(rooms, "rooms");
             let start = Instant::now();
             let world = synth::generate(&out, &cfg, &|n, _| pb.set_position(n as u64))?;
             pb.finish();
             println!(
-                "generated {} train and {} test buildings in {:.1} s under {}",
+                "generated {} train, {} test and {} validation buildings in {:.1} s under {}",
                 world.train_scenes.len(),
                 world.test_scenes.len(),
+                world.val_scenes.len(),
                 start.elapsed().as_secs_f64(),
                 out.display()
             );

@@ -50,6 +50,10 @@ pub struct WorldConfig {
     /// Buildings for training and held out for testing (whole buildings, as Reloc110 holds out scenes).
     pub train_buildings: usize,
     pub test_buildings: usize,
+    /// Buildings held out of both for validation (`val00`, ...): training chooses its epoch and
+    /// settings there, so that the test buildings are only evaluated. They are generated after
+    /// the others, which therefore do not change with this number.
+    pub val_buildings: usize,
     pub rooms_per_building: usize,
     /// Database images per room (ids 0..n-1).
     pub database_images: usize,
@@ -114,6 +118,7 @@ impl Default for WorldConfig {
             seed: 7,
             train_buildings: 4,
             test_buildings: 4,
+            val_buildings: 1,
             rooms_per_building: 7,
             database_images: 10,
             query_images: 4,
@@ -158,7 +163,13 @@ impl WorldConfig {
         }
     }
 
-    /// Query images per room of building `b` (training buildings first).
+    /// Every building: training, then test, then validation.
+    pub fn buildings(&self) -> usize {
+        self.train_buildings + self.test_buildings + self.val_buildings
+    }
+
+    /// Query images per room of building `b` (training buildings first): the held-out ones,
+    /// test and validation alike, get `test_query_images`.
     pub fn queries_of_building(&self, b: usize) -> usize {
         if b < self.train_buildings {
             self.query_images
@@ -167,9 +178,21 @@ impl WorldConfig {
         }
     }
 
+    /// The scene name of building `b`.
+    fn building_name(&self, b: usize) -> String {
+        let (train, test) = (self.train_buildings, self.test_buildings);
+        if b < train {
+            format!("train{b:02}")
+        } else if b < train + test {
+            format!("test{:02}", b - train)
+        } else {
+            format!("val{:02}", b - train - test)
+        }
+    }
+
     fn check(&self) -> Result<()> {
         let bad = |m: &str| Err(DataError::invalid(Path::new("world config"), m));
-        if self.train_buildings + self.test_buildings == 0 || self.rooms_per_building == 0 {
+        if self.buildings() == 0 || self.rooms_per_building == 0 {
             return bad("a world needs at least one building with one room");
         }
         if self.objects_min < 1 || self.objects_min > self.objects_max {
@@ -803,13 +826,26 @@ fn render(
     }
 }
 
-/// What was generated: where, and which scenes are for training and testing.
+/// What was generated: where, and which scenes are for training, testing and validation.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct World {
     pub config: WorldConfig,
     pub dataset: String,
     pub train_scenes: Vec<String>,
     pub test_scenes: Vec<String>,
+    /// Absent from worlds written before validation buildings existed.
+    #[serde(default)]
+    pub val_scenes: Vec<String>,
+}
+
+impl World {
+    /// Whether this world is the one `config` generates, with every building it names (a world
+    /// written before `val_buildings` existed parses with the default's count but lacks them).
+    pub fn is(&self, config: &WorldConfig) -> bool {
+        self.config == *config
+            && self.train_scenes.len() + self.test_scenes.len() + self.val_scenes.len()
+                == config.buildings()
+    }
 }
 
 /// Name of the dataset folder the generator writes under `database_raw/`.
@@ -823,18 +859,10 @@ pub fn generate(
     progress: &(dyn Fn(usize, usize) + Sync),
 ) -> Result<World> {
     config.check()?;
-    let total = config.train_buildings + config.test_buildings;
+    let total = config.buildings();
     let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
     let vocab = Vocabulary::new(&mut rng, config);
-    let names: Vec<String> = (0..total)
-        .map(|b| {
-            if b < config.train_buildings {
-                format!("train{b:02}")
-            } else {
-                format!("test{:02}", b - config.train_buildings)
-            }
-        })
-        .collect();
+    let names: Vec<String> = (0..total).map(|b| config.building_name(b)).collect();
     // Each building gets its own seed so buildings can be generated in parallel, identically.
     let seeds: Vec<u64> = (0..total).map(|_| rng.random()).collect();
     let rooms_total = total * config.rooms_per_building;
@@ -876,7 +904,9 @@ pub fn generate(
         config: config.clone(),
         dataset: DATASET.into(),
         train_scenes: names[..config.train_buildings].to_vec(),
-        test_scenes: names[config.train_buildings..].to_vec(),
+        test_scenes: names[config.train_buildings..config.train_buildings + config.test_buildings]
+            .to_vec(),
+        val_scenes: names[config.train_buildings + config.test_buildings..].to_vec(),
     };
     let json =
         serde_json::to_vec_pretty(&world).map_err(|e| DataError::invalid(out, e.to_string()))?;

@@ -53,6 +53,36 @@ fn the_cache_holds_exactly_what_the_release_files_hold() {
     }
 }
 
+/// The validation buildings are generated after the others: with or without them, the training
+/// and test buildings are the same bytes, so adding one moves no table that reads only those.
+#[test]
+fn validation_buildings_leave_the_training_and_test_buildings_unchanged() {
+    let (with, without) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let cfg = WorldConfig::tiny(13);
+    assert_eq!(cfg.val_buildings, 1);
+    let w = synth::generate(with.path(), &cfg, &|_, _| {}).unwrap();
+    let none = WorldConfig {
+        val_buildings: 0,
+        ..cfg.clone()
+    };
+    let n = synth::generate(without.path(), &none, &|_, _| {}).unwrap();
+    assert!(n.val_scenes.is_empty());
+    assert!(w.is(&cfg) && n.is(&none) && !n.is(&cfg));
+    for scene in ["train00", "test00"] {
+        let read = |d: &std::path::Path| std::fs::read(cache_path(&synth::cache_dir(d), scene));
+        assert!(
+            read(with.path()).unwrap() == read(without.path()).unwrap(),
+            "{scene}"
+        );
+    }
+    let val = SceneData::load_cache(&cache_path(&synth::cache_dir(with.path()), "val00")).unwrap();
+    assert_eq!(val.rooms.len(), cfg.rooms_per_building);
+    assert_eq!(
+        val.queries.len(),
+        cfg.rooms_per_building * cfg.test_query_images
+    );
+}
+
 #[test]
 fn the_synthetic_world_is_deterministic_and_reads_back_through_the_release_layout() {
     let a = tempfile::tempdir().unwrap();
@@ -62,8 +92,14 @@ fn the_synthetic_world_is_deterministic_and_reads_back_through_the_release_layou
     synth::generate(b.path(), &cfg, &|_, _| {}).unwrap();
     assert_eq!(world.train_scenes, vec!["train00"]);
     assert_eq!(world.test_scenes, vec!["test00"]);
+    assert_eq!(world.val_scenes, vec!["val00"]);
     assert_eq!(synth::read_world(a.path()).unwrap().config, cfg);
-    for scene in world.train_scenes.iter().chain(&world.test_scenes) {
+    for scene in world
+        .train_scenes
+        .iter()
+        .chain(&world.test_scenes)
+        .chain(&world.val_scenes)
+    {
         let cache_a = std::fs::read(cache_path(&synth::cache_dir(a.path()), scene)).unwrap();
         let cache_b = std::fs::read(cache_path(&synth::cache_dir(b.path()), scene)).unwrap();
         assert!(
