@@ -9,7 +9,7 @@ use std::time::Instant;
 use airloc_data::Dataset;
 use airloc_data::synth;
 use airloc_infer::eval::EvalOptions;
-use airloc_infer::{Encoders, Ensemble, Method, evaluate};
+use airloc_infer::{Encoders, Method, evaluate};
 use airloc_model::{Device, Gcn, Geometry, NetVlad};
 use airloc_train::config::{GeometryTrainConfig, ObjectEncoder, ObjectTrainConfig};
 use airloc_train::data::PairSet;
@@ -57,8 +57,8 @@ fn train_once<M: Measures>(
 
 #[derive(Args)]
 pub struct QuickstartArgs {
-    /// `default`: the embedded world, 4 + 4 buildings of 7 rooms; `tiny`: 1 + 1 buildings of 3
-    /// rooms, 3 geometry epochs and 1 object-encoder epoch (a smoke test).
+    /// `default`: the embedded world, 4 training, 4 test and 1 validation buildings of 7 rooms;
+    /// `tiny`: 1 + 1 + 1 buildings of 3 rooms, 3 geometry epochs and 1 object-encoder epoch (a smoke test).
     #[arg(long, value_enum, default_value_t = WorldSize::Default)]
     pub size: WorldSize,
     #[arg(long, default_value = "datasets/synthetic")]
@@ -147,13 +147,12 @@ pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
     // 1. The world, unless the same one is there already.
     step(1, "synthetic world");
     let world = match synth::read_world(&a.data) {
-        Ok(w) if w.config == world_config => {
+        Ok(w) if w.is(&world_config) => {
             println!("reusing {}", a.data.display());
             w
         }
         _ => {
-            let rooms = (world_config.train_buildings + world_config.test_buildings)
-                * world_config.rooms_per_building;
+            let rooms = world_config.buildings() * world_config.rooms_per_building;
             let pb = ProgressBar::new(rooms as u64).with_style(
                 ProgressStyle::with_template("rooms [{bar:40}] {pos}/{len} {elapsed_precise}")
                     .unwrap_or_else(|_| ProgressStyle::default_bar()),
@@ -171,6 +170,9 @@ pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
     let dataset = Dataset::open(&a.data)?;
     let train_scenes = dataset.load_all(&world.train_scenes)?;
     let test_scenes = dataset.load_all(&world.test_scenes)?;
+    // Training chooses its epochs on the validation building; the test buildings are only
+    // evaluated.
+    let val_scenes = dataset.load_all(&world.val_scenes)?;
 
     // 2. NetVLAD by k-means over the training buildings' database descriptors.
     step(2, "NetVLAD from k-means centroids");
@@ -207,7 +209,7 @@ pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
         toml::from_str(OBJECTS_CONFIG).context("the built-in object-encoder configuration")?;
     gcn_cfg.data = a.data.clone();
     gcn_cfg.scenes = world.train_scenes.clone();
-    gcn_cfg.val_scenes = world.test_scenes.clone();
+    gcn_cfg.val_scenes = world.val_scenes.clone();
     if tiny {
         gcn_cfg.epochs = 1;
     }
@@ -221,19 +223,19 @@ pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
         toml::from_str(TRAIN_CONFIG).context("the built-in training configuration")?;
     cfg.data = a.data.clone();
     cfg.scenes = world.train_scenes.clone();
-    cfg.val_scenes = world.test_scenes.clone();
+    cfg.val_scenes = world.val_scenes.clone();
     cfg.netvlad = Some(netvlad_path.clone());
     cfg.epochs = epochs;
     cfg.out = a.checkpoints.join(format!("geometry{suffix}"));
     let multi = MultiProgress::new();
-    let (train, test) = (&train_scenes[..], &test_scenes[..]);
+    let (train, val) = (&train_scenes[..], &val_scenes[..]);
     let objects = |c: &ObjectTrainConfig| {
         train_once(
             c.encoder.name(),
             c.run().finished(),
             c.epochs,
             &multi,
-            |bars| Ok(train_objects(c, train, test, None, device, bars)?.run),
+            |bars| Ok(train_objects(c, train, val, None, device, bars)?.run),
         )
     };
     let (gcn_path, tuned_path, best) = std::thread::scope(|s| -> Result<_> {
@@ -244,7 +246,7 @@ pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
                 cfg.run().finished(),
                 cfg.epochs,
                 &multi,
-                |bars| Ok(train_geometry(&cfg, train, test, None, device, bars)?.run),
+                |bars| Ok(train_geometry(&cfg, train, val, None, device, bars)?.run),
             )?;
             Ok((tuned, best))
         });
@@ -287,6 +289,7 @@ pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
     // The training buildings are done with: evaluation's scenes on two threads need the room.
     drop(sets);
     drop(train_scenes);
+    drop(val_scenes);
     let reid: Vec<&[f64]> = rates.chunks(3).collect();
     for (row, which) in ["held-out", "training"].into_iter().enumerate() {
         let parts: Vec<String> = encoders
@@ -312,17 +315,16 @@ pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
     // 5. Every method with these weights, on the held-out buildings.
     step(5, "evaluation on the held-out buildings");
     let enc = Encoders::new(device.clone(), netvlad, Some(geometry), Some(gcn));
-    let ens = Ensemble::default();
     let opts = EvalOptions {
         ks,
         methods: Method::available(&enc),
-        // The paper's ensemble first (the tables' main rows), then the sweeps of Tables V, VI.
-        ensembles: Ensemble::grid(
-            &[ens.t_diff, 0.01, 0.05, 0.2, 0.35, 0.5],
-            &[ens.w, 1.0, 5.0, 20.0, 50.0],
-        ),
+        // The paper's ensemble first (the tables' main rows), then the sweeps of Tables V, VI;
+        // the ensemble training chose on validation is among them.
+        ensembles: airloc_infer::paper::ensemble_grid(),
         ..EvalOptions::default()
     };
+    let chosen_path = cfg.out.join(airloc_train::geometry::ENSEMBLE_FILE);
+    let chosen = airloc_train::geometry::ChosenEnsemble::read(&chosen_path).ok();
     let total: usize = test_scenes.iter().map(|s| s.queries.len()).sum::<usize>() * opts.ks.len();
     let pb = ProgressBar::new(total as u64).with_style(
         ProgressStyle::with_template("queries [{bar:40}] {pos}/{len} {elapsed_precise}")
@@ -331,6 +333,9 @@ pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
     let report = evaluate(&enc, &test_scenes, &opts, &|d, _| pb.set_position(d as u64))?;
     pb.finish_and_clear();
     crate::reloc::print_report(&report, &opts);
+    if let Some(c) = &chosen {
+        crate::reloc::print_chosen(&report, &opts, c, &chosen_path);
+    }
     print_beside_paper(&report, &opts, !tiny);
     let json = a.results.join(format!("quickstart{suffix}.json"));
     let png = a.results.join(format!("quickstart{suffix}_pr.png"));

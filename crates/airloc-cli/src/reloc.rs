@@ -138,6 +138,10 @@ pub struct EvalArgs {
     /// w values, comma-separated (several: the sweep of Table VI).
     #[arg(long, value_delimiter = ',', default_values_t = [Ensemble::default().w])]
     pub w: Vec<f32>,
+    /// The ensemble `airloc train` chose on validation (`ensemble.toml` beside its checkpoint):
+    /// reported beside the main T_diff and w, which it does not replace.
+    #[arg(long)]
+    pub ensemble: Option<PathBuf>,
     #[command(flatten)]
     pub json: JsonArg,
     /// Write the PR curves as PNG here.
@@ -352,6 +356,17 @@ pub fn run_eval(a: EvalArgs, device: &Device) -> Result<()> {
         ensembles: Ensemble::grid(&a.t_diff, &a.w),
         threads: a.threads.map(|t| t as usize),
     };
+    let chosen = a
+        .ensemble
+        .as_deref()
+        .map(airloc_train::geometry::ChosenEnsemble::read)
+        .transpose()?;
+    let mut opts = opts;
+    if let Some(c) = &chosen
+        && !opts.ensembles.contains(&c.ensemble)
+    {
+        opts.ensembles.push(c.ensemble);
+    }
     let scenes = load_scenes(&a.data, &a.scenes)?;
     let total: usize = scenes.iter().map(|s| s.queries.len()).sum::<usize>() * opts.ks.len();
     let pb = ProgressBar::new(total as u64);
@@ -370,18 +385,52 @@ pub fn run_eval(a: EvalArgs, device: &Device) -> Result<()> {
     pb.finish_and_clear();
     if !a.json.on_stdout() {
         print_report(&report, &opts);
+        if let (Some(c), Some(path)) = (&chosen, &a.ensemble) {
+            print_chosen(&report, &opts, c, path);
+        }
         println!(
             "evaluated in {:.1} s on {}",
             start.elapsed().as_secs_f64(),
             report.device
         );
     }
-    a.json.write(&Produced::of(&a.weights, &report)?)?;
+    let mut produced = Produced::of(&a.weights, &report)?;
+    produced.chosen_ensemble = chosen;
+    a.json.write(&produced)?;
     if let Some(path) = &a.plot {
         airloc_infer::plot::pr_curves(&report, path)?;
         say!(a.json, "wrote {}", path.display());
     }
     Ok(())
+}
+
+/// `airloc` with the ensemble chosen on validation, beside the main one, per K.
+pub(crate) fn print_chosen(
+    report: &Report,
+    opts: &EvalOptions,
+    c: &airloc_train::geometry::ChosenEnsemble,
+    path: &Path,
+) {
+    let main = opts.main_ensemble();
+    println!(
+        "\nairloc with the ensemble chosen on validation ({}: T_diff {} w {}, on {} queries of {}), beside T_diff {} w {}:",
+        path.display(),
+        c.ensemble.t_diff,
+        c.ensemble.w,
+        c.val_queries,
+        c.val_scenes.join(", "),
+        main.t_diff,
+        main.w
+    );
+    for &k in &opts.ks {
+        let acc = |e| {
+            report
+                .row(Method::Airloc, k, Some(e))
+                .map(|r| format!("{:.2}%", 100.0 * r.accuracy))
+                .unwrap_or("-".into())
+        };
+        println!("  K={k}: chosen {}, main {}", acc(c.ensemble), acc(main));
+    }
 }
 
 /// A weights file: where it was and its SHA-256 (as `sha256sum` prints it).
@@ -410,6 +459,9 @@ struct Produced<'a> {
     netvlad: WeightsFile,
     geometry: Option<WeightsFile>,
     gcn: Option<WeightsFile>,
+    /// `--ensemble`'s file: the ensemble chosen on validation, reported beside the main one.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    chosen_ensemble: Option<airloc_train::geometry::ChosenEnsemble>,
     #[serde(flatten)]
     report: &'a Report,
 }
@@ -422,6 +474,7 @@ impl<'a> Produced<'a> {
             netvlad: WeightsFile::of(&w.netvlad)?,
             geometry: opt(&w.geometry)?,
             gcn: opt(&w.gcn)?,
+            chosen_ensemble: None,
             report,
         })
     }

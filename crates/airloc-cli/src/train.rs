@@ -140,9 +140,21 @@ pub struct ObjectArgs {
 
 #[derive(Args)]
 pub struct TrainArgs {
-    /// Database images per room.
+    /// Database images per room (validation's K, and the least a training room is given).
     #[arg(long)]
     pub k: Option<usize>,
+    /// Draw each training room's K per step from K up to this (the release: always K).
+    #[arg(long)]
+    pub k_max: Option<usize>,
+    /// Use training rooms' database images beyond the largest K as extra queries.
+    #[arg(long)]
+    pub database_queries: bool,
+    /// The chance that a training query is one image alone rather than a pair (the release: 0).
+    #[arg(long)]
+    pub single_images: Option<f64>,
+    /// Score each step against the queries' own rooms and this many others drawn at random, not every training room (the release: every room).
+    #[arg(long)]
+    pub negatives: Option<usize>,
     /// Who computes the steps: host (forward and backward by hand on host buffers; the default on flex and ndarray) or burn (burn's autodiff on the device; the default on wgpu). Both reproduce the release's steps
     #[arg(long, value_enum)]
     pub engine: Option<crate::device::EngineArg>,
@@ -328,6 +340,18 @@ pub fn run_geometry(a: TrainArgs, device: &Device) -> Result<()> {
     if let Some(v) = a.k {
         cfg.k = v;
     }
+    if a.k_max.is_some() {
+        cfg.k_max = a.k_max;
+    }
+    if a.database_queries {
+        cfg.database_queries = true;
+    }
+    if let Some(v) = a.single_images {
+        cfg.single_images = v;
+    }
+    if a.negatives.is_some() {
+        cfg.negatives = a.negatives;
+    }
     if let Some(e) = a.engine {
         cfg.engine = Some(e.engine());
     }
@@ -360,6 +384,21 @@ pub fn run_geometry(a: TrainArgs, device: &Device) -> Result<()> {
         done.exported.display(),
         cfg.out.join("log.csv").display()
     );
+    if let Some(c) = &trained.ensemble {
+        println!(
+            "ensemble chosen on validation: T_diff {} w {}, airloc {:.2}% on {} validation queries (the paper's T_diff {} w {}: {:.2}%); {}",
+            c.ensemble.t_diff,
+            c.ensemble.w,
+            100.0 * c.val_accuracy,
+            c.val_queries,
+            airloc_infer::Ensemble::default().t_diff,
+            airloc_infer::Ensemble::default().w,
+            100.0 * c.paper_val_accuracy,
+            cfg.out
+                .join(airloc_train::geometry::ENSEMBLE_FILE)
+                .display()
+        );
+    }
     Ok(())
 }
 

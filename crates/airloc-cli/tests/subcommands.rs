@@ -301,7 +301,7 @@ fn train_and_train_objects_write_checkpoints_that_load() {
         "--scenes",
         "train00",
         "--val-scenes",
-        "test00",
+        "val00",
         "--netvlad",
         s(&nv),
         "--epochs",
@@ -310,6 +310,54 @@ fn train_and_train_objects_write_checkpoints_that_load() {
         s(&geo),
     ]);
     assert!(out.contains("trained 2 epochs"), "{out}");
+    // The ensemble chosen on validation: one of the paper's sweeps, at least as good there as
+    // the paper's, and reported by eval beside the main one.
+    let chosen = airloc_train::geometry::ChosenEnsemble::read(&geo.join("ensemble.toml")).unwrap();
+    assert!(
+        out.contains("ensemble chosen on validation: T_diff"),
+        "{out}"
+    );
+    assert!(airloc_infer::paper::ensemble_grid().contains(&chosen.ensemble));
+    assert!(
+        chosen.val_accuracy >= chosen.paper_val_accuracy,
+        "{chosen:?}"
+    );
+    assert_eq!(chosen.val_scenes, vec!["val00"]);
+    assert!(chosen.val_queries > 0);
+    let eval = ok(&[
+        "eval",
+        "--data",
+        s(&world),
+        "--scenes",
+        "test00",
+        "--netvlad",
+        s(&nv),
+        "--geometry",
+        s(&geo.join("best.bpk")),
+        "--methods",
+        "airloc",
+        "--ensemble",
+        s(&geo.join("ensemble.toml")),
+    ]);
+    assert!(
+        eval.contains("airloc with the ensemble chosen on validation")
+            && eval.contains("K=1: chosen "),
+        "{eval}"
+    );
+    let o = airloc(&[
+        "eval",
+        "--data",
+        s(&world),
+        "--netvlad",
+        s(&nv),
+        "--ensemble",
+        s(&geo.join("log.csv")),
+    ]);
+    assert!(
+        failed(&o, 1).contains("log.csv: not an ensemble chosen on validation"),
+        "{}",
+        text(&o)
+    );
     // The output is a pipe, not a terminal: one line per epoch still, as under `> log 2>&1`.
     let epochs = |out: &str| out.lines().filter(|l| l.starts_with("epoch ")).count();
     assert_eq!(epochs(&out), 2, "{out}");

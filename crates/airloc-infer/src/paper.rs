@@ -21,3 +21,21 @@ pub fn calibration_tolerance(method: Method) -> Option<f64> {
 
 /// The K at which the calibration is held.
 pub const CALIBRATION_KS: [usize; 3] = [1, 2, 3];
+
+/// The values of the paper's sweeps: `T_diff` in Table V (at w = 10) and `w` in Table VI (at
+/// `T_diff` = 0.1). Its chosen 0.1 and 10 are [`crate::Ensemble::default`].
+pub const T_DIFF_SWEEP: [f32; 6] = [0.01, 0.05, 0.1, 0.2, 0.35, 0.5];
+pub const W_SWEEP: [f32; 5] = [1.0, 5.0, 10.0, 20.0, 50.0];
+
+/// The paper's ensemble first, then every other of the sweeps' grid: what the quickstart
+/// evaluates and what training chooses its ensemble from.
+pub fn ensemble_grid() -> Vec<crate::Ensemble> {
+    let main = crate::Ensemble::default();
+    let mut out = vec![main];
+    out.extend(
+        crate::Ensemble::grid(&T_DIFF_SWEEP, &W_SWEEP)
+            .into_iter()
+            .filter(|e| *e != main),
+    );
+    out
+}

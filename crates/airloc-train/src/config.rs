@@ -64,8 +64,19 @@ pub struct GeometryTrainConfig {
     pub scenes: Vec<String>,
     /// Held-out scenes validated each epoch (none: no validation, the last epoch is the best).
     pub val_scenes: Vec<String>,
-    /// Database images per room.
+    /// Database images per room (validation's K, and the least a training room is given).
     pub k: usize,
+    /// Draw each training room's K per step from `k..=k_max` (unset: always `k`, the release's).
+    pub k_max: Option<usize>,
+    /// Use a training room's database images beyond `k_max` as extra queries (the release: its
+    /// query images only).
+    pub database_queries: bool,
+    /// The chance that a training query is one image alone instead of a pair (the release: 0,
+    /// always pairs).
+    pub single_images: f64,
+    /// Score each step's queries against their own rooms and this many other training rooms
+    /// drawn at random, not every room (the release: every room).
+    pub negatives: Option<usize>,
     /// Frozen NetVLAD weights, for the validation of the full `airloc` method.
     pub netvlad: Option<PathBuf>,
     pub epochs: usize,
@@ -107,6 +118,10 @@ impl Default for GeometryTrainConfig {
             scenes: Vec::new(),
             val_scenes: Vec::new(),
             k: 1,
+            k_max: None,
+            database_queries: false,
+            single_images: 0.0,
+            negatives: None,
             netvlad: None,
             epochs: 35,
             batch: 16,
@@ -129,12 +144,35 @@ impl Default for GeometryTrainConfig {
 run_config!(GeometryTrainConfig);
 
 impl GeometryTrainConfig {
+    /// How epochs draw queries and steps their rooms.
+    pub fn sampling(&self) -> crate::data::Sampling {
+        crate::data::Sampling {
+            k_max: self.k_max.unwrap_or(self.k),
+            database_queries: self.database_queries,
+            single: self.single_images,
+            negatives: self.negatives,
+        }
+    }
+
     /// Refuse settings that cannot train.
     pub fn check(&self) -> Result<()> {
         if self.k == 0 {
             return Err(TrainError::Config(format!(
                 "k must be 1 or more, found k = {}",
                 self.k
+            )));
+        }
+        if self.k_max.is_some_and(|m| m < self.k) {
+            return Err(TrainError::Config(format!(
+                "k_max must be k ({}) or more, found k_max = {}",
+                self.k,
+                self.k_max.unwrap_or(0)
+            )));
+        }
+        if !(0.0..=1.0).contains(&self.single_images) {
+            return Err(TrainError::Config(format!(
+                "single_images is a chance between 0 and 1, found {}",
+                self.single_images
             )));
         }
         if self.val_queries_per_room == Some(0) {

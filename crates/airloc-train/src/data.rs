@@ -27,6 +27,42 @@ pub struct Sample {
 struct ImageFeatures {
     room: usize,
     objects: Vec<(String, [f32; GEOMETRIC_FEATURES])>,
+    /// A database image beyond every room side's K, used as an extra training query.
+    database: bool,
+}
+
+/// How a training epoch draws its queries and a step its rooms. The default is the release's:
+/// every query image paired with another of its room, against every room at K database images.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Sampling {
+    /// The room side's K is drawn per room and step from `k..=k_max` (the set's K up to this).
+    pub k_max: usize,
+    /// Database images `k_max` and above are training queries too.
+    pub database_queries: bool,
+    /// The chance that a query is one image alone rather than a pair.
+    pub single: f64,
+    /// Rooms a step scores its queries against besides their own: drawn at random from the
+    /// others (None: every training room).
+    pub negatives: Option<usize>,
+}
+
+impl Sampling {
+    /// The release's sampling at K = `k`.
+    pub fn release(k: usize) -> Sampling {
+        Sampling {
+            k_max: k,
+            database_queries: false,
+            single: 0.0,
+            negatives: None,
+        }
+    }
+}
+
+/// The rooms one step scores against: indices into the set's rooms and each one's features.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepRooms {
+    pub rooms: Vec<usize>,
+    pub features: Vec<Vec<f32>>,
 }
 
 /// Rooms and query images of a set of scenes.
@@ -36,6 +72,10 @@ pub struct TrainingSet {
     pub keys: Vec<String>,
     /// Each room's `Z x 12` features from its first K images.
     pub rooms: Vec<Vec<f32>>,
+    /// Each room's features from its first `K + 1`, ... `k_max` images (empty at the release's
+    /// sampling).
+    larger: Vec<Vec<Vec<f32>>>,
+    k: usize,
     /// Rooms left out (4 objects or fewer) and query images whose room is not kept.
     pub skipped_rooms: Vec<(String, usize)>,
     pub skipped_images: usize,
@@ -47,9 +87,23 @@ pub struct TrainingSet {
 impl TrainingSet {
     /// Build from `scenes` with K database images per room.
     pub fn new(scenes: &[SceneData], k: usize) -> Result<TrainingSet> {
+        Self::with_sampling(scenes, k, &Sampling::release(k))
+    }
+
+    /// Build from `scenes` with K database images per room and what `sampling` needs: the
+    /// rooms at every K up to `k_max`, and the database images above it as queries. A room
+    /// with fewer than `k_max` database images is refused, naming it.
+    pub fn with_sampling(
+        scenes: &[SceneData],
+        k: usize,
+        sampling: &Sampling,
+    ) -> Result<TrainingSet> {
+        let k_max = sampling.k_max.max(k);
         let mut set = TrainingSet {
             keys: Vec::new(),
             rooms: Vec::new(),
+            larger: Vec::new(),
+            k,
             skipped_rooms: Vec::new(),
             skipped_images: 0,
             images: Vec::new(),
@@ -58,10 +112,46 @@ impl TrainingSet {
         for scene in scenes {
             let split = assemble::database_of(scene, k)?;
             set.skipped_rooms.extend(split.skipped);
+            let larger: Vec<assemble::Split> = (k + 1..=k_max)
+                .map(|kk| assemble::database_of(scene, kk))
+                .collect::<std::result::Result<_, _>>()?;
             for p in split.places {
+                // A room kept at K keeps its objects at every larger K.
+                let at = |s: &assemble::Split| {
+                    s.places
+                        .iter()
+                        .find(|q| q.room == p.room)
+                        .map(|q| q.features())
+                        .unwrap_or_else(|| p.features())
+                };
+                set.larger.push(larger.iter().map(at).collect());
                 set.keys.push(p.room.clone());
                 set.rooms.push(p.features());
                 set.by_room.push(Vec::new());
+            }
+            if sampling.database_queries {
+                for room in &scene.rooms {
+                    let key = scene.room_key(&room.name);
+                    let Some(r) = set.keys.iter().position(|k| *k == key) else {
+                        continue;
+                    };
+                    for (id, image) in &room.images {
+                        if (*id as usize) < k_max {
+                            continue;
+                        }
+                        let place = assemble::assemble_place(&key, &[image], vec![*id as usize]);
+                        set.by_room[r].push(set.images.len());
+                        set.images.push(ImageFeatures {
+                            room: r,
+                            objects: place
+                                .objects
+                                .into_iter()
+                                .map(|o| (o.id, o.features))
+                                .collect(),
+                            database: true,
+                        });
+                    }
+                }
             }
             for (i, q) in scene.queries.iter().enumerate() {
                 let Some(room) = set.keys.iter().position(|k| *k == q.room_key) else {
@@ -77,6 +167,7 @@ impl TrainingSet {
                         .into_iter()
                         .map(|o| (o.id, o.features))
                         .collect(),
+                    database: false,
                 });
             }
         }
@@ -125,11 +216,18 @@ impl TrainingSet {
     /// (alone when its room has one), in a random order; queries with 4 objects or fewer are
     /// left out. Deterministic in `seed`.
     pub fn epoch_queries(&self, seed: u64) -> Vec<Sample> {
+        self.epoch_queries_with(seed, 0.0)
+    }
+
+    /// [`TrainingSet::epoch_queries`] where each query is one image alone with chance `single`
+    /// (0 draws exactly what `epoch_queries` draws).
+    pub fn epoch_queries_with(&self, seed: u64, single: f64) -> Vec<Sample> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let mut out = Vec::with_capacity(self.images.len());
         for (i, img) in self.images.iter().enumerate() {
             let same = &self.by_room[img.room];
-            let partner = if same.len() > 1 {
+            let alone = single > 0.0 && rng.random_bool(single.min(1.0));
+            let partner = if same.len() > 1 && !alone {
                 let mut j = same[rng.random_range(0..same.len() - 1)];
                 if j == i {
                     j = same[same.len() - 1];
@@ -154,15 +252,69 @@ impl TrainingSet {
         out
     }
 
-    /// The validation queries: one image each, in file order (the deterministic protocol).
+    /// The validation queries: one query image each, in file order (the deterministic
+    /// protocol); database images are never among them.
     pub fn single_image_queries(&self) -> Vec<Sample> {
         (0..self.images.len())
+            .filter(|&i| !self.images[i].database)
             .map(|i| Sample {
                 room: self.images[i].room,
                 features: self.merge(i, None),
             })
             .filter(|s| s.features.len() / GEOMETRIC_FEATURES > MIN_OBJECTS_EXCLUSIVE)
             .collect()
+    }
+}
+
+impl TrainingSet {
+    /// The rooms a step of `queries` scores against under `sampling`: with `negatives`, the
+    /// queries' own rooms (in order of first appearance) then that many others drawn at random;
+    /// otherwise every room in order. Each room at a K drawn from `k..=k_max`. `None` when it
+    /// is every room at the set's K, the release's step.
+    pub fn step_rooms(
+        &self,
+        queries: &[Sample],
+        sampling: &Sampling,
+        rng: &mut ChaCha8Rng,
+    ) -> Option<StepRooms> {
+        let n = self.rooms.len();
+        let rooms: Vec<usize> = match sampling.negatives {
+            Some(m) => {
+                let mut picked: Vec<usize> = Vec::new();
+                for q in queries {
+                    if !picked.contains(&q.room) {
+                        picked.push(q.room);
+                    }
+                }
+                let mut others: Vec<usize> = (0..n).filter(|r| !picked.contains(r)).collect();
+                // A partial Fisher-Yates: the first `m` of a random order.
+                let m = m.min(others.len());
+                for i in 0..m {
+                    let j = rng.random_range(i..others.len());
+                    others.swap(i, j);
+                }
+                picked.extend_from_slice(&others[..m]);
+                picked
+            }
+            None => (0..n).collect(),
+        };
+        let extra = self.larger.first().map_or(0, Vec::len);
+        if extra == 0 && rooms.len() == n && sampling.negatives.is_none() {
+            return None;
+        }
+        let features = rooms
+            .iter()
+            .map(|&r| match rng.random_range(0..=extra) {
+                0 => self.rooms[r].clone(),
+                x => self.larger[r][x - 1].clone(),
+            })
+            .collect();
+        Some(StepRooms { rooms, features })
+    }
+
+    /// The K of the room side at the release's sampling.
+    pub fn k(&self) -> usize {
+        self.k
     }
 }
 

@@ -16,12 +16,14 @@ use crate::host::HostTrainer;
 /// A training engine of the geometry module, holding the training rooms in its own form.
 pub trait GeometrySteps {
     /// One Adam step of `queries` (each a `Z x 12` feature block) against every training room,
-    /// `conns` `[R, Q]` row-major with 1 where query q is of room r. Returns the model after the
-    /// step and the batch's loss; a non-finite loss leaves the model as it was.
+    /// or against `rooms` where given (sampled rooms, a drawn K), `conns` `[R, Q]` row-major
+    /// with 1 where query q is of room r. Returns the model after the step and the batch's
+    /// loss; a non-finite loss leaves the model as it was.
     fn step(
         &mut self,
         model: Geometry,
         adam: &mut Adam,
+        rooms: Option<&[&[f32]]>,
         queries: &[&[f32]],
         conns: &[f32],
         margins: Margins,
@@ -89,16 +91,19 @@ impl GeometrySteps for BurnSteps {
         &mut self,
         model: Geometry,
         adam: &mut Adam,
+        rooms: Option<&[&[f32]]>,
         queries: &[&[f32]],
         conns: &[f32],
         margins: Margins,
     ) -> Result<(Geometry, f32)> {
         let batch = RoomBatch::new(queries, &self.device)?;
-        let conns = tensor_from(conns.to_vec(), [self.count, queries.len()], &self.device);
+        let these = rooms.map(|r| RoomBatch::new(r, &self.device)).transpose()?;
+        let count = rooms.map_or(self.count, <[_]>::len);
+        let conns = tensor_from(conns.to_vec(), [count, queries.len()], &self.device);
         Ok(training_step(
             model,
             adam,
-            &self.rooms,
+            these.as_ref().unwrap_or(&self.rooms),
             &batch,
             conns,
             margins,
@@ -127,6 +132,7 @@ impl GeometrySteps for HostSteps {
         &mut self,
         model: Geometry,
         adam: &mut Adam,
+        rooms: Option<&[&[f32]]>,
         queries: &[&[f32]],
         conns: &[f32],
         margins: Margins,
@@ -135,8 +141,15 @@ impl GeometrySteps for HostSteps {
             Some(t) => t,
             None => self.trainer.insert(HostTrainer::new(&model, adam)?),
         };
-        let rooms: Vec<&[f32]> = self.rooms.iter().map(Vec::as_slice).collect();
-        let loss = trainer.step(adam, &rooms, queries, conns, margins)?;
+        let all: Vec<&[f32]>;
+        let rooms = match rooms {
+            Some(r) => r,
+            None => {
+                all = self.rooms.iter().map(Vec::as_slice).collect();
+                &all
+            }
+        };
+        let loss = trainer.step(adam, rooms, queries, conns, margins)?;
         Ok((model, loss))
     }
 

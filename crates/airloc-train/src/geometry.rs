@@ -8,9 +8,9 @@ use std::path::Path;
 
 use airloc_data::scene::SceneData;
 use airloc_infer::eval::EvalOptions;
-use airloc_infer::{Encoders, Method, evaluate};
+use airloc_infer::{Encoders, Ensemble, Method, evaluate};
 use airloc_model::Checkpoint;
-use airloc_model::loss::room_matching_loss;
+use airloc_model::loss::{Margins, room_matching_loss};
 use airloc_model::nn::{tensor_from, to_vec};
 use airloc_model::state::StateDict;
 use airloc_model::{Device, Engine, Geometry, GeometryConfig, NetVlad};
@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 use crate::Result;
 use crate::adam::Adam;
 use crate::config::GeometryTrainConfig;
-use crate::data::{Sample, TrainingSet};
+use crate::data::{Sample, Sampling, TrainingSet};
 use crate::engine::{GeometrySteps, steps_for};
 use crate::run::{self, Measures, Progress, Task, Trained, cell};
 
@@ -98,6 +98,80 @@ pub struct TrainedGeometry {
     /// Training rooms and query images.
     pub rooms: usize,
     pub images: usize,
+    /// The ensemble chosen on validation for the best epoch (with NetVLAD and validation
+    /// scenes), also written to [`ENSEMBLE_FILE`] beside the checkpoint.
+    pub ensemble: Option<ChosenEnsemble>,
+}
+
+/// Where a run writes the ensemble it chose on validation, beside `best.bpk`.
+pub const ENSEMBLE_FILE: &str = "ensemble.toml";
+
+/// `T_diff` and `w` chosen on the validation buildings for one trained module, and what they
+/// and the paper's reach there.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ChosenEnsemble {
+    pub ensemble: Ensemble,
+    /// `airloc`'s validation accuracy with it, and with the paper's ensemble.
+    pub val_accuracy: f64,
+    pub paper_val_accuracy: f64,
+    /// The validation queries and scenes it was chosen on, and the epoch's checkpoint.
+    pub val_queries: usize,
+    pub val_scenes: Vec<String>,
+    pub epoch: usize,
+    pub k: usize,
+}
+
+impl ChosenEnsemble {
+    /// Read a file [`choose_ensemble`] wrote, naming the file and field on error.
+    pub fn read(path: &Path) -> Result<ChosenEnsemble> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| crate::TrainError::Config(format!("{}: {e}", path.display())))?;
+        toml::from_str(&text).map_err(|e| {
+            crate::TrainError::Config(format!(
+                "{}: not an ensemble chosen on validation: {e}",
+                path.display()
+            ))
+        })
+    }
+}
+
+/// The ensemble of the paper's sweeps ([`airloc_infer::paper::ensemble_grid`]) under which `model` with `netvlad` locates
+/// the most validation queries at K = `k`. Ties go to the paper's ensemble, then to the smaller
+/// `T_diff` and `w` (geometry consulted less, and weighted less).
+pub fn choose_ensemble(
+    model: &Geometry,
+    netvlad: &NetVlad,
+    val_scenes: &[SceneData],
+    k: usize,
+    device: &Device,
+) -> Result<(Ensemble, f64, f64, usize)> {
+    let paper = Ensemble::default();
+    let ensembles = airloc_infer::paper::ensemble_grid();
+    let enc = Encoders::new(device.clone(), netvlad.clone(), Some(model.clone()), None);
+    let opts = EvalOptions {
+        ks: vec![k],
+        methods: vec![Method::Airloc],
+        ensembles: ensembles.clone(),
+        ..EvalOptions::default()
+    };
+    let report = evaluate(&enc, val_scenes, &opts, &|_, _| {})?;
+    let acc = |e: Ensemble| {
+        report
+            .row(Method::Airloc, k, Some(e))
+            .map_or(0.0, |r| r.accuracy)
+    };
+    let queries = report
+        .row(Method::Airloc, k, Some(paper))
+        .map_or(0, |r| r.queries);
+    let mut best = paper;
+    for &e in &ensembles[1..] {
+        let (a, b) = (acc(e), acc(best));
+        if a > b || (a == b && best != paper && (e.t_diff, e.w) < (best.t_diff, best.w)) {
+            best = e;
+        }
+    }
+    Ok((best, acc(best), acc(paper), queries))
 }
 
 fn features_of(samples: &[Sample]) -> Vec<&[f32]> {
@@ -138,6 +212,9 @@ struct GeometryTask<'a> {
     val: Option<Validation<'a>>,
     netvlad: Option<NetVlad>,
     queries: Vec<Sample>,
+    sampling: Sampling,
+    /// This epoch's seed: each step draws its rooms from it and its first item.
+    epoch_seed: u64,
     /// Who computes the steps, chosen once ([`crate::engine::steps_for`]).
     steps: Box<dyn GeometrySteps>,
 }
@@ -197,7 +274,8 @@ impl Task for GeometryTask<'_> {
     }
 
     fn begin_epoch(&mut self, seed: u64) -> Result<usize> {
-        self.queries = self.set.epoch_queries(seed);
+        self.queries = self.set.epoch_queries_with(seed, self.cfg.single_images);
+        self.epoch_seed = seed;
         Ok(self.queries.len())
     }
 
@@ -207,10 +285,32 @@ impl Task for GeometryTask<'_> {
         adam: &mut Adam,
         items: Range<usize>,
     ) -> Result<(Geometry, f32)> {
+        use rand::SeedableRng;
+        let mut rng = rand::rngs::ChaCha8Rng::seed_from_u64(
+            self.epoch_seed ^ (items.start as u64).wrapping_mul(0x2545_F491_4F6C_DD1D),
+        );
         let chunk = &self.queries[items];
-        let conns = connection_values(self.set.room_count(), chunk);
-        self.steps
-            .step(model, adam, &features_of(chunk), &conns, self.cfg.margins())
+        let queries = features_of(chunk);
+        let margins = self.cfg.margins();
+        match self.set.step_rooms(chunk, &self.sampling, &mut rng) {
+            None => {
+                let conns = connection_values(self.set.room_count(), chunk);
+                self.steps
+                    .step(model, adam, None, &queries, &conns, margins)
+            }
+            Some(sub) => {
+                // The connections over the step's rooms: query q against the step's room i.
+                let mut conns = vec![0.0f32; sub.rooms.len() * chunk.len()];
+                for (q, s) in chunk.iter().enumerate() {
+                    if let Some(i) = sub.rooms.iter().position(|&r| r == s.room) {
+                        conns[i * chunk.len() + q] = 1.0;
+                    }
+                }
+                let rooms: Vec<&[f32]> = sub.features.iter().map(Vec::as_slice).collect();
+                self.steps
+                    .step(model, adam, Some(&rooms), &queries, &conns, margins)
+            }
+        }
     }
 
     fn sync(&mut self, model: Geometry, adam: &mut Adam) -> Result<Geometry> {
@@ -274,6 +374,10 @@ impl Task for GeometryTask<'_> {
         })
     }
 
+    fn halt(&self, history: &[run::Epoch<GeometryMeasures>]) -> Option<String> {
+        collapsed(history, self.cfg.margins())
+    }
+
     fn checkpoint(&self, model: &Geometry) -> StateDict {
         model.tagged_state()
     }
@@ -281,6 +385,34 @@ impl Task for GeometryTask<'_> {
     fn export(&self, model: &Geometry, path: &Path) -> Result<()> {
         Ok(model.save(path)?)
     }
+}
+
+/// The room-matching loss when every embedding is the same unit vector (every similarity 1):
+/// `relu(m⁺ - 1) + relu(1 - m⁻)`, 0.8 at the release's margins.
+pub fn constant_embedding_loss(m: Margins) -> f64 {
+    (m.positive - 1.0).max(0.0) + (1.0 - m.negative).max(0.0)
+}
+
+/// Epochs in a row whose training loss sits at [`constant_embedding_loss`] before the run is
+/// stopped as collapsed, and how close counts as at it.
+pub const COLLAPSE_EPOCHS: usize = 2;
+pub const COLLAPSE_TOLERANCE: f64 = 2e-3;
+
+/// Why a run has collapsed, if it has: its last [`COLLAPSE_EPOCHS`] training losses within
+/// [`COLLAPSE_TOLERANCE`] of what a constant embedding gives. Such a model tells no two rooms
+/// apart (seen at lr 1e-3 on a 12-building world), and more epochs do not bring it back.
+pub fn collapsed(history: &[run::Epoch<GeometryMeasures>], m: Margins) -> Option<String> {
+    let c = constant_embedding_loss(m);
+    let last = history.get(history.len().checked_sub(COLLAPSE_EPOCHS)?..)?;
+    last.iter()
+        .all(|e| (e.train_loss - c).abs() < COLLAPSE_TOLERANCE)
+        .then(|| {
+            format!(
+                "the embeddings have collapsed: the training loss has sat at {:.4} for {COLLAPSE_EPOCHS} epochs, \
+                 the {c:.4} that one embedding for every room gives; a lower learning rate (--lr) may train",
+                last[last.len() - 1].train_loss
+            )
+        })
 }
 
 /// Train the geometry module (or resume from `resume`) with `cfg` on `train_scenes`,
@@ -295,7 +427,8 @@ pub fn train_geometry(
 ) -> Result<TrainedGeometry> {
     cfg.check()?;
     let autodiff = device.clone().autodiff();
-    let set = TrainingSet::new(train_scenes, cfg.k)?;
+    let sampling = cfg.sampling();
+    let set = TrainingSet::with_sampling(train_scenes, cfg.k, &sampling)?;
     let val = if val_scenes.is_empty() {
         None
     } else {
@@ -331,13 +464,45 @@ pub fn train_geometry(
         val,
         netvlad,
         queries: Vec::new(),
+        sampling,
+        epoch_seed: 0,
         steps,
     };
     let run = run::run(&mut task, &cfg.run(), resume, progress)?;
+    // Chosen on every validation query, not only the first ones each epoch validates on.
+    let ensemble = match (&task.netvlad, &task.val) {
+        (Some(nv), Some(_)) => {
+            let best = Geometry::load(&run.best, device)?;
+            let (ensemble, val_accuracy, paper_val_accuracy, val_queries) =
+                choose_ensemble(&best, nv, val_scenes, cfg.k, device)?;
+            let chosen = ChosenEnsemble {
+                ensemble,
+                val_accuracy,
+                paper_val_accuracy,
+                val_queries,
+                val_scenes: cfg.val_scenes.clone(),
+                epoch: run.best_epoch,
+                k: cfg.k,
+            };
+            let text = toml::to_string_pretty(&chosen)
+                .map_err(|e| crate::TrainError::Config(e.to_string()))?;
+            airloc_data::atomic::write_atomic(
+                &cfg.out.join(ENSEMBLE_FILE),
+                format!(
+                    "# T_diff and w chosen on the validation buildings for best.bpk (airloc train).\n\
+                     # `airloc eval --ensemble FILE` reports it beside the paper's 0.1 and 10.\n{text}"
+                )
+                .as_bytes(),
+            )?;
+            Some(chosen)
+        }
+        _ => None,
+    };
     Ok(TrainedGeometry {
         run,
         rooms: room_count,
         images,
+        ensemble,
     })
 }
 

@@ -143,6 +143,11 @@ pub trait Task {
     fn initial(&self, _model: &Self::Model) -> Result<Option<Self::Measures>> {
         Ok(None)
     }
+    /// Why training should stop now, said to the user, given every epoch so far (a guard
+    /// against a run that has stopped learning); `None` goes on.
+    fn halt(&self, _history: &[Epoch<Self::Measures>]) -> Option<String> {
+        None
+    }
     /// The module's tensors and metadata (kind, configuration) for a checkpoint.
     fn checkpoint(&self, plain: &Self::Plain) -> StateDict;
     /// Write the best model for inference: the release's keys, no optimiser state.
@@ -358,6 +363,16 @@ pub fn run<T: Task>(
             progress.warn(&e.to_string());
         }
         progress.epoch(&metrics);
+        if let Some(reason) = task.halt(&state.history)
+            && epoch < settings.epochs
+        {
+            write_atomic(&settings.stopped_marker(), epoch.to_string().as_bytes())?;
+            progress.warn(&format!(
+                "stopped after epoch {epoch}: {reason} (best: epoch {})",
+                state.best()
+            ));
+            break;
+        }
         if settings
             .patience
             .is_some_and(|p| epoch >= state.best() + p && epoch < settings.epochs)
