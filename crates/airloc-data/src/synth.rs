@@ -108,6 +108,19 @@ pub struct WorldConfig {
     /// A query camera's heading, in degrees either side of facing the room's middle (database
     /// cameras: 30); large values make queries see only part of a room.
     pub query_yaw_spread: f64,
+    /// Arrange each room type's furniture group against one wall, as people do (a bed between
+    /// nightstands, a desk with its chair and monitor, a sofa facing a table and the
+    /// television on the opposite wall, a kitchen's appliances in a row, a washbasin under its
+    /// mirror beside the toilet); off, every object stands anywhere (the world before).
+    pub furniture_groups: bool,
+    /// Give each image's clutter ids of its own (a transient object is never the same instance
+    /// in two images, as Reloc110's masks are persistent instances); off, every image numbers
+    /// its clutter from the same id (the world before).
+    pub clutter_ids_per_image: bool,
+    /// Every view of a room from one spot drawn per room, moved by up to this many metres (and
+    /// turned by the stance's yaw spread): views that share a vantage. Unset: every view from
+    /// a random pose a person could take, as in Reloc110.
+    pub vantage: Option<f64>,
 }
 
 impl Default for WorldConfig {
@@ -144,6 +157,9 @@ impl Default for WorldConfig {
             database_yaw_spread: 15.0,
             query_depth: 0.4,
             query_yaw_spread: 55.0,
+            furniture_groups: true,
+            clutter_ids_per_image: true,
+            vantage: None,
         }
     }
 }
@@ -240,6 +256,9 @@ impl WorldConfig {
                 return bad(&format!("{name} must be in [0, 180] degrees, found {v}"));
             }
         }
+        if self.vantage.is_some_and(|v| !(v >= 0.0 && v.is_finite())) {
+            return bad("vantage must be a finite distance of 0 or more metres");
+        }
         if !(self.room_scale >= 1.0 && self.room_scale <= 4.0) {
             return bad("room_scale must be in [1, 4]");
         }
@@ -299,6 +318,145 @@ const ROOM_TYPES: &[(&str, &[usize])] = &[
     ("kitchen", &[12, 13, 14, 10, 5, 21, 19, 20]),
     ("bathroom", &[14, 15, 16, 17, 21, 19, 20]),
 ];
+
+/// One object of a room type's furniture group, placed relative to the group's wall.
+struct Member {
+    category: usize,
+    /// Metres along the wall from the group's middle to the object's middle.
+    along: f64,
+    /// Metres out from the wall to the object's back.
+    out: f64,
+    /// Height of the object's base (a monitor on its desk, a mirror above the washbasin).
+    base: f64,
+    /// Against the opposite wall, facing the group (the television across from the sofa).
+    opposite: bool,
+}
+
+const fn member(category: usize, along: f64, out: f64, base: f64) -> Member {
+    Member {
+        category,
+        along,
+        out,
+        base,
+        opposite: false,
+    }
+}
+
+/// Each room type's furniture group (indices into [`CATEGORIES`]), in [`ROOM_TYPES`] order.
+const GROUPS: &[&[Member]] = &[
+    // bedroom: the bed's head against the wall between two nightstands, a lamp beside one.
+    &[
+        member(0, 0.0, 0.0, 0.0),
+        member(2, -1.1, 0.0, 0.0),
+        member(2, 1.1, 0.0, 0.0),
+        member(3, 1.6, 0.0, 0.0),
+    ],
+    // office: the desk against the wall, its monitor on it, its chair in front.
+    &[
+        member(4, 0.0, 0.0, 0.0),
+        member(6, 0.0, 0.1, 0.75),
+        member(5, 0.0, 0.8, 0.0),
+    ],
+    // livingroom: the sofa against the wall, a table in front, the television across.
+    &[
+        member(8, 0.0, 0.0, 0.0),
+        member(10, 0.0, 1.5, 0.0),
+        Member {
+            category: 9,
+            along: 0.0,
+            out: 0.0,
+            base: 0.5,
+            opposite: true,
+        },
+    ],
+    // kitchen: fridge, oven, sink and a cabinet in one row.
+    &[
+        member(12, -1.2, 0.0, 0.0),
+        member(13, -0.45, 0.0, 0.0),
+        member(14, 0.3, 0.0, 0.0),
+        member(21, 1.1, 0.0, 0.0),
+    ],
+    // bathroom: the washbasin under its mirror, the toilet beside it.
+    &[
+        member(14, 0.0, 0.0, 0.0),
+        member(17, 0.0, 0.0, 1.2),
+        member(15, 0.9, 0.0, 0.0),
+    ],
+];
+
+/// Half extents of a category's box (`dims` scaled by `s`) against wall `wall`: its width
+/// runs along the wall, its depth out from it.
+fn wall_half(dims: [f64; 3], s: f64, wall: usize) -> [f64; 3] {
+    let (w, d, h) = (dims[0] * s / 2.0, dims[1] * s / 2.0, dims[2] * s / 2.0);
+    if wall < 2 { [w, d, h] } else { [d, w, h] }
+}
+
+/// A point `along` metres along wall `wall` and `out` metres into the room from it (walls 0
+/// and 1 at y = 0 and y = depth run along x; walls 2 and 3 at x = 0 and x = width along y).
+fn on_wall(size: [f64; 3], wall: usize, along: f64, out: f64) -> [f64; 2] {
+    match wall {
+        0 => [along, out],
+        1 => [along, size[1] - out],
+        2 => [out, along],
+        _ => [size[0] - out, along],
+    }
+}
+
+/// Centres and half extents of a room's furniture group (`scales` per member): one wall drawn
+/// at random, the group's middle at a random place along it where the group fits.
+fn place_group(
+    rng: &mut ChaCha8Rng,
+    size: [f64; 3],
+    group: &[Member],
+    scales: &[f64],
+) -> Vec<([f64; 3], [f64; 3])> {
+    let wall = rng.random_range(0..4);
+    let length = if wall < 2 { size[0] } else { size[1] };
+    let reach = |m: &Member, s: f64| CATEGORIES[m.category].1[0] * s / 2.0;
+    let lo = group
+        .iter()
+        .zip(scales)
+        .map(|(m, &s)| m.along - reach(m, s))
+        .fold(0.0f64, f64::min);
+    let hi = group
+        .iter()
+        .zip(scales)
+        .map(|(m, &s)| m.along + reach(m, s))
+        .fold(0.0f64, f64::max);
+    let (from, to) = (0.05 - lo, length - 0.05 - hi);
+    let middle = if from < to {
+        rng.random_range(from..to)
+    } else {
+        length / 2.0
+    };
+    group
+        .iter()
+        .zip(scales)
+        .map(|(m, &s)| {
+            let w = if m.opposite { wall ^ 1 } else { wall };
+            let half = wall_half(CATEGORIES[m.category].1, s, w);
+            let depth = CATEGORIES[m.category].1[1] * s / 2.0;
+            let along_half = if w < 2 { half[0] } else { half[1] };
+            let along = (middle + m.along).clamp(along_half, length - along_half);
+            let [x, y] = on_wall(size, w, along, m.out + depth + 0.02);
+            let clamp = |v: f64, h: f64, l: f64| {
+                if 2.0 * h < l {
+                    v.clamp(h, l - h)
+                } else {
+                    l / 2.0
+                }
+            };
+            (
+                [
+                    clamp(x, half[0], size[0]),
+                    clamp(y, half[1], size[1]),
+                    m.base + half[2],
+                ],
+                half,
+            )
+        })
+        .collect()
+}
 
 /// Visual words per category, and for the walls.
 const WORDS_PER_CATEGORY: usize = 6;
@@ -431,24 +589,51 @@ fn build_room(
         });
     }
     let cats = ROOM_TYPES[kind].1;
-    // A twin holds its namesake's furniture (category and model), placed anew.
+    let group: &[Member] = if cfg.furniture_groups {
+        GROUPS[kind]
+    } else {
+        &[]
+    };
+    // A twin holds its namesake's furniture (category and model), placed anew; the group comes
+    // first, then furniture drawn from the type's categories up to the room's count.
     let picks: Vec<(usize, usize)> = match twin_of {
         Some(picks) => picks.to_vec(),
-        None => (0..rng.random_range(cfg.objects_min..=cfg.objects_max))
-            .map(|_| {
-                (
+        None => {
+            let n = rng.random_range(cfg.objects_min..=cfg.objects_max);
+            let mut picks: Vec<(usize, usize)> = group
+                .iter()
+                .take(n)
+                .map(|m| (m.category, rng.random_range(0..cfg.furniture_models)))
+                .collect();
+            while picks.len() < n {
+                picks.push((
                     cats[rng.random_range(0..cats.len())],
                     rng.random_range(0..cfg.furniture_models),
-                )
-            })
-            .collect(),
+                ));
+            }
+            picks
+        }
+    };
+    let grouped = group.len().min(picks.len());
+    let scales: Vec<f64> = (0..grouped).map(|_| rng.random_range(0.85..1.15)).collect();
+    let placed = if grouped > 0 {
+        place_group(rng, size, &group[..grouped], &scales)
+    } else {
+        Vec::new()
     };
     let mut objects = Vec::with_capacity(picks.len());
     for (k, &(c, m)) in picks.iter().enumerate() {
         let (_, dims, on_wall) = CATEGORIES[c];
-        let s: f64 = rng.random_range(0.85..1.15);
-        let half = [dims[0] * s / 2.0, dims[1] * s / 2.0, dims[2] * s / 2.0];
-        let centre = if on_wall {
+        let s: f64 = if k < grouped {
+            scales[k]
+        } else {
+            rng.random_range(0.85..1.15)
+        };
+        let mut half = [dims[0] * s / 2.0, dims[1] * s / 2.0, dims[2] * s / 2.0];
+        let centre = if k < grouped {
+            half = placed[k].1;
+            placed[k].0
+        } else if on_wall {
             // Against one of the four walls.
             let t = rng.random_range(0.15..0.85);
             let z = if CATEGORIES[c].0 == "painting"
@@ -553,20 +738,51 @@ impl Stance {
 
 impl Camera {
     fn random(rng: &mut ChaCha8Rng, room: &RoomModel, stance: Stance) -> Camera {
-        // A person photographs a room from near a wall or the door, facing into it; a query
-        // may stand further in and look elsewhere.
+        let [x, y] = Camera::spot(rng, room, stance);
+        Camera::looking(rng, room, stance, x, y)
+    }
+
+    /// A view from within `jitter` metres of `spot` (kept 0.3 m inside the walls).
+    fn near(
+        rng: &mut ChaCha8Rng,
+        room: &RoomModel,
+        stance: Stance,
+        spot: [f64; 2],
+        jitter: f64,
+    ) -> Camera {
+        let mut moved = [0.0; 2];
+        for a in 0..2 {
+            let d = if jitter > 0.0 {
+                rng.random_range(-jitter..=jitter)
+            } else {
+                0.0
+            };
+            moved[a] = (spot[a] + d).clamp(0.3, (room.size[a] - 0.3).max(0.3));
+        }
+        Camera::looking(rng, room, stance, moved[0], moved[1])
+    }
+
+    /// Where a person stands to photograph a room: near a wall or the door, facing into it; a
+    /// query may stand further in.
+    fn spot(rng: &mut ChaCha8Rng, room: &RoomModel, stance: Stance) -> [f64; 2] {
         let [w, d, _] = room.size;
         let along = rng.random_range(0.2..0.8);
         let wall = rng.random_range(0..4);
         let depth_room = if wall < 2 { d } else { w } / 2.0;
         let far = 1.0 + stance.depth * (depth_room - 1.0).max(0.0);
         let off = rng.random_range(0.3..far);
-        let (x, y) = match wall {
-            0 => (along * w, off),
-            1 => (along * w, d - off),
-            2 => (off, along * d),
-            _ => (w - off, along * d),
-        };
+        match wall {
+            0 => [along * w, off],
+            1 => [along * w, d - off],
+            2 => [off, along * d],
+            _ => [w - off, along * d],
+        }
+    }
+
+    /// A camera at `(x, y)`, at a person's height, facing the room's middle give or take the
+    /// stance's yaw spread, pitched slightly down.
+    fn looking(rng: &mut ChaCha8Rng, room: &RoomModel, stance: Stance, x: f64, y: f64) -> Camera {
+        let [w, d, _] = room.size;
         let centre = [x, y, rng.random_range(1.2..1.7)];
         let towards = (d / 2.0 - y).atan2(w / 2.0 - x);
         let yaw: f64 = towards + rng.random_range(-stance.yaw_spread..=stance.yaw_spread);
@@ -630,12 +846,28 @@ struct View {
     relative: Vec<[f64; 3]>,
 }
 
+/// Clutter ids run from [`CLUTTER_ID`] up to below [`SPLIT_ID`].
+const CLUTTER_SPAN: usize = (SPLIT_ID - CLUTTER_ID) as usize;
+
+/// The mask id of clutter object `j` of view `view` of a room: with `clutter_ids_per_image`,
+/// ids no other image of the room uses (for 12,768 / `clutter_objects` images).
+fn clutter_id(cfg: &WorldConfig, view: usize, j: usize) -> u16 {
+    let n = if cfg.clutter_ids_per_image {
+        (view * cfg.clutter_objects + j) % CLUTTER_SPAN
+    } else {
+        j
+    };
+    CLUTTER_ID + n as u16
+}
+
+/// Render view number `view` of a room (database images first, then queries) from `cam`.
 fn render(
     rng: &mut ChaCha8Rng,
     vocab: &Vocabulary,
     room: &RoomModel,
     cam: &Camera,
     cfg: &WorldConfig,
+    view: usize,
 ) -> View {
     let mut mask = vec![0u16; WIDTH * HEIGHT];
     // Paint far to near: nearer objects cover farther ones.
@@ -718,7 +950,7 @@ fn render(
             let depth: f64 = rng.random_range(1.0..4.0);
             let (rc, cc) = ((r0 + h / 2) as f64, (c0 + w / 2) as f64);
             Clutter {
-                id: CLUTTER_ID + j as u16,
+                id: clutter_id(cfg, view, j),
                 rows: r0..r0 + h,
                 cols: c0..c0 + w,
                 centre: [(cc - CX) / FX * depth, (rc - CY) / FY * depth, depth],
@@ -966,14 +1198,22 @@ fn building(
             .join(scene)
             .join("rooms")
             .join(&name);
+        // Views that share a vantage stand near one spot of the room's.
+        let spot = cfg
+            .vantage
+            .map(|j| (Camera::spot(&mut rng, &model, Stance::database(cfg)), j));
+        let camera = |rng: &mut ChaCha8Rng, stance: Stance| match spot {
+            Some((at, j)) => Camera::near(rng, &model, stance, at, j),
+            None => Camera::random(rng, &model, stance),
+        };
         let mut images = Vec::new();
         for id in 0..cfg.database_images as u32 {
             // Whoever builds the database photographs the room, not a wall: a view that shows
             // fewer than 5 objects is taken again (up to 20 times).
             let mut view = None;
             for _ in 0..20 {
-                let cam = Camera::random(&mut rng, &model, Stance::database(cfg));
-                let v = render(&mut rng, vocab, &model, &cam, cfg);
+                let cam = camera(&mut rng, Stance::database(cfg));
+                let v = render(&mut rng, vocab, &model, &cam, cfg, id as usize);
                 let enough = v.objects.len() >= 5;
                 view = Some(v);
                 if enough {
@@ -991,8 +1231,8 @@ fn building(
             ));
         }
         for q in 0..queries_per_room {
-            let cam = Camera::random(&mut rng, &model, Stance::query(cfg));
-            let view = render(&mut rng, vocab, &model, &cam, cfg);
+            let cam = camera(&mut rng, Stance::query(cfg));
+            let view = render(&mut rng, vocab, &model, &cam, cfg, cfg.database_images + q);
             queries.push(QueryImage {
                 room_key: format!("{DATASET}_{scene}_{name}"),
                 image: ImageObjects {
