@@ -155,6 +155,9 @@ pub struct TrainArgs {
     /// Score each step against the queries' own rooms and this many others drawn at random, not every training room (the release: every room).
     #[arg(long)]
     pub negatives: Option<usize>,
+    /// Dropout on the attention's hidden layer while training (the paper's GAT: 0.5; the release: 0).
+    #[arg(long)]
+    pub dropout: Option<f64>,
     /// Who computes the steps: host (forward and backward by hand on host buffers; the default on flex and ndarray) or burn (burn's autodiff on the device; the default on wgpu). Both reproduce the release's steps
     #[arg(long, value_enum)]
     pub engine: Option<crate::device::EngineArg>,
@@ -351,6 +354,9 @@ pub fn run_geometry(a: TrainArgs, device: &Device) -> Result<()> {
     }
     if a.negatives.is_some() {
         cfg.negatives = a.negatives;
+    }
+    if let Some(v) = a.dropout {
+        cfg.dropout = v;
     }
     if let Some(e) = a.engine {
         cfg.engine = Some(e.engine());

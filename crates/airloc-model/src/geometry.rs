@@ -209,6 +209,69 @@ impl AttentionHead {
     }
 }
 
+/// Dropout on layer 1's output, the input of the output head (the paper trains its GAT with
+/// dropout 0.5; the release's module has none): each value is kept with chance `1 - p` and
+/// scaled by `1 / (1 - p)`. Training only; evaluation never drops. The draws are a function of
+/// `seed`, the graph's index in the step and the value's place, so that both training engines
+/// drop the same values.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Dropout {
+    pub p: f32,
+    pub seed: u64,
+}
+
+impl Dropout {
+    /// The scales of graph `graph`'s layer-1 values, `[E, H·D]` row-major (`len` of them):
+    /// 0 or `1 / (1 - p)`, from a splitmix64 stream of the graph's own, 16 bits per value.
+    pub fn scales(&self, graph: usize, len: usize) -> Vec<f32> {
+        let mut state = self.seed ^ (graph as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        let threshold = (self.p.clamp(0.0, 1.0) * 65536.0).round() as u32;
+        let keep = 1.0 / (1.0 - self.p);
+        let mut out = Vec::with_capacity(len);
+        while out.len() < len {
+            state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+            let mut z = state;
+            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+            z ^= z >> 31;
+            for q in 0..4 {
+                if out.len() < len {
+                    let u = ((z >> (16 * q)) & 0xFFFF) as u32;
+                    out.push(if u >= threshold { keep } else { 0.0 });
+                }
+            }
+        }
+        out
+    }
+
+    /// The scales of a padded batch's graphs `first..first + R` in burn's layer-1 layout,
+    /// `[R, H, Emax, D]` (padding edges kept: their values are masked anyway).
+    pub fn batch_scales(
+        &self,
+        first: usize,
+        edges: &[usize],
+        emax: usize,
+        heads: usize,
+        dim: usize,
+        device: &Device,
+    ) -> Tensor<4> {
+        let hd = heads * dim;
+        let r = edges.len();
+        let mut out = vec![1.0f32; r * heads * emax * dim];
+        for (k, &e) in edges.iter().enumerate() {
+            let s = self.scales(first + k, e * hd);
+            for i in 0..e {
+                for h in 0..heads {
+                    let dst = ((k * heads + h) * emax + i) * dim;
+                    out[dst..dst + dim]
+                        .copy_from_slice(&s[i * hd + h * dim..i * hd + (h + 1) * dim]);
+                }
+            }
+        }
+        tensor_from(out, [r, heads, emax, dim], device)
+    }
+}
+
 /// Index pairs `(i, j)`, `i < j`, of the upper triangle in row-major order.
 pub fn edge_pairs(z: usize) -> Vec<(usize, usize)> {
     (0..z)
@@ -356,6 +419,17 @@ impl Geometry {
 
     /// [`Geometry::forward`] with the weight products already made.
     pub fn forward_prepared(&self, p: &Prepared, batch: &RoomBatch) -> Tensor<2> {
+        self.forward_dropped(p, batch, None)
+    }
+
+    /// [`Geometry::forward_prepared`] with layer 1's output scaled by `dropout`'s
+    /// `[R, H, Emax, D]` scales ([`Dropout::batch_scales`]): the training form with dropout.
+    pub fn forward_dropped(
+        &self,
+        p: &Prepared,
+        batch: &RoomBatch,
+        dropout: Option<Tensor<4>>,
+    ) -> Tensor<2> {
         let [r, z, _] = batch.features.dims();
         let [_, e, _] = batch.incidence.dims();
         let nh = self.heads.len();
@@ -385,7 +459,10 @@ impl Geometry {
         // Layer 1 stays head-major, [R, H, E, D]: the concatenation over heads is only ever
         // contracted below, so it is never materialised.
         let mask = batch.edge_mask.clone(); // [R, 1, E]
-        let x = leaky_relu(am.matmul(u), slope) * mask.clone().unsqueeze_dim::<4>(3); // [R, H, E, D]
+        let mut x = leaky_relu(am.matmul(u), slope) * mask.clone().unsqueeze_dim::<4>(3); // [R, H, E, D]
+        if let Some(d) = dropout {
+            x = x * d;
+        }
 
         // Layer 2, pooled: logits X (W₂ᵀ a), column means of A₂, then one product with W₂.
         let per_head = |v: &Tensor<2>| v.clone().reshape([1, nh, dh, 1]);

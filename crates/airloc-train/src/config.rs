@@ -77,6 +77,9 @@ pub struct GeometryTrainConfig {
     /// Score each step's queries against their own rooms and this many other training rooms
     /// drawn at random, not every room (the release: every room).
     pub negatives: Option<usize>,
+    /// Dropout on the attention's hidden layer (layer 1's output) during training: the paper's
+    /// GAT uses 0.5, the release's module none (0).
+    pub dropout: f64,
     /// Frozen NetVLAD weights, for the validation of the full `airloc` method.
     pub netvlad: Option<PathBuf>,
     pub epochs: usize,
@@ -122,6 +125,7 @@ impl Default for GeometryTrainConfig {
             database_queries: false,
             single_images: 0.0,
             negatives: None,
+            dropout: 0.0,
             netvlad: None,
             epochs: 35,
             batch: 16,
@@ -167,6 +171,12 @@ impl GeometryTrainConfig {
                 "k_max must be k ({}) or more, found k_max = {}",
                 self.k,
                 self.k_max.unwrap_or(0)
+            )));
+        }
+        if !(0.0..1.0).contains(&self.dropout) {
+            return Err(TrainError::Config(format!(
+                "dropout is a chance in [0, 1), found {}",
+                self.dropout
             )));
         }
         if !(0.0..=1.0).contains(&self.single_images) {

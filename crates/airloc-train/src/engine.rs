@@ -3,7 +3,7 @@
 //! burn's autodiff ([`BurnSteps`]) or by hand on host buffers ([`HostSteps`]). Which one runs is
 //! chosen once, by [`steps_for`]; the trainer and the benchmark only see [`GeometrySteps`].
 
-use airloc_model::geometry::RoomBatch;
+use airloc_model::geometry::{Dropout, RoomBatch};
 use airloc_model::loss::{Margins, room_matching_loss};
 use airloc_model::nn::{tensor_from, to_vec};
 use airloc_model::{Device, Engine, Geometry};
@@ -18,7 +18,9 @@ pub trait GeometrySteps {
     /// One Adam step of `queries` (each a `Z x 12` feature block) against every training room,
     /// or against `rooms` where given (sampled rooms, a drawn K), `conns` `[R, Q]` row-major
     /// with 1 where query q is of room r. Returns the model after the step and the batch's
-    /// loss; a non-finite loss leaves the model as it was.
+    /// loss; a non-finite loss leaves the model as it was. `dropout` drops layer 1's values
+    /// (rooms are graphs `0..R` of the step, queries `R..R + Q`).
+    #[allow(clippy::too_many_arguments)]
     fn step(
         &mut self,
         model: Geometry,
@@ -27,6 +29,7 @@ pub trait GeometrySteps {
         queries: &[&[f32]],
         conns: &[f32],
         margins: Margins,
+        dropout: Option<Dropout>,
     ) -> Result<(Geometry, f32)>;
 
     /// `model` with the trained parameters, and Adam's moments written back into `adam`: what
@@ -45,6 +48,7 @@ pub fn steps_for(
     Ok(match engine {
         Engine::Burn => Box::new(BurnSteps {
             rooms: RoomBatch::new(rooms, device)?,
+            features: rooms.iter().map(|r| r.to_vec()).collect(),
             count: rooms.len(),
             device: device.clone(),
         }),
@@ -59,11 +63,14 @@ pub fn steps_for(
 /// burn's modules and autodiff on the device.
 pub struct BurnSteps {
     rooms: RoomBatch,
+    /// The rooms' features, for the dropout's scales (their edge counts).
+    features: Vec<Vec<f32>>,
     count: usize,
     device: Device,
 }
 
-/// One Adam step of the room-matching loss (eq. 10) on burn's tensors.
+/// One Adam step of the room-matching loss (eq. 10) on burn's tensors; `dropout` holds the
+/// rooms' and the queries' layer-1 scales ([`Dropout::batch_scales`]).
 pub fn training_step(
     model: Geometry,
     adam: &mut Adam,
@@ -71,10 +78,16 @@ pub fn training_step(
     batch: &RoomBatch,
     connections: Tensor<2>,
     margins: Margins,
+    dropout: Option<(Tensor<4>, Tensor<4>)>,
 ) -> (Geometry, f32) {
+    let p = model.prepare();
+    let (dr, dq) = match dropout {
+        Some((r, q)) => (Some(r), Some(q)),
+        None => (None, None),
+    };
     let loss = room_matching_loss(
-        model.forward(rooms),
-        model.forward(batch),
+        model.forward_dropped(&p, rooms, dr),
+        model.forward_dropped(&p, batch, dq),
         connections,
         margins,
     );
@@ -95,11 +108,36 @@ impl GeometrySteps for BurnSteps {
         queries: &[&[f32]],
         conns: &[f32],
         margins: Margins,
+        dropout: Option<Dropout>,
     ) -> Result<(Geometry, f32)> {
         let batch = RoomBatch::new(queries, &self.device)?;
         let these = rooms.map(|r| RoomBatch::new(r, &self.device)).transpose()?;
         let count = rooms.map_or(self.count, <[_]>::len);
         let conns = tensor_from(conns.to_vec(), [count, queries.len()], &self.device);
+        let scales = dropout.map(|d| {
+            let all: Vec<&[f32]>;
+            let room_graphs = match rooms {
+                Some(r) => r,
+                None => {
+                    all = self.features.iter().map(Vec::as_slice).collect();
+                    &all
+                }
+            };
+            let heads = model.heads.len();
+            let dim = model.heads[0].tran.weight.dims()[1];
+            let of = |first: usize, graphs: &[&[f32]]| {
+                let edges: Vec<usize> = graphs
+                    .iter()
+                    .map(|g| {
+                        let z = g.len() / airloc_data::GEOMETRIC_FEATURES;
+                        z * z.saturating_sub(1) / 2
+                    })
+                    .collect();
+                let emax = edges.iter().copied().max().unwrap_or(1).max(1);
+                d.batch_scales(first, &edges, emax, heads, dim, &self.device)
+            };
+            (of(0, room_graphs), of(count, queries))
+        });
         Ok(training_step(
             model,
             adam,
@@ -107,6 +145,7 @@ impl GeometrySteps for BurnSteps {
             &batch,
             conns,
             margins,
+            scales,
         ))
     }
 
@@ -136,6 +175,7 @@ impl GeometrySteps for HostSteps {
         queries: &[&[f32]],
         conns: &[f32],
         margins: Margins,
+        dropout: Option<Dropout>,
     ) -> Result<(Geometry, f32)> {
         let trainer = match &mut self.trainer {
             Some(t) => t,
@@ -149,7 +189,7 @@ impl GeometrySteps for HostSteps {
                 &all
             }
         };
-        let loss = trainer.step(adam, rooms, queries, conns, margins)?;
+        let loss = trainer.step(adam, rooms, queries, conns, margins, dropout)?;
         Ok((model, loss))
     }
 

@@ -292,11 +292,16 @@ impl Task for GeometryTask<'_> {
         let chunk = &self.queries[items];
         let queries = features_of(chunk);
         let margins = self.cfg.margins();
-        match self.set.step_rooms(chunk, &self.sampling, &mut rng) {
+        let rooms = self.set.step_rooms(chunk, &self.sampling, &mut rng);
+        let dropout = (self.cfg.dropout > 0.0).then(|| airloc_model::geometry::Dropout {
+            p: self.cfg.dropout as f32,
+            seed: rand::RngExt::random(&mut rng),
+        });
+        match rooms {
             None => {
                 let conns = connection_values(self.set.room_count(), chunk);
                 self.steps
-                    .step(model, adam, None, &queries, &conns, margins)
+                    .step(model, adam, None, &queries, &conns, margins, dropout)
             }
             Some(sub) => {
                 // The connections over the step's rooms: query q against the step's room i.
@@ -307,8 +312,15 @@ impl Task for GeometryTask<'_> {
                     }
                 }
                 let rooms: Vec<&[f32]> = sub.features.iter().map(Vec::as_slice).collect();
-                self.steps
-                    .step(model, adam, Some(&rooms), &queries, &conns, margins)
+                self.steps.step(
+                    model,
+                    adam,
+                    Some(&rooms),
+                    &queries,
+                    &conns,
+                    margins,
+                    dropout,
+                )
             }
         }
     }

@@ -3,6 +3,7 @@
 //! ([`airloc_model::loss::room_matching_loss_and_gradient`]), and Adam as torch computes it,
 //! over flat host buffers. Rooms and queries go through one batched forward pass.
 
+use airloc_model::geometry::Dropout;
 use airloc_model::host::geometry::HostGeometry;
 use airloc_model::loss::{Margins, room_matching_loss_and_gradient};
 use airloc_model::nn::to_vec;
@@ -47,9 +48,10 @@ impl HostTrainer {
         queries: &[&[f32]],
         conns: &[f32],
         margins: Margins,
+        dropout: Option<Dropout>,
     ) -> Result<(f32, Vec<Vec<f32>>)> {
         let graphs: Vec<&[f32]> = rooms.iter().chain(queries).copied().collect();
-        let tape = self.model.forward(&graphs)?;
+        let tape = self.model.forward_dropped(&graphs, dropout)?;
         let dim = self.model.config().nout;
         let (reference, anchor) = tape.embeddings.split_at(rooms.len() * dim);
         let (loss, d) = room_matching_loss_and_gradient(reference, anchor, conns, dim, margins);
@@ -67,8 +69,9 @@ impl HostTrainer {
         queries: &[&[f32]],
         conns: &[f32],
         margins: Margins,
+        dropout: Option<Dropout>,
     ) -> Result<f32> {
-        let (loss, grads) = self.loss_and_gradients(rooms, queries, conns, margins)?;
+        let (loss, grads) = self.loss_and_gradients(rooms, queries, conns, margins, dropout)?;
         if loss.is_finite() {
             self.apply(adam, &grads);
         }

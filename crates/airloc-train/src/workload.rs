@@ -46,7 +46,7 @@ pub fn step_case(
         if let Some(m) = model.take() {
             // The workload's own inputs are valid: a failure here is a bug, not bad input.
             let (m, _) = steps
-                .step(m, &mut adam, None, &batch, &conns, Margins::default())
+                .step(m, &mut adam, None, &batch, &conns, Margins::default(), None)
                 .expect("a step on the benchmark's rooms");
             model = Some(m);
         }

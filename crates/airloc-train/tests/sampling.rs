@@ -167,9 +167,10 @@ fn a_drawn_k_gives_each_room_its_first_k_images_for_some_k_in_range() {
     assert_eq!(ks_seen.len(), 3, "every K drawn: {ks_seen:?}");
 }
 
-/// Both engines train under every sampling option, and agree to float rounding.
+/// Both engines train under every sampling option and with dropout, and agree to float
+/// rounding; dropout changes the run.
 #[test]
-fn both_engines_train_with_sampled_rooms_alike() {
+fn both_engines_train_with_sampled_rooms_and_dropout_alike() {
     let dir = tempfile::tempdir().unwrap();
     let (tr, val) = world(&dir.path().join("world"));
     let cfg = |engine: Engine| GeometryTrainConfig {
@@ -182,6 +183,7 @@ fn both_engines_train_with_sampled_rooms_alike() {
         database_queries: true,
         single_images: 0.3,
         negatives: Some(2),
+        dropout: 0.5,
         out: dir.path().join(format!("{engine:?}")),
         keep_last: 0,
         engine: Some(engine),
@@ -192,19 +194,18 @@ fn both_engines_train_with_sampled_rooms_alike() {
             .with_nout(40),
         ..GeometryTrainConfig::default()
     };
-    let run = |engine| {
-        train_geometry(
-            &cfg(engine),
-            &tr,
-            &val,
-            None,
-            &airloc_model::Device::flex(),
-            &Silent,
-        )
-        .unwrap()
-        .run
+    let run = |c: GeometryTrainConfig| {
+        train_geometry(&c, &tr, &val, None, &airloc_model::Device::flex(), &Silent)
+            .unwrap()
+            .run
     };
-    let (host, burn) = (run(Engine::Host), run(Engine::Burn));
+    let (host, burn) = (run(cfg(Engine::Host)), run(cfg(Engine::Burn)));
+    let kept = run(GeometryTrainConfig {
+        dropout: 0.0,
+        out: dir.path().join("no-dropout"),
+        ..cfg(Engine::Host)
+    });
+    assert_ne!(kept.history[0].train_loss, host.history[0].train_loss);
     assert_eq!(host.history.len(), 2);
     for (a, b) in host.history.iter().zip(&burn.history) {
         assert!(a.train_loss.is_finite() && a.train_loss > 0.0);

@@ -157,7 +157,7 @@ fn three_adam_steps_match_the_release_on_the_host_engine() {
             host = HostTrainer::new(&synced, &adam).unwrap();
         }
         let (loss, grads) = host
-            .loss_and_gradients(&r, &q, &c.conns, Margins::default())
+            .loss_and_gradients(&r, &q, &c.conns, Margins::default(), None)
             .unwrap();
         c.check_loss(step, loss);
         if step == 0 {

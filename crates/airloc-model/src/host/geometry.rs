@@ -13,7 +13,7 @@ use burn::tensor::{Device, Tensor};
 use rayon::prelude::*;
 
 use crate::Checkpoint;
-use crate::geometry::{Geometry, GeometryConfig, edge_pairs, object_counts};
+use crate::geometry::{Dropout, Geometry, GeometryConfig, edge_pairs, object_counts};
 use crate::host::{Threads, View, matmul, product};
 use crate::nn::{tensor_from, to_vec};
 use crate::{ModelError, Result};
@@ -60,6 +60,8 @@ pub struct Tape {
     v2: Vec<f32>,
     w2a1: Vec<f32>,
     w2a2: Vec<f32>,
+    /// Layer 1's dropout in this pass, if any: the backward pass draws the same scales.
+    dropout: Option<Dropout>,
 }
 
 /// One graph's intermediate values.
@@ -267,6 +269,12 @@ impl HostGeometry {
     /// Embeddings of `graphs` (each row-major `Z x 12`, `Z >= 2`), with the tape for
     /// [`HostGeometry::backward`]. `tape.embeddings` is `[G, nout]`.
     pub fn forward(&self, graphs: &[&[f32]]) -> Result<Tape> {
+        self.forward_dropped(graphs, None)
+    }
+
+    /// [`HostGeometry::forward`] with `dropout` on layer 1's output (graph `k` of `graphs`
+    /// draws [`Dropout::scales`] of index `k`): the training form with dropout.
+    pub fn forward_dropped(&self, graphs: &[&[f32]], dropout: Option<Dropout>) -> Result<Tape> {
         let sizes = object_counts(graphs)?;
         let offsets: Vec<usize> = sizes
             .iter()
@@ -349,7 +357,17 @@ impl HostGeometry {
         let per_graph: Vec<(GraphTape, Vec<f32>)> = (0..graphs.len())
             .into_par_iter()
             .map_init(Vec::new, |x, k| {
-                self.graph_forward(sizes[k], offsets[k], n, &u, &r1, &r2, &w2a1, &w2a2, x)
+                let scales = dropout.map(|d| d.scales(k, edge_pairs(sizes[k]).len() * hd));
+                self.graph_forward(
+                    sizes[k],
+                    offsets[k],
+                    n,
+                    &u,
+                    (&r1, &r2),
+                    (&w2a1, &w2a2),
+                    scales.as_deref(),
+                    x,
+                )
             })
             .collect();
         let (graph_tapes, pooled_rows): (Vec<GraphTape>, Vec<Vec<f32>>) =
@@ -384,6 +402,7 @@ impl HostGeometry {
             v2,
             w2a1,
             w2a2,
+            dropout,
         })
     }
 
@@ -397,10 +416,9 @@ impl HostGeometry {
         o: usize,
         n: usize,
         u: &[f32],
-        r1: &[f32],
-        r2: &[f32],
-        w2a1: &[f32],
-        w2a2: &[f32],
+        (r1, r2): (&[f32], &[f32]),
+        (w2a1, w2a2): (&[f32], &[f32]),
+        scales: Option<&[f32]>,
         x: &mut Vec<f32>,
     ) -> (GraphTape, Vec<f32>) {
         let (nh, dh, slope) = (self.heads, self.hidden, self.slope);
@@ -427,7 +445,7 @@ impl HostGeometry {
                 }
             }
         }
-        self.layer1(&b, z, e, o, n, u, x);
+        self.layer1(&b, z, e, o, n, u, scales, x);
         // One pass over X's rows: layer 2's logits t = X W₂a.
         let (mut t1, mut t2) = (vec![0.0f32; e], vec![0.0f32; e]);
         for (r, row) in x.chunks_exact(hd).enumerate() {
@@ -457,7 +475,7 @@ impl HostGeometry {
         (tape, pooled)
     }
 
-    /// `x = leaky(B_h u_h)` for every head, `[E, H·D]`.
+    /// `x = leaky(B_h u_h)` for every head, `[E, H·D]`, times the dropout's `scales`.
     #[allow(clippy::too_many_arguments)]
     fn layer1(
         &self,
@@ -467,6 +485,7 @@ impl HostGeometry {
         o: usize,
         n: usize,
         u: &[f32],
+        scales: Option<&[f32]>,
         x: &mut Vec<f32>,
     ) {
         let (nh, dh, slope) = (self.heads, self.hidden, self.slope);
@@ -483,7 +502,13 @@ impl HostGeometry {
                 Threads::One,
             );
         }
-        x.iter_mut().for_each(|v| *v = leaky(*v, slope));
+        match scales {
+            None => x.iter_mut().for_each(|v| *v = leaky(*v, slope)),
+            Some(sc) => x
+                .iter_mut()
+                .zip(sc)
+                .for_each(|(v, s)| *v = leaky(*v, slope) * s),
+        }
     }
 
     /// Gradients of every parameter (visit order, burn's layout) given `d_embeddings`, the
@@ -523,7 +548,10 @@ impl HostGeometry {
             .map_init(
                 || (Vec::new(), Vec::new()),
                 |(x, dx), k| {
+                    let e = tape.graphs[k].pairs.len();
+                    let scales = tape.dropout.map(|d| d.scales(k, e * hd));
                     self.graph_backward(
+                        scales.as_deref(),
                         &tape.graphs[k],
                         tape.sizes[k],
                         tape.offsets[k],
@@ -650,6 +678,7 @@ impl HostGeometry {
     #[allow(clippy::too_many_arguments)]
     fn graph_backward(
         &self,
+        scales: Option<&[f32]>,
         t: &GraphTape,
         z: usize,
         o: usize,
@@ -663,7 +692,7 @@ impl HostGeometry {
         let (nh, dh, slope) = (self.heads, self.hidden, self.slope);
         let hd = nh * dh;
         let e = t.pairs.len();
-        self.layer1(&t.b, z, e, o, n, u, x);
+        self.layer1(&t.b, z, e, o, n, u, scales, x);
         // pooled = cᵀ X: dc = X dpooled.
         let dc: Vec<f32> = x.chunks_exact(hd).map(|row| dot(row, dpooled)).collect();
         // c[j] = mean_i leaky(t1[j] + t2[i]).
@@ -688,6 +717,12 @@ impl HostGeometry {
                 dr[d] = g * leaky_grad(xr[d], slope);
                 dw2a1[d] += a1 * xr[d];
                 dw2a2[d] += a2 * xr[d];
+            }
+            // Through the dropout: a kept value's scale (X and its input share their sign).
+            if let Some(sc) = scales {
+                dr.iter_mut()
+                    .zip(&sc[r * hd..(r + 1) * hd])
+                    .for_each(|(v, s)| *v *= s);
             }
         }
         let mut du = vec![0.0f32; nh * z * dh];
@@ -800,6 +835,52 @@ mod tests {
         let ours = host.backward(&tape, &w);
         let want = burn_grads(&model, &grads);
         assert_eq!(ours.len(), want.len());
+        for (i, (a, b)) in ours.iter().zip(&want).enumerate() {
+            let err = crate::parity::max_rel_diff(a, b);
+            assert!(err < 1e-4, "parameter {i}: relative error {err}");
+        }
+    }
+
+    /// With dropout: the host's forward and gradients equal burn's autodiff through the same
+    /// scales, and about half of layer 1's values are dropped.
+    #[test]
+    fn dropout_matches_burns_autodiff_through_the_same_scales() {
+        let device = Device::flex().autodiff();
+        let model = small().init(&device);
+        let host = HostGeometry::from_geometry(&model).unwrap();
+        let sizes = [4, 2, 6];
+        let r = rooms(&sizes);
+        let refs: Vec<&[f32]> = r.iter().map(Vec::as_slice).collect();
+        let d = Dropout { p: 0.5, seed: 9 };
+        let s = d.scales(2, 15 * 24);
+        let dropped = s.iter().filter(|&&v| v == 0.0).count() as f64 / s.len() as f64;
+        assert!((0.4..0.6).contains(&dropped), "{dropped}");
+        assert!(s.iter().all(|&v| v == 0.0 || v == 2.0));
+        let w: Vec<f32> = (0..3 * 10)
+            .map(|i| ((i * 7 % 11) as f32 - 5.0) / 5.0)
+            .collect();
+        let edges: Vec<usize> = sizes.iter().map(|&z| z * (z - 1) / 2).collect();
+        let batch = RoomBatch::new(&refs, &device).unwrap();
+        let scales = d.batch_scales(0, &edges, 15, 3, 8, &device);
+        let emb = model.forward_dropped(&model.prepare(), &batch, Some(scales));
+        let want_emb = to_vec(emb.clone());
+        let loss = (emb * tensor_from(w.clone(), [3, 10], &device)).sum();
+        let grads = loss.backward();
+        let tape = host.forward_dropped(&refs, Some(d)).unwrap();
+        let err = crate::parity::max_abs_diff(&tape.embeddings, &want_emb);
+        assert!(err < 1e-5, "{err}");
+        let plain = host.forward(&refs).unwrap();
+        let ours = host.backward(&tape, &w);
+        // What the dropout changes: the gradients (at initialisation the embeddings are mostly
+        // the last layer's bias, and move little).
+        let moved = host
+            .backward(&plain, &w)
+            .iter()
+            .zip(&ours)
+            .map(|(a, b)| crate::parity::max_rel_diff(a, b))
+            .fold(0.0f32, f32::max);
+        assert!(moved > 0.1, "dropout changes the gradients: {moved}");
+        let want = burn_grads(&model, &grads);
         for (i, (a, b)) in ours.iter().zip(&want).enumerate() {
             let err = crate::parity::max_rel_diff(a, b);
             assert!(err < 1e-4, "parameter {i}: relative error {err}");
