@@ -9,6 +9,7 @@ mod quickstart;
 mod reloc;
 mod serve;
 mod soak;
+mod study;
 mod train;
 
 use airloc_model::Checkpoint;
@@ -85,6 +86,10 @@ enum Command {
     /// From nothing to the paper's tables on the synthetic world: generate, k-means NetVLAD,
     /// train the object encoders and the geometry module, evaluate every method.
     Quickstart(quickstart::QuickstartArgs),
+    /// Repeat a measurement over seeds: `study geometry`, geometry's gain over world seeds x
+    /// training seeds against the shuffled null and the ceiling.
+    #[command(subcommand)]
+    Study(study::StudyCommand),
     /// Serve relocalization over HTTP: databases and weights loaded once, queries batched,
     /// rooms given images or deleted while it runs (a build with `--features serve`).
     Serve(serve::ServeArgs),
@@ -152,6 +157,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Train(args) => train::run(args, device)?,
         Command::Netvlad(cmd) => train::run_netvlad(cmd, device)?,
         Command::Quickstart(args) => quickstart::run(args, device)?,
+        Command::Study(cmd) => study::run(cmd, device)?,
         Command::Serve(args) => serve::run(args, device)?,
         Command::Bench(args) => match args.command {
             Some(bench::BenchCommand::Serve(a)) => serve::bench(a, backend.name(), device)?,

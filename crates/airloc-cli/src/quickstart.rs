@@ -25,7 +25,8 @@ use airloc_train::run::{Measures, Trained};
 use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
 
 /// The training settings of the quickstart (see the files for why they differ from the release's).
-const TRAIN_CONFIG: &str = include_str!("../../../configs/train_geometry_synthetic.toml");
+pub(crate) const TRAIN_CONFIG: &str =
+    include_str!("../../../configs/train_geometry_synthetic.toml");
 const OBJECTS_CONFIG: &str = include_str!("../../../configs/train_objects_synthetic.toml");
 
 /// Run `train` unless the same run finished before (`finished` names its best checkpoint);

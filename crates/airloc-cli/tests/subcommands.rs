@@ -462,3 +462,82 @@ fn parity_passes_on_the_fixtures_and_fails_on_a_changed_output() {
         "{t}"
     );
 }
+
+/// `study geometry` over 2 tiny worlds x 1 training seed: a row per module with every K's gain,
+/// null and geometry alone, the summary over modules, the JSON; a second run reuses everything;
+/// a world without validation buildings is refused.
+#[test]
+fn study_geometry_repeats_over_seeds_and_reuses_what_it_made() {
+    let dir = tempfile::tempdir().unwrap();
+    let world = dir.path().join("tiny.json");
+    let tiny = airloc_data::synth::WorldConfig::tiny(0);
+    std::fs::write(&world, serde_json::to_vec(&tiny).unwrap()).unwrap();
+    let cfg = dir.path().join("train.toml");
+    let toml = std::fs::read_to_string(config("train_geometry_synthetic.toml")).unwrap();
+    std::fs::write(&cfg, toml.replace("epochs = 25", "epochs = 2")).unwrap();
+    let out = dir.path().join("study");
+    let json = dir.path().join("study.json");
+    let args = [
+        "study",
+        "geometry",
+        "--world",
+        s(&world),
+        "--world-seeds",
+        "4,5",
+        "--train-seeds",
+        "1",
+        "--config",
+        s(&cfg),
+        "--k",
+        "1,2",
+        "--out",
+        s(&out),
+        "--json",
+        s(&json),
+    ];
+    let said = ok(&args);
+    for w in [
+        "world 4 seed 1",
+        "world 5 seed 1",
+        "Over 2 modules",
+        "K=1: gain",
+        "K=2: gain",
+    ] {
+        assert!(said.contains(w), "{w}: {said}");
+    }
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let rows = v["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 2);
+    for r in rows {
+        let cells = r["cells"].as_array().unwrap();
+        assert_eq!(cells.len(), 2);
+        for c in cells {
+            let chance = c["chance"].as_f64().unwrap();
+            assert!(chance > 0.0 && chance < 100.0, "{c}");
+            assert!(c["null_p95"].as_f64().unwrap() >= c["null_mean"].as_f64().unwrap());
+            assert!(c["gain"].as_f64().unwrap().is_finite());
+        }
+        assert!(r["best_epoch"].as_u64().unwrap() >= 1, "{r}");
+    }
+    for seed in [4, 5] {
+        assert!(
+            out.join(format!("world-{seed}/geometry-1/best.bpk"))
+                .is_file()
+        );
+    }
+    // Everything is reused: the same rows again.
+    ok(&args);
+    let again: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    assert_eq!(again["rows"], v["rows"]);
+    // No validation building: refused before anything is generated.
+    let none = dir.path().join("none.json");
+    let no_val = airloc_data::synth::WorldConfig {
+        val_buildings: 0,
+        ..tiny
+    };
+    std::fs::write(&none, serde_json::to_vec(&no_val).unwrap()).unwrap();
+    let mut bad = args.to_vec();
+    bad[3] = s(&none);
+    let o = airloc(&bad);
+    assert!(failed(&o, 1).contains("val_buildings = 0"), "{}", text(&o));
+}

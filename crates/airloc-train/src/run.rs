@@ -236,6 +236,14 @@ struct Saved<I, M> {
     identity: I,
 }
 
+/// The best epoch a training checkpoint records (`best.bpk` of a finished run), if it records
+/// one.
+pub fn best_epoch_of(path: &Path) -> Option<usize> {
+    let dict = StateDict::load(path).ok()?;
+    let v: serde_json::Value = serde_json::from_str(dict.metadata.get(TRAIN_KEY)?).ok()?;
+    v.get("best_epoch")?.as_u64().map(|e| e as usize)
+}
+
 fn epoch_seed(seed: u64, epoch: usize) -> u64 {
     seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ (epoch as u64).wrapping_mul(0xD1B5_4A32_D192_ED03)
 }
