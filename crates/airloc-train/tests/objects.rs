@@ -36,13 +36,8 @@ fn train_objects(
 
 fn world(dir: &Path) -> (Vec<SceneData>, Vec<SceneData>) {
     let w = synth::generate(dir, &WorldConfig::tiny(5), &|_, _| {}).unwrap();
-    let cache = synth::cache_dir(dir);
-    let load = |names: &[String]| -> Vec<SceneData> {
-        names
-            .iter()
-            .map(|s| SceneData::load_cache(&airloc_data::scene::cache_path(&cache, s)).unwrap())
-            .collect()
-    };
+    let dataset = airloc_data::Dataset::open(dir).unwrap();
+    let load = |names: &[String]| -> Vec<SceneData> { dataset.load_all(names).unwrap() };
     (load(&w.train_scenes), load(&w.test_scenes))
 }
 

@@ -26,13 +26,8 @@ fn world(dir: &Path) -> (Vec<SceneData>, Vec<SceneData>) {
         ..WorldConfig::tiny(21)
     };
     let w = synth::generate(dir, &cfg, &|_, _| {}).unwrap();
-    let cache = synth::cache_dir(dir);
-    let load = |names: &[String]| -> Vec<SceneData> {
-        names
-            .iter()
-            .map(|s| SceneData::load_cache(&airloc_data::scene::cache_path(&cache, s)).unwrap())
-            .collect()
-    };
+    let dataset = airloc_data::Dataset::open(dir).unwrap();
+    let load = |names: &[String]| -> Vec<SceneData> { dataset.load_all(names).unwrap() };
     (load(&w.train_scenes), load(&w.val_scenes))
 }
 
