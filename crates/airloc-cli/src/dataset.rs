@@ -132,6 +132,7 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
             );
             let mut rows = Vec::new();
             let mut layouts = Vec::new();
+            let mut keypoint_signals = Vec::new();
             for scene in scenes {
                 let start = Instant::now();
                 let s = dataset.load(&scene)?;
@@ -163,6 +164,7 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
                     start.elapsed().as_secs_f64() * 1e3
                 );
                 let layout = airloc_data::layout::LayoutSignal::of(&s);
+                let keypoints = airloc_data::keypoints::KeypointSignal::of(&s);
                 let row = serde_json::json!({
                     "scene": scene,
                     "rooms": rooms,
@@ -171,9 +173,11 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
                     "objects_per_image": per_image,
                     "keypoints_per_object": per_object,
                     "layout": layout,
+                    "keypoints": keypoints,
                 });
                 rows.push(row);
                 layouts.push((scene, layout));
+                keypoint_signals.push(keypoints);
             }
             let pooled = airloc_data::layout::LayoutSignal::pooled(
                 &layouts.iter().map(|(_, l)| l.clone()).collect::<Vec<_>>(),
@@ -209,7 +213,20 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
                     l.mean_view_correlation()
                 );
             }
-            json.write(&serde_json::json!({ "scenes": rows, "layout": pooled }))?;
+            let kp = airloc_data::keypoints::KeypointSignal::pooled(&keypoint_signals);
+            say!(
+                json,
+                "\nKeypoints without learning ({} instances, {} keypoints; the first {} queries of each room against its first database image): the keypoint at the nearest place on the object in the other view against the object's other keypoints, by descriptor (AUC; 0.5 is none) {:.3} [{:.3}, {:.3}]; cosine similarity to that keypoint {:.3}, to the object's keypoints on average {:.3}",
+                kp.instances,
+                kp.keypoints,
+                airloc_data::keypoints::QUERIES_PER_ROOM,
+                kp.position_auc,
+                kp.position_interval[0],
+                kp.position_interval[1],
+                kp.partner_similarity,
+                kp.object_similarity
+            );
+            json.write(&serde_json::json!({ "scenes": rows, "layout": pooled, "keypoints": kp }))?;
         }
     }
     Ok(())

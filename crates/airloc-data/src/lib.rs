@@ -19,6 +19,7 @@ pub mod error;
 pub mod features;
 #[cfg(any(test, feature = "testkit"))]
 pub mod fixtures;
+pub mod keypoints;
 pub mod layout;
 pub mod photo;
 pub mod pickle;

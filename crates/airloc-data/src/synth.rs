@@ -121,6 +121,10 @@ pub struct WorldConfig {
     /// turned by the stance's yaw spread): views that share a vantage. Unset: every view from
     /// a random pose a person could take, as in Reloc110.
     pub vantage: Option<f64>,
+    /// Tie a keypoint's look to where it lies on its object: each face of a furniture model
+    /// shows one of the model's words (a chair's seat is not its legs); off, every keypoint
+    /// draws any of the model's words.
+    pub part_words: bool,
 }
 
 impl Default for WorldConfig {
@@ -160,6 +164,7 @@ impl Default for WorldConfig {
             furniture_groups: true,
             clutter_ids_per_image: true,
             vantage: None,
+            part_words: true,
         }
     }
 }
@@ -682,7 +687,12 @@ fn build_room(
                             rng.random_range(-half[a]..half[a])
                         };
                 }
-                let w = &words[rng.random_range(0..words.len())];
+                // A part's look: with `part_words`, the word of the face the point lies on.
+                let w = if cfg.part_words {
+                    &words[(2 * axis + (sign > 0.0) as usize) % words.len()]
+                } else {
+                    &words[rng.random_range(0..words.len())]
+                };
                 Keypoint {
                     pos: p,
                     desc: descriptor(rng, w, cfg.instance_noise * 0.5),

@@ -88,3 +88,44 @@ fn the_fixtures_queries_are_measured() {
         assert_eq!(l.view_correlation.len(), 12);
     }
 }
+
+/// The keypoint signal (`airloc_data::keypoints`) in its known cases: a query that is its
+/// room's first image finds every keypoint where it was (AUC 1 wherever descriptors differ),
+/// and on generated worlds, tying a keypoint's look to its object's face (`part_words`) raises
+/// the signal above a world whose keypoints draw any word.
+#[test]
+fn the_keypoint_signal_finds_keypoints_again_and_sees_parts() {
+    use airloc_data::keypoints::KeypointSignal;
+    for s in scenes() {
+        let k = KeypointSignal::of(&queries_are_the_rooms(s.clone()));
+        assert!(k.instances > 0, "{}", s.scene);
+        assert!(k.position_auc > 0.99, "{}: {k:?}", s.scene);
+        // Keypoints that share a position may take each other's place: almost every partner
+        // is the keypoint itself.
+        assert!(k.partner_similarity > 0.99, "{}: {k:?}", s.scene);
+    }
+    let signal = |part_words: bool| {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = airloc_data::synth::WorldConfig {
+            part_words,
+            test_query_images: 10,
+            ..airloc_data::synth::WorldConfig::tiny(17)
+        };
+        let w = airloc_data::synth::generate(dir.path(), &cfg, &|_, _| {}).unwrap();
+        let d = airloc_data::Dataset::open(dir.path()).unwrap();
+        KeypointSignal::of(&d.load(&w.test_scenes[0]).unwrap())
+    };
+    let (parts, any) = (signal(true), signal(false));
+    assert!(
+        parts.instances > 50 && any.instances > 50,
+        "{parts:?} {any:?}"
+    );
+    assert!(
+        parts.position_interval[0] > any.position_interval[1],
+        "parts {:.3} {:?} against any word {:.3} {:?}",
+        parts.position_auc,
+        parts.position_interval,
+        any.position_auc,
+        any.position_interval
+    );
+}
