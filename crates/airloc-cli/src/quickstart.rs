@@ -15,7 +15,7 @@ use airloc_train::config::{GeometryTrainConfig, ObjectEncoder, ObjectTrainConfig
 use airloc_train::data::PairSet;
 use airloc_train::geometry::train_geometry;
 use airloc_train::kmeans::{KMeans, init_netvlad};
-use airloc_train::objects::{EncodesObjects, reidentify, train_objects};
+use airloc_train::objects::{DescriptorMean, EncodesObjects, reidentify, train_objects};
 use anyhow::{Context, Result};
 use clap::Args;
 
@@ -263,13 +263,14 @@ pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
     let tuned = NetVlad::load(&tuned_path, device)?;
     let margins = gcn_cfg.margins();
     let gcn = Gcn::load(&gcn_path, device)?;
-    let encoders: [(&str, &(dyn EncodesObjects + Sync)); 3] = [
+    let encoders: [(&str, &(dyn EncodesObjects + Sync)); 4] = [
         ("k-means NetVLAD", &netvlad),
         ("fine-tuned NetVLAD", &tuned),
         ("trained GCN", &gcn),
+        ("descriptor mean (no learning)", &DescriptorMean),
     ];
     // Re-identification on the held-out and on the training buildings (the pairs training
-    // validates on): the gap is overfitting. Six independent jobs, on the cores.
+    // validates on): the gap is overfitting. One job per set and encoder, on the cores.
     let sets: Vec<(PairSet, Vec<_>)> = [&test_scenes, &train_scenes]
         .into_iter()
         .map(|scenes| {
@@ -278,10 +279,12 @@ pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
             (pairs, fixed)
         })
         .collect();
-    let pb = crate::reloc::bar(6, "re-id");
+    let jobs = 2 * encoders.len();
+    let pb = crate::reloc::bar(jobs, "re-id");
     let rates =
-        airloc_infer::threads::on_threads(6, airloc_infer::threads::for_device(device), |j| {
-            let ((pairs, fixed), (_, e)) = (&sets[j / 3], encoders[j % 3]);
+        airloc_infer::threads::on_threads(jobs, airloc_infer::threads::for_device(device), |j| {
+            let n = encoders.len();
+            let ((pairs, fixed), (_, e)) = (&sets[j / n], encoders[j % n]);
             let (c, n, _) = reidentify(e, pairs, fixed, margins, device)?;
             pb.inc(1);
             Ok::<_, anyhow::Error>(c as f64 / n.max(1) as f64)
@@ -291,7 +294,7 @@ pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
     drop(sets);
     drop(train_scenes);
     drop(val_scenes);
-    let reid: Vec<&[f64]> = rates.chunks(3).collect();
+    let reid: Vec<&[f64]> = rates.chunks(encoders.len()).collect();
     for (row, which) in ["held-out", "training"].into_iter().enumerate() {
         let parts: Vec<String> = encoders
             .iter()

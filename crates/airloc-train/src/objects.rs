@@ -76,6 +76,28 @@ impl EncodesObjects for Gcn {
     }
 }
 
+/// No learning at all: an object's mean descriptor, unit length. The floor a learned object
+/// encoder must clear on re-identification.
+pub struct DescriptorMean;
+
+impl EncodesObjects for DescriptorMean {
+    fn encode_images(&self, images: &[&[TrainObject]], device: &Device) -> Result<Vec<Tensor<2>>> {
+        let objects = all_objects(images);
+        let d = objects
+            .first()
+            .map_or(1, |o| o.descs.len() / (o.points.len() / 2).max(1));
+        let mut rows = vec![0.0f32; objects.len() * d];
+        for (o, row) in objects.iter().zip(rows.chunks_exact_mut(d)) {
+            let n = (o.descs.len() / d).max(1);
+            for k in o.descs.chunks_exact(d) {
+                row.iter_mut().zip(k).for_each(|(r, v)| *r += v / n as f32);
+            }
+        }
+        let t = airloc_model::nn::tensor_from(rows, [objects.len(), d], device);
+        Ok(split_rows(l2_normalize(t, 1), images))
+    }
+}
+
 /// An object encoder the trainer can train: how it starts, resumes and leaves the autodiff
 /// device; saved and loaded as a [`Checkpoint`].
 pub trait TrainableEncoder: EncodesObjects + Module + Checkpoint {

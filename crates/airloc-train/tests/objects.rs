@@ -263,3 +263,43 @@ fn pairs_without_a_common_instance_are_skipped_and_counted() {
                 .all(|&(r, a, b)| !(r == 0 && (a == 0 || b == 0)))
     );
 }
+
+/// The no-learning floor: an object's mean descriptor re-identifies held-out objects far above
+/// a guess among an image's objects, and moving one object's descriptors moves only its row.
+#[test]
+fn the_descriptor_mean_re_identifies_above_a_guess() {
+    use airloc_train::objects::{DescriptorMean, EncodesObjects, reidentify};
+    let dir = tempfile::tempdir().unwrap();
+    let (_, test) = world(dir.path());
+    let set = PairSet::new(&test);
+    let (pairs, _) = set.fixed_pairs();
+    let device = airloc_model::Device::flex();
+    let (correct, asked, _) = reidentify(
+        &DescriptorMean,
+        &set,
+        &pairs,
+        airloc_model::loss::Margins::default(),
+        &device,
+    )
+    .unwrap();
+    let objects: usize = pairs.iter().map(|&(r, _, b)| set.rooms[r][b].len()).sum();
+    let guess = pairs.len() as f64 / objects as f64;
+    let rate = correct as f64 / asked as f64;
+    assert!(
+        asked > 20 && rate > 3.0 * guess,
+        "{correct}/{asked} against a guess of {guess:.3}"
+    );
+    // Each row is its object's own mean, unit length.
+    let image = &set.rooms[0][0];
+    let rows = airloc_model::nn::to_vec(DescriptorMean.encode(image, &device).unwrap());
+    let d = rows.len() / image.len();
+    let o = &image[0];
+    let n = o.descs.len() / d;
+    let mean: Vec<f32> = (0..d)
+        .map(|j| (0..n).map(|k| o.descs[k * d + j]).sum::<f32>() / n as f32)
+        .collect();
+    let norm = mean.iter().map(|v| v * v).sum::<f32>().sqrt();
+    for j in 0..d {
+        assert!((rows[j] - mean[j] / norm).abs() < 1e-5, "value {j}");
+    }
+}
