@@ -80,14 +80,15 @@ pub fn training_step(
     margins: Margins,
     dropout: Option<(Tensor<4>, Tensor<4>)>,
 ) -> (Geometry, f32) {
-    let p = model.prepare();
+    // Each forward makes its own weight products, as without dropout: one shared product would
+    // sum its two gradients in another order.
     let (dr, dq) = match dropout {
         Some((r, q)) => (Some(r), Some(q)),
         None => (None, None),
     };
     let loss = room_matching_loss(
-        model.forward_dropped(&p, rooms, dr),
-        model.forward_dropped(&p, batch, dq),
+        model.forward_dropped(&model.prepare(), rooms, dr),
+        model.forward_dropped(&model.prepare(), batch, dq),
         connections,
         margins,
     );
