@@ -873,13 +873,16 @@ mod tests {
         let ours = host.backward(&tape, &w);
         // What the dropout changes: the gradients (at initialisation the embeddings are mostly
         // the last layer's bias, and move little).
-        let moved = host
+        let moved: Vec<f32> = host
             .backward(&plain, &w)
             .iter()
             .zip(&ours)
             .map(|(a, b)| crate::parity::max_rel_diff(a, b))
-            .fold(0.0f32, f32::max);
-        assert!(moved > 0.1, "dropout changes the gradients: {moved}");
+            .collect();
+        assert!(
+            moved.iter().all(|d| !d.is_nan()) && moved.iter().any(|&d| d > 0.1),
+            "dropout changes the gradients: {moved:?}"
+        );
         let want = burn_grads(&model, &grads);
         for (i, (a, b)) in ours.iter().zip(&want).enumerate() {
             let err = crate::parity::max_rel_diff(a, b);
