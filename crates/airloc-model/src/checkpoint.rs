@@ -105,6 +105,25 @@ pub fn save<C: serde::Serialize>(
     }
 }
 
+/// Configuration fields added after checkpoints of their kind were first written, with the
+/// value an older checkpoint means (the behaviour it was trained with).
+const ADDED_FIELDS: &[(Kind, &str, &str)] = &[(Kind::Gcn, "positions", "\"image\"")];
+
+/// `json` with the fields of [`ADDED_FIELDS`] an older checkpoint of `kind` lacks.
+fn with_added_fields(json: &str, kind: Kind) -> String {
+    let Ok(serde_json::Value::Object(mut fields)) = serde_json::from_str(json) else {
+        return json.to_string();
+    };
+    for (k, name, value) in ADDED_FIELDS {
+        if *k == kind && !fields.contains_key(*name) {
+            if let Ok(v) = serde_json::from_str(value) {
+                fields.insert(name.to_string(), v);
+            }
+        }
+    }
+    serde_json::Value::Object(fields).to_string()
+}
+
 /// The configuration stored in a checkpoint, if it is one of ours and of `kind`.
 pub fn stored_config<C: burn::config::Config>(state: &StateDict, kind: Kind) -> Result<Option<C>> {
     match state.metadata.get(KIND_KEY) {
@@ -117,7 +136,7 @@ pub fn stored_config<C: burn::config::Config>(state: &StateDict, kind: Kind) -> 
                     path: state.source.clone(),
                     message: format!("metadata has no `{CONFIG_KEY}`"),
                 })?;
-            C::load_binary(json.as_bytes())
+            C::load_binary(with_added_fields(json, kind).as_bytes())
                 .map(Some)
                 .map_err(|e| ModelError::Format {
                     path: state.source.clone(),

@@ -43,6 +43,24 @@ pub struct GcnConfig {
     /// Where BatchNorm takes its statistics in training (evaluation uses the running ones).
     #[config(default = "BatchStatistics::PerObject")]
     pub batch_statistics: BatchStatistics,
+    /// The frame of the keypoint positions the points encoder reads (default: the image's
+    /// pixels, as the release).
+    #[config(default = "Positions::Image")]
+    pub positions: Positions,
+}
+
+/// The frame of the keypoint positions the GCN's points encoder reads.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Positions {
+    /// Pixel coordinates in the image, as the release: where the object lies in the view.
+    #[default]
+    Image,
+    /// The object's own frame: centred on its keypoints' centroid, divided by their RMS
+    /// distance from it. Where a keypoint lies on the object, whatever the view's framing.
+    Object,
+    /// No positions (zeros): the descriptors alone.
+    None,
 }
 
 /// Where the GCN's BatchNorm layers take their statistics in training.
@@ -104,6 +122,9 @@ pub struct Gcn {
     /// See [`GcnConfig::batch_statistics`].
     #[module(skip)]
     pub batch_statistics: BatchStatistics,
+    /// See [`GcnConfig::positions`].
+    #[module(skip)]
+    pub positions: Positions,
 }
 
 fn bn_to_state(s: &mut StateDict, prefix: &str, bn: &BatchNorm) {
@@ -176,6 +197,7 @@ impl GcnConfig {
             alpha: self.alpha,
             max_points: self.max_points,
             batch_statistics: self.batch_statistics,
+            positions: self.positions,
         })
     }
 
@@ -254,6 +276,7 @@ impl GcnConfig {
             alpha: self.alpha,
             max_points: self.max_points,
             batch_statistics: self.batch_statistics,
+            positions: self.positions,
         })
     }
 }
@@ -305,8 +328,25 @@ fn bn_points(
     y * mask.clone()
 }
 
+/// Keypoint positions `[B, N, 2]` in the frame `positions` names; `mask` `[B, N, 1]`.
+pub fn in_frame(points: Tensor<3>, mask: &Tensor<3>, positions: Positions) -> Tensor<3> {
+    match positions {
+        Positions::Image => points,
+        Positions::None => points.zeros_like(),
+        Positions::Object => {
+            let count = mask.clone().sum_dim(1).clamp_min(1.0); // [B, 1, 1]
+            let centroid = (points.clone() * mask.clone()).sum_dim(1) / count.clone();
+            let centred = (points - centroid) * mask.clone();
+            let radius = (centred.clone().square().sum_dim(2).sum_dim(1) / count).sqrt();
+            centred / radius.clamp_min(1e-6)
+        }
+    }
+}
+
 impl GcnBlock {
-    fn forward(
+    /// The block over `x` `[B, N, W]`; `key_bias` `[B, 1, N]` masks padded keys, `mask`
+    /// `[B, N, 1]` marks real keypoints.
+    pub fn forward(
         &self,
         x: Tensor<3>,
         key_bias: Tensor<3>,
@@ -361,7 +401,7 @@ impl Gcn {
     pub fn forward(&self, points: Tensor<3>, descs: Tensor<3>, mask: Tensor<2>) -> Tensor<2> {
         let [b, _, _] = points.dims();
         let point_mask = mask.clone().unsqueeze_dim::<3>(2); // [B, N, 1]
-        let mut p = points;
+        let mut p = in_frame(points, &point_mask, self.positions);
         for (i, layer) in self.points_linear.iter().enumerate() {
             p = layer.forward(p);
             if let Some(bn) = self.points_bn.get(i) {
@@ -459,6 +499,7 @@ impl GcnConfig {
             alpha: self.alpha,
             max_points: self.max_points,
             batch_statistics: self.batch_statistics,
+            positions: self.positions,
         })
     }
 }
@@ -505,6 +546,7 @@ impl Checkpoint for Gcn {
             alpha: self.alpha,
             max_points: self.max_points,
             batch_statistics: self.batch_statistics,
+            positions: self.positions,
         }
     }
 

@@ -34,7 +34,7 @@ pub mod workload;
 pub use checkpoint::Checkpoint;
 pub use engine::Engine;
 pub use error::{ModelError, Result};
-pub use gcn::{BatchStatistics, Gcn, GcnConfig};
+pub use gcn::{BatchStatistics, Gcn, GcnConfig, Positions};
 pub use geometry::{Geometry, GeometryConfig};
 pub use netvlad::{NetVlad, NetVladConfig};
 pub use state::StateDict;

@@ -792,3 +792,118 @@ fn pth_exports_are_laid_out_as_torch_lays_them_out() {
         }
     }
 }
+
+/// A GCN reading positions in the object's frame keeps the frame through its checkpoint; the
+/// frame is the same wherever the view puts the object and at whatever scale, padded keypoints
+/// aside; the image's frame (the release's, and the default of its files) is the pixels as they
+/// are, and a GCN that reads no positions is moved by descriptors alone.
+#[test]
+fn a_gcns_position_frame_survives_its_checkpoint_and_ignores_where_the_object_lies() {
+    use airloc_model::gcn::in_frame;
+    use airloc_model::nn::tensor_from;
+    use airloc_model::{GcnConfig, Positions};
+    let d = Device::flex();
+    let image = Gcn::load(fixture("gcn_small.pth"), &d).unwrap();
+    assert_eq!(image.config().positions, Positions::Image);
+    let dir = tempfile::tempdir().unwrap();
+    for positions in [Positions::Object, Positions::None] {
+        let g = GcnConfig {
+            positions,
+            ..image.config()
+        }
+        .init(&d)
+        .unwrap();
+        let path = dir.path().join(format!("{positions:?}.bpk"));
+        g.save(&path).unwrap();
+        assert_eq!(Gcn::load(&path, &d).unwrap().config().positions, positions);
+    }
+    // A checkpoint written before the field existed reads the frame it was trained in, the image's.
+    let path = dir.path().join("Object.bpk");
+    let mut old = StateDict::load(&path).unwrap();
+    let key = airloc_model::checkpoint::CONFIG_KEY;
+    let mut config: serde_json::Value = serde_json::from_str(&old.metadata[key]).unwrap();
+    assert!(
+        config
+            .as_object_mut()
+            .unwrap()
+            .remove("positions")
+            .is_some()
+    );
+    old.metadata.insert(key.into(), config.to_string());
+    let older = dir.path().join("older.bpk");
+    old.save_burnpack(&older).unwrap();
+    assert_eq!(
+        Gcn::load(&older, &d).unwrap().config().positions,
+        Positions::Image
+    );
+
+    let mut seed = 7u64;
+    let mut next = || {
+        seed = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (seed >> 33) as f32 / (1u64 << 31) as f32
+    };
+    // Two objects of 12 and 7 keypoints, padded to 12.
+    let n = 12;
+    let p: Vec<f32> = (0..2 * 2 * n).map(|_| 100.0 + 60.0 * next()).collect();
+    let mask: Vec<f32> = (0..2 * n).map(|i| (i < n + 7) as u8 as f32).collect();
+    // The same objects further right and down, at 1.7 times the size; padding moved anyhow.
+    let moved: Vec<f32> = p
+        .iter()
+        .enumerate()
+        .map(|(i, v)| {
+            1.7 * v + if i % 2 == 0 { 210.0 } else { 95.0 } + 50.0 * (i >= 2 * (n + 7)) as u8 as f32
+        })
+        .collect();
+    let frame = |p: &[f32], positions| {
+        to_vec(in_frame(
+            tensor_from(p.to_vec(), [2, n, 2], &d),
+            &tensor_from(mask.clone(), [2, n, 1], &d),
+            positions,
+        ))
+    };
+    let diff = airloc_model::parity::max_abs_diff;
+    let (a, b) = (
+        frame(&p, Positions::Object),
+        frame(&moved, Positions::Object),
+    );
+    assert!(
+        diff(&a, &b) < 1e-5,
+        "the object's frame moved with the view: {}",
+        diff(&a, &b)
+    );
+    // Centred on the real keypoints, at unit RMS distance from their centroid; padding at 0.
+    for (o, k) in [(0, n), (1, 7)] {
+        let pts = &a[2 * n * o..2 * n * o + 2 * k];
+        let (cx, cy) = (0..k).fold((0.0, 0.0), |(x, y), i| (x + pts[2 * i], y + pts[2 * i + 1]));
+        let rms = (pts.iter().map(|v| v * v).sum::<f32>() / k as f32).sqrt();
+        assert!(
+            cx.abs() < 1e-4 && cy.abs() < 1e-4 && (rms - 1.0).abs() < 1e-4,
+            "object {o}"
+        );
+    }
+    assert!(
+        a[2 * (n + 7)..].iter().all(|&v| v == 0.0),
+        "padding kept a position"
+    );
+    assert_eq!(frame(&p, Positions::Image), p);
+    assert!(frame(&p, Positions::None).iter().all(|&v| v == 0.0));
+
+    // Without positions, other positions change nothing at all.
+    let none = GcnConfig {
+        positions: Positions::None,
+        ..image.config()
+    }
+    .init_from_state(&StateDict::load(fixture("gcn_small.pth")).unwrap(), &d)
+    .unwrap();
+    let dim = image.descriptor_dim();
+    let x: Vec<f32> = (0..dim * n).map(|_| next() - 0.5).collect();
+    let other: Vec<f32> = (0..2 * n).map(|_| 480.0 * next()).collect();
+    let enc = |g: &Gcn, p: &[f32]| to_vec(g.encode(&[(p, x.as_slice())], &d).unwrap());
+    assert_eq!(enc(&none, &p[..2 * n]), enc(&none, &other));
+    assert!(
+        diff(&enc(&image, &p[..2 * n]), &enc(&image, &other)) > 1e-4,
+        "the image's frame ignored where the keypoints lie"
+    );
+}
