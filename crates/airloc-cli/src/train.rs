@@ -312,8 +312,17 @@ pub fn run_objects(a: ObjectArgs, device: &Device) -> Result<()> {
     bars.finish();
     let done = &trained.run;
     if let Some(r) = done.initial.as_ref().and_then(|m| m.val_reid_accuracy) {
+        let floor = trained
+            .val_floor
+            .map(|f| {
+                format!(
+                    "; an object's mean descriptor, no learning: {:.2}%",
+                    100.0 * f
+                )
+            })
+            .unwrap_or_default();
         println!(
-            "before training: validation re-identification {:.2}%",
+            "before training: validation re-identification {:.2}%{floor}",
             100.0 * r
         );
     }

@@ -283,6 +283,9 @@ pub struct TrainedObjects {
     pub run: Trained<ObjectMeasures>,
     /// Images of the training rooms.
     pub images: usize,
+    /// Validation re-identification of [`DescriptorMean`], which learns nothing: the floor a
+    /// trained encoder must clear (none without validation).
+    pub val_floor: Option<f64>,
 }
 
 /// An object encoder's training: the loop's [`Task`].
@@ -453,6 +456,13 @@ pub fn train_objects(
         let (pairs, _) = v.fixed_pairs();
         (v, pairs)
     });
+    let val_floor = match &val {
+        Some((v, pairs)) => {
+            let (c, n, _) = reidentify(&DescriptorMean, v, pairs, cfg.margins(), device)?;
+            Some(c as f64 / n.max(1) as f64)
+        }
+        None => None,
+    };
     fn go<E: TrainableEncoder>(
         cfg: &ObjectTrainConfig,
         set: PairSet,
@@ -477,7 +487,11 @@ pub fn train_objects(
         ObjectEncoder::Gcn => go::<Gcn>(cfg, set, val, resume, device, progress)?,
         ObjectEncoder::Netvlad => go::<NetVlad>(cfg, set, val, resume, device, progress)?,
     };
-    Ok(TrainedObjects { run, images })
+    Ok(TrainedObjects {
+        run,
+        images,
+        val_floor,
+    })
 }
 
 /// A GCN whose linear layers are drawn as torch initialises them (uniform in `±1/sqrt(fan_in)`)

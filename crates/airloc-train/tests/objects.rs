@@ -303,3 +303,29 @@ fn the_descriptor_mean_re_identifies_above_a_guess() {
         assert!((rows[j] - mean[j] / norm).abs() < 1e-5, "value {j}");
     }
 }
+
+/// The trainer reports the floor beside its own validation: the descriptor mean's
+/// re-identification on exactly the validation pairs it measures the encoder on.
+#[test]
+fn the_trainer_reports_the_descriptor_means_validation_floor() {
+    use airloc_train::objects::{DescriptorMean, reidentify};
+    let dir = tempfile::tempdir().unwrap();
+    let (tr, val) = world(&dir.path().join("world"));
+    let cfg = config(&dir.path().join("gcn"), &tr, &val, ObjectEncoder::Gcn, 1);
+    let device = airloc_model::Device::flex();
+    let done =
+        airloc_train::objects::train_objects(&cfg, &tr, &val, None, &device, &Silent).unwrap();
+    let set = PairSet::with_limits(&val, cfg.pair_limits());
+    let (pairs, _) = set.fixed_pairs();
+    let (c, n, _) = reidentify(&DescriptorMean, &set, &pairs, cfg.margins(), &device).unwrap();
+    assert!(n > 20, "{n} objects asked");
+    assert_eq!(done.val_floor, Some(c as f64 / n as f64));
+    let no_val = ObjectTrainConfig {
+        out: dir.path().join("no_val"),
+        val_scenes: Vec::new(),
+        ..cfg
+    };
+    let done =
+        airloc_train::objects::train_objects(&no_val, &tr, &[], None, &device, &Silent).unwrap();
+    assert_eq!(done.val_floor, None);
+}
