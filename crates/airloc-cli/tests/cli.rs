@@ -262,6 +262,23 @@ fn unknown_scenes_and_bad_weights_fail_with_a_message() {
     );
 }
 
+/// An error names its cause once: weights that are not there, a dataset folder that is not there.
+#[test]
+fn an_error_says_its_cause_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = reloc().display().to_string();
+    let missing = dir.path().join("missing.pth").display().to_string();
+    let o = airloc(&["eval", "--data", &data, "--netvlad", &missing]);
+    let t = failed(&o, 1);
+    assert!(t.contains(&missing), "{t}");
+    assert_eq!(t.matches("no such file").count(), 1, "{t}");
+    let nowhere = dir.path().join("nowhere").display().to_string();
+    let o = airloc(&["train", "--data", &nowhere, "--scenes", "train00"]);
+    let t = failed(&o, 1);
+    assert!(t.contains(&nowhere), "{t}");
+    assert_eq!(t.matches("os error 2").count(), 1, "{t}");
+}
+
 /// Without the `wgpu` feature `--device wgpu` says how to get it, exits non-zero, writes nothing.
 #[cfg(not(feature = "wgpu"))]
 #[test]
