@@ -109,19 +109,21 @@ pub fn save<C: serde::Serialize>(
 /// value an older checkpoint means (the behaviour it was trained with).
 const ADDED_FIELDS: &[(Kind, &str, &str)] = &[(Kind::Gcn, "positions", "\"image\"")];
 
-/// `json` with the fields of [`ADDED_FIELDS`] an older checkpoint of `kind` lacks.
+/// `json` with the fields of [`ADDED_FIELDS`] an older checkpoint of `kind` lacks, inserted
+/// as text: the rest is left byte for byte (a parse and print could move a float's last bit).
 fn with_added_fields(json: &str, kind: Kind) -> String {
-    let Ok(serde_json::Value::Object(mut fields)) = serde_json::from_str(json) else {
+    let Ok(serde_json::Value::Object(fields)) = serde_json::from_str(json) else {
         return json.to_string();
     };
+    let mut out = json.trim().to_string();
     for (k, name, value) in ADDED_FIELDS {
         if *k == kind && !fields.contains_key(*name) {
-            if let Ok(v) = serde_json::from_str(value) {
-                fields.insert(name.to_string(), v);
-            }
+            let body = out.strip_prefix('{').unwrap_or(&out).trim_start();
+            let sep = if body.starts_with('}') { "" } else { "," };
+            out = format!("{{\"{name}\":{value}{sep}{body}");
         }
     }
-    serde_json::Value::Object(fields).to_string()
+    out
 }
 
 /// The configuration stored in a checkpoint, if it is one of ours and of `kind`.
