@@ -396,20 +396,25 @@ impl Gcn {
         self.tran1.weight.dims()[0] - self.points_linear[2].weight.dims()[1]
     }
 
+    /// The points encoder's unit codes `[B, N, P]` of positions `[B, N, 2]` (in the frame
+    /// [`GcnConfig::positions`] names); `mask` `[B, N, 1]` marks real keypoints.
+    pub fn point_codes(&self, points: Tensor<3>, mask: &Tensor<3>) -> Tensor<3> {
+        let mut p = in_frame(points, mask, self.positions);
+        for (i, layer) in self.points_linear.iter().enumerate() {
+            p = layer.forward(p);
+            if let Some(bn) = self.points_bn.get(i) {
+                p = relu(bn_points(bn, p, mask, self.batch_statistics));
+            }
+        }
+        l2_normalize(p, 2)
+    }
+
     /// Object descriptors of a padded batch: positions `[B, N, 2]`, descriptors `[B, N, 256]`,
     /// `mask` `[B, N]` (1 for a real keypoint). Returns `[B, nout]`, unit rows.
     pub fn forward(&self, points: Tensor<3>, descs: Tensor<3>, mask: Tensor<2>) -> Tensor<2> {
         let [b, _, _] = points.dims();
         let point_mask = mask.clone().unsqueeze_dim::<3>(2); // [B, N, 1]
-        let mut p = in_frame(points, &point_mask, self.positions);
-        for (i, layer) in self.points_linear.iter().enumerate() {
-            p = layer.forward(p);
-            if let Some(bn) = self.points_bn.get(i) {
-                p = relu(bn_points(bn, p, &point_mask, self.batch_statistics));
-            }
-        }
-        let p = l2_normalize(p, 2);
-        let x = Tensor::cat(vec![descs, p], 2);
+        let x = Tensor::cat(vec![descs, self.point_codes(points, &point_mask)], 2);
         // Padded keypoints are never attended to: a large negative bias on their columns.
         let key_bias = (mask.clone() - 1.0).mul_scalar(1e9).unsqueeze_dim::<3>(1);
         let x = self.atten1.forward(

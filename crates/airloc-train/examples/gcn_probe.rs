@@ -49,15 +49,7 @@ impl Stage<'_> {
         } else {
             tensor_from(o.points.clone(), [1, n, 2], device)
         };
-        let mut p = airloc_model::gcn::in_frame(points, &mask, g.positions);
-        for (i, layer) in g.points_linear.iter().enumerate() {
-            p = layer.forward(p);
-            if let Some(bn) = g.points_bn.get(i) {
-                let c = p.dims()[2];
-                p = relu(bn.forward(p.reshape([n, c])).reshape([1, n, c]));
-            }
-        }
-        let x = Tensor::cat(vec![x, l2_normalize(p, 2)], 2);
+        let x = Tensor::cat(vec![x, g.point_codes(points, &mask)], 2);
         let key_bias = Tensor::<3>::zeros([1, 1, n], device);
         let x = g
             .atten1
