@@ -38,6 +38,7 @@ pub enum DatasetCommand {
         /// Output folder.
         #[arg(long, default_value = "datasets/synthetic")]
         out: PathBuf,
+        /// The world's seed: one seed, one world, byte for byte (7 is the quickstart's).
         #[arg(long, default_value_t = 7)]
         seed: u64,
         /// `default`: 4 train + 4 test + 1 validation buildings of 7 rooms, 40 queries per held-out room; `tiny`: 1 + 1 + 1 of 3 rooms.
@@ -52,9 +53,18 @@ pub enum DatasetCommand {
         /// The dataset root (holding database_raw/ and data/).
         #[arg(long)]
         data: PathBuf,
-        /// Comma-separated scenes (default: every scene under database_raw/).
-        #[arg(long, value_delimiter = ',')]
+        /// Buildings (the release's scenes), comma-separated (default: every scene under database_raw/).
+        #[arg(
+            long = "building",
+            alias = "scenes",
+            alias = "scene",
+            value_delimiter = ',',
+            value_name = "NAMES"
+        )]
         scenes: Vec<String>,
+        /// The release's split instead of --building: `test` (its 3 evaluated scenes) or `train` (the 11 others).
+        #[arg(long, value_enum, conflicts_with = "scenes")]
+        split: Option<crate::buildings::SplitArg>,
         /// Where the cache files go (default: DATA/cache).
         #[arg(long)]
         out: Option<PathBuf>,
@@ -64,8 +74,18 @@ pub enum DatasetCommand {
         /// A dataset root (release layout) or a cache folder.
         #[arg(long)]
         data: PathBuf,
-        #[arg(long, value_delimiter = ',')]
+        /// Buildings (the release's scenes), comma-separated (default: all).
+        #[arg(
+            long = "building",
+            alias = "scenes",
+            alias = "scene",
+            value_delimiter = ',',
+            value_name = "NAMES"
+        )]
         scenes: Vec<String>,
+        /// The release's split instead of --building: `test` (its 3 evaluated scenes) or `train` (the 11 others).
+        #[arg(long, value_enum, conflicts_with = "scenes")]
+        split: Option<crate::buildings::SplitArg>,
         #[command(flatten)]
         json: JsonArg,
     },
@@ -101,7 +121,13 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
                 out.display()
             );
         }
-        DatasetCommand::Import { data, scenes, out } => {
+        DatasetCommand::Import {
+            data,
+            scenes,
+            split,
+            out,
+        } => {
+            let scenes = crate::buildings::resolve(&scenes, split);
             let scenes = if scenes.is_empty() {
                 reloc::scenes(&data)?.into_iter().map(|(_, s)| s).collect()
             } else {
@@ -117,7 +143,13 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
             pb.finish();
             println!("imported {} scenes into {}", scenes.len(), out.display());
         }
-        DatasetCommand::Stats { data, scenes, json } => {
+        DatasetCommand::Stats {
+            data,
+            scenes,
+            split,
+            json,
+        } => {
+            let scenes = crate::buildings::resolve(&scenes, split);
             let dataset = Dataset::open(&data)?;
             let scenes = dataset.scenes_or_all(&scenes);
             say!(

@@ -16,14 +16,6 @@ pub enum Backend {
 }
 
 impl Backend {
-    pub fn name(self) -> &'static str {
-        match self {
-            Backend::Flex => "flex",
-            Backend::Ndarray => "ndarray",
-            Backend::Wgpu => "wgpu",
-        }
-    }
-
     pub fn device(self) -> Result<Device> {
         Ok(match self {
             Backend::Flex => Device::flex(),

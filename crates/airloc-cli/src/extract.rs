@@ -1,6 +1,6 @@
 //! `airloc extract`: SuperPoint keypoints of a folder of photos, in the release's layout.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use airloc_data::photo::{photos_in, write_points_file};
@@ -53,36 +53,52 @@ impl SuperPointArgs {
 
 #[derive(Args)]
 pub struct ExtractArgs {
-    /// Folder of photos: the release's `raw_data` (`<id>_rgb.png`), or any PNG / JPEG files.
-    #[arg(long)]
-    pub images: PathBuf,
+    /// A photo (PNG or JPEG), or a folder of them: the release's `raw_data` (`<id>_rgb.png`), or
+    /// any PNG / JPEG files.
+    #[arg(long, alias = "images")]
+    pub image: PathBuf,
     /// SuperPoint weights (the release's `points_model.pth`).
-    #[arg(long)]
-    pub weights: PathBuf,
-    /// Where `<id>.pkl` files go (default: `points/` beside the images folder).
+    #[arg(long, alias = "weights")]
+    pub superpoint: PathBuf,
+    /// Where `<id>.pkl` files go (default: `points/` beside the photos' folder).
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// Recompute files that already exist (default: keep them).
     #[arg(long)]
     pub overwrite: bool,
     #[command(flatten)]
-    pub superpoint: SuperPointArgs,
+    pub settings: SuperPointArgs,
 }
 
 pub fn run(a: ExtractArgs, device: &Device) -> Result<()> {
-    let photos = photos_in(&a.images)?;
+    let (photos, folder) = if a.image.is_file() {
+        let stem = a
+            .image
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let id = stem.strip_suffix("_rgb").unwrap_or(&stem).to_string();
+        let folder = a.image.parent().map(Path::to_path_buf).unwrap_or_default();
+        (vec![(id, a.image.clone())], folder)
+    } else {
+        (photos_in(&a.image)?, a.image.clone())
+    };
+    let folder = if folder.as_os_str().is_empty() {
+        PathBuf::from(".")
+    } else {
+        folder
+    };
     let out = match &a.out {
         Some(o) => o.clone(),
-        None => a
-            .images
+        None => folder
             .canonicalize()
-            .with_context(|| format!("{}", a.images.display()))?
+            .with_context(|| format!("{}", folder.display()))?
             .parent()
             .map(|p| p.join("points"))
             .unwrap_or_else(|| PathBuf::from("points")),
     };
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
-    let x = a.superpoint.extractor(&a.weights, device)?;
+    let x = a.settings.extractor(&a.superpoint, device)?;
     let bar = ProgressBar::new(photos.len() as u64).with_style(
         ProgressStyle::with_template("{bar:40} {pos}/{len} images, {per_sec}, ETA {eta} {msg}")
             .unwrap_or_else(|_| ProgressStyle::default_bar()),

@@ -1,9 +1,9 @@
 //! `--json <PATH|->`, the same on every command that reports something: the report as JSON,
 //! written atomically to PATH, or to standard output for `-` (which then carries nothing else).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use clap::Args;
 use serde::Serialize;
 
@@ -21,17 +21,92 @@ impl JsonArg {
         self.json.as_deref().is_some_and(|p| p.as_os_str() == "-")
     }
 
-    /// Write `value` where `--json` says, if it says.
+    /// Write `value` (a JSON object) where `--json` says, if it says, as a [`document`].
     pub fn write(&self, value: &impl Serialize) -> Result<()> {
         match &self.json {
             None => {}
-            Some(_) if self.on_stdout() => println!("{}", serde_json::to_string_pretty(value)?),
+            Some(_) if self.on_stdout() => println!("{}", document(value)?),
             Some(path) => {
-                airloc_data::atomic::write_atomic(path, &serde_json::to_vec_pretty(value)?)?;
+                write_document(path, value)?;
                 println!("wrote {}", path.display());
             }
         }
         Ok(())
+    }
+}
+
+/// The version of the JSON every command writes: raised when a field changes meaning or goes
+/// away (a field added leaves it). Values named `accuracy`, `precision`, `recall`, `f1` and
+/// `pr_auc` are fractions in [0, 1]; tables print them in percent.
+pub const SCHEMA_VERSION: u32 = 1;
+
+/// `value`, a JSON object, with `schema_version` first, pretty-printed.
+pub fn document(value: &impl Serialize) -> Result<String> {
+    let mut out = serde_json::Map::new();
+    out.insert("schema_version".into(), SCHEMA_VERSION.into());
+    match serde_json::to_value(value)? {
+        serde_json::Value::Object(fields) => out.extend(fields),
+        other => anyhow::bail!("a JSON document is an object, not {other}"),
+    }
+    Ok(serde_json::to_string_pretty(&out)?)
+}
+
+/// A [`document`] written atomically to `path`.
+pub fn write_document(path: &Path, value: &impl Serialize) -> Result<()> {
+    let text = document(value)?;
+    airloc_data::atomic::write_atomic(path, text.as_bytes())?;
+    Ok(())
+}
+
+/// A weights file: where it was and its SHA-256 (as `sha256sum` prints it).
+#[derive(Serialize)]
+pub struct WeightsFile {
+    path: PathBuf,
+    sha256: String,
+}
+
+impl WeightsFile {
+    pub fn of(path: &Path) -> Result<WeightsFile> {
+        use sha2::{Digest, Sha256};
+        let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+        let digest = Sha256::digest(&bytes);
+        Ok(WeightsFile {
+            path: path.to_path_buf(),
+            sha256: digest.iter().map(|b| format!("{b:02x}")).collect(),
+        })
+    }
+}
+
+/// An evaluation report with what produced it: the project's version and the weights files
+/// (`eval --json` and the quickstart's `quickstart.json`).
+#[derive(Serialize)]
+pub struct Produced<'a> {
+    pub airloc_version: &'static str,
+    pub netvlad: WeightsFile,
+    pub geometry: Option<WeightsFile>,
+    pub gcn: Option<WeightsFile>,
+    /// `--ensemble`'s file: the ensemble chosen on validation, reported beside the main one.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub chosen_ensemble: Option<airloc_train::geometry::ChosenEnsemble>,
+    #[serde(flatten)]
+    pub report: &'a airloc_infer::eval::Report,
+}
+
+impl<'a> Produced<'a> {
+    pub fn of(
+        netvlad: &Path,
+        geometry: Option<&Path>,
+        gcn: Option<&Path>,
+        report: &'a airloc_infer::eval::Report,
+    ) -> Result<Produced<'a>> {
+        Ok(Produced {
+            airloc_version: env!("CARGO_PKG_VERSION"),
+            netvlad: WeightsFile::of(netvlad)?,
+            geometry: geometry.map(WeightsFile::of).transpose()?,
+            gcn: gcn.map(WeightsFile::of).transpose()?,
+            chosen_ensemble: None,
+            report,
+        })
     }
 }
 

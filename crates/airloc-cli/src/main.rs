@@ -1,6 +1,7 @@
 //! `airloc`: a thin command line over the AirLoc crates.
 
 mod bench;
+mod buildings;
 mod dataset;
 mod device;
 mod extract;
@@ -41,6 +42,7 @@ use clap::{Parser, Subcommand, ValueEnum};
 #[command(
     name = "airloc",
     version,
+    long_version = long_version(),
     about = "AirLoc: object-based indoor relocalization"
 )]
 struct Cli {
@@ -96,6 +98,15 @@ enum Command {
     /// Time every stage (NetVLAD, geometry, locate at 20 / 100 / 1,000 rooms, a training step,
     /// a SuperPoint frame) and print a table.
     Bench(bench::BenchArgs),
+    /// Print the completions of a shell for `airloc` (bash: `airloc completions bash >
+    /// ~/.local/share/bash-completion/completions/airloc`).
+    Completions {
+        /// The shell.
+        #[arg(value_enum)]
+        shell: clap_complete::Shell,
+    },
+    /// Print the man page (roff): `airloc man > ~/.local/share/man/man1/airloc.1`.
+    Man,
     /// Print this command line's reference (every subcommand's help) as Markdown; docs/CLI.md
     /// is its output, and a test keeps the two equal.
     #[command(hide = true)]
@@ -106,6 +117,7 @@ enum Command {
 enum CheckpointCommand {
     /// List the tensors and metadata of a .pth, .safetensors or .bpk file.
     Info {
+        /// The checkpoint file.
         file: PathBuf,
         #[command(flatten)]
         json: json::JsonArg,
@@ -159,12 +171,25 @@ fn run(cli: Cli) -> Result<()> {
         Command::Quickstart(args) => quickstart::run(args, device)?,
         Command::Study(cmd) => study::run(cmd, device)?,
         Command::Serve(args) => serve::run(args, device)?,
-        Command::Bench(args) => match args.command {
-            Some(bench::BenchCommand::Serve(a)) => serve::bench(a, backend.name(), device)?,
-            Some(bench::BenchCommand::Soak(a)) => soak::run(a, backend.name(), device)?,
-            None => bench::run(args, backend.name(), device)?,
-        },
+        Command::Bench(args) => {
+            let name = airloc_model::device_name(device);
+            match args.command {
+                Some(bench::BenchCommand::Serve(a)) => serve::bench(a, &name, device)?,
+                Some(bench::BenchCommand::Soak(a)) => soak::run(a, &name, device)?,
+                None => bench::run(args, &name, device)?,
+            }
+        }
         Command::CliReference => print!("{}", cli_reference()),
+        Command::Completions { shell } => {
+            let mut cmd = <Cli as clap::CommandFactory>::command();
+            clap_complete::generate(shell, &mut cmd, "airloc", &mut std::io::stdout());
+        }
+        Command::Man => {
+            let cmd = <Cli as clap::CommandFactory>::command();
+            clap_mangen::Man::new(cmd)
+                .render(&mut std::io::stdout())
+                .context("writing the man page")?;
+        }
         Command::Parity { fixtures, json } => {
             let dir = fixtures.unwrap_or_else(airloc_data::fixtures::parity);
             let mut checks = parity::all(&dir, device)
@@ -209,17 +234,16 @@ fn run(cli: Cli) -> Result<()> {
                     c.tolerance
                 );
             }
-            json.write(
-                &checks
-                    .iter()
-                    .map(|c| {
-                        serde_json::json!({
-                            "check": c.name, "max_error": c.max_error,
-                            "tolerance": c.tolerance, "passed": c.passed()
-                        })
+            let rows: Vec<_> = checks
+                .iter()
+                .map(|c| {
+                    serde_json::json!({
+                        "check": c.name, "max_error": c.max_error,
+                        "tolerance": c.tolerance, "passed": c.passed()
                     })
-                    .collect::<Vec<_>>(),
-            )?;
+                })
+                .collect();
+            json.write(&serde_json::json!({ "checks": rows }))?;
             if checks.iter().any(|c| !c.passed()) {
                 bail!("parity failed");
             }
@@ -283,6 +307,43 @@ fn run(cli: Cli) -> Result<()> {
     Ok(())
 }
 
+/// `airloc --version`: the version, the cargo features built in, the devices they give, and
+/// the SIMD the CPU offers gemm's kernels (they differ in the last bits of results).
+fn long_version() -> &'static str {
+    let features: Vec<String> = [
+        ("serve", cfg!(feature = "serve")),
+        ("wgpu", cfg!(feature = "wgpu")),
+        ("ndarray", cfg!(feature = "ndarray")),
+    ]
+    .iter()
+    .map(|(f, on)| format!("{f} {}", if *on { "on" } else { "off" }))
+    .collect();
+    let mut devices = vec!["flex (CPU, the default)"];
+    if cfg!(feature = "ndarray") {
+        devices.push("ndarray (CPU)");
+    }
+    if cfg!(feature = "wgpu") {
+        devices.push("wgpu");
+    }
+    #[cfg(target_arch = "x86_64")]
+    let simd = if std::arch::is_x86_feature_detected!("avx512f") {
+        "AVX-512"
+    } else if std::arch::is_x86_feature_detected!("avx2") {
+        "AVX2 (no AVX-512)"
+    } else {
+        "neither AVX2 nor AVX-512"
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let simd = std::env::consts::ARCH;
+    let text = format!(
+        "{}\nfeatures: {}\ndevices: {}\nthis CPU: {simd}",
+        env!("CARGO_PKG_VERSION"),
+        features.join(", "),
+        devices.join(", ")
+    );
+    Box::leak(text.into_boxed_str())
+}
+
 /// Every visible subcommand's long help, depth first, as Markdown.
 fn cli_reference() -> String {
     fn walk(cmd: &mut clap::Command, path: &str, out: &mut String) {
@@ -328,13 +389,197 @@ fn error_message(e: &anyhow::Error) -> String {
     out
 }
 
+/// A mistake in the command line that clap's own checks cannot see (flags that must pair up):
+/// reported as clap reports its own, with exit status 2.
+#[derive(Debug)]
+pub struct Usage(pub String);
+
+impl std::fmt::Display for Usage {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for Usage {}
+
+/// Output cut short by its reader (`| head`) ends the process quietly, as for other Unix tools,
+/// where Rust's default turns it into a panic. Not for the service: a client that goes away must
+/// not end it (sockets report the broken pipe as an error there).
+fn quiet_broken_pipe() {
+    #[cfg(unix)]
+    // SAFETY: restores the default disposition of one signal before any thread starts.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
 fn main() -> ExitCode {
     keep_freed_pages();
-    match run(Cli::parse()) {
+    let cli = Cli::parse();
+    if !matches!(cli.command, Command::Serve(_) | Command::Bench(_)) {
+        quiet_broken_pipe();
+    }
+    match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
+        Err(e) if e.downcast_ref::<Usage>().is_some() => {
+            let mut cmd = <Cli as clap::CommandFactory>::command();
+            cmd.error(clap::error::ErrorKind::ArgumentConflict, e.to_string())
+                .exit()
+        }
         Err(e) => {
             eprintln!("error: {}", error_message(&e));
             ExitCode::FAILURE
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every visible argument of every subcommand, with the path that reaches it.
+    fn arguments() -> Vec<(String, clap::Arg)> {
+        fn walk(cmd: &clap::Command, path: &str, out: &mut Vec<(String, clap::Arg)>) {
+            for a in cmd.get_arguments() {
+                if !a.is_hide_set() {
+                    out.push((path.to_string(), a.clone()));
+                }
+            }
+            for sub in cmd.get_subcommands().filter(|c| !c.is_hide_set()) {
+                walk(sub, &format!("{path} {}", sub.get_name()), out);
+            }
+        }
+        let mut cmd = <Cli as clap::CommandFactory>::command();
+        cmd.build();
+        let mut out = Vec::new();
+        walk(&cmd, "airloc", &mut out);
+        out
+    }
+
+    #[test]
+    fn every_option_has_help() {
+        let missing: Vec<String> = arguments()
+            .into_iter()
+            .filter(|(_, a)| a.get_help().is_none() && a.get_long_help().is_none())
+            .map(|(p, a)| format!("{p} --{}", a.get_long().unwrap_or(a.get_id().as_str())))
+            .collect();
+        assert!(missing.is_empty(), "options without help: {missing:#?}");
+    }
+
+    /// One name per concept, the former names still parse (hidden: help shows one).
+    #[test]
+    fn former_flag_names_are_hidden_aliases_of_one_vocabulary() {
+        let parse = |args: &[&str]| {
+            Cli::try_parse_from(std::iter::once("airloc").chain(args.iter().copied()))
+                .map_err(|e| e.to_string())
+        };
+        for (old, new, values) in [
+            ("--scenes", "--building", "a,b"),
+            ("--methods", "--method", "airloc,appearance"),
+        ] {
+            for flag in [old, new] {
+                let cli = parse(&["eval", "--data", "D", "--netvlad", "N", flag, values]);
+                assert!(cli.is_ok(), "{flag}: {:?}", cli.err());
+            }
+        }
+        let Ok(Cli {
+            command: Command::Eval(a),
+            ..
+        }) = parse(&["eval", "--data", "D", "--netvlad", "N", "--scenes", "x,y"])
+        else {
+            panic!("eval did not parse");
+        };
+        assert_eq!(a.scenes, ["x", "y"]);
+        for args in [
+            &[
+                "locate",
+                "--db",
+                "B",
+                "--netvlad",
+                "N",
+                "--points",
+                "p",
+                "--seg",
+                "m",
+            ][..],
+            &[
+                "locate",
+                "--db",
+                "B",
+                "--netvlad",
+                "N",
+                "--points",
+                "p",
+                "--mask",
+                "m",
+                "--scene",
+                "s",
+            ],
+            &["extract", "--images", "I", "--weights", "W"],
+            &["extract", "--image", "I", "--superpoint", "W"],
+            &["train", "--data", "D", "--scenes", "a", "--val-scenes", "b"],
+            &[
+                "netvlad", "init", "--data", "D", "--split", "train", "--out", "o.bpk",
+            ],
+        ] {
+            assert!(parse(args).is_ok(), "{args:?}: {:?}", parse(args).err());
+        }
+        // A name and the split at once is a usage mistake.
+        assert!(
+            parse(&[
+                "eval",
+                "--data",
+                "D",
+                "--netvlad",
+                "N",
+                "--building",
+                "a",
+                "--split",
+                "test"
+            ])
+            .is_err()
+        );
+        let help = cli_reference();
+        for old in [
+            "--scenes",
+            "--val-scenes",
+            "--methods",
+            "--seg ",
+            "--weights",
+            "--images",
+        ] {
+            assert!(!help.contains(old), "the reference still shows {old}");
+        }
+    }
+
+    #[test]
+    fn the_split_names_the_releases_scenes() {
+        use buildings::{SplitArg, resolve};
+        let test = resolve(&[], Some(SplitArg::Test));
+        assert_eq!(test, ["RPmz2sHmrrY", "S9hNv5qa7GM", "ULsKaCPVFJR"]);
+        let train = resolve(&["ignored".into()], Some(SplitArg::Train));
+        assert_eq!(train.len(), 11);
+        assert!(train.iter().all(|s| !test.contains(s)));
+        assert_eq!(resolve(&["a".into()], None), ["a"]);
+        assert!(buildings::training(&[], Some(SplitArg::Test)).is_err());
+    }
+
+    #[test]
+    fn completions_man_page_and_version_name_what_the_build_has() {
+        let mut cmd = <Cli as clap::CommandFactory>::command();
+        let mut bash = Vec::new();
+        clap_complete::generate(clap_complete::Shell::Bash, &mut cmd, "airloc", &mut bash);
+        let bash = String::from_utf8(bash).unwrap();
+        assert!(bash.contains("--building") && bash.contains("quickstart"));
+        let mut man = Vec::new();
+        clap_mangen::Man::new(<Cli as clap::CommandFactory>::command())
+            .render(&mut man)
+            .unwrap();
+        let man = String::from_utf8(man).unwrap();
+        assert!(man.starts_with(".ie") && man.contains("quickstart"));
+        let v = long_version();
+        assert!(v.starts_with(env!("CARGO_PKG_VERSION")), "{v}");
+        assert_eq!(v.contains("serve on"), cfg!(feature = "serve"), "{v}");
+        assert_eq!(v.contains("wgpu on"), cfg!(feature = "wgpu"), "{v}");
     }
 }

@@ -62,10 +62,13 @@ pub struct QuickstartArgs {
     /// `tiny`: 1 + 1 + 1 buildings of 3 rooms, 3 geometry epochs and 1 object-encoder epoch (a smoke test).
     #[arg(long, value_enum, default_value_t = WorldSize::Default)]
     pub size: WorldSize,
+    /// The world's folder: generated there unless a world of the same configuration is already there.
     #[arg(long, default_value = "datasets/synthetic")]
     pub data: PathBuf,
+    /// Where the trained NetVLAD, GCN and geometry checkpoints go.
     #[arg(long, default_value = "checkpoints")]
     pub checkpoints: PathBuf,
+    /// Where the tables (quickstart.json) and the plots go.
     #[arg(long, default_value = "results")]
     pub results: PathBuf,
     /// Geometry training epochs (default: the configuration's 25; tiny: 3).
@@ -343,7 +346,10 @@ pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
     print_beside_paper(&report, &opts, !tiny);
     let json = a.results.join(format!("quickstart{suffix}.json"));
     let png = a.results.join(format!("quickstart{suffix}_pr.png"));
-    airloc_data::atomic::write_atomic(&json, &serde_json::to_vec_pretty(&report)?)?;
+    let mut produced =
+        crate::json::Produced::of(&netvlad_path, Some(&best), Some(&gcn_path), &report)?;
+    produced.chosen_ensemble = chosen;
+    crate::json::write_document(&json, &produced)?;
     println!("wrote {}", json.display());
     match airloc_infer::plot::pr_curves(&report, &png) {
         Ok(()) => println!("wrote {}", png.display()),

@@ -10,7 +10,7 @@ use airloc_infer::eval::{EvalOptions, Report, ResultRow, Scope};
 use airloc_infer::methods::wants_of;
 use airloc_infer::{Encoders, Ensemble, Method, RoomDatabase, evaluate, locate};
 use airloc_model::Device;
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result};
 
 use crate::json::{JsonArg, say};
 use clap::{Args, Subcommand};
@@ -49,10 +49,19 @@ pub enum DbCommand {
         /// Dataset root (release layout) or cache folder.
         #[arg(long)]
         data: PathBuf,
-        /// Comma-separated scenes (default: all).
-        #[arg(long, value_delimiter = ',')]
+        /// Buildings (the release's scenes), comma-separated (default: all).
+        #[arg(
+            long = "building",
+            alias = "scenes",
+            alias = "scene",
+            value_delimiter = ',',
+            value_name = "NAMES"
+        )]
         scenes: Vec<String>,
-        /// Images per room.
+        /// The release's split instead of --building: `test` (its 3 evaluated scenes) or `train` (the 11 others).
+        #[arg(long, value_enum, conflicts_with = "scenes")]
+        split: Option<crate::buildings::SplitArg>,
+        /// Database images per room (the paper's K).
         #[arg(long, default_value_t = 1)]
         k: usize,
         #[command(flatten)]
@@ -63,6 +72,7 @@ pub enum DbCommand {
     },
     /// Describe a database file.
     Info {
+        /// The database file (`airloc db build`'s output).
         file: PathBuf,
         #[command(flatten)]
         json: JsonArg,
@@ -77,15 +87,13 @@ pub struct LocateArgs {
     /// The query's keypoints file (`points/<id>.pkl`); twice for a pair.
     #[arg(long, required_unless_present = "image", conflicts_with = "image")]
     pub points: Vec<PathBuf>,
-    /// Its instance mask (`<id>_instance-seg.png`); one per --points.
-    #[arg(long, requires = "points")]
+    /// The instance mask, one per --points or --image, in their order: the release's
+    /// `<id>_instance-seg.png`, or any single-channel PNG of the photo's size.
+    #[arg(long, alias = "seg", required = true)]
     pub mask: Vec<PathBuf>,
     /// A photo instead (PNG or JPEG): keypoints computed here with SuperPoint; twice for a pair.
-    #[arg(long, requires_all = ["seg", "superpoint"])]
+    #[arg(long, requires = "superpoint")]
     pub image: Vec<PathBuf>,
-    /// The photo's instance segmentation (single-channel, the photo's size); one per --image.
-    #[arg(long, requires = "image")]
-    pub seg: Vec<PathBuf>,
     /// SuperPoint weights for --image (the release's `points_model.pth`).
     #[arg(long)]
     pub superpoint: Option<PathBuf>,
@@ -93,13 +101,22 @@ pub struct LocateArgs {
     pub superpoint_settings: crate::extract::SuperPointArgs,
     #[command(flatten)]
     pub weights: Weights,
-    #[arg(long, value_enum, default_value_t = Method::Airloc)]
+    /// How rooms are scored.
+    #[arg(long, alias = "methods", value_enum, default_value_t = Method::Airloc)]
     pub method: Method,
-    /// Only rooms of this scene (default: every room of the database, all its buildings).
-    #[arg(long)]
+    /// Only rooms of this building (default: every room of the database, all its buildings).
+    #[arg(
+        long = "building",
+        alias = "scene",
+        alias = "scenes",
+        value_name = "NAME"
+    )]
     pub scene: Option<String>,
+    /// T_diff: geometry is consulted where the appearance gap between the best two rooms is
+    /// below it (`airloc` only; the paper's Table V).
     #[arg(long, default_value_t = Ensemble::default().t_diff)]
     pub t_diff: f32,
+    /// w: the geometry score's weight where it is consulted (`airloc` only; Table VI).
     #[arg(long, default_value_t = Ensemble::default().w)]
     pub w: f32,
     /// Rooms to print.
@@ -114,14 +131,23 @@ pub struct EvalArgs {
     /// Dataset root (release layout) or cache folder.
     #[arg(long)]
     pub data: PathBuf,
-    /// Comma-separated scenes (default: all).
-    #[arg(long, value_delimiter = ',')]
+    /// Buildings (the release's scenes), comma-separated (default: all).
+    #[arg(
+        long = "building",
+        alias = "scenes",
+        alias = "scene",
+        value_delimiter = ',',
+        value_name = "NAMES"
+    )]
     pub scenes: Vec<String>,
-    /// Database images per room, comma-separated.
+    /// The release's split instead of --building: `test` (its 3 evaluated scenes) or `train` (the 11 others).
+    #[arg(long, value_enum, conflicts_with = "scenes")]
+    pub split: Option<crate::buildings::SplitArg>,
+    /// Database images per room (the paper's K), comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "1")]
     pub k: Vec<usize>,
-    /// Comma-separated methods (default: those the given weights allow).
-    #[arg(long, value_enum, value_delimiter = ',')]
+    /// Methods, comma-separated (default: those the given weights allow).
+    #[arg(long = "method", alias = "methods", value_enum, value_delimiter = ',')]
     pub methods: Vec<Method>,
     #[command(flatten)]
     pub weights: Weights,
@@ -147,6 +173,11 @@ pub struct EvalArgs {
     /// Write the PR curves as PNG here.
     #[arg(long)]
     pub plot: Option<PathBuf>,
+    /// Write every query's answer here as JSON, for error analysis: per method and K (airloc at
+    /// the main T_diff and w), the query's images, its room, whether it was right, whether
+    /// geometry was consulted, and every room ranked with its score.
+    #[arg(long, value_name = "FILE")]
+    pub predictions: Option<PathBuf>,
     /// Worker threads over the scenes (default: the cores on CPU devices, one on wgpu). The
     /// results do not depend on it.
     #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
@@ -188,12 +219,13 @@ pub fn run_db(cmd: DbCommand, device: &Device) -> Result<()> {
         DbCommand::Build {
             data,
             scenes,
+            split,
             k,
             weights,
             out,
         } => {
             let enc = weights.load(device)?;
-            let scenes = load_scenes(&data, &scenes)?;
+            let scenes = load_scenes(&data, &crate::buildings::resolve(&scenes, split))?;
             let start = Instant::now();
             let pb = bar(scenes.len(), "encoding");
             let db = RoomDatabase::build_with_progress(
@@ -252,19 +284,17 @@ pub fn run_db(cmd: DbCommand, device: &Device) -> Result<()> {
 }
 
 pub fn run_locate(a: LocateArgs, device: &Device) -> Result<()> {
-    if a.points.len() != a.mask.len() {
-        bail!(
-            "--points and --mask come in pairs: {} keypoint files, {} masks",
-            a.points.len(),
+    let (given, what) = if a.image.is_empty() {
+        (a.points.len(), "--points")
+    } else {
+        (a.image.len(), "--image")
+    };
+    if given != a.mask.len() {
+        return Err(crate::Usage(format!(
+            "{what} and --mask come in pairs: {given} {what}, {} --mask",
             a.mask.len()
-        );
-    }
-    if a.image.len() != a.seg.len() {
-        bail!(
-            "--image and --seg come in pairs: {} photos, {} masks",
-            a.image.len(),
-            a.seg.len()
-        );
+        ))
+        .into());
     }
     let method = a.method;
     let enc = a.weights.load(device)?;
@@ -282,7 +312,7 @@ pub fn run_locate(a: LocateArgs, device: &Device) -> Result<()> {
         Some(x) => a
             .image
             .iter()
-            .zip(&a.seg)
+            .zip(&a.mask)
             .map(|(p, m)| x.objects(p, m))
             .collect::<std::result::Result<Vec<_>, _>>()?,
         None => a
@@ -355,6 +385,7 @@ pub fn run_eval(a: EvalArgs, device: &Device) -> Result<()> {
         query_images: a.query_images,
         ensembles: Ensemble::grid(&a.t_diff, &a.w),
         threads: a.threads.map(|t| t as usize),
+        predictions: a.predictions.is_some(),
     };
     let chosen = a
         .ensemble
@@ -367,7 +398,7 @@ pub fn run_eval(a: EvalArgs, device: &Device) -> Result<()> {
     {
         opts.ensembles.push(c.ensemble);
     }
-    let scenes = load_scenes(&a.data, &a.scenes)?;
+    let scenes = load_scenes(&a.data, &crate::buildings::resolve(&a.scenes, a.split))?;
     let total: usize = scenes.iter().map(|s| s.queries.len()).sum::<usize>() * opts.ks.len();
     let pb = ProgressBar::new(total as u64);
     pb.set_style(
@@ -394,9 +425,27 @@ pub fn run_eval(a: EvalArgs, device: &Device) -> Result<()> {
             report.device
         );
     }
-    let mut produced = Produced::of(&a.weights, &report)?;
+    let w = &a.weights;
+    let mut produced =
+        crate::json::Produced::of(&w.netvlad, w.geometry.as_deref(), w.gcn.as_deref(), &report)?;
     produced.chosen_ensemble = chosen;
     a.json.write(&produced)?;
+    if let Some(path) = &a.predictions {
+        crate::json::write_document(
+            path,
+            &serde_json::json!({
+                "scope": report.scope,
+                "scenes": report.scenes,
+                "predictions": report.predictions,
+            }),
+        )?;
+        say!(
+            a.json,
+            "wrote {} ({} predictions)",
+            path.display(),
+            report.predictions.len()
+        );
+    }
     if let Some(path) = &a.plot {
         airloc_infer::plot::pr_curves(&report, path)?;
         say!(a.json, "wrote {}", path.display());
@@ -430,53 +479,6 @@ pub(crate) fn print_chosen(
                 .unwrap_or("-".into())
         };
         println!("  K={k}: chosen {}, main {}", acc(c.ensemble), acc(main));
-    }
-}
-
-/// A weights file: where it was and its SHA-256 (as `sha256sum` prints it).
-#[derive(serde::Serialize)]
-struct WeightsFile {
-    path: PathBuf,
-    sha256: String,
-}
-
-impl WeightsFile {
-    fn of(path: &Path) -> Result<WeightsFile> {
-        use sha2::{Digest, Sha256};
-        let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-        let digest = Sha256::digest(&bytes);
-        Ok(WeightsFile {
-            path: path.to_path_buf(),
-            sha256: digest.iter().map(|b| format!("{b:02x}")).collect(),
-        })
-    }
-}
-
-/// An evaluation report with what produced it: the project's version and the weights files.
-#[derive(serde::Serialize)]
-struct Produced<'a> {
-    airloc_version: &'static str,
-    netvlad: WeightsFile,
-    geometry: Option<WeightsFile>,
-    gcn: Option<WeightsFile>,
-    /// `--ensemble`'s file: the ensemble chosen on validation, reported beside the main one.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    chosen_ensemble: Option<airloc_train::geometry::ChosenEnsemble>,
-    #[serde(flatten)]
-    report: &'a Report,
-}
-
-impl<'a> Produced<'a> {
-    fn of(w: &Weights, report: &'a Report) -> Result<Produced<'a>> {
-        let opt = |p: &Option<PathBuf>| p.as_deref().map(WeightsFile::of).transpose();
-        Ok(Produced {
-            airloc_version: env!("CARGO_PKG_VERSION"),
-            netvlad: WeightsFile::of(&w.netvlad)?,
-            geometry: opt(&w.geometry)?,
-            gcn: opt(&w.gcn)?,
-            chosen_ensemble: None,
-            report,
-        })
     }
 }
 

@@ -41,14 +41,29 @@ pub struct RunArgs {
     /// the release's values).
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// The dataset: a root in the release's layout or a cache folder (the config's `data`).
     #[arg(long)]
     pub data: Option<PathBuf>,
-    /// Training buildings (comma-separated).
-    #[arg(long, value_delimiter = ',')]
+    /// Training buildings (the release's scenes), comma-separated (the config's `buildings`).
+    #[arg(
+        long = "building",
+        alias = "scenes",
+        alias = "scene",
+        value_delimiter = ',',
+        value_name = "NAMES"
+    )]
     pub scenes: Vec<String>,
+    /// Train on the release's split instead of --building: `train` (its 11 training scenes; validation on --val-building, else the last of them, held out).
+    #[arg(long, value_enum, conflicts_with = "scenes")]
+    pub split: Option<crate::buildings::SplitArg>,
     /// Validation buildings, held out of training (default: the last training building, when
     /// there are two or more; never a building a table reports).
-    #[arg(long, value_delimiter = ',')]
+    #[arg(
+        long = "val-building",
+        alias = "val-scenes",
+        value_delimiter = ',',
+        value_name = "NAMES"
+    )]
     pub val_scenes: Vec<String>,
     /// Train on every training building and validate on none.
     #[arg(long, conflicts_with = "val_scenes")]
@@ -57,15 +72,19 @@ pub struct RunArgs {
     /// fine-tune (`train objects --encoder netvlad`).
     #[arg(long)]
     pub netvlad: Option<PathBuf>,
+    /// Epochs at most (the config's `epochs`).
     #[arg(long)]
     pub epochs: Option<usize>,
+    /// Adam's learning rate (the config's `[adam] lr`).
     #[arg(long)]
     pub lr: Option<f64>,
     /// Queries (`train`) or image pairs (`train objects`) per batch.
     #[arg(long)]
     pub batch: Option<usize>,
+    /// Seed of initialisation, sampling and shuffling: a run is reproducible from it.
     #[arg(long)]
     pub seed: Option<u64>,
+    /// Folder for the epoch checkpoints, best.bpk, log.csv and curves.png (the config's `out`).
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// Continue from a checkpoint written by a run of the same task and widths.
@@ -78,6 +97,13 @@ pub struct RunArgs {
 macro_rules! configure {
     ($config:ty, $a:expr) => {{
         let a: &RunArgs = $a;
+        if a.config.is_none() && a.data.is_none() {
+            return Err(crate::Usage(
+                "name the data: --config FILE (configs/ holds the release's settings and the synthetic world's) or --data DIR with --building NAMES"
+                    .into(),
+            )
+            .into());
+        }
         let mut cfg = match &a.config {
             Some(p) => <$config>::from_toml_file(p)?,
             None => <$config>::default(),
@@ -85,11 +111,20 @@ macro_rules! configure {
         if let Some(v) = &a.data {
             cfg.data = v.clone();
         }
-        if !a.scenes.is_empty() {
-            cfg.scenes = a.scenes.clone();
+        let named = crate::buildings::training(&a.scenes, a.split)?;
+        if !named.is_empty() {
+            cfg.scenes = named;
         }
         if !a.val_scenes.is_empty() {
             cfg.val_scenes = a.val_scenes.clone();
+        }
+        if a.split.is_some() {
+            // The split's validation buildings come out of the split (by default its last), not
+            // from the configuration, whose buildings are another dataset's.
+            cfg.scenes.retain(|s| !a.val_scenes.contains(s));
+            if a.val_scenes.is_empty() {
+                cfg.val_scenes.clear();
+            }
         }
         if let Some(v) = &a.netvlad {
             cfg.netvlad = Some(v.clone());
@@ -124,7 +159,7 @@ fn hold_out(scenes: &mut Vec<String>, val: &mut Vec<String>, no_val: bool) {
         && let Some(v) = scenes.pop()
     {
         eprintln!(
-            "validating on training building {v}, held out of training (choose with --val-scenes; --no-val trains on all)"
+            "validating on training building {v}, held out of training (choose with --val-building; --no-val trains on all)"
         );
         val.push(v);
     }
@@ -132,6 +167,7 @@ fn hold_out(scenes: &mut Vec<String>, val: &mut Vec<String>, no_val: bool) {
 
 #[derive(Args)]
 pub struct ObjectArgs {
+    /// Which encoder to train (the config's `encoder`).
     #[arg(long, value_enum)]
     pub encoder: Option<ObjectEncoder>,
     #[command(flatten)]
@@ -169,17 +205,33 @@ pub struct TrainArgs {
 pub enum NetvladCommand {
     /// Initialise NetVLAD from k-means centroids of database descriptors.
     Init {
+        /// The dataset: a root in the release's layout or a cache folder.
         #[arg(long)]
         data: PathBuf,
-        #[arg(long, value_delimiter = ',', required = true)]
+        /// Buildings to draw descriptors from (the release's scenes), comma-separated: training
+        /// buildings, never those a table reports.
+        #[arg(
+            long = "building",
+            alias = "scenes",
+            alias = "scene",
+            value_delimiter = ',',
+            value_name = "NAMES",
+            required_unless_present = "split"
+        )]
         scenes: Vec<String>,
+        /// The release's split instead of --building: `train` (its 11 training scenes).
+        #[arg(long, value_enum, conflicts_with = "scenes")]
+        split: Option<crate::buildings::SplitArg>,
         /// Database images per room to draw descriptors from.
         #[arg(long, default_value_t = 10)]
         k: usize,
+        /// Clusters (NetVLAD's K; the release's 32).
         #[arg(long, default_value_t = 32)]
         clusters: usize,
+        /// Descriptors sampled for k-means.
         #[arg(long, default_value_t = 50000)]
         samples: usize,
+        /// Seed of the sampling and of k-means++.
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// Output checkpoint (.bpk or .safetensors).
@@ -422,13 +474,15 @@ pub fn run_netvlad(cmd: NetvladCommand, device: &Device) -> Result<()> {
         NetvladCommand::Init {
             data,
             scenes,
+            split,
             k,
             clusters,
             samples,
             seed,
             out,
         } => {
-            let scenes = Dataset::open(&data)?.load_all(&scenes)?;
+            let names = crate::buildings::training(&scenes, split)?;
+            let scenes = Dataset::open(&data)?.load_all(&names)?;
             let start = Instant::now();
             let spinner = ProgressBar::new_spinner().with_message(format!(
                 "k-means: {clusters} clusters over up to {samples} descriptors"

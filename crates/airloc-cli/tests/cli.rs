@@ -33,7 +33,7 @@ fn build_a_database_then_locate_a_query_from_its_files() {
         "build",
         "--data",
         &data,
-        "--scenes",
+        "--building",
         &scene,
         "--k",
         "1",
@@ -114,7 +114,7 @@ fn build_a_database_then_locate_a_query_from_its_files() {
         "build",
         "--data",
         &data,
-        "--scenes",
+        "--building",
         &scene,
         "--k",
         "9",
@@ -137,13 +137,14 @@ fn build_a_database_then_locate_a_query_from_its_files() {
 fn eval_writes_json_and_a_plot() {
     let dir = tempfile::tempdir().unwrap();
     let (json, png) = (dir.path().join("r.json"), dir.path().join("pr.png"));
+    let predictions = dir.path().join("p.json");
     let o = airloc(&[
         "eval",
         "--data",
         &reloc().display().to_string(),
         "--k",
         "1,2",
-        "--methods",
+        "--method",
         "airloc,appearance,netvlad,netvlad-mean",
         "--netvlad",
         &parity("netvlad.pth"),
@@ -155,6 +156,8 @@ fn eval_writes_json_and_a_plot() {
         json.to_str().unwrap(),
         "--plot",
         png.to_str().unwrap(),
+        "--predictions",
+        predictions.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", text(&o));
     let out = text(&o);
@@ -189,6 +192,7 @@ fn eval_writes_json_and_a_plot() {
     // What produced it: version, weights files with their SHA-256, device, scope; and each
     // row's whole PR curve (201 thresholds), so the plot can be redrawn from the JSON.
     assert_eq!(v["airloc_version"], env!("CARGO_PKG_VERSION"));
+    assert_eq!(v["schema_version"], 1);
     let sha = v["netvlad"]["sha256"].as_str().unwrap();
     assert!(
         sha.len() == 64 && sha.chars().all(|c| c.is_ascii_hexdigit()),
@@ -201,10 +205,49 @@ fn eval_writes_json_and_a_plot() {
             .ends_with("netvlad.pth")
     );
     assert!(v["geometry"]["sha256"].is_string() && v["gcn"].is_null());
-    assert!(v["device"].is_string() && v["scope"] == "all");
+    assert!(
+        v["device"] == "flex (CPU)" && v["scope"] == "all",
+        "{}",
+        v["device"]
+    );
     assert_eq!(rows[0]["curve"]["points"].as_array().unwrap().len(), 201);
     let png = std::fs::read(&png).unwrap();
     assert_eq!(&png[1..4], b"PNG");
+    // The predictions: one per query asked for each main row, agreeing with its accuracy; the
+    // answer ranked first; a right answer is the query's room.
+    let p: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&predictions).unwrap()).unwrap();
+    assert_eq!(p["schema_version"], 1);
+    let p = p["predictions"].as_array().unwrap();
+    for r in rows
+        .iter()
+        .filter(|r| r["t_diff"].is_null() || r["t_diff"] == 0.05)
+    {
+        let mine: Vec<_> = p
+            .iter()
+            .filter(|q| q["method"] == r["method"] && q["k"] == r["k"])
+            .collect();
+        assert_eq!(
+            mine.len() as u64,
+            r["queries"].as_u64().unwrap(),
+            "{}",
+            r["method"]
+        );
+        let right = mine.iter().filter(|q| q["correct"] == true).count() as f64;
+        let accuracy = r["accuracy"].as_f64().unwrap();
+        assert!(
+            (right / mine.len() as f64 - accuracy).abs() < 1e-12,
+            "{}",
+            r["method"]
+        );
+        let used = mine.iter().filter(|q| q["used_geometry"] == true).count() as u64;
+        assert_eq!(used, r["used_geometry"].as_u64().unwrap());
+        for q in mine {
+            let ranked = q["ranked"].as_array().unwrap();
+            assert_eq!(q["correct"] == true, ranked[0]["room"] == q["truth"], "{q}");
+            assert!(!q["query"].as_array().unwrap().is_empty());
+        }
+    }
 }
 
 #[test]
@@ -214,9 +257,9 @@ fn unknown_scenes_and_bad_weights_fail_with_a_message() {
         "eval",
         "--data",
         &data,
-        "--scenes",
+        "--building",
         "NoSuchScene",
-        "--methods",
+        "--method",
         "appearance",
         "--netvlad",
         &parity("netvlad.pth"),
@@ -231,7 +274,7 @@ fn unknown_scenes_and_bad_weights_fail_with_a_message() {
         "eval",
         "--data",
         &data,
-        "--methods",
+        "--method",
         "airloc",
         "--netvlad",
         &parity("netvlad.pth"),
@@ -248,7 +291,7 @@ fn unknown_scenes_and_bad_weights_fail_with_a_message() {
         "eval",
         "--data",
         &data,
-        "--methods",
+        "--method",
         "nearest",
         "--netvlad",
         &parity("netvlad.pth"),
@@ -273,10 +316,77 @@ fn an_error_says_its_cause_once() {
     assert!(t.contains(&missing), "{t}");
     assert_eq!(t.matches("no such file").count(), 1, "{t}");
     let nowhere = dir.path().join("nowhere").display().to_string();
-    let o = airloc(&["train", "--data", &nowhere, "--scenes", "train00"]);
+    let o = airloc(&["train", "--data", &nowhere, "--building", "train00"]);
     let t = failed(&o, 1);
     assert!(t.contains(&nowhere), "{t}");
     assert_eq!(t.matches("os error 2").count(), 1, "{t}");
+}
+
+/// Mistakes in the command line exit 2 as clap's own do; output cut short by its reader ends
+/// the process quietly (no panic, no exit 101).
+#[test]
+fn usage_mistakes_exit_2_and_a_closed_pipe_ends_quietly() {
+    let nv = parity("netvlad.pth");
+    let o = airloc(&[
+        "locate",
+        "--db",
+        "x",
+        "--netvlad",
+        &nv,
+        "--points",
+        "a.pkl",
+        "--points",
+        "b.pkl",
+        "--mask",
+        "a.png",
+    ]);
+    let t = failed(&o, 2);
+    assert!(t.contains("--points and --mask come in pairs"), "{t}");
+    let o = airloc(&["train"]);
+    let t = failed(&o, 2);
+    assert!(t.contains("--config") && t.contains("--data"), "{t}");
+    let o = airloc(&["train", "--data", "D", "--split", "test"]);
+    assert!(failed(&o, 2).contains("test split"), "{}", text(&o));
+    let o = airloc(&[
+        "eval",
+        "--data",
+        "D",
+        "--netvlad",
+        &nv,
+        "--building",
+        "a",
+        "--split",
+        "test",
+    ]);
+    failed(&o, 2);
+
+    // The reader is gone before the first line is written.
+    let (reader, writer) = std::io::pipe().unwrap();
+    drop(reader);
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_airloc"))
+        .arg("cli-reference")
+        .stdout(writer)
+        .stderr(std::process::Stdio::piped())
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!err.contains("panicked"), "{err}");
+    #[cfg(unix)]
+    {
+        use std::os::unix::process::ExitStatusExt;
+        assert_eq!(
+            o.status.signal(),
+            Some(libc_sigpipe()),
+            "{:?}: {err}",
+            o.status
+        );
+    }
+}
+
+/// SIGPIPE's number on the Unix systems this runs on.
+#[cfg(unix)]
+fn libc_sigpipe() -> i32 {
+    13
 }
 
 /// Without the `wgpu` feature `--device wgpu` says how to get it, exits non-zero, writes nothing.
@@ -289,7 +399,7 @@ fn wgpu_without_the_feature_says_how_to_build_it() {
         "eval",
         "--data",
         &reloc().display().to_string(),
-        "--methods",
+        "--method",
         "appearance",
         "--netvlad",
         &parity("netvlad.pth"),
@@ -348,6 +458,17 @@ fn the_quickstart_runs_end_to_end_and_reuses_its_work() {
         &std::fs::read(dir.path().join("results/quickstart-tiny.json")).unwrap(),
     )
     .unwrap();
+    // What produced it, as `eval --json` says it: version, weights with their SHA-256.
+    assert_eq!(v["schema_version"], 1);
+    assert_eq!(v["airloc_version"], env!("CARGO_PKG_VERSION"));
+    for w in ["netvlad", "geometry", "gcn"] {
+        assert_eq!(
+            v[w]["sha256"].as_str().map(str::len),
+            Some(64),
+            "{w}: {}",
+            v[w]
+        );
+    }
     let methods: Vec<&str> = v["results"]
         .as_array()
         .unwrap()
@@ -443,7 +564,7 @@ fn a_nan_descriptor_stops_eval_naming_the_file() {
         "eval",
         "--data",
         &data.display().to_string(),
-        "--scenes",
+        "--building",
         &scene,
         "--netvlad",
         &parity("netvlad.pth"),
@@ -456,4 +577,126 @@ fn a_nan_descriptor_stops_eval_naming_the_file() {
         "{t}"
     );
     assert!(!json.exists(), "nothing is written for a failed evaluation");
+}
+
+/// docs/reloc110.md's commands, as written there, on the fixture: its variables set as its
+/// comments say, the parity fixture's checkpoints under the release's file names. Each step's
+/// outputs are checked; `AIRLOC_RECIPE_TIMES=1` prints each command's time (the doc's table).
+#[test]
+fn the_reloc110_recipe_runs_on_the_fixture() {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let doc = std::fs::read_to_string(root.join("docs/reloc110.md")).unwrap();
+    let block = doc
+        .split("```sh\n")
+        .nth(1)
+        .and_then(|b| b.split("```").next())
+        .expect("docs/reloc110.md has a ```sh block");
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("reloc110");
+    common::copy_dir(&reloc(), &data);
+    let w = dir.path().join("release");
+    std::fs::create_dir_all(&w).unwrap();
+    for (ours, release) in [
+        ("netvlad.pth", "netvlad_model.pth"),
+        ("geometry_dataparallel.pth", "airloc_geometry_model.pth"),
+        ("gcn_small.pth", "gcn_model.pth"),
+    ] {
+        std::fs::copy(parity(ours), w.join(release)).unwrap();
+    }
+    let out = dir.path().join("out");
+    let mut scenes = scenes();
+    scenes.sort();
+    let fixture_vars: Vec<(String, String)> = vec![
+        ("R".into(), data.display().to_string()),
+        ("W".into(), w.display().to_string()),
+        ("TEST".into(), format!("--building {}", scenes.join(","))),
+        (
+            "TRAIN".into(),
+            format!(
+                "--building {} --val-building {} --epochs 2",
+                scenes[1], scenes[0]
+            ),
+        ),
+        ("K".into(), "1,2,3".into()),
+        ("OUT".into(), out.display().to_string()),
+    ];
+    // The block's variables are the ones the test sets; its commands, with continuations joined.
+    let mut names = Vec::new();
+    let mut commands = Vec::new();
+    let mut pending = String::new();
+    for line in block.lines() {
+        let code = line.split(" #").next().unwrap_or("").trim_end();
+        let code = if code.trim_start().starts_with('#') {
+            ""
+        } else {
+            code
+        };
+        if let Some((name, _)) = code.split_once('=')
+            && !code.starts_with("airloc")
+            && pending.is_empty()
+        {
+            names.push(name.to_string());
+            continue;
+        }
+        if code.is_empty() {
+            continue;
+        }
+        pending.push_str(code.trim_end_matches('\\'));
+        pending.push(' ');
+        if !code.ends_with('\\') {
+            commands.push(std::mem::take(&mut pending));
+        }
+    }
+    let mut set: Vec<String> = fixture_vars.iter().map(|(n, _)| n.clone()).collect();
+    set.sort();
+    names.sort();
+    assert_eq!(names, set, "the recipe's variables");
+    assert!(commands.len() >= 6, "{commands:?}");
+    let times = std::env::var_os("AIRLOC_RECIPE_TIMES").is_some();
+    for c in &commands {
+        let mut c = c.clone();
+        for (n, v) in &fixture_vars {
+            c = c.replace(&format!("${n}"), v);
+        }
+        let args: Vec<&str> = c.split_whitespace().collect();
+        assert_eq!(args[0], "airloc", "{c}");
+        let start = std::time::Instant::now();
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_airloc"))
+            .args(&args[1..])
+            .current_dir(&root)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{c}: {}", text(&o));
+        if times {
+            eprintln!(
+                "| `{}` | {:.2} s |",
+                args[..3].join(" "),
+                start.elapsed().as_secs_f64()
+            );
+        }
+    }
+    // What the steps made: both tables' JSON with every K, a PR plot, the trained module, its
+    // ensemble, and a database of the test buildings.
+    for json in ["release.json", "trained.json"] {
+        let v: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(out.join(json)).unwrap()).unwrap();
+        let rows = v["results"].as_array().unwrap();
+        for k in [1, 2, 3] {
+            assert!(rows.iter().any(|r| r["k"] == k), "{json}: K = {k}");
+        }
+        for r in rows {
+            let a = r["accuracy"].as_f64().unwrap();
+            assert!((0.0..=1.0).contains(&a), "{json}: {r}");
+        }
+    }
+    assert_eq!(
+        &std::fs::read(out.join("release_pr.png")).unwrap()[1..4],
+        b"PNG"
+    );
+    assert!(out.join("geometry/best.bpk").is_file());
+    assert!(out.join("geometry/ensemble.toml").is_file());
+    let info = airloc(&["db", "info", out.join("test.safetensors").to_str().unwrap()]);
+    for s in &scenes {
+        assert!(text(&info).contains(s.as_str()), "{}", text(&info));
+    }
 }

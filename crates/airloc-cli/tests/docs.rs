@@ -176,3 +176,103 @@ fn every_document_cited_is_in_the_repository() {
     }
     assert_eq!(checked, 2, "docs/SHA256SUMS lists the spec and the paper");
 }
+
+/// Every flag of every `airloc` command in the documentation's code blocks is one the command
+/// shows in its help: the documents use the one vocabulary, not a hidden former name.
+#[test]
+fn every_flag_the_documents_use_is_in_its_commands_help() {
+    let mut files = vec![
+        workspace().join("README.md"),
+        workspace().join("configs/README.md"),
+    ];
+    for dir in ["docs", "crates"] {
+        for e in std::fs::read_dir(workspace().join(dir)).unwrap() {
+            let p = e.unwrap().path();
+            let readme = p.join("README.md");
+            if readme.is_file() {
+                files.push(readme);
+            } else if p.extension().is_some_and(|x| x == "md")
+                && !["CLI.md", "REFERENCE.md"].contains(&p.file_name().unwrap().to_str().unwrap())
+            {
+                files.push(p);
+            }
+        }
+    }
+    let mut helps = std::collections::HashMap::<String, String>::new();
+    let mut checked = 0;
+    for file in &files {
+        let text = std::fs::read_to_string(file).unwrap();
+        let mut fenced = false;
+        let mut joined = String::new();
+        let mut lines = Vec::new();
+        for line in text.lines() {
+            if line.trim_start().starts_with("```") {
+                fenced = !fenced;
+                continue;
+            }
+            if !fenced {
+                continue;
+            }
+            let code = line.split(" #").next().unwrap_or("");
+            joined.push_str(code.trim_end().trim_end_matches('\\'));
+            joined.push(' ');
+            if !code.trim_end().ends_with('\\') {
+                lines.push(std::mem::take(&mut joined));
+            }
+        }
+        for line in lines {
+            let words: Vec<&str> = line.split_whitespace().collect();
+            let Some(i) = words
+                .iter()
+                .position(|w| *w == "airloc" || w.ends_with("/airloc"))
+            else {
+                continue;
+            };
+            let sub: Vec<&str> = words[i + 1..]
+                .iter()
+                .take_while(|a| {
+                    a.chars().all(|c| c.is_ascii_lowercase() || c == '-') && !a.starts_with('-')
+                })
+                .take(2)
+                .copied()
+                .collect();
+            if sub.is_empty() {
+                continue;
+            }
+            let key = sub.join(" ");
+            let help = helps.entry(key.clone()).or_insert_with(|| {
+                let mut args = sub.clone();
+                args.push("--help");
+                let o = airloc(&args);
+                let mut h = String::from_utf8_lossy(&o.stdout).into_owned();
+                if !o.status.success()
+                    || (sub.len() == 2 && h.contains("Usage: airloc ") && !h.contains(&key))
+                {
+                    // The second word was an argument, not a subcommand.
+                    h = String::from_utf8_lossy(&airloc(&[sub[0], "--help"]).stdout).into_owned();
+                }
+                h
+            });
+            for w in &words[i + 1..] {
+                let flag = w
+                    .trim_start_matches('[')
+                    .split(['=', ']', ',', ')', '`'])
+                    .next()
+                    .unwrap_or("");
+                if !flag.starts_with("--") || flag.len() < 3 {
+                    continue;
+                }
+                let shown = help
+                    .split_whitespace()
+                    .any(|t| t.trim_end_matches(',') == flag);
+                assert!(
+                    shown,
+                    "{}: `airloc {key}` is given {flag}, which its help does not show",
+                    file.display()
+                );
+                checked += 1;
+            }
+        }
+    }
+    assert!(checked >= 50, "only {checked} flags found");
+}

@@ -64,7 +64,7 @@ fn extract_writes_the_release_keypoints_in_the_release_layout() {
     write_stripes_mask(&raw.join("0_instance-seg.png"), h, w, 6, false);
     let weights = parity("superpoint_dataparallel.pth");
     let settings = fixture_settings();
-    let mut args = vec!["extract", "--images", s(&raw), "--weights", s(&weights)];
+    let mut args = vec!["extract", "--image", s(&raw), "--superpoint", s(&weights)];
     args.extend(settings.iter().map(String::as_str));
     let o = airloc(&args);
     assert!(o.status.success(), "{}", text(&o));
@@ -98,6 +98,16 @@ fn extract_writes_the_release_keypoints_in_the_release_layout() {
     args.push("--overwrite");
     let o = airloc(&args);
     assert!(text(&o).contains("1 images extracted"), "{}", text(&o));
+    // One photo named by its path (the former flag names still accepted): the same file,
+    // beside the photo's folder, its id without `_rgb`.
+    let again = std::fs::read(out.join("0.pkl")).unwrap();
+    std::fs::remove_file(out.join("0.pkl")).unwrap();
+    let photo = raw.join("0_rgb.png");
+    let mut args = vec!["extract", "--images", s(&photo), "--weights", s(&weights)];
+    args.extend(settings.iter().map(String::as_str));
+    let o = airloc(&args);
+    assert!(text(&o).contains("1 images extracted"), "{}", text(&o));
+    assert_eq!(std::fs::read(out.join("0.pkl")).unwrap(), again);
 }
 
 #[test]
@@ -121,7 +131,7 @@ fn locate_answers_from_a_photo_and_its_segmentation() {
             img.save(raw.join(format!("{id}_rgb.png"))).unwrap();
             write_stripes_mask(&raw.join(format!("{id}_instance-seg.png")), h, w, 6, flip);
         }
-        let mut args = vec!["extract", "--images", s(&raw), "--weights", s(&weights)];
+        let mut args = vec!["extract", "--image", s(&raw), "--superpoint", s(&weights)];
         args.extend(settings.iter().map(String::as_str));
         let o = airloc(&args);
         assert!(o.status.success(), "{}", text(&o));
@@ -153,7 +163,7 @@ fn locate_answers_from_a_photo_and_its_segmentation() {
         "appearance",
         "--image",
         s(&photo),
-        "--seg",
+        "--mask",
         s(&seg),
         "--superpoint",
         s(&weights),
@@ -192,7 +202,7 @@ fn locate_answers_from_a_photo_and_its_segmentation() {
             s(&nv),
             "--image",
             s(p),
-            "--seg",
+            "--mask",
             s(m),
             "--superpoint",
             s(w),

@@ -55,7 +55,7 @@ fn kmeans_netvlad(dir: &Path, world: &Path) -> PathBuf {
         "init",
         "--data",
         s(world),
-        "--scenes",
+        "--building",
         "train00",
         "--k",
         "3",
@@ -230,7 +230,7 @@ fn train_holds_out_a_training_building_for_validation() {
     let toml = std::fs::read_to_string(config("train_geometry_synthetic.toml")).unwrap();
     let kept: Vec<&str> = toml
         .lines()
-        .filter(|l| !l.starts_with("val_scenes"))
+        .filter(|l| !l.starts_with("val_buildings"))
         .collect();
     std::fs::write(&cfg, kept.join("\n")).unwrap();
     let run = |out: &str, extra: &[&str]| {
@@ -241,7 +241,7 @@ fn train_holds_out_a_training_building_for_validation() {
             s(&cfg),
             "--data",
             s(&world),
-            "--scenes",
+            "--building",
             "train00,test00",
             "--netvlad",
             s(&nv),
@@ -298,9 +298,9 @@ fn train_and_train_objects_write_checkpoints_that_load() {
         s(&config("train_geometry_synthetic.toml")),
         "--data",
         s(&world),
-        "--scenes",
+        "--building",
         "train00",
-        "--val-scenes",
+        "--val-building",
         "val00",
         "--netvlad",
         s(&nv),
@@ -328,13 +328,13 @@ fn train_and_train_objects_write_checkpoints_that_load() {
         "eval",
         "--data",
         s(&world),
-        "--scenes",
+        "--building",
         "test00",
         "--netvlad",
         s(&nv),
         "--geometry",
         s(&geo.join("best.bpk")),
-        "--methods",
+        "--method",
         "airloc",
         "--ensemble",
         s(&geo.join("ensemble.toml")),
@@ -403,9 +403,9 @@ fn train_and_train_objects_write_checkpoints_that_load() {
         "gcn",
         "--data",
         s(&world),
-        "--scenes",
+        "--building",
         "train00",
-        "--val-scenes",
+        "--val-building",
         "test00",
         "--epochs",
         "1",
@@ -441,6 +441,13 @@ fn parity_passes_on_the_fixtures_and_fails_on_a_changed_output() {
     let checks: Vec<&str> = out.lines().filter(|l| l.ends_with("ok")).collect();
     assert!(checks.len() >= 10, "{out}");
     assert!(!out.contains("FAILED"), "{out}");
+    // The JSON: versioned, one entry per printed check.
+    let o = airloc(&["parity", "--json", "-"]);
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["schema_version"], 1);
+    let rows = v["checks"].as_array().unwrap();
+    assert_eq!(rows.len(), checks.len());
+    assert!(rows.iter().all(|r| r["passed"] == true));
 
     // The same fixtures with NetVLAD's expected output moved by 1e-3: the check fails.
     let dir = tempfile::tempdir().unwrap();
@@ -540,4 +547,64 @@ fn study_geometry_repeats_over_seeds_and_reuses_what_it_made() {
     bad[3] = s(&none);
     let o = airloc(&bad);
     assert!(failed(&o, 1).contains("val_buildings = 0"), "{}", text(&o));
+}
+
+/// Every training configuration in configs/ runs as the README shows it (`--config FILE --data
+/// DIR --building A --val-building B`, here for one epoch on the tiny world), and every world
+/// configuration is one `airloc dataset generate --config` reads.
+#[test]
+fn every_config_runs_as_the_readme_shows_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let world = tiny_world(dir.path());
+    let nv = kmeans_netvlad(dir.path(), &world);
+    let configs = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs");
+    let mut ran = Vec::new();
+    for e in std::fs::read_dir(&configs).unwrap() {
+        let path = e.unwrap().path();
+        let name = path.file_name().unwrap().to_string_lossy().into_owned();
+        if name.ends_with(".json") {
+            let text = std::fs::read(&path).unwrap();
+            let cfg: airloc_data::synth::WorldConfig = serde_json::from_slice(&text)
+                .unwrap_or_else(|e| panic!("{name}: not a world configuration: {e}"));
+            assert!(cfg.buildings() > 0, "{name}");
+            ran.push(name);
+            continue;
+        }
+        if !name.ends_with(".toml") {
+            continue;
+        }
+        let out = dir.path().join(name.trim_end_matches(".toml"));
+        let mut args = vec!["train"];
+        if name.contains("objects") {
+            args.push("objects");
+        }
+        args.extend([
+            "--config",
+            s(&path),
+            "--data",
+            s(&world),
+            "--building",
+            "train00",
+            "--val-building",
+            "val00",
+            "--netvlad",
+            s(&nv),
+            "--epochs",
+            "1",
+            "--out",
+            s(&out),
+        ]);
+        let o = ok(&args);
+        assert!(
+            o.contains("trained") && o.contains(" 1 epochs"),
+            "{name}: {o}"
+        );
+        assert!(out.join("best.bpk").is_file(), "{name}: no best.bpk");
+        ran.push(name);
+    }
+    ran.sort();
+    assert!(
+        ran.len() >= 6 && ran.iter().any(|n| n == "train_geometry.toml"),
+        "{ran:?}"
+    );
 }

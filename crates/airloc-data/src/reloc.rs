@@ -17,6 +17,38 @@ use crate::{DataError, Result};
 /// SuperPoint descriptor width.
 pub const DESC_DIM: usize = 256;
 
+/// The release's split of Reloc110 by scene (building), as its configuration files name it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Split {
+    /// The three scenes `config/eval_Airloc.yaml` (and `eval_airloc_prauc.yaml`) evaluate.
+    Test,
+    /// The eleven scenes commented out beside them in the release's configs: the training
+    /// split. (As shipped, `config/train_airloc.yaml` names the test scenes as its `scenes`.)
+    Train,
+}
+
+impl Split {
+    /// The split's scenes, in the order the release's files list them.
+    pub fn scenes(self) -> &'static [&'static str] {
+        match self {
+            Split::Test => &["RPmz2sHmrrY", "S9hNv5qa7GM", "ULsKaCPVFJR"],
+            Split::Train => &[
+                "8WUmhLawc2A",
+                "i5noydFURQK",
+                "jh4fc5c5qoQ",
+                "mJXqzFtmKg4",
+                "qoiz87JEwZ2",
+                "wc2JMjhGNzB",
+                "WYY7iVyf5p8",
+                "X7HyMhZNoso",
+                "YFuZgdQ5vWj",
+                "yqstnuAEVhm",
+                "VzqfbhrpDEA",
+            ],
+        }
+    }
+}
+
 /// The keypoints of one instance in one image.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RawObject {

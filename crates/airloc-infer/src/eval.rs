@@ -77,6 +77,9 @@ pub struct EvalOptions {
     /// Worker threads over the scenes; `None`: the cores on CPU devices, one elsewhere. The
     /// report does not depend on it.
     pub threads: Option<usize>,
+    /// Keep every query's answer and ranking ([`Report::predictions`]): `airloc` at the main
+    /// ensemble and every other method, at every K.
+    pub predictions: bool,
 }
 
 impl Default for EvalOptions {
@@ -88,6 +91,7 @@ impl Default for EvalOptions {
             query_images: 1,
             ensembles: vec![Ensemble::default()],
             threads: None,
+            predictions: false,
         }
     }
 }
@@ -196,6 +200,72 @@ pub struct Report {
     pub scenes: Vec<String>,
     pub query_images: usize,
     pub skipped: Skipped,
+    /// Per query, when [`EvalOptions::predictions`] asked for them (written apart: `eval
+    /// --predictions FILE`), in the order of `results` and, within one, of the queries.
+    #[serde(skip)]
+    pub predictions: Vec<Prediction>,
+}
+
+/// One query's answer under one method and K, for error analysis.
+#[derive(Debug, Clone, Serialize)]
+pub struct Prediction {
+    pub method: String,
+    pub k: usize,
+    /// `airloc`'s ensemble (`t_diff`, `w`); none for the other methods.
+    #[serde(flatten)]
+    pub ensemble: Option<Ensemble>,
+    /// The query's images (one, or two for a pair).
+    pub query: Vec<String>,
+    /// The room it was taken in.
+    pub truth: String,
+    /// Whether the database holds that room (a room left out makes the query a miss).
+    pub truth_in_database: bool,
+    pub correct: bool,
+    pub used_geometry: bool,
+    /// Every room the query was scored against, best first (the answer first), with the score
+    /// the PR curves are measured on.
+    pub ranked: Vec<RankedRoom>,
+}
+
+/// A room and its score in a [`Prediction`].
+#[derive(Debug, Clone, Serialize)]
+pub struct RankedRoom {
+    pub room: String,
+    pub score: f32,
+}
+
+impl Prediction {
+    fn of(
+        key: &Key,
+        query: &[String],
+        truth: &str,
+        rooms: &[String],
+        d: &crate::matching::Decision,
+    ) -> Prediction {
+        let mut order: Vec<usize> = (0..d.scores.len()).collect();
+        order.sort_by(|&a, &b| {
+            (b == d.room)
+                .cmp(&(a == d.room))
+                .then(d.scores[b].total_cmp(&d.scores[a]))
+        });
+        Prediction {
+            method: key.0.name().to_string(),
+            k: key.1,
+            ensemble: key.2,
+            query: query.to_vec(),
+            truth: truth.to_string(),
+            truth_in_database: rooms.iter().any(|r| r == truth),
+            correct: rooms.get(d.room).is_some_and(|r| r == truth),
+            used_geometry: d.used_geometry,
+            ranked: order
+                .into_iter()
+                .map(|r| RankedRoom {
+                    room: rooms[r].clone(),
+                    score: d.scores[r],
+                })
+                .collect(),
+        }
+    }
 }
 
 impl EvalOptions {
@@ -248,6 +318,7 @@ struct Acc {
     chance: f64,
     scores: Vec<f32>,
     positive: Vec<bool>,
+    predictions: Vec<Prediction>,
 }
 
 impl Acc {
@@ -284,6 +355,7 @@ impl Acc {
         }
         self.scores.append(&mut other.scores);
         self.positive.append(&mut other.positive);
+        self.predictions.append(&mut other.predictions);
     }
 }
 
@@ -391,11 +463,22 @@ impl SceneWork<'_> {
                 };
                 for (e_i, e) in ensembles.into_iter().enumerate() {
                     let start = Instant::now();
-                    let acc = part.accs.entry((method, k, e)).or_default();
+                    let key = (method, k, e);
+                    let acc = part.accs.entry(key).or_default();
                     acc.skipped += few;
+                    let keep = opts.predictions && e_i == 0;
                     for (i, t) in truth.iter().enumerate() {
                         let d = scored.decide(i, e.unwrap_or_default());
                         acc.add(d.room, *t, &d.scores, d.used_geometry);
+                        if keep {
+                            acc.predictions.push(Prediction::of(
+                                &key,
+                                &q.images[i],
+                                &q.keys[i],
+                                &db.rooms.keys,
+                                &d,
+                            ));
+                        }
                     }
                     // Decision time of the first setting of airloc: what one query costs (the
                     // reports below are not part of it).
@@ -595,9 +678,11 @@ pub fn evaluate(
         .filter(|((m, _, _), _)| *m == Method::Appearance)
         .map(|((_, k, _), acc)| (*k, acc.hits.clone()))
         .collect();
+    let mut predictions = Vec::new();
     let results = accs
         .into_iter()
-        .map(|((method, k, ens), acc)| {
+        .map(|((method, k, ens), mut acc)| {
+            predictions.append(&mut acc.predictions);
             let curve = precision_recall(&acc.scores, &acc.positive);
             let appearance = appearance_hits.get(&k).filter(|_| method.facts().geometry);
             let gain_over_appearance = appearance.and_then(|a| paired_gain(&acc.hits, a));
@@ -647,10 +732,11 @@ pub fn evaluate(
     Ok(Report {
         results,
         timing_ms_per_query: timing,
-        device: format!("{:?}", enc.device()),
+        device: airloc_model::device_name(enc.device()),
         scope: opts.scope,
         scenes: scenes.iter().map(|s| s.scene.clone()).collect(),
         query_images: opts.query_images,
         skipped,
+        predictions,
     })
 }

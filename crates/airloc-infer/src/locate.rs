@@ -106,10 +106,21 @@ fn check(db: &RoomDatabase, q: &Query) -> Result<Checked> {
         || (wants.gcn && !have.gcn)
         || (wants.geometry && !have.geometry)
     {
+        let mut give = Vec::new();
+        if wants.geometry && !have.geometry {
+            give.push("--geometry");
+        }
+        if wants.gcn && !have.gcn {
+            give.push("--gcn");
+        }
+        let with = if give.is_empty() {
+            "its image vectors (a database built by this version)".to_string()
+        } else {
+            give.join(" and ")
+        };
         return Err(InferError::Input(format!(
-            "the database was built without what `{}` needs: rebuild it with --methods {}",
+            "the database was built without what `{}` needs: rebuild it with `airloc db build` given {with}",
             q.method.name(),
-            q.method.name()
         )));
     }
     Ok(Checked { place, scenes })

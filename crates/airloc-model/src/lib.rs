@@ -63,6 +63,20 @@ pub fn wgpu_device() -> Option<Device> {
     None
 }
 
+/// A device as tables and JSON name it: `flex (CPU)`, `ndarray (CPU)`, `wgpu (default adapter)`; burn's
+/// own name for any other.
+pub fn device_name(device: &Device) -> String {
+    if *device == Device::flex() {
+        "flex (CPU)".into()
+    } else if Some(device) == ndarray_device().as_ref() {
+        "ndarray (CPU)".into()
+    } else if Some(device) == wgpu_device().as_ref() {
+        "wgpu (default adapter)".into()
+    } else {
+        format!("{device:?}")
+    }
+}
+
 /// The wgpu device if this build has wgpu and an adapter answers a one-sum probe, else `None`
 /// (wgpu panics when no adapter exists; the probe catches that).
 pub fn wgpu_if_available() -> Option<Device> {

@@ -60,9 +60,11 @@ macro_rules! run_config {
 pub struct GeometryTrainConfig {
     /// Dataset root (release layout) or cache folder.
     pub data: PathBuf,
-    /// Training scenes.
+    /// Training buildings (the release's scenes; the file's `buildings`, formerly `scenes`).
+    #[serde(rename = "buildings", alias = "scenes")]
     pub scenes: Vec<String>,
-    /// Held-out scenes validated each epoch (none: no validation, the last epoch is the best).
+    /// Held-out buildings validated each epoch (none: no validation, the last epoch is the best).
+    #[serde(rename = "val_buildings", alias = "val_scenes")]
     pub val_scenes: Vec<String>,
     /// Database images per room (validation's K, and the least a training room is given).
     pub k: usize,
@@ -233,7 +235,11 @@ impl ObjectEncoder {
 #[serde(default, deny_unknown_fields)]
 pub struct ObjectTrainConfig {
     pub data: PathBuf,
+    /// Training buildings (the file's `buildings`, formerly `scenes`).
+    #[serde(rename = "buildings", alias = "scenes")]
     pub scenes: Vec<String>,
+    /// Validation buildings (`val_buildings`, formerly `val_scenes`).
+    #[serde(rename = "val_buildings", alias = "val_scenes")]
     pub val_scenes: Vec<String>,
     pub encoder: ObjectEncoder,
     /// NetVLAD to start from (`--encoder netvlad`: required; the k-means initialisation).
@@ -342,7 +348,10 @@ fn check_run(
 ) -> Result<()> {
     let bad = |m: String| Err(TrainError::Config(m));
     if scenes.is_empty() {
-        return bad("no training scenes (set `scenes` or --scenes)".into());
+        return bad(
+            "no training buildings: set `buildings` in the configuration, or --building (or --split train)"
+                .into(),
+        );
     }
     if batch == 0 || epochs == 0 {
         return bad(format!(
@@ -360,7 +369,7 @@ fn check_run(
     }
     if let Some(s) = val_scenes.iter().find(|s| scenes.contains(s)) {
         return bad(format!(
-            "scene `{s}` is both a training and a validation scene"
+            "building `{s}` is both a training and a validation building"
         ));
     }
     Ok(())

@@ -271,7 +271,7 @@ fn bad_configurations_are_refused() {
         c.check()
             .unwrap_err()
             .to_string()
-            .contains("both a training and a validation scene")
+            .contains("both a training and a validation building")
     );
 }
 
