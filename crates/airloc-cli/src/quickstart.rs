@@ -351,8 +351,12 @@ pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
     produced.chosen_ensemble = chosen;
     crate::json::write_document(&json, &produced)?;
     println!("wrote {}", json.display());
-    match airloc_infer::plot::pr_curves(&report, &png) {
-        Ok(()) => println!("wrote {}", png.display()),
+    match airloc_infer::plot::all(&report, &png) {
+        Ok(written) => {
+            for p in written {
+                println!("wrote {} (and .svg)", p.display());
+            }
+        }
         Err(e) => eprintln!("warning: {e}"),
     }
     println!(

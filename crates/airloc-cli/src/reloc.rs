@@ -170,7 +170,9 @@ pub struct EvalArgs {
     pub ensemble: Option<PathBuf>,
     #[command(flatten)]
     pub json: JsonArg,
-    /// Write the PR curves as PNG here.
+    /// Write the PR curves (Fig. 6) as PNG here, an SVG beside it, and beside them (`<name>_*.png`)
+    /// accuracy against K, the T_diff and w sweeps when several are given, and each
+    /// building's confusion matrix.
     #[arg(long)]
     pub plot: Option<PathBuf>,
     /// Write every query's answer here as JSON, for error analysis: per method and K (airloc at
@@ -385,7 +387,8 @@ pub fn run_eval(a: EvalArgs, device: &Device) -> Result<()> {
         query_images: a.query_images,
         ensembles: Ensemble::grid(&a.t_diff, &a.w),
         threads: a.threads.map(|t| t as usize),
-        predictions: a.predictions.is_some(),
+        // The plots' confusion matrices are drawn from the predictions.
+        predictions: a.predictions.is_some() || a.plot.is_some(),
     };
     let chosen = a
         .ensemble
@@ -447,8 +450,14 @@ pub fn run_eval(a: EvalArgs, device: &Device) -> Result<()> {
         );
     }
     if let Some(path) = &a.plot {
-        airloc_infer::plot::pr_curves(&report, path)?;
-        say!(a.json, "wrote {}", path.display());
+        for p in airloc_infer::plot::all(&report, path)? {
+            say!(
+                a.json,
+                "wrote {} and {}",
+                p.display(),
+                airloc_infer::plot::svg_of(&p).display()
+            );
+        }
     }
     Ok(())
 }
@@ -658,6 +667,23 @@ pub fn print_report(r: &Report, opts: &EvalOptions) {
     table("PR-AUC, as Table II", r, opts, &|row| {
         format!("{:.4}", row.pr_auc)
     });
+    let below: Vec<String> = r
+        .results
+        .iter()
+        .filter(|row| row.max_score <= 0.0)
+        .map(|row| {
+            format!(
+                "{} at K = {} (largest {:.3})",
+                row.method, row.k, row.max_score
+            )
+        })
+        .collect();
+    if !below.is_empty() {
+        println!(
+            "  PR-AUC 0: no pair scores above 0, the lowest of the release's thresholds (i/200 in [0, 1]), for {}; NetVLAD's score 1 - L2 distance is negative for vectors more than 1 apart, so no pair ever matches. Accuracy ranks and is unaffected.",
+            below.join(", ")
+        );
+    }
     table("best F1 (precision / recall)", r, opts, &|row| {
         format!("{:.2} ({:.2}/{:.2})", row.f1, row.precision, row.recall)
     });

@@ -213,6 +213,17 @@ fn eval_writes_json_and_a_plot() {
     assert_eq!(rows[0]["curve"]["points"].as_array().unwrap().len(), 201);
     let png = std::fs::read(&png).unwrap();
     assert_eq!(&png[1..4], b"PNG");
+    // Beside it: each plot the report has data for, as PNG and SVG, titled with what it shows.
+    for name in ["pr", "accuracy_k", "t_diff", "confusion"] {
+        let png = std::fs::read(dir.path().join(format!("{name}.png"))).unwrap();
+        assert_eq!(&png[1..4], b"PNG", "{name}");
+        let svg = std::fs::read_to_string(dir.path().join(format!("{name}.svg"))).unwrap();
+        assert!(
+            svg.contains("<svg") && svg.contains("scope all"),
+            "{name}.svg"
+        );
+    }
+    assert!(!dir.path().join("w.png").exists(), "one w: no w sweep");
     // The predictions: one per query asked for each main row, agreeing with its accuracy; the
     // answer ranked first; a right answer is the query's room.
     let p: serde_json::Value =

@@ -137,6 +137,10 @@ pub struct ResultRow {
     pub f1: f64,
     pub precision: f64,
     pub recall: f64,
+    /// The largest score of any (room, query) pair. The thresholds are `i / 200` in [0, 1], so
+    /// at 0 or below no pair ever matches and PR-AUC is 0 whatever the accuracy (NetVLAD's
+    /// `1 - L2 distance` is negative for vectors more than 1 apart).
+    pub max_score: f32,
     /// The whole curve: `(precision, recall)` at the 201 thresholds, so a plot can be redrawn.
     pub curve: PrCurve,
 }
@@ -200,6 +204,8 @@ pub struct Report {
     pub scenes: Vec<String>,
     pub query_images: usize,
     pub skipped: Skipped,
+    /// The ensembles `airloc` was decided at, the main one first.
+    pub ensembles: Vec<Ensemble>,
     /// Per query, when [`EvalOptions::predictions`] asked for them (written apart: `eval
     /// --predictions FILE`), in the order of `results` and, within one, of the queries.
     #[serde(skip)]
@@ -274,26 +280,41 @@ impl EvalOptions {
         self.ensembles.first().copied().unwrap_or_default()
     }
 
-    /// The sweep of Table V (`T_diff` varied at the main `w`) or VI (`w` at the main
-    /// `T_diff`): the ensembles that share the main one's other setting, in order.
+    /// The sweep of Table V or VI: see [`sweep_of`].
     pub fn sweep(&self, over_t_diff: bool) -> Vec<Ensemble> {
-        let main = self.main_ensemble();
-        let mut out: Vec<Ensemble> = Vec::new();
-        for &e in &self.ensembles {
-            let keeps = if over_t_diff {
-                e.w.total_cmp(&main.w).is_eq()
-            } else {
-                e.t_diff.total_cmp(&main.t_diff).is_eq()
-            };
-            if keeps && !out.contains(&e) {
-                out.push(e);
-            }
-        }
-        out
+        sweep_of(&self.ensembles, over_t_diff)
     }
 }
 
+/// The sweep of Table V (`T_diff` varied at the main `w`) or VI (`w` at the main `T_diff`):
+/// the ensembles that share the main one's (the first's) other setting, in order.
+pub fn sweep_of(ensembles: &[Ensemble], over_t_diff: bool) -> Vec<Ensemble> {
+    let main = ensembles.first().copied().unwrap_or_default();
+    let mut out: Vec<Ensemble> = Vec::new();
+    for &e in ensembles {
+        let keeps = if over_t_diff {
+            e.w.total_cmp(&main.w).is_eq()
+        } else {
+            e.t_diff.total_cmp(&main.t_diff).is_eq()
+        };
+        if keeps && !out.contains(&e) {
+            out.push(e);
+        }
+    }
+    out
+}
+
 impl Report {
+    /// The ensemble of the main tables (the first evaluated).
+    pub fn main_ensemble(&self) -> Ensemble {
+        self.ensembles.first().copied().unwrap_or_default()
+    }
+
+    /// The sweep of Table V or VI among the ensembles evaluated: see [`sweep_of`].
+    pub fn sweep(&self, over_t_diff: bool) -> Vec<Ensemble> {
+        sweep_of(&self.ensembles, over_t_diff)
+    }
+
     /// The row of `method` at `k` (and, for `airloc`, at `t_diff`, `w`).
     pub fn row(&self, method: Method, k: usize, ens: Option<Ensemble>) -> Option<&ResultRow> {
         self.results
@@ -722,6 +743,7 @@ pub fn evaluate(
                 ceiling_gain,
                 chance: acc.chance / acc.queries.max(1) as f64,
                 pr_auc: curve.auc,
+                max_score: acc.scores.iter().copied().fold(f32::NEG_INFINITY, f32::max),
                 f1: curve.f1,
                 precision: curve.precision,
                 recall: curve.recall,
@@ -737,6 +759,7 @@ pub fn evaluate(
         scenes: scenes.iter().map(|s| s.scene.clone()).collect(),
         query_images: opts.query_images,
         skipped,
+        ensembles,
         predictions,
     })
 }

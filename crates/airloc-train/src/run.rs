@@ -367,7 +367,7 @@ pub fn run<T: Task>(
         }
         write_log(&settings.out, &state.history)?;
         // A plot that cannot be drawn (no font) does not stop training.
-        if let Err(e) = plot(&settings.out, &state.history) {
+        if let Err(e) = plot(&settings.out, &state.history, state.best_epoch) {
             progress.warn(&e.to_string());
         }
         progress.epoch(&metrics);
@@ -428,7 +428,7 @@ pub(crate) fn cell(v: Option<f64>) -> String {
     v.map(|x| format!("{x:.6}")).unwrap_or_default()
 }
 
-fn plot<M: Measures>(out: &Path, history: &[Epoch<M>]) -> Result<()> {
+fn plot<M: Measures>(out: &Path, history: &[Epoch<M>], best: Option<usize>) -> Result<()> {
     use airloc_infer::plot::{Panel, line_panels};
     let series = |name: &str, f: &dyn Fn(&Epoch<M>) -> Option<f64>| {
         let pts: Vec<(f64, f64)> = history
@@ -478,6 +478,8 @@ fn plot<M: Measures>(out: &Path, history: &[Epoch<M>]) -> Result<()> {
         .into_iter()
         .filter(|p| !p.series.is_empty())
         .collect();
-    line_panels(&panels, "epoch", &out.join("curves.png"))?;
+    let label = best.map(|b| format!("best epoch ({b})"));
+    let mark = best.zip(label.as_deref()).map(|(b, l)| (b as f64, l));
+    line_panels(&panels, "epoch", mark, &out.join("curves.png"))?;
     Ok(())
 }

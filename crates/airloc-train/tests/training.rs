@@ -119,6 +119,8 @@ fn resuming_continues_exactly_on(engine: Engine) {
         assert_eq!(g.config().nout, 40);
     }
     assert!(straight.join("curves.png").is_file());
+    let svg = std::fs::read_to_string(straight.join("curves.svg")).unwrap();
+    assert!(svg.contains("best epoch"), "the best epoch is marked");
 }
 
 #[test]
