@@ -40,15 +40,18 @@ impl JsonArg {
 /// `pr_auc` are fractions in [0, 1]; tables print them in percent.
 pub const SCHEMA_VERSION: u32 = 1;
 
-/// `value`, a JSON object, with `schema_version` first, pretty-printed.
+/// `value`, a JSON object, with `schema_version` first, pretty-printed. Written straight from
+/// `value` (not through `serde_json::Value`, which would widen every f32 to f64 digits).
 pub fn document(value: &impl Serialize) -> Result<String> {
-    let mut out = serde_json::Map::new();
-    out.insert("schema_version".into(), SCHEMA_VERSION.into());
-    match serde_json::to_value(value)? {
-        serde_json::Value::Object(fields) => out.extend(fields),
-        other => anyhow::bail!("a JSON document is an object, not {other}"),
+    let text = serde_json::to_string_pretty(value)?;
+    let version = format!("\"schema_version\": {SCHEMA_VERSION}");
+    if text == "{}" {
+        return Ok(format!("{{\n  {version}\n}}"));
     }
-    Ok(serde_json::to_string_pretty(&out)?)
+    match text.strip_prefix("{\n") {
+        Some(rest) => Ok(format!("{{\n  {version},\n{rest}")),
+        None => anyhow::bail!("a JSON document is an object, not {text}"),
+    }
 }
 
 /// A [`document`] written atomically to `path`.

@@ -129,7 +129,7 @@ fn the_service_answers_as_locate_does() {
             if !o.status.success() {
                 // Too few objects: both refuse it, with the same reason.
                 assert_eq!(r.status, 422);
-                let e = r.json()["error"].as_str().unwrap_or_default().to_string();
+                let e = r.json()["detail"].as_str().unwrap_or_default().to_string();
                 assert!(text(&o).contains(&e), "{} vs {e}", text(&o));
                 continue;
             }

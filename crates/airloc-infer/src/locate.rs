@@ -16,7 +16,10 @@ use crate::{InferError, Result};
 /// One room in the ranking.
 #[derive(Debug, Clone, Serialize)]
 pub struct RankedRoom {
+    /// The room's building (the release's scene); `building` in the JSON, as in the API.
+    #[serde(rename = "building")]
     pub scene: String,
+    /// The room's key, `<dataset>_<building>_<room>`.
     pub room: String,
     /// The score precision/recall is measured on (see [`Ensemble::decide`]).
     pub score: f32,
@@ -271,7 +274,7 @@ pub fn same_answer(
         return Err(format!("ranked: {} rooms against {}", g.len(), w.len()));
     }
     for (i, (g, w)) in g.iter().zip(w).enumerate() {
-        for key in ["scene", "room"] {
+        for key in ["building", "room"] {
             if g[key] != w[key] || !g[key].is_string() {
                 return Err(format!("ranked[{i}].{key}: {} against {}", g[key], w[key]));
             }

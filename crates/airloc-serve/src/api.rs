@@ -6,8 +6,9 @@ use serde::{Deserialize, Serialize};
 
 /// One image's objects as the release's query pickles hold them (REFERENCE.md section 6): one
 /// list entry per instance, `points` as (row, col), `descs` N x 256.
+/// Fields the service does not know are ignored (a newer client's extras); see the OpenAPI
+/// document.
 #[derive(Debug, Clone, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
 pub struct ImageJson {
     /// Where it came from (kept with a database image).
     #[serde(default)]
@@ -23,9 +24,8 @@ pub struct ImageJson {
     pub descs_b64: Option<Vec<String>>,
 }
 
-/// `POST /v1/locate` with a JSON body.
+/// `POST /v1/locate` with a JSON body; unknown fields are ignored.
 #[derive(Debug, Clone, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
 pub struct LocateRequest {
     /// One image, or two for a pair.
     pub images: Vec<ImageJson>,
@@ -68,11 +68,12 @@ pub struct LocateResponse {
     pub timing: Timing,
 }
 
-/// A room as `GET /v1/buildings` and the write routes describe it.
+/// A room as `GET /v1/buildings` and the write routes describe it. `room` is the key, as in
+/// `/v1/locate`'s ranking; `name` the room's own name, as in the routes' paths.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct RoomInfo {
     pub room: String,
-    pub key: String,
+    pub name: String,
     pub images: usize,
     pub objects: usize,
 }
@@ -82,17 +83,24 @@ pub struct RoomInfo {
 pub struct BuildingInfo {
     pub building: String,
     pub dataset: String,
-    /// The database file it lives in.
+    /// The name of the database file it lives in (its folder on the server is not shown).
     pub file: String,
     /// Whether rooms can be given images (the file keeps them: version 2).
     pub updatable: bool,
     pub rooms: Vec<RoomInfo>,
 }
 
-/// An error answer.
+/// An error answer: an RFC 9457 problem (`application/problem+json`).
 #[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct ErrorJson {
-    pub error: String,
+pub struct Problem {
+    /// `about:blank`: the status says what kind of problem it is.
+    #[serde(rename = "type")]
+    pub kind: String,
+    /// The status's reason phrase.
+    pub title: String,
+    pub status: u16,
+    /// What was wrong, naming the field or the flag.
+    pub detail: String,
 }
 
 /// A field of the request that is not what it must be, named by its path (`images[0].descs[3]`).

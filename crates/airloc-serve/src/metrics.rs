@@ -57,16 +57,31 @@ impl Histogram {
 
 #[derive(Default)]
 struct Inner {
-    /// (route, status) -> requests.
-    requests: BTreeMap<(String, u16), u64>,
-    latency: BTreeMap<String, Histogram>,
+    /// (method, route, code) -> requests.
+    requests: BTreeMap<(String, String, u16), u64>,
+    /// (route, code) -> latency.
+    latency: BTreeMap<(String, u16), Histogram>,
     batches: Histogram,
 }
 
 /// The service's metrics.
-#[derive(Default)]
 pub struct Metrics {
     inner: Mutex<Inner>,
+    /// When the process started, seconds since the Unix epoch (`process_start_time_seconds`).
+    started: f64,
+}
+
+impl Default for Metrics {
+    fn default() -> Self {
+        let started = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_secs_f64())
+            .unwrap_or(0.0);
+        Metrics {
+            inner: Mutex::default(),
+            started,
+        }
+    }
 }
 
 impl Metrics {
@@ -78,12 +93,14 @@ impl Metrics {
         f(&mut g)
     }
 
-    /// A request to `route` answered with `status` after `took`.
-    pub fn request(&self, route: &str, status: u16, took: Duration) {
+    /// A `method` request to `route` answered with `status` after `took`.
+    pub fn request(&self, method: &str, route: &str, status: u16, took: Duration) {
         self.with(|m| {
-            *m.requests.entry((route.to_string(), status)).or_default() += 1;
+            *m.requests
+                .entry((method.to_string(), route.to_string(), status))
+                .or_default() += 1;
             m.latency
-                .entry(route.to_string())
+                .entry((route.to_string(), status))
                 .or_default()
                 .observe(&BUCKETS, took.as_secs_f64());
         });
@@ -99,58 +116,93 @@ impl Metrics {
         self.with(|m| {
             m.requests
                 .iter()
-                .filter(|((_, s), _)| *s == status)
+                .filter(|((_, _, s), _)| *s == status)
                 .map(|(_, n)| n)
                 .sum()
         })
     }
 
-    /// Prometheus text, with the queue depth and rooms held now.
+    /// Prometheus text (its naming conventions: `http_*` for the HTTP layer with a `code`
+    /// label, `airloc_*` for the service's own, `process_*` from /proc), with the queue depth
+    /// and rooms held now.
     pub fn render(&self, queue_depth: usize, rooms: usize) -> String {
         self.with(|m| {
             let mut out = String::new();
-            out.push_str("# HELP airloc_requests_total Requests answered, by route and status.\n");
-            out.push_str("# TYPE airloc_requests_total counter\n");
-            for ((route, status), n) in &m.requests {
+            let help = |out: &mut String, name: &str, kind: &str, text: &str| {
+                let _ = writeln!(out, "# HELP {name} {text}");
+                let _ = writeln!(out, "# TYPE {name} {kind}");
+            };
+            help(&mut out, "http_requests_total", "counter", "Requests answered, by method, route and status code.");
+            for ((method, route, code), n) in &m.requests {
                 let _ = writeln!(
                     out,
-                    "airloc_requests_total{{route=\"{route}\",status=\"{status}\"}} {n}"
+                    "http_requests_total{{method=\"{method}\",route=\"{route}\",code=\"{code}\"}} {n}"
                 );
             }
-            out.push_str(
-                "# HELP airloc_errors_total Requests answered with a 4xx or 5xx status.\n",
-            );
-            out.push_str("# TYPE airloc_errors_total counter\n");
-            let errors: u64 = m
-                .requests
-                .iter()
-                .filter(|((_, s), _)| *s >= 400)
-                .map(|(_, n)| n)
-                .sum();
-            let _ = writeln!(out, "airloc_errors_total {errors}");
-            out.push_str(
-                "# HELP airloc_request_seconds Time from a request's arrival to its answer.\n",
-            );
-            out.push_str("# TYPE airloc_request_seconds histogram\n");
-            for (route, h) in &m.latency {
+            help(&mut out, "http_request_duration_seconds", "histogram", "Time from a request's arrival to its answer, by route and status code.");
+            for ((route, code), h) in &m.latency {
                 h.write(
                     &mut out,
-                    "airloc_request_seconds",
-                    &format!("route=\"{route}\""),
+                    "http_request_duration_seconds",
+                    &format!("route=\"{route}\",code=\"{code}\""),
                     &BUCKETS,
                 );
             }
-            out.push_str("# HELP airloc_batch_queries Queries relocalized together.\n");
-            out.push_str("# TYPE airloc_batch_queries histogram\n");
+            help(&mut out, "airloc_batch_queries", "histogram", "Queries relocalized together.");
             m.batches
                 .write(&mut out, "airloc_batch_queries", "", &BATCH_BUCKETS);
-            out.push_str("# HELP airloc_queue_depth Queries waiting or being answered.\n");
-            out.push_str("# TYPE airloc_queue_depth gauge\n");
+            help(&mut out, "airloc_queue_depth", "gauge", "Queries waiting or being answered.");
             let _ = writeln!(out, "airloc_queue_depth {queue_depth}");
-            out.push_str("# HELP airloc_rooms Rooms held.\n");
-            out.push_str("# TYPE airloc_rooms gauge\n");
+            help(&mut out, "airloc_rooms", "gauge", "Rooms held.");
             let _ = writeln!(out, "airloc_rooms {rooms}");
+            help(&mut out, "airloc_build_info", "gauge", "The build: its version (always 1).");
+            let _ = writeln!(
+                out,
+                "airloc_build_info{{version=\"{}\"}} 1",
+                env!("CARGO_PKG_VERSION")
+            );
+            process_metrics(&mut out, self.started);
             out
         })
     }
+}
+
+/// The standard `process_*` metrics of this process, where /proc has them (Linux).
+fn process_metrics(out: &mut String, started: f64) {
+    let pid = std::process::id();
+    let mut put = |name: &str, kind: &str, text: &str, v: f64| {
+        let _ = writeln!(out, "# HELP {name} {text}");
+        let _ = writeln!(out, "# TYPE {name} {kind}");
+        let _ = writeln!(out, "{name} {v}");
+    };
+    if let Some(cpu) = crate::load::cpu_seconds(pid) {
+        put(
+            "process_cpu_seconds_total",
+            "counter",
+            "User and system CPU time, seconds.",
+            cpu,
+        );
+    }
+    if let Some(rss) = crate::load::rss_mib(pid) {
+        put(
+            "process_resident_memory_bytes",
+            "gauge",
+            "Resident memory, bytes.",
+            rss * 1024.0 * 1024.0,
+        );
+    }
+    if let Ok(fds) = std::fs::read_dir("/proc/self/fd") {
+        put(
+            "process_open_fds",
+            "gauge",
+            "Open file descriptors.",
+            fds.count() as f64,
+        );
+    }
+    put(
+        "process_start_time_seconds",
+        "gauge",
+        "Start time of the process, seconds since the Unix epoch.",
+        started,
+    );
 }

@@ -18,7 +18,7 @@ use axum::{Json, Router};
 use tower_http::limit::RequestBodyLimitLayer;
 use tower_http::timeout::TimeoutLayer;
 
-use crate::api::{ErrorJson, ImageJson, LocateRequest, LocateResponse, Timing};
+use crate::api::{ImageJson, LocateRequest, LocateResponse, Problem, Timing};
 use crate::batch::{BatchOptions, Batcher};
 use crate::metrics::Metrics;
 use crate::store::{Store, StoreError, unknown_building};
@@ -91,7 +91,17 @@ pub struct ApiError(pub StatusCode, pub String);
 
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
-        let mut r = (self.0, Json(ErrorJson { error: self.1 })).into_response();
+        let problem = Problem {
+            kind: "about:blank".into(),
+            title: self.0.canonical_reason().unwrap_or("error").into(),
+            status: self.0.as_u16(),
+            detail: self.1,
+        };
+        let mut r = (self.0, Json(problem)).into_response();
+        r.headers_mut().insert(
+            header::CONTENT_TYPE,
+            header::HeaderValue::from_static(PROBLEM_JSON),
+        );
         if self.0 == StatusCode::SERVICE_UNAVAILABLE {
             r.headers_mut()
                 .insert(header::RETRY_AFTER, header::HeaderValue::from_static("1"));
@@ -105,6 +115,27 @@ impl IntoResponse for ApiError {
         r
     }
 }
+
+/// The media type of an error answer (RFC 9457).
+pub const PROBLEM_JSON: &str = "application/problem+json";
+
+/// The OpenAPI document of this API, served at `/v1/openapi.json`.
+pub const OPENAPI: &str = include_str!("../openapi.json");
+
+/// Every route, as the router and the OpenAPI document name it (a test holds them equal).
+pub const ROUTES: [(&str, &str); 11] = [
+    ("post", "/v1/locate"),
+    ("get", "/v1/buildings"),
+    ("post", "/v1/buildings/{building}/rooms/{room}/images"),
+    ("delete", "/v1/buildings/{building}/rooms/{room}"),
+    ("post", "/v1/reload"),
+    ("get", "/v1/openapi.json"),
+    ("get", "/health"),
+    ("get", "/health/live"),
+    ("get", "/health/ready"),
+    ("get", "/metrics"),
+    ("get", "/"),
+];
 
 fn unprocessable(m: impl ToString) -> ApiError {
     ApiError(StatusCode::UNPROCESSABLE_ENTITY, m.to_string())
@@ -136,12 +167,16 @@ pub fn router(service: Arc<Service>) -> Router {
         )
         .route("/v1/buildings/{building}/rooms/{room}", delete(delete_room))
         .route("/v1/reload", post(reload))
+        .route("/v1/openapi.json", get(openapi))
         .route("/health", get(health))
+        .route("/health/live", get(live))
+        .route("/health/ready", get(ready))
         .route("/metrics", get(metrics))
+        .route("/", get(index))
         .fallback(|| async {
             ApiError(
                 StatusCode::NOT_FOUND,
-                "no such route: see /v1/locate, /v1/buildings, /health, /metrics".into(),
+                "no such route: see /v1/openapi.json for the routes".into(),
             )
         })
         .layer(DefaultBodyLimit::max(limit))
@@ -162,14 +197,31 @@ async fn track(State(s): Shared, req: Request, next: Next) -> Response {
         .get::<MatchedPath>()
         .map(|p| p.as_str().to_string())
         .unwrap_or_else(|| "unmatched".into());
+    let method = req.method().clone();
     let mut resp = next.run(req).await;
-    // The limit and timeout layers answer with empty bodies: say what happened, as JSON.
+    // The limit and timeout layers and the router's 405 answer with bodies of their own: say
+    // what happened, as a problem.
     let status = resp.status();
-    let plain = resp
-        .headers()
-        .get(header::CONTENT_TYPE)
-        .is_none_or(|v| v.as_bytes() != b"application/json");
-    if plain && status == StatusCode::PAYLOAD_TOO_LARGE {
+    let plain = resp.headers().get(header::CONTENT_TYPE).is_none_or(|v| {
+        v.as_bytes() != b"application/json" && v.as_bytes() != PROBLEM_JSON.as_bytes()
+    });
+    if plain && status == StatusCode::METHOD_NOT_ALLOWED {
+        let allow: Vec<String> = ROUTES
+            .iter()
+            .filter(|(_, r)| *r == route)
+            .map(|(m, _)| m.to_ascii_uppercase())
+            .collect();
+        let allow = allow.join(", ");
+        let mut r = ApiError(
+            status,
+            format!("{route} does not take {method}; it takes {allow}"),
+        )
+        .into_response();
+        if let Ok(v) = header::HeaderValue::from_str(&allow) {
+            r.headers_mut().insert(header::ALLOW, v);
+        }
+        resp = r;
+    } else if plain && status == StatusCode::PAYLOAD_TOO_LARGE {
         resp = ApiError(
             status,
             format!(
@@ -188,7 +240,8 @@ async fn track(State(s): Shared, req: Request, next: Next) -> Response {
         )
         .into_response();
     }
-    s.metrics.request(&route, status.as_u16(), start.elapsed());
+    s.metrics
+        .request(method.as_str(), &route, status.as_u16(), start.elapsed());
     resp
 }
 
@@ -231,6 +284,26 @@ fn is_multipart(headers: &HeaderMap) -> bool {
         .get(header::CONTENT_TYPE)
         .and_then(|v| v.to_str().ok())
         .is_some_and(|v| v.starts_with("multipart/form-data"))
+}
+
+/// A body the service reads: JSON (also when no type is given) or a multipart form; anything
+/// else is 415.
+fn check_media_type(headers: &HeaderMap) -> Result<(), ApiError> {
+    let Some(v) = headers.get(header::CONTENT_TYPE) else {
+        return Ok(());
+    };
+    let v = v.to_str().unwrap_or("").to_ascii_lowercase();
+    let essence = v.split(';').next().unwrap_or("").trim();
+    if essence == "application/json" || essence == "multipart/form-data" {
+        Ok(())
+    } else {
+        Err(ApiError(
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            format!(
+                "Content-Type `{essence}`: expected application/json (keypoints) or multipart/form-data (a photo and its mask)"
+            ),
+        ))
+    }
 }
 
 async fn body_bytes(s: &Arc<Service>, req: Request) -> Result<Bytes, ApiError> {
@@ -329,6 +402,7 @@ async fn blocking<T: Send + 'static>(
 async fn locate(State(s): Shared, headers: HeaderMap, req: Request) -> Result<Response, ApiError> {
     let arrived = Instant::now();
     authorize(&s, &headers, false)?;
+    check_media_type(&headers)?;
     let (request, images, keypoints) = if is_multipart(&headers) {
         let up = upload(&s, req).await?;
         let field = |n: &str| {
@@ -434,6 +508,7 @@ async fn add_image(
     req: Request,
 ) -> Result<Response, ApiError> {
     authorize(&s, &headers, true)?;
+    check_media_type(&headers)?;
     let image = if is_multipart(&headers) {
         let up = upload(&s, req).await?;
         if up.photos.len() != 1 {
@@ -502,10 +577,50 @@ async fn buildings(State(s): Shared, headers: HeaderMap) -> Result<Response, Api
     Ok(Json(s.store.buildings()).into_response())
 }
 
+/// Liveness: the process answers.
+async fn live() -> Response {
+    Json(serde_json::json!({ "status": "ok", "version": env!("CARGO_PKG_VERSION") }))
+        .into_response()
+}
+
+/// Readiness: rooms are held and the query queue has room; 503 otherwise.
+async fn ready(State(s): Shared) -> Response {
+    let rooms = s.store.current().db.room_count();
+    let (queue, bound) = (s.batcher.depth(), s.options.batch.queue.max(1));
+    let (status, why) = if rooms == 0 {
+        (StatusCode::SERVICE_UNAVAILABLE, "no rooms held")
+    } else if queue >= bound {
+        (StatusCode::SERVICE_UNAVAILABLE, "the query queue is full")
+    } else {
+        (StatusCode::OK, "ready")
+    };
+    let body = serde_json::json!({
+        "status": if status == StatusCode::OK { "ok" } else { "unavailable" },
+        "reason": why, "rooms": rooms, "queue": queue, "queue_bound": bound,
+        "version": env!("CARGO_PKG_VERSION"),
+    });
+    (status, Json(body)).into_response()
+}
+
+async fn openapi() -> Response {
+    ([(header::CONTENT_TYPE, "application/json")], OPENAPI).into_response()
+}
+
+/// `/`: where to look.
+async fn index() -> Response {
+    Json(serde_json::json!({
+        "service": "airloc serve",
+        "version": env!("CARGO_PKG_VERSION"),
+        "openapi": "/v1/openapi.json",
+    }))
+    .into_response()
+}
+
 async fn health(State(s): Shared) -> Response {
     let snap = s.store.current();
     Json(serde_json::json!({
         "status": "ok",
+        "version": env!("CARGO_PKG_VERSION"),
         "buildings": snap.db.scenes.len(),
         "rooms": snap.db.room_count(),
         "queue": s.batcher.depth(),

@@ -247,7 +247,10 @@ impl Store {
             .map(|(s, &f)| BuildingInfo {
                 building: s.scene.clone(),
                 dataset: s.dataset.clone(),
-                file: self.files[f].display().to_string(),
+                file: self.files[f]
+                    .file_name()
+                    .map(|n| n.to_string_lossy().into_owned())
+                    .unwrap_or_default(),
                 updatable: s.sources.is_some(),
                 rooms: s
                     .rooms
@@ -263,8 +266,8 @@ impl Store {
 fn room_info(s: &SceneDatabase, key: &str) -> Option<RoomInfo> {
     let p = s.room_index(key)?;
     Some(RoomInfo {
-        room: s.room_name(key).to_string(),
-        key: key.to_string(),
+        room: key.to_string(),
+        name: s.room_name(key).to_string(),
         images: s.rooms.images[p].len(),
         objects: s.rooms.object_count(p),
     })

@@ -106,7 +106,7 @@ fn a_kill_mid_update_leaves_the_old_or_the_new_database() {
             .unwrap()
             .iter()
             .flat_map(|b| b["rooms"].as_array().unwrap().iter())
-            .find(|r| r["room"] == "grow")
+            .find(|r| r["name"] == "grow")
             .map_or(0, |r| r["images"].as_u64().unwrap() as usize);
         assert_eq!(listed, before);
         // Writes back to back on one thread; the kill comes at a different moment each round.

@@ -24,8 +24,21 @@ fn same_answer(got: &Value, want: &Value, what: &str) {
     }
 }
 
+/// An error answer's detail; every error is an RFC 9457 problem naming its status.
 fn error_of(r: &airloc_serve::client::Reply) -> String {
-    r.json()["error"].as_str().unwrap_or_default().to_string()
+    if r.status >= 400 {
+        assert_eq!(
+            r.header("content-type"),
+            Some(airloc_serve::service::PROBLEM_JSON),
+            "{} {}",
+            r.status,
+            String::from_utf8_lossy(&r.body)
+        );
+        let p = r.json();
+        assert_eq!(p["status"], r.status, "{p}");
+        assert!(p["title"].is_string() && p["type"] == "about:blank", "{p}");
+    }
+    r.json()["detail"].as_str().unwrap_or_default().to_string()
 }
 
 /// Every query image of the fixture, by method and scope, answered as `locate` answers it on
@@ -258,8 +271,7 @@ fn bad_requests_get_clear_errors() {
     let counted = |status: u16| -> u64 {
         m.lines()
             .filter(|l| {
-                l.starts_with("airloc_requests_total{")
-                    && l.contains(&format!("status=\"{status}\""))
+                l.starts_with("http_requests_total{") && l.contains(&format!("code=\"{status}\""))
             })
             .map(|l| l.rsplit(' ').next().unwrap().parse::<u64>().unwrap())
             .sum()
@@ -274,7 +286,18 @@ fn bad_requests_get_clear_errors() {
         );
     }
     assert!(counted(200) >= 1, "{m}");
-    assert!(m.contains("airloc_request_seconds_bucket"), "{m}");
+    assert!(
+        m.contains("http_request_duration_seconds_bucket{route=\"/v1/locate\",code=\"200\""),
+        "{m}"
+    );
+    for name in [
+        "airloc_build_info{version=",
+        "process_resident_memory_bytes ",
+        "process_cpu_seconds_total ",
+        "process_start_time_seconds ",
+    ] {
+        assert!(m.contains(name), "{name} in {m}");
+    }
     assert!(m.contains("airloc_queue_depth 0"), "{m}");
     assert_eq!(run.service.metrics.count(413), 1);
     // A service started without a token refuses writes outright.
@@ -403,7 +426,7 @@ fn concurrent_writes_to_one_room_lose_nothing() {
         .as_array()
         .unwrap()
         .iter()
-        .find(|r| r["room"] == "shared")
+        .find(|r| r["name"] == "shared")
         .unwrap();
     assert_eq!(room["images"], 6);
     let del = format!("/v1/buildings/{building}/rooms/shared");
@@ -664,7 +687,8 @@ fn several_database_files_serve_as_one() {
         .iter()
         .map(|b| b["file"].as_str().unwrap())
         .collect();
-    assert_eq!(files, vec![a.to_str().unwrap(), b.to_str().unwrap()]);
+    // Each building's file by name, its folder on the server not shown.
+    assert_eq!(files, vec!["a.safetensors", "b.safetensors"]);
     let before_a = std::fs::read(&a).unwrap();
     let url = format!("/v1/buildings/{}/rooms/added/images", scenes[1].scene);
     let img = airloc_serve::api::ImageJson::of(&scenes[1].queries[0].image);
@@ -692,4 +716,135 @@ fn several_database_files_serve_as_one() {
         e.contains("also in another database file") && e.contains("a.safetensors"),
         "{e}"
     );
+}
+
+/// The API's contract: every route is in the OpenAPI document and the document names no other;
+/// errors are problems (405 with its `Allow`, 415, 404); unknown fields are ignored; the
+/// listing shows no server path; liveness and readiness answer with the version.
+#[test]
+fn the_api_follows_its_openapi_document() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("db.safetensors");
+    let scenes = scenes();
+    write_db(&scenes, &path);
+    let run = start(vec![path], options(), false);
+
+    let doc = run.get("/v1/openapi.json");
+    assert_eq!(doc.status, 200);
+    let doc = doc.json();
+    assert_eq!(
+        doc,
+        serde_json::from_str::<Value>(airloc_serve::service::OPENAPI).unwrap()
+    );
+    assert!(doc["openapi"].as_str().unwrap().starts_with("3.1"));
+    assert_eq!(doc["info"]["version"], env!("CARGO_PKG_VERSION"));
+    let paths = doc["paths"].as_object().unwrap();
+    let mut documented = 0;
+    for (method, route) in airloc_serve::service::ROUTES {
+        assert!(
+            paths.get(route).and_then(|p| p.get(method)).is_some(),
+            "{method} {route} is not in the OpenAPI document"
+        );
+        // The router has it: a GET without parameters answers, anything else is not a 404.
+        if method == "get" {
+            let r = run.get(route);
+            assert!(r.status == 200, "GET {route}: {}", r.status);
+        }
+    }
+    for (route, ops) in paths {
+        for method in ops.as_object().unwrap().keys() {
+            assert!(
+                airloc_serve::service::ROUTES.contains(&(method.as_str(), route.as_str())),
+                "the document has {method} {route}, which the service does not route"
+            );
+            documented += 1;
+        }
+    }
+    assert_eq!(documented, airloc_serve::service::ROUTES.len());
+    // Every $ref points at a component that exists.
+    let text = airloc_serve::service::OPENAPI;
+    for r in text.split("\"$ref\": \"#/").skip(1) {
+        let target = r.split('"').next().unwrap();
+        let mut at = &doc;
+        for part in target.split('/') {
+            at = &at[part];
+        }
+        assert!(!at.is_null(), "$ref #/{target} points nowhere");
+    }
+
+    // 405 and 404 as problems; 415 for a body neither JSON nor multipart.
+    let r = run
+        .client()
+        .request(
+            "PUT",
+            "/v1/locate",
+            &[("Content-Type", "application/json")],
+            b"{}",
+        )
+        .unwrap();
+    assert_eq!(r.status, 405);
+    assert!(
+        error_of(&r).contains("/v1/locate does not take PUT"),
+        "{}",
+        error_of(&r)
+    );
+    assert_eq!(r.header("allow"), Some("POST"));
+    let r = run.get("/v2/nothing");
+    assert_eq!(r.status, 404);
+    assert!(error_of(&r).contains("/v1/openapi.json"));
+    let image = &scenes[0].queries[0].image;
+    let good = query_json(image, false, json!({}));
+    let body = serde_json::to_vec(&good).unwrap();
+    let r = run
+        .client()
+        .request(
+            "POST",
+            "/v1/locate",
+            &[("Content-Type", "text/plain")],
+            &body,
+        )
+        .unwrap();
+    assert_eq!(r.status, 415);
+    assert!(error_of(&r).contains("text/plain"));
+
+    // Unknown fields, in the request and in an image, are ignored: the same answer.
+    let plain = run.post("/v1/locate", None, &good);
+    assert_eq!(plain.status, 200);
+    let mut extra = good.clone();
+    extra["client"] = json!("a newer client");
+    extra["images"][0]["camera"] = json!({"fx": 960});
+    let r = run.post("/v1/locate", None, &extra);
+    assert_eq!(r.status, 200, "{}", error_of(&r));
+    assert_eq!(r.json()["ranked"], plain.json()["ranked"]);
+    // The ranking names buildings and room keys, as the listing does.
+    let ranked = &plain.json()["ranked"][0];
+    assert!(
+        ranked["building"].is_string() && ranked.get("scene").is_none(),
+        "{ranked}"
+    );
+
+    // The listing: file names only; `room` the key, `name` the room's own name.
+    let list = run.get("/v1/buildings").json();
+    for b in list.as_array().unwrap() {
+        let file = b["file"].as_str().unwrap();
+        assert!(
+            !file.contains('/') && file.ends_with(".safetensors"),
+            "{file}"
+        );
+        for room in b["rooms"].as_array().unwrap() {
+            let (key, name) = (
+                room["room"].as_str().unwrap(),
+                room["name"].as_str().unwrap(),
+            );
+            assert!(
+                key.ends_with(&format!("_{name}")) && key.contains(b["building"].as_str().unwrap()),
+                "{room}"
+            );
+        }
+    }
+    for probe in ["/health/live", "/health/ready", "/health"] {
+        let h = run.get(probe).json();
+        assert_eq!(h["status"], "ok", "{probe}: {h}");
+        assert_eq!(h["version"], env!("CARGO_PKG_VERSION"), "{probe}");
+    }
 }
