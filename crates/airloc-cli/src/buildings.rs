@@ -2,7 +2,32 @@
 //! `--split` (`airloc_data::reloc::Split`).
 
 use airloc_data::reloc::Split;
-use clap::ValueEnum;
+use clap::{Args, ValueEnum};
+
+/// `--building` or `--split`: the buildings a command reads (every one of the dataset when
+/// neither is given).
+#[derive(Args, Clone, Debug, Default)]
+pub struct Select {
+    /// Buildings (the release's scenes), comma-separated (default: every building of the dataset).
+    #[arg(
+        long = "building",
+        alias = "scenes",
+        alias = "scene",
+        value_delimiter = ',',
+        value_name = "NAMES"
+    )]
+    pub names: Vec<String>,
+    /// The release's split instead of --building: `test` (its 3 evaluated scenes) or `train` (the 11 others).
+    #[arg(long, value_enum, conflicts_with = "names")]
+    pub split: Option<SplitArg>,
+}
+
+impl Select {
+    /// The buildings chosen; empty for all.
+    pub fn names(&self) -> Vec<String> {
+        resolve(&self.names, self.split)
+    }
+}
 
 /// `--split`: the release's Reloc110 split by scene.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]

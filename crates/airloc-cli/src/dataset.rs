@@ -53,18 +53,8 @@ pub enum DatasetCommand {
         /// The dataset root (holding database_raw/ and data/).
         #[arg(long)]
         data: PathBuf,
-        /// Buildings (the release's scenes), comma-separated (default: every scene under database_raw/).
-        #[arg(
-            long = "building",
-            alias = "scenes",
-            alias = "scene",
-            value_delimiter = ',',
-            value_name = "NAMES"
-        )]
-        scenes: Vec<String>,
-        /// The release's split instead of --building: `test` (its 3 evaluated scenes) or `train` (the 11 others).
-        #[arg(long, value_enum, conflicts_with = "scenes")]
-        split: Option<crate::buildings::SplitArg>,
+        #[command(flatten)]
+        buildings: crate::buildings::Select,
         /// Where the cache files go (default: DATA/cache).
         #[arg(long)]
         out: Option<PathBuf>,
@@ -74,18 +64,8 @@ pub enum DatasetCommand {
         /// A dataset root (release layout) or a cache folder.
         #[arg(long)]
         data: PathBuf,
-        /// Buildings (the release's scenes), comma-separated (default: all).
-        #[arg(
-            long = "building",
-            alias = "scenes",
-            alias = "scene",
-            value_delimiter = ',',
-            value_name = "NAMES"
-        )]
-        scenes: Vec<String>,
-        /// The release's split instead of --building: `test` (its 3 evaluated scenes) or `train` (the 11 others).
-        #[arg(long, value_enum, conflicts_with = "scenes")]
-        split: Option<crate::buildings::SplitArg>,
+        #[command(flatten)]
+        buildings: crate::buildings::Select,
         #[command(flatten)]
         json: JsonArg,
     },
@@ -123,11 +103,10 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
         }
         DatasetCommand::Import {
             data,
-            scenes,
-            split,
+            buildings,
             out,
         } => {
-            let scenes = crate::buildings::resolve(&scenes, split);
+            let scenes = buildings.names();
             let scenes = if scenes.is_empty() {
                 reloc::scenes(&data)?.into_iter().map(|(_, s)| s).collect()
             } else {
@@ -145,11 +124,10 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
         }
         DatasetCommand::Stats {
             data,
-            scenes,
-            split,
+            buildings,
             json,
         } => {
-            let scenes = crate::buildings::resolve(&scenes, split);
+            let scenes = buildings.names();
             let dataset = Dataset::open(&data)?;
             let scenes = dataset.scenes_or_all(&scenes);
             say!(

@@ -489,7 +489,7 @@ mod tests {
         else {
             panic!("eval did not parse");
         };
-        assert_eq!(a.scenes, ["x", "y"]);
+        assert_eq!(a.buildings.names(), ["x", "y"]);
         for args in [
             &[
                 "locate",

@@ -49,18 +49,8 @@ pub enum DbCommand {
         /// Dataset root (release layout) or cache folder.
         #[arg(long)]
         data: PathBuf,
-        /// Buildings (the release's scenes), comma-separated (default: all).
-        #[arg(
-            long = "building",
-            alias = "scenes",
-            alias = "scene",
-            value_delimiter = ',',
-            value_name = "NAMES"
-        )]
-        scenes: Vec<String>,
-        /// The release's split instead of --building: `test` (its 3 evaluated scenes) or `train` (the 11 others).
-        #[arg(long, value_enum, conflicts_with = "scenes")]
-        split: Option<crate::buildings::SplitArg>,
+        #[command(flatten)]
+        buildings: crate::buildings::Select,
         /// Database images per room (the paper's K).
         #[arg(long, default_value_t = 1)]
         k: usize,
@@ -131,18 +121,8 @@ pub struct EvalArgs {
     /// Dataset root (release layout) or cache folder.
     #[arg(long)]
     pub data: PathBuf,
-    /// Buildings (the release's scenes), comma-separated (default: all).
-    #[arg(
-        long = "building",
-        alias = "scenes",
-        alias = "scene",
-        value_delimiter = ',',
-        value_name = "NAMES"
-    )]
-    pub scenes: Vec<String>,
-    /// The release's split instead of --building: `test` (its 3 evaluated scenes) or `train` (the 11 others).
-    #[arg(long, value_enum, conflicts_with = "scenes")]
-    pub split: Option<crate::buildings::SplitArg>,
+    #[command(flatten)]
+    pub buildings: crate::buildings::Select,
     /// Database images per room (the paper's K), comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "1")]
     pub k: Vec<usize>,
@@ -220,14 +200,13 @@ pub fn run_db(cmd: DbCommand, device: &Device) -> Result<()> {
     match cmd {
         DbCommand::Build {
             data,
-            scenes,
-            split,
+            buildings,
             k,
             weights,
             out,
         } => {
             let enc = weights.load(device)?;
-            let scenes = load_scenes(&data, &crate::buildings::resolve(&scenes, split))?;
+            let scenes = load_scenes(&data, &buildings.names())?;
             let start = Instant::now();
             let pb = bar(scenes.len(), "encoding");
             let db = RoomDatabase::build_with_progress(
@@ -401,7 +380,7 @@ pub fn run_eval(a: EvalArgs, device: &Device) -> Result<()> {
     {
         opts.ensembles.push(c.ensemble);
     }
-    let scenes = load_scenes(&a.data, &crate::buildings::resolve(&a.scenes, a.split))?;
+    let scenes = load_scenes(&a.data, &a.buildings.names())?;
     let total: usize = scenes.iter().map(|s| s.queries.len()).sum::<usize>() * opts.ks.len();
     let pb = ProgressBar::new(total as u64);
     pb.set_style(
