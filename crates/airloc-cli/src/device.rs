@@ -16,6 +16,15 @@ pub enum Backend {
 }
 
 impl Backend {
+    /// The flag's value (`--device flex`), as a child process is given it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Backend::Flex => "flex",
+            Backend::Ndarray => "ndarray",
+            Backend::Wgpu => "wgpu",
+        }
+    }
+
     pub fn device(self) -> Result<Device> {
         Ok(match self {
             Backend::Flex => Device::flex(),

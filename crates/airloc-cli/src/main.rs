@@ -171,14 +171,13 @@ fn run(cli: Cli) -> Result<()> {
         Command::Quickstart(args) => quickstart::run(args, device)?,
         Command::Study(cmd) => study::run(cmd, device)?,
         Command::Serve(args) => serve::run(args, device)?,
-        Command::Bench(args) => {
-            let name = airloc_model::device_name(device);
-            match args.command {
-                Some(bench::BenchCommand::Serve(a)) => serve::bench(a, &name, device)?,
-                Some(bench::BenchCommand::Soak(a)) => soak::run(a, &name, device)?,
-                None => bench::run(args, &name, device)?,
-            }
-        }
+        // The service's benches start `airloc serve --device <flag>`; their reports name the
+        // device as `device_name` does.
+        Command::Bench(args) => match args.command {
+            Some(bench::BenchCommand::Serve(a)) => serve::bench(a, backend.name(), device)?,
+            Some(bench::BenchCommand::Soak(a)) => soak::run(a, backend.name(), device)?,
+            None => bench::run(args, &airloc_model::device_name(device), device)?,
+        },
         Command::CliReference => print!("{}", cli_reference()),
         Command::Completions { shell } => {
             let mut cmd = <Cli as clap::CommandFactory>::command();

@@ -341,7 +341,7 @@ mod with_service {
         }
         json.write(&serde_json::json!({
             "peak_memory_mib": memory.iter().map(|(r, m)| serde_json::json!({"rooms": r, "mib": m})).collect::<Vec<_>>(),
-            "device": backend,
+            "device": airloc_model::device_name(device),
             "batch_wait_ms": a.batch_wait_ms,
             "workers": a.workers,
             "cores": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),

@@ -595,7 +595,7 @@ mod with_service {
         );
         json.write(&serde_json::json!({
             "minutes": elapsed / 60.0,
-            "device": backend,
+            "device": airloc_model::device_name(device),
             "rooms": a.rooms,
             "clients": a.clients,
             "queries_ok": ok,
