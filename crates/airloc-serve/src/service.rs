@@ -8,15 +8,17 @@ use std::time::{Duration, Instant};
 use airloc_data::reloc::ImageObjects;
 use airloc_infer::extract::Extractor;
 use airloc_infer::{Encoders, Ensemble, InferError, Method, Query};
-use axum::body::Bytes;
+use axum::body::{Body, Bytes};
 use axum::extract::{DefaultBodyLimit, FromRequest, MatchedPath, Multipart, Request, State};
 use axum::http::{HeaderMap, StatusCode, header};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{delete, get, post};
 use axum::{Json, Router};
+use tower_http::LatencyUnit;
 use tower_http::limit::RequestBodyLimitLayer;
-use tower_http::timeout::TimeoutLayer;
+use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetRequestIdLayer};
+use tower_http::trace::{DefaultOnResponse, TraceLayer};
 
 use crate::api::{ImageJson, LocateRequest, LocateResponse, Problem, Timing};
 use crate::batch::{BatchOptions, Batcher};
@@ -32,8 +34,10 @@ pub struct ServeOptions {
     pub protect_reads: bool,
     /// Largest request body accepted, bytes.
     pub max_body_bytes: usize,
-    /// A request not answered within this is answered 408.
-    pub timeout: Duration,
+    /// A client that has not sent its whole request within this is answered 408.
+    pub read_timeout: Duration,
+    /// A request the service has not answered within this, once read, is answered 503.
+    pub answer_timeout: Duration,
     pub batch: BatchOptions,
     /// Rooms answered when a query does not say.
     pub top: usize,
@@ -45,7 +49,8 @@ impl Default for ServeOptions {
             token: None,
             protect_reads: false,
             max_body_bytes: 16 << 20,
-            timeout: Duration::from_secs(10),
+            read_timeout: Duration::from_secs(10),
+            answer_timeout: Duration::from_secs(10),
             batch: BatchOptions::default(),
             top: 5,
         }
@@ -154,10 +159,9 @@ impl From<StoreError> for ApiError {
 
 type Shared = State<Arc<Service>>;
 
-/// The routes, with the body limit, the timeout and the metrics around them.
+/// The routes, with the body limit, the deadlines, the metrics and the access log around them.
 pub fn router(service: Arc<Service>) -> Router {
     let limit = service.options.max_body_bytes;
-    let timeout = service.options.timeout;
     Router::new()
         .route("/v1/locate", post(locate))
         .route("/v1/buildings", get(buildings))
@@ -180,13 +184,102 @@ pub fn router(service: Arc<Service>) -> Router {
             )
         })
         .layer(DefaultBodyLimit::max(limit))
+        .layer(middleware::from_fn_with_state(service.clone(), deadlines))
         .layer(RequestBodyLimitLayer::new(limit))
-        .layer(TimeoutLayer::with_status_code(
-            StatusCode::REQUEST_TIMEOUT,
-            timeout,
-        ))
         .layer(middleware::from_fn_with_state(service.clone(), track))
+        .layer(
+            TraceLayer::new_for_http()
+                .make_span_with(access_span)
+                .on_request(())
+                .on_response(
+                    DefaultOnResponse::new()
+                        .level(tracing::Level::INFO)
+                        .latency_unit(LatencyUnit::Micros),
+                )
+                .on_failure(()),
+        )
+        .layer(PropagateRequestIdLayer::x_request_id())
+        .layer(SetRequestIdLayer::x_request_id(MakeRequestUuid))
         .with_state(service)
+}
+
+/// The access log's span: one line per answer (`DefaultOnResponse`: status and latency) under
+/// the request's id, the client's `x-request-id` when it sent one, else a new UUID, which the
+/// answer carries back.
+fn access_span(req: &Request) -> tracing::Span {
+    let id = req
+        .headers()
+        .get("x-request-id")
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("-");
+    tracing::info_span!("request", id = %id, method = %req.method(), path = %req.uri().path())
+}
+
+/// The two deadlines: a client has `read_timeout` to send its request, else 408 (the client is
+/// slow); the service then has `answer_timeout` to answer it, else 503 with `Retry-After` (the
+/// service is busy).
+async fn deadlines(State(s): Shared, req: Request, next: Next) -> Response {
+    let (parts, body) = req.into_parts();
+    let read = tokio::time::timeout(
+        s.options.read_timeout,
+        axum::body::to_bytes(body, usize::MAX),
+    );
+    let body = match read.await {
+        Ok(Ok(body)) => body,
+        Ok(Err(e)) if over_the_limit(&e) => return too_large(&s),
+        Ok(Err(e)) => {
+            return ApiError(
+                StatusCode::BAD_REQUEST,
+                format!("the request body could not be read: {e}"),
+            )
+            .into_response();
+        }
+        Err(_) => {
+            return ApiError(
+                StatusCode::REQUEST_TIMEOUT,
+                format!(
+                    "the request was not sent whole within {} ms (--read-timeout-ms)",
+                    s.options.read_timeout.as_millis()
+                ),
+            )
+            .into_response();
+        }
+    };
+    let req = Request::from_parts(parts, Body::from(body));
+    match tokio::time::timeout(s.options.answer_timeout, next.run(req)).await {
+        Ok(resp) => resp,
+        Err(_) => ApiError(
+            StatusCode::SERVICE_UNAVAILABLE,
+            format!(
+                "the service did not answer within {} ms (--answer-timeout-ms): it is busy; retry",
+                s.options.answer_timeout.as_millis()
+            ),
+        )
+        .into_response(),
+    }
+}
+
+/// Whether a body failed because it passed `--max-body-mib`.
+fn over_the_limit(e: &axum::Error) -> bool {
+    let mut cause: Option<&(dyn std::error::Error + 'static)> = Some(e);
+    while let Some(c) = cause {
+        if c.is::<http_body_util::LengthLimitError>() {
+            return true;
+        }
+        cause = c.source();
+    }
+    false
+}
+
+fn too_large(s: &Service) -> Response {
+    ApiError(
+        StatusCode::PAYLOAD_TOO_LARGE,
+        format!(
+            "the request body is over the limit of {} bytes (--max-body-mib)",
+            s.options.max_body_bytes
+        ),
+    )
+    .into_response()
 }
 
 /// Count every answer by route and status, with its latency.
@@ -199,8 +292,8 @@ async fn track(State(s): Shared, req: Request, next: Next) -> Response {
         .unwrap_or_else(|| "unmatched".into());
     let method = req.method().clone();
     let mut resp = next.run(req).await;
-    // The limit and timeout layers and the router's 405 answer with bodies of their own: say
-    // what happened, as a problem.
+    // The limit layer and the router's 405 answer with bodies of their own: say what
+    // happened, as a problem.
     let status = resp.status();
     let plain = resp.headers().get(header::CONTENT_TYPE).is_none_or(|v| {
         v.as_bytes() != b"application/json" && v.as_bytes() != PROBLEM_JSON.as_bytes()
@@ -222,23 +315,7 @@ async fn track(State(s): Shared, req: Request, next: Next) -> Response {
         }
         resp = r;
     } else if plain && status == StatusCode::PAYLOAD_TOO_LARGE {
-        resp = ApiError(
-            status,
-            format!(
-                "the request body is over the limit of {} bytes (--max-body-mib)",
-                s.options.max_body_bytes
-            ),
-        )
-        .into_response();
-    } else if plain && status == StatusCode::REQUEST_TIMEOUT {
-        resp = ApiError(
-            status,
-            format!(
-                "the request was not complete and answered within {} ms (--timeout-ms)",
-                s.options.timeout.as_millis()
-            ),
-        )
-        .into_response();
+        resp = too_large(&s);
     }
     s.metrics
         .request(method.as_str(), &route, status.as_u16(), start.elapsed());

@@ -25,6 +25,27 @@ fn same_answer(got: &Value, want: &Value, what: &str) {
 }
 
 /// An error answer's detail; every error is an RFC 9457 problem naming its status.
+/// The answer on a raw socket the service closes after it (parsed by `httparse`).
+fn reply_of(stream: &mut std::net::TcpStream) -> airloc_serve::client::Reply {
+    use std::io::Read;
+    let mut bytes = Vec::new();
+    stream.read_to_end(&mut bytes).unwrap();
+    let mut headers = [httparse::EMPTY_HEADER; 32];
+    let mut resp = httparse::Response::new(&mut headers);
+    let httparse::Status::Complete(head) = resp.parse(&bytes).unwrap() else {
+        panic!("an incomplete answer: {}", String::from_utf8_lossy(&bytes));
+    };
+    airloc_serve::client::Reply {
+        status: resp.code.unwrap(),
+        headers: resp
+            .headers
+            .iter()
+            .map(|h| (h.name.to_string(), String::from_utf8_lossy(h.value).into()))
+            .collect(),
+        body: bytes[head..].to_vec(),
+    }
+}
+
 fn error_of(r: &airloc_serve::client::Reply) -> String {
     if r.status >= 400 {
         assert_eq!(
@@ -321,21 +342,21 @@ fn a_slow_client_times_out_without_holding_others_up() {
     let run = start(
         vec![path],
         ServeOptions {
-            timeout: Duration::from_millis(800),
+            read_timeout: Duration::from_millis(800),
             ..options()
         },
         false,
     );
-    let mut slow = run.client();
+    // A raw socket: a client that stalls on purpose.
+    let mut slow = std::net::TcpStream::connect(run.addr).unwrap();
     let start = Instant::now();
-    slow.stream()
-        .write_all(b"POST /v1/locate HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: 100000\r\n\r\n{\"images\": [")
+    slow.write_all(b"POST /v1/locate HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: 100000\r\n\r\n{\"images\": [")
         .unwrap();
     let good = query_json(&scenes[0].queries[0].image, true, json!({}));
     let r = run.post("/v1/locate", None, &good);
     assert_eq!(r.status, 200);
     let meanwhile = start.elapsed();
-    let r = slow.read_reply().unwrap();
+    let r = reply_of(&mut slow);
     let took = start.elapsed();
     eprintln!(
         "another query answered after {meanwhile:?}; the slow one got {} after {took:?}",
@@ -345,6 +366,38 @@ fn a_slow_client_times_out_without_holding_others_up() {
     assert!(error_of(&r).contains("within 800 ms"), "{}", error_of(&r));
     assert!(meanwhile < Duration::from_millis(800), "{meanwhile:?}");
     assert!(took >= Duration::from_millis(800), "{took:?}");
+}
+
+/// A service that cannot answer in time says it is busy (503 with Retry-After), not that the
+/// client was slow: here every batch waits 400 ms for company and answers are due in 100 ms.
+#[test]
+fn a_busy_service_answers_503_and_a_slow_client_408() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("db.safetensors");
+    let scenes = scenes();
+    write_db(&scenes, &path);
+    let mut o = options();
+    o.answer_timeout = Duration::from_millis(100);
+    o.batch.wait = Duration::from_millis(400);
+    let run = start(vec![path], o, false);
+    let good = query_json(&scenes[0].queries[0].image, true, json!({}));
+    let start = Instant::now();
+    let r = run.post("/v1/locate", None, &good);
+    let took = start.elapsed();
+    assert_eq!(r.status, 503, "{}", error_of(&r));
+    assert_eq!(r.header("retry-after"), Some("1"));
+    // Every answer carries a request id (a UUID when the client sent none).
+    assert_eq!(r.header("x-request-id").map(str::len), Some(36));
+    assert_eq!(r.header("content-type"), Some("application/problem+json"));
+    assert!(
+        error_of(&r).contains("within 100 ms (--answer-timeout-ms)"),
+        "{}",
+        error_of(&r)
+    );
+    assert!(took < Duration::from_millis(400), "{took:?}");
+    // Reads that need no batch are still answered at once.
+    assert_eq!(run.get("/health/live").status, 200);
+    assert_eq!(run.service.metrics.count(503), 1);
 }
 
 /// Six clients give one new room an image each at once: every write is answered, none is lost,
