@@ -57,7 +57,7 @@ pub fn run(a: BenchArgs, backend: &str, device: &Device) -> Result<()> {
     let mut rows: Vec<(String, f64, usize)> = Vec::new();
     let mut time = |mut case: Case, budget: Duration| {
         let (ms, n) = median_ms(budget, &mut case.run);
-        eprintln!("{}: {ms:.2} ms", case.label);
+        tracing::info!("{}: {ms:.2} ms", case.label);
         rows.push((case.label, ms, n));
     };
     for case in netvlad_cases(device)? {

@@ -9,7 +9,7 @@ use airloc_model::Device;
 use airloc_model::superpoint::{DescriptorPath, ExtractOptions};
 use anyhow::{Context, Result};
 use clap::Args;
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::ProgressStyle;
 
 /// SuperPoint settings shared by `extract` and `locate --image`.
 #[derive(Args, Clone)]
@@ -99,7 +99,7 @@ pub fn run(a: ExtractArgs, device: &Device) -> Result<()> {
     };
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     let x = a.settings.extractor(&a.superpoint, device)?;
-    let bar = ProgressBar::new(photos.len() as u64).with_style(
+    let bar = crate::log::bar(photos.len() as u64).with_style(
         ProgressStyle::with_template("{bar:40} {pos}/{len} images, {per_sec}, ETA {eta} {msg}")
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );

@@ -10,7 +10,8 @@ use serde::Serialize;
 #[derive(Args, Clone, Debug, Default)]
 pub struct JsonArg {
     /// Also write what this command reports as JSON: to PATH, or to standard output for `-`
-    /// (which then carries nothing else).
+    /// (which then carries nothing else). Accuracy, precision, recall, F1 and PR-AUC are
+    /// fractions in [0, 1] there, where tables print percent.
     #[arg(long, value_name = "PATH|-")]
     pub json: Option<PathBuf>,
 }

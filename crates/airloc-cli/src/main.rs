@@ -6,6 +6,7 @@ mod dataset;
 mod device;
 mod extract;
 mod json;
+mod log;
 mod quickstart;
 mod reloc;
 mod serve;
@@ -49,6 +50,13 @@ struct Cli {
     /// Where tensors live: flex (default), ndarray or wgpu (in a build with `--features ndarray` or `--features wgpu`).
     #[arg(long, global = true, value_enum, default_value_t = device::Backend::Flex)]
     device: device::Backend,
+    /// Errors only on stderr: no progress bars, no log lines (results still go to stdout).
+    #[arg(short, long, global = true, conflicts_with = "verbose")]
+    quiet: bool,
+    /// More log lines: -v debug, -vv trace. RUST_LOG (e.g. `RUST_LOG=airloc_serve=debug`)
+    /// replaces both.
+    #[arg(short, long, global = true, action = clap::ArgAction::Count)]
+    verbose: u8,
     #[command(subcommand)]
     command: Command,
 }
@@ -95,6 +103,9 @@ enum Command {
     /// Serve relocalization over HTTP: databases and weights loaded once, queries batched,
     /// rooms given images or deleted while it runs (a build with `--features serve`).
     Serve(serve::ServeArgs),
+    /// The JSON body of the service's `POST /v1/locate` for a query in the release's files (a
+    /// keypoints file and its mask; twice for a pair), for curl or any client.
+    Request(serve::RequestArgs),
     /// Time every stage (NetVLAD, geometry, locate at 20 / 100 / 1,000 rooms, a training step,
     /// a SuperPoint frame) and print a table.
     Bench(bench::BenchArgs),
@@ -171,6 +182,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Quickstart(args) => quickstart::run(args, device)?,
         Command::Study(cmd) => study::run(cmd, device)?,
         Command::Serve(args) => serve::run(args, device)?,
+        Command::Request(args) => serve::request(args)?,
         // The service's benches start `airloc serve --device <flag>`; their reports name the
         // device as `device_name` does.
         Command::Bench(args) => match args.command {
@@ -415,6 +427,8 @@ fn quiet_broken_pipe() {
 fn main() -> ExitCode {
     keep_freed_pages();
     let cli = Cli::parse();
+    let service = matches!(cli.command, Command::Serve(_));
+    log::init(cli.quiet, cli.verbose, service);
     if !matches!(cli.command, Command::Serve(_) | Command::Bench(_)) {
         quiet_broken_pipe();
     }

@@ -22,7 +22,7 @@ use clap::Args;
 use crate::dataset::WorldSize;
 use crate::train::Bars;
 use airloc_train::run::{Measures, Trained};
-use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
+use indicatif::{MultiProgress, ProgressStyle};
 
 /// The training settings of the quickstart (see the files for why they differ from the release's).
 pub(crate) const TRAIN_CONFIG: &str =
@@ -157,7 +157,7 @@ pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
         }
         _ => {
             let rooms = world_config.buildings() * world_config.rooms_per_building;
-            let pb = ProgressBar::new(rooms as u64).with_style(
+            let pb = crate::log::bar(rooms as u64).with_style(
                 ProgressStyle::with_template("rooms [{bar:40}] {pos}/{len} {elapsed_precise}")
                     .unwrap_or_else(|_| ProgressStyle::default_bar()),
             );
@@ -231,7 +231,7 @@ pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
     cfg.netvlad = Some(netvlad_path.clone());
     cfg.epochs = epochs;
     cfg.out = a.checkpoints.join(format!("geometry{suffix}"));
-    let multi = MultiProgress::new();
+    let multi = crate::log::multi();
     let (train, val) = (&train_scenes[..], &val_scenes[..]);
     let objects = |c: &ObjectTrainConfig| {
         train_once(
@@ -333,7 +333,7 @@ pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
     let chosen_path = cfg.out.join(airloc_train::geometry::ENSEMBLE_FILE);
     let chosen = airloc_train::geometry::ChosenEnsemble::read(&chosen_path).ok();
     let total: usize = test_scenes.iter().map(|s| s.queries.len()).sum::<usize>() * opts.ks.len();
-    let pb = ProgressBar::new(total as u64).with_style(
+    let pb = crate::log::bar(total as u64).with_style(
         ProgressStyle::with_template("queries [{bar:40}] {pos}/{len} {elapsed_precise}")
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
@@ -357,7 +357,7 @@ pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
                 println!("wrote {} (and .svg)", p.display());
             }
         }
-        Err(e) => eprintln!("warning: {e}"),
+        Err(e) => tracing::warn!("{e}"),
     }
     println!(
         "\nquickstart done in {:.1} s",

@@ -168,7 +168,7 @@ pub struct EvalArgs {
 
 /// A bar of `len` steps labelled `what`.
 pub fn bar(len: usize, what: &str) -> ProgressBar {
-    ProgressBar::new(len as u64)
+    crate::log::bar(len as u64)
         .with_style(
             ProgressStyle::with_template(
                 "{msg:>10} [{bar:40}] {pos}/{len} {elapsed_precise} eta {eta}",
@@ -220,7 +220,7 @@ pub fn run_db(cmd: DbCommand, device: &Device) -> Result<()> {
             db.save(&out)?;
             for s in &db.scenes {
                 for (room, n) in &s.skipped {
-                    eprintln!("left out {room}: {n} objects (5 or more needed)");
+                    tracing::warn!("left out {room}: {n} objects (5 or more needed)");
                 }
             }
             println!(
@@ -382,7 +382,7 @@ pub fn run_eval(a: EvalArgs, device: &Device) -> Result<()> {
     }
     let scenes = load_scenes(&a.data, &a.buildings.names())?;
     let total: usize = scenes.iter().map(|s| s.queries.len()).sum::<usize>() * opts.ks.len();
-    let pb = ProgressBar::new(total as u64);
+    let pb = crate::log::bar(total as u64);
     pb.set_style(
         ProgressStyle::with_template(
             "{msg:>8} [{bar:40}] {pos}/{len} queries {elapsed_precise} eta {eta}",

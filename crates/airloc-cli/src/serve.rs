@@ -35,9 +35,13 @@ pub struct ServeArgs {
     /// Largest request body, MiB.
     #[arg(long, default_value_t = 16)]
     pub max_body_mib: usize,
-    /// A request not answered within this many milliseconds gets 408.
+    /// Milliseconds a client has to send its whole request; past it: 408.
+    #[arg(long, default_value_t = 10_000, alias = "timeout-ms")]
+    pub read_timeout_ms: u64,
+    /// Milliseconds the service has to answer a request once read; past it: 503 with
+    /// Retry-After.
     #[arg(long, default_value_t = 10_000)]
-    pub timeout_ms: u64,
+    pub answer_timeout_ms: u64,
     /// Queries waiting at most; past it the service answers 503.
     #[arg(long, default_value_t = 256)]
     pub queue: usize,
@@ -54,6 +58,40 @@ pub struct ServeArgs {
     /// Rooms answered when a query does not say.
     #[arg(long, default_value_t = 5)]
     pub top: usize,
+}
+
+/// `airloc request`: the JSON body of `POST /v1/locate` from the release's files.
+#[derive(Args)]
+pub struct RequestArgs {
+    /// The query's keypoints file (`points/<id>.pkl`); twice for a pair.
+    #[arg(long, required = true)]
+    pub points: Vec<PathBuf>,
+    /// Its instance mask (`raw_data/<id>_instance-seg.png`), one per --points, in their order.
+    #[arg(long, alias = "seg", required = true)]
+    pub mask: Vec<PathBuf>,
+    /// Only rooms of this building (default: every room the service holds).
+    #[arg(long, value_name = "NAME")]
+    pub building: Option<String>,
+    /// How rooms are scored: airloc (the service's default), appearance, or a baseline the
+    /// database was built for.
+    #[arg(long)]
+    pub method: Option<String>,
+    /// Rooms to answer (the service's default: its --top).
+    #[arg(long)]
+    pub top: Option<usize>,
+    /// T_diff (`airloc` only; the paper's Table V; default: the service's).
+    #[arg(long)]
+    pub t_diff: Option<f32>,
+    /// w (`airloc` only; Table VI; default: the service's).
+    #[arg(long)]
+    pub w: Option<f32>,
+    /// Descriptors as the release's nested lists of floats, not base64 (`descs_b64`): larger
+    /// and slower to parse, readable by any JSON tool.
+    #[arg(long)]
+    pub lists: bool,
+    /// Where to write the body (written whole or not at all); `-` or absent: stdout.
+    #[arg(long, value_name = "FILE")]
+    pub out: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -94,6 +132,11 @@ pub fn run(_: ServeArgs, _: &airloc_model::Device) -> Result<()> {
 }
 
 #[cfg(not(feature = "serve"))]
+pub fn request(_: RequestArgs) -> Result<()> {
+    Err(missing())
+}
+
+#[cfg(not(feature = "serve"))]
 pub fn bench(_: BenchServeArgs, _: &str, _: &airloc_model::Device) -> Result<()> {
     Err(missing())
 }
@@ -101,7 +144,7 @@ pub fn bench(_: BenchServeArgs, _: &str, _: &airloc_model::Device) -> Result<()>
 #[cfg(feature = "serve")]
 pub(crate) use with_service::{Cleanup, spawn};
 #[cfg(feature = "serve")]
-pub use with_service::{bench, run};
+pub use with_service::{bench, request, run};
 
 #[cfg(feature = "serve")]
 mod with_service {
@@ -118,7 +161,43 @@ mod with_service {
     use airloc_serve::{BatchOptions, ServeOptions, Service};
     use anyhow::{Context, Result, bail};
 
-    use super::{BenchServeArgs, ServeArgs};
+    use super::{BenchServeArgs, RequestArgs, ServeArgs};
+
+    pub fn request(a: RequestArgs) -> Result<()> {
+        if a.points.len() != a.mask.len() || a.points.len() > 2 {
+            return Err(crate::Usage(format!(
+                "--points and --mask come in pairs, one pair or two: {} --points, {} --mask",
+                a.points.len(),
+                a.mask.len()
+            ))
+            .into());
+        }
+        let mut images = Vec::new();
+        for (points, mask) in a.points.iter().zip(&a.mask) {
+            let image = airloc_data::reloc::read_image(points, mask, points.display().to_string())?;
+            images.push(if a.lists {
+                ImageJson::of(&image)
+            } else {
+                ImageJson::compact(&image)
+            });
+        }
+        let body = LocateRequest {
+            images,
+            building: a.building,
+            method: a.method,
+            top: a.top,
+            t_diff: a.t_diff,
+            w: a.w,
+        };
+        let text = serde_json::to_string(&body)?;
+        match &a.out {
+            Some(path) if path.as_os_str() != "-" => {
+                airloc_data::atomic::write_atomic(path, text.as_bytes())?
+            }
+            _ => println!("{text}"),
+        }
+        Ok(())
+    }
 
     pub fn run(a: ServeArgs, device: &Device) -> Result<()> {
         let enc = a.weights.load(device)?;
@@ -154,7 +233,8 @@ mod with_service {
             token,
             protect_reads: a.protect_reads,
             max_body_bytes: a.max_body_mib << 20,
-            timeout: Duration::from_millis(a.timeout_ms),
+            read_timeout: Duration::from_millis(a.read_timeout_ms),
+            answer_timeout: Duration::from_millis(a.answer_timeout_ms),
             batch: BatchOptions {
                 queue: a.queue,
                 max_batch: a.max_batch,
@@ -199,6 +279,8 @@ mod with_service {
         let exe = std::env::current_exe().context("finding this binary")?;
         let mut process = Command::new(exe)
             .arg("serve")
+            // Its access log would interleave with the bench's own lines.
+            .arg("--quiet")
             .args(args)
             .stdout(Stdio::piped())
             .stderr(Stdio::inherit())
@@ -292,9 +374,10 @@ mod with_service {
                         a.max_requests,
                         pid,
                     )?;
-                    eprintln!(
+                    tracing::info!(
                         "{rooms} rooms, {mode}, {label}: {:.0} q/s, p99 {:.2} ms",
-                        r.qps, r.p99_ms
+                        r.qps,
+                        r.p99_ms
                     );
                     anyhow::Ok(r)
                 };
@@ -307,7 +390,7 @@ mod with_service {
             }
             let peak = airloc_serve::load::peak_rss_mib(child.process.id());
             if let Some(mib) = peak {
-                eprintln!("{rooms} rooms: the service's peak memory {mib:.0} MiB");
+                tracing::info!("{rooms} rooms: the service's peak memory {mib:.0} MiB");
             }
             memory.push((rooms, peak));
         }

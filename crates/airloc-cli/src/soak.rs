@@ -336,7 +336,7 @@ mod with_service {
         });
         let total = Duration::from_secs_f64(a.minutes * 60.0);
         let steady = total.mul_f64(a.steady_share);
-        let bar = indicatif::ProgressBar::new(total.as_secs());
+        let bar = crate::log::bar(total.as_secs());
         bar.set_style(
             indicatif::ProgressStyle::with_template("soak {bar:30} {pos}/{len} s  {msg}")
                 .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),

@@ -158,7 +158,7 @@ fn hold_out(scenes: &mut Vec<String>, val: &mut Vec<String>, no_val: bool) {
         && scenes.len() >= 2
         && let Some(v) = scenes.pop()
     {
-        eprintln!(
+        tracing::info!(
             "validating on training building {v}, held out of training (choose with --val-building; --no-val trains on all)"
         );
         val.push(v);
@@ -250,7 +250,7 @@ pub struct Bars {
 impl Bars {
     /// An epoch bar and a batch bar.
     pub fn new(epochs: usize) -> Bars {
-        Bars::within(&MultiProgress::new(), "", epochs)
+        Bars::within(&crate::log::multi(), "", epochs)
     }
 
     /// The bars of one of several runs going side by side in `multi`, their lines headed by
@@ -262,11 +262,11 @@ impl Bars {
                 .progress_chars("=> ")
         };
         Bars {
-            epochs: multi.add(ProgressBar::new(epochs as u64).with_style(style(
+            epochs: multi.add(crate::log::bar(epochs as u64).with_style(style(
                 "epochs  [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta} {msg}",
             ))),
             batches: multi
-                .add(ProgressBar::new(1).with_style(style("batches [{bar:30}] {pos}/{len} {msg}"))),
+                .add(crate::log::bar(1).with_style(style("batches [{bar:30}] {pos}/{len} {msg}"))),
             label: if label.is_empty() {
                 String::new()
             } else {
@@ -315,7 +315,7 @@ impl<M: Measures> Progress<M> for Bars {
         }
     }
     fn warn(&self, message: &str) {
-        self.epochs.suspend(|| eprintln!("warning: {message}"));
+        self.epochs.suspend(|| tracing::warn!("{message}"));
     }
 }
 
@@ -484,7 +484,7 @@ pub fn run_netvlad(cmd: NetvladCommand, device: &Device) -> Result<()> {
             let names = crate::buildings::training(&scenes, split)?;
             let scenes = Dataset::open(&data)?.load_all(&names)?;
             let start = Instant::now();
-            let spinner = ProgressBar::new_spinner().with_message(format!(
+            let spinner = crate::log::spinner().with_message(format!(
                 "k-means: {clusters} clusters over up to {samples} descriptors"
             ));
             spinner.enable_steady_tick(std::time::Duration::from_millis(200));

@@ -74,6 +74,7 @@ fn the_service_answers_as_locate_does() {
             token.to_str().unwrap(),
         ])
         .stdout(Stdio::piped())
+        .stderr(std::fs::File::create(dir.path().join("serve.log")).unwrap())
         .spawn()
         .unwrap();
     let mut line = String::new();
@@ -92,6 +93,7 @@ fn the_service_answers_as_locate_does() {
 
     let saved = airloc_infer::RoomDatabase::load(&db, &airloc_model::Device::flex()).unwrap();
     let mut compared = 0;
+    let mut requests = 0;
     for s in &saved.scenes {
         for key in s.rooms.keys.iter().take(3) {
             let name = key
@@ -123,9 +125,26 @@ fn the_service_answers_as_locate_does() {
                 "--json",
                 "-",
             ]);
-            let image = airloc_data::reloc::read_image(&pts, &mask, "q".into()).unwrap();
-            let body = serde_json::json!({ "images": [ImageJson::compact(&image)], "top": 1000 });
-            let r = client.json("POST", "/v1/locate", None, &body).unwrap();
+            // The body as `airloc request` writes it from the same files.
+            let body = airloc(&[
+                "request",
+                "--points",
+                pts.to_str().unwrap(),
+                "--mask",
+                mask.to_str().unwrap(),
+                "--top",
+                "1000",
+            ]);
+            assert!(body.status.success(), "{}", text(&body));
+            let r = client
+                .request(
+                    "POST",
+                    "/v1/locate",
+                    &[("Content-Type", "application/json")],
+                    &body.stdout,
+                )
+                .unwrap();
+            requests += 1;
             if !o.status.success() {
                 // Too few objects: both refuse it, with the same reason.
                 assert_eq!(r.status, 422);
@@ -171,13 +190,89 @@ fn the_service_answers_as_locate_does() {
         )
         .unwrap();
     assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
-    let h = client.request("GET", "/health", &[], &[]).unwrap().json();
+    let h = client
+        .request("GET", "/health", &[("x-request-id", "given-id-7")], &[])
+        .unwrap();
+    requests += 2;
+    // A client's request id comes back; one access-log line per request carries it.
+    assert_eq!(h.header("x-request-id"), Some("given-id-7"));
+    let h = h.json();
     assert_eq!(
         h["rooms"].as_u64().unwrap() as usize,
         saved.room_count() + 1
     );
     let _ = child.kill();
     let _ = child.wait();
+    let log = std::fs::read_to_string(dir.path().join("serve.log")).unwrap();
+    let access: Vec<&str> = log
+        .lines()
+        .filter(|l| l.contains("finished processing request"))
+        .collect();
+    assert_eq!(access.len(), requests, "{log}");
+    let given: Vec<&&str> = access
+        .iter()
+        .filter(|l| l.contains("id=given-id-7"))
+        .collect();
+    assert_eq!(given.len(), 1, "{log}");
+    assert!(
+        given[0].contains("method=GET")
+            && given[0].contains("path=/health")
+            && given[0].contains("status=200"),
+        "{}",
+        given[0]
+    );
     let after = airloc_infer::RoomDatabase::load(&db, &airloc_model::Device::flex()).unwrap();
     assert_eq!(after.room_count(), saved.room_count() + 1);
+}
+
+/// `bench serve` and `bench soak` as CI and users run them: children of the binary on the
+/// `--device` flag's value, every query answered, nothing a kill loses.
+#[cfg(feature = "serve")]
+#[test]
+fn the_service_benches_run_through_the_binary() {
+    let dir = tempfile::tempdir().unwrap();
+    let json = dir.path().join("serve.json");
+    let o = airloc(&[
+        "bench",
+        "serve",
+        "--rooms",
+        "20",
+        "--seconds",
+        "0.3",
+        "--clients",
+        "2",
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    // Its progress lines are info log lines, which -q silences.
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("INFO 20 rooms, gap clear, 1 client:"), "{err}");
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    assert_eq!(v["device"], "flex (CPU)");
+    let rows = v["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 6, "{v}");
+    for r in rows {
+        assert_eq!(r["result"]["errors"], 0, "{r}");
+        assert!(r["result"]["answered"].as_u64().unwrap() > 0, "{r}");
+    }
+    let o = airloc(&["-q", "bench", "serve", "--rooms", "20", "--seconds", "0.1"]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert_eq!(String::from_utf8_lossy(&o.stderr), "");
+    assert!(String::from_utf8_lossy(&o.stdout).contains("| 20 | gap clear | 1 client |"));
+    let json = dir.path().join("soak.json");
+    let o = airloc(&[
+        "bench",
+        "soak",
+        "--minutes",
+        "0.1",
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    assert_eq!(v["failures"], serde_json::json!([]), "{v}");
+    assert!(v["kills"].as_u64().unwrap() >= 1, "{v}");
+    assert!(v["queries_ok"].as_u64().unwrap() > 0, "{v}");
+    assert!(v["writes_ok"].as_u64().unwrap_or(0) > 0, "{v}");
 }

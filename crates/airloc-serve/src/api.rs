@@ -30,17 +30,17 @@ pub struct LocateRequest {
     /// One image, or two for a pair.
     pub images: Vec<ImageJson>,
     /// Only rooms of this building (default: every room the service holds).
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub building: Option<String>,
     /// `airloc` (default), `appearance`, or a baseline the database was built for.
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub method: Option<String>,
     /// Rooms to answer (default 5).
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub top: Option<usize>,
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub t_diff: Option<f32>,
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub w: Option<f32>,
 }
 

@@ -84,7 +84,7 @@ impl Batcher {
                 .name(format!("airloc-batch-{w}"))
                 .spawn(move || work(&rx, opts, &store, &enc, &metrics, &depth));
             if let Err(e) = spawned {
-                eprintln!("airloc serve: cannot start batch worker {w}: {e}");
+                tracing::error!("cannot start batch worker {w}: {e}");
             }
         }
         Batcher { tx, depth }

@@ -1,8 +1,9 @@
-//! A minimal blocking HTTP/1.1 client over one kept-alive connection: enough for the load
-//! generator and the tests to talk to the service as any client would, over a real socket.
+//! A blocking client of the service over real sockets, for the load generator, the soak and the
+//! tests: [`ureq`]'s agent (kept-alive connections, HTTP/1.1), every status returned as an
+//! answer rather than an error.
 
-use std::io::{self, BufRead, BufReader, Read, Write};
-use std::net::{SocketAddr, TcpStream};
+use std::io;
+use std::net::SocketAddr;
 use std::time::Duration;
 
 /// An answer.
@@ -27,33 +28,34 @@ impl Reply {
     }
 }
 
-/// One connection to the service.
+/// A client of one service.
 pub struct Client {
-    reader: BufReader<TcpStream>,
-    writer: TcpStream,
+    agent: ureq::Agent,
+    base: String,
 }
 
-fn invalid(m: String) -> io::Error {
-    io::Error::new(io::ErrorKind::InvalidData, m)
+fn other(e: impl std::fmt::Display) -> io::Error {
+    io::Error::other(e.to_string())
 }
 
 impl Client {
+    /// A client of the service at `addr` (connections are opened as requests need them).
     pub fn connect(addr: SocketAddr) -> io::Result<Client> {
-        let stream = TcpStream::connect(addr)?;
-        stream.set_nodelay(true)?;
-        stream.set_read_timeout(Some(Duration::from_secs(60)))?;
+        let agent = ureq::Agent::config_builder()
+            .http_status_as_error(false)
+            .timeout_global(Some(Duration::from_secs(60)))
+            .max_redirects(0)
+            .build()
+            .new_agent();
         Ok(Client {
-            reader: BufReader::new(stream.try_clone()?),
-            writer: stream,
+            agent,
+            base: format!("http://{addr}"),
         })
     }
 
-    /// The raw socket (for tests that misbehave on purpose).
-    pub fn stream(&mut self) -> &mut TcpStream {
-        &mut self.writer
-    }
-
-    /// Send a request and read its answer.
+    /// Send a request and read its answer; an empty `body` sends none. A body over 1 MiB asks
+    /// `Expect: 100-continue` first, as curl does, so that a service refusing it (413) answers
+    /// before it is sent rather than closing the socket under it.
     pub fn request(
         &mut self,
         method: &str,
@@ -61,21 +63,45 @@ impl Client {
         headers: &[(&str, &str)],
         body: &[u8],
     ) -> io::Result<Reply> {
-        let mut head = format!(
-            "{method} {path} HTTP/1.1\r\nHost: airloc\r\nContent-Length: {}\r\n",
-            body.len()
-        );
+        let mut b = ureq::http::Request::builder()
+            .method(method)
+            .uri(format!("{}{path}", self.base));
         for (k, v) in headers {
-            head.push_str(&format!("{k}: {v}\r\n"));
+            b = b.header(*k, *v);
         }
-        head.push_str("\r\n");
-        let mut msg = head.into_bytes();
-        msg.extend_from_slice(body);
-        if let Err(e) = self.writer.write_all(&msg) {
-            // A service that refuses a body early (413) answers and closes before reading it.
-            return self.read_reply().map_err(|_| e);
+        if body.len() > 1 << 20
+            && !headers
+                .iter()
+                .any(|(k, _)| k.eq_ignore_ascii_case("expect"))
+        {
+            b = b.header("Expect", "100-continue");
         }
-        self.read_reply()
+        let sent = if body.is_empty() {
+            self.agent.run(b.body(()).map_err(other)?)
+        } else {
+            self.agent.run(b.body(body).map_err(other)?)
+        };
+        let mut resp = sent.map_err(|e| match e {
+            ureq::Error::Io(e) => e,
+            e => other(e),
+        })?;
+        let status = resp.status().as_u16();
+        let headers = resp
+            .headers()
+            .iter()
+            .map(|(k, v)| (k.to_string(), String::from_utf8_lossy(v.as_bytes()).into()))
+            .collect();
+        let body = resp
+            .body_mut()
+            .with_config()
+            .limit(1 << 30)
+            .read_to_vec()
+            .map_err(other)?;
+        Ok(Reply {
+            status,
+            headers,
+            body,
+        })
     }
 
     /// JSON in, JSON out, with a bearer token when given.
@@ -94,65 +120,8 @@ impl Client {
         let body = if body.is_null() {
             Vec::new()
         } else {
-            serde_json::to_vec(body).map_err(|e| invalid(e.to_string()))?
+            serde_json::to_vec(body).map_err(other)?
         };
         self.request(method, path, &headers, &body)
-    }
-
-    /// Read one answer (Content-Length or chunked).
-    pub fn read_reply(&mut self) -> io::Result<Reply> {
-        let mut line = String::new();
-        if self.reader.read_line(&mut line)? == 0 {
-            return Err(io::Error::new(
-                io::ErrorKind::UnexpectedEof,
-                "the service closed the connection",
-            ));
-        }
-        let status = line
-            .split_whitespace()
-            .nth(1)
-            .and_then(|s| s.parse().ok())
-            .ok_or_else(|| invalid(format!("not an HTTP status line: {line:?}")))?;
-        let mut headers = Vec::new();
-        loop {
-            line.clear();
-            self.reader.read_line(&mut line)?;
-            let l = line.trim_end();
-            if l.is_empty() {
-                break;
-            }
-            if let Some((k, v)) = l.split_once(':') {
-                headers.push((k.trim().to_string(), v.trim().to_string()));
-            }
-        }
-        let get = |n: &str| {
-            headers
-                .iter()
-                .find(|(k, _): &&(String, String)| k.eq_ignore_ascii_case(n))
-                .map(|(_, v)| v.clone())
-        };
-        let mut body = Vec::new();
-        if get("transfer-encoding").is_some_and(|v| v.eq_ignore_ascii_case("chunked")) {
-            loop {
-                line.clear();
-                self.reader.read_line(&mut line)?;
-                let n = usize::from_str_radix(line.trim(), 16)
-                    .map_err(|_| invalid(format!("bad chunk size {line:?}")))?;
-                let mut chunk = vec![0; n + 2];
-                self.reader.read_exact(&mut chunk)?;
-                if n == 0 {
-                    break;
-                }
-                body.extend_from_slice(&chunk[..n]);
-            }
-        } else if let Some(n) = get("content-length").and_then(|v| v.parse::<usize>().ok()) {
-            body.resize(n, 0);
-            self.reader.read_exact(&mut body)?;
-        }
-        Ok(Reply {
-            status,
-            headers,
-            body,
-        })
     }
 }

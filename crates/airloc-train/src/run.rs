@@ -161,7 +161,7 @@ pub trait Progress<M> {
     fn epoch(&self, _metrics: &Epoch<M>) {}
     /// Something worth saying that does not stop the run (a plot that cannot be drawn).
     fn warn(&self, message: &str) {
-        eprintln!("warning: {message}");
+        tracing::warn!("{message}");
     }
 }
 

@@ -8,6 +8,8 @@ use std::process::{Command, Output};
 pub fn airloc(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_airloc"))
         .args(args)
+        // The log lines tests read are the default filter's.
+        .env_remove("RUST_LOG")
         .output()
         .expect("the binary runs")
 }
