@@ -264,19 +264,24 @@ pub fn run_db(cmd: DbCommand, device: &Device) -> Result<()> {
     Ok(())
 }
 
+/// A query is one image or a pair: `given` `what` (`--points` or `--image`), one `--mask` each.
+pub(crate) fn check_pairs(what: &str, given: usize, masks: usize) -> Result<()> {
+    if given != masks || given > 2 {
+        return Err(crate::Usage(format!(
+            "{what} and --mask come in pairs, one pair or two: {given} {what}, {masks} --mask"
+        ))
+        .into());
+    }
+    Ok(())
+}
+
 pub fn run_locate(a: LocateArgs, device: &Device) -> Result<()> {
     let (given, what) = if a.image.is_empty() {
         (a.points.len(), "--points")
     } else {
         (a.image.len(), "--image")
     };
-    if given != a.mask.len() {
-        return Err(crate::Usage(format!(
-            "{what} and --mask come in pairs: {given} {what}, {} --mask",
-            a.mask.len()
-        ))
-        .into());
-    }
+    check_pairs(what, given, a.mask.len())?;
     let method = a.method;
     let enc = a.weights.load(device)?;
     let db = RoomDatabase::load(&a.db, enc.device())?;

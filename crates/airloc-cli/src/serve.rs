@@ -164,14 +164,7 @@ mod with_service {
     use super::{BenchServeArgs, RequestArgs, ServeArgs};
 
     pub fn request(a: RequestArgs) -> Result<()> {
-        if a.points.len() != a.mask.len() || a.points.len() > 2 {
-            return Err(crate::Usage(format!(
-                "--points and --mask come in pairs, one pair or two: {} --points, {} --mask",
-                a.points.len(),
-                a.mask.len()
-            ))
-            .into());
-        }
+        crate::reloc::check_pairs("--points", a.points.len(), a.mask.len())?;
         let mut images = Vec::new();
         for (points, mask) in a.points.iter().zip(&a.mask) {
             let image = airloc_data::reloc::read_image(points, mask, points.display().to_string())?;
