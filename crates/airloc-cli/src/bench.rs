@@ -64,7 +64,7 @@ pub fn run(a: BenchArgs, backend: &str, device: &Device) -> Result<()> {
         time(case, budget);
     }
     for case in room_embedding_cases(device) {
-        if case.id.starts_with("node_space/") {
+        if case.id.starts_with("node_space/") || case.id.starts_with("host") {
             time(case, budget);
         }
     }

@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use airloc_model::geometry::Prepared;
+use airloc_model::engine::RoomEmbedder;
 use airloc_model::state::StateDict;
 use airloc_model::{Checkpoint, Device, Gcn, Geometry, NetVlad};
 
@@ -46,8 +46,8 @@ pub struct Encoders {
     netvlad: NetVlad,
     geometry: Option<Geometry>,
     gcn: Option<Gcn>,
-    /// The geometry module's weight products, made once.
-    prepared: Option<Prepared>,
+    /// How the geometry module embeds rooms on this device, made once.
+    embedder: Option<RoomEmbedder>,
     fingerprints: Fingerprints,
 }
 
@@ -63,13 +63,13 @@ impl Encoders {
             geometry: geometry.as_ref().map(|g| fingerprint(&g.to_state())),
             gcn: gcn.as_ref().map(|g| fingerprint(&g.to_state())),
         };
-        let prepared = geometry.as_ref().map(Geometry::prepare);
+        let embedder = geometry.as_ref().map(|g| RoomEmbedder::new(g, &device));
         Encoders {
             device,
             netvlad,
             geometry,
             gcn,
-            prepared,
+            embedder,
             fingerprints,
         }
     }
@@ -103,8 +103,8 @@ impl Encoders {
         self.gcn.as_ref()
     }
 
-    pub(crate) fn prepared(&self) -> Option<&Prepared> {
-        self.prepared.as_ref()
+    pub(crate) fn embedder(&self) -> Option<&RoomEmbedder> {
+        self.embedder.as_ref()
     }
 
     pub fn fingerprints(&self) -> &Fingerprints {

@@ -260,8 +260,8 @@ impl PlaceSet {
             )
         })?;
         let rooms: Vec<&[f32]> = which.iter().map(|&p| self.place_features(p)).collect();
-        Ok(match enc.prepared() {
-            Some(prep) => geo.embed_rooms_with(prep, &rooms, enc.device())?,
+        Ok(match enc.embedder() {
+            Some(e) => e.embed(geo, &rooms, enc.device())?,
             None => geo.embed_rooms(&rooms, enc.device())?,
         })
     }

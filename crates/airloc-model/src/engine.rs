@@ -1,9 +1,15 @@
 //! Which implementation runs a network on a device: burn's modules, or the host engines
 //! (SuperPoint's convolutions in [`crate::host::superpoint::HostSuperPoint`], the geometry module's
-//! training step in [`crate::host::geometry`]). Both pass the same parity tests.
+//! training step and room embeddings in [`crate::host::geometry`]). Both pass the same parity
+//! tests.
 
-use burn::tensor::Device;
+use burn::tensor::{Device, Tensor};
 use serde::{Deserialize, Serialize};
+
+use crate::Result;
+use crate::geometry::{Geometry, Prepared};
+use crate::host::geometry::{HostGeometry, Products};
+use crate::nn::tensor_from;
 
 /// burn's modules or a host engine.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -36,6 +42,50 @@ impl Engine {
         match self {
             Engine::Host => "host",
             Engine::Burn => "burn",
+        }
+    }
+}
+
+/// The geometry module as inference runs it, chosen once by [`Engine::for_device`]: on the CPU
+/// backends the host engine's [`HostGeometry::embed`] (the split sums, `O(E log E)` a head),
+/// elsewhere burn's node-space form with its weight products made once.
+#[derive(Debug, Clone)]
+pub enum RoomEmbedder {
+    Host(HostGeometry, Products),
+    Burn(Prepared),
+}
+
+impl RoomEmbedder {
+    /// (A module whose parameters the host engine cannot lay out, which no checkpoint loader
+    /// produces, runs on burn's form.)
+    pub fn new(model: &Geometry, device: &Device) -> RoomEmbedder {
+        match Engine::for_device(device) {
+            Engine::Host => match HostGeometry::from_geometry(model) {
+                Ok(host) => {
+                    let products = host.inference_products();
+                    RoomEmbedder::Host(host, products)
+                }
+                Err(_) => RoomEmbedder::Burn(model.prepare()),
+            },
+            Engine::Burn => RoomEmbedder::Burn(model.prepare()),
+        }
+    }
+
+    pub fn engine(&self) -> Engine {
+        match self {
+            RoomEmbedder::Host(..) => Engine::Host,
+            RoomEmbedder::Burn(_) => Engine::Burn,
+        }
+    }
+
+    /// `[rooms.len(), nout]` unit rows: each room row-major `Z x 12`, `Z >= 2`.
+    pub fn embed(&self, model: &Geometry, rooms: &[&[f32]], device: &Device) -> Result<Tensor<2>> {
+        match self {
+            RoomEmbedder::Host(host, products) => {
+                let rows = host.embed(products, rooms)?;
+                Ok(tensor_from(rows, [rooms.len(), model.output_dim()], device))
+            }
+            RoomEmbedder::Burn(prepared) => model.embed_rooms_with(prepared, rooms, device),
         }
     }
 }

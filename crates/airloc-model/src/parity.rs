@@ -157,7 +157,7 @@ pub fn geometry(dir: &Path, device: &Device, tolerance: f32) -> Result<Vec<Check
             device,
         ))));
     }
-    Ok(vec![
+    let mut checks = vec![
         Check {
             name: "geometry embedding, node-space batched".into(),
             max_error: max_abs_diff(&batched, expected),
@@ -168,7 +168,17 @@ pub fn geometry(dir: &Path, device: &Device, tolerance: f32) -> Result<Vec<Check
             max_error: max_abs_diff(&plain, expected),
             tolerance,
         },
-    ])
+    ];
+    // What inference runs on this device, where that is the host engine's split sums.
+    let embedder = crate::engine::RoomEmbedder::new(&model, device);
+    if embedder.engine() == crate::Engine::Host {
+        checks.push(Check {
+            name: "geometry embedding, host inference (split sums)".into(),
+            max_error: max_abs_diff(&to_vec(embedder.embed(&model, &feats, device)?), expected),
+            tolerance,
+        });
+    }
+    Ok(checks)
 }
 
 /// The GCN encoder with `gcn_small.pth` (its widths read off the file).

@@ -76,17 +76,41 @@ pub fn netvlad_cases(device: &Device) -> Result<Vec<Case<'static>>> {
     Ok(vec![first, second])
 }
 
-/// One room's geometry embedding at the release's widths for Z = 5, 10, 20, 40 objects: the
-/// node-space form with the weight products made once (as a database or a query stream uses
-/// it, `node_space/Z`), without them (`node_space_unprepared/Z`), the literal edge-space form
-/// (`edge_space/Z`, Z up to 20), and 100 rooms of 5 to 20 objects in one call.
+/// One room's geometry embedding at the release's widths for Z = 5, 10, 20, 40 objects: on a CPU
+/// device the host engine's inference form (`host/Z`, what rooms and queries use there) and
+/// its training forward (`host_direct/Z`, the direct sums); burn's node-space form with the
+/// weight products made once (`node_space/Z`, what other devices use), without them
+/// (`node_space_unprepared/Z`), the literal edge-space form (`edge_space/Z`, Z up to 20), and
+/// 100 rooms of 5 to 20 objects in one call.
 pub fn room_embedding_cases(device: &Device) -> Vec<Case<'static>> {
     let model = GeometryConfig::new().init(device);
     let prepared = model.prepare();
+    let host = Some(crate::engine::RoomEmbedder::new(&model, device))
+        .filter(|e| e.engine() == crate::Engine::Host);
     let mut rng = Lcg(5);
     let mut cases = Vec::new();
     for z in [5usize, 10, 20, 40] {
         let room = rng.values(z * 12, 500.0);
+        if let Some(crate::engine::RoomEmbedder::Host(h, _)) = &host {
+            let (h, r) = (h.clone(), room.clone());
+            cases.push(Case::new(
+                format!("host_direct/{z}"),
+                format!("geometry embedding, Z = {z} (host, direct sums)"),
+                move || {
+                    let _ = h.forward(&[r.as_slice()]).map(|t| t.embeddings);
+                },
+            ));
+        }
+        if let Some(host) = &host {
+            let (m, h, r, d) = (model.clone(), host.clone(), room.clone(), device.clone());
+            cases.push(Case::new(
+                format!("host/{z}"),
+                format!("geometry embedding, Z = {z} (host, split sums)"),
+                move || {
+                    let _ = h.embed(&m, &[r.as_slice()], &d).map(|t| t.into_data());
+                },
+            ));
+        }
         let (m, p, r, d) = (
             model.clone(),
             prepared.clone(),
@@ -95,7 +119,7 @@ pub fn room_embedding_cases(device: &Device) -> Vec<Case<'static>> {
         );
         cases.push(Case::new(
             format!("node_space/{z}"),
-            format!("geometry embedding, Z = {z}"),
+            format!("geometry embedding, Z = {z} (burn)"),
             move || {
                 let _ = m
                     .embed_rooms_with(&p, &[r.as_slice()], &d)

@@ -64,6 +64,35 @@ pub struct Tape {
     dropout: Option<Dropout>,
 }
 
+/// Products of weights a pass needs ([`HostGeometry::products`]).
+#[derive(Debug, Clone)]
+pub struct Products {
+    v1: Vec<f32>,
+    v2: Vec<f32>,
+    w2a1: Vec<f32>,
+    w2a2: Vec<f32>,
+    /// `W₂ L`, for inference ([`HostGeometry::inference_products`]).
+    w2l: Option<Vec<f32>>,
+}
+
+/// The objects' side of a pass over `G` graphs (eqs. 4-5 and the weight products).
+struct Nodes {
+    sizes: Vec<usize>,
+    offsets: Vec<usize>,
+    n: usize,
+    acts: Vec<Vec<f32>>,
+    g: Vec<f32>,
+    g_norm: Vec<f32>,
+    u: Vec<f32>,
+    v1: Vec<f32>,
+    v2: Vec<f32>,
+    /// `[N, H]`: `g (W a₁)` and `g (W a₂)` per head, the layer-1 logits' node terms.
+    r1: Vec<f32>,
+    r2: Vec<f32>,
+    w2a1: Vec<f32>,
+    w2a2: Vec<f32>,
+}
+
 /// One graph's intermediate values.
 struct GraphTape {
     pairs: Vec<(usize, usize)>,
@@ -139,6 +168,21 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
         }
     }
     acc.iter().sum::<f32>() + tail
+}
+
+/// `x w` for `x` `[m, k]` and `w` `[k, n]`: GEMM, or for a few rows one pass over `w` per row
+/// (GEMM would pack all of `w` first, which costs more than the product).
+fn rows_times(x: &[f32], m: usize, k: usize, w: &[f32], n: usize) -> Vec<f32> {
+    if m > 4 {
+        return product(View::new(x, m, k), View::new(w, k, n), Threads::Pool);
+    }
+    let mut out = vec![0.0f32; m * n];
+    for (xr, or) in x.chunks_exact(k).zip(out.chunks_exact_mut(n)) {
+        for (&xv, wr) in xr.iter().zip(w.chunks_exact(n)) {
+            or.iter_mut().zip(wr).for_each(|(o, &wv)| *o += xv * wv);
+        }
+    }
+    out
 }
 
 fn add_bias(x: &mut [f32], bias: &[f32]) {
@@ -275,83 +319,22 @@ impl HostGeometry {
     /// [`HostGeometry::forward`] with `dropout` on layer 1's output (graph `k` of `graphs`
     /// draws [`Dropout::scales`] of index `k`): the training form with dropout.
     pub fn forward_dropped(&self, graphs: &[&[f32]], dropout: Option<Dropout>) -> Result<Tape> {
-        let sizes = object_counts(graphs)?;
-        let offsets: Vec<usize> = sizes
-            .iter()
-            .scan(0, |at, &z| {
-                let o = *at;
-                *at += z;
-                Some(o)
-            })
-            .collect();
-        let n: usize = sizes.iter().sum();
-        let (nh, dh, node, nout) = (self.heads, self.hidden, self.node(), self.nout);
-        let hd = nh * dh;
-        let p = &self.params;
-
-        // Eqs. 4-5: the points encoder over every object at once, then unit rows.
-        let mut acts = vec![graphs.concat()];
-        for l in 0..self.layers() {
-            let (d_in, d_out) = (self.dims[l], self.dims[l + 1]);
-            let mut y = product(
-                View::new(&acts[l], n, d_in),
-                View::new(&p[2 * l], d_in, d_out),
-                Threads::Pool,
-            );
-            add_bias(&mut y, &p[2 * l + 1]);
-            if l + 1 < self.layers() {
-                y.iter_mut().for_each(|v| *v = v.max(0.0));
-            }
-            acts.push(y);
-        }
-        let (g, g_norm) = normalize_rows(&acts[self.layers()], node);
-
-        // The head transforms and the logit directions pulled back to the nodes.
-        let mut u = vec![0.0f32; nh * n * dh];
-        let (mut v1, mut v2) = (vec![0.0f32; node * nh], vec![0.0f32; node * nh]);
-        for k in 0..nh {
-            let w = &p[self.head(k)];
-            matmul(
-                &mut u[k * n * dh..(k + 1) * n * dh],
-                dh,
-                View::new(&g, n, node),
-                View::new(w, node, dh),
-                false,
-                Threads::Pool,
-            );
-            for (v, a) in [
-                (&mut v1, &p[self.head(k) + 1]),
-                (&mut v2, &p[self.head(k) + 2]),
-            ] {
-                matmul(
-                    &mut v[k..],
-                    nh,
-                    View::new(w, node, dh),
-                    View::new(a, dh, 1),
-                    false,
-                    Threads::One,
-                );
-            }
-        }
-        let r1 = product(
-            View::new(&g, n, node),
-            View::new(&v1, node, nh),
-            Threads::One,
-        );
-        let r2 = product(
-            View::new(&g, n, node),
-            View::new(&v2, node, nh),
-            Threads::One,
-        );
-        let a = self.attn();
-        let w2a = |att: &[f32]| {
-            product(
-                View::new(&p[a], hd, nout),
-                View::new(att, nout, 1),
-                Threads::One,
-            )
-        };
-        let (w2a1, w2a2) = (w2a(&p[a + 1]), w2a(&p[a + 2]));
+        let Nodes {
+            sizes,
+            offsets,
+            n,
+            acts,
+            g,
+            g_norm,
+            u,
+            v1,
+            v2,
+            r1,
+            r2,
+            w2a1,
+            w2a2,
+        } = self.nodes(graphs, self.products())?;
+        let hd = self.heads * self.hidden;
 
         // Eqs. 6-7 per graph, each with its own scratch for X.
         let per_graph: Vec<(GraphTape, Vec<f32>)> = (0..graphs.len())
@@ -373,19 +356,7 @@ impl HostGeometry {
         let (graph_tapes, pooled_rows): (Vec<GraphTape>, Vec<Vec<f32>>) =
             per_graph.into_iter().unzip();
         let pooled = pooled_rows.concat();
-        let gn = graphs.len();
-        let projected = product(
-            View::new(&pooled, gn, hd),
-            View::new(&p[a], hd, nout),
-            Threads::Pool,
-        );
-        let mut y = product(
-            View::new(&projected, gn, nout),
-            View::new(&p[a + 3], nout, nout),
-            Threads::Pool,
-        );
-        add_bias(&mut y, &p[a + 4]);
-        let (embeddings, y_norm) = normalize_rows(&y, nout);
+        let (projected, embeddings, y_norm) = self.readout(&pooled, graphs.len());
         Ok(Tape {
             sizes,
             offsets,
@@ -404,6 +375,264 @@ impl HostGeometry {
             w2a2,
             dropout,
         })
+    }
+
+    /// The products of weights both layers' logits need: `W a` per head, pulled back to the
+    /// node space (`[node, H]` for `att1` and `att2`), and `W₂ a` for layer 2 (`[H·D]`). Made
+    /// each training step, once for inference.
+    pub fn products(&self) -> Products {
+        let (nh, dh, node, nout) = (self.heads, self.hidden, self.node(), self.nout);
+        let p = &self.params;
+        let (mut v1, mut v2) = (vec![0.0f32; node * nh], vec![0.0f32; node * nh]);
+        for k in 0..nh {
+            let w = &p[self.head(k)];
+            for (v, a) in [
+                (&mut v1, &p[self.head(k) + 1]),
+                (&mut v2, &p[self.head(k) + 2]),
+            ] {
+                matmul(
+                    &mut v[k..],
+                    nh,
+                    View::new(w, node, dh),
+                    View::new(a, dh, 1),
+                    false,
+                    Threads::One,
+                );
+            }
+        }
+        let a = self.attn();
+        let w2a = |att: &[f32]| {
+            product(
+                View::new(&p[a], nh * dh, nout),
+                View::new(att, nout, 1),
+                Threads::One,
+            )
+        };
+        Products {
+            v1,
+            v2,
+            w2a1: w2a(&p[a + 1]),
+            w2a2: w2a(&p[a + 2]),
+            w2l: None,
+        }
+    }
+
+    /// [`HostGeometry::products`] with `W₂` and the linear layer folded into one `[H·D, nout]`
+    /// matrix, for inference: a room's readout then reads a third of the weights it read
+    /// (one `[1, H·D]` row against 2 MiB, not 6 MiB, at the release's widths).
+    pub fn inference_products(&self) -> Products {
+        let (hd, nout, a, p) = (
+            self.heads * self.hidden,
+            self.nout,
+            self.attn(),
+            &self.params,
+        );
+        let w2l = product(
+            View::new(&p[a], hd, nout),
+            View::new(&p[a + 3], nout, nout),
+            Threads::Pool,
+        );
+        Products {
+            w2l: Some(w2l),
+            ..self.products()
+        }
+    }
+
+    /// Eqs. 4-5 over every object of `graphs` at once, with the weight `products`.
+    fn nodes(&self, graphs: &[&[f32]], products: Products) -> Result<Nodes> {
+        let sizes = object_counts(graphs)?;
+        let offsets: Vec<usize> = sizes
+            .iter()
+            .scan(0, |at, &z| {
+                let o = *at;
+                *at += z;
+                Some(o)
+            })
+            .collect();
+        let n: usize = sizes.iter().sum();
+        let (nh, dh, node) = (self.heads, self.hidden, self.node());
+        let p = &self.params;
+
+        // A few objects (one query's room) are fewer than the pool's wake-ups cost.
+        let threads = if n >= 64 { Threads::Pool } else { Threads::One };
+        // The points encoder over every object at once, then unit rows.
+        let mut acts = vec![graphs.concat()];
+        for l in 0..self.layers() {
+            let (d_in, d_out) = (self.dims[l], self.dims[l + 1]);
+            let mut y = product(
+                View::new(&acts[l], n, d_in),
+                View::new(&p[2 * l], d_in, d_out),
+                threads,
+            );
+            add_bias(&mut y, &p[2 * l + 1]);
+            if l + 1 < self.layers() {
+                y.iter_mut().for_each(|v| *v = v.max(0.0));
+            }
+            acts.push(y);
+        }
+        let (g, g_norm) = normalize_rows(&acts[self.layers()], node);
+
+        // The head transforms, and the logits' node terms.
+        let mut u = vec![0.0f32; nh * n * dh];
+        for k in 0..nh {
+            matmul(
+                &mut u[k * n * dh..(k + 1) * n * dh],
+                dh,
+                View::new(&g, n, node),
+                View::new(&p[self.head(k)], node, dh),
+                false,
+                threads,
+            );
+        }
+        let Products {
+            v1,
+            v2,
+            w2a1,
+            w2a2,
+            w2l: _,
+        } = products;
+        let r1 = product(
+            View::new(&g, n, node),
+            View::new(&v1, node, nh),
+            Threads::One,
+        );
+        let r2 = product(
+            View::new(&g, n, node),
+            View::new(&v2, node, nh),
+            Threads::One,
+        );
+        Ok(Nodes {
+            sizes,
+            offsets,
+            n,
+            acts,
+            g,
+            g_norm,
+            u,
+            v1,
+            v2,
+            r1,
+            r2,
+            w2a1,
+            w2a2,
+        })
+    }
+
+    /// The pooled `cᵀ X` of `gn` graphs through `W₂` and the linear layer, to unit rows:
+    /// `W₂`'s output, the embeddings and the norms they were divided by.
+    fn readout(&self, pooled: &[f32], gn: usize) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+        let (hd, nout, a, p) = (
+            self.heads * self.hidden,
+            self.nout,
+            self.attn(),
+            &self.params,
+        );
+        let projected = rows_times(pooled, gn, hd, &p[a], nout);
+        let mut y = rows_times(&projected, gn, nout, &p[a + 3], nout);
+        add_bias(&mut y, &p[a + 4]);
+        let (embeddings, y_norm) = normalize_rows(&y, nout);
+        (projected, embeddings, y_norm)
+    }
+
+    /// Room embeddings `[G, nout]`, unit rows, for inference: what [`HostGeometry::forward`]
+    /// computes, without the tape, and with both layers' attention sums in `O(E log E)` per
+    /// graph and head rather than `O(E²)`. Each is `Σ_k leaky(s_k + s) v_k` over the `E` edges;
+    /// the leaky ReLU is linear on either side of 0, so with the `s_k` sorted the sum is the
+    /// suffix of `(s_k + s) v_k` plus the slope times its prefix, split at the first `s_k > -s`
+    /// (the direct sum's own partition: a float sum is positive exactly when `s_k > -s`), read
+    /// off running sums kept in f64.
+    pub fn embed(&self, products: &Products, graphs: &[&[f32]]) -> Result<Vec<f32>> {
+        // The small products only (W₂ L stays where it is).
+        let small = Products {
+            v1: products.v1.clone(),
+            v2: products.v2.clone(),
+            w2a1: products.w2a1.clone(),
+            w2a2: products.w2a2.clone(),
+            w2l: None,
+        };
+        let nodes = self.nodes(graphs, small)?;
+        let pooled: Vec<f32> = (0..graphs.len())
+            .into_par_iter()
+            .flat_map_iter(|k| self.pooled(&nodes, k))
+            .collect();
+        let gn = graphs.len();
+        Ok(match &products.w2l {
+            Some(w2l) => {
+                let (hd, nout) = (self.heads * self.hidden, self.nout);
+                let mut y = rows_times(&pooled, gn, hd, w2l, nout);
+                add_bias(&mut y, &self.params[self.attn() + 4]);
+                normalize_rows(&y, nout).0
+            }
+            None => self.readout(&pooled, gn).1,
+        })
+    }
+
+    /// Graph `k`'s pooled `cᵀ X` (eqs. 6-7), by [`SplitSums`].
+    fn pooled(&self, nodes: &Nodes, k: usize) -> Vec<f32> {
+        let (z, o, n) = (nodes.sizes[k], nodes.offsets[k], nodes.n);
+        let (nh, dh, slope) = (self.heads, self.hidden, self.slope);
+        let hd = nh * dh;
+        let pairs = edge_pairs(z);
+        let e = pairs.len();
+        // Layer 1 per head: B_h = A_h M by the split sums, X_h = leaky(B_h u_h), and X_h's
+        // parts of layer 2's logits t = X W₂a, while X_h is in cache.
+        let head = |h: usize| {
+            let at = |r: &[f32], i: usize| r[(o + i) * nh + h];
+            let logits = |r: &[f32]| -> Vec<f32> {
+                pairs.iter().map(|&(i, j)| at(r, j) - at(r, i)).collect()
+            };
+            let b = attention_incidence(&pairs, &logits(&nodes.r1), &logits(&nodes.r2), z, slope);
+            let mut xh = vec![0.0f32; e * dh];
+            let uh = &nodes.u[h * n * dh + o * dh..h * n * dh + (o + z) * dh];
+            matmul(
+                &mut xh,
+                dh,
+                View::new(&b, e, z),
+                View::new(uh, z, dh),
+                false,
+                Threads::One,
+            );
+            xh.iter_mut().for_each(|v| *v = leaky(*v, slope));
+            let (w1, w2) = (
+                &nodes.w2a1[h * dh..(h + 1) * dh],
+                &nodes.w2a2[h * dh..(h + 1) * dh],
+            );
+            let t: Vec<(f32, f32)> = xh
+                .chunks_exact(dh)
+                .map(|r| (dot(r, w1), dot(r, w2)))
+                .collect();
+            (xh, t)
+        };
+        let heads: Vec<(Vec<f32>, Vec<(f32, f32)>)> = if e >= 64 {
+            (0..nh).into_par_iter().map(head).collect()
+        } else {
+            (0..nh).map(head).collect()
+        };
+        // Layer 2: c_j = (1/E) Σ_i leaky(t1_j + t2_i), then the pooled cᵀ X.
+        let (mut t1, mut t2) = (vec![0.0f32; e], vec![0.0f32; e]);
+        for (_, t) in &heads {
+            for (r, &(a, b)) in t.iter().enumerate() {
+                t1[r] += a;
+                t2[r] += b;
+            }
+        }
+        let sums = SplitSums::new(&t2, &vec![1.0f32; e], 1);
+        let c: Vec<f32> = t1
+            .iter()
+            .map(|&t| {
+                let mut v = [0.0f32];
+                sums.at(t, slope, &mut v);
+                v[0] / e as f32
+            })
+            .collect();
+        let mut pooled = vec![0.0f32; hd];
+        for (h, (xh, _)) in heads.iter().enumerate() {
+            let ph = &mut pooled[h * dh..(h + 1) * dh];
+            for (row, &cr) in xh.chunks_exact(dh).zip(&c) {
+                ph.iter_mut().zip(row).for_each(|(p, v)| *p += cr * v);
+            }
+        }
+        pooled
     }
 
     /// One graph of `z` objects from object `o` of the `n`: layer 1's attention (eq. 6) as
@@ -786,6 +1015,111 @@ struct GraphGrads {
     dw2a2: Vec<f32>,
 }
 
+/// Layer 1's `B = A M` for one head (eq. 6), `[E, Z]`: `B[i][z] = Σ_k leaky(s1_k + s2_i) M[k][z]`,
+/// `M[k]` being `+1` at edge `k`'s second object and `-1` at its first. Per object, its `Z - 1`
+/// edges sorted by `s1` with running sums of `±1` and `±s1` from both ends; the rows taken in
+/// increasing `-s2_i`, each object's split point only moves forward: `O(E Z)` after the sorts,
+/// where the direct sum is `O(E²)`.
+fn attention_incidence(
+    pairs: &[(usize, usize)],
+    s1: &[f32],
+    s2: &[f32],
+    z: usize,
+    slope: f32,
+) -> Vec<f32> {
+    let e = pairs.len();
+    let mut rows: Vec<usize> = (0..e).collect();
+    rows.sort_by(|&a, &b| s2[b].total_cmp(&s2[a]));
+    let mut incident: Vec<Vec<(f32, f64)>> = vec![Vec::with_capacity(z.saturating_sub(1)); z];
+    for (k, &(first, second)) in pairs.iter().enumerate() {
+        incident[second].push((s1[k], 1.0));
+        incident[first].push((s1[k], -1.0));
+    }
+    let (mut b, slope) = (vec![0.0f32; e * z], slope as f64);
+    for (object, list) in incident.iter_mut().enumerate() {
+        list.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let k = list.len();
+        // lo: the first m edges' sums of sign and sign·s1; hi: those from m on.
+        let (mut lo, mut hi) = (vec![(0.0f64, 0.0f64); k + 1], vec![(0.0f64, 0.0f64); k + 1]);
+        for (m, &(s, sign)) in list.iter().enumerate() {
+            lo[m + 1] = (lo[m].0 + sign, lo[m].1 + sign * s as f64);
+        }
+        for (m, &(s, sign)) in list.iter().enumerate().rev() {
+            hi[m] = (hi[m + 1].0 + sign, hi[m + 1].1 + sign * s as f64);
+        }
+        let mut m = 0;
+        for &i in &rows {
+            // The edges with s1 + s2_i <= 0 (the leaky ReLU's slope side) come first.
+            while m < k && list[m].0 <= -s2[i] {
+                m += 1;
+            }
+            let s = s2[i] as f64;
+            let above = hi[m].1 + s * hi[m].0;
+            let below = lo[m].1 + s * lo[m].0;
+            b[i * z + object] = (above + slope * below) as f32;
+        }
+    }
+    b
+}
+
+/// `Σ_k leaky(s_k + s) v_k` for any `s`, over fixed `s_k` and width-`w` vectors `v_k`: the `s_k`
+/// sorted, with running sums of `v_k` and `s_k v_k` from either end (f64).
+struct SplitSums {
+    sorted: Vec<f32>,
+    w: usize,
+    /// `[K + 1, w]`: sums of the first `m` sorted terms' `v` and `s v` ...
+    lo_v: Vec<f64>,
+    lo_sv: Vec<f64>,
+    /// ... and of the terms from `m` on.
+    hi_v: Vec<f64>,
+    hi_sv: Vec<f64>,
+}
+
+impl SplitSums {
+    fn new(s: &[f32], v: &[f32], w: usize) -> SplitSums {
+        let k = s.len();
+        let mut order: Vec<usize> = (0..k).collect();
+        order.sort_by(|&a, &b| s[a].total_cmp(&s[b]));
+        let sorted: Vec<f32> = order.iter().map(|&i| s[i]).collect();
+        let (mut lo_v, mut lo_sv) = (vec![0.0f64; (k + 1) * w], vec![0.0f64; (k + 1) * w]);
+        let (mut hi_v, mut hi_sv) = (vec![0.0f64; (k + 1) * w], vec![0.0f64; (k + 1) * w]);
+        for (m, &i) in order.iter().enumerate() {
+            let (si, vi) = (s[i] as f64, &v[i * w..(i + 1) * w]);
+            for c in 0..w {
+                lo_v[(m + 1) * w + c] = lo_v[m * w + c] + vi[c] as f64;
+                lo_sv[(m + 1) * w + c] = lo_sv[m * w + c] + si * vi[c] as f64;
+            }
+        }
+        for (m, &i) in order.iter().enumerate().rev() {
+            let (si, vi) = (s[i] as f64, &v[i * w..(i + 1) * w]);
+            for c in 0..w {
+                hi_v[m * w + c] = hi_v[(m + 1) * w + c] + vi[c] as f64;
+                hi_sv[m * w + c] = hi_sv[(m + 1) * w + c] + si * vi[c] as f64;
+            }
+        }
+        SplitSums {
+            sorted,
+            w,
+            lo_v,
+            lo_sv,
+            hi_v,
+            hi_sv,
+        }
+    }
+
+    /// `out = Σ_k leaky(s_k + s) v_k`: the terms with `s_k + s > 0` as they are, the rest
+    /// times `slope`.
+    fn at(&self, s: f32, slope: f32, out: &mut [f32]) {
+        let m = self.sorted.partition_point(|&v| v <= -s);
+        let (at, s, slope) = (m * self.w, s as f64, slope as f64);
+        for (c, o) in out.iter_mut().enumerate() {
+            let hi = self.hi_sv[at + c] + s * self.hi_v[at + c];
+            let lo = self.lo_sv[at + c] + s * self.lo_v[at + c];
+            *o = (hi + slope * lo) as f32;
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -815,6 +1149,49 @@ mod tests {
         let got = host.forward(&refs).unwrap().embeddings;
         let err = crate::parity::max_abs_diff(&got, &want);
         assert!(err < 1e-5, "{err}");
+    }
+
+    /// The split sums against the direct `O(E²)` sums, at the release's widths and up to the
+    /// 40 objects a room of the benchmarks has: both layers' partitions are the same, only the
+    /// order of the additions differs.
+    #[test]
+    fn embed_matches_the_forward_pass() {
+        let device = Device::flex();
+        for (config, sizes) in [
+            (small(), vec![2, 5, 3, 7, 13]),
+            (GeometryConfig::new(), vec![2, 5, 10, 21, 40]),
+        ] {
+            let host = HostGeometry::from_geometry(&config.init(&device)).unwrap();
+            let r = rooms(&sizes);
+            let refs: Vec<&[f32]> = r.iter().map(Vec::as_slice).collect();
+            let want = host.forward(&refs).unwrap().embeddings;
+            let got = host.embed(&host.products(), &refs).unwrap();
+            assert_eq!(got.len(), want.len());
+            let err = crate::parity::max_abs_diff(&got, &want);
+            assert!(err < 1e-6, "{sizes:?}: {err}");
+        }
+    }
+
+    /// Ties at the split (`s_k + s = 0` exactly) fall on the slope's side, as the direct sum's.
+    #[test]
+    fn split_sums_put_zero_on_the_slope_side() {
+        let s = [-1.0f32, 0.5, 2.0, -3.0];
+        let v = [1.0f32, 2.0, 3.0, 4.0];
+        let sums = SplitSums::new(&s, &v, 1);
+        for q in [-2.0f32, -0.5, 0.0, 1.0, 3.0, -10.0, 10.0] {
+            let want: f32 = s
+                .iter()
+                .zip(&v)
+                .map(|(&sk, &vk)| leaky(sk + q, 0.2) * vk)
+                .sum();
+            let mut got = [0.0f32];
+            sums.at(q, 0.2, &mut got);
+            assert!(
+                (got[0] - want).abs() < 1e-6,
+                "s = {q}: {} vs {want}",
+                got[0]
+            );
+        }
     }
 
     #[test]
