@@ -169,6 +169,47 @@ fn line<'a, DB: DrawingBackend + 'a>(
     Ok(())
 }
 
+/// Where a legend covers the fewest of `lines`' points (vertices and segment midpoints): the
+/// six places at the plot's edges, in a box of `share` of its width and height.
+fn emptiest(
+    lines: &[Vec<(f64, f64)>],
+    (x0, x1): (f64, f64),
+    (y0, y1): (f64, f64),
+    share: (f64, f64),
+) -> SeriesLabelPosition {
+    let mut pts: Vec<(f64, f64)> = Vec::new();
+    for l in lines {
+        pts.extend(l);
+        pts.extend(
+            l.windows(2)
+                .map(|w| ((w[0].0 + w[1].0) / 2.0, (w[0].1 + w[1].1) / 2.0)),
+        );
+    }
+    let (w, h) = ((x1 - x0) * share.0, (y1 - y0) * share.1);
+    let ym = (y0 + y1 - h) / 2.0;
+    let places = [
+        (SeriesLabelPosition::LowerRight, x1 - w, y0),
+        (SeriesLabelPosition::UpperRight, x1 - w, y1 - h),
+        (SeriesLabelPosition::LowerLeft, x0, y0),
+        (SeriesLabelPosition::UpperLeft, x0, y1 - h),
+        (SeriesLabelPosition::MiddleRight, x1 - w, ym),
+        (SeriesLabelPosition::MiddleLeft, x0, ym),
+    ];
+    let covered = |bx: f64, by: f64| {
+        pts.iter()
+            .filter(|&&(x, y)| x >= bx && x <= bx + w && y >= by && y <= by + h)
+            .count()
+    };
+    let mut best = (SeriesLabelPosition::LowerRight, usize::MAX);
+    for (at, bx, by) in places {
+        let n = covered(bx, by);
+        if n < best.1 {
+            best = (at, n);
+        }
+    }
+    best.0
+}
+
 fn legend<'a, DB: DrawingBackend + 'a>(
     chart: &mut Chart<'a, DB>,
     at: SeriesLabelPosition,
@@ -360,14 +401,20 @@ pub fn accuracy_over_k(report: &Report, path: &Path) -> Result<()> {
             })
             .draw()
             .map_err(text)?;
-        for (i, m) in methods_of(report).iter().enumerate() {
+        let methods = methods_of(report);
+        let mut drawn = Vec::new();
+        for (i, m) in methods.iter().enumerate() {
             let pts: Vec<(f64, f64)> = ks
                 .iter()
                 .filter_map(|&k| row_of(report, k, m).map(|r| (k as f64, 100.0 * r.accuracy)))
                 .collect();
             line(&mut chart, &pts, i, m.to_string(), 1)?;
+            drawn.push(pts);
         }
-        legend(&mut chart, SeriesLabelPosition::LowerRight)?;
+        // About 20 px a method, in a 420 px high, 640 px wide plot.
+        let share = (0.3, (20.0 * methods.len() as f64 + 16.0) / 420.0);
+        let at = emptiest(&drawn, (0.5, x1 + 0.5), (0.0, 100.0), share);
+        legend(&mut chart, at)?;
         root.present().map_err(text)
     }
     render(
@@ -460,7 +507,10 @@ pub fn sweep(report: &Report, over_t_diff: bool, path: &Path) -> Result<()> {
         for (i, (k, pts)) in lines.iter().enumerate() {
             line(&mut chart, pts, i, format!("K = {k}"), 1)?;
         }
-        legend(&mut chart, SeriesLabelPosition::LowerRight)?;
+        let drawn: Vec<Vec<(f64, f64)>> = lines.iter().map(|(_, p)| p.clone()).collect();
+        let share = (0.25, (20.0 * lines.len() as f64 + 16.0) / 420.0);
+        let at = emptiest(&drawn, (x0 - pad, x1 + pad), (y0, y1), share);
+        legend(&mut chart, at)?;
         root.present().map_err(text)
     }
     render(
@@ -737,4 +787,28 @@ pub fn line_panels(
         |r| draw(r, panels, x_label, mark),
         |r| draw(r, panels, x_label, mark),
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_legend_goes_where_the_fewest_points_are() {
+        let range = ((0.0, 10.0), (0.0, 100.0));
+        let at = |lines: &[Vec<(f64, f64)>]| emptiest(lines, range.0, range.1, (0.3, 0.3));
+        let flat = |y: f64| (0..=10).map(|x| (x as f64, y)).collect::<Vec<_>>();
+        // Lines high and low leave the middle; lines low leave the top.
+        assert!(matches!(
+            at(&[flat(95.0), flat(5.0)]),
+            SeriesLabelPosition::MiddleRight
+        ));
+        assert!(matches!(
+            at(&[flat(5.0), flat(20.0)]),
+            SeriesLabelPosition::UpperRight
+        ));
+        // A line rising to the upper right leaves the lower right.
+        let rising: Vec<(f64, f64)> = (0..=10).map(|x| (x as f64, 10.0 * x as f64)).collect();
+        assert!(matches!(at(&[rising]), SeriesLabelPosition::LowerRight));
+    }
 }
