@@ -75,6 +75,19 @@ pub struct Products {
     w2l: Option<Vec<f32>>,
 }
 
+impl Products {
+    /// The per-head products a pass keeps (not `W₂ L`, 16 MiB at the release's widths).
+    fn clone_small(&self) -> Products {
+        Products {
+            v1: self.v1.clone(),
+            v2: self.v2.clone(),
+            w2a1: self.w2a1.clone(),
+            w2a2: self.w2a2.clone(),
+            w2l: None,
+        }
+    }
+}
+
 /// The objects' side of a pass over `G` graphs (eqs. 4-5 and the weight products).
 struct Nodes {
     sizes: Vec<usize>,
@@ -333,7 +346,7 @@ impl HostGeometry {
             r2,
             w2a1,
             w2a2,
-        } = self.nodes(graphs, self.products())?;
+        } = self.nodes(graphs, &self.products())?;
         let hd = self.heads * self.hidden;
 
         // Eqs. 6-7 per graph, each with its own scratch for X.
@@ -439,7 +452,7 @@ impl HostGeometry {
     }
 
     /// Eqs. 4-5 over every object of `graphs` at once, with the weight `products`.
-    fn nodes(&self, graphs: &[&[f32]], products: Products) -> Result<Nodes> {
+    fn nodes(&self, graphs: &[&[f32]], products: &Products) -> Result<Nodes> {
         let sizes = object_counts(graphs)?;
         let offsets: Vec<usize> = sizes
             .iter()
@@ -490,7 +503,7 @@ impl HostGeometry {
             w2a1,
             w2a2,
             w2l: _,
-        } = products;
+        } = products.clone_small();
         let r1 = product(
             View::new(&g, n, node),
             View::new(&v1, node, nh),
@@ -542,15 +555,7 @@ impl HostGeometry {
     /// (the direct sum's own partition: a float sum is positive exactly when `s_k > -s`), read
     /// off running sums kept in f64.
     pub fn embed(&self, products: &Products, graphs: &[&[f32]]) -> Result<Vec<f32>> {
-        // The small products only (W₂ L stays where it is).
-        let small = Products {
-            v1: products.v1.clone(),
-            v2: products.v2.clone(),
-            w2a1: products.w2a1.clone(),
-            w2a2: products.w2a2.clone(),
-            w2l: None,
-        };
-        let nodes = self.nodes(graphs, small)?;
+        let nodes = self.nodes(graphs, products)?;
         let pooled: Vec<f32> = (0..graphs.len())
             .into_par_iter()
             .flat_map_iter(|k| self.pooled(&nodes, k))
@@ -567,7 +572,7 @@ impl HostGeometry {
         })
     }
 
-    /// Graph `k`'s pooled `cᵀ X` (eqs. 6-7), by [`SplitSums`].
+    /// Graph `k`'s pooled `cᵀ X` (eqs. 6-7), by [`attention_incidence`] and [`LeakySums`].
     fn pooled(&self, nodes: &Nodes, k: usize) -> Vec<f32> {
         let (z, o, n) = (nodes.sizes[k], nodes.offsets[k], nodes.n);
         let (nh, dh, slope) = (self.heads, self.hidden, self.slope);
@@ -616,15 +621,8 @@ impl HostGeometry {
                 t2[r] += b;
             }
         }
-        let sums = SplitSums::new(&t2, &vec![1.0f32; e], 1);
-        let c: Vec<f32> = t1
-            .iter()
-            .map(|&t| {
-                let mut v = [0.0f32];
-                sums.at(t, slope, &mut v);
-                v[0] / e as f32
-            })
-            .collect();
+        let sums = LeakySums::new(&t2);
+        let c: Vec<f32> = t1.iter().map(|&t| sums.at(t, slope) / e as f32).collect();
         let mut pooled = vec![0.0f32; hd];
         for (h, (xh, _)) in heads.iter().enumerate() {
             let ph = &mut pooled[h * dh..(h + 1) * dh];
@@ -1062,61 +1060,37 @@ fn attention_incidence(
     b
 }
 
-/// `Σ_k leaky(s_k + s) v_k` for any `s`, over fixed `s_k` and width-`w` vectors `v_k`: the `s_k`
-/// sorted, with running sums of `v_k` and `s_k v_k` from either end (f64).
-struct SplitSums {
+/// `Σ_k leaky(s_k + s)` for any `s`, over fixed `s_k`: the `s_k` sorted, with their counts and
+/// sums from either end (f64).
+struct LeakySums {
     sorted: Vec<f32>,
-    w: usize,
-    /// `[K + 1, w]`: sums of the first `m` sorted terms' `v` and `s v` ...
-    lo_v: Vec<f64>,
-    lo_sv: Vec<f64>,
-    /// ... and of the terms from `m` on.
-    hi_v: Vec<f64>,
-    hi_sv: Vec<f64>,
+    /// `(count, sum)` of the first `m` sorted values, and of those from `m` on.
+    lo: Vec<(f64, f64)>,
+    hi: Vec<(f64, f64)>,
 }
 
-impl SplitSums {
-    fn new(s: &[f32], v: &[f32], w: usize) -> SplitSums {
-        let k = s.len();
-        let mut order: Vec<usize> = (0..k).collect();
-        order.sort_by(|&a, &b| s[a].total_cmp(&s[b]));
-        let sorted: Vec<f32> = order.iter().map(|&i| s[i]).collect();
-        let (mut lo_v, mut lo_sv) = (vec![0.0f64; (k + 1) * w], vec![0.0f64; (k + 1) * w]);
-        let (mut hi_v, mut hi_sv) = (vec![0.0f64; (k + 1) * w], vec![0.0f64; (k + 1) * w]);
-        for (m, &i) in order.iter().enumerate() {
-            let (si, vi) = (s[i] as f64, &v[i * w..(i + 1) * w]);
-            for c in 0..w {
-                lo_v[(m + 1) * w + c] = lo_v[m * w + c] + vi[c] as f64;
-                lo_sv[(m + 1) * w + c] = lo_sv[m * w + c] + si * vi[c] as f64;
-            }
+impl LeakySums {
+    fn new(s: &[f32]) -> LeakySums {
+        let mut sorted = s.to_vec();
+        sorted.sort_by(f32::total_cmp);
+        let k = sorted.len();
+        let (mut lo, mut hi) = (vec![(0.0, 0.0); k + 1], vec![(0.0, 0.0); k + 1]);
+        for (m, &v) in sorted.iter().enumerate() {
+            lo[m + 1] = (lo[m].0 + 1.0, lo[m].1 + v as f64);
         }
-        for (m, &i) in order.iter().enumerate().rev() {
-            let (si, vi) = (s[i] as f64, &v[i * w..(i + 1) * w]);
-            for c in 0..w {
-                hi_v[m * w + c] = hi_v[(m + 1) * w + c] + vi[c] as f64;
-                hi_sv[m * w + c] = hi_sv[(m + 1) * w + c] + si * vi[c] as f64;
-            }
+        for (m, &v) in sorted.iter().enumerate().rev() {
+            hi[m] = (hi[m + 1].0 + 1.0, hi[m + 1].1 + v as f64);
         }
-        SplitSums {
-            sorted,
-            w,
-            lo_v,
-            lo_sv,
-            hi_v,
-            hi_sv,
-        }
+        LeakySums { sorted, lo, hi }
     }
 
-    /// `out = Σ_k leaky(s_k + s) v_k`: the terms with `s_k + s > 0` as they are, the rest
-    /// times `slope`.
-    fn at(&self, s: f32, slope: f32, out: &mut [f32]) {
+    /// The terms with `s_k + s > 0` as they are, the rest times `slope`.
+    fn at(&self, s: f32, slope: f32) -> f32 {
         let m = self.sorted.partition_point(|&v| v <= -s);
-        let (at, s, slope) = (m * self.w, s as f64, slope as f64);
-        for (c, o) in out.iter_mut().enumerate() {
-            let hi = self.hi_sv[at + c] + s * self.hi_v[at + c];
-            let lo = self.lo_sv[at + c] + s * self.lo_v[at + c];
-            *o = (hi + slope * lo) as f32;
-        }
+        let (s, slope) = (s as f64, slope as f64);
+        let above = self.hi[m].1 + s * self.hi[m].0;
+        let below = self.lo[m].1 + s * self.lo[m].0;
+        (above + slope * below) as f32
     }
 }
 
@@ -1174,23 +1148,13 @@ mod tests {
 
     /// Ties at the split (`s_k + s = 0` exactly) fall on the slope's side, as the direct sum's.
     #[test]
-    fn split_sums_put_zero_on_the_slope_side() {
-        let s = [-1.0f32, 0.5, 2.0, -3.0];
-        let v = [1.0f32, 2.0, 3.0, 4.0];
-        let sums = SplitSums::new(&s, &v, 1);
+    fn leaky_sums_put_zero_on_the_slope_side() {
+        let s = [-1.0f32, 0.5, 2.0, -3.0, 0.5];
+        let sums = LeakySums::new(&s);
         for q in [-2.0f32, -0.5, 0.0, 1.0, 3.0, -10.0, 10.0] {
-            let want: f32 = s
-                .iter()
-                .zip(&v)
-                .map(|(&sk, &vk)| leaky(sk + q, 0.2) * vk)
-                .sum();
-            let mut got = [0.0f32];
-            sums.at(q, 0.2, &mut got);
-            assert!(
-                (got[0] - want).abs() < 1e-6,
-                "s = {q}: {} vs {want}",
-                got[0]
-            );
+            let want: f32 = s.iter().map(|&sk| leaky(sk + q, 0.2)).sum();
+            let got = sums.at(q, 0.2);
+            assert!((got - want).abs() < 1e-6, "s = {q}: {got} vs {want}");
         }
     }
 
