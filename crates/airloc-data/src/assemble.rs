@@ -130,16 +130,9 @@ pub fn database(root: &Path, scene: &str, k: usize) -> Result<Split> {
     database_of(&SceneData::read_database(root, scene, k)?, k)
 }
 
-/// Queries from `images` (one file's images, in file order): one image each, or with
-/// `per_query == 2` the image and the next image of the same room (wrapping to its first).
-pub fn queries_from(images: &[QueryImage], per_query: usize) -> Result<Split> {
-    if !(1..=2).contains(&per_query) {
-        return Err(DataError::Invalid {
-            path: Default::default(),
-            message: format!("images per query must be 1 or 2, found {per_query}"),
-        });
-    }
-    // Each image's partner: the next image of its room in file order, wrapping (one pass).
+/// Each image's partner in a query of `per_query` images: with 2, the next image of its room in
+/// file order, wrapping (a room of one image pairs it with nothing rather than with itself).
+pub fn partners(images: &[QueryImage], per_query: usize) -> Vec<Option<usize>> {
     let mut next = vec![None; images.len()];
     if per_query == 2 {
         let mut by_room: std::collections::HashMap<&str, Vec<usize>> = Default::default();
@@ -147,7 +140,6 @@ pub fn queries_from(images: &[QueryImage], per_query: usize) -> Result<Split> {
             by_room.entry(q.room_key.as_str()).or_default().push(i);
         }
         for same in by_room.values() {
-            // A room with one query image pairs it with nothing rather than with itself.
             if same.len() > 1 {
                 for (k, &i) in same.iter().enumerate() {
                     next[i] = Some(same[(k + 1) % same.len()]);
@@ -155,8 +147,31 @@ pub fn queries_from(images: &[QueryImage], per_query: usize) -> Result<Split> {
             }
         }
     }
+    next
+}
+
+/// Queries from `images` (one file's images, in file order): one image each, or with
+/// `per_query == 2` the image and the next image of the same room (wrapping to its first).
+pub fn queries_from(images: &[QueryImage], per_query: usize) -> Result<Split> {
+    queries_in(images, per_query, 0..images.len())
+}
+
+/// The queries of [`queries_from`] whose first image is one of `which` (a partner may lie
+/// outside it): a scene's queries a chunk at a time.
+pub fn queries_in(
+    images: &[QueryImage],
+    per_query: usize,
+    which: std::ops::Range<usize>,
+) -> Result<Split> {
+    if !(1..=2).contains(&per_query) {
+        return Err(DataError::Invalid {
+            path: Default::default(),
+            message: format!("images per query must be 1 or 2, found {per_query}"),
+        });
+    }
+    let next = partners(images, per_query);
     let mut split = Split::default();
-    for (i, q) in images.iter().enumerate() {
+    for (i, q) in images.iter().enumerate().take(which.end).skip(which.start) {
         let mut group = vec![&q.image];
         let mut sources = vec![i];
         if let Some(j) = next[i] {

@@ -4,7 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
-use crate::scene::{Descriptors, SceneData, cache_path};
+use crate::scene::{Descriptors, Part, SceneData, cache_path};
 use crate::{DataError, Result, reloc};
 
 /// A dataset root and the scenes it holds.
@@ -80,6 +80,109 @@ impl Dataset {
     /// [`Dataset::load`], reading descriptors or not (a scene from the cache only; the release's
     /// layout is read whole).
     pub fn load_with(&self, scene: &str, descriptors: Descriptors) -> Result<SceneData> {
+        self.load_part(scene, descriptors, Part::Whole)
+    }
+
+    /// [`Dataset::load_with`], only the images of `part` (from the release's layout the scene is
+    /// read whole and the rest dropped).
+    pub fn load_part(
+        &self,
+        scene: &str,
+        descriptors: Descriptors,
+        part: Part,
+    ) -> Result<SceneData> {
+        self.check_scene(scene)?;
+        let cached = cache_path(&self.cache, scene);
+        if cached.is_file() {
+            return SceneData::load_cache_part(&cached, descriptors, part);
+        }
+        if self.root.join("database_raw").is_dir() {
+            let mut whole = SceneData::read_release(&self.root, scene)?;
+            match part {
+                Part::Whole => {}
+                Part::Rooms => whole.queries = Vec::new(),
+                Part::Queries => whole.rooms = Vec::new(),
+            }
+            return Ok(whole);
+        }
+        Err(DataError::invalid(
+            &self.root,
+            format!(
+                "no cache file {} and no database_raw/ folder",
+                cached.display()
+            ),
+        ))
+    }
+
+    /// The query images of `scene`, descriptors read only for those `i` where
+    /// `descriptors_of(i)` (see [`SceneData::load_cache_queries`]; from the release's layout the
+    /// scene is read whole and the other descriptors dropped).
+    pub fn load_queries(
+        &self,
+        scene: &str,
+        descriptors_of: &dyn Fn(usize) -> bool,
+    ) -> Result<SceneData> {
+        self.check_scene(scene)?;
+        let cached = cache_path(&self.cache, scene);
+        if cached.is_file() {
+            return SceneData::load_cache_queries(&cached, descriptors_of);
+        }
+        let mut s = self.load_part(scene, Descriptors::Load, Part::Queries)?;
+        for (i, q) in s.queries.iter_mut().enumerate() {
+            if !descriptors_of(i) {
+                q.image
+                    .objects
+                    .iter_mut()
+                    .for_each(|o| o.descs = Vec::new());
+            }
+        }
+        Ok(s)
+    }
+
+    /// `scene` with only the first `per_room` query images of each room (all: `None`), the
+    /// others' descriptors never read ([`SceneData::with_queries_per_room`] of the whole scene).
+    pub fn load_first_queries(&self, scene: &str, per_room: Option<usize>) -> Result<SceneData> {
+        let Some(n) = per_room else {
+            return self.load(scene);
+        };
+        self.check_scene(scene)?;
+        let cached = cache_path(&self.cache, scene);
+        if !cached.is_file() {
+            return Ok(self.load(scene)?.with_queries_per_room(n));
+        }
+        // Which query images are their room's first n, from the keypoints alone.
+        let light = SceneData::load_cache_part(&cached, Descriptors::Skip, Part::Queries)?;
+        let mut seen: std::collections::HashMap<&str, usize> = Default::default();
+        let first: Vec<bool> = light
+            .queries
+            .iter()
+            .map(|q| {
+                let c = seen.entry(q.room_key.as_str()).or_default();
+                *c += 1;
+                *c <= n
+            })
+            .collect();
+        let scene = SceneData::load_cache_selected(&cached, Part::Whole, &|query, i| {
+            !query || first.get(i).copied().unwrap_or(false)
+        })?;
+        Ok(scene.with_queries_per_room(n))
+    }
+
+    /// The number of query images of `scene`: from the cache's header, or by reading the
+    /// release's layout.
+    pub fn query_images(&self, scene: &str) -> Result<usize> {
+        self.check_scene(scene)?;
+        let cached = cache_path(&self.cache, scene);
+        if cached.is_file() {
+            return SceneData::cache_query_images(&cached);
+        }
+        Ok(self
+            .load_part(scene, Descriptors::Skip, Part::Queries)?
+            .queries
+            .len())
+    }
+
+    fn check_scene(&self, scene: &str) -> Result<()> {
         if !self.scenes.iter().any(|s| s == scene) {
             return Err(DataError::invalid(
                 &self.root,
@@ -94,20 +197,7 @@ impl Dataset {
                 ),
             ));
         }
-        let cached = cache_path(&self.cache, scene);
-        if cached.is_file() {
-            return SceneData::load_cache_with(&cached, descriptors);
-        }
-        if self.root.join("database_raw").is_dir() {
-            return SceneData::read_release(&self.root, scene);
-        }
-        Err(DataError::invalid(
-            &self.root,
-            format!(
-                "no cache file {} and no database_raw/ folder",
-                cached.display()
-            ),
-        ))
+        Ok(())
     }
 
     /// Load each of `scenes`, in order.

@@ -104,6 +104,17 @@ struct Writer {
 }
 
 impl Writer {
+    /// A pickle of `protocol` (2 to 5) begun: its PROTO opcode written.
+    fn new(protocol: u8) -> Writer {
+        let protocol = protocol.clamp(2, 5);
+        Writer {
+            out: vec![0x80, protocol],
+            protocol,
+            memo: 0,
+            key: 0,
+        }
+    }
+
     fn str(&mut self, s: &str) {
         let b = s.as_bytes();
         if self.protocol >= 4 && b.len() < 256 {
@@ -370,16 +381,81 @@ pub fn torch_state_dict_pickle(tensors: &[ZipTensor]) -> Vec<u8> {
     w.out
 }
 
+/// `dumps(&Py::Dict(vec![(Py::Str(key), Py::List(items))]), protocol)` written to `out` an item
+/// at a time, `item(i)` making the `i`-th of `n` when it is written: the same bytes, with one
+/// item in memory (a building's query file, written as it is generated).
+pub fn dump_dict_of_list(
+    out: &mut impl std::io::Write,
+    key: &str,
+    n: usize,
+    mut item: impl FnMut(usize) -> Py,
+    protocol: u8,
+) -> std::io::Result<()> {
+    let mut w = Writer::new(protocol);
+    // As `value` writes a dict of one item whose value is a list.
+    w.out.push(b'}');
+    w.put();
+    w.out.push(b'(');
+    w.value(&Py::Str(key.into()));
+    w.out.push(b']');
+    w.put();
+    for start in (0..n).step_by(1000) {
+        let end = (start + 1000).min(n);
+        if end - start == 1 {
+            w.value(&item(start));
+            w.out.push(b'a');
+        } else {
+            w.out.push(b'(');
+            for i in start..end {
+                w.value(&item(i));
+                out.write_all(&w.out)?;
+                w.out.clear();
+            }
+            w.out.push(b'e');
+        }
+    }
+    w.out.extend_from_slice(b"u.");
+    out.write_all(&w.out)
+}
+
 /// `pickle.dump(value, f, protocol)` (protocols 2 to 5; 4 is what Python 3.8+ uses by default).
 pub fn dumps(value: &Py, protocol: u8) -> Vec<u8> {
-    let protocol = protocol.clamp(2, 5);
-    let mut w = Writer {
-        out: vec![0x80, protocol],
-        protocol,
-        memo: 0,
-        key: 0,
-    };
+    let mut w = Writer::new(protocol);
     w.value(value);
     w.out.push(b'.');
     w.out
+}
+
+#[cfg(test)]
+mod streaming {
+    use super::*;
+
+    /// Written an item at a time, a dict of one list is the bytes `dumps` gives, across the
+    /// batches of 1,000 (one item alone is an APPEND), at every protocol.
+    #[test]
+    fn a_list_written_an_item_at_a_time_is_the_whole_pickle() {
+        let item = |i: usize| {
+            Py::Dict(vec![
+                (
+                    Py::Str("ids".into()),
+                    Py::List(vec![Py::Str(format!("{i}"))]),
+                ),
+                (Py::Str("x".into()), TensorOut::f32(&[i as f32, 0.5], &[2])),
+            ])
+        };
+        for protocol in [2, 4, 5] {
+            for n in [0, 1, 2, 999, 1000, 1001, 2003] {
+                let whole = dumps(
+                    &Py::Dict(vec![(
+                        Py::Str("images".into()),
+                        Py::List((0..n).map(item).collect()),
+                    )]),
+                    protocol,
+                );
+                let mut streamed = Vec::new();
+                dump_dict_of_list(&mut streamed, "images", n, item, protocol).unwrap();
+                assert!(streamed == whole, "protocol {protocol}, {n} items");
+            }
+        }
+    }
 }

@@ -34,6 +34,28 @@ pub enum Descriptors {
     Skip,
 }
 
+/// Which images of a scene loading reads: evaluation holds a building's database images while
+/// it encodes them, then its query images while it scores them, never both.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum Part {
+    #[default]
+    Whole,
+    /// The database rooms (`queries` empty).
+    Rooms,
+    /// The query images (`rooms` empty).
+    Queries,
+}
+
+impl Part {
+    fn reads(self, kind: &str) -> bool {
+        match self {
+            Part::Whole => true,
+            Part::Rooms => kind == "db",
+            Part::Queries => kind == "query",
+        }
+    }
+}
+
 /// One database room with its images by id.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Room {
@@ -75,6 +97,17 @@ impl SceneData {
     /// `<dataset>_<scene>_<room>`.
     pub fn room_key(&self, room: &str) -> String {
         format!("{}_{}_{}", self.dataset, self.scene, room)
+    }
+
+    /// Free every object's descriptors (what [`Descriptors::Skip`] would have loaded).
+    pub fn forget_descriptors(&mut self) {
+        let images = self
+            .rooms
+            .iter_mut()
+            .flat_map(|r| r.images.iter_mut().map(|(_, i)| i));
+        for img in images.chain(self.queries.iter_mut().map(|q| &mut q.image)) {
+            img.objects.iter_mut().for_each(|o| o.descs = Vec::new());
+        }
     }
 
     /// The same scene with only the first `n` query images of each room (in file order).
@@ -247,38 +280,51 @@ impl SceneData {
     /// `descs` then empty): training the geometry module needs keypoints and instance ids only,
     /// and the descriptors are most of a scene.
     pub fn load_cache_with(path: &Path, descriptors: Descriptors) -> Result<SceneData> {
+        Self::load_cache_part(path, descriptors, Part::Whole)
+    }
+
+    /// The number of query images of a native cache file, from its header alone.
+    pub fn cache_query_images(path: &Path) -> Result<usize> {
+        let file = fs::File::open(path).map_err(|e| DataError::io(path, e))?;
+        // SAFETY: as in `load_cache_part`; only the header is read.
+        let map = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| DataError::io(path, e))?;
+        let header = read_header(path, &map)?;
+        Ok(header.images.iter().filter(|m| m.kind == "query").count())
+    }
+
+    /// [`SceneData::load_cache_with`], reading only the images of `part`: the others' values
+    /// are neither copied nor paged in.
+    pub fn load_cache_part(path: &Path, descriptors: Descriptors, part: Part) -> Result<SceneData> {
+        let all = descriptors == Descriptors::Load;
+        Self::load_cache_selected(path, part, &|_, _| all)
+    }
+
+    /// The query images of a native cache file, the descriptors read only for the query images
+    /// `i` (in file order) where `descriptors_of(i)` (the others' objects have empty `descs`):
+    /// a chunk of a building's queries, with everything else about them.
+    pub fn load_cache_queries(
+        path: &Path,
+        descriptors_of: &dyn Fn(usize) -> bool,
+    ) -> Result<SceneData> {
+        Self::load_cache_selected(path, Part::Queries, &|query, i| query && descriptors_of(i))
+    }
+
+    /// The images of `part`, the descriptors read where `descriptors_of(query, n)` for the `n`-th
+    /// query image (`query`) or database image (in file order).
+    pub fn load_cache_selected(
+        path: &Path,
+        part: Part,
+        descriptors_of: &dyn Fn(bool, usize) -> bool,
+    ) -> Result<SceneData> {
         let file = fs::File::open(path).map_err(|e| DataError::io(path, e))?;
         // SAFETY: the map is read-only and dropped before this function returns; a file changed
         // underneath would give wrong values, which the offset checks below then catch or not,
         // but never undefined behaviour in safe code reading the copied vectors.
         let map = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| DataError::io(path, e))?;
         let bad = |m: String| DataError::invalid(path, m);
-        let (_, meta) = safetensors::SafeTensors::read_metadata(&map)
-            .map_err(|e| bad(format!("not a native cache (safetensors): {e}")))?;
+        let header = read_header(path, &map)?;
         let st = safetensors::SafeTensors::deserialize(&map)
             .map_err(|e| bad(format!("not a native cache: {e}")))?;
-        let md = meta.metadata().clone().unwrap_or_default();
-        let header: CacheHeader = md
-            .get(CACHE_KEY)
-            .ok_or_else(|| {
-                DataError::field(
-                    path,
-                    CACHE_KEY,
-                    "missing from the metadata: not a native cache",
-                )
-            })
-            .and_then(|h| {
-                serde_json::from_str(h).map_err(|e| {
-                    DataError::field(path, CACHE_KEY, format!("malformed cache header: {e}"))
-                })
-            })?;
-        if header.version != CACHE_VERSION {
-            return Err(DataError::field(
-                path,
-                "version",
-                format!("cache version {}, expected {CACHE_VERSION}", header.version),
-            ));
-        }
         let (images, ids) = (header.images, header.object_ids);
         let tensor = |name: &str, dtype: safetensors::Dtype, cols: Option<usize>| {
             let t = st
@@ -333,21 +379,6 @@ impl SceneData {
                 "the cache's tensors and index disagree: the file is corrupt".into(),
             ));
         }
-        // A flipped bit can make any float NaN: nothing non-finite leaves the cache.
-        let checked: &[(&str, &[u8], usize)] = match descriptors {
-            Descriptors::Load => &[("points", points, 2), ("descs", descs, DESC_DIM)],
-            Descriptors::Skip => &[("points", points, 2)],
-        };
-        for &(name, bytes, cols) in checked {
-            // An f32 is NaN or infinite when its 8 exponent bits are all set: read in place.
-            let bad = bytes.chunks_exact(4).position(|c| {
-                u32::from_le_bytes([c[0], c[1], c[2], c[3]]) & 0x7f80_0000 == 0x7f80_0000
-            });
-            if let Some(i) = bad {
-                let v = f32s(&bytes[4 * i..4 * i + 4])[0];
-                return Err(non_finite(path, name, i, cols, v as f64));
-            }
-        }
         if let Some(i) = first_non_finite(&rel) {
             return Err(non_finite(path, "relative_distance", i, 3, rel[i]));
         }
@@ -357,24 +388,60 @@ impl SceneData {
             rooms: Vec::new(),
             queries: Vec::new(),
         };
+        // A flipped bit can make any float NaN: nothing non-finite leaves the cache. Values are
+        // checked as they are decoded, an image at a time, and its pages then leave the map.
+        let decode = |name: &str, bytes: &[u8], first: usize, cols: usize| -> Result<Vec<f32>> {
+            let v = f32s(bytes);
+            match v.iter().position(|x| !x.is_finite()) {
+                Some(i) => Err(non_finite(path, name, first + i, cols, v[i] as f64)),
+                None => Ok(v),
+            }
+        };
+        let base = points.as_ptr() as usize - map.as_ptr() as usize;
+        let descs_base = descs.as_ptr() as usize - map.as_ptr() as usize;
+        let mut nth = [0usize; 2];
         for (i, m) in images.into_iter().enumerate() {
+            if !part.reads(&m.kind) {
+                continue;
+            }
+            let kind = (m.kind == "query") as usize;
+            let descriptors = match descriptors_of(kind == 1, nth[kind]) {
+                true => Descriptors::Load,
+                false => Descriptors::Skip,
+            };
+            nth[kind] += 1;
             let (o0, o1) = (image_offsets[i] as usize, image_offsets[i + 1] as usize);
             let objects: Vec<RawObject> = (o0..o1)
                 .map(|o| {
                     let (p0, p1) = (object_offsets[o] as usize, object_offsets[o + 1] as usize);
-                    RawObject {
+                    Ok(RawObject {
                         id: ids[o].clone(),
-                        points: f32s(&points[8 * p0..8 * p1])
+                        points: decode("points", &points[8 * p0..8 * p1], 2 * p0, 2)?
                             .chunks_exact(2)
                             .map(|p| [p[0], p[1]])
                             .collect(),
                         descs: match descriptors {
-                            Descriptors::Load => f32s(&descs[4 * DESC_DIM * p0..4 * DESC_DIM * p1]),
+                            Descriptors::Load => decode(
+                                "descs",
+                                &descs[4 * DESC_DIM * p0..4 * DESC_DIM * p1],
+                                DESC_DIM * p0,
+                                DESC_DIM,
+                            )?,
                             Descriptors::Skip => Vec::new(),
                         },
-                    }
+                    })
                 })
-                .collect();
+                .collect::<Result<_>>()?;
+            let (p0, p1) = (
+                object_offsets[o0] as usize,
+                object_offsets[o1.max(o0)] as usize,
+            );
+            forget_pages(&map, base + 8 * p0, 8 * (p1 - p0));
+            forget_pages(
+                &map,
+                descs_base + 4 * DESC_DIM * p0,
+                4 * DESC_DIM * (p1 - p0),
+            );
             let image = ImageObjects {
                 name: m.name,
                 objects,
@@ -409,6 +476,46 @@ impl SceneData {
         }
         Ok(scene)
     }
+}
+
+/// The header of a native cache (its `airloc.cache` metadata), its version checked.
+fn read_header(path: &Path, map: &[u8]) -> Result<CacheHeader> {
+    let (_, meta) = safetensors::SafeTensors::read_metadata(map)
+        .map_err(|e| DataError::invalid(path, format!("not a native cache (safetensors): {e}")))?;
+    let md = meta.metadata().clone().unwrap_or_default();
+    let header: CacheHeader = md
+        .get(CACHE_KEY)
+        .ok_or_else(|| {
+            DataError::field(
+                path,
+                CACHE_KEY,
+                "missing from the metadata: not a native cache",
+            )
+        })
+        .and_then(|h| {
+            serde_json::from_str(h).map_err(|e| {
+                DataError::field(path, CACHE_KEY, format!("malformed cache header: {e}"))
+            })
+        })?;
+    if header.version != CACHE_VERSION {
+        return Err(DataError::field(
+            path,
+            "version",
+            format!("cache version {}, expected {CACHE_VERSION}", header.version),
+        ));
+    }
+    Ok(header)
+}
+
+/// Drop the pages of `map[offset..offset + len]` from this process's resident set: read once,
+/// they would otherwise count against it until the map is dropped (the file stays cached).
+fn forget_pages(map: &memmap2::Mmap, offset: usize, len: usize) {
+    if len == 0 {
+        return;
+    }
+    // SAFETY: the map is a read-only, shared map of a file: MADV_DONTNEED only drops pages that
+    // are read back from the file on the next touch. A failure leaves the pages resident.
+    let _ = unsafe { map.unchecked_advise_range(memmap2::UncheckedAdvice::DontNeed, offset, len) };
 }
 
 fn monotone(offsets: &[i64], end: usize) -> bool {

@@ -28,7 +28,7 @@ use rand_distr::{Distribution, Normal};
 use serde::{Deserialize, Serialize};
 
 use crate::atomic::write_atomic;
-use crate::pickle_write::{Py, TensorOut, dumps};
+use crate::pickle_write::{Py, TensorOut, dump_dict_of_list, dumps};
 use crate::reloc::{DESC_DIM, ImageObjects, QueryImage, RawObject};
 use crate::scene::{Room, SceneData, cache_path};
 use crate::{DataError, Result};
@@ -1331,57 +1331,57 @@ pub fn write_mask_png(path: &Path, mask: &[u16], width: usize, height: usize) ->
 }
 
 fn write_query_file(path: &Path, queries: &[QueryImage]) -> Result<()> {
-    let images = queries
-        .iter()
-        .map(|q| {
-            let o = &q.image.objects;
-            Py::Dict(vec![
-                (
-                    Py::Str("points".into()),
-                    Py::List(
-                        o.iter()
-                            .map(|o| TensorOut::f32(&o.points.concat(), &[o.points.len(), 2]))
-                            .collect(),
-                    ),
+    let image = |q: &QueryImage| {
+        let o = &q.image.objects;
+        Py::Dict(vec![
+            (
+                Py::Str("points".into()),
+                Py::List(
+                    o.iter()
+                        .map(|o| TensorOut::f32(&o.points.concat(), &[o.points.len(), 2]))
+                        .collect(),
                 ),
-                (
-                    Py::Str("descs".into()),
-                    Py::List(
-                        o.iter()
-                            .map(|o| TensorOut::f32(&o.descs, &[o.points.len(), DESC_DIM]))
-                            .collect(),
-                    ),
+            ),
+            (
+                Py::Str("descs".into()),
+                Py::List(
+                    o.iter()
+                        .map(|o| TensorOut::f32(&o.descs, &[o.points.len(), DESC_DIM]))
+                        .collect(),
                 ),
-                (
-                    Py::Str("relative_distance".into()),
-                    Py::List(
-                        q.relative_distance
-                            .iter()
-                            .map(|r| TensorOut::f64(r, &[3]))
-                            .collect(),
-                    ),
+            ),
+            (
+                Py::Str("relative_distance".into()),
+                Py::List(
+                    q.relative_distance
+                        .iter()
+                        .map(|r| TensorOut::f64(r, &[3]))
+                        .collect(),
                 ),
-                (
-                    Py::Str("ids".into()),
-                    Py::List(o.iter().map(|o| Py::Str(o.id.clone())).collect()),
-                ),
-                (
-                    Py::Str("room_image_name".into()),
-                    Py::List(vec![
-                        Py::Str(q.room_key.clone()),
-                        Py::Str(q.image.name.clone()),
-                    ]),
-                ),
-            ])
-        })
-        .collect();
-    write_atomic(
-        path,
-        &dumps(
-            &Py::Dict(vec![(Py::Str("images".into()), Py::List(images))]),
-            4,
-        ),
-    )
+            ),
+            (
+                Py::Str("ids".into()),
+                Py::List(o.iter().map(|o| Py::Str(o.id.clone())).collect()),
+            ),
+            (
+                Py::Str("room_image_name".into()),
+                Py::List(vec![
+                    Py::Str(q.room_key.clone()),
+                    Py::Str(q.image.name.clone()),
+                ]),
+            ),
+        ])
+    };
+    // One query's pickle in memory at a time, through a temporary file and a rename.
+    let mut tmp =
+        crate::atomic::temp_beside(path, "", ".tmp").map_err(|(p, e)| DataError::io(&p, e))?;
+    let written = {
+        let mut out = std::io::BufWriter::new(tmp.as_file_mut());
+        dump_dict_of_list(&mut out, "images", queries.len(), |i| image(&queries[i]), 4)
+            .and_then(|()| std::io::Write::flush(&mut out))
+    };
+    written.map_err(|e| DataError::io(tmp.path(), e))?;
+    crate::atomic::persist(tmp.into_temp_path(), path).map_err(|(p, e)| DataError::io(&p, e))
 }
 
 /// Where a world's cache lives.

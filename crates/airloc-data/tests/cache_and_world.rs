@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 
 use airloc_data::assemble;
-use airloc_data::scene::{SceneData, cache_path};
+use airloc_data::scene::{Descriptors, Part, SceneData, cache_path};
 use airloc_data::synth::{self, WorldConfig};
 
 fn fixture() -> PathBuf {
@@ -33,8 +33,7 @@ fn the_cache_holds_exactly_what_the_release_files_hold() {
             assemble::queries(&fixture(), scene, 2).unwrap().places
         );
         // Without descriptors: the same scene with every object's descriptors empty.
-        let lean =
-            SceneData::load_cache_with(&path, airloc_data::scene::Descriptors::Skip).unwrap();
+        let lean = SceneData::load_cache_with(&path, Descriptors::Skip).unwrap();
         let mut stripped = raw.clone();
         for r in &mut stripped.rooms {
             for (_, img) in &mut r.images {
@@ -45,6 +44,55 @@ fn the_cache_holds_exactly_what_the_release_files_hold() {
             q.image.objects.iter_mut().for_each(|o| o.descs.clear());
         }
         assert_eq!(lean, stripped, "{scene}");
+        // A part at a time: the rooms alone and the queries alone make up the whole.
+        let rooms = SceneData::load_cache_part(&path, Descriptors::Load, Part::Rooms).unwrap();
+        let queries = SceneData::load_cache_part(&path, Descriptors::Load, Part::Queries).unwrap();
+        assert_eq!((&rooms.rooms, rooms.queries.len()), (&raw.rooms, 0));
+        assert_eq!((queries.rooms.len(), &queries.queries), (0, &raw.queries));
+        assert_eq!(
+            SceneData::cache_query_images(&path).unwrap(),
+            raw.queries.len()
+        );
+        // The queries with the descriptors of some images only: the others' are empty.
+        let some = SceneData::load_cache_queries(&path, &|i| i % 2 == 0).unwrap();
+        let mut expected = raw.queries.clone();
+        for (i, q) in expected.iter_mut().enumerate() {
+            if i % 2 == 1 {
+                q.image.objects.iter_mut().for_each(|o| o.descs.clear());
+            }
+        }
+        assert_eq!(some.queries, expected, "{scene}");
+        // A room's first queries alone, read without the others' descriptors.
+        let dataset = airloc_data::Dataset::open(dir.path()).unwrap();
+        for n in [1, 2] {
+            assert_eq!(
+                dataset.load_first_queries(scene, Some(n)).unwrap(),
+                raw.with_queries_per_room(n),
+                "{scene}, {n} per room"
+            );
+        }
+        // And from the release's layout, read whole.
+        let release = airloc_data::Dataset::open(fixture()).unwrap();
+        assert_eq!(
+            release.load_first_queries(scene, Some(1)).unwrap(),
+            raw.with_queries_per_room(1)
+        );
+        let q = release.load_queries(scene, &|i| i == 0).unwrap();
+        assert_eq!(q.queries.len(), raw.queries.len());
+        assert!(q.rooms.is_empty());
+        // Queries a chunk at a time are the queries of the whole, pairs reaching across chunks.
+        for per_query in 1..=2 {
+            let whole = assemble::queries_from(&cached.queries, per_query).unwrap();
+            let (mut places, mut skipped) = (Vec::new(), Vec::new());
+            let n = cached.queries.len();
+            for a in (0..n).step_by(2) {
+                let part = assemble::queries_in(&cached.queries, per_query, a..(a + 2).min(n));
+                let part = part.unwrap();
+                places.extend(part.places);
+                skipped.extend(part.skipped);
+            }
+            assert_eq!((places, skipped), (whole.places, whole.skipped));
+        }
         assert!(
             raw.queries
                 .iter()
