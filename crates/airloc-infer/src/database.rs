@@ -131,6 +131,28 @@ fn encode_rooms<'a>(
     Ok((rooms, images, split.skipped))
 }
 
+/// One scene's database rooms at one K, encoded and not yet indexed: a building alone
+/// ([`SceneDatabase::alone`]) or one of a pool ([`SceneDatabase::pool`]).
+pub struct EncodedRooms {
+    pub dataset: String,
+    pub scene: String,
+    pub rooms: PlaceSet,
+    /// Rooms left out (4 objects or fewer) with their object counts.
+    pub skipped: Vec<(String, usize)>,
+}
+
+impl EncodedRooms {
+    pub fn of(enc: &Encoders, scene: &SceneData, k: usize, wants: Wants) -> Result<Self> {
+        let (rooms, _, skipped) = encode_rooms(enc, scene, k, wants)?;
+        Ok(EncodedRooms {
+            dataset: scene.dataset.clone(),
+            scene: scene.scene.clone(),
+            rooms,
+            skipped,
+        })
+    }
+}
+
 /// A room made of `images` encoded as a database room, refused with 4 objects or fewer.
 fn encode_room(
     enc: &Encoders,
@@ -158,14 +180,7 @@ fn encode_room(
 impl SceneDatabase {
     /// The first `k` images of every room of `scene`, encoded.
     pub fn build(enc: &Encoders, scene: &SceneData, k: usize, wants: Wants) -> Result<Self> {
-        let (rooms, _, skipped) = encode_rooms(enc, scene, k, wants)?;
-        Ok(Self::indexed(
-            scene.dataset.clone(),
-            scene.scene.clone(),
-            rooms,
-            skipped,
-            enc.device(),
-        ))
+        Ok(Self::alone(enc, EncodedRooms::of(enc, scene, k, wants)?))
     }
 
     /// [`SceneDatabase::build`], keeping each room's images (for a file that can be updated).
@@ -303,24 +318,45 @@ impl SceneDatabase {
     /// The rooms of all `scenes` as one database, indexed once: the list the release scores a
     /// query against (REFERENCE.md section 7). Its scene is the scenes' names joined by `+`.
     pub fn pooled(enc: &Encoders, scenes: &[SceneData], k: usize, wants: Wants) -> Result<Self> {
-        let (mut sets, mut skipped) = (Vec::new(), Vec::new());
-        for scene in scenes {
-            let (rooms, _, left_out) = encode_rooms(enc, scene, k, wants)?;
-            sets.push(rooms);
-            skipped.extend(left_out);
-        }
-        let name = |f: &dyn Fn(&SceneData) -> &str| {
-            let mut names: Vec<&str> = scenes.iter().map(f).collect();
+        let parts = scenes
+            .iter()
+            .map(|scene| EncodedRooms::of(enc, scene, k, wants))
+            .collect::<Result<Vec<_>>>()?;
+        Self::pool(enc, parts)
+    }
+
+    /// The rooms of `parts` (one scene's each, encoded apart) as one list: what
+    /// [`SceneDatabase::pooled`] gives for their scenes, with no two scenes in memory at once.
+    pub fn pool(enc: &Encoders, parts: Vec<EncodedRooms>) -> Result<Self> {
+        let name = |f: &dyn Fn(&EncodedRooms) -> &str| {
+            let mut names: Vec<&str> = parts.iter().map(f).collect();
             names.dedup();
             names.join("+")
         };
+        let (dataset, scene) = (name(&|p| &p.dataset), name(&|p| &p.scene));
+        let (mut sets, mut skipped) = (Vec::new(), Vec::new());
+        for p in parts {
+            sets.push(p.rooms);
+            skipped.extend(p.skipped);
+        }
         Ok(Self::indexed(
-            name(&|s| &s.dataset),
-            name(&|s| &s.scene),
+            dataset,
+            scene,
             PlaceSet::concat(sets)?,
             skipped,
             enc.device(),
         ))
+    }
+
+    /// The database of one scene's encoded rooms: [`SceneDatabase::build`] of its scene.
+    pub fn alone(enc: &Encoders, part: EncodedRooms) -> Self {
+        Self::indexed(
+            part.dataset,
+            part.scene,
+            part.rooms,
+            part.skipped,
+            enc.device(),
+        )
     }
 
     /// A database from places assembled elsewhere (a building not in the release's layout).
@@ -813,7 +849,19 @@ impl QuerySet {
         per_query: usize,
         wants: Wants,
     ) -> Result<QuerySet> {
-        let split = assemble::queries_from(&scene.queries, per_query)?;
+        Self::build_range(enc, scene, per_query, wants, 0..scene.queries.len())
+    }
+
+    /// [`QuerySet::build`] of the queries whose first image is one of `which`: a scene's
+    /// queries a chunk at a time, each query as it is in the whole set.
+    pub fn build_range(
+        enc: &Encoders,
+        scene: &SceneData,
+        per_query: usize,
+        wants: Wants,
+        which: std::ops::Range<usize>,
+    ) -> Result<QuerySet> {
+        let split = assemble::queries_in(&scene.queries, per_query, which)?;
         let images: Vec<Vec<&ImageObjects>> = if wants.image_vlad {
             split
                 .places

@@ -5,10 +5,13 @@ use std::collections::BTreeMap;
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-use airloc_data::scene::SceneData;
+use std::borrow::Cow;
+
+use airloc_data::Dataset;
+use airloc_data::scene::{Descriptors, Part, SceneData};
 use serde::Serialize;
 
-use crate::database::{QuerySet, SceneDatabase};
+use crate::database::{EncodedRooms, QuerySet, SceneDatabase};
 use crate::encoders::Encoders;
 use crate::matching::Ensemble;
 use crate::methods::{Method, wants_of};
@@ -16,6 +19,100 @@ use crate::pr::{PrCurve, precision_recall};
 use crate::score::{Batch, Batching, Scorer};
 use crate::stats::{PairedGain, paired_gain, wilson_interval};
 use crate::{InferError, Result};
+
+/// Where an evaluation reads its scenes: already in memory (a slice), or from a dataset a part
+/// at a time ([`FromDataset`]), so that only one building's images are held at once.
+pub trait Scenes: Sync {
+    fn count(&self) -> usize;
+    /// The query images of scene `i` (for progress totals).
+    fn query_images(&self, i: usize) -> Result<usize>;
+    /// Scene `i`, or only its database rooms or its query images.
+    fn scene(&self, i: usize, part: Part) -> Result<Cow<'_, SceneData>>;
+    /// The query images of scene `i`, their descriptors read for the images `j` where
+    /// `descriptors_of(j)` (or for all of them).
+    fn queries(
+        &self,
+        i: usize,
+        descriptors_of: &dyn Fn(usize) -> bool,
+    ) -> Result<Cow<'_, SceneData>>;
+    /// Scene `i` with only the first `per_room` query images of each room.
+    fn first_queries(&self, i: usize, per_room: usize) -> Result<SceneData> {
+        Ok(self.scene(i, Part::Whole)?.with_queries_per_room(per_room))
+    }
+    /// Every scene, when they are in memory already.
+    fn loaded(&self) -> Option<&[SceneData]> {
+        None
+    }
+}
+
+/// Scenes already in memory.
+pub struct Loaded<'a>(pub &'a [SceneData]);
+
+impl Scenes for Loaded<'_> {
+    fn count(&self) -> usize {
+        self.0.len()
+    }
+
+    fn query_images(&self, i: usize) -> Result<usize> {
+        Ok(self.0[i].queries.len())
+    }
+
+    fn scene(&self, i: usize, _: Part) -> Result<Cow<'_, SceneData>> {
+        Ok(Cow::Borrowed(&self.0[i]))
+    }
+
+    fn queries(&self, i: usize, _: &dyn Fn(usize) -> bool) -> Result<Cow<'_, SceneData>> {
+        Ok(Cow::Borrowed(&self.0[i]))
+    }
+
+    fn loaded(&self) -> Option<&[SceneData]> {
+        Some(self.0)
+    }
+}
+
+/// Scenes of a dataset, loaded when evaluation reaches them and dropped when it is done.
+pub struct FromDataset<'a> {
+    pub dataset: &'a Dataset,
+    pub names: &'a [String],
+}
+
+impl Scenes for FromDataset<'_> {
+    fn count(&self) -> usize {
+        self.names.len()
+    }
+
+    fn query_images(&self, i: usize) -> Result<usize> {
+        Ok(self.dataset.query_images(&self.names[i])?)
+    }
+
+    fn scene(&self, i: usize, part: Part) -> Result<Cow<'_, SceneData>> {
+        let scene = self
+            .dataset
+            .load_part(&self.names[i], Descriptors::Load, part)?;
+        Ok(Cow::Owned(scene))
+    }
+
+    fn queries(
+        &self,
+        i: usize,
+        descriptors_of: &dyn Fn(usize) -> bool,
+    ) -> Result<Cow<'_, SceneData>> {
+        let scene = self.dataset.load_queries(&self.names[i], descriptors_of)?;
+        Ok(Cow::Owned(scene))
+    }
+
+    fn first_queries(&self, i: usize, per_room: usize) -> Result<SceneData> {
+        Ok(self
+            .dataset
+            .load_first_queries(&self.names[i], Some(per_room))?)
+    }
+}
+
+/// Query images scored together: a scene's queries are read, encoded and scored this many at a
+/// time (with their partners), so that memory does not grow with a building's queries. The answers are those of the
+/// whole scene at once; a score may differ from that in its last bits (NetVLAD's padded
+/// batches and the products' blocks are not the same).
+pub const QUERY_CHUNK: usize = 32;
 
 /// Which rooms a query is scored against.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
@@ -335,8 +432,9 @@ struct Acc {
     /// For `airloc`: the same under the perfect geometry, and under each null draw.
     ceiling_hits: Vec<bool>,
     null_hits: Vec<Vec<bool>>,
-    /// The sum over queries of one over their rooms.
-    chance: f64,
+    /// One over the rooms of each query asked, in order; a scene's are summed when it is done
+    /// (so that chance does not depend on how a scene's queries were split).
+    chance: Vec<f64>,
     scores: Vec<f32>,
     positive: Vec<bool>,
     predictions: Vec<Prediction>,
@@ -347,7 +445,7 @@ impl Acc {
     /// whose column holds no positive), its PR scores.
     fn add(&mut self, answer: usize, truth: Option<usize>, scores: &[f32], used_geometry: bool) {
         self.queries += 1;
-        self.chance += 1.0 / scores.len().max(1) as f64;
+        self.chance.push(1.0 / scores.len().max(1) as f64);
         self.correct += (Some(answer) == truth) as usize;
         self.hits.push(Some(answer) == truth);
         self.room_missing += truth.is_none() as usize;
@@ -366,7 +464,7 @@ impl Acc {
         self.used_geometry += other.used_geometry;
         self.hits.append(&mut other.hits);
         self.ceiling_hits.append(&mut other.ceiling_hits);
-        self.chance += other.chance;
+        self.chance.append(&mut other.chance);
         if self.null_hits.is_empty() {
             self.null_hits = std::mem::take(&mut other.null_hits);
         } else {
@@ -433,17 +531,19 @@ impl SceneWork<'_> {
             .fold(f32::NEG_INFINITY, f32::max)
     }
 
-    /// Every method at every K on the queries of scene `scene_index`.
-    /// `tick(n)` after each K: `n` query images done.
-    fn score_scene(
+    /// Every method at every K on the queries of scene `scene_index` whose first image is one
+    /// of `which`. `tick(n)` after each K: `n` query images done.
+    fn score_queries(
         &self,
         scene_index: usize,
         scene: &SceneData,
+        which: std::ops::Range<usize>,
         tick: &(dyn Fn(usize) + Sync),
     ) -> Result<ScenePart> {
         let (enc, opts) = (self.enc, self.opts);
         let mut part = ScenePart::default();
-        let queries = QuerySet::build(enc, scene, opts.query_images, self.wants)?;
+        let images = which.len();
+        let queries = QuerySet::build_range(enc, scene, opts.query_images, self.wants, which)?;
         part.node += queries.node_encoding;
         part.encoded += queries.places.len();
         part.skipped
@@ -558,13 +658,13 @@ impl SceneWork<'_> {
                     }
                 }
             }
-            tick(scene.queries.len());
+            tick(images);
         }
         Ok(part)
     }
 }
 
-fn check(enc: &Encoders, opts: &EvalOptions, scenes: &[SceneData]) -> Result<()> {
+fn check(enc: &Encoders, opts: &EvalOptions, scenes: &dyn Scenes) -> Result<()> {
     if opts.ks.is_empty() || opts.ks.contains(&0) {
         return Err(InferError::Input(format!(
             "K must be a list of values of 1 or more, found {:?}",
@@ -589,7 +689,7 @@ fn check(enc: &Encoders, opts: &EvalOptions, scenes: &[SceneData]) -> Result<()>
             )));
         }
     }
-    if scenes.is_empty() {
+    if scenes.count() == 0 {
         return Err(InferError::Input("no scenes to evaluate".into()));
     }
     Ok(())
@@ -604,24 +704,49 @@ pub fn evaluate(
     opts: &EvalOptions,
     progress: &(dyn Fn(usize, usize) + Sync),
 ) -> Result<Report> {
+    evaluate_scenes(enc, &Loaded(scenes), opts, progress)
+}
+
+/// [`evaluate`] of scenes read from `scenes` a part at a time: one building's database images
+/// while its rooms are encoded, then one building's query images while they are scored.
+pub fn evaluate_scenes(
+    enc: &Encoders,
+    scenes: &dyn Scenes,
+    opts: &EvalOptions,
+    progress: &(dyn Fn(usize, usize) + Sync),
+) -> Result<Report> {
     check(enc, opts, scenes)?;
     let wants = wants_of(&opts.methods);
-    let total: usize = scenes.iter().map(|s| s.queries.len()).sum::<usize>() * opts.ks.len();
+    let n = scenes.count();
+    let mut total = 0;
+    for i in 0..n {
+        total += scenes.query_images(i)? * opts.ks.len();
+    }
     let mut skipped = Skipped::default();
 
-    // The databases, built once per K: per scene, or pooled over the scenes.
+    // The databases, built once per K, one scene's rooms in memory at a time: per scene, or
+    // pooled over the scenes.
+    let mut parts: Vec<Vec<EncodedRooms>> = opts.ks.iter().map(|_| Vec::new()).collect();
+    let mut names = Vec::with_capacity(n);
+    for i in 0..n {
+        let scene = scenes.scene(i, Part::Rooms)?;
+        names.push(scene.scene.clone());
+        for (k_index, &k) in opts.ks.iter().enumerate() {
+            let with_k = |e: InferError| match e {
+                InferError::Data(d) => InferError::Input(format!("K = {k}: {d}")),
+                other => other,
+            };
+            parts[k_index].push(EncodedRooms::of(enc, &scene, k, wants).map_err(with_k)?);
+        }
+    }
     let mut databases: Vec<Vec<SceneDatabase>> = Vec::with_capacity(opts.ks.len());
-    for &k in &opts.ks {
-        let with_k = |e: InferError| match e {
-            InferError::Data(d) => InferError::Input(format!("K = {k}: {d}")),
-            other => other,
-        };
+    for (k_parts, &k) in parts.into_iter().zip(&opts.ks) {
         let dbs = match opts.scope {
-            Scope::Building => scenes
-                .iter()
-                .map(|scene| SceneDatabase::build(enc, scene, k, wants).map_err(with_k))
-                .collect::<Result<Vec<_>>>()?,
-            Scope::All => vec![SceneDatabase::pooled(enc, scenes, k, wants).map_err(with_k)?],
+            Scope::Building => k_parts
+                .into_iter()
+                .map(|p| SceneDatabase::alone(enc, p))
+                .collect(),
+            Scope::All => vec![SceneDatabase::pool(enc, k_parts)?],
         };
         for db in &dbs {
             skipped
@@ -664,17 +789,50 @@ pub fn evaluate(
     let threads = opts
         .threads
         .unwrap_or_else(|| crate::threads::for_device(enc.device()))
-        .clamp(1, scenes.len());
-    let parts = crate::threads::on_threads(scenes.len(), threads, |i| {
-        work.score_scene(i, &scenes[i], &tick)
-    })?;
+        .max(1);
     // The databases' skipped rooms first, then each scene's skipped queries.
     let mut all = ScenePart {
         skipped,
         ..ScenePart::default()
     };
-    for part in parts {
-        all.append(part);
+    for i in 0..n {
+        // Which image pairs with which, from the keypoints alone; then each chunk reads the
+        // descriptors of its own images and their partners only.
+        let light = scenes.queries(i, &|_| false)?;
+        let partner = airloc_data::assemble::partners(&light.queries, opts.query_images);
+        let nq = light.queries.len();
+        drop(light);
+        let chunks: Vec<std::ops::Range<usize>> = (0..nq)
+            .step_by(QUERY_CHUNK)
+            .map(|a| a..(a + QUERY_CHUNK).min(nq))
+            .collect();
+        let parts = crate::threads::on_threads(chunks.len(), threads.min(chunks.len()), |c| {
+            let mut wanted = vec![false; nq];
+            for j in chunks[c].clone() {
+                wanted[j] = true;
+                if let Some(p) = partner[j] {
+                    wanted[p] = true;
+                }
+            }
+            let scene = scenes.queries(i, &|j| wanted.get(j).copied().unwrap_or(false))?;
+            work.score_queries(i, &scene, chunks[c].clone(), &tick)
+        })?;
+        let mut of_scene = ScenePart::default();
+        for part in parts {
+            of_scene.append(part);
+        }
+        // Chunks list their queries of a missing room K by K: per scene, K first, as the whole
+        // scene at once lists them (a stable sort keeps the queries' order within one K).
+        let k_at = |k: &usize| opts.ks.iter().position(|x| x == k);
+        of_scene
+            .skipped
+            .queries_room_missing
+            .sort_by_key(|(k, _)| k_at(k));
+        // Chance sums a scene's queries in order, then the scenes' sums in order.
+        for acc in of_scene.accs.values_mut() {
+            acc.chance = vec![acc.chance.iter().sum()];
+        }
+        all.append(of_scene);
     }
     let ScenePart {
         accs,
@@ -741,7 +899,7 @@ pub fn evaluate(
                 gain_over_appearance,
                 null_gain,
                 ceiling_gain,
-                chance: acc.chance / acc.queries.max(1) as f64,
+                chance: acc.chance.iter().sum::<f64>() / acc.queries.max(1) as f64,
                 pr_auc: curve.auc,
                 max_score: acc.scores.iter().copied().fold(f32::NEG_INFINITY, f32::max),
                 f1: curve.f1,
@@ -756,7 +914,7 @@ pub fn evaluate(
         timing_ms_per_query: timing,
         device: airloc_model::device_name(enc.device()),
         scope: opts.scope,
-        scenes: scenes.iter().map(|s| s.scene.clone()).collect(),
+        scenes: names,
         query_images: opts.query_images,
         skipped,
         ensembles,

@@ -34,7 +34,7 @@ pub mod workload;
 pub use database::{QuerySet, RoomDatabase, SceneDatabase};
 pub use encoders::{Encoders, Fingerprints};
 pub use error::{InferError, Result};
-pub use eval::{EvalOptions, Report, Scope, evaluate};
+pub use eval::{EvalOptions, Report, Scope, evaluate, evaluate_scenes};
 pub use locate::{Located, Query, locate, locate_batch};
 pub use matching::Ensemble;
 pub use methods::Method;

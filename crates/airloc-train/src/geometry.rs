@@ -6,9 +6,9 @@ use std::borrow::Cow;
 use std::ops::Range;
 use std::path::Path;
 
-use airloc_data::scene::SceneData;
-use airloc_infer::eval::EvalOptions;
-use airloc_infer::{Encoders, Ensemble, Method, evaluate};
+use airloc_data::scene::{Part, SceneData};
+use airloc_infer::eval::{EvalOptions, Loaded, Scenes};
+use airloc_infer::{Encoders, Ensemble, Method, evaluate, evaluate_scenes};
 use airloc_model::Checkpoint;
 use airloc_model::loss::{Margins, room_matching_loss};
 use airloc_model::nn::{tensor_from, to_vec};
@@ -142,7 +142,7 @@ impl ChosenEnsemble {
 pub fn choose_ensemble(
     model: &Geometry,
     netvlad: &NetVlad,
-    val_scenes: &[SceneData],
+    val_scenes: &dyn Scenes,
     k: usize,
     device: &Device,
 ) -> Result<(Ensemble, f64, f64, usize)> {
@@ -155,7 +155,7 @@ pub fn choose_ensemble(
         ensembles: ensembles.clone(),
         ..EvalOptions::default()
     };
-    let report = evaluate(&enc, val_scenes, &opts, &|_, _| {})?;
+    let report = evaluate_scenes(&enc, val_scenes, &opts, &|_, _| {})?;
     let acc = |e: Ensemble| {
         report
             .row(Method::Airloc, k, Some(e))
@@ -437,19 +437,43 @@ pub fn train_geometry(
     device: &Device,
     progress: &dyn Progress<GeometryMeasures>,
 ) -> Result<TrainedGeometry> {
+    train_geometry_from(
+        cfg,
+        train_scenes,
+        &Loaded(val_scenes),
+        resume,
+        device,
+        progress,
+    )
+}
+
+/// [`train_geometry`] with the validation scenes read from `val_scenes` as they are needed: the
+/// first queries of each room for the epochs (`val_queries_per_room`), every query at the end.
+/// The training scenes' descriptors are not read.
+pub fn train_geometry_from(
+    cfg: &GeometryTrainConfig,
+    train_scenes: &[SceneData],
+    val_scenes: &dyn Scenes,
+    resume: Option<&Path>,
+    device: &Device,
+    progress: &dyn Progress<GeometryMeasures>,
+) -> Result<TrainedGeometry> {
     cfg.check()?;
     let autodiff = device.clone().autodiff();
     let sampling = cfg.sampling();
     let set = TrainingSet::with_sampling(train_scenes, cfg.k, &sampling)?;
-    let val = if val_scenes.is_empty() {
+    let val = if val_scenes.count() == 0 {
         None
     } else {
-        let scenes: Cow<[SceneData]> = match cfg.val_queries_per_room {
-            Some(n) => val_scenes
-                .iter()
-                .map(|s| s.with_queries_per_room(n))
-                .collect(),
-            None => Cow::Borrowed(val_scenes),
+        let scenes: Cow<[SceneData]> = match (cfg.val_queries_per_room, val_scenes.loaded()) {
+            (None, Some(loaded)) => Cow::Borrowed(loaded),
+            (per_room, _) => (0..val_scenes.count())
+                .map(|i| match per_room {
+                    Some(n) => Ok(val_scenes.first_queries(i, n)?),
+                    None => Ok(val_scenes.scene(i, Part::Whole)?.into_owned()),
+                })
+                .collect::<Result<Vec<_>>>()?
+                .into(),
         };
         let vs = TrainingSet::new(&scenes, cfg.k)?;
         let queries = vs.single_image_queries();

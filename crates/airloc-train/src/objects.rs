@@ -293,8 +293,8 @@ struct ObjectTask<'a, E> {
     cfg: &'a ObjectTrainConfig,
     plain: Device,
     device: Device,
-    set: PairSet,
-    val: Option<(PairSet, Vec<Pair>)>,
+    set: &'a PairSet,
+    val: Option<(&'a PairSet, Vec<Pair>)>,
     pairs: Vec<Pair>,
     skipped: usize,
     _encoder: std::marker::PhantomData<E>,
@@ -373,7 +373,7 @@ impl<E: TrainableEncoder> Task for ObjectTask<'_, E> {
     }
 
     fn step(&mut self, enc: E, adam: &mut Adam, items: Range<usize>) -> Result<(E, f32)> {
-        let set = &self.set;
+        let set = self.set;
         let images: Vec<&[TrainObject]> = self.pairs[items]
             .iter()
             .flat_map(|&(r, a, b)| [set.rooms[r][a].as_slice(), set.rooms[r][b].as_slice()])
@@ -438,6 +438,29 @@ impl<E: TrainableEncoder> Task for ObjectTask<'_, E> {
     }
 }
 
+/// The images object encoders train and validate on: pairs of views of one room, within a
+/// configuration's limits. Built once, they serve every encoder of the same limits, and the
+/// scenes they were drawn from can go.
+pub struct ObjectData {
+    pub set: PairSet,
+    /// The validation pairs, when there are validation scenes.
+    pub val: Option<PairSet>,
+}
+
+impl ObjectData {
+    pub fn of(
+        cfg: &ObjectTrainConfig,
+        train_scenes: &[SceneData],
+        val_scenes: &[SceneData],
+    ) -> ObjectData {
+        ObjectData {
+            set: PairSet::with_limits(train_scenes, cfg.pair_limits()),
+            val: (!val_scenes.is_empty())
+                .then(|| PairSet::with_limits(val_scenes, cfg.pair_limits())),
+        }
+    }
+}
+
 /// Train (or resume) an object encoder on `train_scenes`, validating on `val_scenes`, on
 /// `device` (its autodiff form for the steps).
 pub fn train_objects(
@@ -449,10 +472,22 @@ pub fn train_objects(
     progress: &dyn Progress<ObjectMeasures>,
 ) -> Result<TrainedObjects> {
     cfg.check()?;
-    let set = PairSet::with_limits(train_scenes, cfg.pair_limits());
+    let data = ObjectData::of(cfg, train_scenes, val_scenes);
+    train_objects_on(cfg, &data, resume, device, progress)
+}
+
+/// [`train_objects`] on pairs drawn already (`data`, drawn within `cfg`'s limits).
+pub fn train_objects_on(
+    cfg: &ObjectTrainConfig,
+    data: &ObjectData,
+    resume: Option<&Path>,
+    device: &Device,
+    progress: &dyn Progress<ObjectMeasures>,
+) -> Result<TrainedObjects> {
+    cfg.check()?;
+    let set = &data.set;
     let images = set.image_count();
-    let val = (!val_scenes.is_empty()).then(|| {
-        let v = PairSet::with_limits(val_scenes, cfg.pair_limits());
+    let val = data.val.as_ref().map(|v| {
         let (pairs, _) = v.fixed_pairs();
         (v, pairs)
     });
@@ -465,8 +500,8 @@ pub fn train_objects(
     };
     fn go<E: TrainableEncoder>(
         cfg: &ObjectTrainConfig,
-        set: PairSet,
-        val: Option<(PairSet, Vec<Pair>)>,
+        set: &PairSet,
+        val: Option<(&PairSet, Vec<Pair>)>,
         resume: Option<&Path>,
         device: &Device,
         progress: &dyn Progress<ObjectMeasures>,
