@@ -26,12 +26,16 @@ static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 /// `mi_option_purge_delay` in mimalloc 3 (libmimalloc-sys 0.1.49, pinned): the 16th option.
 const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
 
-/// Never hand freed pages back to the OS: a training step frees and reallocates the same large
-/// buffers, and returning them costs a page fault and a zero-fill per page on the next step (the
-/// process keeps its high-water mark instead, as glibc's would with trimming off).
+/// How long freed pages stay with the process before mimalloc hands them back: a training step
+/// frees and reallocates the same large buffers within milliseconds, and returning them would
+/// cost a page fault and a zero-fill per page on the next step; what stays free longer (a
+/// building evaluated, a training run's data) goes back, so the resident set follows what is in
+/// use rather than its high-water mark.
+const PURGE_DELAY_MS: std::os::raw::c_long = 1000;
+
 fn keep_freed_pages() {
     // SAFETY: sets a process-wide option of the allocator; mimalloc allows it at any time.
-    unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
+    unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, PURGE_DELAY_MS) };
 }
 
 use airloc_model::state::StateDict;

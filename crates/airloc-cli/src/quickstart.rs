@@ -7,15 +7,18 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use airloc_data::Dataset;
+use airloc_data::scene::SceneData;
 use airloc_data::synth;
 use airloc_infer::eval::EvalOptions;
-use airloc_infer::{Encoders, Method, evaluate};
+use airloc_infer::{Encoders, Method, evaluate_scenes};
 use airloc_model::{Device, Gcn, Geometry, NetVlad};
 use airloc_train::config::{GeometryTrainConfig, ObjectEncoder, ObjectTrainConfig};
 use airloc_train::data::PairSet;
-use airloc_train::geometry::train_geometry;
+use airloc_train::geometry::train_geometry_from;
 use airloc_train::kmeans::{KMeans, init_netvlad};
-use airloc_train::objects::{DescriptorMean, EncodesObjects, reidentify, train_objects};
+use airloc_train::objects::{
+    DescriptorMean, EncodesObjects, ObjectData, reidentify, train_objects_on,
+};
 use anyhow::{Context, Result};
 use clap::Args;
 
@@ -172,11 +175,14 @@ pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
         }
     };
     let dataset = Dataset::open(&a.data)?;
-    let train_scenes = dataset.load_all(&world.train_scenes)?;
-    let test_scenes = dataset.load_all(&world.test_scenes)?;
+    let mut train_scenes = dataset.load_all(&world.train_scenes)?;
     // Training chooses its epochs on the validation building; the test buildings are only
-    // evaluated.
+    // evaluated, and read one at a time when they are.
     let val_scenes = dataset.load_all(&world.val_scenes)?;
+    let val_source = airloc_infer::eval::FromDataset {
+        dataset: &dataset,
+        names: &world.val_scenes,
+    };
 
     // 2. NetVLAD by k-means over the training buildings' database descriptors.
     step(2, "NetVLAD from k-means centroids");
@@ -231,15 +237,23 @@ pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
     cfg.netvlad = Some(netvlad_path.clone());
     cfg.epochs = epochs;
     cfg.out = a.checkpoints.join(format!("geometry{suffix}"));
+    // What the trainings need is drawn once and the scenes freed: the object encoders' pairs
+    // (both encoders draw within the same limits), the training scenes without descriptors for
+    // the geometry module, the validation building read again when geometry validates.
+    let object_data = ObjectData::of(&gcn_cfg, &train_scenes, &val_scenes);
+    drop(val_scenes);
+    train_scenes
+        .iter_mut()
+        .for_each(SceneData::forget_descriptors);
     let multi = crate::log::multi();
-    let (train, val) = (&train_scenes[..], &val_scenes[..]);
+    let train = &train_scenes[..];
     let objects = |c: &ObjectTrainConfig| {
         train_once(
             c.encoder.name(),
             c.run().finished(),
             c.epochs,
             &multi,
-            |bars| Ok(train_objects(c, train, val, None, device, bars)?.run),
+            |bars| Ok(train_objects_on(c, &object_data, None, device, bars)?.run),
         )
     };
     let (gcn_path, tuned_path, best) = std::thread::scope(|s| -> Result<_> {
@@ -250,7 +264,7 @@ pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
                 cfg.run().finished(),
                 cfg.epochs,
                 &multi,
-                |bars| Ok(train_geometry(&cfg, train, val, None, device, bars)?.run),
+                |bars| Ok(train_geometry_from(&cfg, train, &val_source, None, device, bars)?.run),
             )?;
             Ok((tuned, best))
         });
@@ -273,30 +287,54 @@ pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
         ("descriptor mean (no learning)", &DescriptorMean),
     ];
     // Re-identification on the held-out and on the training buildings (the pairs training
-    // validates on): the gap is overfitting. One job per set and encoder, on the cores.
-    let sets: Vec<(PairSet, Vec<_>)> = [&test_scenes, &train_scenes]
+    // validates on): the gap is overfitting. The pairs are drawn a building at a time (what
+    // all at once gives), the training buildings dropped first. One job per set and encoder.
+    let limits = gcn_cfg.pair_limits();
+    drop(train_scenes);
+    drop(object_data.val);
+    let train_pairs = object_data.set;
+    let mut test_pairs = PairSet { rooms: Vec::new() };
+    for name in &world.test_scenes {
+        // The pairs read a room's first queries only: the others' descriptors stay on disk.
+        let scene = dataset.load_first_queries(name, limits.queries_per_room)?;
+        test_pairs
+            .rooms
+            .extend(PairSet::with_limits(std::slice::from_ref(&scene), limits).rooms);
+    }
+    let sets: Vec<(PairSet, Vec<_>)> = [test_pairs, train_pairs]
         .into_iter()
-        .map(|scenes| {
-            let pairs = PairSet::with_limits(scenes, gcn_cfg.pair_limits());
+        .map(|pairs| {
             let (fixed, _) = pairs.fixed_pairs();
             (pairs, fixed)
         })
         .collect();
-    let jobs = 2 * encoders.len();
+    let (n, jobs) = (encoders.len(), 2 * encoders.len());
     let pb = crate::reloc::bar(jobs, "re-id");
-    let rates =
-        airloc_infer::threads::on_threads(jobs, airloc_infer::threads::for_device(device), |j| {
-            let n = encoders.len();
-            let ((pairs, fixed), (_, e)) = (&sets[j / n], encoders[j % n]);
-            let (c, n, _) = reidentify(e, pairs, fixed, margins, device)?;
-            pb.inc(1);
-            Ok::<_, anyhow::Error>(c as f64 / n.max(1) as f64)
+    // Two lanes, each running its jobs in turn: the NetVLAD encoders' (each holds every
+    // object's 8,192 values at once) in one, the others in the other, so that no two of the
+    // large ones are in memory together. Each job's result does not depend on its lane.
+    let lanes: [Vec<usize>; 2] = [
+        (0..jobs).filter(|j| j % n < 2).collect(),
+        (0..jobs).filter(|j| j % n >= 2).collect(),
+    ];
+    let done =
+        airloc_infer::threads::on_threads(2, airloc_infer::threads::for_device(device), |l| {
+            lanes[l]
+                .iter()
+                .map(|&j| {
+                    let ((pairs, fixed), (_, e)) = (&sets[j / n], encoders[j % n]);
+                    let (c, asked, _) = reidentify(e, pairs, fixed, margins, device)?;
+                    pb.inc(1);
+                    Ok::<_, anyhow::Error>((j, c as f64 / asked.max(1) as f64))
+                })
+                .collect::<Result<Vec<_>>>()
         })?;
+    let mut rates = vec![0.0; jobs];
+    for (j, rate) in done.into_iter().flatten() {
+        rates[j] = rate;
+    }
     pb.finish_and_clear();
-    // The training buildings are done with: evaluation's scenes on two threads need the room.
     drop(sets);
-    drop(train_scenes);
-    drop(val_scenes);
     let reid: Vec<&[f64]> = rates.chunks(encoders.len()).collect();
     for (row, which) in ["held-out", "training"].into_iter().enumerate() {
         let parts: Vec<String> = encoders
@@ -332,12 +370,18 @@ pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
     };
     let chosen_path = cfg.out.join(airloc_train::geometry::ENSEMBLE_FILE);
     let chosen = airloc_train::geometry::ChosenEnsemble::read(&chosen_path).ok();
-    let total: usize = test_scenes.iter().map(|s| s.queries.len()).sum::<usize>() * opts.ks.len();
-    let pb = crate::log::bar(total as u64).with_style(
+    let pb = crate::log::bar(0).with_style(
         ProgressStyle::with_template("queries [{bar:40}] {pos}/{len} {elapsed_precise}")
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
-    let report = evaluate(&enc, &test_scenes, &opts, &|d, _| pb.set_position(d as u64))?;
+    let scenes = airloc_infer::eval::FromDataset {
+        dataset: &dataset,
+        names: &world.test_scenes,
+    };
+    let report = evaluate_scenes(&enc, &scenes, &opts, &|d, total| {
+        pb.set_length(total as u64);
+        pb.set_position(d as u64)
+    })?;
     pb.finish_and_clear();
     crate::reloc::print_report(&report, &opts);
     if let Some(c) = &chosen {

@@ -8,7 +8,7 @@ use airloc_data::reloc::read_image;
 use airloc_data::scene::SceneData;
 use airloc_infer::eval::{EvalOptions, Report, ResultRow, Scope};
 use airloc_infer::methods::wants_of;
-use airloc_infer::{Encoders, Ensemble, Method, RoomDatabase, evaluate, locate};
+use airloc_infer::{Encoders, Ensemble, Method, RoomDatabase, evaluate_scenes, locate};
 use airloc_model::Device;
 use anyhow::{Context, Result};
 
@@ -385,9 +385,14 @@ pub fn run_eval(a: EvalArgs, device: &Device) -> Result<()> {
     {
         opts.ensembles.push(c.ensemble);
     }
-    let scenes = load_scenes(&a.data, &a.buildings.names())?;
-    let total: usize = scenes.iter().map(|s| s.queries.len()).sum::<usize>() * opts.ks.len();
-    let pb = crate::log::bar(total as u64);
+    // Scenes are read as evaluation reaches them: one building's images in memory at a time.
+    let dataset = Dataset::open(&a.data)?;
+    let names = dataset.scenes_or_all(&a.buildings.names());
+    let scenes = airloc_infer::eval::FromDataset {
+        dataset: &dataset,
+        names: &names,
+    };
+    let pb = crate::log::bar(0);
     pb.set_style(
         ProgressStyle::with_template(
             "{msg:>8} [{bar:40}] {pos}/{len} queries {elapsed_precise} eta {eta}",
@@ -397,7 +402,8 @@ pub fn run_eval(a: EvalArgs, device: &Device) -> Result<()> {
     );
     pb.set_message("eval");
     let start = Instant::now();
-    let report = evaluate(&enc, &scenes, &opts, &|done, _| {
+    let report = evaluate_scenes(&enc, &scenes, &opts, &|done, total| {
+        pb.set_length(total as u64);
         pb.set_position(done as u64)
     })?;
     pb.finish_and_clear();
