@@ -152,16 +152,7 @@ impl Dataset {
         }
         // Which query images are their room's first n, from the keypoints alone.
         let light = SceneData::load_cache_part(&cached, Descriptors::Skip, Part::Queries)?;
-        let mut seen: std::collections::HashMap<&str, usize> = Default::default();
-        let first: Vec<bool> = light
-            .queries
-            .iter()
-            .map(|q| {
-                let c = seen.entry(q.room_key.as_str()).or_default();
-                *c += 1;
-                *c <= n
-            })
-            .collect();
+        let first = crate::scene::first_of_each_room(&light.queries, n);
         let scene = SceneData::load_cache_selected(&cached, Part::Whole, &|query, i| {
             !query || first.get(i).copied().unwrap_or(false)
         })?;

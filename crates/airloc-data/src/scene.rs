@@ -112,16 +112,12 @@ impl SceneData {
 
     /// The same scene with only the first `n` query images of each room (in file order).
     pub fn with_queries_per_room(&self, n: usize) -> SceneData {
-        let mut seen: std::collections::HashMap<&str, usize> = std::collections::HashMap::new();
+        let first = first_of_each_room(&self.queries, n);
         let queries = self
             .queries
             .iter()
-            .filter(|q| {
-                let c = seen.entry(q.room_key.as_str()).or_default();
-                *c += 1;
-                *c <= n
-            })
-            .cloned()
+            .zip(first)
+            .filter_map(|(q, keep)| keep.then(|| q.clone()))
             .collect();
         SceneData {
             dataset: self.dataset.clone(),
@@ -505,6 +501,19 @@ fn read_header(path: &Path, map: &[u8]) -> Result<CacheHeader> {
         ));
     }
     Ok(header)
+}
+
+/// Whether each of `queries` is one of the first `n` of its room (in order).
+pub fn first_of_each_room(queries: &[QueryImage], n: usize) -> Vec<bool> {
+    let mut seen: std::collections::HashMap<&str, usize> = Default::default();
+    queries
+        .iter()
+        .map(|q| {
+            let c = seen.entry(q.room_key.as_str()).or_default();
+            *c += 1;
+            *c <= n
+        })
+        .collect()
 }
 
 /// Drop the pages of `map[offset..offset + len]` from this process's resident set: read once,
