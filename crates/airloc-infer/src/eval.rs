@@ -109,9 +109,9 @@ impl Scenes for FromDataset<'_> {
 }
 
 /// Query images scored together: a scene's queries are read, encoded and scored this many at a
-/// time (with their partners), so that memory does not grow with a building's queries. The answers are those of the
-/// whole scene at once; a score may differ from that in its last bits (NetVLAD's padded
-/// batches and the products' blocks are not the same).
+/// time (with their partners), so that memory does not grow with a building's queries. The
+/// answers are those of the whole scene at once; a score may differ from that in its last bits
+/// (NetVLAD's padded batches and the products' blocks are not the same).
 pub const QUERY_CHUNK: usize = 32;
 
 /// Which rooms a query is scored against.
@@ -718,10 +718,10 @@ pub fn evaluate_scenes(
     check(enc, opts, scenes)?;
     let wants = wants_of(&opts.methods);
     let n = scenes.count();
-    let mut total = 0;
-    for i in 0..n {
-        total += scenes.query_images(i)? * opts.ks.len();
-    }
+    let query_images = (0..n)
+        .map(|i| scenes.query_images(i))
+        .collect::<Result<Vec<usize>>>()?;
+    let total = query_images.iter().sum::<usize>() * opts.ks.len();
     let mut skipped = Skipped::default();
 
     // The databases, built once per K, one scene's rooms in memory at a time: per scene, or
@@ -796,12 +796,16 @@ pub fn evaluate_scenes(
         ..ScenePart::default()
     };
     for i in 0..n {
-        // Which image pairs with which, from the keypoints alone; then each chunk reads the
-        // descriptors of its own images and their partners only.
-        let light = scenes.queries(i, &|_| false)?;
-        let partner = airloc_data::assemble::partners(&light.queries, opts.query_images);
-        let nq = light.queries.len();
-        drop(light);
+        // Pairs: which image pairs with which, from the keypoints alone. Then each chunk reads
+        // the descriptors of its own images and their partners only.
+        let nq = query_images[i];
+        let partner = match opts.query_images {
+            1 => vec![None; nq],
+            _ => airloc_data::assemble::partners(
+                &scenes.queries(i, &|_| false)?.queries,
+                opts.query_images,
+            ),
+        };
         let chunks: Vec<std::ops::Range<usize>> = (0..nq)
             .step_by(QUERY_CHUNK)
             .map(|a| a..(a + QUERY_CHUNK).min(nq))
