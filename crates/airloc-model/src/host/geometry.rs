@@ -14,7 +14,7 @@ use rayon::prelude::*;
 
 use crate::Checkpoint;
 use crate::geometry::{Dropout, Geometry, GeometryConfig, edge_pairs, object_counts};
-use crate::host::{Threads, View, matmul, product};
+use crate::host::{Threads, View, matmul, product, widest};
 use crate::nn::{tensor_from, to_vec};
 use crate::{ModelError, Result};
 use airloc_data::GEOMETRIC_FEATURES;
@@ -122,6 +122,7 @@ struct GraphTape {
     c: Vec<f32>,
 }
 
+#[inline(always)]
 fn leaky(v: f32, slope: f32) -> f32 {
     if v > 0.0 { v } else { v * slope }
 }
@@ -165,6 +166,7 @@ fn normalize_rows_backward(y: &[f32], norms: &[f32], d: &[f32], width: usize) ->
     out
 }
 
+#[inline(always)]
 fn dot(a: &[f32], b: &[f32]) -> f32 {
     // Eight partial sums, so that the loop vectorises.
     let mut acc = [0.0f32; 8];
@@ -190,12 +192,24 @@ fn rows_times(x: &[f32], m: usize, k: usize, w: &[f32], n: usize) -> Vec<f32> {
         return product(View::new(x, m, k), View::new(w, k, n), Threads::Pool);
     }
     let mut out = vec![0.0f32; m * n];
+    rows_times_small(&mut out, x, k, w, n);
+    out
+}
+
+#[inline(always)]
+fn rows_times_small_inline(out: &mut [f32], x: &[f32], k: usize, w: &[f32], n: usize) {
     for (xr, or) in x.chunks_exact(k).zip(out.chunks_exact_mut(n)) {
         for (&xv, wr) in xr.iter().zip(w.chunks_exact(n)) {
-            or.iter_mut().zip(wr).for_each(|(o, &wv)| *o += xv * wv);
+            for t in 0..n {
+                or[t] += xv * wr[t];
+            }
         }
     }
-    out
+}
+
+widest! {
+    /// `out += x w`, one pass over `w` per row of `x`.
+    fn rows_times_small(out: &mut [f32], x: &[f32], k: usize, w: &[f32], n: usize) -> () = rows_times_small_inline;
 }
 
 fn add_bias(x: &mut [f32], bias: &[f32]) {
@@ -466,8 +480,8 @@ impl HostGeometry {
         let (nh, dh, node) = (self.heads, self.hidden, self.node());
         let p = &self.params;
 
-        // A few objects (one query's room) are fewer than the pool's wake-ups cost.
-        let threads = if n >= 64 { Threads::Pool } else { Threads::One };
+        // A few objects (a small room) are fewer than the pool's wake-ups cost.
+        let threads = if n >= 24 { Threads::Pool } else { Threads::One };
         // The points encoder over every object at once, then unit rows.
         let mut acts = vec![graphs.concat()];
         for l in 0..self.layers() {
@@ -548,8 +562,8 @@ impl HostGeometry {
     }
 
     /// Room embeddings `[G, nout]`, unit rows, for inference: what [`HostGeometry::forward`]
-    /// computes, without the tape, and with both layers' attention sums in `O(E log E)` per
-    /// graph and head rather than `O(E²)`. Each is `Σ_k leaky(s_k + s) v_k` over the `E` edges;
+    /// computes, without the tape, and with both layers' attention sums in `O(E log E + E D)` per
+    /// graph and head rather than `O(E² D)`. Each is `Σ_k leaky(s_k + s) v_k` over the `E` edges;
     /// the leaky ReLU is linear on either side of 0, so with the `s_k` sorted the sum is the
     /// suffix of `(s_k + s) v_k` plus the slope times its prefix, split at the first `s_k > -s`
     /// (the direct sum's own partition: a float sum is positive exactly when `s_k > -s`), read
@@ -572,50 +586,42 @@ impl HostGeometry {
         })
     }
 
-    /// Graph `k`'s pooled `cᵀ X` (eqs. 6-7), by [`attention_incidence`] and [`LeakySums`].
+    /// Graph `k`'s pooled `cᵀ X` (eqs. 6-7), by [`layer1_head`] and [`LeakySums`].
     fn pooled(&self, nodes: &Nodes, k: usize) -> Vec<f32> {
         let (z, o, n) = (nodes.sizes[k], nodes.offsets[k], nodes.n);
         let (nh, dh, slope) = (self.heads, self.hidden, self.slope);
         let hd = nh * dh;
         let pairs = edge_pairs(z);
         let e = pairs.len();
-        // Layer 1 per head: B_h = A_h M by the split sums, X_h = leaky(B_h u_h), and X_h's
-        // parts of layer 2's logits t = X W₂a, while X_h is in cache.
+        // Layer 1 per head by the split sums, and X_h's parts of layer 2's logits t = X W₂a
+        // while each row is in cache.
         let head = |h: usize| {
             let at = |r: &[f32], i: usize| r[(o + i) * nh + h];
             let logits = |r: &[f32]| -> Vec<f32> {
                 pairs.iter().map(|&(i, j)| at(r, j) - at(r, i)).collect()
             };
-            let b = attention_incidence(&pairs, &logits(&nodes.r1), &logits(&nodes.r2), z, slope);
-            let mut xh = vec![0.0f32; e * dh];
             let uh = &nodes.u[h * n * dh + o * dh..h * n * dh + (o + z) * dh];
-            matmul(
-                &mut xh,
-                dh,
-                View::new(&b, e, z),
-                View::new(uh, z, dh),
-                false,
-                Threads::One,
-            );
-            xh.iter_mut().for_each(|v| *v = leaky(*v, slope));
-            let (w1, w2) = (
+            let w = (
                 &nodes.w2a1[h * dh..(h + 1) * dh],
                 &nodes.w2a2[h * dh..(h + 1) * dh],
             );
-            let t: Vec<(f32, f32)> = xh
-                .chunks_exact(dh)
-                .map(|r| (dot(r, w1), dot(r, w2)))
-                .collect();
-            (xh, t)
+            layer1_head(
+                &pairs,
+                (&logits(&nodes.r1), &logits(&nodes.r2)),
+                uh,
+                dh,
+                slope,
+                w,
+            )
         };
-        let heads: Vec<(Vec<f32>, Vec<(f32, f32)>)> = if e >= 64 {
+        let heads: Vec<HeadRows> = if e >= 64 {
             (0..nh).into_par_iter().map(head).collect()
         } else {
             (0..nh).map(head).collect()
         };
         // Layer 2: c_j = (1/E) Σ_i leaky(t1_j + t2_i), then the pooled cᵀ X.
         let (mut t1, mut t2) = (vec![0.0f32; e], vec![0.0f32; e]);
-        for (_, t) in &heads {
+        for (_, _, t) in &heads {
             for (r, &(a, b)) in t.iter().enumerate() {
                 t1[r] += a;
                 t2[r] += b;
@@ -624,11 +630,11 @@ impl HostGeometry {
         let sums = LeakySums::new(&t2);
         let c: Vec<f32> = t1.iter().map(|&t| sums.at(t, slope) / e as f32).collect();
         let mut pooled = vec![0.0f32; hd];
-        for (h, (xh, _)) in heads.iter().enumerate() {
-            let ph = &mut pooled[h * dh..(h + 1) * dh];
-            for (row, &cr) in xh.chunks_exact(dh).zip(&c) {
-                ph.iter_mut().zip(row).for_each(|(p, v)| *p += cr * v);
-            }
+        let pool = |(ph, (order, xh, _)): (&mut [f32], &HeadRows)| weighted_rows(ph, xh, order, &c);
+        if e >= 64 {
+            pooled.par_chunks_exact_mut(dh).zip(&heads).for_each(pool);
+        } else {
+            pooled.chunks_exact_mut(dh).zip(&heads).for_each(pool);
         }
         pooled
     }
@@ -1013,51 +1019,115 @@ struct GraphGrads {
     dw2a2: Vec<f32>,
 }
 
-/// Layer 1's `B = A M` for one head (eq. 6), `[E, Z]`: `B[i][z] = Σ_k leaky(s1_k + s2_i) M[k][z]`,
-/// `M[k]` being `+1` at edge `k`'s second object and `-1` at its first. Per object, its `Z - 1`
-/// edges sorted by `s1` with running sums of `±1` and `±s1` from both ends; the rows taken in
-/// increasing `-s2_i`, each object's split point only moves forward: `O(E Z)` after the sorts,
-/// where the direct sum is `O(E²)`.
-fn attention_incidence(
+/// One head's layer-1 rows: the edges in the order of the rows, the rows `[E, D]`, and per edge
+/// its parts of layer 2's logits.
+type HeadRows = (Vec<usize>, Vec<f32>, Vec<(f32, f32)>);
+
+/// Layer 1 of one head (eq. 6) and that head's part of layer 2's logits: `X_h = leaky(A_h M u_h)`,
+/// `[E, D]` with its rows in the order of the edges returned first, and per edge
+/// `(X_h·w1, X_h·w2)`. Row `i` of `A_h M u_h` is
+/// `Σ_k leaky(s1_k + s2_i) d_k` with `d_k = u_j - u_i` for edge `k = (i, j)`. The leaky ReLU is
+/// linear on either side of 0, so with the edges sorted by `s1` that sum is
+/// `(T_s + s2_i T_d) - (1 - slope) (P_s + s2_i P_d)`, `T` the sums of `s1_k d_k` and `d_k` over
+/// every edge (made on the Z objects) and `P` those over the edges on the slope side
+/// (`s1_k <= -s2_i`, the direct sum's own partition). With the rows taken in increasing
+/// `-s2_i` that side only grows: one pass over the edges and one over the rows, `O(E D)` in f64, where the direct sum is `O(E² D)`.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn layer1_head_inline(
     pairs: &[(usize, usize)],
-    s1: &[f32],
-    s2: &[f32],
-    z: usize,
+    (s1, s2): (&[f32], &[f32]),
+    u: &[f32],
+    dh: usize,
     slope: f32,
-) -> Vec<f32> {
+    (w1, w2): (&[f32], &[f32]),
+) -> HeadRows {
     let e = pairs.len();
+    let mut edges: Vec<usize> = (0..e).collect();
+    edges.sort_by(|&a, &b| s1[a].total_cmp(&s1[b]));
     let mut rows: Vec<usize> = (0..e).collect();
     rows.sort_by(|&a, &b| s2[b].total_cmp(&s2[a]));
-    let mut incident: Vec<Vec<(f32, f64)>> = vec![Vec::with_capacity(z.saturating_sub(1)); z];
+    // a = T_s - (1 - slope) P_s and b = T_d - (1 - slope) P_d, as the slope side grows.
+    let (mut a, mut b) = (vec![0.0f64; dh], vec![0.0f64; dh]);
+    // `a += scale s1_k d_k`, `b += scale d_k`.
+    #[inline(always)]
+    fn add((a, b): (&mut [f64], &mut [f64]), (uj, ui): (&[f32], &[f32]), s1: f32, scale: f64) {
+        let s = s1 as f64 * scale;
+        for t in 0..a.len() {
+            let d = uj[t] as f64 - ui[t] as f64;
+            a[t] += s * d;
+            b[t] += scale * d;
+        }
+    }
+    let ends = |k: usize| {
+        let (first, second) = pairs[k];
+        (&u[second * dh..][..dh], &u[first * dh..][..dh])
+    };
+    // The totals in node space: object z's row is added with `Σ ±s1_k` and `Σ ±1` over its
+    // edges (+ where it is an edge's second object), Z rows rather than E.
+    let z = u.len() / dh;
+    let mut weights = vec![(0.0f64, 0.0f64); z];
     for (k, &(first, second)) in pairs.iter().enumerate() {
-        incident[second].push((s1[k], 1.0));
-        incident[first].push((s1[k], -1.0));
+        let s = s1[k] as f64;
+        weights[second].0 += s;
+        weights[second].1 += 1.0;
+        weights[first].0 -= s;
+        weights[first].1 -= 1.0;
     }
-    let (mut b, slope) = (vec![0.0f32; e * z], slope as f64);
-    for (object, list) in incident.iter_mut().enumerate() {
-        list.sort_by(|a, b| a.0.total_cmp(&b.0));
-        let k = list.len();
-        // lo: the first m edges' sums of sign and sign·s1; hi: those from m on.
-        let (mut lo, mut hi) = (vec![(0.0f64, 0.0f64); k + 1], vec![(0.0f64, 0.0f64); k + 1]);
-        for (m, &(s, sign)) in list.iter().enumerate() {
-            lo[m + 1] = (lo[m].0 + sign, lo[m].1 + sign * s as f64);
-        }
-        for (m, &(s, sign)) in list.iter().enumerate().rev() {
-            hi[m] = (hi[m + 1].0 + sign, hi[m + 1].1 + sign * s as f64);
-        }
-        let mut m = 0;
-        for &i in &rows {
-            // The edges with s1 + s2_i <= 0 (the leaky ReLU's slope side) come first.
-            while m < k && list[m].0 <= -s2[i] {
-                m += 1;
-            }
-            let s = s2[i] as f64;
-            let above = hi[m].1 + s * hi[m].0;
-            let below = lo[m].1 + s * lo[m].0;
-            b[i * z + object] = (above + slope * below) as f32;
+    for (object, &(ws, wd)) in weights.iter().enumerate() {
+        let row = &u[object * dh..][..dh];
+        for t in 0..dh {
+            a[t] += ws * row[t] as f64;
+            b[t] += wd * row[t] as f64;
         }
     }
-    b
+    let (cut, mut m) = (-(1.0 - slope as f64), 0);
+    let mut x = Vec::with_capacity(e * dh);
+    let mut logits = vec![(0.0f32, 0.0f32); e];
+    for &i in &rows {
+        while m < e && s1[edges[m]] <= -s2[i] {
+            add((&mut a, &mut b), ends(edges[m]), s1[edges[m]], cut);
+            m += 1;
+        }
+        let s = s2[i] as f64;
+        let at = x.len();
+        x.extend(
+            a.iter()
+                .zip(&b)
+                .map(|(&a, &b)| leaky((a + s * b) as f32, slope)),
+        );
+        let row = &x[at..];
+        logits[i] = (dot(row, w1), dot(row, w2));
+    }
+    (rows, x, logits)
+}
+
+widest! {
+    /// [`layer1_head_inline`] at the CPU's widest vectors.
+    fn layer1_head(
+        pairs: &[(usize, usize)],
+        s: (&[f32], &[f32]),
+        u: &[f32],
+        dh: usize,
+        slope: f32,
+        w: (&[f32], &[f32]),
+    ) -> HeadRows = layer1_head_inline;
+}
+
+#[inline(always)]
+fn weighted_rows_inline(out: &mut [f32], x: &[f32], order: &[usize], c: &[f32]) {
+    let width = out.len();
+    for (row, &i) in x.chunks_exact(width).zip(order) {
+        let ci = c[i];
+        for t in 0..width {
+            out[t] += ci * row[t];
+        }
+    }
+}
+
+widest! {
+    /// `out += Σ_i c_i x_i`, `x`'s row `r` being row `order[r]`, read in `x`'s order.
+    fn weighted_rows(out: &mut [f32], x: &[f32], order: &[usize], c: &[f32]) -> () = weighted_rows_inline;
 }
 
 /// `Σ_k leaky(s_k + s)` for any `s`, over fixed `s_k`: the `s_k` sorted, with their counts and

@@ -8,6 +8,39 @@ pub mod conv;
 pub mod geometry;
 pub mod superpoint;
 
+/// `fn $name(args) -> R` running `$body` (an `#[inline(always)]` function of the same
+/// arguments) compiled for AVX-512 or AVX2 where the CPU has them, so that plain loops
+/// vectorise at the width the CPU has. Rust neither reorders nor fuses float operations, so
+/// every width gives the same bits.
+macro_rules! widest {
+    ($(#[$m:meta])* $v:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) -> $ret:ty = $body:ident;) => {
+        $(#[$m])*
+        $v fn $name($($arg: $ty),*) -> $ret {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f")]
+                fn avx512($($arg: $ty),*) -> $ret {
+                    $body($($arg),*)
+                }
+                #[target_feature(enable = "avx2")]
+                fn avx2($($arg: $ty),*) -> $ret {
+                    $body($($arg),*)
+                }
+                if std::arch::is_x86_feature_detected!("avx512f") {
+                    // SAFETY: the CPU has the feature the function is compiled for.
+                    return unsafe { avx512($($arg),*) };
+                }
+                if std::arch::is_x86_feature_detected!("avx2") {
+                    // SAFETY: as above.
+                    return unsafe { avx2($($arg),*) };
+                }
+            }
+            $body($($arg),*)
+        }
+    };
+}
+pub(crate) use widest;
+
 /// A strided `rows x cols` matrix over a slice: element `(r, c)` is `data[r * rs + c * cs]`.
 #[derive(Debug, Clone, Copy)]
 pub struct View<'a> {
