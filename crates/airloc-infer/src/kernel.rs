@@ -2,17 +2,9 @@
 //! query object, the max within each room, streaming the database once (it is memory-bound: a
 //! general matrix product packs the database first, which costs more than the products).
 
-/// Multiply-add, fused where the CPU has it.
+/// Multiply-add, as the portable path does it.
 trait MulAdd {
     fn mul_add(a: f32, b: f32, c: f32) -> f32;
-}
-
-struct Fused;
-impl MulAdd for Fused {
-    #[inline(always)]
-    fn mul_add(a: f32, b: f32, c: f32) -> f32 {
-        a.mul_add(b, c)
-    }
 }
 
 struct Plain;
@@ -60,10 +52,11 @@ fn rooms_max<M: MulAdd>(
     counts: &[usize],
     queries: &[f32],
     dim: usize,
+    stride: usize,
     r0: usize,
     best: &mut [f32],
 ) {
-    let nq = queries.len() / dim;
+    let nq = queries.len() / stride;
     for (i, out) in best.chunks_mut(nq).enumerate() {
         let r = r0 + i;
         out.fill(f32::NEG_INFINITY);
@@ -72,14 +65,14 @@ fn rooms_max<M: MulAdd>(
             let mut j = 0;
             while j + GROUP <= nq {
                 let qs: [&[f32]; GROUP] =
-                    std::array::from_fn(|g| &queries[(j + g) * dim..(j + g + 1) * dim]);
+                    std::array::from_fn(|g| &queries[(j + g) * stride..][..dim]);
                 for (g, v) in dots::<M, GROUP>(row, qs).into_iter().enumerate() {
                     out[j + g] = out[j + g].max(v);
                 }
                 j += GROUP;
             }
             while j < nq {
-                let [v] = dots::<M, 1>(row, [&queries[j * dim..(j + 1) * dim]]);
+                let [v] = dots::<M, 1>(row, [&queries[j * stride..][..dim]]);
                 out[j] = out[j].max(v);
                 j += 1;
             }
@@ -87,46 +80,61 @@ fn rooms_max<M: MulAdd>(
     }
 }
 
-/// Dot products of two rows with four queries (all equally long): 8 accumulators, 6 loads per
-/// 8 fused multiply-adds.
+/// Floats of a room object's row kept in L1 while every query passes over them.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn dots2x4_avx2(a: &[f32], b: &[f32], q: [&[f32]; 4]) -> [[f32; 4]; 2] {
+const CHUNK: usize = 256;
+/// Queries per pass over a pair of rows in the AVX2 kernel.
+#[cfg(target_arch = "x86_64")]
+const PAIR_GROUP: usize = 4;
+
+/// `acc[0][g] += a · q_g` and `acc[1][g] += b · q_g` over floats `k0..k1` (multiples of 8),
+/// one 8-lane accumulator each: 6 loads per 8 fused multiply-adds at `G = 4`.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn pair_dots<const G: usize>(
+    (a, b): (*const f32, *const f32),
+    q: [*const f32; G],
+    (k0, k1): (usize, usize),
+    acc: &mut [[std::arch::x86_64::__m256; G]; 2],
+) {
     use std::arch::x86_64::*;
-    let n = a.len();
-    let blocks = n / 8 * 8;
-    // SAFETY (whole body): every load reads 8 floats at k with k + 8 <= n; all slices are n long.
+    // SAFETY (whole body): the caller's pointers hold k1 floats, and avx2 and fma are enabled.
     unsafe {
-        let (pa, pb) = (a.as_ptr(), b.as_ptr());
-        let pq = [q[0].as_ptr(), q[1].as_ptr(), q[2].as_ptr(), q[3].as_ptr()];
-        let mut acc = [_mm256_setzero_ps(); 8];
-        let mut k = 0;
-        while k < blocks {
-            let x = _mm256_loadu_ps(pa.add(k));
-            let y = _mm256_loadu_ps(pb.add(k));
-            for g in 0..4 {
-                let v = _mm256_loadu_ps(pq[g].add(k));
-                acc[g] = _mm256_fmadd_ps(x, v, acc[g]);
-                acc[g + 4] = _mm256_fmadd_ps(y, v, acc[g + 4]);
+        let (mut x0, mut x1) = (acc[0], acc[1]);
+        let mut k = k0;
+        while k < k1 {
+            let x = _mm256_loadu_ps(a.add(k));
+            let y = _mm256_loadu_ps(b.add(k));
+            for g in 0..G {
+                let v = _mm256_loadu_ps(q[g].add(k));
+                x0[g] = _mm256_fmadd_ps(x, v, x0[g]);
+                x1[g] = _mm256_fmadd_ps(y, v, x1[g]);
             }
             k += 8;
         }
-        let mut out = [[0.0f32; 4]; 2];
-        for g in 0..8 {
-            let mut lanes = [0.0f32; 8];
-            _mm256_storeu_ps(lanes.as_mut_ptr(), acc[g]);
-            out[g / 4][g % 4] = lanes.iter().sum();
-        }
-        for k in blocks..n {
-            for g in 0..4 {
-                out[0][g] = a[k].mul_add(q[g][k], out[0][g]);
-                out[1][g] = b[k].mul_add(q[g][k], out[1][g]);
-            }
-        }
-        out
+        *acc = [x0, x1];
     }
 }
 
+/// Ask memory for the floats `k..k + CHUNK` of both rows (a hint: past a buffer's end it
+/// faults nothing).
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn prefetch_chunk((a, b): (*const f32, *const f32), k: usize) {
+    use std::arch::x86_64::*;
+    for line in (k..k + CHUNK).step_by(16) {
+        // SAFETY: a prefetch reads nothing and cannot fault.
+        unsafe {
+            _mm_prefetch::<_MM_HINT_T0>(a.wrapping_add(line) as *const i8);
+            _mm_prefetch::<_MM_HINT_T0>(b.wrapping_add(line) as *const i8);
+        }
+    }
+}
+
+/// [`rooms_max`] two room objects at a time, every query over a chunk of both rows while it is
+/// in L1 (the accumulators kept between chunks), so each row is read from memory once. Each dot
+/// product is 8 fused lanes over the row in order, then the lanes summed in order, whatever
+/// the number of queries.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn rooms_max_avx2(
@@ -135,11 +143,15 @@ unsafe fn rooms_max_avx2(
     counts: &[usize],
     queries: &[f32],
     dim: usize,
+    stride: usize,
     r0: usize,
     best: &mut [f32],
 ) {
-    let nq = queries.len() / dim;
-    let query = |j: usize| &queries[j * dim..(j + 1) * dim];
+    use std::arch::x86_64::*;
+    let nq = queries.len() / stride;
+    let blocks = dim / LANES * LANES;
+    let query = |j: usize| &queries[j * stride..][..dim];
+    let mut acc = vec![[_mm256_setzero_ps(); 2]; nq];
     for (i, out) in best.chunks_mut(nq).enumerate() {
         let r = r0 + i;
         let row = |z: usize| &rows[(r * zmax + z) * dim..(r * zmax + z + 1) * dim];
@@ -149,22 +161,55 @@ unsafe fn rooms_max_avx2(
         while z < n {
             let pair = z + 1 < n;
             let (a, b) = (row(z), row(if pair { z + 1 } else { z }));
-            let mut j = 0;
-            while j + 4 <= nq {
-                let qs: [&[f32]; 4] = std::array::from_fn(|g| query(j + g));
-                // SAFETY: avx2 and fma are enabled here; every slice is dim long.
-                let v = unsafe { dots2x4_avx2(a, b, qs) };
-                for g in 0..4 {
-                    out[j + g] = out[j + g].max(v[0][g]).max(v[1][g]);
+            let (pa, pb) = (a.as_ptr(), b.as_ptr());
+            acc.fill([_mm256_setzero_ps(); 2]);
+            let mut k0 = 0;
+            while k0 < blocks {
+                let k1 = (k0 + CHUNK).min(blocks);
+                prefetch_chunk((pa, pb), k1);
+                let mut j = 0;
+                while j < nq {
+                    let g = (nq - j).min(PAIR_GROUP);
+                    macro_rules! group {
+                        ($g:literal) => {{
+                            let q: [*const f32; $g] =
+                                std::array::from_fn(|t| query(j + t).as_ptr());
+                            let mut x: [[__m256; $g]; 2] = [
+                                std::array::from_fn(|t| acc[j + t][0]),
+                                std::array::from_fn(|t| acc[j + t][1]),
+                            ];
+                            // SAFETY: every row and query is dim >= k1 floats long.
+                            unsafe { pair_dots::<$g>((pa, pb), q, (k0, k1), &mut x) };
+                            for t in 0..$g {
+                                acc[j + t] = [x[0][t], x[1][t]];
+                            }
+                        }};
+                    }
+                    match g {
+                        5 => group!(5),
+                        4 => group!(4),
+                        3 => group!(3),
+                        2 => group!(2),
+                        _ => group!(1),
+                    }
+                    j += g;
                 }
-                j += 4;
+                k0 = k1;
             }
-            while j < nq {
-                for x in [a, b] {
-                    let [v] = dots::<Fused, 1>(x, [query(j)]);
-                    out[j] = out[j].max(v);
+            for (j, acc) in acc.iter().enumerate() {
+                let q = query(j);
+                let mut v = [0.0f32; 2];
+                for (side, x) in [a, b].into_iter().enumerate() {
+                    let mut lanes = [0.0f32; LANES];
+                    // SAFETY: `lanes` holds 8 floats.
+                    unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), acc[side]) };
+                    let mut s = lanes.iter().sum::<f32>();
+                    for k in blocks..dim {
+                        s = x[k].mul_add(q[k], s);
+                    }
+                    v[side] = s;
                 }
-                j += 1;
+                out[j] = out[j].max(v[0]).max(v[1]);
             }
             z += 2;
         }
@@ -177,16 +222,17 @@ fn rooms_max_best(
     counts: &[usize],
     queries: &[f32],
     dim: usize,
+    stride: usize,
     r0: usize,
     best: &mut [f32],
 ) {
     #[cfg(target_arch = "x86_64")]
     if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
         // SAFETY: the CPU has the features the function is compiled for.
-        unsafe { rooms_max_avx2(rows, zmax, counts, queries, dim, r0, best) };
+        unsafe { rooms_max_avx2(rows, zmax, counts, queries, dim, stride, r0, best) };
         return;
     }
-    rooms_max::<Plain>(rows, zmax, counts, queries, dim, r0, best)
+    rooms_max::<Plain>(rows, zmax, counts, queries, dim, stride, r0, best)
 }
 
 /// `[R, Q]` maxima of dot products between the unit room objects `rows` (`R*Z x dim`, room `r`
@@ -210,10 +256,77 @@ pub fn room_max_dots(
         .unwrap_or(1)
         .min(rooms);
     let per = rooms.div_ceil(threads);
+    // Queries a whole number of 4 KiB apart share L1's sets; 64 bytes more between them spread
+    // them over the sets, so that a chunk of every query stays in L1.
+    let stride = if dim % 1024 == 0 { dim + 16 } else { dim };
+    let mut spread = vec![0.0f32; nq * stride];
+    for (to, from) in spread
+        .chunks_exact_mut(stride)
+        .zip(queries.chunks_exact(dim))
+    {
+        to[..dim].copy_from_slice(from);
+    }
+    let queries = &spread;
     std::thread::scope(|s| {
         for (t, chunk) in best.chunks_mut(per * nq).enumerate() {
-            s.spawn(move || rooms_max_best(rows, zmax, counts, queries, dim, t * per, chunk));
+            s.spawn(move || {
+                rooms_max_best(rows, zmax, counts, queries, dim, stride, t * per, chunk)
+            });
         }
     });
     best
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// One dot product as the kernels define it: 8 fused lanes in order, the lanes summed in
+    /// order, the tail fused onto the sum.
+    fn reference(a: &[f32], q: &[f32]) -> f32 {
+        let blocks = a.len() / LANES * LANES;
+        let mut acc = [0.0f32; LANES];
+        for k in 0..blocks {
+            acc[k % LANES] = a[k].mul_add(q[k], acc[k % LANES]);
+        }
+        let mut s = acc.iter().sum::<f32>();
+        for k in blocks..a.len() {
+            s = a[k].mul_add(q[k], s);
+        }
+        s
+    }
+
+    #[test]
+    fn room_maxima_are_the_defined_dot_products_for_any_number_of_queries() {
+        let mut state = 17u64;
+        let mut next = move || {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1);
+            (state >> 40) as f32 / (1u64 << 24) as f32 - 0.5
+        };
+        let exact = cfg!(target_arch = "x86_64")
+            && std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("fma");
+        for dim in [8192usize, 67, 3] {
+            let (zmax, counts) = (5usize, vec![5usize, 2, 1, 4, 3]);
+            let rows: Vec<f32> = (0..counts.len() * zmax * dim).map(|_| next()).collect();
+            for nq in [1usize, 2, 3, 5, 10, 13] {
+                let queries: Vec<f32> = (0..nq * dim).map(|_| next()).collect();
+                let got = room_max_dots(&rows, zmax, &counts, &queries, dim);
+                for (r, &n) in counts.iter().enumerate() {
+                    for j in 0..nq {
+                        let q = &queries[j * dim..(j + 1) * dim];
+                        let want = (0..n)
+                            .map(|z| reference(&rows[(r * zmax + z) * dim..][..dim], q))
+                            .fold(f32::NEG_INFINITY, f32::max);
+                        let v = got[r * nq + j];
+                        if exact {
+                            assert_eq!(v.to_bits(), want.to_bits(), "dim {dim}, {nq} queries");
+                        } else {
+                            assert!((v - want).abs() <= 1e-4 * want.abs().max(1.0));
+                        }
+                    }
+                }
+            }
+        }
+    }
 }
