@@ -47,7 +47,7 @@ impl Engine {
 }
 
 /// The geometry module as inference runs it, chosen once by [`Engine::for_device`]: on the CPU
-/// backends the host engine's [`HostGeometry::embed`] (the split sums, `O(E log E)` a head),
+/// backends the host engine's [`HostGeometry::embed`] (layer 1 by running sums, `O(E D)` a head),
 /// elsewhere burn's node-space form with its weight products made once.
 #[derive(Debug, Clone)]
 pub enum RoomEmbedder {

@@ -120,9 +120,26 @@ impl NetVlad {
         l2_normalize(l2_normalize(v, 1), 1)
     }
 
-    /// NetVLAD of many objects at once, each a row-major `N_i x D` slice (N_i >= 1).
-    /// Objects are padded in length-sorted chunks so that little work is wasted on padding.
+    /// NetVLAD of many objects at once, each a row-major `N_i x D` slice (N_i >= 1), by the
+    /// device's engine ([`crate::Engine::for_device`]); by burn's modules where gradients are
+    /// tracked (an autodiff device), which the host engine does not carry.
     pub fn encode(&self, objects: &[&[f32]], device: &Device) -> Result<Tensor<2>> {
+        let engine = if device.is_autodiff() {
+            crate::Engine::Burn
+        } else {
+            crate::Engine::for_device(device)
+        };
+        self.encode_on(engine, objects, device)
+    }
+
+    /// [`NetVlad::encode`] by a given engine: the host one ([`crate::host::netvlad`]), or burn's
+    /// modules, objects padded in length-sorted chunks so that little work is wasted on padding.
+    pub fn encode_on(
+        &self,
+        engine: crate::Engine,
+        objects: &[&[f32]],
+        device: &Device,
+    ) -> Result<Tensor<2>> {
         let (_, d) = self.dims();
         for (i, o) in objects.iter().enumerate() {
             if o.is_empty() || o.len() % d != 0 {
@@ -134,6 +151,11 @@ impl NetVlad {
         }
         if objects.is_empty() {
             return Ok(Tensor::zeros([0, self.output_dim()], device));
+        }
+        if engine == crate::Engine::Host {
+            let host = crate::host::netvlad::HostNetVlad::from_netvlad(self);
+            let rows = [objects.len(), self.output_dim()];
+            return Ok(tensor_from(host.encode(objects), rows, device));
         }
         let mut order: Vec<usize> = (0..objects.len()).collect();
         order.sort_by_key(|&i| objects[i].len());

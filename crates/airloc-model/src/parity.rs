@@ -79,17 +79,39 @@ pub fn max_rel_diff(a: &[f32], b: &[f32]) -> f32 {
     max_abs_diff(a, b) / scale.max(f32::MIN_POSITIVE)
 }
 
-/// NetVLAD on `netvlad_cases.safetensors` with the checkpoint `file`.
+/// NetVLAD on `netvlad_cases.safetensors` with the checkpoint `file`, by the device's engine.
 pub fn netvlad(dir: &Path, file: &str, device: &Device, tolerance: f32) -> Result<Check> {
+    netvlad_on(
+        dir,
+        file,
+        crate::Engine::for_device(device),
+        device,
+        tolerance,
+    )
+}
+
+/// [`netvlad`] by a given engine; a check named after it where it is not the device's.
+pub fn netvlad_on(
+    dir: &Path,
+    file: &str,
+    engine: crate::Engine,
+    device: &Device,
+    tolerance: f32,
+) -> Result<Check> {
     let model = NetVlad::load(dir.join(file), device)?;
     let c = cases(dir, "netvlad_cases.safetensors")?;
     let n = entry(&c, "expected")?.shape[0];
     let objects = (0..n)
         .map(|i| Ok(entry(&c, &format!("object_{i}_descs"))?.data.as_slice()))
         .collect::<Result<Vec<_>>>()?;
-    let out = to_vec(model.encode(&objects, device)?);
+    let out = to_vec(model.encode_on(engine, &objects, device)?);
+    let name = if engine == crate::Engine::for_device(device) {
+        format!("netvlad ({file})")
+    } else {
+        format!("netvlad ({file}, {} engine)", engine.name())
+    };
     Ok(Check {
-        name: format!("netvlad ({file})"),
+        name,
         max_error: max_abs_diff(&out, &entry(&c, "expected")?.data),
         tolerance,
     })
@@ -266,6 +288,11 @@ pub fn all(dir: &Path, device: &Device) -> Result<Vec<Check>> {
         netvlad(dir, "netvlad_dataparallel.pth", device, t.netvlad)?,
         features(dir, t.features)?,
     ];
+    // Where the host engine runs, burn's modules too (what other devices run).
+    if crate::Engine::for_device(device) == crate::Engine::Host {
+        let burn = netvlad_on(dir, "netvlad.pth", crate::Engine::Burn, device, t.netvlad)?;
+        out.insert(2, burn);
+    }
     out.extend(geometry(dir, device, t.geometry)?);
     out.push(gcn(dir, device, t.gcn)?);
     Ok(out)

@@ -2,8 +2,8 @@
 
 mod common;
 
-use airloc_model::Device;
 use airloc_model::parity::{self, Check, Tolerances};
+use airloc_model::{Device, Engine};
 
 const CPU: Tolerances = Tolerances::CPU;
 use common::*;
@@ -32,7 +32,9 @@ fn netvlad_matches_the_release_on_flex() {
     let checks = [
         parity::netvlad(&fixtures(), "netvlad.pth", &d, CPU.netvlad).unwrap(),
         parity::netvlad(&fixtures(), "netvlad_dataparallel.pth", &d, CPU.netvlad).unwrap(),
+        parity::netvlad_on(&fixtures(), "netvlad.pth", Engine::Burn, &d, CPU.netvlad).unwrap(),
     ];
+    assert_eq!(Engine::for_device(&d), Engine::Host);
     assert_passed("flex", &checks);
 }
 

@@ -6,6 +6,7 @@
 
 pub mod conv;
 pub mod geometry;
+pub mod netvlad;
 pub mod superpoint;
 
 /// `fn $name(args) -> R` running `$body` (an `#[inline(always)]` function of the same
