@@ -6,7 +6,7 @@ use std::time::{Duration, Instant};
 use airloc_infer::workload::{self, locate_cases};
 use airloc_model::Engine;
 use airloc_model::superpoint::DescriptorPath;
-use airloc_model::workload::{Case, netvlad_cases, room_embedding_cases, superpoint_case};
+use airloc_model::workload::{Case, Limits, netvlad_cases, room_embedding_cases, superpoint_case};
 use airloc_model::{Device, GeometryConfig};
 use airloc_train::workload::{StepShape, step_case};
 use anyhow::Result;
@@ -54,11 +54,18 @@ fn median_ms(budget: Duration, f: &mut dyn FnMut()) -> (f64, usize) {
 
 pub fn run(a: BenchArgs, backend: &str, device: &Device) -> Result<()> {
     let budget = Duration::from_secs_f64(a.seconds.max(0.0));
-    let mut rows: Vec<(String, f64, usize)> = Vec::new();
+    let limits = Limits::measure();
+    tracing::info!(
+        "limits: GEMM {:.1} GFLOP/s, memory read {:.1} GB/s",
+        limits.gemm_flops / 1e9,
+        limits.read_bytes / 1e9
+    );
+    let mut rows: Vec<(String, f64, usize, Option<f64>)> = Vec::new();
     let mut time = |mut case: Case, budget: Duration| {
         let (ms, n) = median_ms(budget, &mut case.run);
         tracing::info!("{}: {ms:.2} ms", case.label);
-        rows.push((case.label, ms, n));
+        let limit = case.work.map(|w| limits.seconds(&w) * 1e3);
+        rows.push((case.label, ms, n, limit));
     };
     for case in netvlad_cases(device)? {
         time(case, budget);
@@ -110,21 +117,42 @@ pub fn run(a: BenchArgs, backend: &str, device: &Device) -> Result<()> {
     }
 
     let json = &a.json;
-    crate::json::say!(json, "| measurement ({backend}) | median | runs |");
-    crate::json::say!(json, "|---|---|---|");
-    for (name, ms, n) in &rows {
-        let t = if *ms >= 1000.0 {
+    let ms = |ms: f64| {
+        if ms >= 1000.0 {
             format!("{:.2} s", ms / 1e3)
-        } else {
+        } else if ms >= 0.1 {
             format!("{ms:.2} ms")
+        } else {
+            format!("{:.1} µs", ms * 1e3)
+        }
+    };
+    crate::json::say!(
+        json,
+        "| measurement ({backend}) | median | limit | median / limit | runs |"
+    );
+    crate::json::say!(json, "|---|---|---|---|---|");
+    for (name, t, n, limit) in &rows {
+        let (l, ratio) = match limit {
+            Some(l) => (ms(*l), format!("{:.1}x", t / l)),
+            None => ("–".into(), "–".into()),
         };
-        crate::json::say!(json, "| {name} | {t} | {n} |");
+        crate::json::say!(json, "| {name} | {} | {l} | {ratio} | {n} |", ms(*t));
     }
+    crate::json::say!(
+        json,
+        "\nlimit: the stage's counted FLOPs at this machine's GEMM rate ({:.1} GFLOP/s, a 1,024³ \
+         product on every thread) or its bytes read once at its memory read rate ({:.1} GB/s, \
+         every thread summing 512 MiB), whichever is longer; – where the work is not counted.",
+        limits.gemm_flops / 1e9,
+        limits.read_bytes / 1e9
+    );
     json.write(&serde_json::json!({
         "device": backend,
+        "gemm_gflops": limits.gemm_flops / 1e9,
+        "read_gb_per_s": limits.read_bytes / 1e9,
         "rows": rows
             .iter()
-            .map(|(name, ms, n)| serde_json::json!({"measurement": name, "median_ms": ms, "runs": n}))
+            .map(|(name, ms, n, limit)| serde_json::json!({"measurement": name, "median_ms": ms, "limit_ms": limit, "runs": n}))
             .collect::<Vec<_>>(),
     }))?;
     Ok(())

@@ -421,18 +421,39 @@ fn train_and_train_objects_write_checkpoints_that_load() {
 }
 
 #[test]
-fn bench_prints_a_finite_time_for_every_stage() {
+fn bench_prints_a_finite_time_for_every_stage_beside_its_limit() {
     let out = ok(&["bench", "--seconds", "0", "--no-superpoint"]);
-    let rows: Vec<&str> = out.lines().filter(|l| l.contains(" ms")).collect();
-    assert!(rows.len() >= 6, "{out}");
-    for row in rows {
-        let ms: f64 = row
-            .split_whitespace()
-            .rev()
-            .find_map(|w| w.parse().ok())
-            .unwrap_or_else(|| panic!("no number in `{row}`"));
-        assert!(ms.is_finite() && ms > 0.0, "{row}");
+    assert!(
+        out.contains("| median | limit | median / limit | runs |"),
+        "{out}"
+    );
+    let o = airloc(&["bench", "--seconds", "0", "--no-superpoint", "--json", "-"]);
+    assert!(o.status.success());
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    for rate in ["gemm_gflops", "read_gb_per_s"] {
+        let r = v[rate].as_f64().unwrap();
+        assert!(r.is_finite() && r > 0.0, "{rate}: {v}");
     }
+    let rows = v["rows"].as_array().unwrap();
+    assert!(rows.len() >= 6, "{v}");
+    let mut limited = 0;
+    for r in rows {
+        let ms = r["median_ms"].as_f64().unwrap();
+        assert!(ms.is_finite() && ms > 0.0, "{r}");
+        assert!(r["runs"].as_u64().unwrap() >= 3, "{r}");
+        let name = r["measurement"].as_str().unwrap();
+        let counted = name.starts_with("NetVLAD")
+            || name.starts_with("locate")
+            || (name.starts_with("geometry") && !name.contains("direct sums"));
+        match r["limit_ms"].as_f64() {
+            Some(l) => {
+                assert!(counted && l.is_finite() && l > 0.0, "{r}");
+                limited += 1;
+            }
+            None => assert!(!counted, "{r}"),
+        }
+    }
+    assert!(limited >= 6, "{v}");
 }
 
 #[test]

@@ -5,7 +5,7 @@
 
 use airloc_data::assemble::{Place, assemble_place};
 use airloc_data::reloc::{DESC_DIM, ImageObjects, RawObject};
-use airloc_model::workload::{Case, Lcg};
+use airloc_model::workload::{Case, Lcg, Work};
 use airloc_model::{Device, GeometryConfig, NetVladConfig};
 
 use crate::places::Wants;
@@ -81,12 +81,29 @@ pub fn locate_cases<'a>(
 ) -> Vec<Case<'a>> {
     let query = image(&mut Lcg(7), z, "query".into());
     let w = Ensemble::default().w;
+    // The query's objects through NetVLAD, then their products with every room object (read
+    // once); with geometry, the query's embedding and a product with every room's.
+    let (objects, dim) = ((rooms * z) as f64, enc.netvlad().output_dim() as f64);
+    let nout = GeometryConfig::new().nout as f64;
+    let appearance = Work::netvlad(z * KEYPOINTS).then(Work {
+        flops: 2.0 * z as f64 * objects * dim,
+        bytes: 4.0 * objects * dim,
+    });
+    let geometry = Work::geometry(z).then(Work {
+        flops: 2.0 * rooms as f64 * nout,
+        bytes: 4.0 * rooms as f64 * nout,
+    });
     [
-        ("locate_clear", "gap clear", -1.0f32),
-        ("locate_with_geometry", "geometry needed", f32::INFINITY),
+        ("locate_clear", "gap clear", -1.0f32, appearance),
+        (
+            "locate_with_geometry",
+            "geometry needed",
+            f32::INFINITY,
+            appearance.then(geometry),
+        ),
     ]
     .into_iter()
-    .map(|(id, label, t_diff)| {
+    .map(|(id, label, t_diff, work)| {
         let query = query.clone();
         let ens = Ensemble { t_diff, w };
         Case::new(
@@ -103,6 +120,7 @@ pub fn locate_cases<'a>(
                 );
             },
         )
+        .with_work(work)
     })
     .collect()
 }

@@ -35,6 +35,9 @@ pub struct Case<'a> {
     /// The `airloc bench` table's row.
     pub label: String,
     pub run: Box<dyn FnMut() + 'a>,
+    /// What the stage must do at least, where it is counted: its limit on a machine is
+    /// [`Limits::seconds`].
+    pub work: Option<Work>,
 }
 
 impl<'a> Case<'a> {
@@ -43,12 +46,164 @@ impl<'a> Case<'a> {
             id: id.into(),
             label: label.into(),
             run: Box::new(run),
+            work: None,
+        }
+    }
+
+    /// The same case with its [`Work`] counted.
+    pub fn with_work(self, work: Work) -> Self {
+        Case {
+            work: Some(work),
+            ..self
         }
     }
 }
 
+/// The work a stage cannot avoid, as its stages run one after another: floating-point
+/// operations (a multiply-add is 2; f64 counted as f32) and bytes read from memory once
+/// (weights and database rows, which a cold cache must bring in).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Work {
+    pub flops: f64,
+    pub bytes: f64,
+}
+
+impl Work {
+    /// Two stages, one after the other.
+    pub fn then(self, next: Work) -> Work {
+        Work {
+            flops: self.flops + next.flops,
+            bytes: self.bytes + next.bytes,
+        }
+    }
+
+    /// NetVLAD over objects of `keypoints` keypoints in all (release widths: 32 clusters of 256):
+    /// the soft assignment and the residual sums, each `N x 256 x 32` multiply-adds.
+    pub fn netvlad(keypoints: usize) -> Work {
+        let (k, d) = (32.0, 256.0);
+        Work {
+            flops: 4.0 * keypoints as f64 * d * k,
+            bytes: 4.0 * (keypoints as f64 * d + 2.0 * k * d),
+        }
+    }
+
+    /// One room's geometry embedding of `z` objects at the release's widths, by the split
+    /// sums: the points encoder and the head transforms `u = g W` on the objects (linear in
+    /// `z`), about 14 operations per value of layer 1's output `X` (`E x 4,096`: its rows, the
+    /// leaky ReLU, layer 2's logits and the pooled `cᵀ X`), and the folded readout; reading the
+    /// head weights (4 MiB) and the readout matrix (16 MiB).
+    pub fn geometry(z: usize) -> Work {
+        let cfg = GeometryConfig::new();
+        let (z, e) = (z as f64, (z * z.saturating_sub(1) / 2) as f64);
+        let dims = &cfg.points_encoder_dims;
+        let encoder: f64 = dims.windows(2).map(|w| (w[0] * w[1]) as f64).sum();
+        let node = *dims.last().unwrap_or(&256) as f64;
+        let hd = (cfg.nheads * cfg.hidden_dim) as f64;
+        let nout = cfg.nout as f64;
+        Work {
+            flops: 2.0 * z * (encoder + node * hd) + 14.0 * e * hd + 2.0 * (hd * nout + nout),
+            bytes: 4.0 * (encoder + node * hd + hd * nout),
+        }
+    }
+
+    /// SuperPoint's convolutions on one `h x w` frame (the release's layers: VGG up to `x3`,
+    /// both heads), multiply-adds only.
+    pub fn superpoint(h: usize, w: usize) -> Work {
+        let px = |s: usize| (h / s * (w / s)) as f64;
+        // (input channels, output channels, kernel side, scale)
+        let convs = [
+            (3, 64, 3, 1),
+            (64, 64, 3, 1),
+            (64, 128, 3, 2),
+            (128, 128, 3, 2),
+            (128, 256, 3, 4),
+            (256, 256, 3, 4),
+            (256, 256, 3, 4),
+            (256, 256, 3, 8),
+            (256, 256, 3, 8),
+            (256, 65, 1, 8),
+            (256, 256, 1, 8),
+        ];
+        let (mut flops, mut bytes) = (0.0, 0.0);
+        for (cin, cout, k, s) in convs {
+            let weights = (cin * cout * k * k) as f64;
+            flops += 2.0 * weights * px(s);
+            bytes += 4.0 * weights;
+        }
+        Work {
+            flops,
+            bytes: bytes + 4.0 * px(1),
+        }
+    }
+}
+
+/// This machine's rates for [`Work`]: GEMM's (gemm, the product every engine here calls, on
+/// rayon's threads) and a read of memory on every thread.
+#[derive(Debug, Clone, Copy)]
+pub struct Limits {
+    /// FLOP/s of a 1,024³ single-precision product, best of 5.
+    pub gemm_flops: f64,
+    /// Bytes/s summing a 512 MiB buffer on every thread, best of 5.
+    pub read_bytes: f64,
+}
+
+impl Limits {
+    /// Measure both rates (about a second).
+    pub fn measure() -> Limits {
+        use crate::host::{Threads, View, product};
+        use rayon::prelude::*;
+        let n = 1024;
+        let mut rng = Lcg(3);
+        let (a, b) = (rng.values(n * n, 1.0), rng.values(n * n, 1.0));
+        let best = |f: &mut dyn FnMut()| {
+            f();
+            (0..5)
+                .map(|_| {
+                    let t = std::time::Instant::now();
+                    f();
+                    t.elapsed().as_secs_f64()
+                })
+                .fold(f64::INFINITY, f64::min)
+        };
+        let gemm = best(&mut || {
+            std::hint::black_box(product(
+                View::new(&a, n, n),
+                View::new(&b, n, n),
+                Threads::Pool,
+            ));
+        });
+        let buffer = vec![1.0f32; 128 << 20];
+        let read = best(&mut || {
+            let s: f32 = buffer
+                .par_chunks(1 << 16)
+                .map(|c| {
+                    let mut acc = [0.0f32; 16];
+                    for block in c.chunks_exact(16) {
+                        for (a, v) in acc.iter_mut().zip(block) {
+                            *a += v;
+                        }
+                    }
+                    acc.iter().sum::<f32>()
+                })
+                .sum();
+            std::hint::black_box(s);
+        });
+        Limits {
+            gemm_flops: 2.0 * (n * n * n) as f64 / gemm,
+            read_bytes: (buffer.len() * 4) as f64 / read,
+        }
+    }
+
+    /// The least time `work` can take here: its FLOPs at GEMM's rate or its bytes at the read
+    /// rate, whichever is longer.
+    pub fn seconds(&self, work: &Work) -> f64 {
+        (work.flops / self.gemm_flops).max(work.bytes / self.read_bytes)
+    }
+}
+
 /// NetVLAD at the release's widths (32 clusters, random centroids): one object of 60
-/// keypoints, and a room of 10 objects of 15 to 150 keypoints.
+/// keypoints, and a room of 10 objects of 15 to 150 keypoints; by the device's engine, and by
+/// burn's modules where that is the host one.
 pub fn netvlad_cases(device: &Device) -> Result<Vec<Case<'static>>> {
     let mut rng = Lcg(7);
     let model = NetVladConfig::new().init_from_centroids(&rng.values(32 * 256, 1.0), device)?;
@@ -56,24 +211,37 @@ pub fn netvlad_cases(device: &Device) -> Result<Vec<Case<'static>>> {
     let room: Vec<Vec<f32>> = (0..10)
         .map(|i| rng.values((15 + 15 * i) * 256, 1.0))
         .collect();
-    let (m, d) = (model.clone(), device.clone());
-    let first = Case::new(
-        "one_object_60kp",
-        "NetVLAD, one object of 60 keypoints",
-        move || {
-            let _ = m.encode(&[one.as_slice()], &d).map(|t| t.into_data());
-        },
-    );
-    let d = device.clone();
-    let second = Case::new(
-        "room_10_objects",
-        "NetVLAD, a room of 10 objects (15 to 150 keypoints)",
-        move || {
-            let refs: Vec<&[f32]> = room.iter().map(Vec::as_slice).collect();
-            let _ = model.encode(&refs, &d).map(|t| t.into_data());
-        },
-    );
-    Ok(vec![first, second])
+    let keypoints = room.iter().map(|o| o.len() / 256).sum();
+    let mut cases = Vec::new();
+    for engine in Engine::available(device) {
+        let e = engine.name();
+        let (m, d, one) = (model.clone(), device.clone(), one.clone());
+        cases.push(
+            Case::new(
+                format!("{e}/one_object_60kp"),
+                format!("NetVLAD, one object of 60 keypoints ({e})"),
+                move || {
+                    let _ = m
+                        .encode_on(engine, &[one.as_slice()], &d)
+                        .map(|t| t.into_data());
+                },
+            )
+            .with_work(Work::netvlad(60)),
+        );
+        let (m, d, room) = (model.clone(), device.clone(), room.clone());
+        cases.push(
+            Case::new(
+                format!("{e}/room_10_objects"),
+                format!("NetVLAD, a room of 10 objects (15 to 150 keypoints) ({e})"),
+                move || {
+                    let refs: Vec<&[f32]> = room.iter().map(Vec::as_slice).collect();
+                    let _ = m.encode_on(engine, &refs, &d).map(|t| t.into_data());
+                },
+            )
+            .with_work(Work::netvlad(keypoints)),
+        );
+    }
+    Ok(cases)
 }
 
 /// One room's geometry embedding at the release's widths for Z = 5, 10, 20, 40 objects: on a CPU
@@ -103,13 +271,16 @@ pub fn room_embedding_cases(device: &Device) -> Vec<Case<'static>> {
         }
         if let Some(host) = &host {
             let (m, h, r, d) = (model.clone(), host.clone(), room.clone(), device.clone());
-            cases.push(Case::new(
-                format!("host/{z}"),
-                format!("geometry embedding, Z = {z} (host, split sums)"),
-                move || {
-                    let _ = h.embed(&m, &[r.as_slice()], &d).map(|t| t.into_data());
-                },
-            ));
+            cases.push(
+                Case::new(
+                    format!("host/{z}"),
+                    format!("geometry embedding, Z = {z} (host, split sums)"),
+                    move || {
+                        let _ = h.embed(&m, &[r.as_slice()], &d).map(|t| t.into_data());
+                    },
+                )
+                .with_work(Work::geometry(z)),
+            );
         }
         let (m, p, r, d) = (
             model.clone(),
@@ -117,15 +288,18 @@ pub fn room_embedding_cases(device: &Device) -> Vec<Case<'static>> {
             room.clone(),
             device.clone(),
         );
-        cases.push(Case::new(
-            format!("node_space/{z}"),
-            format!("geometry embedding, Z = {z} (burn)"),
-            move || {
-                let _ = m
-                    .embed_rooms_with(&p, &[r.as_slice()], &d)
-                    .map(|t| t.into_data());
-            },
-        ));
+        cases.push(
+            Case::new(
+                format!("node_space/{z}"),
+                format!("geometry embedding, Z = {z} (burn)"),
+                move || {
+                    let _ = m
+                        .embed_rooms_with(&p, &[r.as_slice()], &d)
+                        .map(|t| t.into_data());
+                },
+            )
+            .with_work(Work::geometry(z)),
+        );
         let (m, r, d) = (model.clone(), room.clone(), device.clone());
         cases.push(Case::new(
             format!("node_space_unprepared/{z}"),
@@ -197,5 +371,6 @@ pub fn superpoint_case(
         move || {
             let _ = model.extract(&grey, h, w, &o, path, &d);
         },
-    ))
+    )
+    .with_work(Work::superpoint(h, w)))
 }
