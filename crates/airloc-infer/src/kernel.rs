@@ -83,6 +83,9 @@ fn rooms_max<M: MulAdd>(
 /// Floats of a room object's row kept in L1 while every query passes over them.
 #[cfg(target_arch = "x86_64")]
 const CHUNK: usize = 256;
+/// Queries up to which the rows go by chunks (16 chunks of 1 KiB fill half of L1).
+#[cfg(target_arch = "x86_64")]
+const CHUNKED_QUERIES: usize = 16;
 /// Queries per pass over a pair of rows in the AVX2 kernel.
 #[cfg(target_arch = "x86_64")]
 const PAIR_GROUP: usize = 4;
@@ -131,10 +134,11 @@ fn prefetch_chunk((a, b): (*const f32, *const f32), k: usize) {
     }
 }
 
-/// [`rooms_max`] two room objects at a time, every query over a chunk of both rows while it is
-/// in L1 (the accumulators kept between chunks), so each row is read from memory once. Each dot
-/// product is 8 fused lanes over the row in order, then the lanes summed in order, whatever
-/// the number of queries.
+/// [`rooms_max`] two room objects at a time. Up to [`CHUNKED_QUERIES`] queries, every query
+/// passes over a chunk of both rows while it is in L1 (the accumulators kept between chunks),
+/// so each row is read from memory once; more queries go over the whole rows four at a time
+/// (measured faster there). Each dot product is 8 fused lanes over the row in order, then the
+/// lanes summed in order, whatever the number of queries.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn rooms_max_avx2(
@@ -152,6 +156,12 @@ unsafe fn rooms_max_avx2(
     let blocks = dim / LANES * LANES;
     let query = |j: usize| &queries[j * stride..][..dim];
     let mut acc = vec![[_mm256_setzero_ps(); 2]; nq];
+    // Chunks while every query's chunk fits L1 beside the rows'; beyond, whole rows per group.
+    let step = if nq <= CHUNKED_QUERIES {
+        CHUNK
+    } else {
+        blocks.max(LANES)
+    };
     for (i, out) in best.chunks_mut(nq).enumerate() {
         let r = r0 + i;
         let row = |z: usize| &rows[(r * zmax + z) * dim..(r * zmax + z + 1) * dim];
@@ -165,7 +175,7 @@ unsafe fn rooms_max_avx2(
             acc.fill([_mm256_setzero_ps(); 2]);
             let mut k0 = 0;
             while k0 < blocks {
-                let k1 = (k0 + CHUNK).min(blocks);
+                let k1 = (k0 + step).min(blocks);
                 prefetch_chunk((pa, pb), k1);
                 let mut j = 0;
                 while j < nq {
@@ -309,7 +319,7 @@ mod tests {
         for dim in [8192usize, 67, 3] {
             let (zmax, counts) = (5usize, vec![5usize, 2, 1, 4, 3]);
             let rows: Vec<f32> = (0..counts.len() * zmax * dim).map(|_| next()).collect();
-            for nq in [1usize, 2, 3, 5, 10, 13] {
+            for nq in [1usize, 2, 3, 5, 10, 13, 17, 40] {
                 let queries: Vec<f32> = (0..nq * dim).map(|_| next()).collect();
                 let got = room_max_dots(&rows, zmax, &counts, &queries, dim);
                 for (r, &n) in counts.iter().enumerate() {
