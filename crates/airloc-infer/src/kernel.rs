@@ -45,6 +45,7 @@ fn dots<M: MulAdd, const G: usize>(row: &[f32], qs: [&[f32]; G]) -> [f32; G] {
 
 /// `best[r * nq + j] = max_z (rows[r*Z + z] · queries[j])` over the real rows of room `r`
 /// (`counts[r]` of them) for rooms `r0..r0 + best.len() / nq`.
+#[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn rooms_max<M: MulAdd>(
     rows: &[f32],
@@ -86,9 +87,6 @@ const CHUNK: usize = 256;
 /// Queries up to which the rows go by chunks (16 chunks of 1 KiB fill half of L1).
 #[cfg(target_arch = "x86_64")]
 const CHUNKED_QUERIES: usize = 16;
-/// Queries per pass over a pair of rows in the AVX2 kernel.
-#[cfg(target_arch = "x86_64")]
-const PAIR_GROUP: usize = 4;
 
 /// `acc[0][g] += a · q_g` and `acc[1][g] += b · q_g` over floats `k0..k1` (multiples of 8),
 /// one 8-lane accumulator each: 6 loads per 8 fused multiply-adds at `G = 4`.
@@ -140,6 +138,7 @@ fn prefetch_chunk((a, b): (*const f32, *const f32), k: usize) {
 /// (measured faster there). Each dot product is 8 fused lanes over the row in order, then the
 /// lanes summed in order, whatever the number of queries.
 #[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn rooms_max_avx2(
     rows: &[f32],
@@ -157,11 +156,8 @@ unsafe fn rooms_max_avx2(
     let query = |j: usize| &queries[j * stride..][..dim];
     let mut acc = vec![[_mm256_setzero_ps(); 2]; nq];
     // Chunks while every query's chunk fits L1 beside the rows'; beyond, whole rows per group.
-    let step = if nq <= CHUNKED_QUERIES {
-        CHUNK
-    } else {
-        blocks.max(LANES)
-    };
+    let chunked = nq <= CHUNKED_QUERIES;
+    let step = if chunked { CHUNK } else { blocks.max(LANES) };
     for (i, out) in best.chunks_mut(nq).enumerate() {
         let r = r0 + i;
         let row = |z: usize| &rows[(r * zmax + z) * dim..(r * zmax + z + 1) * dim];
@@ -176,10 +172,12 @@ unsafe fn rooms_max_avx2(
             let mut k0 = 0;
             while k0 < blocks {
                 let k1 = (k0 + step).min(blocks);
-                prefetch_chunk((pa, pb), k1);
+                if chunked {
+                    prefetch_chunk((pa, pb), k1);
+                }
                 let mut j = 0;
                 while j < nq {
-                    let g = (nq - j).min(PAIR_GROUP);
+                    let g = (nq - j).min(GROUP);
                     macro_rules! group {
                         ($g:literal) => {{
                             let q: [*const f32; $g] =
@@ -196,7 +194,6 @@ unsafe fn rooms_max_avx2(
                         }};
                     }
                     match g {
-                        5 => group!(5),
                         4 => group!(4),
                         3 => group!(3),
                         2 => group!(2),
@@ -226,6 +223,7 @@ unsafe fn rooms_max_avx2(
     }
 }
 
+#[allow(clippy::too_many_arguments)]
 fn rooms_max_best(
     rows: &[f32],
     zmax: usize,
@@ -268,7 +266,11 @@ pub fn room_max_dots(
     let per = rooms.div_ceil(threads);
     // Queries a whole number of 4 KiB apart share L1's sets; 64 bytes more between them spread
     // them over the sets, so that a chunk of every query stays in L1.
-    let stride = if dim % 1024 == 0 { dim + 16 } else { dim };
+    let stride = if dim.is_multiple_of(1024) {
+        dim + 16
+    } else {
+        dim
+    };
     let mut spread = vec![0.0f32; nq * stride];
     for (to, from) in spread
         .chunks_exact_mut(stride)

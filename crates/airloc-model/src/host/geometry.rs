@@ -1031,8 +1031,8 @@ type HeadRows = (Vec<usize>, Vec<f32>, Vec<(f32, f32)>);
 /// `(T_s + s2_i T_d) - (1 - slope) (P_s + s2_i P_d)`, `T` the sums of `s1_k d_k` and `d_k` over
 /// every edge (made on the Z objects) and `P` those over the edges on the slope side
 /// (`s1_k <= -s2_i`, the direct sum's own partition). With the rows taken in increasing
-/// `-s2_i` that side only grows: one pass over the edges and one over the rows, `O(E D)` in f64, where the direct sum is `O(E² D)`.
-#[allow(clippy::too_many_arguments)]
+/// `-s2_i` that side only grows: one pass over the edges and one over the rows, `O(E D)` in
+/// f64, where the direct sum is `O(E² D)`.
 #[inline(always)]
 fn layer1_head_inline(
     pairs: &[(usize, usize)],
