@@ -1,6 +1,9 @@
 //! A host kernel for the appearance stage on CPU devices: every room object's cosine with every
-//! query object, the max within each room, streaming the database once (it is memory-bound: a
-//! general matrix product packs the database first, which costs more than the products).
+//! query object, the max within each room, reading the database once whatever the number of
+//! queries. A few query objects (one query) are memory-bound: the rows stream by in chunks that
+//! every query passes over. Many (a batch) are compute-bound: a blocked product that runs at the
+//! multiply-add rate. Both define each dot product the same way (8 fused lanes over the row in
+//! order, the lanes summed in order), so a query's scores do not depend on its batch.
 
 /// Multiply-add, as the portable path does it.
 trait MulAdd {
@@ -84,7 +87,8 @@ fn rooms_max<M: MulAdd>(
 /// Floats of a room object's row kept in L1 while every query passes over them.
 #[cfg(target_arch = "x86_64")]
 const CHUNK: usize = 256;
-/// Queries up to which the rows go by chunks (16 chunks of 1 KiB fill half of L1).
+/// Queries up to which the rows go by chunks (16 chunks of 1 KiB fill half of L1); beyond,
+/// the blocked product (measured faster from 17 query objects at 1,000 rooms).
 #[cfg(target_arch = "x86_64")]
 const CHUNKED_QUERIES: usize = 16;
 
@@ -132,11 +136,10 @@ fn prefetch_chunk((a, b): (*const f32, *const f32), k: usize) {
     }
 }
 
-/// [`rooms_max`] two room objects at a time. Up to [`CHUNKED_QUERIES`] queries, every query
-/// passes over a chunk of both rows while it is in L1 (the accumulators kept between chunks),
-/// so each row is read from memory once; more queries go over the whole rows four at a time
-/// (measured faster there). Each dot product is 8 fused lanes over the row in order, then the
-/// lanes summed in order, whatever the number of queries.
+/// [`rooms_max`] two room objects at a time, every query passing over a chunk of both rows
+/// while it is in L1 (the accumulators kept between chunks), so each row is read from memory
+/// once: up to [`CHUNKED_QUERIES`] queries. Each dot product is 8 fused lanes over the row in
+/// order, then the lanes summed in order.
 #[cfg(target_arch = "x86_64")]
 #[allow(clippy::too_many_arguments)]
 #[target_feature(enable = "avx2,fma")]
@@ -155,9 +158,6 @@ unsafe fn rooms_max_avx2(
     let blocks = dim / LANES * LANES;
     let query = |j: usize| &queries[j * stride..][..dim];
     let mut acc = vec![[_mm256_setzero_ps(); 2]; nq];
-    // Chunks while every query's chunk fits L1 beside the rows'; beyond, whole rows per group.
-    let chunked = nq <= CHUNKED_QUERIES;
-    let step = if chunked { CHUNK } else { blocks.max(LANES) };
     for (i, out) in best.chunks_mut(nq).enumerate() {
         let r = r0 + i;
         let row = |z: usize| &rows[(r * zmax + z) * dim..(r * zmax + z + 1) * dim];
@@ -171,10 +171,8 @@ unsafe fn rooms_max_avx2(
             acc.fill([_mm256_setzero_ps(); 2]);
             let mut k0 = 0;
             while k0 < blocks {
-                let k1 = (k0 + step).min(blocks);
-                if chunked {
-                    prefetch_chunk((pa, pb), k1);
-                }
+                let k1 = (k0 + CHUNK).min(blocks);
+                prefetch_chunk((pa, pb), k1);
                 let mut j = 0;
                 while j < nq {
                     let g = (nq - j).min(GROUP);
@@ -205,20 +203,193 @@ unsafe fn rooms_max_avx2(
             }
             for (j, acc) in acc.iter().enumerate() {
                 let q = query(j);
-                let mut v = [0.0f32; 2];
-                for (side, x) in [a, b].into_iter().enumerate() {
-                    let mut lanes = [0.0f32; LANES];
-                    // SAFETY: `lanes` holds 8 floats.
-                    unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), acc[side]) };
-                    let mut s = lanes.iter().sum::<f32>();
-                    for k in blocks..dim {
-                        s = x[k].mul_add(q[k], s);
-                    }
-                    v[side] = s;
-                }
+                let v = [finish(acc[0], a, q, blocks), finish(acc[1], b, q, blocks)];
                 out[j] = out[j].max(v[0]).max(v[1]);
             }
             z += 2;
+        }
+    }
+}
+
+/// A dot product's 8 lanes summed in order, then the tail `blocks..` fused onto the sum.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn finish(acc: std::arch::x86_64::__m256, row: &[f32], q: &[f32], blocks: usize) -> f32 {
+    let mut lanes = [0.0f32; LANES];
+    // SAFETY: `lanes` holds 8 floats (an unaligned store needs nothing else).
+    unsafe { std::arch::x86_64::_mm256_storeu_ps(lanes.as_mut_ptr(), acc) };
+    let mut s = lanes.iter().sum::<f32>();
+    for k in blocks..row.len() {
+        s = row[k].mul_add(q[k], s);
+    }
+    s
+}
+
+/// Floats of every row in one block of the tiled kernel (2 KiB).
+#[cfg(target_arch = "x86_64")]
+const KBLOCK: usize = 512;
+/// Room objects whose block is packed together (128 KiB, in L2).
+#[cfg(target_arch = "x86_64")]
+const TILE: usize = 64;
+/// Queries whose accumulators are kept while a tile's blocks go by (96 KiB of them).
+#[cfg(target_arch = "x86_64")]
+const QTILE: usize = 48;
+/// The tiled kernel's register block: queries by room objects (12 accumulators).
+#[cfg(target_arch = "x86_64")]
+const QB: usize = 3;
+#[cfg(target_arch = "x86_64")]
+const RB: usize = 4;
+
+/// The queries' floats `0..dim/8*8`, block by block: block `k0..k0 + kb` of query `j` at
+/// `nq * k0 + j * kb`, so that a block of every query is contiguous.
+#[cfg(target_arch = "x86_64")]
+fn pack_queries(queries: &[f32], dim: usize) -> Vec<f32> {
+    let nq = queries.len() / dim.max(1);
+    let blocks = dim / LANES * LANES;
+    let mut out = vec![0.0f32; nq * blocks];
+    let mut k0 = 0;
+    while k0 < blocks {
+        let kb = (blocks - k0).min(KBLOCK);
+        for j in 0..nq {
+            out[nq * k0 + j * kb..][..kb].copy_from_slice(&queries[j * dim + k0..][..kb]);
+        }
+        k0 += kb;
+    }
+    out
+}
+
+/// `acc[(i + h) * nq + j + g] += row_{i+h} · query_{j+g}` over one block of `kb` floats, with
+/// `q` and `r` the block's first query and row (each `kb` floats apart).
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+#[allow(clippy::needless_range_loop)]
+unsafe fn block_dots<const G: usize, const H: usize>(
+    q: *const f32,
+    r: *const f32,
+    kb: usize,
+    acc: &mut [std::arch::x86_64::__m256],
+    (i, j, nq): (usize, usize, usize),
+) {
+    use std::arch::x86_64::*;
+    let mut x: [[__m256; H]; G] =
+        std::array::from_fn(|g| std::array::from_fn(|h| acc[(i + h) * nq + j + g]));
+    // SAFETY (whole body): the caller's panels hold G and H blocks of kb floats; avx2 and fma
+    // are enabled.
+    unsafe {
+        let mut k = 0;
+        while k < kb {
+            let v: [__m256; G] = std::array::from_fn(|g| _mm256_loadu_ps(q.add(g * kb + k)));
+            for h in 0..H {
+                let w = _mm256_loadu_ps(r.add(h * kb + k));
+                for g in 0..G {
+                    x[g][h] = _mm256_fmadd_ps(w, v[g], x[g][h]);
+                }
+            }
+            k += 8;
+        }
+    }
+    for g in 0..G {
+        for h in 0..H {
+            acc[(i + h) * nq + j + g] = x[g][h];
+        }
+    }
+}
+
+/// [`rooms_max`] for many queries, as a blocked product: the rows of up to [`TILE`] room
+/// objects are packed one block of [`KBLOCK`] floats at a time, and every group of [`QB`]
+/// queries passes over them [`RB`] rows at a time, the accumulators kept between blocks. The
+/// database is read from memory once and the products run at the multiply-add rate; each dot
+/// product is still 8 fused lanes in order, then the lanes summed in order, so the scores are
+/// bit for bit those of [`rooms_max_avx2`].
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn rooms_max_tiled(
+    rows: &[f32],
+    zmax: usize,
+    counts: &[usize],
+    packed: &[f32],
+    queries: &[f32],
+    dim: usize,
+    r0: usize,
+    best: &mut [f32],
+) {
+    use std::arch::x86_64::*;
+    let nq = queries.len() / dim;
+    let blocks = dim / LANES * LANES;
+    best.fill(f32::NEG_INFINITY);
+    let here = best.len() / nq;
+    // (room within `best`, row of `rows`) of every real room object, in order.
+    let objects: Vec<(usize, usize)> = (0..here)
+        .flat_map(|i| (0..counts[r0 + i]).map(move |z| (i, (r0 + i) * zmax + z)))
+        .collect();
+    // The tile's rows, block by block as the queries are packed; and the accumulators of one
+    // tile of queries (in L2 beside a block of the rows).
+    let mut panel = vec![0.0f32; TILE * blocks];
+    let mut acc = vec![_mm256_setzero_ps(); TILE * QTILE.min(nq)];
+    for tile in objects.chunks(TILE) {
+        let t = tile.len();
+        let mut k0 = 0;
+        while k0 < blocks {
+            let kb = (blocks - k0).min(KBLOCK);
+            for (i, &(_, row)) in tile.iter().enumerate() {
+                panel[t * k0 + i * kb..][..kb].copy_from_slice(&rows[row * dim + k0..][..kb]);
+            }
+            k0 += kb;
+        }
+        let mut j0 = 0;
+        while j0 < nq {
+            let qt = (nq - j0).min(QTILE);
+            let acc = &mut acc[..t * qt];
+            acc.fill(_mm256_setzero_ps());
+            let mut k0 = 0;
+            while k0 < blocks {
+                let kb = (blocks - k0).min(KBLOCK);
+                let (qs, rs) = (&packed[nq * k0 + j0 * kb..], &panel[t * k0..]);
+                let mut i = 0;
+                while i < t {
+                    let h = (t - i).min(RB);
+                    let r = rs[i * kb..].as_ptr();
+                    let mut j = 0;
+                    while j < qt {
+                        let g = (qt - j).min(QB);
+                        let q = qs[j * kb..].as_ptr();
+                        macro_rules! dots {
+                            ($g:literal, $h:literal) => {
+                                // SAFETY: the panels hold g queries' and h rows' blocks here.
+                                unsafe { block_dots::<$g, $h>(q, r, kb, acc, (i, j, qt)) }
+                            };
+                        }
+                        match (g, h) {
+                            (3, 4) => dots!(3, 4),
+                            (3, 3) => dots!(3, 3),
+                            (3, 2) => dots!(3, 2),
+                            (3, _) => dots!(3, 1),
+                            (2, 4) => dots!(2, 4),
+                            (2, 3) => dots!(2, 3),
+                            (2, 2) => dots!(2, 2),
+                            (2, _) => dots!(2, 1),
+                            (_, 4) => dots!(1, 4),
+                            (_, 3) => dots!(1, 3),
+                            (_, 2) => dots!(1, 2),
+                            (_, _) => dots!(1, 1),
+                        }
+                        j += g;
+                    }
+                    i += h;
+                }
+                k0 += kb;
+            }
+            for (i, &(room, row)) in tile.iter().enumerate() {
+                let row = &rows[row * dim..][..dim];
+                for j in 0..qt {
+                    let q = &queries[(j0 + j) * dim..][..dim];
+                    let v = finish(acc[i * qt + j], row, q, blocks);
+                    let out = &mut best[room * nq + j0 + j];
+                    *out = out.max(v);
+                }
+            }
+            j0 += qt;
         }
     }
 }
@@ -264,6 +435,20 @@ pub fn room_max_dots(
         .unwrap_or(1)
         .min(rooms);
     let per = rooms.div_ceil(threads);
+    #[cfg(target_arch = "x86_64")]
+    if nq > CHUNKED_QUERIES && is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+        let packed = pack_queries(queries, dim);
+        let packed = &packed;
+        std::thread::scope(|s| {
+            for (t, chunk) in best.chunks_mut(per * nq).enumerate() {
+                // SAFETY: the CPU has the features the function is compiled for.
+                s.spawn(move || unsafe {
+                    rooms_max_tiled(rows, zmax, counts, packed, queries, dim, t * per, chunk)
+                });
+            }
+        });
+        return best;
+    }
     // Queries a whole number of 4 KiB apart share L1's sets; 64 bytes more between them spread
     // them over the sets, so that a chunk of every query stays in L1.
     let stride = if dim.is_multiple_of(1024) {
@@ -318,10 +503,16 @@ mod tests {
         let exact = cfg!(target_arch = "x86_64")
             && std::arch::is_x86_feature_detected!("avx2")
             && std::arch::is_x86_feature_detected!("fma");
-        for dim in [8192usize, 67, 3] {
-            let (zmax, counts) = (5usize, vec![5usize, 2, 1, 4, 3]);
+        // The last: more room objects than a tile holds, on any number of threads.
+        let many: Vec<usize> = (0..40).map(|r| 1 + r % 6).collect();
+        for (dim, zmax, counts) in [
+            (8192usize, 5usize, vec![5usize, 2, 1, 4, 3]),
+            (67, 5, vec![5, 2, 1, 4, 3]),
+            (3, 5, vec![5, 2, 1, 4, 3]),
+            (67, 6, many),
+        ] {
             let rows: Vec<f32> = (0..counts.len() * zmax * dim).map(|_| next()).collect();
-            for nq in [1usize, 2, 3, 5, 10, 13, 17, 40] {
+            for nq in [1usize, 2, 3, 5, 10, 13, 17, 40, 50, 97] {
                 let queries: Vec<f32> = (0..nq * dim).map(|_| next()).collect();
                 let got = room_max_dots(&rows, zmax, &counts, &queries, dim);
                 for (r, &n) in counts.iter().enumerate() {

@@ -57,9 +57,15 @@ fn is_host(device: &Device) -> bool {
 /// Below any cosine similarity: a padding row never wins the max.
 const PAD: f32 = -4.0;
 
-/// Query objects up to which the host kernel beats the general matrix product (measured with
-/// `cargo bench -p airloc-infer --bench locate`).
-pub(crate) const HOST_KERNEL_MAX_OBJECTS: usize = 64;
+/// Query objects per appearance product of a batch scored alone, on devices other than the
+/// CPU's (where the host kernel takes the whole batch: [`kernel_takes_any_batch`]).
+pub(crate) const DEVICE_RUN_OBJECTS: usize = 64;
+
+/// On CPU devices the host kernel scores any number of queries in one pass over the database,
+/// each query's scores bit for bit the ones it gets alone.
+pub(crate) fn kernel_takes_any_batch(device: &Device) -> bool {
+    is_host(device)
+}
 
 /// Upper bound on `query objects x padded room objects` similarities in one product.
 const SIMILARITY_BUDGET: usize = 8 << 20;
@@ -161,13 +167,8 @@ pub fn appearance_scores(
     let nq = offsets.len().saturating_sub(1);
     let (r, z) = (index.rooms, index.zmax);
     let unit = l2_normalize(queries, 1);
-    // Few query objects: the database streams once through the host kernel. Many (a batch in
-    // `eval`): the general matrix product is compute-bound and faster.
-    if let Some(rows) = index
-        .host
-        .as_ref()
-        .filter(|_| offsets[nq] <= HOST_KERNEL_MAX_OBJECTS)
-    {
+    // On CPU devices the host kernel, whatever the number of queries.
+    if let Some(rows) = index.host.as_ref() {
         let [_, dim] = unit.dims();
         let best = crate::kernel::room_max_dots(rows, z, &index.counts, &to_vec(unit), dim);
         let no = offsets[nq];

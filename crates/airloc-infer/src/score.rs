@@ -9,13 +9,13 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use airloc_model::nn::to_vec;
-use burn::tensor::Tensor;
+use burn::tensor::{Device, Tensor};
 
 use crate::database::SceneDatabase;
 use crate::encoders::Encoders;
 use crate::matching::{
-    Decision, Ensemble, HOST_KERNEL_MAX_OBJECTS, Scores, appearance_scores, argmax, colnorm, gap,
-    geometry_scores, mean_rows, one_minus_distance,
+    DEVICE_RUN_OBJECTS, Decision, Ensemble, Scores, appearance_scores, argmax, colnorm, gap,
+    geometry_scores, kernel_takes_any_batch, mean_rows, one_minus_distance,
 };
 use crate::methods::{Method, Raw};
 use crate::places::PlaceSet;
@@ -24,9 +24,10 @@ use crate::{InferError, Result};
 /// How a batch goes through the products.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Batching {
-    /// Every query's scores are the ones it gets alone: the appearance product in runs of at
-    /// most [`HOST_KERNEL_MAX_OBJECTS`] query objects (on CPU devices the host kernel, exact per
-    /// query), the geometry embedding one query at a time. `locate_batch` and the service.
+    /// Every query's scores are the ones it gets alone: on CPU devices the whole batch in one
+    /// pass of the host kernel (exact per query), elsewhere the appearance product in runs of at
+    /// most [`DEVICE_RUN_OBJECTS`] query objects; the geometry embedding one query at a time.
+    /// `locate_batch` and the service.
     Alone,
     /// One appearance product and one geometry embedding for the whole batch: `evaluate`.
     Together,
@@ -102,16 +103,15 @@ impl<'a> Batch<'a> {
         }
     }
 
-    fn runs(&self) -> Vec<std::ops::Range<usize>> {
+    /// The runs of queries that share one appearance product.
+    fn runs(&self, device: &Device) -> Vec<std::ops::Range<usize>> {
         let (n, off) = (self.queries.len(), &self.queries.offsets);
+        let whole = self.batching == Batching::Together || kernel_takes_any_batch(device);
         let mut runs = Vec::new();
         let mut a = 0;
         while a < n {
             let mut b = a + 1;
-            while b < n
-                && (self.batching == Batching::Together
-                    || off[b + 1] - off[a] <= HOST_KERNEL_MAX_OBJECTS)
-            {
+            while b < n && (whole || off[b + 1] - off[a] <= DEVICE_RUN_OBJECTS) {
                 b += 1;
             }
             runs.push(a..b);
@@ -128,7 +128,7 @@ impl<'a> Batch<'a> {
             return self.geometry_columns(&(0..n).collect::<Vec<_>>(), enc);
         }
         let mut parts: Vec<BTreeMap<usize, Vec<f32>>> = vec![BTreeMap::new(); n];
-        for run in self.runs() {
+        for run in self.runs(enc.device()) {
             let sub = if run.start == 0 && run.end == n {
                 self.queries.clone()
             } else {
