@@ -56,7 +56,8 @@ pub fn run(a: BenchArgs, backend: &str, device: &Device) -> Result<()> {
     let budget = Duration::from_secs_f64(a.seconds.max(0.0));
     let limits = Limits::measure();
     tracing::info!(
-        "limits: GEMM {:.1} GFLOP/s, memory read {:.1} GB/s",
+        "limits: peak {:.1} GFLOP/s, GEMM {:.1} GFLOP/s, memory read {:.1} GB/s",
+        limits.peak_flops / 1e9,
         limits.gemm_flops / 1e9,
         limits.read_bytes / 1e9
     );
@@ -140,14 +141,17 @@ pub fn run(a: BenchArgs, backend: &str, device: &Device) -> Result<()> {
     }
     crate::json::say!(
         json,
-        "\nlimit: the stage's counted FLOPs at this machine's GEMM rate ({:.1} GFLOP/s, a 1,024³ \
-         product on every thread) or its bytes read once at its memory read rate ({:.1} GB/s, \
-         every thread summing 512 MiB), whichever is longer; – where the work is not counted.",
+        "\nlimit: the stage's counted FLOPs at this machine's peak rate ({:.1} GFLOP/s, fused \
+         multiply-adds in registers on every thread; a 1,024³ product through gemm reaches {:.1}) \
+         or its bytes read once at its memory read rate ({:.1} GB/s, every thread summing \
+         512 MiB), whichever is longer; – where the work is not counted.",
+        limits.peak_flops / 1e9,
         limits.gemm_flops / 1e9,
         limits.read_bytes / 1e9
     );
     json.write(&serde_json::json!({
         "device": backend,
+        "peak_gflops": limits.peak_flops / 1e9,
         "gemm_gflops": limits.gemm_flops / 1e9,
         "read_gb_per_s": limits.read_bytes / 1e9,
         "rows": rows

@@ -430,7 +430,7 @@ fn bench_prints_a_finite_time_for_every_stage_beside_its_limit() {
     let o = airloc(&["bench", "--seconds", "0", "--no-superpoint", "--json", "-"]);
     assert!(o.status.success());
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-    for rate in ["gemm_gflops", "read_gb_per_s"] {
+    for rate in ["peak_gflops", "gemm_gflops", "read_gb_per_s"] {
         let r = v[rate].as_f64().unwrap();
         assert!(r.is_finite() && r > 0.0, "{rate}: {v}");
     }

@@ -9,7 +9,9 @@ use airloc_model::workload::{Case, Lcg, Work};
 use airloc_model::{Device, GeometryConfig, NetVladConfig};
 
 use crate::places::Wants;
-use crate::{Encoders, Ensemble, Method, Result, RoomDatabase, SceneDatabase, locate};
+use crate::{
+    Encoders, Ensemble, Method, Query, Result, RoomDatabase, SceneDatabase, locate, locate_batch,
+};
 
 /// Keypoints per object in every workload.
 pub const KEYPOINTS: usize = 60;
@@ -71,8 +73,12 @@ pub fn database(enc: &Encoders, rooms: usize, z: usize) -> Result<RoomDatabase> 
     })
 }
 
+/// Queries in the batch case of [`locate_cases`], as many as the service batches at most.
+pub const BATCH: usize = 32;
+
 /// `locate` with the `airloc` method, one query image of `z` objects against `db` (of `rooms`
-/// rooms of `z` objects): the appearance gap clear (no geometry), and geometry asked.
+/// rooms of `z` objects): the appearance gap clear (no geometry), and geometry asked; and
+/// `locate_batch` of [`BATCH`] such queries, gap clear (one pass over the database).
 pub fn locate_cases<'a>(
     enc: &'a Encoders,
     db: &'a RoomDatabase,
@@ -122,5 +128,31 @@ pub fn locate_cases<'a>(
         )
         .with_work(work)
     })
+    .chain(std::iter::once({
+        let mut rng = Lcg(11);
+        let queries: Vec<Query> = (0..BATCH)
+            .map(|i| Query {
+                images: vec![image(&mut rng, z, format!("query{i}"))],
+                method: Method::Airloc,
+                ensemble: Ensemble { t_diff: -1.0, w },
+                scene: None,
+            })
+            .collect();
+        // Each query's NetVLAD and products; the database and the weights read once.
+        let n = BATCH as f64;
+        let one = Work::netvlad(z * KEYPOINTS);
+        let work = Work {
+            flops: n * (one.flops + 2.0 * z as f64 * objects * dim),
+            bytes: one.bytes + 4.0 * objects * dim,
+        };
+        Case::new(
+            format!("locate_batch{BATCH}/{rooms}rooms_{z}objects"),
+            format!("locate, {rooms} rooms, a batch of {BATCH} queries, gap clear"),
+            move || {
+                let _ = locate_batch(db, enc, &queries);
+            },
+        )
+        .with_work(work)
+    }))
     .collect()
 }

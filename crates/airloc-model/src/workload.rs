@@ -137,10 +137,13 @@ impl Work {
     }
 }
 
-/// This machine's rates for [`Work`]: GEMM's (gemm, the product every engine here calls, on
-/// rayon's threads) and a read of memory on every thread.
+/// This machine's rates for [`Work`]: its peak of fused multiply-adds, GEMM's (gemm, the
+/// product every engine here calls, on rayon's threads) and a read of memory on every thread.
 #[derive(Debug, Clone, Copy)]
 pub struct Limits {
+    /// FLOP/s of independent fused multiply-adds in registers at the CPU's vector width on
+    /// every thread, best of 5: no single-precision product can go faster.
+    pub peak_flops: f64,
     /// FLOP/s of a 1,024³ single-precision product, best of 5.
     pub gemm_flops: f64,
     /// Bytes/s summing a 512 MiB buffer on every thread, best of 5.
@@ -188,17 +191,86 @@ impl Limits {
                 .sum();
             std::hint::black_box(s);
         });
+        let threads = rayon::current_num_threads();
+        let peak = best(&mut || {
+            let s: f32 = (0..threads)
+                .into_par_iter()
+                .map(|_| fma_probe(PROBE_STEPS))
+                .sum();
+            std::hint::black_box(s);
+        });
         Limits {
+            peak_flops: (threads * PROBE_STEPS * PROBE_FLOPS) as f64 / peak,
             gemm_flops: 2.0 * (n * n * n) as f64 / gemm,
             read_bytes: (buffer.len() * 4) as f64 / read,
         }
     }
 
-    /// The least time `work` can take here: its FLOPs at GEMM's rate or its bytes at the read
-    /// rate, whichever is longer.
+    /// The least time `work` can take here: its FLOPs at the peak rate or its bytes at the
+    /// read rate, whichever is longer.
     pub fn seconds(&self, work: &Work) -> f64 {
-        (work.flops / self.gemm_flops).max(work.bytes / self.read_bytes)
+        (work.flops / self.peak_flops).max(work.bytes / self.read_bytes)
     }
+}
+
+/// Iterations of [`fma_probe`] per thread, and the FLOPs of one 8-lane step of its 12 chains.
+const PROBE_STEPS: usize = 10_000_000;
+const PROBE_FLOPS: usize = 12 * 8 * 2;
+
+/// `steps` rounds of 12 independent 8-lane fused multiply-adds (enough chains to hide the
+/// latency), at the CPU's widest vectors (AVX-512 steps count twice: 16 lanes, half as many
+/// steps); the lanes' sum, so that nothing is optimised away.
+fn fma_probe(steps: usize) -> f32 {
+    #[cfg(target_arch = "x86_64")]
+    if is_x86_feature_detected!("avx512f") {
+        #[target_feature(enable = "avx512f")]
+        fn avx512(steps: usize) -> f32 {
+            use std::arch::x86_64::*;
+            let (x, y) = (_mm512_set1_ps(0.999_99), _mm512_set1_ps(1e-6));
+            let mut a = [_mm512_set1_ps(1.0); 12];
+            for _ in 0..steps / 2 {
+                for v in a.iter_mut() {
+                    *v = _mm512_fmadd_ps(*v, x, y);
+                }
+            }
+            let sum = a
+                .iter()
+                .fold(_mm512_setzero_ps(), |s, v| _mm512_add_ps(s, *v));
+            _mm512_reduce_add_ps(sum)
+        }
+        // SAFETY: the CPU has the feature the function is compiled for.
+        return unsafe { avx512(steps) };
+    }
+    #[cfg(target_arch = "x86_64")]
+    if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+        #[target_feature(enable = "avx2,fma")]
+        fn avx2(steps: usize) -> f32 {
+            use std::arch::x86_64::*;
+            let (x, y) = (_mm256_set1_ps(0.999_99), _mm256_set1_ps(1e-6));
+            let mut a = [_mm256_set1_ps(1.0); 12];
+            for _ in 0..steps {
+                for v in a.iter_mut() {
+                    *v = _mm256_fmadd_ps(*v, x, y);
+                }
+            }
+            let mut lanes = [0.0f32; 8];
+            let sum = a
+                .iter()
+                .fold(_mm256_setzero_ps(), |s, v| _mm256_add_ps(s, *v));
+            // SAFETY: `lanes` holds 8 floats.
+            unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), sum) };
+            lanes.iter().sum()
+        }
+        // SAFETY: the CPU has the features the function is compiled for.
+        return unsafe { avx2(steps) };
+    }
+    let mut a = [[1.0f32; 8]; 12];
+    for _ in 0..steps {
+        for v in a.iter_mut().flatten() {
+            *v = v.mul_add(0.999_99, 1e-6);
+        }
+    }
+    a.iter().flatten().sum()
 }
 
 /// NetVLAD at the release's widths (32 clusters, random centroids): one object of 60
