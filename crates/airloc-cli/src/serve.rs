@@ -390,20 +390,23 @@ mod with_service {
         let json = &a.json;
         crate::json::say!(
             json,
-            "| rooms | query | load | clients | queries/s | p50 | p99 | CPU (cores) | errors |"
+            "| rooms | query | load | clients | queries/s | p50 | p99 | CPU (cores) | mean batch | errors |"
         );
-        crate::json::say!(json, "|---|---|---|---|---|---|---|---|---|");
+        crate::json::say!(json, "|---|---|---|---|---|---|---|---|---|---|");
+        let or_dash = |v: Option<f64>, digits: usize| {
+            v.map(|c| format!("{c:.digits$}"))
+                .unwrap_or_else(|| "-".into())
+        };
         for (rooms, mode, load, r) in &rows {
             crate::json::say!(
                 json,
-                "| {rooms} | {mode} | {load} | {} | {:.0} | {:.2} ms | {:.2} ms | {} | {} |",
+                "| {rooms} | {mode} | {load} | {} | {:.0} | {:.2} ms | {:.2} ms | {} | {} | {} |",
                 r.clients,
                 r.qps,
                 r.p50_ms,
                 r.p99_ms,
-                r.cpu_cores
-                    .map(|c| format!("{c:.2}"))
-                    .unwrap_or_else(|| "-".into()),
+                or_dash(r.cpu_cores, 2),
+                or_dash(r.mean_batch, 1),
                 r.errors
             );
         }

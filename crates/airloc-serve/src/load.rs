@@ -25,6 +25,30 @@ pub struct LoadResult {
     pub p99_ms: f64,
     /// Cores of CPU the service used over the run (`/proc/<pid>/stat`), when its pid is known.
     pub cpu_cores: Option<f64>,
+    /// Queries per batch the service answered over the run, on average (its `/metrics`).
+    pub mean_batch: Option<f64>,
+}
+
+/// The service's `airloc_batch_queries` sum and count so far, from its `/metrics`.
+pub fn batch_totals(addr: SocketAddr) -> Option<(f64, f64)> {
+    let reply = Client::connect(addr)
+        .ok()?
+        .request("GET", "/metrics", &[], &[])
+        .ok()?;
+    let text = String::from_utf8(reply.body).ok()?;
+    let value = |name: &str| {
+        text.lines().find_map(|l| {
+            l.strip_prefix(name)?
+                .strip_prefix(' ')?
+                .trim()
+                .parse::<f64>()
+                .ok()
+        })
+    };
+    Some((
+        value("airloc_batch_queries_sum")?,
+        value("airloc_batch_queries_count")?,
+    ))
 }
 
 /// CPU seconds (user + system) of process `pid`, from `/proc` (Linux; clock ticks of 1/100 s).
@@ -79,6 +103,7 @@ pub fn drive(
     let clients = clients.max(1);
     let per_client = max_requests.div_ceil(clients).max(1);
     let cpu0 = pid.and_then(cpu_seconds);
+    let batches0 = batch_totals(addr);
     let start = Instant::now();
     let deadline = start + duration;
     let threads: Vec<_> = (0..clients)
@@ -131,6 +156,10 @@ pub fn drive(
         (Some(a), Some(b)) => Some((b - a) / seconds),
         _ => None,
     };
+    let mean_batch = match (batches0, batch_totals(addr)) {
+        (Some((s0, n0)), Some((s1, n1))) if n1 > n0 => Some((s1 - s0) / (n1 - n0)),
+        _ => None,
+    };
     lat.sort_by(f64::total_cmp);
     Ok(LoadResult {
         clients,
@@ -142,5 +171,6 @@ pub fn drive(
         p50_ms: percentile(&lat, 0.50),
         p99_ms: percentile(&lat, 0.99),
         cpu_cores: cpu,
+        mean_batch,
     })
 }
