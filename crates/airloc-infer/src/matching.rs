@@ -37,7 +37,7 @@ impl Scores {
 #[derive(Debug, Clone)]
 pub struct ObjectIndex {
     /// `[R*Z, D]` unit rows on the device; on CPU devices only [`ObjectIndex::host`] is kept
-    /// and the device matrix is made when a batch needs the general product.
+    /// (the host kernel scores every batch there).
     padded: Option<Tensor<2>>,
     dim: usize,
     /// `[R*Z, 1]`: 0 for a real object, [`PAD`] for padding.
@@ -187,10 +187,10 @@ pub fn appearance_scores(
         };
     }
     let mut data = vec![0.0f32; r * nq];
-    let padded = match (&index.padded, &index.host) {
-        (Some(p), _) => p.clone(),
-        (None, Some(h)) => tensor_from(h.to_vec(), [r * z, index.dim], device),
-        (None, None) => Tensor::zeros([r * z, index.dim], device),
+    // Off the CPU devices the index holds the device matrix (the host rows returned above).
+    let padded = match &index.padded {
+        Some(p) => p.clone(),
+        None => Tensor::zeros([r * z, index.dim], device),
     };
     let per_chunk = (SIMILARITY_BUDGET / (r * z).max(1)).max(1);
     let mut q0 = 0;
