@@ -228,7 +228,7 @@ fn finish(acc: std::arch::x86_64::__m256, row: &[f32], q: &[f32], blocks: usize)
 /// Floats of every row in one block of the tiled kernel (2 KiB).
 #[cfg(target_arch = "x86_64")]
 const KBLOCK: usize = 512;
-/// Room objects whose block is packed together (128 KiB, in L2).
+/// Room objects packed together (a block of them is 128 KiB, in L2; the tile 2 MiB).
 #[cfg(target_arch = "x86_64")]
 const TILE: usize = 64;
 /// Queries whose accumulators are kept while a tile's blocks go by (96 KiB of them).
@@ -296,8 +296,9 @@ unsafe fn block_dots<const G: usize, const H: usize>(
 }
 
 /// [`rooms_max`] for many queries, as a blocked product: the rows of up to [`TILE`] room
-/// objects are packed one block of [`KBLOCK`] floats at a time, and every group of [`QB`]
-/// queries passes over them [`RB`] rows at a time, the accumulators kept between blocks. The
+/// objects are packed once, block of [`KBLOCK`] floats after block; for each tile of [`QTILE`]
+/// queries every block goes by, [`RB`] rows at a time passing over every group of [`QB`]
+/// queries, the accumulators kept between blocks. The
 /// database is read from memory once and the products run at the multiply-add rate; each dot
 /// product is still 8 fused lanes in order, then the lanes summed in order, so the scores are
 /// bit for bit those of [`rooms_max_avx2`].
