@@ -519,6 +519,7 @@ struct SceneWork<'a> {
     /// Per K: one database per scene, or one pooled over the scenes.
     databases: &'a [Vec<SceneDatabase>],
     ensembles: &'a [Ensemble],
+    /// What each query computes besides its NetVLAD objects.
     wants: crate::places::Wants,
 }
 
@@ -784,7 +785,7 @@ pub fn evaluate_scenes(
         opts,
         databases: &databases,
         ensembles: &ensembles,
-        wants,
+        wants: wants.for_queries(),
     };
     let threads = opts
         .threads

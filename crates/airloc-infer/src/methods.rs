@@ -247,10 +247,7 @@ impl Method {
     /// What a query of this method computes besides its NetVLAD objects (its geometry is
     /// embedded on demand, when its appearance gap asks for it).
     pub fn query_wants(self) -> Wants {
-        Wants {
-            geometry: false,
-            ..self.wants()
-        }
+        self.wants().for_queries()
     }
 
     /// Is the appearance gap `top1 - top2` part of its answer?

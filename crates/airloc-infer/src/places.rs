@@ -21,6 +21,17 @@ pub struct Wants {
     pub gcn: bool,
 }
 
+impl Wants {
+    /// What a query computes of these: all but its geometry, which the scorer embeds on demand
+    /// (alone or with its batch, as the ensemble asks).
+    pub fn for_queries(self) -> Wants {
+        Wants {
+            geometry: false,
+            ..self
+        }
+    }
+}
+
 /// Encoded places of one scene.
 #[derive(Debug, Clone)]
 pub struct PlaceSet {
