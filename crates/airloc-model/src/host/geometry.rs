@@ -14,7 +14,7 @@ use rayon::prelude::*;
 
 use crate::Checkpoint;
 use crate::geometry::{Dropout, Geometry, GeometryConfig, edge_pairs, object_counts};
-use crate::host::{Threads, View, matmul, product, widest};
+use crate::host::{Threads, View, dot, matmul, product, widest};
 use crate::nn::{tensor_from, to_vec};
 use crate::{ModelError, Result};
 use airloc_data::GEOMETRIC_FEATURES;
@@ -164,25 +164,6 @@ fn normalize_rows_backward(y: &[f32], norms: &[f32], d: &[f32], width: usize) ->
         }
     }
     out
-}
-
-#[inline(always)]
-fn dot(a: &[f32], b: &[f32]) -> f32 {
-    // Eight partial sums, so that the loop vectorises.
-    let mut acc = [0.0f32; 8];
-    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
-    let tail: f32 = ca
-        .remainder()
-        .iter()
-        .zip(cb.remainder())
-        .map(|(x, y)| x * y)
-        .sum();
-    for (x, y) in ca.zip(cb) {
-        for k in 0..8 {
-            acc[k] += x[k] * y[k];
-        }
-    }
-    acc.iter().sum::<f32>() + tail
 }
 
 /// `x w` for `x` `[m, k]` and `w` `[k, n]`: GEMM, or for a few rows one pass over `w` per row

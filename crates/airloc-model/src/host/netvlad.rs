@@ -5,7 +5,7 @@
 
 use rayon::prelude::*;
 
-use crate::host::{Threads, View, matmul, product, widest};
+use crate::host::{Threads, View, dot, matmul, product, widest};
 use crate::netvlad::NetVlad;
 use crate::nn::to_vec;
 
@@ -24,7 +24,7 @@ pub struct HostNetVlad {
 /// `x / sqrt(max(|x|², 1e-24))`, burn's [`crate::nn::l2_normalize`] on one row.
 #[inline(always)]
 fn normalize(x: &mut [f32]) {
-    let norm = x.iter().map(|v| v * v).sum::<f32>().max(1e-24).sqrt();
+    let norm = dot(x, x).max(1e-24).sqrt();
     x.iter_mut().for_each(|v| *v /= norm);
 }
 
