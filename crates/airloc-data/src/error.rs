@@ -56,6 +56,21 @@ pub fn first_non_finite<T: Copy + Into<f64>>(values: &[T]) -> Option<usize> {
     values.iter().position(|&v| !v.into().is_finite())
 }
 
+/// [`first_non_finite`] for `f32`s at memory speed: blocks of 64 are tested without a branch
+/// (all exponent bits set is NaN or infinity), and only a block that fails is searched.
+pub fn first_non_finite_f32(values: &[f32]) -> Option<usize> {
+    const EXPONENT: u32 = 0x7f80_0000;
+    let bad = |b: &[f32]| {
+        b.iter()
+            .fold(false, |m, v| m | (v.to_bits() & EXPONENT == EXPONENT))
+    };
+    values
+        .chunks(64)
+        .enumerate()
+        .find(|(_, b)| bad(b))
+        .and_then(|(k, b)| b.iter().position(|v| !v.is_finite()).map(|i| 64 * k + i))
+}
+
 /// The error for a non-finite value at `index` of a field whose rows are `cols` wide.
 pub fn non_finite(path: &Path, field: &str, index: usize, cols: usize, value: f64) -> DataError {
     DataError::field(
@@ -67,4 +82,41 @@ pub fn non_finite(path: &Path, field: &str, index: usize, cols: usize, value: f6
             index % cols.max(1)
         ),
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{first_non_finite, first_non_finite_f32};
+
+    #[test]
+    fn the_block_test_finds_the_first_non_finite_float_as_the_plain_search_does() {
+        let bad = [
+            f32::NAN,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::from_bits(0x7fc0_1234),
+        ];
+        for len in [0, 1, 63, 64, 65, 200] {
+            let mut v: Vec<f32> = (0..len).map(|i| (i as f32 - 50.0) * 1e30).collect();
+            if len > 2 {
+                v[1] = f32::MIN_POSITIVE / 4.0; // subnormal, finite
+                v[2] = f32::MAX;
+            }
+            assert_eq!(first_non_finite_f32(&v), None, "len {len}");
+            for at in [0, 1, 63, 64, 65, 130, 199]
+                .into_iter()
+                .filter(|&a| a < len)
+            {
+                for (k, &b) in bad.iter().enumerate() {
+                    let mut w = v.clone();
+                    w[at] = b;
+                    if at + 7 < len {
+                        w[at + 7] = bad[(k + 1) % bad.len()];
+                    }
+                    assert_eq!(first_non_finite_f32(&w), Some(at), "len {len}, at {at}");
+                    assert_eq!(first_non_finite_f32(&w), first_non_finite(&w));
+                }
+            }
+        }
+    }
 }

@@ -19,7 +19,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::error::{first_non_finite, non_finite};
+use crate::error::{first_non_finite, first_non_finite_f32, non_finite};
 use crate::reloc::{self, DESC_DIM, ImageObjects, QueryImage, RawObject};
 use crate::{DataError, Result};
 
@@ -345,9 +345,17 @@ impl SceneData {
             Ok(t.data())
         };
         let f32s = |b: &[u8]| -> Vec<f32> {
-            b.chunks_exact(4)
-                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                .collect()
+            let n = b.len() / 4;
+            let mut v = vec![0.0f32; n];
+            if cfg!(target_endian = "little") {
+                // One copy: the file's little-endian floats are this machine's.
+                bytemuck::cast_slice_mut::<f32, u8>(&mut v).copy_from_slice(&b[..4 * n]);
+            } else {
+                for (x, c) in v.iter_mut().zip(b.chunks_exact(4)) {
+                    *x = f32::from_le_bytes([c[0], c[1], c[2], c[3]]);
+                }
+            }
+            v
         };
         let i64s = |b: &[u8]| -> Vec<i64> {
             b.chunks_exact(8)
@@ -388,7 +396,7 @@ impl SceneData {
         // checked as they are decoded, an image at a time, and its pages then leave the map.
         let decode = |name: &str, bytes: &[u8], first: usize, cols: usize| -> Result<Vec<f32>> {
             let v = f32s(bytes);
-            match v.iter().position(|x| !x.is_finite()) {
+            match first_non_finite_f32(&v) {
                 Some(i) => Err(non_finite(path, name, first + i, cols, v[i] as f64)),
                 None => Ok(v),
             }
