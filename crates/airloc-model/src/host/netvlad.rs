@@ -48,15 +48,28 @@ impl HostNetVlad {
     /// caller checks).
     pub fn encode(&self, objects: &[&[f32]]) -> Vec<f32> {
         let (k, d) = (self.k, self.d);
-        let all = objects.concat();
-        let n = all.len() / d;
-        // a = softmax_c(W d_i + b) for every keypoint at once.
+        let mut out = vec![0.0f32; objects.len() * k * d];
+        // Object by object, each on one thread: its descriptors are read where they lie (not
+        // copied into one matrix of every keypoint) and its assignments stay in cache.
+        out.par_chunks_exact_mut(k * d)
+            .zip(objects.par_iter())
+            .for_each(|(v, o)| {
+                let assign = self.assignments(o);
+                object(self, o, &assign, v)
+            });
+        out
+    }
+
+    /// `a = softmax_c(W d_i + b)` for each row `d_i` of `descs`, `[N, K]`.
+    fn assignments(&self, descs: &[f32]) -> Vec<f32> {
+        let (k, d) = (self.k, self.d);
+        let n = descs.len() / d;
         let mut assign = product(
-            View::new(&all, n, d),
+            View::new(descs, n, d),
             View::new(&self.weight, d, k),
-            if n >= 64 { Threads::Pool } else { Threads::One },
+            Threads::One,
         );
-        let softmax = |row: &mut [f32]| {
+        for row in assign.chunks_exact_mut(k) {
             row.iter_mut().zip(&self.bias).for_each(|(v, b)| *v += b);
             let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
             // Below -104 the exponential is 0 in f32; libm's underflow path is slow to say so.
@@ -66,28 +79,8 @@ impl HostNetVlad {
             });
             let sum: f32 = row.iter().sum();
             row.iter_mut().for_each(|v| *v /= sum);
-        };
-        if n >= 4096 {
-            assign.par_chunks_exact_mut(k).for_each(softmax);
-        } else {
-            assign.chunks_exact_mut(k).for_each(softmax);
         }
-        let starts: Vec<usize> = objects
-            .iter()
-            .scan(0, |at, o| {
-                let s = *at;
-                *at += o.len() / d;
-                Some(s)
-            })
-            .collect();
-        let mut out = vec![0.0f32; objects.len() * k * d];
-        out.par_chunks_exact_mut(k * d)
-            .zip(objects.par_iter().zip(&starts))
-            .for_each(|(v, (o, &s))| {
-                let m = o.len() / d;
-                object(self, o, &assign[s * k..(s + m) * k], v)
-            });
-        out
+        assign
     }
 }
 
