@@ -1,6 +1,7 @@
 //! Room scores and the appearance + geometry ensemble (paper Sec. III-D; REFERENCE.md section 7).
 
 use airloc_model::Engine;
+use airloc_model::host::unit_rows;
 use airloc_model::nn::{l2_normalize, tensor_from, to_vec};
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
@@ -111,8 +112,9 @@ impl ObjectIndex {
         }
     }
 
-    /// From row-major object rows `[O, dim]`. On CPU devices the padded unit rows are laid out
-    /// on the host only (as [`l2_normalize`] computes them); elsewhere as [`ObjectIndex::new`].
+    /// From row-major object rows `[O, dim]`. On CPU devices the padded unit rows
+    /// ([`unit_rows`], as the queries' in [`appearance_scores`]) are laid out on the host only;
+    /// elsewhere as [`ObjectIndex::new`].
     pub fn from_rows(rows: &[f32], dim: usize, offsets: &[usize], device: &Device) -> ObjectIndex {
         if !is_host(device) {
             let n = rows.len() / dim.max(1);
@@ -129,15 +131,12 @@ impl ObjectIndex {
         let mut bias = vec![PAD; rooms * zmax];
         for r in 0..rooms {
             for (z, o) in (offsets[r]..offsets[r + 1]).enumerate() {
-                let src = &rows[o * dim..(o + 1) * dim];
-                let norm = src.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
                 let at = (r * zmax + z) * dim;
-                for (d, v) in padded[at..at + dim].iter_mut().zip(src) {
-                    *d = v / norm;
-                }
+                padded[at..at + dim].copy_from_slice(&rows[o * dim..(o + 1) * dim]);
                 bias[r * zmax + z] = 0.0;
             }
         }
+        unit_rows(&mut padded, dim);
         ObjectIndex {
             padded: None,
             dim,
@@ -166,11 +165,12 @@ pub fn appearance_scores(
 ) -> Scores {
     let nq = offsets.len().saturating_sub(1);
     let (r, z) = (index.rooms, index.zmax);
-    let unit = l2_normalize(queries, 1);
     // On CPU devices the host kernel, whatever the number of queries.
     if let Some(rows) = index.host.as_ref() {
-        let [_, dim] = unit.dims();
-        let best = crate::kernel::room_max_dots(rows, z, &index.counts, &to_vec(unit), dim);
+        let [_, dim] = queries.dims();
+        let mut unit = to_vec(queries);
+        unit_rows(&mut unit, dim);
+        let best = crate::kernel::room_max_dots(rows, z, &index.counts, &unit, dim);
         let no = offsets[nq];
         let mut data = vec![0.0f32; r * nq];
         for room in 0..r {
@@ -186,6 +186,7 @@ pub fn appearance_scores(
             data,
         };
     }
+    let unit = l2_normalize(queries, 1);
     let mut data = vec![0.0f32; r * nq];
     // Off the CPU devices the index holds the device matrix (the host rows returned above).
     let padded = match &index.padded {

@@ -62,6 +62,15 @@ pub(crate) fn dot(a: &[f32], b: &[f32]) -> f32 {
     acc.iter().sum::<f32>() + tail
 }
 
+/// Each `dim`-wide row of `rows` divided by its length (at least 1e-12): the unit rows that
+/// cosine similarities are dot products of, with the length from [`dot`]'s eight running sums.
+pub fn unit_rows(rows: &mut [f32], dim: usize) {
+    for row in rows.chunks_exact_mut(dim.max(1)) {
+        let norm = dot(row, row).sqrt().max(1e-12);
+        row.iter_mut().for_each(|v| *v /= norm);
+    }
+}
+
 /// A strided `rows x cols` matrix over a slice: element `(r, c)` is `data[r * rs + c * cs]`.
 #[derive(Debug, Clone, Copy)]
 pub struct View<'a> {
@@ -198,6 +207,43 @@ mod tests {
             }
         }
         out
+    }
+
+    #[test]
+    fn unit_rows_are_the_exact_unit_rows_to_rounding_and_leave_zero_rows_zero() {
+        let dim = 8195; // eight-lane blocks and a tail
+        let mut rows: Vec<f32> = (0..3 * dim)
+            .map(|i| ((i as f32) * 0.731).sin() * 40.0)
+            .collect();
+        rows[2 * dim..].fill(0.0);
+        let exact: Vec<f64> = rows
+            .chunks(dim)
+            .flat_map(|r| {
+                let n = r
+                    .iter()
+                    .map(|&v| v as f64 * v as f64)
+                    .sum::<f64>()
+                    .sqrt()
+                    .max(1e-12);
+                r.iter().map(move |&v| v as f64 / n)
+            })
+            .collect();
+        // burn's l2_normalize agrees as closely as its own sum allows.
+        let device = burn::tensor::Device::flex();
+        let burn = crate::nn::to_vec(crate::nn::l2_normalize(
+            crate::nn::tensor_from(rows.clone(), [3, dim], &device),
+            1,
+        ));
+        unit_rows(&mut rows, dim);
+        for (i, ((&a, &b), &e)) in rows.iter().zip(&burn).zip(&exact).enumerate() {
+            let tol = e.abs().max(1e-4);
+            assert!((a as f64 - e).abs() <= 1e-6 * tol, "{i}: {a} against {e}");
+            assert!(
+                (b as f64 - e).abs() <= 1e-5 * tol,
+                "{i}: burn's {b} against {e}"
+            );
+        }
+        assert!(rows[2 * dim..].iter().all(|&v| v == 0.0));
     }
 
     #[test]
