@@ -28,8 +28,13 @@ pub fn fingerprint(state: &StateDict) -> String {
         for s in &e.shape {
             h.update((*s as u64).to_le_bytes());
         }
-        for v in &e.data {
-            h.update(v.to_le_bytes());
+        // The floats' little-endian bytes, in bulk where they are this machine's.
+        if cfg!(target_endian = "little") {
+            h.update(bytemuck::cast_slice::<f32, u8>(&e.data));
+        } else {
+            for v in &e.data {
+                h.update(v.to_le_bytes());
+            }
         }
     }
     h.finalize()[..8]

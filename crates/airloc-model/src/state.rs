@@ -527,10 +527,16 @@ fn decode_le(dtype: safetensors::Dtype, b: &[u8]) -> Option<Vec<f32>> {
 
 /// Row-major `[rows, cols]` to `[cols, rows]`.
 pub(crate) fn transpose(data: &[f32], rows: usize, cols: usize) -> Vec<f32> {
+    // In 32 x 32 tiles, so that neither side strides through memory a float at a time.
+    const T: usize = 32;
     let mut out = vec![0.0; data.len()];
-    for r in 0..rows {
-        for c in 0..cols {
-            out[c * rows + r] = data[r * cols + c];
+    for r0 in (0..rows).step_by(T) {
+        for c0 in (0..cols).step_by(T) {
+            for r in r0..(r0 + T).min(rows) {
+                for c in c0..(c0 + T).min(cols) {
+                    out[c * rows + r] = data[r * cols + c];
+                }
+            }
         }
     }
     out
@@ -539,4 +545,26 @@ pub(crate) fn transpose(data: &[f32], rows: usize, cols: usize) -> Vec<f32> {
 /// The project's atomic writer with this crate's error.
 pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     airloc_data::atomic::write_file_atomic(path, bytes).map_err(|(p, e)| ModelError::io(&p, e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::transpose;
+
+    #[test]
+    fn tiled_transpose_is_the_transpose() {
+        for (rows, cols) in [(1, 1), (3, 70), (33, 31), (64, 96), (100, 1)] {
+            let data: Vec<f32> = (0..rows * cols).map(|i| i as f32).collect();
+            let t = transpose(&data, rows, cols);
+            for r in 0..rows {
+                for c in 0..cols {
+                    assert_eq!(
+                        t[c * rows + r],
+                        data[r * cols + c],
+                        "{rows} x {cols} at {r}, {c}"
+                    );
+                }
+            }
+        }
+    }
 }
