@@ -58,15 +58,9 @@ fn is_host(device: &Device) -> bool {
 /// Below any cosine similarity: a padding row never wins the max.
 const PAD: f32 = -4.0;
 
-/// Query objects per appearance product of a batch scored alone, on devices other than the
-/// CPU's (where the host kernel takes the whole batch: [`kernel_takes_any_batch`]).
+/// Query objects per appearance product of a batch scored alone, against an index on a device
+/// other than the CPU's (the host kernel takes any batch: [`ObjectIndex::scores_any_batch`]).
 pub(crate) const DEVICE_RUN_OBJECTS: usize = 64;
-
-/// On CPU devices the host kernel scores any number of queries in one pass over the database,
-/// each query's scores bit for bit the ones it gets alone.
-pub(crate) fn kernel_takes_any_batch(device: &Device) -> bool {
-    is_host(device)
-}
 
 /// Upper bound on `query objects x padded room objects` similarities in one product.
 const SIMILARITY_BUDGET: usize = 8 << 20;
@@ -151,6 +145,13 @@ impl ObjectIndex {
     pub fn rooms(&self) -> usize {
         self.rooms
     }
+
+    /// Whether [`appearance_scores`] scores any number of queries against this index in one
+    /// pass, each query's scores bit for bit the ones it gets alone: the host kernel's rows
+    /// (an index built on a CPU device).
+    pub(crate) fn scores_any_batch(&self) -> bool {
+        self.host.is_some()
+    }
 }
 
 /// Appearance scores `R[r,q] = Σ_{o_q} max_{o_r} cos(o_r, o_q)` (paper eq. 3, over the cosines of eq. 2): one matrix
@@ -165,7 +166,8 @@ pub fn appearance_scores(
 ) -> Scores {
     let nq = offsets.len().saturating_sub(1);
     let (r, z) = (index.rooms, index.zmax);
-    // On CPU devices the host kernel, whatever the number of queries.
+    // On CPU devices the host kernel, whatever the number of queries
+    // ([`ObjectIndex::scores_any_batch`]).
     if let Some(rows) = index.host.as_ref() {
         let [_, dim] = queries.dims();
         let mut unit = to_vec(queries);

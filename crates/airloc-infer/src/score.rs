@@ -9,13 +9,13 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use airloc_model::nn::to_vec;
-use burn::tensor::{Device, Tensor};
+use burn::tensor::Tensor;
 
 use crate::database::SceneDatabase;
 use crate::encoders::Encoders;
 use crate::matching::{
     DEVICE_RUN_OBJECTS, Decision, Ensemble, Scores, appearance_scores, argmax, colnorm, gap,
-    geometry_scores, kernel_takes_any_batch, mean_rows, one_minus_distance,
+    geometry_scores, mean_rows, one_minus_distance,
 };
 use crate::methods::{Method, Raw};
 use crate::places::PlaceSet;
@@ -103,10 +103,23 @@ impl<'a> Batch<'a> {
         }
     }
 
-    /// The runs of queries that share one appearance product.
-    fn runs(&self, device: &Device) -> Vec<std::ops::Range<usize>> {
+    /// Whether scores of kind `raw` of a query are the same in a batch of any size: the host
+    /// kernel's indexes, and the means and whole-image vectors (products on the host).
+    fn any_batch(&self, raw: Raw) -> bool {
+        self.databases.iter().all(|db| {
+            let index = match raw {
+                Raw::Appearance => Some(&db.index),
+                Raw::GcnObjects => db.gcn_index.as_ref(),
+                _ => None,
+            };
+            index.is_none_or(|i| i.scores_any_batch())
+        })
+    }
+
+    /// The runs of queries that share one product of kind `raw`.
+    fn runs(&self, raw: Raw) -> Vec<std::ops::Range<usize>> {
         let (n, off) = (self.queries.len(), &self.queries.offsets);
-        let whole = self.batching == Batching::Together || kernel_takes_any_batch(device);
+        let whole = self.batching == Batching::Together || self.any_batch(raw);
         let mut runs = Vec::new();
         let mut a = 0;
         while a < n {
@@ -128,7 +141,7 @@ impl<'a> Batch<'a> {
             return self.geometry_columns(&(0..n).collect::<Vec<_>>(), enc);
         }
         let mut parts: Vec<BTreeMap<usize, Vec<f32>>> = vec![BTreeMap::new(); n];
-        for run in self.runs(enc.device()) {
+        for run in self.runs(raw) {
             let sub = if run.start == 0 && run.end == n {
                 self.queries.clone()
             } else {
