@@ -6,7 +6,9 @@ use std::path::Path;
 
 use crate::features::{GEOMETRIC_FEATURES, geometric_features};
 
-use crate::reloc::{self, ImageObjects, QueryImage};
+use std::borrow::Cow;
+
+use crate::reloc::{self, ImageObjects, QueryImage, RawObject};
 use crate::scene::SceneData;
 use crate::{DataError, Result};
 
@@ -61,19 +63,32 @@ pub struct Split {
 /// Group the objects of `images` by instance id (first-seen order), keeping views with more
 /// than 3 keypoints; each object's features are the mean of its views' features.
 pub fn assemble_place(room: &str, images: &[&ImageObjects], sources: Vec<usize>) -> Place {
+    assemble_cows(
+        room,
+        images.iter().map(|&i| Cow::Borrowed(i)).collect(),
+        sources,
+    )
+}
+
+/// [`assemble_place`] of images given or lent: a given image's keypoints and descriptors move
+/// into the place, a lent one's are copied.
+fn assemble_cows(room: &str, images: Vec<Cow<'_, ImageObjects>>, sources: Vec<usize>) -> Place {
+    let names = images.iter().map(|i| i.name.clone()).collect();
     let mut objects: Vec<(String, Vec<View>)> = Vec::new();
     for image in images {
-        for o in &image.objects {
+        let raw: Vec<Cow<'_, RawObject>> = match image {
+            Cow::Borrowed(i) => i.objects.iter().map(Cow::Borrowed).collect(),
+            Cow::Owned(i) => i.objects.into_iter().map(Cow::Owned).collect(),
+        };
+        for o in raw {
             if o.points.len() <= MIN_KEYPOINTS_EXCLUSIVE {
                 continue;
             }
-            let view = View {
-                points: o.points.clone(),
-                descs: o.descs.clone(),
-            };
-            match objects.iter_mut().find(|(id, _)| *id == o.id) {
+            let RawObject { id, points, descs } = o.into_owned();
+            let view = View { points, descs };
+            match objects.iter_mut().find(|(known, _)| *known == id) {
                 Some((_, views)) => views.push(view),
-                None => objects.push((o.id.clone(), vec![view])),
+                None => objects.push((id, vec![view])),
             }
         }
     }
@@ -108,7 +123,7 @@ pub fn assemble_place(room: &str, images: &[&ImageObjects], sources: Vec<usize>)
         .collect();
     Place {
         room: room.to_string(),
-        images: images.iter().map(|i| i.name.clone()).collect(),
+        images: names,
         sources,
         objects,
     }
@@ -156,6 +171,16 @@ pub fn queries_from(images: &[QueryImage], per_query: usize) -> Result<Split> {
     queries_in(images, per_query, 0..images.len())
 }
 
+fn check_per_query(per_query: usize) -> Result<()> {
+    if !(1..=2).contains(&per_query) {
+        return Err(DataError::Invalid {
+            path: Default::default(),
+            message: format!("images per query must be 1 or 2, found {per_query}"),
+        });
+    }
+    Ok(())
+}
+
 /// The queries of [`queries_from`] whose first image is one of `which` (a partner may lie
 /// outside it): a scene's queries a chunk at a time.
 pub fn queries_in(
@@ -163,12 +188,7 @@ pub fn queries_in(
     per_query: usize,
     which: std::ops::Range<usize>,
 ) -> Result<Split> {
-    if !(1..=2).contains(&per_query) {
-        return Err(DataError::Invalid {
-            path: Default::default(),
-            message: format!("images per query must be 1 or 2, found {per_query}"),
-        });
-    }
+    check_per_query(per_query)?;
     let next = partners(images, per_query);
     let mut split = Split::default();
     for (i, q) in images.iter().enumerate().take(which.end).skip(which.start) {
@@ -179,6 +199,46 @@ pub fn queries_in(
             sources.push(j);
         }
         keep(&mut split, assemble_place(&q.room_key, &group, sources));
+    }
+    Ok(split)
+}
+
+/// [`queries_in`] that moves each image's keypoints and descriptors into the last query using
+/// it (copying them for an earlier one), so that the images are read once and not copied: those
+/// of `which` and their partners are left without objects.
+pub fn queries_in_taking(
+    images: &mut [QueryImage],
+    per_query: usize,
+    which: std::ops::Range<usize>,
+) -> Result<Split> {
+    check_per_query(per_query)?;
+    let which = which.start.min(images.len())..which.end.min(images.len());
+    let next = partners(images, per_query);
+    let mut last = vec![usize::MAX; images.len()];
+    for i in which.clone() {
+        last[i] = i;
+        if let Some(j) = next[i] {
+            last[j] = i;
+        }
+    }
+    let mut split = Split::default();
+    for i in which {
+        let mut group = Vec::with_capacity(2);
+        let mut sources = Vec::with_capacity(2);
+        for j in std::iter::once(i).chain(next[i]) {
+            let image = &mut images[j].image;
+            group.push(Cow::Owned(if last[j] == i {
+                ImageObjects {
+                    name: image.name.clone(),
+                    objects: std::mem::take(&mut image.objects),
+                }
+            } else {
+                image.clone()
+            }));
+            sources.push(j);
+        }
+        let room = images[i].room_key.clone();
+        keep(&mut split, assemble_cows(&room, group, sources));
     }
     Ok(split)
 }

@@ -91,7 +91,38 @@ fn the_cache_holds_exactly_what_the_release_files_hold() {
                 places.extend(part.places);
                 skipped.extend(part.skipped);
             }
-            assert_eq!((places, skipped), (whole.places, whole.skipped));
+            assert_eq!((&places, &skipped), (&whole.places, &whole.skipped));
+            // The same when each chunk moves the descriptors out of a fresh copy of the images
+            // (as a chunk read for itself does), whole or in chunks of 1 to 3; what it used is
+            // left without objects, and nothing else is touched.
+            for size in [1, 2, 3, n.max(1)] {
+                let (mut places, mut skipped) = (Vec::new(), Vec::new());
+                for a in (0..n).step_by(size) {
+                    let mut images = cached.queries.clone();
+                    let which = a..(a + size).min(n);
+                    let part = assemble::queries_in_taking(&mut images, per_query, which.clone());
+                    let part = part.unwrap();
+                    let next = assemble::partners(&cached.queries, per_query);
+                    for (j, (left, was)) in images.iter().zip(&cached.queries).enumerate() {
+                        let used = which.contains(&j) || which.clone().any(|i| next[i] == Some(j));
+                        assert_eq!(
+                            left.image.objects.is_empty(),
+                            used || was.image.objects.is_empty()
+                        );
+                        assert_eq!(
+                            (&left.room_key, &left.image.name),
+                            (&was.room_key, &was.image.name)
+                        );
+                    }
+                    places.extend(part.places);
+                    skipped.extend(part.skipped);
+                }
+                assert_eq!(
+                    (&places, &skipped),
+                    (&whole.places, &whole.skipped),
+                    "{scene}: {per_query} per query, chunks of {size}"
+                );
+            }
         }
         assert!(
             raw.queries

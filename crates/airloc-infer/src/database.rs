@@ -871,6 +871,34 @@ impl QuerySet {
         } else {
             Vec::new()
         };
+        Self::encode(enc, split, &images, wants)
+    }
+
+    /// [`QuerySet::build_range`] that moves the queries' descriptors out of `scene` rather than
+    /// copying them (unless `wants` needs the whole images): the queries of `which` and their
+    /// partners are left without objects.
+    pub fn build_range_taking(
+        enc: &Encoders,
+        scene: &mut SceneData,
+        per_query: usize,
+        wants: Wants,
+        which: std::ops::Range<usize>,
+    ) -> Result<QuerySet> {
+        if wants.image_vlad {
+            return Self::build_range(enc, scene, per_query, wants, which);
+        }
+        let split = assemble::queries_in_taking(&mut scene.queries, per_query, which)?;
+        Self::encode(enc, split, &[], wants)
+    }
+
+    /// The node encoding of `split`'s places, timed, with what `wants` adds (`images`: each
+    /// place's whole images, where `wants` asks for their vectors).
+    fn encode(
+        enc: &Encoders,
+        split: assemble::Split,
+        images: &[Vec<&ImageObjects>],
+        wants: Wants,
+    ) -> Result<QuerySet> {
         let start = std::time::Instant::now();
         let mut places = PlaceSet::encode_objects(enc, &split.places)?;
         // Reading one value back waits for the device to finish.
@@ -881,7 +909,7 @@ impl QuerySet {
                 .slice([0..places.objects.dims()[0].min(1), 0..1]),
         );
         let node_encoding = start.elapsed();
-        places.add(enc, &split.places, &images, wants)?;
+        places.add(enc, &split.places, images, wants)?;
         Ok(QuerySet {
             places,
             skipped: split.skipped,

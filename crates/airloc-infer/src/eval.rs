@@ -537,14 +537,19 @@ impl SceneWork<'_> {
     fn score_queries(
         &self,
         scene_index: usize,
-        scene: &SceneData,
+        scene: Cow<'_, SceneData>,
         which: std::ops::Range<usize>,
         tick: &(dyn Fn(usize) + Sync),
     ) -> Result<ScenePart> {
         let (enc, opts) = (self.enc, self.opts);
         let mut part = ScenePart::default();
         let images = which.len();
-        let queries = QuerySet::build_range(enc, scene, opts.query_images, self.wants, which)?;
+        // A chunk read for this call gives its descriptors up; scenes in memory lend them.
+        let (per, wants) = (opts.query_images, self.wants);
+        let queries = match scene {
+            Cow::Owned(mut s) => QuerySet::build_range_taking(enc, &mut s, per, wants, which)?,
+            Cow::Borrowed(s) => QuerySet::build_range(enc, s, per, wants, which)?,
+        };
         part.node += queries.node_encoding;
         part.encoded += queries.places.len();
         part.skipped
@@ -820,7 +825,7 @@ pub fn evaluate_scenes(
                 }
             }
             let scene = scenes.queries(i, &|j| wanted.get(j).copied().unwrap_or(false))?;
-            work.score_queries(i, &scene, chunks[c].clone(), &tick)
+            work.score_queries(i, scene, chunks[c].clone(), &tick)
         })?;
         let mut of_scene = ScenePart::default();
         for part in parts {
