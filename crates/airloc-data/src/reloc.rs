@@ -10,7 +10,7 @@ use std::collections::BTreeMap;
 use std::fs;
 use std::path::{Path, PathBuf};
 
-use crate::error::{first_non_finite, non_finite};
+use crate::error::{first_non_finite, first_non_finite_f32, non_finite};
 use crate::pickle::{self, PickledTensor, Value};
 use crate::{DataError, Result};
 
@@ -157,7 +157,7 @@ fn descriptors(path: &Path, field: &str, t: &PickledTensor) -> Result<Vec<f32>> 
         ));
     }
     let v = t.to_f32();
-    if let Some(i) = first_non_finite(&v) {
+    if let Some(i) = first_non_finite_f32(&v) {
         return Err(non_finite(path, field, i, DESC_DIM, v[i] as f64));
     }
     Ok(v)

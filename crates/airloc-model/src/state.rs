@@ -100,7 +100,7 @@ impl StateDict {
         dict.strip_prefix("module.");
         // Weights that are NaN or infinite would poison every score silently.
         for (key, e) in &dict.tensors {
-            if let Some(i) = airloc_data::error::first_non_finite(&e.data) {
+            if let Some(i) = airloc_data::error::first_non_finite_f32(&e.data) {
                 return Err(ModelError::Format {
                     path: path.to_path_buf(),
                     message: format!(
