@@ -346,9 +346,15 @@ impl SceneData {
         };
         let f32s = |b: &[u8]| -> Vec<f32> {
             let n = b.len() / 4;
+            if cfg!(target_endian = "little")
+                && let Ok(floats) = bytemuck::try_cast_slice::<u8, f32>(&b[..4 * n])
+            {
+                // One copy onto fresh memory, not zeroed first: the file's little-endian floats
+                // are this machine's, and the map's tensors are 4-byte aligned.
+                return floats.to_vec();
+            }
             let mut v = vec![0.0f32; n];
             if cfg!(target_endian = "little") {
-                // One copy: the file's little-endian floats are this machine's.
                 bytemuck::cast_slice_mut::<f32, u8>(&mut v).copy_from_slice(&b[..4 * n]);
             } else {
                 for (x, c) in v.iter_mut().zip(b.chunks_exact(4)) {
