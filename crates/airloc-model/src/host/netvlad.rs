@@ -69,19 +69,62 @@ impl HostNetVlad {
             View::new(&self.weight, d, k),
             Threads::One,
         );
-        for row in assign.chunks_exact_mut(k) {
-            row.iter_mut().zip(&self.bias).for_each(|(v, b)| *v += b);
-            let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-            // Below -104 the exponential is 0 in f32; libm's underflow path is slow to say so.
-            row.iter_mut().for_each(|v| {
-                let x = *v - max;
-                *v = if x < -104.0 { 0.0 } else { x.exp() }
-            });
-            let sum: f32 = row.iter().sum();
-            row.iter_mut().for_each(|v| *v /= sum);
-        }
+        softmax_rows(&mut assign, &self.bias);
         assign
     }
+}
+
+/// `e^x` for `x <= 0` (a softmax's logits less their largest) in plain multiplies and adds, so
+/// that a loop of them goes eight lanes at once and gives the same bits on every CPU: Cephes'
+/// `expf` (the exponent by rounding `x log₂e`, the rest by Cody and Waite's two-part ln 2 and a
+/// degree-5 polynomial), within 1 ulp of e^x; 0 below -87, where e^x is under 1.7e-38, no weight
+/// beside the row's largest (1).
+#[inline(always)]
+fn exp_nonpositive(x: f32) -> f32 {
+    // 1.5 · 2^23: adding it rounds to an integer, which its low bits then hold.
+    const SHIFT: f32 = 12_582_912.0;
+    let t = x * std::f32::consts::LOG2_E + SHIFT;
+    let n = t - SHIFT;
+    let r = x - n * 0.693_359_4 - n * -2.121_944_4e-4;
+    let mut p = 1.987_569_2e-4;
+    p = p * r + 1.398_199_9e-3;
+    p = p * r + 8.333_452e-3;
+    p = p * r + 4.166_579_6e-2;
+    p = p * r + 1.666_666_5e-1;
+    p = p * r + 0.5;
+    let y = p * r * r + r + 1.0;
+    let two_n = f32::from_bits(((t.to_bits() as i32 - SHIFT.to_bits() as i32 + 127) << 23) as u32);
+    if x < -87.0 { 0.0 } else { y * two_n }
+}
+
+/// Each row of `assign` (`[N, K]`) to `softmax(row + bias)`: the largest and the sum in eight
+/// lanes, the exponentials by [`exp_nonpositive`].
+#[inline(always)]
+fn softmax_rows_inline(assign: &mut [f32], bias: &[f32]) {
+    const L: usize = 8;
+    for row in assign.chunks_exact_mut(bias.len()) {
+        row.iter_mut().zip(bias).for_each(|(v, b)| *v += b);
+        let mut top = [f32::NEG_INFINITY; L];
+        let mut lanes = row.chunks_exact(L);
+        for c in &mut lanes {
+            top.iter_mut().zip(c).for_each(|(t, &v)| *t = t.max(v));
+        }
+        let max = lanes.remainder().iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+        let max = top.iter().fold(max, |m, &v| m.max(v));
+        row.iter_mut().for_each(|v| *v = exp_nonpositive(*v - max));
+        let mut sums = [0.0f32; L];
+        let mut lanes = row.chunks_exact(L);
+        for c in &mut lanes {
+            sums.iter_mut().zip(c).for_each(|(s, &v)| *s += v);
+        }
+        let sum = sums.iter().sum::<f32>() + lanes.remainder().iter().sum::<f32>();
+        row.iter_mut().for_each(|v| *v /= sum);
+    }
+}
+
+widest! {
+    /// [`softmax_rows_inline`] at the CPU's widest vectors.
+    fn softmax_rows(assign: &mut [f32], bias: &[f32]) -> () = softmax_rows_inline;
 }
 
 /// One object's `V[c] = Σ_i a_c(d_i) (d_i - m) + (Σ_i a_c(d_i)) (m - x_c)` about its mean `m`
@@ -172,6 +215,21 @@ mod tests {
     }
 
     /// On an autodiff device the encoding carries gradients (burn's modules run there).
+    /// The polynomial exponential within 1 ulp of f64's e^x, rounded, over a softmax's range
+    /// (and 0 below -87).
+    #[test]
+    fn the_exponential_is_within_an_ulp() {
+        let mut worst = 0u32;
+        for i in 0..=2_000_000 {
+            let x = -87.0 * i as f32 / 2_000_000.0;
+            let e = (x as f64).exp() as f32;
+            worst = worst.max(super::exp_nonpositive(x).to_bits().abs_diff(e.to_bits()));
+        }
+        assert!(worst <= 1, "{worst} ulp");
+        assert_eq!(super::exp_nonpositive(-87.5), 0.0);
+        assert_eq!(super::exp_nonpositive(0.0), 1.0);
+    }
+
     #[test]
     fn encoding_on_an_autodiff_device_is_differentiable() {
         let device = Device::flex().autodiff();
