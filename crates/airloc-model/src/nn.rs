@@ -64,10 +64,8 @@ pub fn tensor_from<const D: usize>(
 
 /// Read a tensor back as row-major f32.
 pub fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data()
-        .convert::<f32>()
-        .try_to_vec::<f32>()
-        .unwrap_or_default()
+    // Into, not to: the data's buffer becomes the vector where it can, rather than a copy.
+    t.into_data().try_into_vec_as::<f32>().unwrap_or_default()
 }
 
 /// Consecutive groups of `order` (sorted by ascending length) to pad and run together: at most
