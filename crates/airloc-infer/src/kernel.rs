@@ -298,7 +298,8 @@ unsafe fn block_dots<const G: usize, const H: usize>(
 /// [`rooms_max`] for many queries, as a blocked product: the rows of up to [`TILE`] room
 /// objects are packed once, block of [`KBLOCK`] floats after block; for each tile of [`QTILE`]
 /// queries every block goes by, [`RB`] rows at a time passing over every group of [`QB`]
-/// queries, the accumulators kept between blocks. The
+/// queries, the accumulators kept between blocks, and the next block's lines prefetched a few
+/// per call while this one is multiplied. The
 /// database is read from memory once and the products run at the multiply-add rate; each dot
 /// product is still 8 fused lanes in order, then the lanes summed in order, so the scores are
 /// bit for bit those of [`rooms_max_avx2`].
@@ -347,6 +348,22 @@ unsafe fn rooms_max_tiled(
             while k0 < blocks {
                 let kb = (blocks - k0).min(KBLOCK);
                 let (qs, rs) = (&packed[nq * k0 + j0 * kb..], &panel[t * k0..]);
+                // The next block's queries and rows (this tile's next block, or the next query
+                // tile's first), asked of memory a few lines a call: the hardware's prefetcher
+                // alone leaves the first pass over a block waiting on memory.
+                let next = next_block(k0 + kb, j0, qt, nq, blocks);
+                let (nq_ptr, nr_ptr, qlines, rlines) = match next {
+                    Some((k1, j1, q1, kb1)) => (
+                        packed.as_ptr().wrapping_add(nq * k1 + j1 * kb1),
+                        panel.as_ptr().wrapping_add(t * k1),
+                        q1 * kb1 / 16,
+                        t * kb1 / 16,
+                    ),
+                    None => (packed.as_ptr(), panel.as_ptr(), 0, 0),
+                };
+                let calls = t.div_ceil(RB) * qt.div_ceil(QB);
+                let per = (qlines + rlines).div_ceil(calls);
+                let mut line = 0;
                 let mut i = 0;
                 while i < t {
                     let h = (t - i).min(RB);
@@ -355,6 +372,16 @@ unsafe fn rooms_max_tiled(
                     while j < qt {
                         let g = (qt - j).min(QB);
                         let q = qs[j * kb..].as_ptr();
+                        let end = (line + per).min(qlines + rlines);
+                        while line < end {
+                            let p = if line < qlines {
+                                nq_ptr.wrapping_add(line * 16)
+                            } else {
+                                nr_ptr.wrapping_add((line - qlines) * 16)
+                            };
+                            _mm_prefetch::<_MM_HINT_T1>(p as *const i8);
+                            line += 1;
+                        }
                         macro_rules! dots {
                             ($g:literal, $h:literal) => {
                                 // SAFETY: the panels hold g queries' and h rows' blocks here.
@@ -393,6 +420,23 @@ unsafe fn rooms_max_tiled(
             j0 += qt;
         }
     }
+}
+
+/// The block after block `k1 - kb` of query tile `j0..j0 + qt`: `(k, first query, queries,
+/// floats)`, the next tile's first block after a tile's last, `None` after the last tile.
+#[cfg(target_arch = "x86_64")]
+fn next_block(
+    k1: usize,
+    j0: usize,
+    qt: usize,
+    nq: usize,
+    blocks: usize,
+) -> Option<(usize, usize, usize, usize)> {
+    if k1 < blocks {
+        return Some((k1, j0, qt, (blocks - k1).min(KBLOCK)));
+    }
+    let j1 = j0 + qt;
+    (j1 < nq).then(|| (0, j1, (nq - j1).min(QTILE), blocks.min(KBLOCK)))
 }
 
 #[allow(clippy::too_many_arguments)]
