@@ -109,7 +109,10 @@ fn softmax_rows_inline(assign: &mut [f32], bias: &[f32]) {
         for c in &mut lanes {
             top.iter_mut().zip(c).for_each(|(t, &v)| *t = t.max(v));
         }
-        let max = lanes.remainder().iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+        let max = lanes
+            .remainder()
+            .iter()
+            .fold(f32::NEG_INFINITY, |m, &v| m.max(v));
         let max = top.iter().fold(max, |m, &v| m.max(v));
         row.iter_mut().for_each(|v| *v = exp_nonpositive(*v - max));
         let mut sums = [0.0f32; L];
