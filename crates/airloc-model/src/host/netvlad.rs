@@ -217,7 +217,6 @@ mod tests {
         assert!(err < 2e-6, "{err}");
     }
 
-    /// On an autodiff device the encoding carries gradients (burn's modules run there).
     /// The polynomial exponential within 1 ulp of f64's e^x, rounded, over a softmax's range
     /// (and 0 below -87).
     #[test]
@@ -233,6 +232,7 @@ mod tests {
         assert_eq!(super::exp_nonpositive(0.0), 1.0);
     }
 
+    /// On an autodiff device the encoding carries gradients (burn's modules run there).
     #[test]
     fn encoding_on_an_autodiff_device_is_differentiable() {
         let device = Device::flex().autodiff();
