@@ -232,6 +232,33 @@ mod tests {
         assert_eq!(super::exp_nonpositive(0.0), 1.0);
     }
 
+    /// Softmax rows of 5, 32 and 33 clusters (no eight-lane block, whole blocks, a tail) against
+    /// the f64 definition, logits spread wide enough that some weights are 0.
+    #[test]
+    fn softmax_rows_match_the_definition_at_any_width() {
+        for k in [5usize, 32, 33] {
+            let bias: Vec<f32> = (0..k).map(|c| (c as f32 * 0.37).sin()).collect();
+            let logits: Vec<f32> = (0..7 * k).map(|i| (i as f32 * 1.31).cos() * 60.0).collect();
+            let mut got = logits.clone();
+            super::softmax_rows(&mut got, &bias);
+            for (row, out) in logits.chunks(k).zip(got.chunks(k)) {
+                // The logits less their max as f32 has them; the rest in f64.
+                let z: Vec<f32> = row.iter().zip(&bias).map(|(&v, &b)| v + b).collect();
+                let max = z.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
+                let e: Vec<f64> = z.iter().map(|&v| ((v - max) as f64).exp()).collect();
+                let sum: f64 = e.iter().sum();
+                for (&e, &o) in e.iter().zip(out) {
+                    // Relative to the weight, or absolute where e^x is flushed below e^-87.
+                    let want = e / sum;
+                    let tol = 1e-6 * want + 2e-38;
+                    assert!((o as f64 - want).abs() <= tol, "{k}: {o} against {want}");
+                }
+                let total: f32 = out.iter().sum();
+                assert!((total - 1.0).abs() < 1e-6, "{k}: rows sum to {total}");
+            }
+        }
+    }
+
     /// On an autodiff device the encoding carries gradients (burn's modules run there).
     #[test]
     fn encoding_on_an_autodiff_device_is_differentiable() {
