@@ -346,22 +346,22 @@ impl SceneData {
         };
         let f32s = |b: &[u8]| -> Vec<f32> {
             let n = b.len() / 4;
-            if cfg!(target_endian = "little")
-                && let Ok(floats) = bytemuck::try_cast_slice::<u8, f32>(&b[..4 * n])
-            {
-                // One copy onto fresh memory, not zeroed first: the file's little-endian floats
-                // are this machine's, and the map's tensors are 4-byte aligned.
-                return floats.to_vec();
+            if cfg!(target_endian = "big") {
+                return b
+                    .chunks_exact(4)
+                    .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                    .collect();
             }
-            let mut v = vec![0.0f32; n];
-            if cfg!(target_endian = "little") {
-                bytemuck::cast_slice_mut::<f32, u8>(&mut v).copy_from_slice(&b[..4 * n]);
-            } else {
-                for (x, c) in v.iter_mut().zip(b.chunks_exact(4)) {
-                    *x = f32::from_le_bytes([c[0], c[1], c[2], c[3]]);
+            // The file's little-endian floats are this machine's: one copy onto fresh memory
+            // where the map's tensors are 4-byte aligned (they are), else a copy into zeros.
+            match bytemuck::try_cast_slice::<u8, f32>(&b[..4 * n]) {
+                Ok(floats) => floats.to_vec(),
+                Err(_) => {
+                    let mut v = vec![0.0f32; n];
+                    bytemuck::cast_slice_mut::<f32, u8>(&mut v).copy_from_slice(&b[..4 * n]);
+                    v
                 }
             }
-            v
         };
         let i64s = |b: &[u8]| -> Vec<i64> {
             b.chunks_exact(8)
