@@ -234,24 +234,179 @@ const TILE: usize = 64;
 /// Queries whose accumulators are kept while a tile's blocks go by (96 KiB of them).
 #[cfg(target_arch = "x86_64")]
 const QTILE: usize = 48;
-/// The tiled kernel's register block: queries by room objects (12 accumulators).
-#[cfg(target_arch = "x86_64")]
-const QB: usize = 3;
-#[cfg(target_arch = "x86_64")]
-const RB: usize = 4;
 
-/// The queries' floats `0..dim/8*8`, block by block: block `k0..k0 + kb` of query `j` at
-/// `nq * k0 + j * kb`, so that a block of every query is contiguous.
+/// One instruction set's register block for [`rooms_max_tiled`]: a register holds the 8
+/// lanes of [`Block::PER`] dot products side by side (one room object's with `PER` queries),
+/// and one call multiplies up to [`Block::QB`] registers of queries by [`Block::RB`] rows.
 #[cfg(target_arch = "x86_64")]
-fn pack_queries(queries: &[f32], dim: usize) -> Vec<f32> {
+trait Block {
+    type Acc: Copy;
+    /// Queries in one register.
+    const PER: usize;
+    const QB: usize;
+    const RB: usize;
+    fn zero() -> Self::Acc;
+    /// The 8 lanes of the `t`-th query in `acc`.
+    fn lanes(acc: Self::Acc, t: usize) -> std::arch::x86_64::__m256;
+    /// `acc[(i + h) * na + a + g] += row_{i+h} · (register a + g's queries)` over one block of
+    /// `kb` floats for `g < regs` and `h < rows` (`at = (i, a, na)`, `shape = (regs, rows)`), with `q` the block of register `a` (register
+    /// `a + g` is `g * PER * kb` floats on) and `r` row `i`'s (each row `kb` floats on).
+    ///
+    /// # Safety
+    /// The panels hold `regs` registers' and `rows` rows' blocks; the CPU has the instructions.
+    unsafe fn dots(
+        q: *const f32,
+        r: *const f32,
+        kb: usize,
+        acc: &mut [Self::Acc],
+        at: (usize, usize, usize),
+        shape: (usize, usize),
+    );
+}
+
+/// AVX2: one query a register, 3 queries by 4 rows (12 accumulators).
+#[cfg(target_arch = "x86_64")]
+struct Avx2;
+
+#[cfg(target_arch = "x86_64")]
+impl Block for Avx2 {
+    type Acc = std::arch::x86_64::__m256;
+    const PER: usize = 1;
+    const QB: usize = 3;
+    const RB: usize = 4;
+    #[inline(always)]
+    fn zero() -> Self::Acc {
+        // SAFETY: the callers are compiled with avx2.
+        unsafe { std::arch::x86_64::_mm256_setzero_ps() }
+    }
+    #[inline(always)]
+    fn lanes(acc: Self::Acc, _: usize) -> std::arch::x86_64::__m256 {
+        acc
+    }
+    #[inline(always)]
+    unsafe fn dots(
+        q: *const f32,
+        r: *const f32,
+        kb: usize,
+        acc: &mut [Self::Acc],
+        at: (usize, usize, usize),
+        shape: (usize, usize),
+    ) {
+        macro_rules! dots {
+            ($g:literal, $h:literal) => {
+                // SAFETY: as the caller promises.
+                unsafe { block_dots::<$g, $h>(q, r, kb, acc, at) }
+            };
+        }
+        match shape {
+            (3, 4) => dots!(3, 4),
+            (3, 3) => dots!(3, 3),
+            (3, 2) => dots!(3, 2),
+            (3, _) => dots!(3, 1),
+            (2, 4) => dots!(2, 4),
+            (2, 3) => dots!(2, 3),
+            (2, 2) => dots!(2, 2),
+            (2, _) => dots!(2, 1),
+            (_, 4) => dots!(1, 4),
+            (_, 3) => dots!(1, 3),
+            (_, 2) => dots!(1, 2),
+            (_, _) => dots!(1, 1),
+        }
+    }
+}
+
+/// AVX-512: two queries a register (each half the same 8 fused lanes as AVX2's), 4 registers
+/// (8 queries) by 6 rows (24 accumulators); a row's 8 floats are broadcast to both halves.
+#[cfg(target_arch = "x86_64")]
+struct Avx512;
+
+#[cfg(target_arch = "x86_64")]
+impl Block for Avx512 {
+    type Acc = std::arch::x86_64::__m512;
+    const PER: usize = 2;
+    const QB: usize = 4;
+    const RB: usize = 6;
+    #[inline(always)]
+    fn zero() -> Self::Acc {
+        // SAFETY: the callers are compiled with avx512f.
+        unsafe { std::arch::x86_64::_mm512_setzero_ps() }
+    }
+    #[inline(always)]
+    fn lanes(acc: Self::Acc, t: usize) -> std::arch::x86_64::__m256 {
+        use std::arch::x86_64::*;
+        // SAFETY: the callers are compiled with avx512f and avx512dq.
+        unsafe {
+            if t == 0 {
+                _mm512_castps512_ps256(acc)
+            } else {
+                _mm512_extractf32x8_ps::<1>(acc)
+            }
+        }
+    }
+    #[inline(always)]
+    unsafe fn dots(
+        q: *const f32,
+        r: *const f32,
+        kb: usize,
+        acc: &mut [Self::Acc],
+        at: (usize, usize, usize),
+        shape: (usize, usize),
+    ) {
+        macro_rules! dots {
+            ($g:literal, $h:literal) => {
+                // SAFETY: as the caller promises.
+                unsafe { block_dots_paired::<$g, $h>(q, r, kb, acc, at) }
+            };
+        }
+        match shape {
+            (4, 6) => dots!(4, 6),
+            (4, 5) => dots!(4, 5),
+            (4, 4) => dots!(4, 4),
+            (4, 3) => dots!(4, 3),
+            (4, 2) => dots!(4, 2),
+            (4, _) => dots!(4, 1),
+            (3, 6) => dots!(3, 6),
+            (3, 5) => dots!(3, 5),
+            (3, 4) => dots!(3, 4),
+            (3, 3) => dots!(3, 3),
+            (3, 2) => dots!(3, 2),
+            (3, _) => dots!(3, 1),
+            (2, 6) => dots!(2, 6),
+            (2, 5) => dots!(2, 5),
+            (2, 4) => dots!(2, 4),
+            (2, 3) => dots!(2, 3),
+            (2, 2) => dots!(2, 2),
+            (2, _) => dots!(2, 1),
+            (_, 6) => dots!(1, 6),
+            (_, 5) => dots!(1, 5),
+            (_, 4) => dots!(1, 4),
+            (_, 3) => dots!(1, 3),
+            (_, 2) => dots!(1, 2),
+            (_, _) => dots!(1, 1),
+        }
+    }
+}
+
+/// The queries' floats `0..dim/8*8`, block by block, `per` queries interleaved 8 floats at a
+/// time (the last group padded with zeros): in block `k0..k0 + kb`, query `j`'s floats
+/// `k0 + 8s..k0 + 8s + 8` at `n * k0 + (j / per) * per * kb + per * 8 * s + (j % per) * 8`, `n`
+/// the queries rounded up to `per`. So a block of every query is contiguous, and a register's
+/// queries are one load.
+#[cfg(target_arch = "x86_64")]
+fn pack_queries(queries: &[f32], dim: usize, per: usize) -> Vec<f32> {
     let nq = queries.len() / dim.max(1);
+    let n = nq.div_ceil(per) * per;
     let blocks = dim / LANES * LANES;
-    let mut out = vec![0.0f32; nq * blocks];
+    let mut out = vec![0.0f32; n * blocks];
     let mut k0 = 0;
     while k0 < blocks {
         let kb = (blocks - k0).min(KBLOCK);
         for j in 0..nq {
-            out[nq * k0 + j * kb..][..kb].copy_from_slice(&queries[j * dim + k0..][..kb]);
+            let base = n * k0 + (j / per) * per * kb + (j % per) * LANES;
+            let from = &queries[j * dim + k0..][..kb];
+            for (s, lanes) in from.chunks_exact(LANES).enumerate() {
+                out[base + per * LANES * s..][..LANES].copy_from_slice(lanes);
+            }
         }
         k0 += kb;
     }
@@ -295,18 +450,57 @@ unsafe fn block_dots<const G: usize, const H: usize>(
     }
 }
 
+/// [`block_dots`] with two queries a register: `q` the block of a pair of queries interleaved
+/// 8 floats at a time (pairs `2 * kb` floats apart), each row's 8 floats broadcast to both
+/// halves, so each half is the same fused multiply-add on the same lanes.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+#[allow(clippy::needless_range_loop)]
+unsafe fn block_dots_paired<const G: usize, const H: usize>(
+    q: *const f32,
+    r: *const f32,
+    kb: usize,
+    acc: &mut [std::arch::x86_64::__m512],
+    (i, j, na): (usize, usize, usize),
+) {
+    use std::arch::x86_64::*;
+    let mut x: [[__m512; H]; G] =
+        std::array::from_fn(|g| std::array::from_fn(|h| acc[(i + h) * na + j + g]));
+    // SAFETY (whole body): the caller's panels hold G pairs' and H rows' blocks of kb floats;
+    // avx512f and avx512dq are enabled.
+    unsafe {
+        let mut k = 0;
+        while k < kb {
+            let v: [__m512; G] =
+                std::array::from_fn(|g| _mm512_loadu_ps(q.add(g * 2 * kb + 2 * k)));
+            for h in 0..H {
+                let w = _mm512_broadcast_f32x8(_mm256_loadu_ps(r.add(h * kb + k)));
+                for g in 0..G {
+                    x[g][h] = _mm512_fmadd_ps(w, v[g], x[g][h]);
+                }
+            }
+            k += 8;
+        }
+    }
+    for g in 0..G {
+        for h in 0..H {
+            acc[(i + h) * na + j + g] = x[g][h];
+        }
+    }
+}
+
 /// [`rooms_max`] for many queries, as a blocked product: the rows of up to [`TILE`] room
 /// objects are packed once, block of [`KBLOCK`] floats after block; for each tile of [`QTILE`]
-/// queries every block goes by, [`RB`] rows at a time passing over every group of [`QB`]
-/// queries, the accumulators kept between blocks, and the next block's lines prefetched a few
-/// per call while this one is multiplied. The
-/// database is read from memory once and the products run at the multiply-add rate; each dot
-/// product is still 8 fused lanes in order, then the lanes summed in order, so the scores are
-/// bit for bit those of [`rooms_max_avx2`].
+/// queries every block goes by, each group of `B::QB` registers of queries (held in L1) meeting
+/// the tile's rows `B::RB` at a time, the accumulators kept between blocks, and the next
+/// block's lines prefetched a few per call while this one is multiplied. The database is read
+/// from memory once and the products run at the multiply-add rate; each dot product is still 8
+/// fused lanes in order, then the lanes summed in order, so the scores are bit for bit those of
+/// [`rooms_max_avx2`] whatever the register block. `packed` is [`pack_queries`] at `B::PER`.
 #[cfg(target_arch = "x86_64")]
 #[allow(clippy::too_many_arguments)]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn rooms_max_tiled(
+#[inline(always)]
+unsafe fn rooms_max_tiled<B: Block>(
     rows: &[f32],
     zmax: usize,
     counts: &[usize],
@@ -318,6 +512,7 @@ unsafe fn rooms_max_tiled(
 ) {
     use std::arch::x86_64::*;
     let nq = queries.len() / dim;
+    let n = nq.div_ceil(B::PER) * B::PER;
     let blocks = dim / LANES * LANES;
     best.fill(f32::NEG_INFINITY);
     let here = best.len() / nq;
@@ -328,7 +523,7 @@ unsafe fn rooms_max_tiled(
     // The tile's rows, block by block as the queries are packed; and the accumulators of one
     // tile of queries (in L2 beside a block of the rows).
     let mut panel = vec![0.0f32; TILE * blocks];
-    let mut acc = vec![_mm256_setzero_ps(); TILE * QTILE.min(nq)];
+    let mut acc = vec![B::zero(); TILE * QTILE.min(n).div_ceil(B::PER)];
     for tile in objects.chunks(TILE) {
         let t = tile.len();
         let mut k0 = 0;
@@ -342,36 +537,37 @@ unsafe fn rooms_max_tiled(
         let mut j0 = 0;
         while j0 < nq {
             let qt = (nq - j0).min(QTILE);
-            let acc = &mut acc[..t * qt];
-            acc.fill(_mm256_setzero_ps());
+            let na = qt.div_ceil(B::PER);
+            let acc = &mut acc[..t * na];
+            acc.fill(B::zero());
             let mut k0 = 0;
             while k0 < blocks {
                 let kb = (blocks - k0).min(KBLOCK);
-                let (qs, rs) = (&packed[nq * k0 + j0 * kb..], &panel[t * k0..]);
+                let (qs, rs) = (&packed[n * k0 + j0 * kb..], &panel[t * k0..]);
                 // The next block's queries and rows (this tile's next block, or the next query
                 // tile's first), asked of memory a few lines a call: the hardware's prefetcher
                 // alone leaves the first pass over a block waiting on memory.
                 let next = next_block(k0 + kb, j0, qt, nq, blocks);
                 let (nq_ptr, nr_ptr, qlines, rlines) = match next {
                     Some((k1, j1, q1, kb1)) => (
-                        packed.as_ptr().wrapping_add(nq * k1 + j1 * kb1),
+                        packed.as_ptr().wrapping_add(n * k1 + j1 * kb1),
                         panel.as_ptr().wrapping_add(t * k1),
-                        q1 * kb1 / 16,
+                        q1.div_ceil(B::PER) * B::PER * kb1 / 16,
                         t * kb1 / 16,
                     ),
                     None => (packed.as_ptr(), panel.as_ptr(), 0, 0),
                 };
-                let calls = t.div_ceil(RB) * qt.div_ceil(QB);
+                let calls = t.div_ceil(B::RB) * na.div_ceil(B::QB);
                 let per = (qlines + rlines).div_ceil(calls);
                 let mut line = 0;
-                let mut i = 0;
-                while i < t {
-                    let h = (t - i).min(RB);
-                    let r = rs[i * kb..].as_ptr();
-                    let mut j = 0;
-                    while j < qt {
-                        let g = (qt - j).min(QB);
-                        let q = qs[j * kb..].as_ptr();
+                let mut a = 0;
+                while a < na {
+                    let g = (na - a).min(B::QB);
+                    let q = qs[a * B::PER * kb..].as_ptr();
+                    let mut i = 0;
+                    while i < t {
+                        let h = (t - i).min(B::RB);
+                        let r = rs[i * kb..].as_ptr();
                         let end = (line + per).min(qlines + rlines);
                         while line < end {
                             let p = if line < qlines {
@@ -379,32 +575,15 @@ unsafe fn rooms_max_tiled(
                             } else {
                                 nr_ptr.wrapping_add((line - qlines) * 16)
                             };
-                            _mm_prefetch::<_MM_HINT_T1>(p as *const i8);
+                            // SAFETY: a prefetch reads nothing and cannot fault.
+                            unsafe { _mm_prefetch::<_MM_HINT_T1>(p as *const i8) };
                             line += 1;
                         }
-                        macro_rules! dots {
-                            ($g:literal, $h:literal) => {
-                                // SAFETY: the panels hold g queries' and h rows' blocks here.
-                                unsafe { block_dots::<$g, $h>(q, r, kb, acc, (i, j, qt)) }
-                            };
-                        }
-                        match (g, h) {
-                            (3, 4) => dots!(3, 4),
-                            (3, 3) => dots!(3, 3),
-                            (3, 2) => dots!(3, 2),
-                            (3, _) => dots!(3, 1),
-                            (2, 4) => dots!(2, 4),
-                            (2, 3) => dots!(2, 3),
-                            (2, 2) => dots!(2, 2),
-                            (2, _) => dots!(2, 1),
-                            (_, 4) => dots!(1, 4),
-                            (_, 3) => dots!(1, 3),
-                            (_, 2) => dots!(1, 2),
-                            (_, _) => dots!(1, 1),
-                        }
-                        j += g;
+                        // SAFETY: the panels hold g registers' and h rows' blocks here.
+                        unsafe { B::dots(q, r, kb, acc, (i, a, na), (g, h)) };
+                        i += h;
                     }
-                    i += h;
+                    a += g;
                 }
                 k0 += kb;
             }
@@ -412,7 +591,8 @@ unsafe fn rooms_max_tiled(
                 let row = &rows[row * dim..][..dim];
                 for j in 0..qt {
                     let q = &queries[(j0 + j) * dim..][..dim];
-                    let v = finish(acc[i * qt + j], row, q, blocks);
+                    let lanes = B::lanes(acc[i * na + j / B::PER], j % B::PER);
+                    let v = finish(lanes, row, q, blocks);
                     let out = &mut best[room * nq + j0 + j];
                     *out = out.max(v);
                 }
@@ -420,6 +600,42 @@ unsafe fn rooms_max_tiled(
             j0 += qt;
         }
     }
+}
+
+/// [`rooms_max_tiled`] on AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn rooms_max_tiled_avx2(
+    rows: &[f32],
+    zmax: usize,
+    counts: &[usize],
+    packed: &[f32],
+    queries: &[f32],
+    dim: usize,
+    r0: usize,
+    best: &mut [f32],
+) {
+    // SAFETY: as the caller promises.
+    unsafe { rooms_max_tiled::<Avx2>(rows, zmax, counts, packed, queries, dim, r0, best) }
+}
+
+/// [`rooms_max_tiled`] on AVX-512 (F and DQ).
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
+#[target_feature(enable = "avx2,fma,avx512f,avx512dq")]
+unsafe fn rooms_max_tiled_avx512(
+    rows: &[f32],
+    zmax: usize,
+    counts: &[usize],
+    packed: &[f32],
+    queries: &[f32],
+    dim: usize,
+    r0: usize,
+    best: &mut [f32],
+) {
+    // SAFETY: as the caller promises.
+    unsafe { rooms_max_tiled::<Avx512>(rows, zmax, counts, packed, queries, dim, r0, best) }
 }
 
 /// The block after block `k1 - kb` of query tile `j0..j0 + qt`: `(k, first query, queries,
@@ -439,8 +655,42 @@ fn next_block(
     (j1 < nq).then(|| (0, j1, (nq - j1).min(QTILE), blocks.min(KBLOCK)))
 }
 
+/// The instruction sets the kernels are written for, widest first.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Isa {
+    /// The tiled kernel two queries a register (AVX-512 F and DQ); the chunked one on AVX2
+    /// (the memory-bound case: a version two queries a register measured no faster).
+    Avx512,
+    /// Both kernels on AVX2 and FMA.
+    Avx2,
+    Portable,
+}
+
+impl Isa {
+    /// Every instruction set this CPU runs, widest first.
+    fn available() -> Vec<Isa> {
+        let mut out = Vec::new();
+        #[cfg(target_arch = "x86_64")]
+        if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+            if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512dq") {
+                out.push(Isa::Avx512);
+            }
+            out.push(Isa::Avx2);
+        }
+        out.push(Isa::Portable);
+        out
+    }
+
+    /// The widest this CPU runs.
+    fn best() -> Isa {
+        static BEST: std::sync::OnceLock<Isa> = std::sync::OnceLock::new();
+        *BEST.get_or_init(|| Isa::available()[0])
+    }
+}
+
 #[allow(clippy::too_many_arguments)]
-fn rooms_max_best(
+fn rooms_max_chunked(
+    isa: Isa,
     rows: &[f32],
     zmax: usize,
     counts: &[usize],
@@ -451,18 +701,32 @@ fn rooms_max_best(
     best: &mut [f32],
 ) {
     #[cfg(target_arch = "x86_64")]
-    if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
-        // SAFETY: the CPU has the features the function is compiled for.
+    if isa != Isa::Portable {
+        // SAFETY: `isa` is one the CPU has (`Isa::available`), with AVX2 and FMA.
         unsafe { rooms_max_avx2(rows, zmax, counts, queries, dim, stride, r0, best) };
         return;
     }
+    let _ = isa;
     rooms_max::<Plain>(rows, zmax, counts, queries, dim, stride, r0, best)
 }
 
 /// `[R, Q]` maxima of dot products between the unit room objects `rows` (`R*Z x dim`, room `r`
 /// owning rows `r*Z .. r*Z + counts[r]`) and the unit query objects `queries` (`Q x dim`),
-/// rooms split across the available cores.
+/// rooms split across the available cores, on the widest instruction set the CPU has (every
+/// one gives the same bits).
 pub fn room_max_dots(
+    rows: &[f32],
+    zmax: usize,
+    counts: &[usize],
+    queries: &[f32],
+    dim: usize,
+) -> Vec<f32> {
+    room_max_dots_on(Isa::best(), rows, zmax, counts, queries, dim)
+}
+
+/// [`room_max_dots`] on `isa`, one of [`Isa::available`].
+fn room_max_dots_on(
+    isa: Isa,
     rows: &[f32],
     zmax: usize,
     counts: &[usize],
@@ -481,14 +745,20 @@ pub fn room_max_dots(
         .min(rooms);
     let per = rooms.div_ceil(threads);
     #[cfg(target_arch = "x86_64")]
-    if nq > CHUNKED_QUERIES && is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
-        let packed = pack_queries(queries, dim);
+    if nq > CHUNKED_QUERIES && isa != Isa::Portable {
+        let wide = isa == Isa::Avx512;
+        let packed = pack_queries(queries, dim, if wide { Avx512::PER } else { Avx2::PER });
         let packed = &packed;
         std::thread::scope(|s| {
             for (t, chunk) in best.chunks_mut(per * nq).enumerate() {
-                // SAFETY: the CPU has the features the function is compiled for.
+                let r0 = t * per;
+                // SAFETY: the CPU has the instructions of `isa` (`Isa::available`).
                 s.spawn(move || unsafe {
-                    rooms_max_tiled(rows, zmax, counts, packed, queries, dim, t * per, chunk)
+                    if wide {
+                        rooms_max_tiled_avx512(rows, zmax, counts, packed, queries, dim, r0, chunk)
+                    } else {
+                        rooms_max_tiled_avx2(rows, zmax, counts, packed, queries, dim, r0, chunk)
+                    }
                 });
             }
         });
@@ -512,7 +782,17 @@ pub fn room_max_dots(
     std::thread::scope(|s| {
         for (t, chunk) in best.chunks_mut(per * nq).enumerate() {
             s.spawn(move || {
-                rooms_max_best(rows, zmax, counts, queries, dim, stride, t * per, chunk)
+                rooms_max_chunked(
+                    isa,
+                    rows,
+                    zmax,
+                    counts,
+                    queries,
+                    dim,
+                    stride,
+                    t * per,
+                    chunk,
+                )
             });
         }
     });
@@ -538,6 +818,8 @@ mod tests {
         s
     }
 
+    /// On every instruction set the CPU has (the x86 ones bit for bit, the portable one, whose
+    /// multiply-adds are not fused, within a tolerance).
     #[test]
     fn room_maxima_are_the_defined_dot_products_for_any_number_of_queries() {
         let mut state = 17u64;
@@ -545,9 +827,6 @@ mod tests {
             state = state.wrapping_mul(6364136223846793005).wrapping_add(1);
             (state >> 40) as f32 / (1u64 << 24) as f32 - 0.5
         };
-        let exact = cfg!(target_arch = "x86_64")
-            && std::arch::is_x86_feature_detected!("avx2")
-            && std::arch::is_x86_feature_detected!("fma");
         // The last: more room objects than a tile holds, on any number of threads.
         let many: Vec<usize> = (0..40).map(|r| 1 + r % 6).collect();
         for (dim, zmax, counts) in [
@@ -559,18 +838,21 @@ mod tests {
             let rows: Vec<f32> = (0..counts.len() * zmax * dim).map(|_| next()).collect();
             for nq in [1usize, 2, 3, 5, 10, 13, 17, 40, 50, 97] {
                 let queries: Vec<f32> = (0..nq * dim).map(|_| next()).collect();
-                let got = room_max_dots(&rows, zmax, &counts, &queries, dim);
-                for (r, &n) in counts.iter().enumerate() {
-                    for j in 0..nq {
-                        let q = &queries[j * dim..(j + 1) * dim];
-                        let want = (0..n)
-                            .map(|z| reference(&rows[(r * zmax + z) * dim..][..dim], q))
-                            .fold(f32::NEG_INFINITY, f32::max);
-                        let v = got[r * nq + j];
-                        if exact {
-                            assert_eq!(v.to_bits(), want.to_bits(), "dim {dim}, {nq} queries");
-                        } else {
-                            assert!((v - want).abs() <= 1e-4 * want.abs().max(1.0));
+                for &isa in &Isa::available() {
+                    let got = room_max_dots_on(isa, &rows, zmax, &counts, &queries, dim);
+                    for (r, &n) in counts.iter().enumerate() {
+                        for j in 0..nq {
+                            let q = &queries[j * dim..(j + 1) * dim];
+                            let want = (0..n)
+                                .map(|z| reference(&rows[(r * zmax + z) * dim..][..dim], q))
+                                .fold(f32::NEG_INFINITY, f32::max);
+                            let v = got[r * nq + j];
+                            if isa != Isa::Portable {
+                                let at = format!("{isa:?}, dim {dim}, {nq} queries");
+                                assert_eq!(v.to_bits(), want.to_bits(), "{at}");
+                            } else {
+                                assert!((v - want).abs() <= 1e-4 * want.abs().max(1.0));
+                            }
                         }
                     }
                 }
