@@ -1,239 +1,188 @@
 //! A host kernel for the appearance stage on CPU devices: every room object's cosine with every
-//! query object, the max within each room, reading the database once whatever the number of
-//! queries. A few query objects (one query) are memory-bound: the rows stream by in chunks that
-//! every query passes over. Many (a batch) are compute-bound: a blocked product that runs at the
-//! multiply-add rate. Both define each dot product the same way (8 fused lanes over the row in
-//! order, the lanes summed in order), so a query's scores do not depend on its batch.
+//! query object, the max within each room. The room objects are laid out once per database
+//! ([`RoomObjects`]) in tiles that a blocked product streams from memory once per call, whatever
+//! the number of queries; the queries' registers stay in L1 while the rows go by. Each dot
+//! product is defined one way (8 fused lanes over the row in order, the lanes summed in order,
+//! the tail fused onto the sum), so a query's scores do not depend on its batch or on the
+//! instruction set.
 
-/// Multiply-add, as the portable path does it.
-trait MulAdd {
-    fn mul_add(a: f32, b: f32, c: f32) -> f32;
-}
-
-struct Plain;
-impl MulAdd for Plain {
-    #[inline(always)]
-    fn mul_add(a: f32, b: f32, c: f32) -> f32 {
-        a * b + c
-    }
-}
+use std::ops::Range;
 
 const LANES: usize = 8;
-/// Query objects whose dot products share one pass over a room object.
-const GROUP: usize = 4;
-
-#[inline(always)]
-fn dots<M: MulAdd, const G: usize>(row: &[f32], qs: [&[f32]; G]) -> [f32; G] {
-    let mut acc = [[0.0f32; LANES]; G];
-    let n = row.len() / LANES * LANES;
-    for k in (0..n).step_by(LANES) {
-        let a = &row[k..k + LANES];
-        for g in 0..G {
-            let b = &qs[g][k..k + LANES];
-            for l in 0..LANES {
-                acc[g][l] = M::mul_add(a[l], b[l], acc[g][l]);
-            }
-        }
-    }
-    let mut out = [0.0f32; G];
-    for g in 0..G {
-        let mut s = acc[g].iter().sum::<f32>();
-        for k in n..row.len() {
-            s = M::mul_add(row[k], qs[g][k], s);
-        }
-        out[g] = s;
-    }
-    out
-}
-
-/// `best[r * nq + j] = max_z (rows[r*Z + z] · queries[j])` over the real rows of room `r`
-/// (`counts[r]` of them) for rooms `r0..r0 + best.len() / nq`.
-#[allow(clippy::too_many_arguments)]
-#[inline(always)]
-fn rooms_max<M: MulAdd>(
-    rows: &[f32],
-    zmax: usize,
-    counts: &[usize],
-    queries: &[f32],
-    dim: usize,
-    stride: usize,
-    r0: usize,
-    best: &mut [f32],
-) {
-    let nq = queries.len() / stride;
-    for (i, out) in best.chunks_mut(nq).enumerate() {
-        let r = r0 + i;
-        out.fill(f32::NEG_INFINITY);
-        for z in 0..counts[r] {
-            let row = &rows[(r * zmax + z) * dim..(r * zmax + z + 1) * dim];
-            let mut j = 0;
-            while j + GROUP <= nq {
-                let qs: [&[f32]; GROUP] =
-                    std::array::from_fn(|g| &queries[(j + g) * stride..][..dim]);
-                for (g, v) in dots::<M, GROUP>(row, qs).into_iter().enumerate() {
-                    out[j + g] = out[j + g].max(v);
-                }
-                j += GROUP;
-            }
-            while j < nq {
-                let [v] = dots::<M, 1>(row, [&queries[j * stride..][..dim]]);
-                out[j] = out[j].max(v);
-                j += 1;
-            }
-        }
-    }
-}
-
-/// Floats of a room object's row kept in L1 while every query passes over them.
-#[cfg(target_arch = "x86_64")]
-const CHUNK: usize = 256;
-/// Queries up to which the rows go by chunks (16 chunks of 1 KiB fill half of L1); beyond,
-/// the blocked product (measured faster from 17 query objects at 1,000 rooms).
-#[cfg(target_arch = "x86_64")]
-const CHUNKED_QUERIES: usize = 16;
-
-/// `acc[0][g] += a · q_g` and `acc[1][g] += b · q_g` over floats `k0..k1` (multiples of 8),
-/// one 8-lane accumulator each: 6 loads per 8 fused multiply-adds at `G = 4`.
-#[cfg(target_arch = "x86_64")]
-#[inline(always)]
-unsafe fn pair_dots<const G: usize>(
-    (a, b): (*const f32, *const f32),
-    q: [*const f32; G],
-    (k0, k1): (usize, usize),
-    acc: &mut [[std::arch::x86_64::__m256; G]; 2],
-) {
-    use std::arch::x86_64::*;
-    // SAFETY (whole body): the caller's pointers hold k1 floats, and avx2 and fma are enabled.
-    unsafe {
-        let (mut x0, mut x1) = (acc[0], acc[1]);
-        let mut k = k0;
-        while k < k1 {
-            let x = _mm256_loadu_ps(a.add(k));
-            let y = _mm256_loadu_ps(b.add(k));
-            for g in 0..G {
-                let v = _mm256_loadu_ps(q[g].add(k));
-                x0[g] = _mm256_fmadd_ps(x, v, x0[g]);
-                x1[g] = _mm256_fmadd_ps(y, v, x1[g]);
-            }
-            k += 8;
-        }
-        *acc = [x0, x1];
-    }
-}
-
-/// Ask memory for the floats `k..k + CHUNK` of both rows (a hint: past a buffer's end it
-/// faults nothing).
-#[cfg(target_arch = "x86_64")]
-#[inline(always)]
-fn prefetch_chunk((a, b): (*const f32, *const f32), k: usize) {
-    use std::arch::x86_64::*;
-    for line in (k..k + CHUNK).step_by(16) {
-        // SAFETY: a prefetch reads nothing and cannot fault.
-        unsafe {
-            _mm_prefetch::<_MM_HINT_T0>(a.wrapping_add(line) as *const i8);
-            _mm_prefetch::<_MM_HINT_T0>(b.wrapping_add(line) as *const i8);
-        }
-    }
-}
-
-/// [`rooms_max`] two room objects at a time, every query passing over a chunk of both rows
-/// while it is in L1 (the accumulators kept between chunks), so each row is read from memory
-/// once: up to [`CHUNKED_QUERIES`] queries. Each dot product is 8 fused lanes over the row in
-/// order, then the lanes summed in order.
-#[cfg(target_arch = "x86_64")]
-#[allow(clippy::too_many_arguments)]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn rooms_max_avx2(
-    rows: &[f32],
-    zmax: usize,
-    counts: &[usize],
-    queries: &[f32],
-    dim: usize,
-    stride: usize,
-    r0: usize,
-    best: &mut [f32],
-) {
-    use std::arch::x86_64::*;
-    let nq = queries.len() / stride;
-    let blocks = dim / LANES * LANES;
-    let query = |j: usize| &queries[j * stride..][..dim];
-    let mut acc = vec![[_mm256_setzero_ps(); 2]; nq];
-    for (i, out) in best.chunks_mut(nq).enumerate() {
-        let r = r0 + i;
-        let row = |z: usize| &rows[(r * zmax + z) * dim..(r * zmax + z + 1) * dim];
-        out.fill(f32::NEG_INFINITY);
-        let n = counts[r];
-        let mut z = 0;
-        while z < n {
-            let pair = z + 1 < n;
-            let (a, b) = (row(z), row(if pair { z + 1 } else { z }));
-            let (pa, pb) = (a.as_ptr(), b.as_ptr());
-            acc.fill([_mm256_setzero_ps(); 2]);
-            let mut k0 = 0;
-            while k0 < blocks {
-                let k1 = (k0 + CHUNK).min(blocks);
-                prefetch_chunk((pa, pb), k1);
-                let mut j = 0;
-                while j < nq {
-                    let g = (nq - j).min(GROUP);
-                    macro_rules! group {
-                        ($g:literal) => {{
-                            let q: [*const f32; $g] =
-                                std::array::from_fn(|t| query(j + t).as_ptr());
-                            let mut x: [[__m256; $g]; 2] = [
-                                std::array::from_fn(|t| acc[j + t][0]),
-                                std::array::from_fn(|t| acc[j + t][1]),
-                            ];
-                            // SAFETY: every row and query is dim >= k1 floats long.
-                            unsafe { pair_dots::<$g>((pa, pb), q, (k0, k1), &mut x) };
-                            for t in 0..$g {
-                                acc[j + t] = [x[0][t], x[1][t]];
-                            }
-                        }};
-                    }
-                    match g {
-                        4 => group!(4),
-                        3 => group!(3),
-                        2 => group!(2),
-                        _ => group!(1),
-                    }
-                    j += g;
-                }
-                k0 = k1;
-            }
-            for (j, acc) in acc.iter().enumerate() {
-                let q = query(j);
-                let v = [finish(acc[0], a, q, blocks), finish(acc[1], b, q, blocks)];
-                out[j] = out[j].max(v[0]).max(v[1]);
-            }
-            z += 2;
-        }
-    }
-}
-
-/// A dot product's 8 lanes summed in order, then the tail `blocks..` fused onto the sum.
-#[cfg(target_arch = "x86_64")]
-#[inline(always)]
-fn finish(acc: std::arch::x86_64::__m256, row: &[f32], q: &[f32], blocks: usize) -> f32 {
-    let mut lanes = [0.0f32; LANES];
-    // SAFETY: `lanes` holds 8 floats (an unaligned store needs nothing else).
-    unsafe { std::arch::x86_64::_mm256_storeu_ps(lanes.as_mut_ptr(), acc) };
-    let mut s = lanes.iter().sum::<f32>();
-    for k in blocks..row.len() {
-        s = row[k].mul_add(q[k], s);
-    }
-    s
-}
-
-/// Floats of every row in one block of the tiled kernel (2 KiB).
-#[cfg(target_arch = "x86_64")]
+/// Floats of every row in one block (2 KiB).
 const KBLOCK: usize = 512;
-/// Room objects packed together (a block of them is 128 KiB, in L2; the tile 2 MiB).
-#[cfg(target_arch = "x86_64")]
+/// Room objects laid out together (a block of them is 128 KiB, in L2; the tile 2 MiB).
 const TILE: usize = 64;
 /// Queries whose accumulators are kept while a tile's blocks go by (96 KiB of them).
 #[cfg(target_arch = "x86_64")]
 const QTILE: usize = 48;
+
+/// The unit room objects of a database as the kernel reads them, laid out once: the objects in
+/// room order, [`TILE`] to a tile; in a tile of `t` objects, block `k0..k0 + kb` (of
+/// [`KBLOCK`] floats, within the first `dim / 8 * 8`) of its `i`-th object at
+/// `t * k0 + i * kb`, so a block of every object of the tile is contiguous; then each object's
+/// last `dim % 8` floats.
+#[derive(Debug, Clone)]
+pub struct RoomObjects {
+    dim: usize,
+    /// `offsets[r]..offsets[r + 1]`: room `r`'s objects.
+    offsets: Vec<usize>,
+    /// The room of each object.
+    room_of: Vec<usize>,
+    data: Vec<f32>,
+}
+
+impl RoomObjects {
+    /// From row-major rows `[O, dim]`, room `r` owning rows `offsets[r]..offsets[r + 1]`, each
+    /// made a unit row as [`unit_rows`](airloc_model::host::unit_rows) makes it.
+    pub fn new(rows: &[f32], dim: usize, offsets: &[usize]) -> RoomObjects {
+        let objects = rows.len() / dim.max(1);
+        let rooms = offsets.len().saturating_sub(1);
+        let room_of = (0..rooms)
+            .flat_map(|r| std::iter::repeat_n(r, offsets[r + 1] - offsets[r]))
+            .collect();
+        let mut out = RoomObjects {
+            dim,
+            offsets: offsets.to_vec(),
+            room_of,
+            data: vec![0.0; objects * dim],
+        };
+        let blocks = out.blocks();
+        for (o, row) in rows.chunks_exact(dim.max(1)).enumerate() {
+            let norm = airloc_model::host::unit_norm(row);
+            let (first, t, _) = out.tile_span(o / TILE);
+            let (i, base) = (o - first, first * dim);
+            let mut k0 = 0;
+            while k0 < blocks {
+                let kb = (blocks - k0).min(KBLOCK);
+                let to = &mut out.data[base + t * k0 + i * kb..][..kb];
+                for (v, x) in to.iter_mut().zip(&row[k0..k0 + kb]) {
+                    *v = x / norm;
+                }
+                k0 += kb;
+            }
+            let tail = dim - blocks;
+            let to = &mut out.data[base + t * blocks + i * tail..][..tail];
+            for (v, x) in to.iter_mut().zip(&row[blocks..]) {
+                *v = x / norm;
+            }
+        }
+        out
+    }
+
+    pub fn rooms(&self) -> usize {
+        self.offsets.len().saturating_sub(1)
+    }
+
+    fn objects(&self) -> usize {
+        self.room_of.len()
+    }
+
+    /// The floats of each object that go by blocks of 8 lanes.
+    fn blocks(&self) -> usize {
+        self.dim / LANES * LANES
+    }
+
+    fn tiles(&self) -> usize {
+        self.objects().div_ceil(TILE)
+    }
+
+    /// Tile `k`'s first object, its objects and where its floats start.
+    fn tile_span(&self, k: usize) -> (usize, usize, usize) {
+        let first = k * TILE;
+        (first, (self.objects() - first).min(TILE), first * self.dim)
+    }
+
+    /// Tile `k`: its first object, its objects and its floats.
+    fn tile(&self, k: usize) -> (usize, usize, &[f32]) {
+        let (first, t, base) = self.tile_span(k);
+        (first, t, &self.data[base..base + t * self.dim])
+    }
+
+    /// Object `o`'s last `dim % 8` floats.
+    fn tail(&self, o: usize) -> &[f32] {
+        let (first, t, base) = self.tile_span(o / TILE);
+        let tail = self.dim - self.blocks();
+        &self.data[base + t * self.blocks() + (o - first) * tail..][..tail]
+    }
+
+    /// Object `o` as a row.
+    fn row(&self, o: usize) -> Vec<f32> {
+        let (first, t, base) = self.tile_span(o / TILE);
+        let blocks = self.blocks();
+        let mut row = Vec::with_capacity(self.dim);
+        let mut k0 = 0;
+        while k0 < blocks {
+            let kb = (blocks - k0).min(KBLOCK);
+            row.extend_from_slice(&self.data[base + t * k0 + (o - first) * kb..][..kb]);
+            k0 += kb;
+        }
+        row.extend_from_slice(self.tail(o));
+        row
+    }
+
+    /// The rooms whose objects lie in `tiles`.
+    fn rooms_of(&self, tiles: &Range<usize>) -> Range<usize> {
+        if tiles.is_empty() {
+            return 0..0;
+        }
+        let last = (tiles.end * TILE).min(self.objects()) - 1;
+        self.room_of[tiles.start * TILE]..self.room_of[last] + 1
+    }
+}
+
+/// A dot product as the portable path computes it: 8 lanes over the row in order (a multiply
+/// and an add, not fused), the lanes summed in order, then the tail.
+fn dot_plain(row: &[f32], q: &[f32]) -> f32 {
+    let mut acc = [0.0f32; LANES];
+    let n = row.len() / LANES * LANES;
+    for (a, b) in row[..n].chunks_exact(LANES).zip(q[..n].chunks_exact(LANES)) {
+        for ((s, x), y) in acc.iter_mut().zip(a).zip(b) {
+            *s += x * y;
+        }
+    }
+    let mut s = acc.iter().sum::<f32>();
+    for (x, y) in row[n..].iter().zip(&q[n..]) {
+        s += x * y;
+    }
+    s
+}
+
+/// `best[(room - rooms.start) * nq + j] = max` over the objects of `tiles` of `row · query_j`,
+/// on the portable path.
+fn rooms_max_plain(
+    objects: &RoomObjects,
+    tiles: Range<usize>,
+    queries: &[f32],
+    rooms: Range<usize>,
+    best: &mut [f32],
+) {
+    let dim = objects.dim;
+    let nq = queries.len() / dim;
+    let end = (tiles.end * TILE).min(objects.objects());
+    for o in tiles.start * TILE..end {
+        let row = objects.row(o);
+        let out = &mut best[(objects.room_of[o] - rooms.start) * nq..][..nq];
+        for (v, q) in out.iter_mut().zip(queries.chunks_exact(dim)) {
+            *v = v.max(dot_plain(&row, q));
+        }
+    }
+}
+
+/// A dot product's 8 lanes summed in order, then its tail (the row's and the query's last
+/// `dim % 8` floats) fused onto the sum.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn finish(acc: std::arch::x86_64::__m256, row_tail: &[f32], q_tail: &[f32]) -> f32 {
+    let mut lanes = [0.0f32; LANES];
+    // SAFETY: `lanes` holds 8 floats (an unaligned store needs nothing else).
+    unsafe { std::arch::x86_64::_mm256_storeu_ps(lanes.as_mut_ptr(), acc) };
+    let mut s = lanes.iter().sum::<f32>();
+    for (a, b) in row_tail.iter().zip(q_tail) {
+        s = a.mul_add(*b, s);
+    }
+    s
+}
 
 /// One instruction set's register block for [`rooms_max_tiled`]: a register holds the 8
 /// lanes of [`Block::PER`] dot products side by side (one room object's with `PER` queries),
@@ -489,51 +438,34 @@ unsafe fn block_dots_paired<const G: usize, const H: usize>(
     }
 }
 
-/// [`rooms_max`] for many queries, as a blocked product: the rows of up to [`TILE`] room
-/// objects are packed once, block of [`KBLOCK`] floats after block; for each tile of [`QTILE`]
-/// queries every block goes by, each group of `B::QB` registers of queries (held in L1) meeting
-/// the tile's rows `B::RB` at a time, the accumulators kept between blocks, and the next
-/// block's lines prefetched a few per call while this one is multiplied. The database is read
-/// from memory once and the products run at the multiply-add rate; each dot product is still 8
-/// fused lanes in order, then the lanes summed in order, so the scores are bit for bit those of
-/// [`rooms_max_avx2`] whatever the register block. `packed` is [`pack_queries`] at `B::PER`.
+/// The maxima over the objects of `tiles` (rooms `rooms`, `best` `rooms.len() x nq`), as a
+/// blocked product: for each tile of [`QTILE`] queries every block of the room tile goes by,
+/// each group of `B::QB` registers of queries (held in L1) meeting the tile's rows `B::RB` at a
+/// time, the accumulators kept between blocks, and the next block's lines (this tile's next
+/// block, the next query tile's first or the next room tile's first) prefetched a few per call
+/// while this one is multiplied. The database is read from memory once and the products run at
+/// the multiply-add rate; each dot product is 8 fused lanes in order, then the lanes summed in
+/// order, whatever the register block. `packed` is [`pack_queries`] at `B::PER`.
 #[cfg(target_arch = "x86_64")]
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
 unsafe fn rooms_max_tiled<B: Block>(
-    rows: &[f32],
-    zmax: usize,
-    counts: &[usize],
+    objects: &RoomObjects,
+    tiles: Range<usize>,
     packed: &[f32],
     queries: &[f32],
-    dim: usize,
-    r0: usize,
+    rooms: Range<usize>,
     best: &mut [f32],
 ) {
     use std::arch::x86_64::*;
+    let dim = objects.dim;
     let nq = queries.len() / dim;
     let n = nq.div_ceil(B::PER) * B::PER;
-    let blocks = dim / LANES * LANES;
-    best.fill(f32::NEG_INFINITY);
-    let here = best.len() / nq;
-    // (room within `best`, row of `rows`) of every real room object, in order.
-    let objects: Vec<(usize, usize)> = (0..here)
-        .flat_map(|i| (0..counts[r0 + i]).map(move |z| (i, (r0 + i) * zmax + z)))
-        .collect();
-    // The tile's rows, block by block as the queries are packed; and the accumulators of one
-    // tile of queries (in L2 beside a block of the rows).
-    let mut panel = vec![0.0f32; TILE * blocks];
+    let blocks = objects.blocks();
     let mut acc = vec![B::zero(); TILE * QTILE.min(n).div_ceil(B::PER)];
-    for tile in objects.chunks(TILE) {
-        let t = tile.len();
-        let mut k0 = 0;
-        while k0 < blocks {
-            let kb = (blocks - k0).min(KBLOCK);
-            for (i, &(_, row)) in tile.iter().enumerate() {
-                panel[t * k0 + i * kb..][..kb].copy_from_slice(&rows[row * dim + k0..][..kb]);
-            }
-            k0 += kb;
-        }
+    for tile in tiles.clone() {
+        let (first, t, panel) = objects.tile(tile);
+        let next_tile = (tile + 1 < tiles.end).then(|| objects.tile(tile + 1));
         let mut j0 = 0;
         while j0 < nq {
             let qt = (nq - j0).min(QTILE);
@@ -544,19 +476,25 @@ unsafe fn rooms_max_tiled<B: Block>(
             while k0 < blocks {
                 let kb = (blocks - k0).min(KBLOCK);
                 let (qs, rs) = (&packed[n * k0 + j0 * kb..], &panel[t * k0..]);
-                // The next block's queries and rows (this tile's next block, or the next query
-                // tile's first), asked of memory a few lines a call: the hardware's prefetcher
-                // alone leaves the first pass over a block waiting on memory.
-                let next = next_block(k0 + kb, j0, qt, nq, blocks);
-                let (nq_ptr, nr_ptr, qlines, rlines) = match next {
-                    Some((k1, j1, q1, kb1)) => (
-                        packed.as_ptr().wrapping_add(n * k1 + j1 * kb1),
-                        panel.as_ptr().wrapping_add(t * k1),
-                        q1.div_ceil(B::PER) * B::PER * kb1 / 16,
-                        t * kb1 / 16,
-                    ),
-                    None => (packed.as_ptr(), panel.as_ptr(), 0, 0),
-                };
+                // The next block's queries and rows, asked of memory a few lines a call: the
+                // hardware's prefetcher alone leaves the first pass over a block waiting.
+                let kb0 = blocks.min(KBLOCK);
+                let (nq_ptr, nr_ptr, qlines, rlines) =
+                    match (next_block(k0 + kb, j0, qt, nq, blocks), next_tile) {
+                        (Some((k1, j1, q1, kb1)), _) => (
+                            packed.as_ptr().wrapping_add(n * k1 + j1 * kb1),
+                            panel.as_ptr().wrapping_add(t * k1),
+                            q1.div_ceil(B::PER) * B::PER * kb1 / 16,
+                            t * kb1 / 16,
+                        ),
+                        (None, Some((_, t1, next))) => (
+                            packed.as_ptr(),
+                            next.as_ptr(),
+                            QTILE.min(nq).div_ceil(B::PER) * B::PER * kb0 / 16,
+                            t1 * kb0 / 16,
+                        ),
+                        (None, None) => (packed.as_ptr(), panel.as_ptr(), 0, 0),
+                    };
                 let calls = t.div_ceil(B::RB) * na.div_ceil(B::QB);
                 let per = (qlines + rlines).div_ceil(calls);
                 let mut line = 0;
@@ -587,14 +525,15 @@ unsafe fn rooms_max_tiled<B: Block>(
                 }
                 k0 += kb;
             }
-            for (i, &(room, row)) in tile.iter().enumerate() {
-                let row = &rows[row * dim..][..dim];
+            for i in 0..t {
+                let o = first + i;
+                let row_tail = objects.tail(o);
+                let out = &mut best[(objects.room_of[o] - rooms.start) * nq..][..nq];
                 for j in 0..qt {
-                    let q = &queries[(j0 + j) * dim..][..dim];
+                    let q_tail = &queries[(j0 + j) * dim + blocks..][..dim - blocks];
                     let lanes = B::lanes(acc[i * na + j / B::PER], j % B::PER);
-                    let v = finish(lanes, row, q, blocks);
-                    let out = &mut best[room * nq + j0 + j];
-                    *out = out.max(v);
+                    let v = finish(lanes, row_tail, q_tail);
+                    out[j0 + j] = out[j0 + j].max(v);
                 }
             }
             j0 += qt;
@@ -604,42 +543,36 @@ unsafe fn rooms_max_tiled<B: Block>(
 
 /// [`rooms_max_tiled`] on AVX2 and FMA.
 #[cfg(target_arch = "x86_64")]
-#[allow(clippy::too_many_arguments)]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn rooms_max_tiled_avx2(
-    rows: &[f32],
-    zmax: usize,
-    counts: &[usize],
+    objects: &RoomObjects,
+    tiles: Range<usize>,
     packed: &[f32],
     queries: &[f32],
-    dim: usize,
-    r0: usize,
+    rooms: Range<usize>,
     best: &mut [f32],
 ) {
     // SAFETY: as the caller promises.
-    unsafe { rooms_max_tiled::<Avx2>(rows, zmax, counts, packed, queries, dim, r0, best) }
+    unsafe { rooms_max_tiled::<Avx2>(objects, tiles, packed, queries, rooms, best) }
 }
 
 /// [`rooms_max_tiled`] on AVX-512 (F and DQ).
 #[cfg(target_arch = "x86_64")]
-#[allow(clippy::too_many_arguments)]
 #[target_feature(enable = "avx2,fma,avx512f,avx512dq")]
 unsafe fn rooms_max_tiled_avx512(
-    rows: &[f32],
-    zmax: usize,
-    counts: &[usize],
+    objects: &RoomObjects,
+    tiles: Range<usize>,
     packed: &[f32],
     queries: &[f32],
-    dim: usize,
-    r0: usize,
+    rooms: Range<usize>,
     best: &mut [f32],
 ) {
     // SAFETY: as the caller promises.
-    unsafe { rooms_max_tiled::<Avx512>(rows, zmax, counts, packed, queries, dim, r0, best) }
+    unsafe { rooms_max_tiled::<Avx512>(objects, tiles, packed, queries, rooms, best) }
 }
 
 /// The block after block `k1 - kb` of query tile `j0..j0 + qt`: `(k, first query, queries,
-/// floats)`, the next tile's first block after a tile's last, `None` after the last tile.
+/// floats)`, the next query tile's first block after a tile's last, `None` after the last.
 #[cfg(target_arch = "x86_64")]
 fn next_block(
     k1: usize,
@@ -655,13 +588,12 @@ fn next_block(
     (j1 < nq).then(|| (0, j1, (nq - j1).min(QTILE), blocks.min(KBLOCK)))
 }
 
-/// The instruction sets the kernels are written for, widest first.
+/// The instruction sets the kernel is written for, widest first.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Isa {
-    /// The tiled kernel two queries a register (AVX-512 F and DQ); the chunked one on AVX2
-    /// (the memory-bound case: a version two queries a register measured no faster).
+    /// Two queries a register (AVX-512 F and DQ).
     Avx512,
-    /// Both kernels on AVX2 and FMA.
+    /// AVX2 and FMA.
     Avx2,
     Portable,
 }
@@ -688,114 +620,88 @@ impl Isa {
     }
 }
 
-#[allow(clippy::too_many_arguments)]
-fn rooms_max_chunked(
-    isa: Isa,
-    rows: &[f32],
-    zmax: usize,
-    counts: &[usize],
-    queries: &[f32],
-    dim: usize,
-    stride: usize,
-    r0: usize,
-    best: &mut [f32],
-) {
-    #[cfg(target_arch = "x86_64")]
-    if isa != Isa::Portable {
-        // SAFETY: `isa` is one the CPU has (`Isa::available`), with AVX2 and FMA.
-        unsafe { rooms_max_avx2(rows, zmax, counts, queries, dim, stride, r0, best) };
-        return;
-    }
-    let _ = isa;
-    rooms_max::<Plain>(rows, zmax, counts, queries, dim, stride, r0, best)
-}
-
-/// `[R, Q]` maxima of dot products between the unit room objects `rows` (`R*Z x dim`, room `r`
-/// owning rows `r*Z .. r*Z + counts[r]`) and the unit query objects `queries` (`Q x dim`),
-/// rooms split across the available cores, on the widest instruction set the CPU has (every
-/// one gives the same bits).
-pub fn room_max_dots(
-    rows: &[f32],
-    zmax: usize,
-    counts: &[usize],
-    queries: &[f32],
-    dim: usize,
-) -> Vec<f32> {
-    room_max_dots_on(Isa::best(), rows, zmax, counts, queries, dim)
+/// `[R, Q]` maxima of dot products between the room objects and the unit query objects
+/// `queries` (`Q x dim`), the tiles split across the available cores, on the widest
+/// instruction set the CPU has (the x86 ones give the same bits).
+pub fn room_max_dots(objects: &RoomObjects, queries: &[f32]) -> Vec<f32> {
+    room_max_dots_on(Isa::best(), objects, queries)
 }
 
 /// [`room_max_dots`] on `isa`, one of [`Isa::available`].
-fn room_max_dots_on(
-    isa: Isa,
-    rows: &[f32],
-    zmax: usize,
-    counts: &[usize],
-    queries: &[f32],
-    dim: usize,
-) -> Vec<f32> {
-    let rooms = counts.len();
-    let nq = queries.len() / dim.max(1);
-    let mut best = vec![0.0f32; rooms * nq];
+fn room_max_dots_on(isa: Isa, objects: &RoomObjects, queries: &[f32]) -> Vec<f32> {
+    let dim = objects.dim.max(1);
+    let (rooms, nq) = (objects.rooms(), queries.len() / dim);
+    let mut best = vec![f32::NEG_INFINITY; rooms * nq];
     if rooms == 0 || nq == 0 {
-        return best;
+        return vec![0.0; rooms * nq];
     }
+    let tiles = objects.tiles();
     let threads = std::thread::available_parallelism()
         .map(|n| n.get())
         .unwrap_or(1)
-        .min(rooms);
-    let per = rooms.div_ceil(threads);
+        .min(tiles)
+        .max(1);
+    let per = tiles.div_ceil(threads);
     #[cfg(target_arch = "x86_64")]
-    if nq > CHUNKED_QUERIES && isa != Isa::Portable {
-        let wide = isa == Isa::Avx512;
-        let packed = pack_queries(queries, dim, if wide { Avx512::PER } else { Avx2::PER });
-        let packed = &packed;
-        std::thread::scope(|s| {
-            for (t, chunk) in best.chunks_mut(per * nq).enumerate() {
-                let r0 = t * per;
-                // SAFETY: the CPU has the instructions of `isa` (`Isa::available`).
-                s.spawn(move || unsafe {
-                    if wide {
-                        rooms_max_tiled_avx512(rows, zmax, counts, packed, queries, dim, r0, chunk)
-                    } else {
-                        rooms_max_tiled_avx2(rows, zmax, counts, packed, queries, dim, r0, chunk)
-                    }
-                });
-            }
-        });
-        return best;
-    }
-    // Queries a whole number of 4 KiB apart share L1's sets; 64 bytes more between them spread
-    // them over the sets, so that a chunk of every query stays in L1.
-    let stride = if dim.is_multiple_of(1024) {
-        dim + 16
-    } else {
-        dim
+    let packed = match isa {
+        Isa::Avx512 => pack_queries(queries, dim, Avx512::PER),
+        Isa::Avx2 => pack_queries(queries, dim, Avx2::PER),
+        Isa::Portable => Vec::new(),
     };
-    let mut spread = vec![0.0f32; nq * stride];
-    for (to, from) in spread
-        .chunks_exact_mut(stride)
-        .zip(queries.chunks_exact(dim))
-    {
-        to[..dim].copy_from_slice(from);
-    }
-    let queries = &spread;
-    std::thread::scope(|s| {
-        for (t, chunk) in best.chunks_mut(per * nq).enumerate() {
-            s.spawn(move || {
-                rooms_max_chunked(
-                    isa,
-                    rows,
-                    zmax,
-                    counts,
-                    queries,
-                    dim,
-                    stride,
-                    t * per,
-                    chunk,
-                )
-            });
+    // Each thread's maxima over its tiles' rooms; a room split between two threads is merged
+    // by max, which is exact.
+    let part = |tiles: Range<usize>| {
+        let rooms = objects.rooms_of(&tiles);
+        let mut out = vec![f32::NEG_INFINITY; rooms.len() * nq];
+        #[cfg(target_arch = "x86_64")]
+        {
+            let packed = &packed;
+            // SAFETY: the CPU has the instructions of `isa` (`Isa::available`).
+            match isa {
+                Isa::Avx512 => unsafe {
+                    rooms_max_tiled_avx512(objects, tiles, packed, queries, rooms.clone(), &mut out)
+                },
+                Isa::Avx2 => unsafe {
+                    rooms_max_tiled_avx2(objects, tiles, packed, queries, rooms.clone(), &mut out)
+                },
+                Isa::Portable => rooms_max_plain(objects, tiles, queries, rooms.clone(), &mut out),
+            }
         }
-    });
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            let _ = isa;
+            rooms_max_plain(objects, tiles, queries, rooms.clone(), &mut out);
+        }
+        (rooms, out)
+    };
+    let ranges: Vec<Range<usize>> = (0..threads)
+        .map(|k| (k * per).min(tiles)..((k + 1) * per).min(tiles))
+        .filter(|r| !r.is_empty())
+        .collect();
+    let parts: Vec<(Range<usize>, Vec<f32>)> = if ranges.len() == 1 {
+        vec![part(ranges[0].clone())]
+    } else {
+        std::thread::scope(|s| {
+            let handles: Vec<_> = ranges
+                .iter()
+                .map(|r| {
+                    let r = r.clone();
+                    let part = &part;
+                    s.spawn(move || part(r))
+                })
+                .collect();
+            handles
+                .into_iter()
+                .map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
+                .collect()
+        })
+    };
+    for (rooms, out) in parts {
+        let to = &mut best[rooms.start * nq..rooms.end * nq];
+        for (b, v) in to.iter_mut().zip(out) {
+            *b = b.max(v);
+        }
+    }
     best
 }
 
@@ -803,7 +709,7 @@ fn room_max_dots_on(
 mod tests {
     use super::*;
 
-    /// One dot product as the kernels define it: 8 fused lanes in order, the lanes summed in
+    /// One dot product as the kernel defines it: 8 fused lanes in order, the lanes summed in
     /// order, the tail fused onto the sum.
     fn reference(a: &[f32], q: &[f32]) -> f32 {
         let blocks = a.len() / LANES * LANES;
@@ -818,6 +724,37 @@ mod tests {
         s
     }
 
+    /// The layout holds each object's unit row: read back, it is `unit_rows`' row bit for bit.
+    #[test]
+    fn the_layout_holds_the_unit_rows() {
+        let mut state = 5u64;
+        let mut next = move || {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1);
+            (state >> 40) as f32 / (1u64 << 24) as f32 - 0.5
+        };
+        for (dim, offsets) in [
+            (8192usize, vec![0usize, 5, 7, 8]),
+            (1037, (0..=150).step_by(3).collect::<Vec<_>>()),
+            (3, vec![0, 2, 70]),
+        ] {
+            let n = offsets[offsets.len() - 1];
+            let rows: Vec<f32> = (0..n * dim).map(|_| next()).collect();
+            let objects = RoomObjects::new(&rows, dim, &offsets);
+            let mut unit = rows.clone();
+            airloc_model::host::unit_rows(&mut unit, dim);
+            for o in 0..n {
+                let got = objects.row(o);
+                let want = &unit[o * dim..][..dim];
+                assert!(
+                    got.iter()
+                        .zip(want)
+                        .all(|(a, b)| a.to_bits() == b.to_bits())
+                );
+            }
+            assert_eq!(objects.rooms(), offsets.len() - 1);
+        }
+    }
+
     /// On every instruction set the CPU has (the x86 ones bit for bit, the portable one, whose
     /// multiply-adds are not fused, within a tolerance).
     #[test]
@@ -827,24 +764,33 @@ mod tests {
             state = state.wrapping_mul(6364136223846793005).wrapping_add(1);
             (state >> 40) as f32 / (1u64 << 24) as f32 - 0.5
         };
-        // The last: more room objects than a tile holds, on any number of threads.
+        // The last: more room objects than a tile holds (rooms split between tiles and
+        // threads).
         let many: Vec<usize> = (0..40).map(|r| 1 + r % 6).collect();
-        for (dim, zmax, counts) in [
-            (8192usize, 5usize, vec![5usize, 2, 1, 4, 3]),
-            (67, 5, vec![5, 2, 1, 4, 3]),
-            (3, 5, vec![5, 2, 1, 4, 3]),
-            (67, 6, many),
+        for (dim, counts) in [
+            (8192usize, vec![5usize, 2, 1, 4, 3]),
+            (67, vec![5, 2, 1, 4, 3]),
+            (3, vec![5, 2, 1, 4, 3]),
+            (67, many),
         ] {
-            let rows: Vec<f32> = (0..counts.len() * zmax * dim).map(|_| next()).collect();
+            let offsets: Vec<usize> = std::iter::once(0)
+                .chain(counts.iter().scan(0, |s, c| {
+                    *s += c;
+                    Some(*s)
+                }))
+                .collect();
+            let n = offsets[counts.len()];
+            let rows: Vec<f32> = (0..n * dim).map(|_| next()).collect();
+            let objects = RoomObjects::new(&rows, dim, &offsets);
             for nq in [1usize, 2, 3, 5, 10, 13, 17, 40, 50, 97] {
                 let queries: Vec<f32> = (0..nq * dim).map(|_| next()).collect();
                 for &isa in &Isa::available() {
-                    let got = room_max_dots_on(isa, &rows, zmax, &counts, &queries, dim);
-                    for (r, &n) in counts.iter().enumerate() {
+                    let got = room_max_dots_on(isa, &objects, &queries);
+                    for r in 0..counts.len() {
                         for j in 0..nq {
                             let q = &queries[j * dim..(j + 1) * dim];
-                            let want = (0..n)
-                                .map(|z| reference(&rows[(r * zmax + z) * dim..][..dim], q))
+                            let want = (offsets[r]..offsets[r + 1])
+                                .map(|o| reference(&objects.row(o), q))
                                 .fold(f32::NEG_INFINITY, f32::max);
                             let v = got[r * nq + j];
                             if isa != Isa::Portable {

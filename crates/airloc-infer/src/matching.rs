@@ -1,5 +1,6 @@
 //! Room scores and the appearance + geometry ensemble (paper Sec. III-D; REFERENCE.md section 7).
 
+use crate::kernel::RoomObjects;
 use airloc_model::Engine;
 use airloc_model::host::unit_rows;
 use airloc_model::nn::{l2_normalize, tensor_from, to_vec};
@@ -45,9 +46,8 @@ pub struct ObjectIndex {
     bias: Tensor<2>,
     rooms: usize,
     zmax: usize,
-    counts: Vec<usize>,
-    /// On CPU devices, the padded matrix on the host for [`crate::kernel::room_max_dots`].
-    host: Option<std::sync::Arc<Vec<f32>>>,
+    /// On CPU devices, the unit rows laid out for [`crate::kernel::room_max_dots`].
+    host: Option<std::sync::Arc<RoomObjects>>,
 }
 
 /// The CPU devices (the host engine's, [`Engine::for_device`]): the host kernel serves them.
@@ -101,13 +101,12 @@ impl ObjectIndex {
             bias: tensor_from(bias, [rooms * zmax, 1], device),
             rooms,
             zmax,
-            counts: (0..rooms).map(|r| offsets[r + 1] - offsets[r]).collect(),
             host: None,
         }
     }
 
-    /// From row-major object rows `[O, dim]`. On CPU devices the padded unit rows
-    /// ([`unit_rows`], as the queries' in [`appearance_scores`]) are laid out on the host only;
+    /// From row-major object rows `[O, dim]`. On CPU devices the unit rows ([`unit_rows`], as
+    /// the queries' in [`appearance_scores`]) are laid out on the host only ([`RoomObjects`]);
     /// elsewhere as [`ObjectIndex::new`].
     pub fn from_rows(rows: &[f32], dim: usize, offsets: &[usize], device: &Device) -> ObjectIndex {
         if !is_host(device) {
@@ -121,24 +120,18 @@ impl ObjectIndex {
         let rooms = offsets.len().saturating_sub(1);
         let counts: Vec<usize> = (0..rooms).map(|r| offsets[r + 1] - offsets[r]).collect();
         let zmax = counts.iter().copied().max().unwrap_or(1).max(1);
-        let mut padded = vec![0.0f32; rooms * zmax * dim];
         let mut bias = vec![PAD; rooms * zmax];
-        for r in 0..rooms {
-            for (z, o) in (offsets[r]..offsets[r + 1]).enumerate() {
-                let at = (r * zmax + z) * dim;
-                padded[at..at + dim].copy_from_slice(&rows[o * dim..(o + 1) * dim]);
-                bias[r * zmax + z] = 0.0;
-            }
+        for (r, &n) in counts.iter().enumerate() {
+            bias[r * zmax..r * zmax + n].fill(0.0);
         }
-        unit_rows(&mut padded, dim);
+        let objects = RoomObjects::new(&rows[..offsets[rooms] * dim], dim, offsets);
         ObjectIndex {
             padded: None,
             dim,
             bias: tensor_from(bias, [rooms * zmax, 1], device),
             rooms,
             zmax,
-            counts,
-            host: Some(std::sync::Arc::new(padded)),
+            host: Some(std::sync::Arc::new(objects)),
         }
     }
 
@@ -168,11 +161,11 @@ pub fn appearance_scores(
     let (r, z) = (index.rooms, index.zmax);
     // On CPU devices the host kernel, whatever the number of queries
     // ([`ObjectIndex::scores_any_batch`]).
-    if let Some(rows) = index.host.as_ref() {
+    if let Some(objects) = index.host.as_ref() {
         let [_, dim] = queries.dims();
         let mut unit = to_vec(queries);
         unit_rows(&mut unit, dim);
-        let best = crate::kernel::room_max_dots(rows, z, &index.counts, &unit, dim);
+        let best = crate::kernel::room_max_dots(objects, &unit);
         let no = offsets[nq];
         let mut data = vec![0.0f32; r * nq];
         for room in 0..r {

@@ -66,9 +66,14 @@ pub(crate) fn dot(a: &[f32], b: &[f32]) -> f32 {
 /// cosine similarities are dot products of, with the length from [`dot`]'s eight running sums.
 pub fn unit_rows(rows: &mut [f32], dim: usize) {
     for row in rows.chunks_exact_mut(dim.max(1)) {
-        let norm = dot(row, row).sqrt().max(1e-12);
+        let norm = unit_norm(row);
         row.iter_mut().for_each(|v| *v /= norm);
     }
+}
+
+/// The length [`unit_rows`] divides a row by.
+pub fn unit_norm(row: &[f32]) -> f32 {
+    dot(row, row).sqrt().max(1e-12)
 }
 
 /// A strided `rows x cols` matrix over a slice: element `(r, c)` is `data[r * rs + c * cs]`.
