@@ -83,20 +83,25 @@ impl RoomObjects {
         self.dim / LANES * LANES
     }
 
-    fn tiles(&self) -> usize {
-        self.objects().div_ceil(TILE)
-    }
-
     /// Tile `k`'s first object, its objects and where its floats start.
     fn tile_span(&self, k: usize) -> (usize, usize, usize) {
         let first = k * TILE;
         (first, (self.objects() - first).min(TILE), first * self.dim)
     }
 
-    /// Tile `k`: its first object, its objects and its floats.
-    fn tile(&self, k: usize) -> (usize, usize, &[f32]) {
+    /// The part of tile `k` within `objects`: `(first object, objects, the first's place in
+    /// the tile, the tile's size, the tile's floats)`.
+    fn tile_part(&self, k: usize, objects: &Range<usize>) -> TilePart<'_> {
         let (first, t, base) = self.tile_span(k);
-        (first, t, &self.data[base..base + t * self.dim])
+        let lo = objects.start.max(first);
+        let hi = objects.end.min(first + t);
+        TilePart {
+            first: lo,
+            count: hi.saturating_sub(lo),
+            at: lo - first,
+            size: t,
+            floats: &self.data[base..base + t * self.dim],
+        }
     }
 
     /// Object `o`'s last `dim % 8` floats.
@@ -121,13 +126,29 @@ impl RoomObjects {
         row
     }
 
-    /// The rooms whose objects lie in `tiles`.
-    fn rooms_of(&self, tiles: &Range<usize>) -> Range<usize> {
-        if tiles.is_empty() {
-            return 0..0;
-        }
-        let last = (tiles.end * TILE).min(self.objects()) - 1;
-        self.room_of[tiles.start * TILE]..self.room_of[last] + 1
+    /// The rooms of `objects` (a non-empty range).
+    fn rooms_of(&self, objects: &Range<usize>) -> Range<usize> {
+        self.room_of[objects.start]..self.room_of[objects.end - 1] + 1
+    }
+}
+
+/// Some consecutive objects of one tile of [`RoomObjects`].
+#[derive(Clone, Copy)]
+struct TilePart<'a> {
+    /// The first object, and how many.
+    first: usize,
+    count: usize,
+    /// The first object's place in the tile, and the tile's objects.
+    at: usize,
+    size: usize,
+    floats: &'a [f32],
+}
+
+impl TilePart<'_> {
+    /// Where block `k0` (of `kb` floats) of the part's first object starts in `floats`; the
+    /// part's next objects follow, `kb` floats apart.
+    fn block(&self, k0: usize, kb: usize) -> usize {
+        self.size * k0 + self.at * kb
     }
 }
 
@@ -148,19 +169,18 @@ fn dot_plain(row: &[f32], q: &[f32]) -> f32 {
     s
 }
 
-/// `best[(room - rooms.start) * nq + j] = max` over the objects of `tiles` of `row · query_j`,
-/// on the portable path.
+/// `best[(room - rooms.start) * nq + j] = max` over the objects `objs` of `row · query_j`, on
+/// the portable path.
 fn rooms_max_plain(
     objects: &RoomObjects,
-    tiles: Range<usize>,
+    objs: Range<usize>,
     queries: &[f32],
     rooms: Range<usize>,
     best: &mut [f32],
 ) {
     let dim = objects.dim;
     let nq = queries.len() / dim;
-    let end = (tiles.end * TILE).min(objects.objects());
-    for o in tiles.start * TILE..end {
+    for o in objs {
         let row = objects.row(o);
         let out = &mut best[(objects.room_of[o] - rooms.start) * nq..][..nq];
         for (v, q) in out.iter_mut().zip(queries.chunks_exact(dim)) {
@@ -438,8 +458,9 @@ unsafe fn block_dots_paired<const G: usize, const H: usize>(
     }
 }
 
-/// The maxima over the objects of `tiles` (rooms `rooms`, `best` `rooms.len() x nq`), as a
-/// blocked product: for each tile of [`QTILE`] queries every block of the room tile goes by,
+/// The maxima over the objects `objs` (rooms `rooms`, `best` `rooms.len() x nq`), as a blocked
+/// product, tile by tile (the part of each within `objs`): for each tile of [`QTILE`] queries
+/// every block of the room tile goes by,
 /// each group of `B::QB` registers of queries (held in L1) meeting the tile's rows `B::RB` at a
 /// time, the accumulators kept between blocks, and the next block's lines (this tile's next
 /// block, the next query tile's first or the next room tile's first) prefetched a few per call
@@ -451,21 +472,26 @@ unsafe fn block_dots_paired<const G: usize, const H: usize>(
 #[inline(always)]
 unsafe fn rooms_max_tiled<B: Block>(
     objects: &RoomObjects,
-    tiles: Range<usize>,
+    objs: Range<usize>,
     packed: &[f32],
     queries: &[f32],
     rooms: Range<usize>,
     best: &mut [f32],
 ) {
     use std::arch::x86_64::*;
+    if objs.is_empty() {
+        return;
+    }
     let dim = objects.dim;
     let nq = queries.len() / dim;
     let n = nq.div_ceil(B::PER) * B::PER;
     let blocks = objects.blocks();
     let mut acc = vec![B::zero(); TILE * QTILE.min(n).div_ceil(B::PER)];
+    let tiles = objs.start / TILE..(objs.end - 1) / TILE + 1;
     for tile in tiles.clone() {
-        let (first, t, panel) = objects.tile(tile);
-        let next_tile = (tile + 1 < tiles.end).then(|| objects.tile(tile + 1));
+        let part = objects.tile_part(tile, &objs);
+        let (first, t, panel) = (part.first, part.count, part.floats);
+        let next_tile = (tile + 1 < tiles.end).then(|| objects.tile_part(tile + 1, &objs));
         let mut j0 = 0;
         while j0 < nq {
             let qt = (nq - j0).min(QTILE);
@@ -475,7 +501,7 @@ unsafe fn rooms_max_tiled<B: Block>(
             let mut k0 = 0;
             while k0 < blocks {
                 let kb = (blocks - k0).min(KBLOCK);
-                let (qs, rs) = (&packed[n * k0 + j0 * kb..], &panel[t * k0..]);
+                let (qs, rs) = (&packed[n * k0 + j0 * kb..], &panel[part.block(k0, kb)..]);
                 // The next block's queries and rows, asked of memory a few lines a call: the
                 // hardware's prefetcher alone leaves the first pass over a block waiting.
                 let kb0 = blocks.min(KBLOCK);
@@ -483,15 +509,15 @@ unsafe fn rooms_max_tiled<B: Block>(
                     match (next_block(k0 + kb, j0, qt, nq, blocks), next_tile) {
                         (Some((k1, j1, q1, kb1)), _) => (
                             packed.as_ptr().wrapping_add(n * k1 + j1 * kb1),
-                            panel.as_ptr().wrapping_add(t * k1),
+                            panel.as_ptr().wrapping_add(part.block(k1, kb1)),
                             q1.div_ceil(B::PER) * B::PER * kb1 / 16,
                             t * kb1 / 16,
                         ),
-                        (None, Some((_, t1, next))) => (
+                        (None, Some(next)) => (
                             packed.as_ptr(),
-                            next.as_ptr(),
+                            next.floats.as_ptr().wrapping_add(next.block(0, kb0)),
                             QTILE.min(nq).div_ceil(B::PER) * B::PER * kb0 / 16,
-                            t1 * kb0 / 16,
+                            next.count * kb0 / 16,
                         ),
                         (None, None) => (packed.as_ptr(), panel.as_ptr(), 0, 0),
                     };
@@ -546,14 +572,14 @@ unsafe fn rooms_max_tiled<B: Block>(
 #[target_feature(enable = "avx2,fma")]
 unsafe fn rooms_max_tiled_avx2(
     objects: &RoomObjects,
-    tiles: Range<usize>,
+    objs: Range<usize>,
     packed: &[f32],
     queries: &[f32],
     rooms: Range<usize>,
     best: &mut [f32],
 ) {
     // SAFETY: as the caller promises.
-    unsafe { rooms_max_tiled::<Avx2>(objects, tiles, packed, queries, rooms, best) }
+    unsafe { rooms_max_tiled::<Avx2>(objects, objs, packed, queries, rooms, best) }
 }
 
 /// [`rooms_max_tiled`] on AVX-512 (F and DQ).
@@ -561,14 +587,14 @@ unsafe fn rooms_max_tiled_avx2(
 #[target_feature(enable = "avx2,fma,avx512f,avx512dq")]
 unsafe fn rooms_max_tiled_avx512(
     objects: &RoomObjects,
-    tiles: Range<usize>,
+    objs: Range<usize>,
     packed: &[f32],
     queries: &[f32],
     rooms: Range<usize>,
     best: &mut [f32],
 ) {
     // SAFETY: as the caller promises.
-    unsafe { rooms_max_tiled::<Avx512>(objects, tiles, packed, queries, rooms, best) }
+    unsafe { rooms_max_tiled::<Avx512>(objects, objs, packed, queries, rooms, best) }
 }
 
 /// The block after block `k1 - kb` of query tile `j0..j0 + qt`: `(k, first query, queries,
@@ -621,7 +647,7 @@ impl Isa {
 }
 
 /// `[R, Q]` maxima of dot products between the room objects and the unit query objects
-/// `queries` (`Q x dim`), the tiles split across the available cores, on the widest
+/// `queries` (`Q x dim`), the objects split across the available cores, on the widest
 /// instruction set the CPU has (the x86 ones give the same bits).
 pub fn room_max_dots(objects: &RoomObjects, queries: &[f32]) -> Vec<f32> {
     room_max_dots_on(Isa::best(), objects, queries)
@@ -635,23 +661,23 @@ fn room_max_dots_on(isa: Isa, objects: &RoomObjects, queries: &[f32]) -> Vec<f32
     if rooms == 0 || nq == 0 {
         return vec![0.0; rooms * nq];
     }
-    let tiles = objects.tiles();
+    let all = objects.objects();
     let threads = std::thread::available_parallelism()
         .map(|n| n.get())
         .unwrap_or(1)
-        .min(tiles)
+        .min(all)
         .max(1);
-    let per = tiles.div_ceil(threads);
+    let per = all.div_ceil(threads);
     #[cfg(target_arch = "x86_64")]
     let packed = match isa {
         Isa::Avx512 => pack_queries(queries, dim, Avx512::PER),
         Isa::Avx2 => pack_queries(queries, dim, Avx2::PER),
         Isa::Portable => Vec::new(),
     };
-    // Each thread's maxima over its tiles' rooms; a room split between two threads is merged
+    // Each thread's maxima over its objects' rooms; a room split between two threads is merged
     // by max, which is exact.
-    let part = |tiles: Range<usize>| {
-        let rooms = objects.rooms_of(&tiles);
+    let part = |objs: Range<usize>| {
+        let rooms = objects.rooms_of(&objs);
         let mut out = vec![f32::NEG_INFINITY; rooms.len() * nq];
         #[cfg(target_arch = "x86_64")]
         {
@@ -659,23 +685,23 @@ fn room_max_dots_on(isa: Isa, objects: &RoomObjects, queries: &[f32]) -> Vec<f32
             // SAFETY: the CPU has the instructions of `isa` (`Isa::available`).
             match isa {
                 Isa::Avx512 => unsafe {
-                    rooms_max_tiled_avx512(objects, tiles, packed, queries, rooms.clone(), &mut out)
+                    rooms_max_tiled_avx512(objects, objs, packed, queries, rooms.clone(), &mut out)
                 },
                 Isa::Avx2 => unsafe {
-                    rooms_max_tiled_avx2(objects, tiles, packed, queries, rooms.clone(), &mut out)
+                    rooms_max_tiled_avx2(objects, objs, packed, queries, rooms.clone(), &mut out)
                 },
-                Isa::Portable => rooms_max_plain(objects, tiles, queries, rooms.clone(), &mut out),
+                Isa::Portable => rooms_max_plain(objects, objs, queries, rooms.clone(), &mut out),
             }
         }
         #[cfg(not(target_arch = "x86_64"))]
         {
             let _ = isa;
-            rooms_max_plain(objects, tiles, queries, rooms.clone(), &mut out);
+            rooms_max_plain(objects, objs, queries, rooms.clone(), &mut out);
         }
         (rooms, out)
     };
     let ranges: Vec<Range<usize>> = (0..threads)
-        .map(|k| (k * per).min(tiles)..((k + 1) * per).min(tiles))
+        .map(|k| (k * per).min(all)..((k + 1) * per).min(all))
         .filter(|r| !r.is_empty())
         .collect();
     let parts: Vec<(Range<usize>, Vec<f32>)> = if ranges.len() == 1 {
