@@ -218,8 +218,9 @@ trait Block {
     /// The 8 lanes of the `t`-th query in `acc`.
     fn lanes(acc: Self::Acc, t: usize) -> std::arch::x86_64::__m256;
     /// `acc[(i + h) * na + a + g] += row_{i+h} · (register a + g's queries)` over one block of
-    /// `kb` floats for `g < regs` and `h < rows` (`at = (i, a, na)`, `shape = (regs, rows)`), with `q` the block of register `a` (register
-    /// `a + g` is `g * PER * kb` floats on) and `r` row `i`'s (each row `kb` floats on).
+    /// `kb` floats for `g < regs` and `h < rows` (`at = (i, a, na)`, `shape = (regs, rows)`),
+    /// with `q` the block of the group of registers from `a` ([`pack_queries`]) and `r` row
+    /// `i`'s (each row `kb` floats on).
     ///
     /// # Safety
     /// The panels hold `regs` registers' and `rows` rows' blocks; the CPU has the instructions.
@@ -356,25 +357,40 @@ impl Block for Avx512 {
     }
 }
 
-/// The queries' floats `0..dim/8*8`, block by block, `per` queries interleaved 8 floats at a
-/// time (the last group padded with zeros): in block `k0..k0 + kb`, query `j`'s floats
-/// `k0 + 8s..k0 + 8s + 8` at `n * k0 + (j / per) * per * kb + per * 8 * s + (j % per) * 8`, `n`
-/// the queries rounded up to `per`. So a block of every query is contiguous, and a register's
-/// queries are one load.
+/// The queries' floats `0..dim/8*8` in the order [`rooms_max_tiled`] reads them with
+/// `B`'s register block: block by block (of [`KBLOCK`] floats), a block of every query
+/// contiguous (block `k0..k0 + kb` at `n * k0`, `n` the queries rounded up to `B::PER`, the
+/// padding zeros); within it, query tile by query tile (of [`QTILE`]), then group by group of
+/// `g <= B::QB` registers (`B::PER` queries each, the group of register `a` of the tile at
+/// `(j0 + a * PER) * kb`), 8 floats of each of the group's queries after 8 floats, register by
+/// register. So one step of a register block reads one run of `g * PER * 8` floats.
 #[cfg(target_arch = "x86_64")]
-fn pack_queries(queries: &[f32], dim: usize, per: usize) -> Vec<f32> {
+fn pack_queries<B: Block>(queries: &[f32], dim: usize) -> Vec<f32> {
     let nq = queries.len() / dim.max(1);
-    let n = nq.div_ceil(per) * per;
+    let n = nq.div_ceil(B::PER) * B::PER;
     let blocks = dim / LANES * LANES;
     let mut out = vec![0.0f32; n * blocks];
     let mut k0 = 0;
     while k0 < blocks {
         let kb = (blocks - k0).min(KBLOCK);
-        for j in 0..nq {
-            let base = n * k0 + (j / per) * per * kb + (j % per) * LANES;
-            let from = &queries[j * dim + k0..][..kb];
-            for (s, lanes) in from.chunks_exact(LANES).enumerate() {
-                out[base + per * LANES * s..][..LANES].copy_from_slice(lanes);
+        for j0 in (0..nq).step_by(QTILE) {
+            let na = (nq - j0).min(QTILE).div_ceil(B::PER);
+            for a0 in (0..na).step_by(B::QB) {
+                let g = (na - a0).min(B::QB);
+                let base = n * k0 + (j0 + a0 * B::PER) * kb;
+                for r in 0..g {
+                    for t in 0..B::PER {
+                        let j = j0 + (a0 + r) * B::PER + t;
+                        if j >= nq {
+                            continue;
+                        }
+                        let from = &queries[j * dim + k0..][..kb];
+                        let at = base + (r * B::PER + t) * LANES;
+                        for (s, lanes) in from.chunks_exact(LANES).enumerate() {
+                            out[at + s * g * B::PER * LANES..][..LANES].copy_from_slice(lanes);
+                        }
+                    }
+                }
             }
         }
         k0 += kb;
@@ -383,7 +399,8 @@ fn pack_queries(queries: &[f32], dim: usize, per: usize) -> Vec<f32> {
 }
 
 /// `acc[(i + h) * nq + j + g] += row_{i+h} · query_{j+g}` over one block of `kb` floats, with
-/// `q` and `r` the block's first query and row (each `kb` floats apart).
+/// `q` the block of the group of `G` queries ([`pack_queries`]: 8 floats of each in turn) and
+/// `r` the first row's (each row `kb` floats on).
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
 #[allow(clippy::needless_range_loop)]
@@ -402,7 +419,7 @@ unsafe fn block_dots<const G: usize, const H: usize>(
     unsafe {
         let mut k = 0;
         while k < kb {
-            let v: [__m256; G] = std::array::from_fn(|g| _mm256_loadu_ps(q.add(g * kb + k)));
+            let v: [__m256; G] = std::array::from_fn(|g| _mm256_loadu_ps(q.add(G * k + 8 * g)));
             for h in 0..H {
                 let w = _mm256_loadu_ps(r.add(h * kb + k));
                 for g in 0..G {
@@ -419,8 +436,8 @@ unsafe fn block_dots<const G: usize, const H: usize>(
     }
 }
 
-/// [`block_dots`] with two queries a register: `q` the block of a pair of queries interleaved
-/// 8 floats at a time (pairs `2 * kb` floats apart), each row's 8 floats broadcast to both
+/// [`block_dots`] with two queries a register: `q` the block of a group of `G` pairs
+/// ([`pack_queries`]: 8 floats of each query in turn), each row's 8 floats broadcast to both
 /// halves, so each half is the same fused multiply-add on the same lanes.
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
@@ -441,7 +458,7 @@ unsafe fn block_dots_paired<const G: usize, const H: usize>(
         let mut k = 0;
         while k < kb {
             let v: [__m512; G] =
-                std::array::from_fn(|g| _mm512_loadu_ps(q.add(g * 2 * kb + 2 * k)));
+                std::array::from_fn(|g| _mm512_loadu_ps(q.add(2 * G * k + 16 * g)));
             for h in 0..H {
                 let w = _mm512_broadcast_f32x8(_mm256_loadu_ps(r.add(h * kb + k)));
                 for g in 0..G {
@@ -670,8 +687,8 @@ fn room_max_dots_on(isa: Isa, objects: &RoomObjects, queries: &[f32]) -> Vec<f32
     let per = all.div_ceil(threads);
     #[cfg(target_arch = "x86_64")]
     let packed = match isa {
-        Isa::Avx512 => pack_queries(queries, dim, Avx512::PER),
-        Isa::Avx2 => pack_queries(queries, dim, Avx2::PER),
+        Isa::Avx512 => pack_queries::<Avx512>(queries, dim),
+        Isa::Avx2 => pack_queries::<Avx2>(queries, dim),
         Isa::Portable => Vec::new(),
     };
     // Each thread's maxima over its objects' rooms; a room split between two threads is merged
