@@ -234,6 +234,25 @@ trait Block {
     );
 }
 
+/// `$f!(g, h)` for the register block `shape = (g, h)`, each of `g` and `h` one of its list
+/// (largest first; the last, after `;`, also takes anything smaller), so that each block shape
+/// is compiled with its sizes as constants.
+#[cfg(target_arch = "x86_64")]
+macro_rules! for_shape {
+    ($f:ident, $shape:expr, [$($g:literal),*; $g1:literal], $hs:tt) => {
+        match $shape.0 {
+            $($g => for_shape!(@h $f, $g, $shape.1, $hs),)*
+            _ => for_shape!(@h $f, $g1, $shape.1, $hs),
+        }
+    };
+    (@h $f:ident, $g:literal, $h:expr, [$($hh:literal),*; $h1:literal]) => {
+        match $h {
+            $($hh => $f!($g, $hh),)*
+            _ => $f!($g, $h1),
+        }
+    };
+}
+
 /// AVX2: one query a register, 3 queries by 4 rows (12 accumulators).
 #[cfg(target_arch = "x86_64")]
 struct Avx2;
@@ -268,20 +287,7 @@ impl Block for Avx2 {
                 unsafe { block_dots::<$g, $h>(q, r, kb, acc, at) }
             };
         }
-        match shape {
-            (3, 4) => dots!(3, 4),
-            (3, 3) => dots!(3, 3),
-            (3, 2) => dots!(3, 2),
-            (3, _) => dots!(3, 1),
-            (2, 4) => dots!(2, 4),
-            (2, 3) => dots!(2, 3),
-            (2, 2) => dots!(2, 2),
-            (2, _) => dots!(2, 1),
-            (_, 4) => dots!(1, 4),
-            (_, 3) => dots!(1, 3),
-            (_, 2) => dots!(1, 2),
-            (_, _) => dots!(1, 1),
-        }
+        for_shape!(dots, shape, [3, 2; 1], [4, 3, 2; 1])
     }
 }
 
@@ -328,32 +334,7 @@ impl Block for Avx512 {
                 unsafe { block_dots_paired::<$g, $h>(q, r, kb, acc, at) }
             };
         }
-        match shape {
-            (4, 6) => dots!(4, 6),
-            (4, 5) => dots!(4, 5),
-            (4, 4) => dots!(4, 4),
-            (4, 3) => dots!(4, 3),
-            (4, 2) => dots!(4, 2),
-            (4, _) => dots!(4, 1),
-            (3, 6) => dots!(3, 6),
-            (3, 5) => dots!(3, 5),
-            (3, 4) => dots!(3, 4),
-            (3, 3) => dots!(3, 3),
-            (3, 2) => dots!(3, 2),
-            (3, _) => dots!(3, 1),
-            (2, 6) => dots!(2, 6),
-            (2, 5) => dots!(2, 5),
-            (2, 4) => dots!(2, 4),
-            (2, 3) => dots!(2, 3),
-            (2, 2) => dots!(2, 2),
-            (2, _) => dots!(2, 1),
-            (_, 6) => dots!(1, 6),
-            (_, 5) => dots!(1, 5),
-            (_, 4) => dots!(1, 4),
-            (_, 3) => dots!(1, 3),
-            (_, 2) => dots!(1, 2),
-            (_, _) => dots!(1, 1),
-        }
+        for_shape!(dots, shape, [4, 3, 2; 1], [6, 5, 4, 3, 2; 1])
     }
 }
 
