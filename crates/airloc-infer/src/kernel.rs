@@ -217,6 +217,21 @@ trait Block {
     fn zero() -> Self::Acc;
     /// The 8 lanes of the `t`-th query in `acc`.
     fn lanes(acc: Self::Acc, t: usize) -> std::arch::x86_64::__m256;
+    /// A register of queries: `PER` queries' 8 floats from `q` on.
+    ///
+    /// # Safety
+    /// `q` holds `8 * PER` floats; the CPU has the instructions.
+    unsafe fn load_queries(q: *const f32) -> Self::Acc;
+    /// A row's 8 floats from `r` on, beside each query of a register.
+    ///
+    /// # Safety
+    /// `r` holds 8 floats; the CPU has the instructions.
+    unsafe fn load_row(r: *const f32) -> Self::Acc;
+    /// `a b + c`, fused, lane by lane.
+    ///
+    /// # Safety
+    /// The CPU has the instructions.
+    unsafe fn fmadd(a: Self::Acc, b: Self::Acc, c: Self::Acc) -> Self::Acc;
     /// `acc[(i + h) * na + a + g] += row_{i+h} · (register a + g's queries)` over one block of
     /// `kb` floats for `g < regs` and `h < rows` (`at = (i, a, na)`, `shape = (regs, rows)`),
     /// with `q` the block of the group of registers from `a` ([`pack_queries`]) and `r` row
@@ -273,6 +288,21 @@ impl Block for Avx2 {
         acc
     }
     #[inline(always)]
+    unsafe fn load_queries(q: *const f32) -> Self::Acc {
+        // SAFETY: as the caller promises.
+        unsafe { std::arch::x86_64::_mm256_loadu_ps(q) }
+    }
+    #[inline(always)]
+    unsafe fn load_row(r: *const f32) -> Self::Acc {
+        // SAFETY: as the caller promises.
+        unsafe { std::arch::x86_64::_mm256_loadu_ps(r) }
+    }
+    #[inline(always)]
+    unsafe fn fmadd(a: Self::Acc, b: Self::Acc, c: Self::Acc) -> Self::Acc {
+        // SAFETY: as the caller promises.
+        unsafe { std::arch::x86_64::_mm256_fmadd_ps(a, b, c) }
+    }
+    #[inline(always)]
     unsafe fn dots(
         q: *const f32,
         r: *const f32,
@@ -284,7 +314,7 @@ impl Block for Avx2 {
         macro_rules! dots {
             ($g:literal, $h:literal) => {
                 // SAFETY: as the caller promises.
-                unsafe { block_dots::<$g, $h>(q, r, kb, acc, at) }
+                unsafe { block_dots::<Self, $g, $h>(q, r, kb, acc, at) }
             };
         }
         for_shape!(dots, shape, [3, 2; 1], [4, 3, 2; 1])
@@ -320,6 +350,22 @@ impl Block for Avx512 {
         }
     }
     #[inline(always)]
+    unsafe fn load_queries(q: *const f32) -> Self::Acc {
+        // SAFETY: as the caller promises.
+        unsafe { std::arch::x86_64::_mm512_loadu_ps(q) }
+    }
+    #[inline(always)]
+    unsafe fn load_row(r: *const f32) -> Self::Acc {
+        use std::arch::x86_64::*;
+        // SAFETY: as the caller promises (avx512dq for the broadcast).
+        unsafe { _mm512_broadcast_f32x8(_mm256_loadu_ps(r)) }
+    }
+    #[inline(always)]
+    unsafe fn fmadd(a: Self::Acc, b: Self::Acc, c: Self::Acc) -> Self::Acc {
+        // SAFETY: as the caller promises.
+        unsafe { std::arch::x86_64::_mm512_fmadd_ps(a, b, c) }
+    }
+    #[inline(always)]
     unsafe fn dots(
         q: *const f32,
         r: *const f32,
@@ -331,7 +377,7 @@ impl Block for Avx512 {
         macro_rules! dots {
             ($g:literal, $h:literal) => {
                 // SAFETY: as the caller promises.
-                unsafe { block_dots_paired::<$g, $h>(q, r, kb, acc, at) }
+                unsafe { block_dots::<Self, $g, $h>(q, r, kb, acc, at) }
             };
         }
         for_shape!(dots, shape, [4, 3, 2; 1], [6, 5, 4, 3, 2; 1])
@@ -379,71 +425,33 @@ fn pack_queries<B: Block>(queries: &[f32], dim: usize) -> Vec<f32> {
     out
 }
 
-/// `acc[(i + h) * nq + j + g] += row_{i+h} · query_{j+g}` over one block of `kb` floats, with
-/// `q` the block of the group of `G` queries ([`pack_queries`]: 8 floats of each in turn) and
-/// `r` the first row's (each row `kb` floats on).
+/// `acc[(i + h) * na + j + g] += row_{i+h} · (register j + g's queries)` over one block of `kb`
+/// floats, with `q` the block of the group of `G` registers ([`pack_queries`]: 8 floats of each
+/// query in turn) and `r` the first row's (each row `kb` floats on). Each lane is one fused
+/// multiply-add a step, whatever `B`.
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
 #[allow(clippy::needless_range_loop)]
-unsafe fn block_dots<const G: usize, const H: usize>(
+unsafe fn block_dots<B: Block, const G: usize, const H: usize>(
     q: *const f32,
     r: *const f32,
     kb: usize,
-    acc: &mut [std::arch::x86_64::__m256],
-    (i, j, nq): (usize, usize, usize),
-) {
-    use std::arch::x86_64::*;
-    let mut x: [[__m256; H]; G] =
-        std::array::from_fn(|g| std::array::from_fn(|h| acc[(i + h) * nq + j + g]));
-    // SAFETY (whole body): the caller's panels hold G and H blocks of kb floats; avx2 and fma
-    // are enabled.
-    unsafe {
-        let mut k = 0;
-        while k < kb {
-            let v: [__m256; G] = std::array::from_fn(|g| _mm256_loadu_ps(q.add(G * k + 8 * g)));
-            for h in 0..H {
-                let w = _mm256_loadu_ps(r.add(h * kb + k));
-                for g in 0..G {
-                    x[g][h] = _mm256_fmadd_ps(w, v[g], x[g][h]);
-                }
-            }
-            k += 8;
-        }
-    }
-    for g in 0..G {
-        for h in 0..H {
-            acc[(i + h) * nq + j + g] = x[g][h];
-        }
-    }
-}
-
-/// [`block_dots`] with two queries a register: `q` the block of a group of `G` pairs
-/// ([`pack_queries`]: 8 floats of each query in turn), each row's 8 floats broadcast to both
-/// halves, so each half is the same fused multiply-add on the same lanes.
-#[cfg(target_arch = "x86_64")]
-#[inline(always)]
-#[allow(clippy::needless_range_loop)]
-unsafe fn block_dots_paired<const G: usize, const H: usize>(
-    q: *const f32,
-    r: *const f32,
-    kb: usize,
-    acc: &mut [std::arch::x86_64::__m512],
+    acc: &mut [B::Acc],
     (i, j, na): (usize, usize, usize),
 ) {
-    use std::arch::x86_64::*;
-    let mut x: [[__m512; H]; G] =
+    let mut x: [[B::Acc; H]; G] =
         std::array::from_fn(|g| std::array::from_fn(|h| acc[(i + h) * na + j + g]));
-    // SAFETY (whole body): the caller's panels hold G pairs' and H rows' blocks of kb floats;
-    // avx512f and avx512dq are enabled.
+    // SAFETY (whole body): the caller's panels hold G registers' and H rows' blocks of kb
+    // floats, and the CPU has B's instructions.
     unsafe {
         let mut k = 0;
         while k < kb {
-            let v: [__m512; G] =
-                std::array::from_fn(|g| _mm512_loadu_ps(q.add(2 * G * k + 16 * g)));
+            let v: [B::Acc; G] =
+                std::array::from_fn(|g| B::load_queries(q.add(B::PER * (G * k + 8 * g))));
             for h in 0..H {
-                let w = _mm512_broadcast_f32x8(_mm256_loadu_ps(r.add(h * kb + k)));
+                let w = B::load_row(r.add(h * kb + k));
                 for g in 0..G {
-                    x[g][h] = _mm512_fmadd_ps(w, v[g], x[g][h]);
+                    x[g][h] = B::fmadd(w, v[g], x[g][h]);
                 }
             }
             k += 8;
@@ -458,9 +466,8 @@ unsafe fn block_dots_paired<const G: usize, const H: usize>(
 
 /// The maxima over the objects `objs` (rooms `rooms`, `best` `rooms.len() x nq`), as a blocked
 /// product, tile by tile (the part of each within `objs`): for each tile of [`QTILE`] queries
-/// every block of the room tile goes by,
-/// each group of `B::QB` registers of queries (held in L1) meeting the tile's rows `B::RB` at a
-/// time, the accumulators kept between blocks, and the next block's lines (this tile's next
+/// every block of the room tile goes by, each group of `B::QB` registers of queries (held in
+/// L1) meeting the tile's rows `B::RB` at a time, the accumulators kept between blocks, and the next block's lines (this tile's next
 /// block, the next query tile's first or the next room tile's first) prefetched a few per call
 /// while this one is multiplied. The database is read from memory once and the products run at
 /// the multiply-add rate; each dot product is 8 fused lanes in order, then the lanes summed in
