@@ -25,8 +25,7 @@ const QTILE: usize = 48;
 #[derive(Debug, Clone)]
 pub struct RoomObjects {
     dim: usize,
-    /// `offsets[r]..offsets[r + 1]`: room `r`'s objects.
-    offsets: Vec<usize>,
+    rooms: usize,
     /// The room of each object.
     room_of: Vec<usize>,
     data: Vec<f32>,
@@ -36,42 +35,41 @@ impl RoomObjects {
     /// From row-major rows `[O, dim]`, room `r` owning rows `offsets[r]..offsets[r + 1]`, each
     /// made a unit row as [`unit_rows`](airloc_model::host::unit_rows) makes it.
     pub fn new(rows: &[f32], dim: usize, offsets: &[usize]) -> RoomObjects {
-        let objects = rows.len() / dim.max(1);
+        let rows: Vec<&[f32]> = rows.chunks_exact(dim.max(1)).collect();
+        let norms: Vec<f32> = rows
+            .iter()
+            .map(|r| airloc_model::host::unit_norm(r))
+            .collect();
         let rooms = offsets.len().saturating_sub(1);
         let room_of = (0..rooms)
             .flat_map(|r| std::iter::repeat_n(r, offsets[r + 1] - offsets[r]))
             .collect();
-        let mut out = RoomObjects {
-            dim,
-            offsets: offsets.to_vec(),
-            room_of,
-            data: vec![0.0; objects * dim],
-        };
-        let blocks = out.blocks();
-        for (o, row) in rows.chunks_exact(dim.max(1)).enumerate() {
-            let norm = airloc_model::host::unit_norm(row);
-            let (first, t, _) = out.tile_span(o / TILE);
-            let (i, base) = (o - first, first * dim);
+        let blocks = dim / LANES * LANES;
+        // Written in the layout's order, so that nothing is filled before it is written.
+        let mut data = Vec::with_capacity(rows.len() * dim);
+        for (tile, norms) in rows.chunks(TILE).zip(norms.chunks(TILE)) {
             let mut k0 = 0;
             while k0 < blocks {
                 let kb = (blocks - k0).min(KBLOCK);
-                let to = &mut out.data[base + t * k0 + i * kb..][..kb];
-                for (v, x) in to.iter_mut().zip(&row[k0..k0 + kb]) {
-                    *v = x / norm;
+                for (row, &norm) in tile.iter().zip(norms) {
+                    data.extend(row[k0..k0 + kb].iter().map(|x| x / norm));
                 }
                 k0 += kb;
             }
-            let tail = dim - blocks;
-            let to = &mut out.data[base + t * blocks + i * tail..][..tail];
-            for (v, x) in to.iter_mut().zip(&row[blocks..]) {
-                *v = x / norm;
+            for (row, &norm) in tile.iter().zip(norms) {
+                data.extend(row[blocks..].iter().map(|x| x / norm));
             }
         }
-        out
+        RoomObjects {
+            dim,
+            rooms,
+            room_of,
+            data,
+        }
     }
 
     pub fn rooms(&self) -> usize {
-        self.offsets.len().saturating_sub(1)
+        self.rooms
     }
 
     fn objects(&self) -> usize {
@@ -268,6 +266,30 @@ macro_rules! for_shape {
     };
 }
 
+/// [`Block::dots`] for the block shapes `[gs] x [hs]` (as [`for_shape`] takes them).
+#[cfg(target_arch = "x86_64")]
+macro_rules! dots_for_shapes {
+    ($gs:tt, $hs:tt) => {
+        #[inline(always)]
+        unsafe fn dots(
+            q: *const f32,
+            r: *const f32,
+            kb: usize,
+            acc: &mut [Self::Acc],
+            at: (usize, usize, usize),
+            shape: (usize, usize),
+        ) {
+            macro_rules! dots {
+                ($g:literal, $h:literal) => {
+                    // SAFETY: as the caller promises.
+                    unsafe { block_dots::<Self, $g, $h>(q, r, kb, acc, at) }
+                };
+            }
+            for_shape!(dots, shape, $gs, $hs)
+        }
+    };
+}
+
 /// AVX2: one query a register, 3 queries by 4 rows (12 accumulators).
 #[cfg(target_arch = "x86_64")]
 struct Avx2;
@@ -302,23 +324,7 @@ impl Block for Avx2 {
         // SAFETY: as the caller promises.
         unsafe { std::arch::x86_64::_mm256_fmadd_ps(a, b, c) }
     }
-    #[inline(always)]
-    unsafe fn dots(
-        q: *const f32,
-        r: *const f32,
-        kb: usize,
-        acc: &mut [Self::Acc],
-        at: (usize, usize, usize),
-        shape: (usize, usize),
-    ) {
-        macro_rules! dots {
-            ($g:literal, $h:literal) => {
-                // SAFETY: as the caller promises.
-                unsafe { block_dots::<Self, $g, $h>(q, r, kb, acc, at) }
-            };
-        }
-        for_shape!(dots, shape, [3, 2; 1], [4, 3, 2; 1])
-    }
+    dots_for_shapes!([3, 2; 1], [4, 3, 2; 1]);
 }
 
 /// AVX-512: two queries a register (each half the same 8 fused lanes as AVX2's), 4 registers
@@ -365,23 +371,7 @@ impl Block for Avx512 {
         // SAFETY: as the caller promises.
         unsafe { std::arch::x86_64::_mm512_fmadd_ps(a, b, c) }
     }
-    #[inline(always)]
-    unsafe fn dots(
-        q: *const f32,
-        r: *const f32,
-        kb: usize,
-        acc: &mut [Self::Acc],
-        at: (usize, usize, usize),
-        shape: (usize, usize),
-    ) {
-        macro_rules! dots {
-            ($g:literal, $h:literal) => {
-                // SAFETY: as the caller promises.
-                unsafe { block_dots::<Self, $g, $h>(q, r, kb, acc, at) }
-            };
-        }
-        for_shape!(dots, shape, [4, 3, 2; 1], [6, 5, 4, 3, 2; 1])
-    }
+    dots_for_shapes!([4, 3, 2; 1], [6, 5, 4, 3, 2; 1]);
 }
 
 /// The queries' floats `0..dim/8*8` in the order [`rooms_max_tiled`] reads them with
@@ -662,10 +652,10 @@ pub fn room_max_dots(objects: &RoomObjects, queries: &[f32]) -> Vec<f32> {
 fn room_max_dots_on(isa: Isa, objects: &RoomObjects, queries: &[f32]) -> Vec<f32> {
     let dim = objects.dim.max(1);
     let (rooms, nq) = (objects.rooms(), queries.len() / dim);
-    let mut best = vec![f32::NEG_INFINITY; rooms * nq];
     if rooms == 0 || nq == 0 {
         return vec![0.0; rooms * nq];
     }
+    let mut best = vec![f32::NEG_INFINITY; rooms * nq];
     let all = objects.objects();
     let threads = std::thread::available_parallelism()
         .map(|n| n.get())
