@@ -12,6 +12,10 @@ use airloc_train::workload::{StepShape, step_case};
 use anyhow::Result;
 use clap::Args;
 
+/// The database one core streams in `airloc bench`: rooms, and objects a room.
+const STREAM_ROOMS: usize = 1000;
+const STREAM_OBJECTS: usize = 10;
+
 #[derive(Args)]
 #[command(args_conflicts_with_subcommands = true)]
 pub struct BenchArgs {
@@ -83,6 +87,13 @@ pub fn run(a: BenchArgs, backend: &str, device: &Device) -> Result<()> {
             time(case, budget);
         }
     }
+    // The host kernel's stream (CPU devices): how many rooms a second one core reads.
+    let stream = (Engine::for_device(device) == Engine::Host).then(|| {
+        let case = workload::stream_case(STREAM_ROOMS, STREAM_OBJECTS);
+        let (label, bytes) = (case.label.clone(), case.work.map_or(0.0, |w| w.bytes));
+        time(case, budget);
+        (label, bytes)
+    });
     // The device's engine; on CPU devices burn's autodiff too, for the comparison.
     for engine in Engine::available(device) {
         time(
@@ -149,8 +160,23 @@ pub fn run(a: BenchArgs, backend: &str, device: &Device) -> Result<()> {
         limits.gemm_flops / 1e9,
         limits.read_bytes / 1e9
     );
+    // Rooms a second and bytes a second of one core's stream.
+    let one_core = stream.and_then(|(label, bytes)| {
+        let (_, ms, _, _) = rows.iter().find(|r| r.0 == label)?;
+        Some((STREAM_ROOMS as f64 / (ms / 1e3), bytes / (ms / 1e3)))
+    });
+    if let Some((rooms, bytes)) = one_core {
+        crate::json::say!(
+            json,
+            "one core reads {rooms:.0} rooms a second ({:.1} GB/s) of a database of \
+             {STREAM_ROOMS} rooms of {STREAM_OBJECTS} objects, laid out for the appearance kernel",
+            bytes / 1e9
+        );
+    }
     json.write(&serde_json::json!({
         "device": backend,
+        "one_core_rooms_per_s": one_core.map(|(rooms, _)| rooms),
+        "one_core_read_gb_per_s": one_core.map(|(_, bytes)| bytes / 1e9),
         "peak_gflops": limits.peak_flops / 1e9,
         "gemm_gflops": limits.gemm_flops / 1e9,
         "read_gb_per_s": limits.read_bytes / 1e9,

@@ -444,6 +444,7 @@ fn bench_prints_a_finite_time_for_every_stage_beside_its_limit() {
         let name = r["measurement"].as_str().unwrap();
         let counted = name.starts_with("NetVLAD")
             || name.starts_with("locate")
+            || name.starts_with("the database read by one core")
             || (name.starts_with("geometry") && !name.contains("direct sums"));
         match r["limit_ms"].as_f64() {
             Some(l) => {
@@ -454,6 +455,25 @@ fn bench_prints_a_finite_time_for_every_stage_beside_its_limit() {
         }
     }
     assert!(limited >= 6, "{v}");
+    // One core's stream of 1,000 rooms, as rooms and bytes a second of its row's median.
+    let stream = rows
+        .iter()
+        .find(|r| {
+            r["measurement"]
+                .as_str()
+                .unwrap()
+                .starts_with("the database read by one core")
+        })
+        .unwrap();
+    let seconds = stream["median_ms"].as_f64().unwrap() / 1e3;
+    let rooms = v["one_core_rooms_per_s"].as_f64().unwrap();
+    assert!((rooms * seconds - 1000.0).abs() < 1e-6, "{v}");
+    let gb = v["one_core_read_gb_per_s"].as_f64().unwrap();
+    assert!(
+        (gb * 1e9 * seconds - 1000.0 * 10.0 * 8192.0 * 4.0).abs() < 1.0,
+        "{v}"
+    );
+    assert!(out.contains("one core reads"), "{out}");
 }
 
 #[test]

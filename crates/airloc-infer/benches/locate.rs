@@ -91,5 +91,14 @@ fn batched(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, stages, batched);
+/// One core reading a database of 1,000 rooms of 10 objects (one query object).
+fn stream(c: &mut Criterion) {
+    let mut group = c.benchmark_group("stream");
+    group.sample_size(10);
+    let mut case = workload::stream_case(1000, 10);
+    group.bench_function(case.id.clone(), |b| b.iter(|| (case.run)()));
+    group.finish();
+}
+
+criterion_group!(benches, stages, batched, stream);
 criterion_main!(benches);

@@ -645,11 +645,18 @@ impl Isa {
 /// `queries` (`Q x dim`), the objects split across the available cores, on the widest
 /// instruction set the CPU has (the x86 ones give the same bits).
 pub fn room_max_dots(objects: &RoomObjects, queries: &[f32]) -> Vec<f32> {
-    room_max_dots_on(Isa::best(), objects, queries)
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    room_max_dots_on(Isa::best(), objects, queries, cores)
 }
 
-/// [`room_max_dots`] on `isa`, one of [`Isa::available`].
-fn room_max_dots_on(isa: Isa, objects: &RoomObjects, queries: &[f32]) -> Vec<f32> {
+/// [`room_max_dots`] on at most `cores` threads: the same values on any number (`airloc
+/// bench` times one core reading the database).
+pub fn room_max_dots_on_cores(objects: &RoomObjects, queries: &[f32], cores: usize) -> Vec<f32> {
+    room_max_dots_on(Isa::best(), objects, queries, cores)
+}
+
+/// [`room_max_dots`] on `isa`, one of [`Isa::available`], on at most `cores` threads.
+fn room_max_dots_on(isa: Isa, objects: &RoomObjects, queries: &[f32], cores: usize) -> Vec<f32> {
     let dim = objects.dim.max(1);
     let (rooms, nq) = (objects.rooms(), queries.len() / dim);
     if rooms == 0 || nq == 0 {
@@ -657,11 +664,7 @@ fn room_max_dots_on(isa: Isa, objects: &RoomObjects, queries: &[f32]) -> Vec<f32
     }
     let mut best = vec![f32::NEG_INFINITY; rooms * nq];
     let all = objects.objects();
-    let threads = std::thread::available_parallelism()
-        .map(|n| n.get())
-        .unwrap_or(1)
-        .min(all)
-        .max(1);
+    let threads = cores.min(all).max(1);
     let per = all.div_ceil(threads);
     #[cfg(target_arch = "x86_64")]
     let packed = match isa {
@@ -805,8 +808,8 @@ mod tests {
             let objects = RoomObjects::new(&rows, dim, &offsets);
             for nq in [1usize, 2, 3, 5, 10, 13, 17, 40, 50, 97] {
                 let queries: Vec<f32> = (0..nq * dim).map(|_| next()).collect();
-                for &isa in &Isa::available() {
-                    let got = room_max_dots_on(isa, &objects, &queries);
+                for (isa, cores) in Isa::available().into_iter().flat_map(|i| [(i, 1), (i, 3)]) {
+                    let got = room_max_dots_on(isa, &objects, &queries, cores);
                     for r in 0..counts.len() {
                         for j in 0..nq {
                             let q = &queries[j * dim..(j + 1) * dim];
@@ -815,7 +818,7 @@ mod tests {
                                 .fold(f32::NEG_INFINITY, f32::max);
                             let v = got[r * nq + j];
                             if isa != Isa::Portable {
-                                let at = format!("{isa:?}, dim {dim}, {nq} queries");
+                                let at = format!("{isa:?}, dim {dim}, {nq} queries, {cores} cores");
                                 assert_eq!(v.to_bits(), want.to_bits(), "{at}");
                             } else {
                                 assert!((v - want).abs() <= 1e-4 * want.abs().max(1.0));

@@ -8,6 +8,7 @@ use airloc_data::reloc::{DESC_DIM, ImageObjects, RawObject};
 use airloc_model::workload::{Case, Lcg, Work};
 use airloc_model::{Device, GeometryConfig, NetVladConfig};
 
+use crate::kernel::{RoomObjects, room_max_dots_on_cores};
 use crate::places::Wants;
 use crate::{
     Encoders, Ensemble, Method, Query, Result, RoomDatabase, SceneDatabase, locate, locate_batch,
@@ -70,6 +71,34 @@ pub fn database(enc: &Encoders, rooms: usize, z: usize) -> Result<RoomDatabase> 
         fingerprints: enc.fingerprints().clone(),
         wants,
         scenes: vec![scene],
+    })
+}
+
+/// One core reading a database of `rooms` rooms of `z` objects as the host kernel lays it out
+/// (random unit rows at NetVLAD's width, 8,192) against one query object: the stream of the
+/// database where nothing else bounds it. `rooms` over its time is how many rooms a second one
+/// core reads.
+pub fn stream_case(rooms: usize, z: usize) -> Case<'static> {
+    let config = NetVladConfig::new();
+    let dim = config.clusters * config.dim;
+    let mut rng = Lcg(3);
+    let rows = rng.values(rooms * z * dim, 1.0);
+    let offsets: Vec<usize> = (0..=rooms).map(|r| r * z).collect();
+    let objects = RoomObjects::new(&rows, dim, &offsets);
+    drop(rows);
+    let mut query = Lcg(4).values(dim, 1.0);
+    airloc_model::host::unit_rows(&mut query, dim);
+    let n = (rooms * z) as f64;
+    Case::new(
+        format!("stream_one_core/{rooms}rooms_{z}objects"),
+        format!("the database read by one core, {rooms} rooms (one query object)"),
+        move || {
+            let _ = room_max_dots_on_cores(&objects, &query, 1);
+        },
+    )
+    .with_work(Work {
+        flops: 2.0 * n * dim as f64,
+        bytes: 4.0 * n * dim as f64,
     })
 }
 
