@@ -71,6 +71,7 @@ pub fn run(a: BenchArgs, backend: &str, device: &Device) -> Result<()> {
         tracing::info!("{}: {ms:.2} ms", case.label);
         let limit = case.work.map(|w| limits.seconds(&w) * 1e3);
         rows.push((case.label, ms, n, limit));
+        ms
     };
     for case in netvlad_cases(device)? {
         time(case, budget);
@@ -87,12 +88,12 @@ pub fn run(a: BenchArgs, backend: &str, device: &Device) -> Result<()> {
             time(case, budget);
         }
     }
-    // The host kernel's stream (CPU devices): how many rooms a second one core reads.
-    let stream = (Engine::for_device(device) == Engine::Host).then(|| {
+    // The host kernel's stream (CPU devices): rooms and bytes a second one core reads.
+    let one_core = (Engine::for_device(device) == Engine::Host).then(|| {
         let case = workload::stream_case(STREAM_ROOMS, STREAM_OBJECTS);
-        let (label, bytes) = (case.label.clone(), case.work.map_or(0.0, |w| w.bytes));
-        time(case, budget);
-        (label, bytes)
+        let bytes = case.work.map_or(0.0, |w| w.bytes);
+        let seconds = time(case, budget) / 1e3;
+        (STREAM_ROOMS as f64 / seconds, bytes / seconds)
     });
     // The device's engine; on CPU devices burn's autodiff too, for the comparison.
     for engine in Engine::available(device) {
@@ -160,11 +161,6 @@ pub fn run(a: BenchArgs, backend: &str, device: &Device) -> Result<()> {
         limits.gemm_flops / 1e9,
         limits.read_bytes / 1e9
     );
-    // Rooms a second and bytes a second of one core's stream.
-    let one_core = stream.and_then(|(label, bytes)| {
-        let (_, ms, _, _) = rows.iter().find(|r| r.0 == label)?;
-        Some((STREAM_ROOMS as f64 / (ms / 1e3), bytes / (ms / 1e3)))
-    });
     if let Some((rooms, bytes)) = one_core {
         crate::json::say!(
             json,
