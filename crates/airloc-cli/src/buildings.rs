@@ -59,6 +59,32 @@ pub fn resolve(named: &[String], split: Option<SplitArg>) -> Vec<String> {
     }
 }
 
+/// The buildings to calibrate on: validation buildings, never those the tables report (the
+/// release's test split, the synthetic world's `test*` buildings), refused by name.
+pub fn validation(named: &[String], split: Option<SplitArg>) -> anyhow::Result<Vec<String>> {
+    let names = resolve(named, split);
+    let reported: Vec<&String> = names
+        .iter()
+        .filter(|n| n.starts_with("test") || Split::Test.scenes().contains(&n.as_str()))
+        .collect();
+    if split == Some(SplitArg::Test) || !reported.is_empty() {
+        let list: Vec<&str> = reported.iter().map(|s| s.as_str()).collect();
+        return Err(crate::Usage(format!(
+            "{} held out for the tables: calibrate on validation buildings (e.g. --building val00), never on a building a table reports",
+            if list.is_empty() { "--split test is".to_string() } else { format!("{} {}", list.join(", "), if list.len() == 1 { "is" } else { "are" }) }
+        ))
+        .into());
+    }
+    if names.is_empty() {
+        return Err(crate::Usage(
+            "name the validation buildings to calibrate on with --building (e.g. --building val00)"
+                .into(),
+        )
+        .into());
+    }
+    Ok(names)
+}
+
 /// The buildings to train on (or to draw NetVLAD's descriptors from): the test split is refused,
 /// since the tables report it.
 pub fn training(named: &[String], split: Option<SplitArg>) -> anyhow::Result<Vec<String>> {

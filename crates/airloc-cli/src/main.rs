@@ -91,6 +91,9 @@ enum Command {
     Extract(extract::ExtractArgs),
     /// Evaluate methods on a dataset: the paper's Tables I, II, III, V and VI.
     Eval(reloc::EvalArgs),
+    /// Fit how sure each method's answers are on validation buildings: the confidence and the
+    /// `room` / `unknown` verdict that locate, eval and serve then report.
+    Calibrate(reloc::CalibrateArgs),
     /// Train the geometry module with the room-matching loss (`airloc train objects`: an object
     /// encoder with the object-matching loss).
     Train(train::TrainCommand),
@@ -181,6 +184,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Locate(args) => reloc::run_locate(args, device)?,
         Command::Extract(args) => extract::run(args, device)?,
         Command::Eval(args) => reloc::run_eval(args, device)?,
+        Command::Calibrate(args) => reloc::run_calibrate(args, device)?,
         Command::Train(args) => train::run(args, device)?,
         Command::Netvlad(cmd) => train::run_netvlad(cmd, device)?,
         Command::Quickstart(args) => quickstart::run(args, device)?,

@@ -138,8 +138,91 @@ fn print_beside_paper(report: &airloc_infer::eval::Report, opts: &EvalOptions, c
     }
 }
 
+/// The seed of the test rooms the quickstart leaves out to be unknown.
+const UNKNOWN_SEED: u64 = 0;
+
+/// Calibrate every method on the validation buildings at every K of `ks`, then evaluate the test
+/// buildings with a quarter of their rooms left out at K = 1 and 3: the verdicts' table, its
+/// JSON and plots.
+fn verdicts(
+    enc: &Encoders,
+    dataset: &Dataset,
+    world: &synth::World,
+    ks: &[usize],
+    out: &std::path::Path,
+) -> Result<()> {
+    let opts = EvalOptions {
+        ks: vec![1, 3],
+        methods: Method::available(enc),
+        ..EvalOptions::default()
+    };
+    let val = airloc_infer::eval::FromDataset {
+        dataset,
+        names: &world.val_scenes,
+    };
+    let calibration = airloc_infer::eval::calibrate(
+        enc,
+        &val,
+        &EvalOptions {
+            ks: ks.to_vec(),
+            ..opts.clone()
+        },
+        airloc_infer::confidence::DEFAULT_UNKNOWN_SHARE,
+        airloc_infer::confidence::DEFAULT_PRECISION,
+        &|_, _| {},
+    )?;
+    let path = out.with_extension("calibration.json");
+    calibration.save(&path)?;
+    println!(
+        "calibrated on {}: {}",
+        calibration.buildings.join(", "),
+        path.display()
+    );
+    let opts = EvalOptions {
+        calibration: Some(calibration),
+        unknown_rooms: airloc_infer::eval::UnknownRooms::Share {
+            share: 0.25,
+            seed: UNKNOWN_SEED,
+        },
+        predictions: true,
+        ..opts
+    };
+    let test = airloc_infer::eval::FromDataset {
+        dataset,
+        names: &world.test_scenes,
+    };
+    let report = evaluate_scenes(enc, &test, &opts, &|_, _| {})?;
+    crate::reloc::print_verdicts(&report, &opts);
+    println!(
+        "  unknown rooms (seed {UNKNOWN_SEED}): {}",
+        report.unknown_rooms.join(", ")
+    );
+    let json = out.with_extension("json");
+    crate::json::write_document(&json, &report)?;
+    println!("wrote {}", json.display());
+    for p in [
+        airloc_infer::plot::reliability,
+        airloc_infer::plot::risk_coverage,
+    ]
+    .iter()
+    .zip(["reliability", "risk_coverage"])
+    .map(|(draw, what)| {
+        let p = out.with_file_name(format!(
+            "{}_{what}.png",
+            out.file_name().unwrap_or_default().to_string_lossy()
+        ));
+        draw(&report, &p).map(|()| p)
+    }) {
+        match p {
+            Ok(p) => println!("wrote {} (and .svg)", p.display()),
+            Err(e) => tracing::warn!("{e}"),
+        }
+    }
+    Ok(())
+}
+
 fn step(n: usize, what: &str) {
-    println!("\n[{n}/5] {what}");
+    println!("\n[{n}/6] {what}");
 }
 
 pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
@@ -403,6 +486,17 @@ pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
         }
         Err(e) => tracing::warn!("{e}"),
     }
+    step(
+        6,
+        "how sure: calibrated on the validation building, a quarter of the test rooms unknown",
+    );
+    verdicts(
+        &enc,
+        &dataset,
+        &world,
+        &opts.ks,
+        &a.results.join(format!("quickstart{suffix}_verdicts")),
+    )?;
     println!(
         "\nquickstart done in {:.1} s",
         start.elapsed().as_secs_f64()

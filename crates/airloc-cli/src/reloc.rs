@@ -6,9 +6,14 @@ use std::time::Instant;
 use airloc_data::Dataset;
 use airloc_data::reloc::read_image;
 use airloc_data::scene::SceneData;
+use airloc_infer::confidence::{DEFAULT_PRECISION, DEFAULT_UNKNOWN_SHARE};
+use airloc_infer::eval::UnknownRooms;
 use airloc_infer::eval::{EvalOptions, Report, ResultRow, Scope};
+use airloc_infer::locate::{Query, locate_batch};
 use airloc_infer::methods::wants_of;
-use airloc_infer::{Encoders, Ensemble, Method, RoomDatabase, evaluate_scenes, locate};
+use airloc_infer::{
+    Calibration, Encoders, Ensemble, Method, RoomDatabase, Verdict, evaluate_scenes,
+};
 use airloc_model::Device;
 use anyhow::{Context, Result};
 
@@ -42,6 +47,85 @@ impl Weights {
     }
 }
 
+/// How answers are judged: a calibration (`airloc calibrate`) and the precision it aims at.
+#[derive(Args, Clone, Default)]
+pub struct Judging {
+    /// A calibration written by `airloc calibrate` (default: the one the database holds, if
+    /// any). Every answer then carries a confidence (the probability that its room is right) and
+    /// a verdict: `room`, or `unknown` below the threshold of the target precision.
+    #[arg(long, value_name = "FILE")]
+    pub calibration: Option<PathBuf>,
+    /// The precision the accepted answers aim at, in (0, 1] (default: the calibration's own,
+    /// 0.95 unless `airloc calibrate --precision` said otherwise).
+    #[arg(long, value_parser = probability)]
+    pub precision: Option<f64>,
+}
+
+/// A probability in (0, 1].
+pub(crate) fn probability(s: &str) -> std::result::Result<f64, String> {
+    let p: f64 = s.trim().parse().map_err(|e| format!("{e}"))?;
+    airloc_infer::confidence::check_share("the precision", p, true).map_err(|e| e.to_string())?;
+    Ok(p)
+}
+
+impl Judging {
+    /// The calibration given, else `held` (the database's), at the precision given.
+    pub fn resolve(&self, held: Option<Calibration>) -> Result<Option<Calibration>> {
+        let c = match &self.calibration {
+            Some(p) => Some(Calibration::read(p)?),
+            None => held,
+        };
+        match (c, self.precision) {
+            (Some(c), Some(p)) => Ok(Some(c.with_precision(p)?)),
+            (None, Some(_)) => Err(crate::Usage(
+                "--precision needs a calibration: --calibration FILE (written by `airloc calibrate`), or a database built with one".into(),
+            )
+            .into()),
+            (c, None) => Ok(c),
+        }
+    }
+}
+
+/// `airloc calibrate`: fit the confidence of every method on validation buildings.
+#[derive(Args)]
+pub struct CalibrateArgs {
+    /// Dataset root (release layout) or cache folder.
+    #[arg(long)]
+    pub data: PathBuf,
+    /// The validation buildings (never one a table reports: `test*` and the release's test
+    /// split are refused).
+    #[command(flatten)]
+    pub buildings: crate::buildings::Select,
+    /// Database images per room to calibrate at, comma-separated (K is one of the model's
+    /// inputs, so the confidence carries to the K between them).
+    #[arg(long, value_delimiter = ',', default_value = "1,2,3,5,10")]
+    pub k: Vec<usize>,
+    /// Methods, comma-separated (default: those the given weights allow).
+    #[arg(long = "method", alias = "methods", value_enum, value_delimiter = ',')]
+    pub methods: Vec<Method>,
+    #[command(flatten)]
+    pub weights: Weights,
+    /// T_diff of the `airloc` answers calibrated.
+    #[arg(long, default_value_t = Ensemble::default().t_diff)]
+    pub t_diff: f32,
+    /// w of the `airloc` answers calibrated.
+    #[arg(long, default_value_t = Ensemble::default().w)]
+    pub w: f32,
+    /// The precision the `room` verdicts aim at; `--precision` of locate, eval and serve
+    /// changes it without fitting again.
+    #[arg(long, value_parser = probability, default_value_t = DEFAULT_PRECISION)]
+    pub precision: f64,
+    /// The share of queries expected from rooms the database does not hold, in [0, 1): the
+    /// validation answers against a database without their room are weighted to it.
+    #[arg(long, default_value_t = DEFAULT_UNKNOWN_SHARE)]
+    pub unknown_share: f64,
+    /// The calibration file to write (.json).
+    #[arg(long)]
+    pub out: PathBuf,
+    #[command(flatten)]
+    pub json: JsonArg,
+}
+
 #[derive(Subcommand)]
 pub enum DbCommand {
     /// Build the room database of one or more buildings from K images per room.
@@ -56,6 +140,10 @@ pub enum DbCommand {
         k: usize,
         #[command(flatten)]
         weights: Weights,
+        /// A calibration (`airloc calibrate`) to keep in the file: `locate` and `serve` then
+        /// judge its answers without being given one.
+        #[arg(long, value_name = "FILE")]
+        calibration: Option<PathBuf>,
         /// Output file (.safetensors).
         #[arg(long)]
         out: PathBuf,
@@ -113,6 +201,16 @@ pub struct LocateArgs {
     #[arg(long, default_value_t = 5)]
     pub top: usize,
     #[command(flatten)]
+    pub judging: Judging,
+    /// Also list, per query object, the object of the answered room it matched (instance id,
+    /// cosine); in the JSON as `matches`.
+    #[arg(long)]
+    pub matches: bool,
+    /// Draw why (.png): the query's mask, each object in the colour of the room object it
+    /// matched, beside the answered room's database image with a line between matched objects.
+    #[arg(long, value_name = "FILE.png")]
+    pub explain: Option<PathBuf>,
+    #[command(flatten)]
     pub json: JsonArg,
 }
 
@@ -164,6 +262,42 @@ pub struct EvalArgs {
     /// results do not depend on it.
     #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
     pub threads: Option<u64>,
+    /// Judge every answer: verdicts, confidence and their figures (precision of the accepted
+    /// answers, right answers accepted, unknown rooms refused, calibration error).
+    #[command(flatten)]
+    pub judging: Judging,
+    /// Leave rooms out of the databases, so that their queries are right only when answered
+    /// `unknown`: a share of each building's rooms in [0, 1) drawn by --seed (e.g. 0.25), or
+    /// rooms named building/room, comma-separated.
+    #[arg(long, value_name = "SHARE|ROOMS")]
+    pub unknown_rooms: Option<String>,
+    /// The seed of the rooms --unknown-rooms draws.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+/// `--unknown-rooms`: a share, or rooms by name.
+pub(crate) fn unknown_rooms(given: Option<&str>, seed: u64) -> Result<UnknownRooms> {
+    let Some(text) = given else {
+        return Ok(UnknownRooms::None);
+    };
+    if let Ok(share) = text.trim().parse::<f64>() {
+        airloc_infer::confidence::check_share("--unknown-rooms", share, false)
+            .map_err(|e| crate::Usage(e.to_string()))?;
+        return Ok(UnknownRooms::Share { share, seed });
+    }
+    let rooms: Vec<String> = text
+        .split(',')
+        .map(|r| r.trim().to_string())
+        .filter(|r| !r.is_empty())
+        .collect();
+    if rooms.is_empty() {
+        return Err(crate::Usage(
+            "--unknown-rooms: give a share in [0, 1) or rooms as building/room".into(),
+        )
+        .into());
+    }
+    Ok(UnknownRooms::Rooms(rooms))
 }
 
 /// A bar of `len` steps labelled `what`.
@@ -203,8 +337,10 @@ pub fn run_db(cmd: DbCommand, device: &Device) -> Result<()> {
             buildings,
             k,
             weights,
+            calibration,
             out,
         } => {
+            let calibration = calibration.as_deref().map(Calibration::read).transpose()?;
             let enc = weights.load(device)?;
             let scenes = load_scenes(&data, &buildings.names())?;
             let start = Instant::now();
@@ -217,6 +353,8 @@ pub fn run_db(cmd: DbCommand, device: &Device) -> Result<()> {
                 &|done, _| pb.set_position(done as u64),
             )?;
             pb.finish_and_clear();
+            let mut db = db;
+            db.calibration = calibration;
             db.save(&out)?;
             for s in &db.scenes {
                 for (room, n) in &s.skipped {
@@ -256,8 +394,29 @@ pub fn run_db(cmd: DbCommand, device: &Device) -> Result<()> {
                     "scene": scene, "rooms": rooms, "objects": objects, "left_out": left_out
                 }));
             }
+            match &db.calibration {
+                Some(c) => say!(
+                    json,
+                    "calibration: fitted on {} for {} at precision {}",
+                    c.buildings.join(", "),
+                    c.methods
+                        .iter()
+                        .map(|m| m.method.as_str())
+                        .collect::<Vec<_>>()
+                        .join(", "),
+                    c.precision
+                ),
+                None => say!(
+                    json,
+                    "calibration: none (answers carry no confidence; `airloc calibrate`, then `db build --calibration`)"
+                ),
+            }
             json.write(&serde_json::json!({
-                "k": db.k, "fingerprints": db.fingerprints, "scenes": scenes
+                "k": db.k, "fingerprints": db.fingerprints, "scenes": scenes,
+                "calibration": db.calibration.as_ref().map(|c| serde_json::json!({
+                    "buildings": c.buildings, "precision": c.precision,
+                    "methods": c.methods.iter().map(|m| &m.method).collect::<Vec<_>>(),
+                })),
             }))?;
         }
     }
@@ -282,10 +441,20 @@ pub fn run_locate(a: LocateArgs, device: &Device) -> Result<()> {
         (a.image.len(), "--image")
     };
     check_pairs(what, given, a.mask.len())?;
+    if let Some(p) = &a.explain
+        && !p.extension().is_some_and(|e| e.eq_ignore_ascii_case("png"))
+    {
+        return Err(crate::Usage(format!(
+            "--explain {}: the picture is a PNG; name a .png file",
+            p.display()
+        ))
+        .into());
+    }
     let method = a.method;
     let enc = a.weights.load(device)?;
-    let db = RoomDatabase::load(&a.db, enc.device())?;
+    let mut db = RoomDatabase::load(&a.db, enc.device())?;
     db.check_encoders(&enc, &a.db)?;
+    db.calibration = a.judging.resolve(db.calibration.take())?;
     // SuperPoint's weights load before the clock starts: the time is the photos'.
     let extractor = match &a.superpoint {
         Some(weights) if !a.image.is_empty() => {
@@ -311,12 +480,26 @@ pub fn run_locate(a: LocateArgs, device: &Device) -> Result<()> {
     let keypoints_ms = start.elapsed().as_secs_f64() * 1e3;
     let start = Instant::now();
     let ens = Ensemble::with(Some(a.t_diff), Some(a.w)).map_err(anyhow::Error::msg)?;
-    let answer = locate(&db, &enc, &images, method, ens, a.scene.as_deref())?;
+    let query = Query {
+        images,
+        method,
+        ensemble: ens,
+        scene: a.scene.clone(),
+        matches: a.matches || a.explain.is_some(),
+    };
+    let answer = locate_batch(&db, &enc, std::slice::from_ref(&query))
+        .pop()
+        .unwrap_or_else(|| Err(airloc_infer::InferError::Input("no answer".into())))?;
     let ms = start.elapsed().as_secs_f64() * 1e3;
+    if let Some(path) = &a.explain {
+        let mask = airloc_data::reloc::read_mask(&a.mask[0])?;
+        airloc_infer::explain::explain(&answer, &query.images[0], &mask, &db, path)?;
+    }
     a.json.write(&answer)?;
     if a.json.on_stdout() {
         return Ok(());
     }
+    print_verdict(&answer, db.calibration.as_ref());
     if let Some(x) = &extractor {
         let n = a.image.len();
         println!(
@@ -340,8 +523,63 @@ pub fn run_locate(a: LocateArgs, device: &Device) -> Result<()> {
             .unwrap_or_default(),
         ms
     );
+    print_ranking(&answer, a.top);
+    if let Some(path) = &a.explain {
+        println!("wrote {}", path.display());
+    }
+    if let Some(matches) = &answer.matches {
+        println!(
+            "\nquery object -> object of {} (cosine):",
+            answer.ranked.first().map_or("", |r| r.room.as_str())
+        );
+        for m in matches {
+            println!(
+                "  {:<12} -> {:<12} {:.4}",
+                m.object,
+                if m.room_object.is_empty() {
+                    "?"
+                } else {
+                    &m.room_object
+                },
+                m.cosine
+            );
+        }
+    }
+    Ok(())
+}
+
+/// The answer a person acts on: the verdict, how sure, the room.
+fn print_verdict(answer: &airloc_infer::Located, calibration: Option<&Calibration>) {
+    let top = answer.ranked.first();
+    let room = top.map_or("-".to_string(), |r| {
+        format!("{} (building {})", r.room, r.scene)
+    });
+    match (answer.confidence, calibration) {
+        (Some(c), Some(cal)) => {
+            let verdict = match answer.verdict {
+                Verdict::Room => format!("room {room}"),
+                Verdict::Unknown => format!(
+                    "unknown: not a room this database holds, or too unsure to say (best guess {room})"
+                ),
+            };
+            println!(
+                "{verdict}\nconfidence {:.1} % that the room is right (calibrated on {}; `unknown` below the threshold of {:.0} % precision)",
+                100.0 * c,
+                cal.buildings.join(", "),
+                100.0 * cal.precision
+            );
+        }
+        _ => println!(
+            "room {room}\nconfidence: not calibrated for {} (run `airloc calibrate` on validation buildings, then pass --calibration); the scores below rank rooms and are not probabilities",
+            answer.method
+        ),
+    }
+}
+
+/// The ranking, with what its columns mean.
+fn print_ranking(answer: &airloc_infer::Located, top: usize) {
     println!("{:>4}  {:<40} {:>8} {:>9}", "rank", "room", "score", "raw");
-    for (i, r) in answer.ranked.iter().take(a.top).enumerate() {
+    for (i, r) in answer.ranked.iter().take(top).enumerate() {
         println!(
             "{:>4}  {:<40} {:>8.4} {:>9.4}",
             i + 1,
@@ -350,7 +588,9 @@ pub fn run_locate(a: LocateArgs, device: &Device) -> Result<()> {
             r.raw
         );
     }
-    Ok(())
+    println!(
+        "score: the room's share of the query's scores over the rooms ranked (geometry blended in where it decided); raw: the method's own score (for airloc and appearance, the sum over query objects of the best cosine in the room)"
+    );
 }
 
 /// The methods asked for, or those the weights allow.
@@ -363,8 +603,12 @@ fn methods_of(asked: &[Method], enc: &Encoders) -> Vec<Method> {
 }
 
 pub fn run_eval(a: EvalArgs, device: &Device) -> Result<()> {
+    let calibration = a.judging.resolve(None)?;
+    let unknown = unknown_rooms(a.unknown_rooms.as_deref(), a.seed)?;
     let enc = a.weights.load(device)?;
     let opts = EvalOptions {
+        calibration,
+        unknown_rooms: unknown,
         scope: a.scope,
         ks: a.k.clone(),
         methods: methods_of(&a.methods, &enc),
@@ -373,6 +617,7 @@ pub fn run_eval(a: EvalArgs, device: &Device) -> Result<()> {
         threads: a.threads.map(|t| t as usize),
         // The plots' confusion matrices are drawn from the predictions.
         predictions: a.predictions.is_some() || a.plot.is_some(),
+        ..EvalOptions::default()
     };
     let chosen = a
         .ensemble
@@ -388,6 +633,9 @@ pub fn run_eval(a: EvalArgs, device: &Device) -> Result<()> {
     // Scenes are read as evaluation reaches them: one building's images in memory at a time.
     let dataset = Dataset::open(&a.data)?;
     let names = dataset.scenes_or_all(&a.buildings.names());
+    if let (Some(c), Some(path)) = (&opts.calibration, &a.judging.calibration) {
+        c.check_buildings(&names, &path.display().to_string())?;
+    }
     let scenes = airloc_infer::eval::FromDataset {
         dataset: &dataset,
         names: &names,
@@ -578,6 +826,73 @@ fn sweep(
     print_grid(title, "", &labels, opts, &cells);
 }
 
+/// The verdicts' figures per method and K, when a calibration judged the answers.
+pub(crate) fn print_verdicts(r: &Report, opts: &EvalOptions) {
+    let Some(on) = &r.calibrated_on else { return };
+    let methods: Vec<Method> = opts
+        .methods
+        .iter()
+        .copied()
+        .filter(|&m| {
+            opts.ks
+                .iter()
+                .any(|&k| main_row(r, m, k, opts).is_some_and(|x| x.verdicts.is_some()))
+        })
+        .collect();
+    if methods.is_empty() {
+        println!("\nverdicts: the calibration covers none of the methods evaluated");
+        return;
+    }
+    let labels: Vec<String> = methods.iter().map(|m| m.name().to_string()).collect();
+    let grid = |title: &str, cell: &dyn Fn(&airloc_infer::Verdicts) -> String| {
+        let cells: Vec<Vec<String>> = methods
+            .iter()
+            .map(|&m| main_cells(r, opts, m, &|x| x.verdicts.as_ref().map(cell)))
+            .collect();
+        print_grid(title, "method", &labels, opts, &cells);
+    };
+    let pct = |x: f64| format!("{:.1}", 100.0 * x);
+    println!(
+        "\nVerdicts: `room` at or above the confidence of {} % precision on {} (calibrated there), else `unknown`; {} rooms left out of the databases ({})",
+        pct(on.target_precision),
+        on.buildings.join(", "),
+        r.unknown_rooms.len(),
+        if r.unknown_rooms.is_empty() {
+            "--unknown-rooms to measure refusals".to_string()
+        } else {
+            "their queries are right only when refused".to_string()
+        }
+    );
+    grid(
+        "accepted answers: precision (%) [95 % interval], accepted / queries",
+        &|v| {
+            let [lo, hi] = v.precision_interval;
+            format!(
+                "{} [{}, {}] {}/{}",
+                pct(v.precision),
+                pct(lo),
+                pct(hi),
+                v.accepted,
+                v.queries
+            )
+        },
+    );
+    grid(
+        "right answers accepted (%) / unknown-room queries refused (%)",
+        &|v| {
+            let refused = if v.unknown_queries == 0 {
+                "-".to_string()
+            } else {
+                pct(v.unknown_refused)
+            };
+            format!("{} / {}", pct(v.right_accepted), refused)
+        },
+    );
+    grid("verdicts right (%) / expected calibration error", &|v| {
+        format!("{} / {:.3}", pct(v.verdict_accuracy), v.ece)
+    });
+}
+
 /// The paper's tables: accuracy (Table I), PR-AUC (Table II), best F1; sweeps (Tables V, VI).
 pub fn print_report(r: &Report, opts: &EvalOptions) {
     println!(
@@ -717,6 +1032,7 @@ pub fn print_report(r: &Report, opts: &EvalOptions) {
             );
         }
     }
+    print_verdicts(r, opts);
     let t = &r.timing_ms_per_query;
     println!(
         "\nms per query, as Table III: node encoding {:.3}, appearance {:.3}, geometry {:.3}, overall {:.3}",
@@ -734,4 +1050,80 @@ pub fn print_report(r: &Report, opts: &EvalOptions) {
             s.queries_room_missing.len()
         );
     }
+}
+
+/// `airloc calibrate`: every method's confidence fitted on validation buildings, written as one
+/// file that `locate`, `eval`, `serve` and `db build --calibration` read.
+pub fn run_calibrate(a: CalibrateArgs, device: &Device) -> Result<()> {
+    let buildings = crate::buildings::validation(&a.buildings.names, a.buildings.split)?;
+    airloc_infer::confidence::check_share("--unknown-share", a.unknown_share, false)
+        .map_err(|e| crate::Usage(e.to_string()))?;
+    let enc = a.weights.load(device)?;
+    let dataset = Dataset::open(&a.data)?;
+    let names = dataset.scenes_or_all(&buildings);
+    let scenes = airloc_infer::eval::FromDataset {
+        dataset: &dataset,
+        names: &names,
+    };
+    let opts = EvalOptions {
+        ks: a.k.clone(),
+        methods: methods_of(&a.methods, &enc),
+        ensembles: vec![Ensemble::with(Some(a.t_diff), Some(a.w)).map_err(anyhow::Error::msg)?],
+        ..EvalOptions::default()
+    };
+    let pb = crate::log::bar(0);
+    pb.set_message("calibrate");
+    let c = airloc_infer::eval::calibrate(
+        &enc,
+        &scenes,
+        &opts,
+        a.unknown_share,
+        a.precision,
+        &|done, total| {
+            pb.set_length(total as u64);
+            pb.set_position(done as u64)
+        },
+    )?;
+    pb.finish_and_clear();
+    c.save(&a.out)?;
+    say!(
+        a.json,
+        "calibrated on {} (K = {}), unknown-room share {}, target precision {}:",
+        c.buildings.join(", "),
+        a.k.iter()
+            .map(|k| k.to_string())
+            .collect::<Vec<_>>()
+            .join(", "),
+        c.unknown_share,
+        c.precision
+    );
+    say!(
+        a.json,
+        "{:<14} {:>7} {:>7} {:>8} {:>10} {:>9} {:>7}",
+        "method",
+        "right",
+        "wrong",
+        "unknown",
+        "threshold",
+        "accepted",
+        "ECE"
+    );
+    for m in &c.methods {
+        let at =
+            ((m.threshold * 1000.0).round() as usize).min(m.accepted_at.len().saturating_sub(1));
+        say!(
+            a.json,
+            "{:<14} {:>7} {:>7} {:>8} {:>10.3} {:>8.1}% {:>7.3}",
+            m.method,
+            m.right,
+            m.wrong,
+            m.unknown,
+            m.threshold,
+            100.0 * m.accepted_at.get(at).copied().unwrap_or(0.0),
+            m.ece
+        );
+    }
+    say!(a.json, "wrote {}", a.out.display());
+    a.json.write(&c)?;
+    Ok(())
 }

@@ -58,6 +58,8 @@ pub struct ServeArgs {
     /// Rooms answered when a query does not say.
     #[arg(long, default_value_t = 5)]
     pub top: usize,
+    #[command(flatten)]
+    pub judging: crate::reloc::Judging,
 }
 
 /// `airloc request`: the JSON body of `POST /v1/locate` from the release's files.
@@ -85,6 +87,9 @@ pub struct RequestArgs {
     /// w (`airloc` only; Table VI; default: the service's).
     #[arg(long)]
     pub w: Option<f32>,
+    /// Ask for each query object's best match in the answered room (`matches`).
+    #[arg(long)]
+    pub explain: bool,
     /// Descriptors as the release's nested lists of floats, not base64 (`descs_b64`): larger
     /// and slower to parse, readable by any JSON tool.
     #[arg(long)]
@@ -181,6 +186,7 @@ mod with_service {
             top: a.top,
             t_diff: a.t_diff,
             w: a.w,
+            explain: a.explain,
         };
         let text = serde_json::to_string(&body)?;
         match &a.out {
@@ -238,8 +244,20 @@ mod with_service {
                     .unwrap_or_else(|| airloc_infer::threads::for_device(device)),
             },
             top: a.top,
+            calibration: None,
         };
+        // A calibration given replaces the files'; a precision alone re-thresholds theirs.
+        let mut options = options;
+        if a.judging.calibration.is_some() {
+            options.calibration = a.judging.resolve(None)?;
+        }
         let service = Service::new(a.db.clone(), enc, extractor, options)?;
+        if a.judging.calibration.is_none() && a.judging.precision.is_some() {
+            let held = service.store.current().db.calibration.clone();
+            if let Some(c) = a.judging.resolve(held)? {
+                service.store.judge_by(c);
+            }
+        }
         let snap = service.store.current();
         let (buildings, rooms) = (snap.db.scenes.len(), snap.db.room_count());
         airloc_serve::run(service, a.listen, |addr| {
@@ -345,6 +363,7 @@ mod with_service {
                     top: Some(5),
                     t_diff: Some(t_diff),
                     w: None,
+                    explain: false,
                 })?);
                 // Warm up: every thread and buffer the service uses once.
                 drive(

@@ -275,6 +275,7 @@ mod with_service {
             fingerprints: enc.fingerprints().clone(),
             wants,
             scenes: vec![scene],
+            calibration: None,
         };
         let path = dir.join("db.safetensors");
         start_db.save(&path)?;
@@ -301,6 +302,7 @@ mod with_service {
                     top: Some(5),
                     t_diff: None,
                     w: None,
+                    explain: false,
                 })
             })
             .collect::<std::result::Result<_, _>>()?;

@@ -649,3 +649,221 @@ fn every_config_runs_as_the_readme_shows_it() {
         "{ran:?}"
     );
 }
+
+/// The path from a fit to an answer a person acts on, on the tiny world: `calibrate` on the
+/// validation building (a test building refused by name), `eval` judging every answer with
+/// rooms left out (the calibration's own building refused), a database holding the
+/// calibration, and `locate` answering with a verdict, a confidence, the matches and a picture.
+#[test]
+fn calibrate_then_eval_and_locate_give_verdicts_and_confidence() {
+    let dir = tempfile::tempdir().unwrap();
+    let world = tiny_world(dir.path());
+    let nv = kmeans_netvlad(dir.path(), &world);
+    let cal = dir.path().join("cal.json");
+    let base = |cmd: &str| -> Vec<String> {
+        [cmd, "--data", s(&world), "--netvlad", s(&nv)]
+            .map(String::from)
+            .to_vec()
+    };
+    let run = |args: Vec<String>, extra: &[&str]| {
+        let mut all: Vec<&str> = args.iter().map(String::as_str).collect();
+        all.extend_from_slice(extra);
+        airloc(&all)
+    };
+    let t = failed(
+        &run(
+            base("calibrate"),
+            &["--building", "test00", "--out", s(&cal)],
+        ),
+        2,
+    );
+    assert!(t.contains("test00") && t.contains("validation"), "{t}");
+    assert!(!cal.exists());
+    let fit = [
+        "--building",
+        "val00",
+        "--k",
+        "1,2",
+        "--method",
+        "appearance",
+        "--out",
+        s(&cal),
+    ];
+    assert!(run(base("calibrate"), &fit).status.success());
+    let c: serde_json::Value = serde_json::from_slice(&std::fs::read(&cal).unwrap()).unwrap();
+    assert_eq!(c["buildings"], serde_json::json!(["val00"]));
+
+    // Evaluated on its own building: refused, by name, before any work.
+    let own = [
+        "--building",
+        "val00",
+        "--method",
+        "appearance",
+        "--calibration",
+        s(&cal),
+    ];
+    let t = failed(&run(base("eval"), &own), 1);
+    assert!(t.contains("val00") && t.contains("fitted on"), "{t}");
+    let (json, predictions) = (dir.path().join("ev.json"), dir.path().join("p.json"));
+    let plot = dir.path().join("ev_pr.png");
+    let held_out = [
+        "--building",
+        "test00",
+        "--method",
+        "appearance",
+        "--calibration",
+        s(&cal),
+        "--unknown-rooms",
+        "0.34",
+        "--seed",
+        "1",
+        "--json",
+        s(&json),
+        "--predictions",
+        s(&predictions),
+        "--plot",
+        s(&plot),
+    ];
+    let o = run(base("eval"), &held_out);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("right answers accepted"), "{}", text(&o));
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let v = &report["results"][0]["verdicts"];
+    assert!(
+        v["precision"].is_number() && v["ece"].as_f64().unwrap() <= 1.0,
+        "{v}"
+    );
+    assert!(v["unknown_queries"].as_u64().unwrap() > 0, "{v}");
+    let p: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&predictions).unwrap()).unwrap();
+    for q in p["predictions"].as_array().unwrap() {
+        assert!(
+            q["confidence"]
+                .as_f64()
+                .is_some_and(|c| (0.0..=1.0).contains(&c)),
+            "{q}"
+        );
+        assert!(
+            ["room", "unknown"].contains(&q["verdict"].as_str().unwrap()),
+            "{q}"
+        );
+        assert_eq!(q["building"], "test00");
+    }
+    assert!(dir.path().join("ev_reliability.png").is_file());
+    assert!(dir.path().join("ev_risk_coverage.png").is_file());
+
+    // A database that holds the calibration; locate answers with it, and draws why.
+    let db = dir.path().join("db.safetensors");
+    let build = [
+        "--building",
+        "test00",
+        "--calibration",
+        s(&cal),
+        "--out",
+        s(&db),
+    ];
+    let mut args = base("db");
+    args.insert(1, "build".into());
+    assert!(run(args, &build).status.success());
+    assert!(ok(&["db", "info", s(&db)]).contains("calibration: fitted on val00"));
+    // The last image of the first room (past the database's K = 1).
+    let rooms = world.join("database_raw/synthetic/test00/rooms");
+    let room = rooms.join(&airloc_data::reloc::subdirs(&rooms).unwrap()[0]);
+    let last = airloc_data::reloc::room_image_ids(&room).unwrap().pop().unwrap();
+    let points = room.join(format!("points/{last}.pkl"));
+    let mask = room.join(format!("raw_data/{last}_instance-seg.png"));
+    let picture = dir.path().join("why.png");
+    let locate = |extra: &[&str]| {
+        let mut a = vec![
+            "locate",
+            "--db",
+            s(&db),
+            "--netvlad",
+            s(&nv),
+            "--points",
+            s(&points),
+            "--mask",
+            s(&mask),
+            "--method",
+            "appearance",
+        ];
+        a.extend_from_slice(extra);
+        airloc(&a)
+    };
+    let t = failed(&locate(&["--explain", "why.jpg"]), 2);
+    assert!(t.contains(".png"), "{t}");
+    let o = locate(&["--explain", s(&picture), "--json", "-"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let answer: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(answer["calibrated"], true, "{answer}");
+    assert!(
+        answer["confidence"]
+            .as_f64()
+            .is_some_and(|c| (0.0..=1.0).contains(&c))
+    );
+    assert!(!answer["matches"].as_array().unwrap().is_empty());
+    assert!(std::fs::read(&picture).unwrap().starts_with(b"\x89PNG"));
+    // The text answer leads with the verdict and its confidence.
+    let first = ok(&[
+        "locate",
+        "--db",
+        s(&db),
+        "--netvlad",
+        s(&nv),
+        "--points",
+        s(&points),
+        "--mask",
+        s(&mask),
+        "--method",
+        "appearance",
+    ]);
+    let lead: Vec<&str> = first.lines().take(2).collect();
+    assert!(
+        lead[0].starts_with("room ") || lead[0].starts_with("unknown"),
+        "{first}"
+    );
+    assert!(lead[1].starts_with("confidence "), "{first}");
+    // Without a calibration the answer says so, and guesses no confidence.
+    let bare = dir.path().join("bare.safetensors");
+    let mut args = base("db");
+    args.insert(1, "build".into());
+    assert!(
+        run(args, &["--building", "test00", "--out", s(&bare)])
+            .status
+            .success()
+    );
+    let o = airloc(&[
+        "locate",
+        "--db",
+        s(&bare),
+        "--netvlad",
+        s(&nv),
+        "--points",
+        s(&points),
+        "--mask",
+        s(&mask),
+        "--json",
+        "-",
+        "--method",
+        "appearance",
+    ]);
+    let answer: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(
+        (answer["calibrated"].clone(), answer["confidence"].clone()),
+        (false.into(), serde_json::Value::Null)
+    );
+    let o = airloc(&[
+        "locate",
+        "--db",
+        s(&bare),
+        "--netvlad",
+        s(&nv),
+        "--points",
+        s(&points),
+        "--mask",
+        s(&mask),
+        "--method",
+        "appearance",
+    ]);
+    assert!(text(&o).contains("not calibrated"), "{}", text(&o));
+}

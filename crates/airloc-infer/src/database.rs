@@ -15,6 +15,7 @@ use airloc_model::state::{Entry, StateDict};
 use burn::tensor::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
+use crate::confidence::Calibration;
 use crate::encoders::{Encoders, Fingerprints};
 use crate::matching::ObjectIndex;
 use crate::places::{PlaceSet, Wants};
@@ -49,6 +50,9 @@ pub struct RoomDatabase {
     pub fingerprints: Fingerprints,
     pub wants: Wants,
     pub scenes: Vec<SceneDatabase>,
+    /// The confidence models its answers are judged by (`airloc db build --calibration`), kept
+    /// in the file.
+    pub calibration: Option<Calibration>,
 }
 
 #[derive(Serialize, Deserialize)]
@@ -60,6 +64,8 @@ struct Header {
     gcn: bool,
     geometry: bool,
     scenes: Vec<SceneHeader>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    calibration: Option<Calibration>,
 }
 
 #[derive(Serialize, Deserialize)]
@@ -75,6 +81,9 @@ struct RoomHeader {
     key: String,
     images: Vec<String>,
     objects: usize,
+    /// Its objects' instance ids, in row order (absent from files that predate them).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    object_ids: Option<Vec<String>>,
     /// Version 2: the room's images, their objects as (instance id, keypoints) in the order of
     /// the scene's `source_points` and `source_descs` rows.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -142,6 +151,24 @@ pub struct EncodedRooms {
 }
 
 impl EncodedRooms {
+    /// Leave the rooms `keys` out (as if the building lacked them); refused where none is left.
+    pub fn leave_out(&mut self, keys: &[String]) -> Result<()> {
+        let keep: Vec<usize> = (0..self.rooms.len())
+            .filter(|&r| !keys.contains(&self.rooms.keys[r]))
+            .collect();
+        if keep.len() == self.rooms.len() {
+            return Ok(());
+        }
+        if keep.is_empty() {
+            return Err(InferError::Input(format!(
+                "leaving out the unknown rooms leaves building {} with no room to answer",
+                self.scene
+            )));
+        }
+        self.rooms = self.rooms.select(&keep)?;
+        Ok(())
+    }
+
     pub fn of(enc: &Encoders, scene: &SceneData, k: usize, wants: Wants) -> Result<Self> {
         let (rooms, _, skipped) = encode_rooms(enc, scene, k, wants)?;
         Ok(EncodedRooms {
@@ -457,6 +484,7 @@ impl RoomDatabase {
             fingerprints: enc.fingerprints().clone(),
             wants,
             scenes,
+            calibration: None,
         })
     }
 
@@ -474,6 +502,9 @@ impl RoomDatabase {
                 self.k, self.wants, other.k, other.wants
             ));
         }
+        if self.calibration != other.calibration {
+            return Some("the calibrations differ".into());
+        }
         if self.scenes.len() != other.scenes.len() {
             return Some(format!(
                 "{} buildings against {}",
@@ -488,6 +519,7 @@ impl RoomDatabase {
                 ("room keys", x.keys != y.keys),
                 ("images", x.images != y.images),
                 ("offsets", x.offsets != y.offsets),
+                ("object ids", x.object_ids != y.object_ids),
                 ("left-out rooms", a.skipped != b.skipped),
                 ("source images", a.sources != b.sources),
                 (
@@ -594,6 +626,7 @@ impl RoomDatabase {
                         key: r.keys[p].clone(),
                         images: r.images[p].clone(),
                         objects: r.object_count(p),
+                        object_ids: Some(r.object_ids[r.offsets[p]..r.offsets[p + 1]].to_vec()),
                         sources: sources.as_mut().and_then(Iterator::next),
                     })
                     .collect(),
@@ -608,6 +641,7 @@ impl RoomDatabase {
             gcn: self.wants.gcn,
             geometry: self.wants.geometry,
             scenes,
+            calibration: self.calibration.clone(),
         };
         let json = serde_json::to_string(&header)
             .map_err(|e| InferError::database(path, format!("cannot write the header: {e}")))?;
@@ -675,7 +709,26 @@ impl RoomDatabase {
             let sources = read_sources(path, &s, &mut take)?;
             let (object_rows, shape) = take("objects", objects)?;
             let index = ObjectIndex::from_rows(&object_rows, shape[1], &offsets, device);
+            let mut object_ids = Vec::with_capacity(objects);
+            for r in &s.rooms {
+                match &r.object_ids {
+                    Some(ids) if ids.len() == r.objects => object_ids.extend(ids.iter().cloned()),
+                    Some(ids) => {
+                        return Err(InferError::database(
+                            path,
+                            format!(
+                                "room {}: {} object ids for {} objects",
+                                r.key,
+                                ids.len(),
+                                r.objects
+                            ),
+                        ));
+                    }
+                    None => object_ids.extend((0..r.objects).map(|_| String::new())),
+                }
+            }
             let rooms = PlaceSet {
+                object_ids,
                 keys: s.rooms.iter().map(|r| r.key.clone()).collect(),
                 images: s.rooms.iter().map(|r| r.images.clone()).collect(),
                 offsets,
@@ -699,6 +752,10 @@ impl RoomDatabase {
                 gcn: header.gcn,
             },
             scenes,
+            calibration: header
+                .calibration
+                .map(|c| c.check(&path.display().to_string()).map(|()| c))
+                .transpose()?,
         })
     }
 

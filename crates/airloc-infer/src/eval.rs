@@ -11,12 +11,17 @@ use airloc_data::Dataset;
 use airloc_data::scene::{Descriptors, Part, SceneData};
 use serde::Serialize;
 
+use crate::confidence::Judgement;
+use crate::confidence::{
+    Calibration, Judged, MethodSamples, Sample, Verdict, Verdicts, decide_without, evidence,
+};
 use crate::database::{EncodedRooms, QuerySet, SceneDatabase};
 use crate::encoders::Encoders;
+use crate::matching::Decision;
 use crate::matching::Ensemble;
 use crate::methods::{Method, wants_of};
 use crate::pr::{PrCurve, precision_recall};
-use crate::score::{Batch, Batching, Scorer};
+use crate::score::{Batch, Batching, Scored, Scorer};
 use crate::stats::{PairedGain, paired_gain, wilson_interval};
 use crate::{InferError, Result};
 
@@ -177,6 +182,27 @@ pub struct EvalOptions {
     /// Keep every query's answer and ranking ([`Report::predictions`]): `airloc` at the main
     /// ensemble and every other method, at every K.
     pub predictions: bool,
+    /// Judge every answer with this calibration (its target precision set): each row's
+    /// [`ResultRow::verdicts`], each prediction's confidence and verdict. Refused when it was
+    /// fitted on a building evaluated here.
+    pub calibration: Option<Calibration>,
+    /// Rooms left out of every database: their queries are right only when answered `unknown`.
+    pub unknown_rooms: UnknownRooms,
+    /// Keep the validation answers a calibration is fitted on ([`Report::samples`]): each query's
+    /// answer, and its answer against the database without its room.
+    pub calibration_samples: bool,
+}
+
+/// Rooms an evaluation leaves out of its databases, to measure the `unknown` verdict.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub enum UnknownRooms {
+    #[default]
+    None,
+    /// These rooms: keys (`<dataset>_<building>_<room>`) or `building/room`.
+    Rooms(Vec<String>),
+    /// This share of each building's rooms the first K's database holds (rounded, at least one
+    /// where the share is above 0, never all), drawn by `seed`.
+    Share { share: f64, seed: u64 },
 }
 
 impl Default for EvalOptions {
@@ -189,6 +215,9 @@ impl Default for EvalOptions {
             ensembles: vec![Ensemble::default()],
             threads: None,
             predictions: false,
+            calibration: None,
+            unknown_rooms: UnknownRooms::None,
+            calibration_samples: false,
         }
     }
 }
@@ -240,6 +269,9 @@ pub struct ResultRow {
     pub max_score: f32,
     /// The whole curve: `(precision, recall)` at the 201 thresholds, so a plot can be redrawn.
     pub curve: PrCurve,
+    /// The verdicts under the evaluation's calibration, when one was given and covers the method.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub verdicts: Option<Verdicts>,
 }
 
 /// Draws of the shuffled-geometry null per `airloc` row.
@@ -307,6 +339,22 @@ pub struct Report {
     /// --predictions FILE`), in the order of `results` and, within one, of the queries.
     #[serde(skip)]
     pub predictions: Vec<Prediction>,
+    /// The rooms left out of the databases to be unknown ([`EvalOptions::unknown_rooms`]).
+    pub unknown_rooms: Vec<String>,
+    /// The calibration the verdicts were judged by: its buildings and target precision.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub calibrated_on: Option<CalibratedOn>,
+    /// Per method (and `airloc`'s main ensemble): the K and validation answers, when
+    /// [`EvalOptions::calibration_samples`] asked for them.
+    #[serde(skip)]
+    pub samples: Vec<MethodSamples>,
+}
+
+/// Which calibration judged an evaluation.
+#[derive(Debug, Clone, Serialize)]
+pub struct CalibratedOn {
+    pub buildings: Vec<String>,
+    pub target_precision: f64,
 }
 
 /// One query's answer under one method and K, for error analysis.
@@ -317,7 +365,8 @@ pub struct Prediction {
     /// `airloc`'s ensemble (`t_diff`, `w`); none for the other methods.
     #[serde(flatten)]
     pub ensemble: Option<Ensemble>,
-    /// The query's images (one, or two for a pair).
+    /// The query's building and images (one, or two for a pair; named within the building).
+    pub building: String,
     pub query: Vec<String>,
     /// The room it was taken in.
     pub truth: String,
@@ -325,6 +374,11 @@ pub struct Prediction {
     pub truth_in_database: bool,
     pub correct: bool,
     pub used_geometry: bool,
+    /// The probability that the answered room is right, under the evaluation's calibration
+    /// (`null`: none given).
+    pub confidence: Option<f64>,
+    /// `room` (the answer stands) or `unknown` (below the calibrated threshold).
+    pub verdict: Verdict,
     /// Every room the query was scored against, best first (the answer first), with the score
     /// the PR curves are measured on.
     pub ranked: Vec<RankedRoom>,
@@ -340,10 +394,11 @@ pub struct RankedRoom {
 impl Prediction {
     fn of(
         key: &Key,
-        query: &[String],
+        (building, query): (&str, &[String]),
         truth: &str,
         rooms: &[String],
         d: &crate::matching::Decision,
+        judgement: crate::confidence::Judgement,
     ) -> Prediction {
         let mut order: Vec<usize> = (0..d.scores.len()).collect();
         order.sort_by(|&a, &b| {
@@ -355,11 +410,14 @@ impl Prediction {
             method: key.0.name().to_string(),
             k: key.1,
             ensemble: key.2,
+            building: building.to_string(),
             query: query.to_vec(),
             truth: truth.to_string(),
             truth_in_database: rooms.iter().any(|r| r == truth),
             correct: rooms.get(d.room).is_some_and(|r| r == truth),
             used_geometry: d.used_geometry,
+            confidence: judgement.confidence,
+            verdict: judgement.verdict,
             ranked: order
                 .into_iter()
                 .map(|r| RankedRoom {
@@ -438,6 +496,10 @@ struct Acc {
     scores: Vec<f32>,
     positive: Vec<bool>,
     predictions: Vec<Prediction>,
+    /// Per query asked, under a calibration: its verdict.
+    judged: Vec<Judged>,
+    /// Validation answers for a calibration (the main ensemble's only).
+    samples: Vec<Sample>,
 }
 
 impl Acc {
@@ -475,6 +537,8 @@ impl Acc {
         self.scores.append(&mut other.scores);
         self.positive.append(&mut other.positive);
         self.predictions.append(&mut other.predictions);
+        self.judged.append(&mut other.judged);
+        self.samples.append(&mut other.samples);
     }
 }
 
@@ -544,6 +608,7 @@ impl SceneWork<'_> {
         let (enc, opts) = (self.enc, self.opts);
         let mut part = ScenePart::default();
         let images = which.len();
+        let building = scene.scene.clone();
         // A chunk read for this call gives its descriptors up; scenes in memory lend them.
         let (per, wants) = (opts.query_images, self.wants);
         let queries = match scene {
@@ -572,7 +637,12 @@ impl SceneWork<'_> {
                 }
             }
             let mut scorer = Scorer::new(enc, Batch::one_list(db, q, Batching::Together));
-            let within = vec![self.t_max(); q.len()];
+            // A calibration's unknown samples decide without the query's room: any may need geometry.
+            let t_max = match opts.calibration_samples {
+                true => f32::INFINITY,
+                false => self.t_max(),
+            };
+            let within = vec![t_max; q.len()];
             for &method in &opts.methods {
                 let scored = scorer.score(method, &within)?;
                 if let Some(t) = scored.raw_time.filter(|_| method.reports_gap()) {
@@ -597,13 +667,23 @@ impl SceneWork<'_> {
                     for (i, t) in truth.iter().enumerate() {
                         let d = scored.decide(i, e.unwrap_or_default());
                         acc.add(d.room, *t, &d.scores, d.used_geometry);
+                        let asked = Asked {
+                            i,
+                            k,
+                            objects: q.object_count(i),
+                            truth: *t,
+                            ensemble: e,
+                            main: e_i == 0,
+                        };
+                        let judgement = self.judge(&scored, &asked, &d, acc);
                         if keep {
                             acc.predictions.push(Prediction::of(
                                 &key,
-                                &q.images[i],
+                                (&building, &q.images[i]),
                                 &q.keys[i],
                                 &db.rooms.keys,
                                 &d,
+                                judgement,
                             ));
                         }
                     }
@@ -667,6 +747,60 @@ impl SceneWork<'_> {
             tick(images);
         }
         Ok(part)
+    }
+}
+
+/// One query asked of one database: what its verdict is judged on.
+struct Asked {
+    i: usize,
+    k: usize,
+    objects: usize,
+    /// Its room in the database, `None` where the database lacks it.
+    truth: Option<usize>,
+    ensemble: Option<Ensemble>,
+    /// At the main ensemble (a calibration's samples are taken there).
+    main: bool,
+}
+
+impl SceneWork<'_> {
+    /// The verdict on query `a.i`'s answer `d` under the evaluation's calibration (kept in
+    /// `acc`); for a calibration to be fitted, its answer and its answer without its room.
+    fn judge(&self, scored: &Scored, a: &Asked, d: &Decision, acc: &mut Acc) -> Judgement {
+        let (method, raw) = (scored.method, &scored.raw[a.i]);
+        let ev = evidence(method, raw, d.room, a.objects, a.k, d.used_geometry);
+        let right = Some(d.room) == a.truth;
+        if self.opts.calibration_samples && a.main {
+            let unknown = a.truth.is_none();
+            acc.samples.push(Sample {
+                evidence: ev,
+                right,
+                unknown,
+            });
+            if let Some(t) = a.truth.filter(|_| raw.len() > 1) {
+                let g = scored.geometry[a.i].as_deref();
+                let (r, u) = decide_without(method, raw, g, t, a.ensemble.unwrap_or_default());
+                let evidence = evidence(method, &r, u.room, a.objects, a.k, u.used_geometry);
+                acc.samples.push(Sample {
+                    evidence,
+                    right: false,
+                    unknown: true,
+                });
+            }
+        }
+        let Some(c) = &self.opts.calibration else {
+            return Judgement::UNCALIBRATED;
+        };
+        let j = c.judge(method, &ev);
+        if let Some(confidence) = j.confidence {
+            let known = a.truth.is_some();
+            acc.judged.push(Judged {
+                confidence,
+                verdict: j.verdict,
+                right,
+                known,
+            });
+        }
+        j
     }
 }
 
@@ -736,6 +870,9 @@ pub fn evaluate_scenes(
     let mut names = Vec::with_capacity(n);
     for i in 0..n {
         let scene = scenes.scene(i, Part::Rooms)?;
+        if let Some(c) = &opts.calibration {
+            c.check_buildings(std::slice::from_ref(&scene.scene), "the calibration")?;
+        }
         names.push(scene.scene.clone());
         for (k_index, &k) in opts.ks.iter().enumerate() {
             let with_k = |e: InferError| match e {
@@ -743,6 +880,12 @@ pub fn evaluate_scenes(
                 other => other,
             };
             parts[k_index].push(EncodedRooms::of(enc, &scene, k, wants).map_err(with_k)?);
+        }
+    }
+    let unknown_rooms = unknown_keys(&opts.unknown_rooms, &parts[0])?;
+    if !unknown_rooms.is_empty() {
+        for part in parts.iter_mut().flatten() {
+            part.leave_out(&unknown_rooms)?;
         }
     }
     let mut databases: Vec<Vec<SceneDatabase>> = Vec::with_capacity(opts.ks.len());
@@ -868,10 +1011,31 @@ pub fn evaluate_scenes(
         .map(|((_, k, _), acc)| (*k, acc.hits.clone()))
         .collect();
     let mut predictions = Vec::new();
+    let mut samples: Vec<MethodSamples> = Vec::new();
     let results = accs
         .into_iter()
         .map(|((method, k, ens), mut acc)| {
             predictions.append(&mut acc.predictions);
+            if !acc.samples.is_empty() {
+                let at = samples
+                    .iter()
+                    .position(|s| s.method == Some(method) && s.ensemble == ens);
+                let at = at.unwrap_or_else(|| {
+                    samples.push(MethodSamples {
+                        method: Some(method),
+                        ensemble: ens,
+                        ..MethodSamples::default()
+                    });
+                    samples.len() - 1
+                });
+                samples[at].ks.push(k);
+                samples[at].samples.append(&mut acc.samples);
+            }
+            let verdicts = opts
+                .calibration
+                .as_ref()
+                .filter(|_| !acc.judged.is_empty())
+                .map(|c| Verdicts::of(&acc.judged, c.precision));
             let curve = precision_recall(&acc.scores, &acc.positive);
             let appearance = appearance_hits.get(&k).filter(|_| method.facts().geometry);
             let gain_over_appearance = appearance.and_then(|a| paired_gain(&acc.hits, a));
@@ -916,6 +1080,7 @@ pub fn evaluate_scenes(
                 precision: curve.precision,
                 recall: curve.recall,
                 curve,
+                verdicts,
             }
         })
         .collect();
@@ -929,5 +1094,85 @@ pub fn evaluate_scenes(
         skipped,
         ensembles,
         predictions,
+        unknown_rooms,
+        calibrated_on: opts.calibration.as_ref().map(|c| CalibratedOn {
+            buildings: c.buildings.clone(),
+            target_precision: c.precision,
+        }),
+        samples,
     })
+}
+
+/// The room keys `which` names among the rooms of `parts` (one per building, the first K's).
+fn unknown_keys(which: &UnknownRooms, parts: &[EncodedRooms]) -> Result<Vec<String>> {
+    let rooms_of = |p: &EncodedRooms| -> Vec<String> {
+        let mut keys = p.rooms.keys.clone();
+        keys.extend(p.skipped.iter().map(|(k, _)| k.clone()));
+        keys
+    };
+    match which {
+        UnknownRooms::None => Ok(Vec::new()),
+        UnknownRooms::Rooms(names) => names
+            .iter()
+            .map(|name| {
+                let key_of = |p: &EncodedRooms| match name.split_once('/') {
+                    Some((b, r)) if b == p.scene => format!("{}_{}_{}", p.dataset, b, r),
+                    _ => name.clone(),
+                };
+                parts
+                    .iter()
+                    .map(|p| (key_of(p), rooms_of(p)))
+                    .find_map(|(key, keys)| keys.contains(&key).then_some(key))
+                    .ok_or_else(|| {
+                        InferError::Input(format!(
+                            "--unknown-rooms: no room `{name}` in the evaluated buildings (name a room as building/room, e.g. {})",
+                            parts.first().and_then(|p| p.rooms.keys.first().map(|k| format!(
+                                "{}/{}",
+                                p.scene,
+                                k.strip_prefix(&format!("{}_{}_", p.dataset, p.scene)).unwrap_or(k)
+                            ))).unwrap_or_default()
+                        ))
+                    })
+            })
+            .collect(),
+        UnknownRooms::Share { share, seed } => {
+            crate::confidence::check_share("--unknown-rooms", *share, false)?;
+            let mut out = Vec::new();
+            // Drawn among the rooms the database holds (a left-out room is unknown already).
+            for p in parts {
+                let keys = &p.rooms.keys;
+                let n = keys.len();
+                let take = ((share * n as f64).round() as usize)
+                    .max((*share > 0.0) as usize)
+                    .min(n.saturating_sub(1));
+                let building = p.scene.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+                    (h ^ b as u64).wrapping_mul(0x100_0000_01b3)
+                });
+                let order = shuffled(n, seed ^ building);
+                out.extend(order[..take].iter().map(|&i| keys[i].clone()));
+            }
+            Ok(out)
+        }
+    }
+}
+
+/// Fit a [`Calibration`] on `scenes` (validation buildings): every method of `opts` at every K
+/// of it, each query's answer and its answer against the database without its room, weighted to
+/// `unknown_share`, thresholds for `precision`.
+pub fn calibrate(
+    enc: &Encoders,
+    scenes: &dyn Scenes,
+    opts: &EvalOptions,
+    unknown_share: f64,
+    precision: f64,
+    progress: &(dyn Fn(usize, usize) + Sync),
+) -> Result<Calibration> {
+    let opts = EvalOptions {
+        calibration_samples: true,
+        calibration: None,
+        unknown_rooms: UnknownRooms::None,
+        ..opts.clone()
+    };
+    let report = evaluate_scenes(enc, scenes, &opts, progress)?;
+    Calibration::fit(&report.scenes, &report.samples, unknown_share, precision)
 }

@@ -8,14 +8,18 @@
 //! - [`methods`]: AirLoc and the baselines of Tables I and II, each method's facts in one table;
 //! - [`score`]: the one scoring path (raw scores, geometry where asked, a decision per
 //!   ensemble) under [`eval`] (the tables) and [`locate`] (queries from a saved database);
+//! - [`confidence`]: how sure an answer is and the `room` / `unknown` verdict, fitted on
+//!   validation buildings ([`Calibration`]);
 //! - [`pr`]: precision-recall, PR-AUC, F1;
 //! - [`plot`]: PR curves and training curves as PNG;
 //! - [`extract`]: SuperPoint keypoints of photos, and the objects of a photo with its mask.
 
+pub mod confidence;
 pub mod database;
 pub mod encoders;
 pub mod error;
 pub mod eval;
+pub mod explain;
 pub mod extract;
 mod kernel;
 pub mod locate;
@@ -31,6 +35,7 @@ pub mod threads;
 #[cfg(any(test, feature = "testkit"))]
 pub mod workload;
 
+pub use confidence::{Calibration, Judgement, Verdict, Verdicts};
 pub use database::{QuerySet, RoomDatabase, SceneDatabase};
 pub use encoders::{Encoders, Fingerprints};
 pub use error::{InferError, Result};

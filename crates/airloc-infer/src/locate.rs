@@ -5,6 +5,7 @@ use airloc_data::assemble::{self, MIN_OBJECTS_EXCLUSIVE, Place};
 use airloc_data::reloc::ImageObjects;
 use serde::Serialize;
 
+use crate::confidence::{Judgement, Verdict, evidence};
 use crate::database::RoomDatabase;
 use crate::encoders::Encoders;
 use crate::matching::Ensemble;
@@ -25,12 +26,35 @@ pub struct RankedRoom {
     pub score: f32,
     /// The method's raw score (for airloc: the appearance sum).
     pub raw: f32,
+    /// The geometry score `r_r · r_q` (paper eq. 8), where geometry decided the answer.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub geometry: Option<f32>,
+}
+
+/// A query object and the object of the answered room it matched best (appearance).
+#[derive(Debug, Clone, Serialize)]
+pub struct Match {
+    /// The query object's instance id.
+    pub object: String,
+    /// The room object's instance id (empty for a database file that predates them) and the
+    /// database images the room was made from.
+    pub room_object: String,
+    pub room_images: Vec<String>,
+    /// Their cosine similarity (the object's term of eq. 3).
+    pub cosine: f32,
 }
 
 /// The answer to one query.
 #[derive(Debug, Clone, Serialize)]
 pub struct Located {
     pub method: String,
+    /// `room`: the first of `ranked` stands; `unknown`: its confidence is below the threshold of
+    /// the calibrated precision, as for a room the database does not hold.
+    pub verdict: Verdict,
+    /// The probability that the first of `ranked` is right; `null` without a calibration.
+    pub confidence: Option<f64>,
+    /// Whether a calibration (`airloc calibrate`) judged this answer.
+    pub calibrated: bool,
     /// Rooms, best first.
     pub ranked: Vec<RankedRoom>,
     pub used_geometry: bool,
@@ -38,6 +62,9 @@ pub struct Located {
     pub gap: Option<f32>,
     /// Objects of the query that counted (more than 3 keypoints).
     pub objects: usize,
+    /// When asked: per query object its best match in the first room of `ranked`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub matches: Option<Vec<Match>>,
 }
 
 /// One query of a batch: one image or a pair, scored with `method` against the rooms of
@@ -48,6 +75,8 @@ pub struct Query {
     pub method: Method,
     pub ensemble: Ensemble,
     pub scene: Option<String>,
+    /// Answer with [`Located::matches`].
+    pub matches: bool,
 }
 
 /// Rank the rooms of `db` (of `scene` only, when given) for a query made of `images`.
@@ -64,6 +93,7 @@ pub fn locate(
         method,
         ensemble,
         scene: scene.map(str::to_string),
+        matches: false,
     };
     locate_batch(db, enc, std::slice::from_ref(&query))
         .pop()
@@ -199,37 +229,109 @@ fn locate_group(
     let ensembles: Vec<Ensemble> = group.iter().map(|&(i, _)| queries[i].ensemble).collect();
     let within: Vec<f32> = ensembles.iter().map(|e| e.t_diff).collect();
     let scored = Scorer::new(enc, batch).score(method, &within)?;
-    Ok(group
+    group
         .iter()
         .enumerate()
-        .map(|(j, (_, c))| {
-            let names: Vec<(&str, &str)> = c
+        .map(|(j, &(i, c))| {
+            // Each room of the query's list: its building and its place in that building.
+            let rooms: Vec<(usize, usize)> = c
                 .scenes
                 .iter()
-                .flat_map(|&s| {
-                    let sc = &db.scenes[s];
-                    sc.rooms
-                        .keys
-                        .iter()
-                        .map(|k| (sc.scene.as_str(), k.as_str()))
-                })
+                .flat_map(|&s| (0..db.scenes[s].rooms.len()).map(move |p| (s, p)))
                 .collect();
             let d = scored.decide(j, ensembles[j]);
-            Located {
+            let objects = c.place.objects.len();
+            let ev = evidence(
+                method,
+                &scored.raw[j],
+                d.room,
+                objects,
+                db.k,
+                d.used_geometry,
+            );
+            let judgement = db
+                .calibration
+                .as_ref()
+                .map_or(Judgement::UNCALIBRATED, |cal| cal.judge(method, &ev));
+            let geometry = scored.geometry[j].as_ref().filter(|_| d.used_geometry);
+            let matches = match queries[i].matches {
+                true => Some(matches_of(db, &q, j, &c.place, rooms[d.room])?),
+                false => None,
+            };
+            Ok(Located {
                 method: method.name().to_string(),
+                verdict: judgement.verdict,
+                confidence: judgement.confidence,
+                calibrated: judgement.confidence.is_some(),
                 ranked: scored
                     .ranking(j, &d)
                     .into_iter()
-                    .map(|r| RankedRoom {
-                        scene: names[r].0.to_string(),
-                        room: names[r].1.to_string(),
-                        score: d.scores[r],
-                        raw: scored.raw[j][r],
+                    .map(|r| {
+                        let (s, p) = rooms[r];
+                        RankedRoom {
+                            scene: db.scenes[s].scene.clone(),
+                            room: db.scenes[s].rooms.keys[p].clone(),
+                            score: d.scores[r],
+                            raw: scored.raw[j][r],
+                            geometry: geometry.map(|g| g[r]),
+                        }
                     })
                     .collect(),
                 used_geometry: d.used_geometry,
                 gap: scored.gap(j),
-                objects: c.place.objects.len(),
+                objects,
+                matches,
+            })
+        })
+        .collect()
+}
+
+/// Per object of query `j` of `q` (its place `place`), the object of room `(s, p)` with the
+/// largest cosine.
+fn matches_of(
+    db: &RoomDatabase,
+    q: &PlaceSet,
+    j: usize,
+    place: &Place,
+    (s, p): (usize, usize),
+) -> Result<Vec<Match>> {
+    let room = &db.scenes[s].rooms;
+    let unit = |set: &PlaceSet, a: usize, b: usize| -> (Vec<f32>, usize) {
+        let t = set.objects.clone().narrow(0, a, b - a);
+        let [_, d] = t.dims();
+        let mut rows = airloc_model::nn::to_vec(t);
+        airloc_model::host::unit_rows(&mut rows, d);
+        (rows, d)
+    };
+    let (a, d) = unit(q, q.offsets[j], q.offsets[j + 1]);
+    let (b, _) = unit(room, room.offsets[p], room.offsets[p + 1]);
+    if place.objects.len() * d != a.len() {
+        return Err(InferError::Input(
+            "the query's objects and rows disagree".into(),
+        ));
+    }
+    Ok(place
+        .objects
+        .iter()
+        .zip(a.chunks_exact(d))
+        .map(|(o, x)| {
+            let (best, cosine) = b
+                .chunks_exact(d)
+                .map(|y| x.iter().zip(y).map(|(u, v)| u * v).sum::<f32>())
+                .enumerate()
+                .fold(
+                    (0, f32::NEG_INFINITY),
+                    |m, (z, c)| if c > m.1 { (z, c) } else { m },
+                );
+            Match {
+                object: o.id.clone(),
+                room_object: room
+                    .object_ids
+                    .get(room.offsets[p] + best)
+                    .cloned()
+                    .unwrap_or_default(),
+                room_images: room.images[p].clone(),
+                cosine,
             }
         })
         .collect())
@@ -249,7 +351,13 @@ pub fn same_answer(
             .filter(|x| x.is_finite())
             .ok_or_else(|| format!("{what}: {v} is not a finite number"))
     };
-    for field in ["method", "used_geometry", "objects"] {
+    for field in [
+        "method",
+        "used_geometry",
+        "objects",
+        "verdict",
+        "calibrated",
+    ] {
         if got[field] != want[field] || got[field].is_null() {
             return Err(format!("{field}: {} against {}", got[field], want[field]));
         }
@@ -266,6 +374,21 @@ pub fn same_answer(
         if g.to_bits() != w.to_bits() {
             return Err(format!("gap: {g} against {w}"));
         }
+    }
+    if !got["confidence"].is_null() || !want["confidence"].is_null() {
+        let (g, w) = (
+            number(&got["confidence"], "confidence")?,
+            number(&want["confidence"], "expected confidence")?,
+        );
+        if g.to_bits() != w.to_bits() {
+            return Err(format!("confidence: {g} against {w}"));
+        }
+    }
+    if got["matches"] != want["matches"] {
+        return Err(format!(
+            "matches: {} against {}",
+            got["matches"], want["matches"]
+        ));
     }
     let (Some(g), Some(w)) = (got["ranked"].as_array(), want["ranked"].as_array()) else {
         return Err("ranked: not a list".into());

@@ -41,6 +41,8 @@ pub struct PlaceSet {
     pub images: Vec<Vec<String>>,
     /// Place `p` owns objects `offsets[p]..offsets[p + 1]`.
     pub offsets: Vec<usize>,
+    /// Per object, its instance id (empty where a database file predates them).
+    pub object_ids: Vec<String>,
     /// `[O, K*D]`: per object, the mean of its views' NetVLAD vectors (not re-normalised).
     pub objects: Tensor<2>,
     /// Row-major `O x 12` geometric features.
@@ -100,12 +102,25 @@ impl PlaceSet {
                 .iter()
                 .map(|o| o - o0)
                 .collect(),
+            object_ids: self.object_ids[o0..o1].to_vec(),
             objects: rows(&self.objects, o0, o1),
             features: self.features[o0 * GEOMETRIC_FEATURES..o1 * GEOMETRIC_FEATURES].to_vec(),
             geometry: self.geometry.as_ref().map(|g| rows(g, r.start, r.end)),
             image_vlad: self.image_vlad.as_ref().map(|g| rows(g, r.start, r.end)),
             gcn: self.gcn.as_ref().map(|g| rows(g, o0, o1)),
         }
+    }
+
+    /// The places `keep` (ascending) as a set of their own.
+    pub fn select(&self, keep: &[usize]) -> Result<PlaceSet> {
+        let mut runs: Vec<std::ops::Range<usize>> = Vec::new();
+        for &p in keep {
+            match runs.last_mut() {
+                Some(r) if r.end == p => r.end += 1,
+                _ => runs.push(p..p + 1),
+            }
+        }
+        PlaceSet::concat(runs.into_iter().map(|r| self.range(r)).collect())
     }
 
     /// The places of `sets` in order, as one set (their rooms' keys are distinct: they carry
@@ -131,6 +146,7 @@ impl PlaceSet {
             keys: Vec::new(),
             images: Vec::new(),
             offsets: vec![0],
+            object_ids: Vec::new(),
             objects: Tensor::cat(sets.iter().map(|s| s.objects.clone()).collect(), 0),
             features: Vec::new(),
             geometry: None,
@@ -147,6 +163,7 @@ impl PlaceSet {
             let base = out.offsets[out.offsets.len() - 1];
             out.offsets.extend(s.offsets[1..].iter().map(|o| base + o));
             out.keys.extend(s.keys);
+            out.object_ids.extend(s.object_ids);
             out.images.extend(s.images);
             out.features.extend(s.features);
         }
@@ -186,6 +203,10 @@ impl PlaceSet {
             keys: places.iter().map(|p| p.room.clone()).collect(),
             images: places.iter().map(|p| p.images.clone()).collect(),
             offsets,
+            object_ids: places
+                .iter()
+                .flat_map(|p| p.objects.iter().map(|o| o.id.clone()))
+                .collect(),
             objects,
             features,
             geometry: None,

@@ -25,7 +25,7 @@ const EMBEDDED_FONT: &[u8] = include_bytes!("../fonts/DejaVuSans.ttf");
 
 /// Register plotters' `sans-serif` once per process: the `.ttf` that `AIRLOC_FONT` names, else
 /// the embedded DejaVu Sans.
-fn font() -> Result<()> {
+pub(crate) fn font() -> Result<()> {
     static FONT: OnceLock<std::result::Result<(), String>> = OnceLock::new();
     FONT.get_or_init(|| {
         if let Some(p) = std::env::var_os("AIRLOC_FONT").map(PathBuf::from) {
@@ -80,13 +80,13 @@ fn render(
     finish(tmp, &svg_path)
 }
 
-fn tmp_of(path: &Path, suffix: &str) -> Result<TempPath> {
+pub(crate) fn tmp_of(path: &Path, suffix: &str) -> Result<TempPath> {
     airloc_data::atomic::temp_beside(path, "", suffix)
         .map(|t| t.into_temp_path())
         .map_err(|(p, e)| InferError::Input(format!("{}: {e}", p.display())))
 }
 
-fn finish(tmp: TempPath, path: &Path) -> Result<()> {
+pub(crate) fn finish(tmp: TempPath, path: &Path) -> Result<()> {
     airloc_data::atomic::persist(tmp, path)
         .map_err(|(p, e)| InferError::Input(format!("{}: {e}", p.display())))
 }
@@ -302,12 +302,102 @@ pub fn all(report: &Report, path: &Path) -> Result<Vec<PathBuf>> {
             written.push(p);
         }
     }
+    if report.results.iter().any(|r| r.verdicts.is_some()) {
+        for (what, draw) in [
+            (
+                "reliability",
+                reliability as fn(&Report, &Path) -> Result<()>,
+            ),
+            ("risk_coverage", risk_coverage),
+        ] {
+            let p = beside(what);
+            draw(report, &p)?;
+            written.push(p);
+        }
+    }
     if !report.predictions.is_empty() {
         let p = beside("confusion");
         confusion(report, &p)?;
         written.push(p);
     }
     Ok(written)
+}
+
+/// Each method's verdict figures at each K (airloc at the main ensemble), in table order.
+fn verdict_rows(report: &Report) -> Vec<(usize, Vec<(String, &crate::Verdicts)>)> {
+    ks_of(report)
+        .into_iter()
+        .map(|k| {
+            let rows = methods_of(report)
+                .into_iter()
+                .filter_map(|m| Some((m.to_string(), row_of(report, k, m)?.verdicts.as_ref()?)))
+                .collect();
+            (k, rows)
+        })
+        .filter(|(_, rows): &(usize, Vec<_>)| !rows.is_empty())
+        .collect()
+}
+
+/// The reliability diagram: per K, each method's accuracy (%) against its confidence (%) over
+/// the bins that hold answers, beside the diagonal a calibrated confidence follows.
+pub fn reliability(report: &Report, path: &Path) -> Result<()> {
+    let rows = verdict_rows(report);
+    let titles: Vec<String> = rows
+        .iter()
+        .map(|(k, _)| format!("Reliability, K = {k}"))
+        .collect();
+    let panels: Vec<Panel<'_>> = rows
+        .iter()
+        .zip(&titles)
+        .map(|((_, methods), title)| {
+            let mut series = vec![("calibrated".to_string(), vec![(0.0, 0.0), (100.0, 100.0)])];
+            series.extend(methods.iter().map(|(m, v)| {
+                let pts = v
+                    .reliability
+                    .iter()
+                    .filter(|b| b.answers > 0.0)
+                    .map(|b| (100.0 * b.mean_confidence, 100.0 * b.accuracy))
+                    .collect();
+                (format!("{m} (ECE {:.3})", v.ece), pts)
+            }));
+            Panel {
+                title,
+                y_label: "right answers (%)",
+                series,
+            }
+        })
+        .collect();
+    line_panels(&panels, "confidence (%)", None, path)
+}
+
+/// Risk against coverage: per K, the share of wrong answers (%) among those accepted, most
+/// confident first, against the share accepted (%).
+pub fn risk_coverage(report: &Report, path: &Path) -> Result<()> {
+    let rows = verdict_rows(report);
+    let titles: Vec<String> = rows
+        .iter()
+        .map(|(k, _)| format!("Risk-coverage, K = {k}"))
+        .collect();
+    let panels: Vec<Panel<'_>> = rows
+        .iter()
+        .zip(&titles)
+        .map(|((_, methods), title)| Panel {
+            title,
+            y_label: "wrong answers accepted (%)",
+            series: methods
+                .iter()
+                .map(|(m, v)| {
+                    let pts = v
+                        .risk_coverage
+                        .iter()
+                        .map(|p| (100.0 * p[0], 100.0 * p[1]))
+                        .collect();
+                    (m.clone(), pts)
+                })
+                .collect(),
+        })
+        .collect();
+    line_panels(&panels, "answers accepted (%)", None, path)
 }
 
 /// Precision over recall, one panel per K and one curve per method (for `airloc`, the

@@ -71,6 +71,7 @@ pub fn database(enc: &Encoders, rooms: usize, z: usize) -> Result<RoomDatabase> 
         fingerprints: enc.fingerprints().clone(),
         wants,
         scenes: vec![scene],
+        calibration: None,
     })
 }
 
@@ -165,6 +166,7 @@ pub fn locate_cases<'a>(
                 method: Method::Airloc,
                 ensemble: Ensemble { t_diff: -1.0, w },
                 scene: None,
+                matches: false,
             })
             .collect();
         // Each query's NetVLAD and products; the database and the weights read once.

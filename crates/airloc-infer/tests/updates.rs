@@ -124,10 +124,12 @@ fn a_batch_answers_as_its_queries_alone() {
             method: [Method::Airloc, Method::Appearance, Method::Gcn][i % 3],
             ensemble: Ensemble::default(),
             scene: (i % 2 == 0).then(|| scenes[0].scene.clone()),
+            matches: false,
         });
     }
     queries.push(Query {
         scene: Some("nowhere".into()),
+        matches: false,
         ..queries[0].clone()
     });
     let batch = locate_batch(&db, &enc, &queries);

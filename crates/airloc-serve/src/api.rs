@@ -42,6 +42,9 @@ pub struct LocateRequest {
     pub t_diff: Option<f32>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub w: Option<f32>,
+    /// Answer with each query object's best match in the answered room (`matches`).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub explain: bool,
 }
 
 /// Milliseconds spent on a request.

@@ -41,6 +41,8 @@ pub struct ServeOptions {
     pub batch: BatchOptions,
     /// Rooms answered when a query does not say.
     pub top: usize,
+    /// The calibration answers are judged by, in place of the one the database files hold.
+    pub calibration: Option<airloc_infer::Calibration>,
 }
 
 impl Default for ServeOptions {
@@ -53,6 +55,7 @@ impl Default for ServeOptions {
             answer_timeout: Duration::from_secs(10),
             batch: BatchOptions::default(),
             top: 5,
+            calibration: None,
         }
     }
 }
@@ -77,6 +80,9 @@ impl Service {
     ) -> Result<Arc<Service>, StoreError> {
         let enc = Arc::new(enc);
         let store = Arc::new(Store::open(dbs, enc.clone())?);
+        if let Some(c) = &options.calibration {
+            store.judge_by(c.clone());
+        }
         let metrics = Arc::new(Metrics::default());
         let batcher = Batcher::start(options.batch, store.clone(), enc.clone(), metrics.clone());
         Ok(Arc::new(Service {
@@ -510,6 +516,7 @@ async fn locate(State(s): Shared, headers: HeaderMap, req: Request) -> Result<Re
                 .transpose()?,
             t_diff: num("t_diff")?,
             w: num("w")?,
+            explain: field("explain").is_some_and(|v| matches!(v.trim(), "true" | "1")),
         };
         let (images, took) = photo_objects(&s, &up).await?;
         (request, images, Some(took))
@@ -544,6 +551,7 @@ async fn locate(State(s): Shared, headers: HeaderMap, req: Request) -> Result<Re
             method,
             ensemble,
             scene: request.building.clone(),
+            matches: request.explain,
         })
         .map_err(|_| {
             ApiError(

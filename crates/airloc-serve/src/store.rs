@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex, RwLock};
 
 use airloc_data::reloc::ImageObjects;
-use airloc_infer::{Encoders, InferError, RoomDatabase, SceneDatabase};
+use airloc_infer::{Calibration, Encoders, InferError, RoomDatabase, SceneDatabase};
 
 use crate::api::{BuildingInfo, RoomInfo};
 
@@ -34,6 +34,9 @@ pub struct Snapshot {
     pub owner: Vec<usize>,
     /// K of each file's header.
     ks: Vec<usize>,
+    /// The calibration each file holds (kept when the file is rewritten); the answers are
+    /// judged by `db.calibration`: the service's, else the first file's.
+    calibrations: Vec<Option<Calibration>>,
 }
 
 /// The databases: the current snapshot is read without waiting; writes take turns.
@@ -48,11 +51,12 @@ pub struct Store {
 fn load(files: &[PathBuf], enc: &Encoders) -> Result<Snapshot, StoreError> {
     let file_err = |e: InferError| StoreError::File(e.to_string());
     let mut merged: Option<RoomDatabase> = None;
-    let (mut owner, mut ks) = (Vec::new(), Vec::new());
+    let (mut owner, mut ks, mut calibrations) = (Vec::new(), Vec::new(), Vec::new());
     for (i, path) in files.iter().enumerate() {
         let db = RoomDatabase::load(path, enc.device()).map_err(file_err)?;
         db.check_encoders(enc, path).map_err(file_err)?;
         ks.push(db.k);
+        calibrations.push(db.calibration.clone());
         match &mut merged {
             None => {
                 owner.extend(std::iter::repeat_n(i, db.scenes.len()));
@@ -79,11 +83,19 @@ fn load(files: &[PathBuf], enc: &Encoders) -> Result<Snapshot, StoreError> {
                     owner.push(i);
                     m.scenes.push(s);
                 }
+                if m.calibration.is_none() {
+                    m.calibration = db.calibration;
+                }
             }
         }
     }
     let db = merged.ok_or_else(|| StoreError::File("no database file given (--db)".into()))?;
-    Ok(Snapshot { db, owner, ks })
+    Ok(Snapshot {
+        db,
+        owner,
+        ks,
+        calibrations,
+    })
 }
 
 impl Store {
@@ -100,6 +112,14 @@ impl Store {
             writer: Mutex::new(()),
             enc,
         })
+    }
+
+    /// Judge every answer by `calibration` (the files' own stay as they are).
+    pub fn judge_by(&self, calibration: Calibration) {
+        let _turn = self.turn();
+        let mut snap = (*self.current()).clone();
+        snap.db.calibration = Some(calibration);
+        self.publish(snap);
     }
 
     pub fn files(&self) -> &[PathBuf] {
@@ -143,6 +163,7 @@ impl Store {
                 .filter(|(_, o)| **o == f)
                 .map(|(s, _)| s.clone())
                 .collect(),
+            calibration: snap.calibrations[f].clone(),
         };
         db.save(&self.files[f])
             .map_err(|e| StoreError::File(format!("writing the database: {e}")))

@@ -901,3 +901,96 @@ fn the_api_follows_its_openapi_document() {
         assert_eq!(h["version"], env!("CARGO_PKG_VERSION"), "{probe}");
     }
 }
+
+/// Fields of `value` that the schema `name` of the OpenAPI document does not list, and the
+/// required ones it lacks.
+fn undocumented(doc: &Value, name: &str, value: &Value) -> Vec<String> {
+    let schema = &doc["components"]["schemas"][name];
+    let props = schema["properties"].as_object().expect("properties");
+    let mut off: Vec<String> = value
+        .as_object()
+        .expect("an object")
+        .keys()
+        .filter(|k| !props.contains_key(*k))
+        .map(|k| format!("{name}.{k} undocumented"))
+        .collect();
+    for r in schema["required"].as_array().into_iter().flatten() {
+        if value.get(r.as_str().unwrap_or_default()).is_none() {
+            off.push(format!("{name}.{r} required and absent"));
+        }
+    }
+    off
+}
+
+/// A calibrated database: the service's answers carry the verdict, the confidence and, with
+/// `explain`, the matches, all as `locate` gives them, and every field is the document's.
+#[test]
+fn a_calibrated_answer_is_locates_and_the_documents() {
+    use airloc_infer::eval::{EvalOptions, Loaded, calibrate};
+    use airloc_infer::locate::{Query, locate_batch};
+    let scenes = scenes();
+    let enc = encoders();
+    let opts = EvalOptions {
+        ks: vec![1],
+        methods: vec![Method::Airloc, Method::Appearance],
+        ..EvalOptions::default()
+    };
+    let first = std::slice::from_ref(&scenes[0]);
+    let c = calibrate(&enc, &Loaded(first), &opts, 0.25, 0.9, &|_, _| {}).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("db.safetensors");
+    let mut db = write_db(&scenes[1..], &path);
+    db.calibration = Some(c);
+    db.save(&path).unwrap();
+    let db = RoomDatabase::load(&path, &Device::flex()).unwrap();
+    let run = start(vec![path], options(), false);
+    let doc: Value = serde_json::from_str(airloc_serve::service::OPENAPI).unwrap();
+    let mut client = run.client();
+    let (mut answered, mut unknown) = (0, 0);
+    for q in &scenes[1].queries {
+        for method in [Method::Airloc, Method::Appearance, Method::Gcn] {
+            let query = Query {
+                images: vec![q.image.clone()],
+                method,
+                ensemble: Ensemble::default(),
+                scene: None,
+                matches: true,
+            };
+            let Ok(want) = locate_batch(&db, &enc, &[query]).pop().unwrap() else {
+                continue;
+            };
+            let body = query_json(
+                &q.image,
+                true,
+                json!({ "method": method.name(), "top": 1000, "explain": true }),
+            );
+            let r = client.json("POST", "/v1/locate", None, &body).unwrap();
+            assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
+            let got = r.json();
+            same_answer(
+                &got,
+                &wire(&want),
+                &format!("{} ({})", q.image.name, method.name()),
+            );
+            // A method the calibration does not cover (gcn) says so.
+            assert_eq!(got["calibrated"], json!(method != Method::Gcn));
+            let mut off = undocumented(&doc, "LocateResponse", &got);
+            for m in got["matches"].as_array().expect("matches") {
+                off.extend(undocumented(&doc, "Match", m));
+            }
+            for room in got["ranked"].as_array().unwrap() {
+                off.extend(undocumented(&doc, "RankedRoom", room));
+            }
+            assert!(off.is_empty(), "{off:?}");
+            let verdicts = doc["components"]["schemas"]["LocateResponse"]["properties"]["verdict"]
+                ["enum"]
+                .as_array()
+                .unwrap();
+            assert!(verdicts.contains(&got["verdict"]));
+            unknown += (got["verdict"] == "unknown") as usize;
+            answered += 1;
+        }
+    }
+    assert!(answered > 0);
+    println!("{answered} answers compared, {unknown} of them unknown");
+}
