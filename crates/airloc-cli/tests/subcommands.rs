@@ -769,7 +769,10 @@ fn calibrate_then_eval_and_locate_give_verdicts_and_confidence() {
     // The last image of the first room (past the database's K = 1).
     let rooms = world.join("database_raw/synthetic/test00/rooms");
     let room = rooms.join(&airloc_data::reloc::subdirs(&rooms).unwrap()[0]);
-    let last = airloc_data::reloc::room_image_ids(&room).unwrap().pop().unwrap();
+    let last = airloc_data::reloc::room_image_ids(&room)
+        .unwrap()
+        .pop()
+        .unwrap();
     let points = room.join(format!("points/{last}.pkl"));
     let mask = room.join(format!("raw_data/{last}_instance-seg.png"));
     let picture = dir.path().join("why.png");

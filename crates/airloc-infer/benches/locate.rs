@@ -5,10 +5,11 @@
 
 use airloc_data::assemble::{Place, assemble_place};
 use airloc_data::reloc::ImageObjects;
+use airloc_infer::confidence::{MethodSamples, Sample, evidence};
 use airloc_infer::matching::{appearance_scores, geometry_scores};
 use airloc_infer::places::PlaceSet;
 use airloc_infer::workload::{image, locate_cases};
-use airloc_infer::{Encoders, RoomDatabase, workload};
+use airloc_infer::{Calibration, Encoders, Ensemble, Method, RoomDatabase, locate, workload};
 use airloc_model::Device;
 use airloc_model::workload::Lcg as Rng;
 
@@ -100,5 +101,61 @@ fn stream(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, stages, batched, stream);
+/// A calibration of `airloc` fitted on made-up answers (the cost does not depend on its fit).
+fn calibration() -> Calibration {
+    let mut rng = Rng(3);
+    let samples: Vec<Sample> = (0..400)
+        .map(|i| {
+            let raw: Vec<f32> = (0..7).map(|_| rng.next()).collect();
+            let answer = i % 7;
+            Sample {
+                evidence: evidence(Method::Airloc, &raw, answer, 10, 1, false),
+                right: i % 3 == 0,
+                unknown: i % 4 == 0,
+            }
+        })
+        .collect();
+    let set = MethodSamples {
+        method: Some(Method::Airloc),
+        ensemble: Some(Ensemble::default()),
+        ks: vec![1],
+        samples,
+    };
+    Calibration::fit(&["val".into()], &[set], 0.25, 0.95).unwrap()
+}
+
+/// What the verdict costs at 1,000 rooms: `locate` with and without a calibration on the
+/// database, side by side, and one answer's evidence and judgement alone.
+fn verdict(c: &mut Criterion) {
+    let enc = encoders();
+    let mut db = database(&enc, 1000, 10);
+    let query = image(&mut Rng(9), 10, "query".into());
+    let cal = calibration();
+    let mut group = c.benchmark_group("verdict_1000rooms");
+    group.sample_size(20);
+    for calibrated in [false, true] {
+        db.calibration = calibrated.then(|| cal.clone());
+        let id = if calibrated {
+            "calibrated"
+        } else {
+            "uncalibrated"
+        };
+        let images = std::slice::from_ref(&query);
+        group.bench_function(BenchmarkId::new("locate", id), |b| {
+            b.iter(|| locate(&db, &enc, images, Method::Airloc, Ensemble::default(), None))
+        });
+    }
+    let raw: Vec<f32> = (0..1000).map(|i| (i as f32 * 0.37).sin()).collect();
+    group.bench_function("evidence_and_judge", |b| {
+        b.iter(|| {
+            cal.judge(
+                Method::Airloc,
+                &evidence(Method::Airloc, &raw, 3, 10, 1, false),
+            )
+        })
+    });
+    group.finish();
+}
+
+criterion_group!(benches, stages, batched, stream, verdict);
 criterion_main!(benches);

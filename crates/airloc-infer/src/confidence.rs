@@ -83,17 +83,18 @@ pub fn evidence(
         .filter(|&(r, _)| r != answer)
         .map(|(_, &s)| s as f64 / per)
         .collect();
-    others.sort_by(f64::total_cmp);
     // One room: nothing to confuse it with, the largest margin the model knows.
     let (margin, over_median) = match others.len() {
         0 => (1.0, 1.0),
         n => {
+            let second = others.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+            let (below, mid, _) = others.select_nth_unstable_by(n / 2, f64::total_cmp);
             let median = match n % 2 {
-                1 => others[n / 2],
-                _ => 0.5 * (others[n / 2 - 1] + others[n / 2]),
+                1 => *mid,
+                _ => 0.5 * (*mid + below.iter().copied().fold(f64::NEG_INFINITY, f64::max)),
             };
             (
-                (top - others[n - 1]).clamp(-1.0, 1.0),
+                (top - second).clamp(-1.0, 1.0),
                 (top - median).clamp(-1.0, 1.0),
             )
         }

@@ -867,7 +867,17 @@ pub fn line_panels(
             for (i, (name, points)) in panel.series.iter().enumerate() {
                 line(&mut chart, points, i, name.clone(), 1)?;
             }
-            legend(&mut chart, SeriesLabelPosition::UpperRight)?;
+            // The legend where it covers the fewest points: a box per line, 7 % of the height.
+            let lines: Vec<Vec<(f64, f64)>> = panel.series.iter().map(|s| s.1.clone()).collect();
+            let rows = panel.series.len() + mark.is_some() as usize;
+            let share = (0.45, (0.07 * rows as f64).min(0.7));
+            let at = emptiest(
+                &lines,
+                (x0 - x_pad, x_hi + x_pad),
+                (y0 - pad, y1 + pad),
+                share,
+            );
+            legend(&mut chart, at)?;
         }
         root.present().map_err(text)
     }
