@@ -776,26 +776,23 @@ fn calibrate_then_eval_and_locate_give_verdicts_and_confidence() {
     let points = room.join(format!("points/{last}.pkl"));
     let mask = room.join(format!("raw_data/{last}_instance-seg.png"));
     let picture = dir.path().join("why.png");
-    let locate = |extra: &[&str]| {
+    let locate = |db: &Path, extra: &[&str]| {
         let mut a = vec![
             "locate",
             "--db",
-            s(&db),
+            s(db),
             "--netvlad",
             s(&nv),
             "--points",
             s(&points),
-            "--mask",
-            s(&mask),
-            "--method",
-            "appearance",
         ];
+        a.extend_from_slice(&["--mask", s(&mask), "--method", "appearance"]);
         a.extend_from_slice(extra);
         airloc(&a)
     };
-    let t = failed(&locate(&["--explain", "why.jpg"]), 2);
+    let t = failed(&locate(&db, &["--explain", "why.jpg"]), 2);
     assert!(t.contains(".png"), "{t}");
-    let o = locate(&["--explain", s(&picture), "--json", "-"]);
+    let o = locate(&db, &["--explain", s(&picture), "--json", "-"]);
     assert!(o.status.success(), "{}", text(&o));
     let answer: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(answer["calibrated"], true, "{answer}");
@@ -807,19 +804,9 @@ fn calibrate_then_eval_and_locate_give_verdicts_and_confidence() {
     assert!(!answer["matches"].as_array().unwrap().is_empty());
     assert!(std::fs::read(&picture).unwrap().starts_with(b"\x89PNG"));
     // The text answer leads with the verdict and its confidence.
-    let first = ok(&[
-        "locate",
-        "--db",
-        s(&db),
-        "--netvlad",
-        s(&nv),
-        "--points",
-        s(&points),
-        "--mask",
-        s(&mask),
-        "--method",
-        "appearance",
-    ]);
+    let o = locate(&db, &[]);
+    assert!(o.status.success(), "{}", text(&o));
+    let first = text(&o);
     let lead: Vec<&str> = first.lines().take(2).collect();
     assert!(
         lead[0].starts_with("room ") || lead[0].starts_with("unknown"),
@@ -835,38 +822,12 @@ fn calibrate_then_eval_and_locate_give_verdicts_and_confidence() {
             .status
             .success()
     );
-    let o = airloc(&[
-        "locate",
-        "--db",
-        s(&bare),
-        "--netvlad",
-        s(&nv),
-        "--points",
-        s(&points),
-        "--mask",
-        s(&mask),
-        "--json",
-        "-",
-        "--method",
-        "appearance",
-    ]);
+    let o = locate(&bare, &["--json", "-"]);
     let answer: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(
         (answer["calibrated"].clone(), answer["confidence"].clone()),
         (false.into(), serde_json::Value::Null)
     );
-    let o = airloc(&[
-        "locate",
-        "--db",
-        s(&bare),
-        "--netvlad",
-        s(&nv),
-        "--points",
-        s(&points),
-        "--mask",
-        s(&mask),
-        "--method",
-        "appearance",
-    ]);
+    let o = locate(&bare, &[]);
     assert!(text(&o).contains("not calibrated"), "{}", text(&o));
 }
