@@ -1123,6 +1123,18 @@ pub fn run_calibrate(a: CalibrateArgs, device: &Device) -> Result<()> {
             m.ece
         );
     }
+    say!(
+        a.json,
+        "thresholds by K (a database of a K fitted is judged at its own):"
+    );
+    for m in &c.methods {
+        let by: Vec<String> = m
+            .by_k
+            .iter()
+            .map(|b| format!("K={} {:.3}", b.k, b.threshold))
+            .collect();
+        say!(a.json, "  {:<12} {}", m.method, by.join(", "));
+    }
     say!(a.json, "wrote {}", a.out.display());
     a.json.write(&c)?;
     Ok(())

@@ -255,7 +255,7 @@ mod with_service {
         if a.judging.calibration.is_none() && a.judging.precision.is_some() {
             let held = service.store.current().db.calibration.clone();
             if let Some(c) = a.judging.resolve(held)? {
-                service.store.judge_by(c);
+                service.store.judge_by(c)?;
             }
         }
         let snap = service.store.current();

@@ -109,6 +109,7 @@ fn calibration() -> Calibration {
             let raw: Vec<f32> = (0..7).map(|_| rng.next()).collect();
             let answer = i % 7;
             Sample {
+                k: 1,
                 evidence: evidence(Method::Airloc, &raw, answer, 10, 1, false),
                 right: i % 3 == 0,
                 unknown: i % 4 == 0,
@@ -151,6 +152,8 @@ fn verdict(c: &mut Criterion) {
             cal.judge(
                 Method::Airloc,
                 &evidence(Method::Airloc, &raw, 3, 10, 1, false),
+                1,
+                raw.len(),
             )
         })
     });

@@ -4,8 +4,9 @@
 //!
 //! A method's scores rank rooms; they do not carry from one database to another (a normalised
 //! score shrinks as rooms are added). The confidence is a logistic model of what does carry
-//! ([`evidence`]): the answered room's raw score per query object, its margin over the best
-//! other room, the query's object count, K and whether geometry decided. Validation also needs
+//! ([`evidence`]): per query object, the answered room's raw score over the median room's and
+//! its margin over the best other room; the query's object count, K and whether geometry
+//! decided. A list of one room has nothing to compare the answer with: it is not judged. Validation also needs
 //! queries of rooms the database does not hold: each validation query is scored a second time
 //! against the database without its own room ([`Sample`]), an answer that is wrong by
 //! construction. The two kinds are weighted to the share of unknown-room queries expected
@@ -116,6 +117,8 @@ pub fn evidence(
 /// One validation answer: its evidence and whether the answered room was the query's.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Sample {
+    /// The K of the database it was scored against.
+    pub k: usize,
     pub evidence: [f64; EVIDENCE_LEN],
     pub right: bool,
     /// Scored against a database without the query's room (its answer wrong by construction).
@@ -182,14 +185,43 @@ pub struct MethodCalibration {
     /// precision of the answers accepted and the share accepted.
     pub precision_at: Vec<f64>,
     pub accepted_at: Vec<f64>,
-    /// The threshold of the target precision (`unknown` below it).
+    /// The threshold of the target precision over all K (`unknown` below it), for a database of
+    /// a K not fitted.
     pub threshold: f64,
+    /// Per K fitted, the same table and threshold on that K's answers alone: a database of that
+    /// K is judged by its own.
+    #[serde(default)]
+    pub by_k: Vec<ByK>,
     /// Validation answers fitted: right-room answers, wrong ones, unknown-room ones.
     pub right: usize,
     pub wrong: usize,
     pub unknown: usize,
     /// The expected calibration error on validation.
     pub ece: f64,
+}
+
+/// One K's precision table and threshold ([`MethodCalibration::by_k`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ByK {
+    pub k: usize,
+    /// Validation answers at this K.
+    pub answers: usize,
+    pub precision_at: Vec<f64>,
+    pub accepted_at: Vec<f64>,
+    pub threshold: f64,
+}
+
+/// Validation answers a threshold must accept (weighted) for its precision to count.
+const MIN_ACCEPTED: f64 = 10.0;
+
+/// The lowest threshold `i / THRESHOLDS` whose accepted answers, [`MIN_ACCEPTED`] of the
+/// `answers` or more, reach `precision` (1: refuse all).
+fn threshold_of(precision_at: &[f64], accepted_at: &[f64], answers: usize, precision: f64) -> f64 {
+    (0..precision_at.len())
+        .find(|&i| accepted_at[i] * answers as f64 >= MIN_ACCEPTED && precision_at[i] >= precision)
+        .map(|i| i as f64 / THRESHOLDS as f64)
+        .unwrap_or(1.0)
 }
 
 /// Confidence models fitted on validation buildings, per method ([`Calibration::fit`]).
@@ -239,12 +271,21 @@ impl MethodCalibration {
         sigmoid(z)
     }
 
-    /// The lowest threshold whose accepted validation answers reach `precision` (1: refuse all).
-    fn threshold_for(&self, precision: f64) -> f64 {
-        (0..self.precision_at.len())
-            .find(|&i| self.accepted_at[i] > 0.0 && self.precision_at[i] >= precision)
-            .map(|i| i as f64 / THRESHOLDS as f64)
-            .unwrap_or(1.0)
+    /// Every threshold set for `precision`: over all K and per K.
+    fn set_thresholds(&mut self, precision: f64) {
+        let all = self.right + self.wrong + self.unknown;
+        self.threshold = threshold_of(&self.precision_at, &self.accepted_at, all, precision);
+        for b in &mut self.by_k {
+            b.threshold = threshold_of(&b.precision_at, &b.accepted_at, b.answers, precision);
+        }
+    }
+
+    /// The threshold a database of `k` images per room is judged at.
+    pub fn threshold_at(&self, k: usize) -> f64 {
+        self.by_k
+            .iter()
+            .find(|b| b.k == k)
+            .map_or(self.threshold, |b| b.threshold)
     }
 }
 
@@ -384,6 +425,7 @@ impl Calibration {
                 precision_at: Vec::new(),
                 accepted_at: Vec::new(),
                 threshold: 1.0,
+                by_k: Vec::new(),
                 right: s.iter().filter(|s| s.right).count(),
                 wrong: s.iter().filter(|s| !s.right && !s.unknown).count(),
                 unknown,
@@ -391,17 +433,34 @@ impl Calibration {
             };
             let conf: Vec<f64> = xs.iter().map(|x| m.confidence(x)).collect();
             (m.precision_at, m.accepted_at) = precision_table(&conf, &ys, &ws);
-            m.threshold = m.threshold_for(precision);
+            for &k in ks {
+                let of_k: Vec<usize> = (0..s.len()).filter(|&i| s[i].k == k).collect();
+                let pick =
+                    |v: &dyn Fn(usize) -> f64| of_k.iter().map(|&i| v(i)).collect::<Vec<f64>>();
+                let (c, w) = (pick(&|i| conf[i]), pick(&|i| ws[i]));
+                let y: Vec<bool> = of_k.iter().map(|&i| ys[i]).collect();
+                let (precision_at, accepted_at) = precision_table(&c, &y, &w);
+                m.by_k.push(ByK {
+                    k,
+                    answers: of_k.len(),
+                    precision_at,
+                    accepted_at,
+                    threshold: 1.0,
+                });
+            }
+            m.set_thresholds(precision);
             m.ece = reliability(&conf, &ys, &ws).1;
             methods.push(m);
         }
-        Ok(Calibration {
+        let c = Calibration {
             version: CALIBRATION_VERSION,
             buildings: buildings.to_vec(),
             unknown_share,
             precision,
             methods,
-        })
+        };
+        c.check("the calibration fitted")?;
+        Ok(c)
     }
 
     /// The same models with thresholds for another target precision.
@@ -409,7 +468,7 @@ impl Calibration {
         check_share("the target precision", precision, true)?;
         self.precision = precision;
         for m in &mut self.methods {
-            m.threshold = m.threshold_for(precision);
+            m.set_thresholds(precision);
         }
         Ok(self)
     }
@@ -419,15 +478,27 @@ impl Calibration {
         self.methods.iter().find(|m| m.method == method.name())
     }
 
-    /// An answer judged by `method`'s model (uncalibrated where none was fitted).
-    pub fn judge(&self, method: Method, evidence: &[f64; EVIDENCE_LEN]) -> Judgement {
-        match self.of(method) {
+    /// An answer among `rooms` rooms of a database of `k` images per room judged by `method`'s
+    /// model: uncalibrated where none was fitted, for a list of one room, or where the evidence
+    /// is not finite. A threshold of 1 refuses every answer.
+    pub fn judge(
+        &self,
+        method: Method,
+        evidence: &[f64; EVIDENCE_LEN],
+        k: usize,
+        rooms: usize,
+    ) -> Judgement {
+        match self.of(method).filter(|_| rooms >= 2) {
             None => Judgement::UNCALIBRATED,
             Some(m) => {
                 let c = m.confidence(evidence);
+                if !c.is_finite() {
+                    return Judgement::UNCALIBRATED;
+                }
+                let t = m.threshold_at(k);
                 Judgement {
                     confidence: Some(c),
-                    verdict: if c >= m.threshold {
+                    verdict: if c >= t && t < 1.0 {
                         Verdict::Room
                     } else {
                         Verdict::Unknown
@@ -485,8 +556,14 @@ impl Calibration {
                 self.version
             ));
         }
-        for m in &self.methods {
+        check_share("the target precision", self.precision, true)
+            .and_then(|()| check_share("the unknown share", self.unknown_share, false))
+            .map_err(|e| InferError::Input(format!("{source}: {e}")))?;
+        for (i, m) in self.methods.iter().enumerate() {
             Method::parse(&m.method).map_err(|e| InferError::Input(format!("{source}: {e}")))?;
+            if self.methods[..i].iter().any(|o| o.method == m.method) {
+                return bad(format!("{} is fitted twice", m.method));
+            }
             let n = EVIDENCE.len();
             if m.weights.len() != n || m.mean.len() != n || m.scale.len() != n {
                 return bad(format!(
@@ -501,10 +578,22 @@ impl Calibration {
                     m.method
                 ));
             }
-            if !(0.0..=1.0).contains(&m.threshold) {
+            let thresholds = std::iter::once(m.threshold).chain(m.by_k.iter().map(|b| b.threshold));
+            if thresholds.into_iter().any(|t| !(0.0..=1.0).contains(&t)) {
+                return bad(format!("{}: a threshold is not in [0, 1]", m.method));
+            }
+            let tables = std::iter::once((&m.precision_at, &m.accepted_at))
+                .chain(m.by_k.iter().map(|b| (&b.precision_at, &b.accepted_at)));
+            let bad_table = |(p, a): (&Vec<f64>, &Vec<f64>)| {
+                p.len() != THRESHOLDS + 1
+                    || a.len() != THRESHOLDS + 1
+                    || !p.iter().chain(a).all(|v| v.is_finite())
+            };
+            if tables.into_iter().any(bad_table) {
                 return bad(format!(
-                    "{}: threshold {} is not in [0, 1]",
-                    m.method, m.threshold
+                    "{}: expected precision tables of {} thresholds",
+                    m.method,
+                    THRESHOLDS + 1
                 ));
             }
         }
@@ -709,6 +798,7 @@ mod tests {
                     let mut e = [1.0, s, m, m.sqrt(), 2.0, 0.0, 0.0, 0.0, 0.0];
                     e[4] += uniform(&mut state);
                     Sample {
+                        k: 1,
                         evidence: e,
                         right,
                         unknown,
@@ -737,7 +827,7 @@ mod tests {
         let judged: Vec<Judged> = test
             .iter()
             .map(|s| {
-                let j = c.judge(Method::Appearance, &s.evidence);
+                let j = c.judge(Method::Appearance, &s.evidence, 1, 2);
                 Judged {
                     confidence: j.confidence.expect("calibrated"),
                     verdict: j.verdict,
@@ -763,6 +853,50 @@ mod tests {
         // A stricter target raises the threshold.
         let strict = c.clone().with_precision(0.97).expect("precision");
         assert!(strict.methods[0].threshold > m.threshold);
+    }
+
+    /// A list of one room is not judged; a threshold of 1 (no confidence reached the target on
+    /// validation) refuses every answer, even one of confidence 1.
+    #[test]
+    fn one_room_is_not_judged_and_a_threshold_of_one_refuses_all() {
+        let m = MethodCalibration {
+            method: "appearance".into(),
+            ensemble: None,
+            ks: vec![1],
+            mean: vec![0.0; EVIDENCE_LEN],
+            scale: vec![1.0; EVIDENCE_LEN],
+            weights: vec![50.0; EVIDENCE_LEN],
+            precision_at: vec![0.5; THRESHOLDS + 1],
+            accepted_at: vec![1.0; THRESHOLDS + 1],
+            threshold: 1.0,
+            by_k: Vec::new(),
+            right: 1,
+            wrong: 1,
+            unknown: 1,
+            ece: 0.0,
+        };
+        let c = Calibration {
+            version: CALIBRATION_VERSION,
+            buildings: vec!["val00".into()],
+            unknown_share: 0.25,
+            precision: 0.95,
+            methods: vec![m],
+        };
+        c.check("test").expect("a valid calibration");
+        let e = evidence(Method::Appearance, &[3.0, 1.0], 0, 5, 1, false);
+        let j = c.judge(Method::Appearance, &e, 1, 2);
+        assert_eq!(j.confidence, Some(1.0));
+        assert_eq!(j.verdict, Verdict::Unknown);
+        let alone = evidence(Method::Appearance, &[3.0], 0, 5, 1, false);
+        assert_eq!(
+            c.judge(Method::Appearance, &alone, 1, 1),
+            Judgement::UNCALIBRATED
+        );
+        assert_eq!(c.judge(Method::Netvlad, &e, 1, 2), Judgement::UNCALIBRATED);
+        // A table of the wrong length is refused, not indexed past its end.
+        let mut broken = c.clone();
+        broken.methods[0].accepted_at.pop();
+        assert!(broken.check("broken").is_err());
     }
 
     #[test]

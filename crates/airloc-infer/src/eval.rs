@@ -375,7 +375,7 @@ pub struct Prediction {
     pub correct: bool,
     pub used_geometry: bool,
     /// The probability that the answered room is right, under the evaluation's calibration
-    /// (`null`: none given).
+    /// (`null`: none given, or none covering the method or a list of one room).
     pub confidence: Option<f64>,
     /// `room` (the answer stands) or `unknown` (below the calibrated threshold).
     pub verdict: Verdict,
@@ -772,6 +772,7 @@ impl SceneWork<'_> {
         if self.opts.calibration_samples && a.main {
             let unknown = a.truth.is_none();
             acc.samples.push(Sample {
+                k: a.k,
                 evidence: ev,
                 right,
                 unknown,
@@ -781,6 +782,7 @@ impl SceneWork<'_> {
                 let (r, u) = decide_without(method, raw, g, t, a.ensemble.unwrap_or_default());
                 let evidence = evidence(method, &r, u.room, a.objects, a.k, u.used_geometry);
                 acc.samples.push(Sample {
+                    k: a.k,
                     evidence,
                     right: false,
                     unknown: true,
@@ -790,7 +792,7 @@ impl SceneWork<'_> {
         let Some(c) = &self.opts.calibration else {
             return Judgement::UNCALIBRATED;
         };
-        let j = c.judge(method, &ev);
+        let j = c.judge(method, &ev, a.k, raw.len());
         if let Some(confidence) = j.confidence {
             let known = a.truth.is_some();
             acc.judged.push(Judged {

@@ -31,7 +31,8 @@ pub struct RankedRoom {
     pub geometry: Option<f32>,
 }
 
-/// A query object and the object of the answered room it matched best (appearance).
+/// A query object and the object of the answered room it matched best by appearance (the
+/// NetVLAD cosine of eq. 2, whichever method ranked the rooms).
 #[derive(Debug, Clone, Serialize)]
 pub struct Match {
     /// The query object's instance id.
@@ -51,7 +52,8 @@ pub struct Located {
     /// `room`: the first of `ranked` stands; `unknown`: its confidence is below the threshold of
     /// the calibrated precision, as for a room the database does not hold.
     pub verdict: Verdict,
-    /// The probability that the first of `ranked` is right; `null` without a calibration.
+    /// The probability that the first of `ranked` is right; `null` without a calibration
+    /// covering the method, or for a list of one room.
     pub confidence: Option<f64>,
     /// Whether a calibration (`airloc calibrate`) judged this answer.
     pub calibrated: bool,
@@ -240,6 +242,11 @@ fn locate_group(
                 .flat_map(|&s| (0..db.scenes[s].rooms.len()).map(move |p| (s, p)))
                 .collect();
             let d = scored.decide(j, ensembles[j]);
+            let Some(&answered) = rooms.get(d.room) else {
+                return Err(InferError::Input(
+                    "the buildings asked hold no room to answer with".into(),
+                ));
+            };
             let objects = c.place.objects.len();
             let ev = evidence(
                 method,
@@ -252,10 +259,12 @@ fn locate_group(
             let judgement = db
                 .calibration
                 .as_ref()
-                .map_or(Judgement::UNCALIBRATED, |cal| cal.judge(method, &ev));
+                .map_or(Judgement::UNCALIBRATED, |cal| {
+                    cal.judge(method, &ev, db.k, rooms.len())
+                });
             let geometry = scored.geometry[j].as_ref().filter(|_| d.used_geometry);
             let matches = match queries[i].matches {
-                true => Some(matches_of(db, &q, j, &c.place, rooms[d.room])?),
+                true => Some(matches_of(db, &q, j, &c.place, answered)?),
                 false => None,
             };
             Ok(Located {
@@ -305,10 +314,11 @@ fn matches_of(
     };
     let (a, d) = unit(q, q.offsets[j], q.offsets[j + 1]);
     let (b, _) = unit(room, room.offsets[p], room.offsets[p + 1]);
-    if place.objects.len() * d != a.len() {
-        return Err(InferError::Input(
-            "the query's objects and rows disagree".into(),
-        ));
+    if place.objects.len() * d != a.len() || b.is_empty() {
+        return Err(InferError::Input(format!(
+            "room {}: no objects to match the query's with",
+            room.keys[p]
+        )));
     }
     Ok(place
         .objects
@@ -390,6 +400,9 @@ pub fn same_answer(
             got["matches"], want["matches"]
         ));
     }
+    for (i, m) in got["matches"].as_array().into_iter().flatten().enumerate() {
+        number(&m["cosine"], &format!("matches[{i}].cosine"))?;
+    }
     let (Some(g), Some(w)) = (got["ranked"].as_array(), want["ranked"].as_array()) else {
         return Err("ranked: not a list".into());
     };
@@ -400,6 +413,16 @@ pub fn same_answer(
         for key in ["building", "room"] {
             if g[key] != w[key] || !g[key].is_string() {
                 return Err(format!("ranked[{i}].{key}: {} against {}", g[key], w[key]));
+            }
+        }
+        if !g["geometry"].is_null() || !w["geometry"].is_null() {
+            let what = format!("ranked[{i}].geometry");
+            let (a, b) = (
+                number(&g["geometry"], &what)?,
+                number(&w["geometry"], &what)?,
+            );
+            if a.to_bits() != b.to_bits() {
+                return Err(format!("{what}: {a} against {b}"));
             }
         }
         for key in ["score", "raw"] {

@@ -47,18 +47,31 @@ fn a_calibration_judges_every_answer_and_is_refused_on_its_own_building() {
     let err = evaluate(&enc, &scenes, &opts, &|_, _| {}).expect_err("refused");
     assert!(err.to_string().contains(&scenes[0].scene), "{err}");
 
-    // On the other building, a room of it unknown: every answer judged.
+    // On the other building, one room of it unknown (two or more left to compare): every
+    // answer judged.
     let other = std::slice::from_ref(&scenes[1]);
     let opts = EvalOptions {
         unknown_rooms: UnknownRooms::Share {
-            share: 0.5,
+            share: 0.25,
             seed: 3,
         },
         ..opts
     };
     let report = evaluate(&enc, other, &opts, &|_, _| {}).expect("evaluates");
     assert!(!report.unknown_rooms.is_empty());
+    // A list of one room (chance 1) is not judged; every other row is.
+    let judged: Vec<_> = report.results.iter().filter(|r| r.chance < 0.99).collect();
+    assert!(!judged.is_empty(), "no list of two rooms or more");
     for row in &report.results {
+        assert_eq!(
+            row.verdicts.is_some(),
+            row.chance < 0.99,
+            "{} K={}",
+            row.method,
+            row.k
+        );
+    }
+    for row in judged {
         let v = row.verdicts.as_ref().expect("verdicts");
         assert_eq!(v.queries, row.queries);
         assert_eq!(v.unknown_queries, row.room_missing);
@@ -66,7 +79,7 @@ fn a_calibration_judges_every_answer_and_is_refused_on_its_own_building() {
         let bins: f64 = v.reliability.iter().map(|b| b.answers).sum();
         assert_eq!(bins as usize, v.queries);
     }
-    for p in &report.predictions {
+    for p in report.predictions.iter().filter(|p| p.ranked.len() > 1) {
         let conf = p.confidence.expect("a confidence");
         assert!((0.0..=1.0).contains(&conf));
         assert_eq!(p.building, scenes[1].scene);

@@ -81,7 +81,7 @@ impl Service {
         let enc = Arc::new(enc);
         let store = Arc::new(Store::open(dbs, enc.clone())?);
         if let Some(c) = &options.calibration {
-            store.judge_by(c.clone());
+            store.judge_by(c.clone())?;
         }
         let metrics = Arc::new(Metrics::default());
         let batcher = Batcher::start(options.batch, store.clone(), enc.clone(), metrics.clone());
@@ -516,7 +516,15 @@ async fn locate(State(s): Shared, headers: HeaderMap, req: Request) -> Result<Re
                 .transpose()?,
             t_diff: num("t_diff")?,
             w: num("w")?,
-            explain: field("explain").is_some_and(|v| matches!(v.trim(), "true" | "1")),
+            explain: match field("explain").as_deref().map(str::trim) {
+                None | Some("false" | "0") => false,
+                Some("true" | "1") => true,
+                Some(other) => {
+                    return Err(unprocessable(format!(
+                        "explain: expected true, false, 1 or 0, found {other:?}"
+                    )));
+                }
+            },
         };
         let (images, took) = photo_objects(&s, &up).await?;
         (request, images, Some(took))

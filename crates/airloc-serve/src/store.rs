@@ -35,7 +35,7 @@ pub struct Snapshot {
     /// K of each file's header.
     ks: Vec<usize>,
     /// The calibration each file holds (kept when the file is rewritten); the answers are
-    /// judged by `db.calibration`: the service's, else the first file's.
+    /// judged by `db.calibration`: the service's, else that of the first file holding one.
     calibrations: Vec<Option<Calibration>>,
 }
 
@@ -45,6 +45,9 @@ pub struct Store {
     current: RwLock<Arc<Snapshot>>,
     writer: Mutex<()>,
     enc: Arc<Encoders>,
+    /// The calibration answers are judged by in place of the files' ([`Store::judge_by`]),
+    /// kept across reloads.
+    judging: Mutex<Option<Calibration>>,
 }
 
 /// Read `files` and check they fit `enc` and each other.
@@ -90,12 +93,29 @@ fn load(files: &[PathBuf], enc: &Encoders) -> Result<Snapshot, StoreError> {
         }
     }
     let db = merged.ok_or_else(|| StoreError::File("no database file given (--db)".into()))?;
-    Ok(Snapshot {
+    let snap = Snapshot {
         db,
         owner,
         ks,
         calibrations,
-    })
+    };
+    check_one_k(&snap, files)?;
+    Ok(snap)
+}
+
+/// A calibration judges answers at one K: refuse one over files of several.
+fn check_one_k(snap: &Snapshot, files: &[PathBuf]) -> Result<(), StoreError> {
+    let other = snap.ks.iter().position(|&k| k != snap.db.k);
+    match other.filter(|_| snap.db.calibration.is_some()) {
+        None => Ok(()),
+        Some(i) => Err(StoreError::File(format!(
+            "{} has K = {} and {} K = {}: answers are judged at one K, so serve files of one K with a calibration",
+            files[0].display(),
+            snap.db.k,
+            files[i].display(),
+            snap.ks[i]
+        ))),
+    }
 }
 
 impl Store {
@@ -111,15 +131,23 @@ impl Store {
             current: RwLock::new(Arc::new(snap)),
             writer: Mutex::new(()),
             enc,
+            judging: Mutex::new(None),
         })
     }
 
-    /// Judge every answer by `calibration` (the files' own stay as they are).
-    pub fn judge_by(&self, calibration: Calibration) {
+    /// Judge every answer by `calibration`, now and after every reload (the files' own stay as
+    /// they are).
+    pub fn judge_by(&self, calibration: Calibration) -> Result<(), StoreError> {
         let _turn = self.turn();
         let mut snap = (*self.current()).clone();
-        snap.db.calibration = Some(calibration);
+        snap.db.calibration = Some(calibration.clone());
+        check_one_k(&snap, &self.files)?;
+        match self.judging.lock() {
+            Ok(mut g) => *g = Some(calibration),
+            Err(p) => *p.into_inner() = Some(calibration),
+        }
         self.publish(snap);
+        Ok(())
     }
 
     pub fn files(&self) -> &[PathBuf] {
@@ -252,7 +280,15 @@ impl Store {
     /// else) is refused with the reason and the databases in memory stay as they were.
     pub fn reload(&self) -> Result<usize, StoreError> {
         let _turn = self.turn();
-        let snap = load(&self.files, &self.enc)?;
+        let mut snap = load(&self.files, &self.enc)?;
+        let judging = match self.judging.lock() {
+            Ok(g) => g.clone(),
+            Err(p) => p.into_inner().clone(),
+        };
+        if judging.is_some() {
+            snap.db.calibration = judging;
+        }
+        check_one_k(&snap, &self.files)?;
         let rooms = snap.db.room_count();
         self.publish(snap);
         Ok(rooms)
