@@ -652,7 +652,7 @@ pub struct Bin {
 
 /// The reliability diagram over [`RELIABILITY_BINS`] equal bins and the expected calibration
 /// error, `Σ_bins n_b / n |accuracy_b - confidence_b|`, weighted.
-pub fn reliability(conf: &[f64], right: &[bool], w: &[f64]) -> (Vec<Bin>, f64) {
+pub(crate) fn reliability(conf: &[f64], right: &[bool], w: &[f64]) -> (Vec<Bin>, f64) {
     let nb = RELIABILITY_BINS;
     let (mut n, mut c, mut a) = (vec![0.0; nb], vec![0.0; nb], vec![0.0; nb]);
     for ((&p, &r), &w) in conf.iter().zip(right).zip(w) {

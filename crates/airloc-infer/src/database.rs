@@ -152,7 +152,7 @@ pub struct EncodedRooms {
 
 impl EncodedRooms {
     /// Leave the rooms `keys` out (as if the building lacked them); refused where none is left.
-    pub fn leave_out(&mut self, keys: &[String]) -> Result<()> {
+    pub(crate) fn leave_out(&mut self, keys: &[String]) -> Result<()> {
         let keep: Vec<usize> = (0..self.rooms.len())
             .filter(|&r| !keys.contains(&self.rooms.keys[r]))
             .collect();

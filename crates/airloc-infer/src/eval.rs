@@ -766,6 +766,10 @@ impl SceneWork<'_> {
     /// The verdict on query `a.i`'s answer `d` under the evaluation's calibration (kept in
     /// `acc`); for a calibration to be fitted, its answer and its answer without its room.
     fn judge(&self, scored: &Scored, a: &Asked, d: &Decision, acc: &mut Acc) -> Judgement {
+        // Neither judged nor fitted: no evidence to gather.
+        if self.opts.calibration.is_none() && !self.opts.calibration_samples {
+            return Judgement::UNCALIBRATED;
+        }
         let (method, raw) = (scored.method, &scored.raw[a.i]);
         let ev = evidence(method, raw, d.room, a.objects, a.k, d.used_geometry);
         let right = Some(d.room) == a.truth;

@@ -112,7 +112,7 @@ impl PlaceSet {
     }
 
     /// The places `keep` (ascending) as a set of their own.
-    pub fn select(&self, keep: &[usize]) -> Result<PlaceSet> {
+    pub(crate) fn select(&self, keep: &[usize]) -> Result<PlaceSet> {
         let mut runs: Vec<std::ops::Range<usize>> = Vec::new();
         for &p in keep {
             match runs.last_mut() {

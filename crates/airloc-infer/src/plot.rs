@@ -338,66 +338,72 @@ fn verdict_rows(report: &Report) -> Vec<(usize, Vec<(String, &crate::Verdicts)>)
         .collect()
 }
 
-/// The reliability diagram: per K, each method's accuracy (%) against its confidence (%) over
-/// the bins that hold answers, beside the diagonal a calibrated confidence follows.
-pub fn reliability(report: &Report, path: &Path) -> Result<()> {
+/// One panel per K of the verdicts' figures: `first` (a reference line) and then each method's
+/// series from `series`, drawn against `x_label` and `y_label`.
+fn verdict_panels(
+    report: &Report,
+    path: &Path,
+    (what, x_label, y_label): (&str, &str, &str),
+    first: Option<(&str, Vec<(f64, f64)>)>,
+    series: &dyn Fn(&str, &crate::Verdicts) -> (String, Vec<(f64, f64)>),
+) -> Result<()> {
     let rows = verdict_rows(report);
     let titles: Vec<String> = rows
         .iter()
-        .map(|(k, _)| format!("Reliability, K = {k}"))
+        .map(|(k, _)| format!("{what}, K = {k}"))
         .collect();
     let panels: Vec<Panel<'_>> = rows
         .iter()
         .zip(&titles)
         .map(|((_, methods), title)| {
-            let mut series = vec![("calibrated".to_string(), vec![(0.0, 0.0), (100.0, 100.0)])];
-            series.extend(methods.iter().map(|(m, v)| {
-                let pts = v
-                    .reliability
-                    .iter()
-                    .filter(|b| b.answers > 0.0)
-                    .map(|b| (100.0 * b.mean_confidence, 100.0 * b.accuracy))
-                    .collect();
-                (format!("{m} (ECE {:.3})", v.ece), pts)
-            }));
+            let lines = first
+                .iter()
+                .map(|(name, pts)| (name.to_string(), pts.clone()));
+            let lines = lines
+                .chain(methods.iter().map(|(m, v)| series(m, v)))
+                .collect();
             Panel {
                 title,
-                y_label: "right answers (%)",
-                series,
+                y_label,
+                series: lines,
             }
         })
         .collect();
-    line_panels(&panels, "confidence (%)", None, path)
+    line_panels(&panels, x_label, None, path)
+}
+
+/// The reliability diagram: per K, each method's accuracy (%) against its confidence (%) over
+/// the bins that hold answers, beside the diagonal a calibrated confidence follows.
+pub fn reliability(report: &Report, path: &Path) -> Result<()> {
+    let labels = ("Reliability", "confidence (%)", "right answers (%)");
+    let diagonal = ("calibrated", vec![(0.0, 0.0), (100.0, 100.0)]);
+    verdict_panels(report, path, labels, Some(diagonal), &|m, v| {
+        let pts = v
+            .reliability
+            .iter()
+            .filter(|b| b.answers > 0.0)
+            .map(|b| (100.0 * b.mean_confidence, 100.0 * b.accuracy))
+            .collect();
+        (format!("{m} (ECE {:.3})", v.ece), pts)
+    })
 }
 
 /// Risk against coverage: per K, the share of wrong answers (%) among those accepted, most
 /// confident first, against the share accepted (%).
 pub fn risk_coverage(report: &Report, path: &Path) -> Result<()> {
-    let rows = verdict_rows(report);
-    let titles: Vec<String> = rows
-        .iter()
-        .map(|(k, _)| format!("Risk-coverage, K = {k}"))
-        .collect();
-    let panels: Vec<Panel<'_>> = rows
-        .iter()
-        .zip(&titles)
-        .map(|((_, methods), title)| Panel {
-            title,
-            y_label: "wrong answers accepted (%)",
-            series: methods
-                .iter()
-                .map(|(m, v)| {
-                    let pts = v
-                        .risk_coverage
-                        .iter()
-                        .map(|p| (100.0 * p[0], 100.0 * p[1]))
-                        .collect();
-                    (m.clone(), pts)
-                })
-                .collect(),
-        })
-        .collect();
-    line_panels(&panels, "answers accepted (%)", None, path)
+    let labels = (
+        "Risk-coverage",
+        "answers accepted (%)",
+        "wrong answers accepted (%)",
+    );
+    verdict_panels(report, path, labels, None, &|m, v| {
+        let pts = v
+            .risk_coverage
+            .iter()
+            .map(|p| (100.0 * p[0], 100.0 * p[1]))
+            .collect();
+        (m.to_string(), pts)
+    })
 }
 
 /// Precision over recall, one panel per K and one curve per method (for `airloc`, the

@@ -93,14 +93,12 @@ fn load(files: &[PathBuf], enc: &Encoders) -> Result<Snapshot, StoreError> {
         }
     }
     let db = merged.ok_or_else(|| StoreError::File("no database file given (--db)".into()))?;
-    let snap = Snapshot {
+    Ok(Snapshot {
         db,
         owner,
         ks,
         calibrations,
-    };
-    check_one_k(&snap, files)?;
-    Ok(snap)
+    })
 }
 
 /// A calibration judges answers at one K: refuse one over files of several.
@@ -126,6 +124,7 @@ impl Store {
             remove_stale_temporaries(f);
         }
         let snap = load(&files, &enc)?;
+        check_one_k(&snap, &files)?;
         Ok(Store {
             files,
             current: RwLock::new(Arc::new(snap)),
