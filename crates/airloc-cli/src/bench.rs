@@ -139,6 +139,7 @@ pub fn run(a: BenchArgs, backend: &str, device: &Device) -> Result<()> {
             format!("{:.1} µs", ms * 1e3)
         }
     };
+    crate::json::say!(json, "{}\n", crate::machine::heading(backend));
     crate::json::say!(
         json,
         "| measurement ({backend}) | median | limit | median / limit | runs |"

@@ -7,6 +7,7 @@ mod device;
 mod extract;
 mod json;
 mod log;
+mod machine;
 mod quickstart;
 mod reloc;
 mod serve;
@@ -344,16 +345,7 @@ fn long_version() -> &'static str {
     if cfg!(feature = "wgpu") {
         devices.push("wgpu");
     }
-    #[cfg(target_arch = "x86_64")]
-    let simd = if std::arch::is_x86_feature_detected!("avx512f") {
-        "AVX-512"
-    } else if std::arch::is_x86_feature_detected!("avx2") {
-        "AVX2 (no AVX-512)"
-    } else {
-        "neither AVX2 nor AVX-512"
-    };
-    #[cfg(not(target_arch = "x86_64"))]
-    let simd = std::env::consts::ARCH;
+    let simd = machine::simd();
     let text = format!(
         "{}\nfeatures: {}\ndevices: {}\nthis CPU: {simd}",
         env!("CARGO_PKG_VERSION"),

@@ -407,6 +407,7 @@ mod with_service {
             memory.push((rooms, peak));
         }
         let json = &a.json;
+        crate::json::say!(json, "{}\n", crate::machine::heading(backend));
         crate::json::say!(
             json,
             "| rooms | query | load | clients | queries/s | p50 | p99 | CPU (cores) | mean batch | errors |"

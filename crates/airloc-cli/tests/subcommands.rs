@@ -590,7 +590,7 @@ fn study_geometry_repeats_over_seeds_and_reuses_what_it_made() {
     assert!(failed(&o, 1).contains("val_buildings = 0"), "{}", text(&o));
 }
 
-/// Every training configuration in configs/ runs as the README shows it (`--config FILE --data
+/// Every training configuration in configs/ runs as docs/training.md shows it (`--config FILE --data
 /// DIR --building A --val-building B`, here for one epoch on the tiny world), and every world
 /// configuration is one `airloc dataset generate --config` reads.
 #[test]

@@ -419,6 +419,10 @@ fn pack_queries<B: Block>(queries: &[f32], dim: usize) -> Vec<f32> {
 /// floats, with `q` the block of the group of `G` registers ([`pack_queries`]: 8 floats of each
 /// query in turn) and `r` the first row's (each row `kb` floats on). Each lane is one fused
 /// multiply-add a step, whatever `B`.
+///
+/// # Safety
+/// `q` holds `G` registers' and `r` `H` rows' blocks of `kb` floats; the CPU has `B`'s
+/// instructions.
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
 #[allow(clippy::needless_range_loop)]
@@ -462,6 +466,11 @@ unsafe fn block_dots<B: Block, const G: usize, const H: usize>(
 /// while this one is multiplied. The database is read from memory once and the products run at
 /// the multiply-add rate; each dot product is 8 fused lanes in order, then the lanes summed in
 /// order, whatever the register block. `packed` is [`pack_queries`] at `B::PER`.
+///
+/// # Safety
+/// The CPU has `B`'s instructions; `objs` and `rooms` lie within `objects`, `queries` holds
+/// whole rows of `objects.dim` floats, `packed` is theirs and `best` is `rooms.len()` rows of
+/// them.
 #[cfg(target_arch = "x86_64")]
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
@@ -563,6 +572,9 @@ unsafe fn rooms_max_tiled<B: Block>(
 }
 
 /// [`rooms_max_tiled`] on AVX2 and FMA.
+///
+/// # Safety
+/// The CPU has AVX2 and FMA; the arguments are as [`rooms_max_tiled`] asks.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn rooms_max_tiled_avx2(
@@ -578,6 +590,10 @@ unsafe fn rooms_max_tiled_avx2(
 }
 
 /// [`rooms_max_tiled`] on AVX-512 (F and DQ).
+///
+/// # Safety
+/// The CPU has AVX2, FMA, AVX-512F and AVX-512DQ; the arguments are as [`rooms_max_tiled`]
+/// asks.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma,avx512f,avx512dq")]
 unsafe fn rooms_max_tiled_avx512(
