@@ -9,13 +9,7 @@ use clap::{Args, ValueEnum};
 #[derive(Args, Clone, Debug, Default)]
 pub struct Select {
     /// Buildings (the release's scenes), comma-separated (default: every building of the dataset).
-    #[arg(
-        long = "building",
-        alias = "scenes",
-        alias = "scene",
-        value_delimiter = ',',
-        value_name = "NAMES"
-    )]
+    #[arg(long = "building", value_delimiter = ',', value_name = "NAMES")]
     pub names: Vec<String>,
     /// The release's split instead of --building: `test` (its 3 evaluated scenes) or `train` (the 11 others).
     #[arg(long, value_enum, conflicts_with = "names")]

@@ -9,7 +9,6 @@ use clap::ValueEnum;
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum Backend {
     // burn's pure-Rust CPU backend, the default (plain comments: the flag's help says it all).
-    #[value(alias = "cpu")]
     Flex,
     Ndarray,
     Wgpu,

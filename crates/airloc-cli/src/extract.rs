@@ -55,10 +55,10 @@ impl SuperPointArgs {
 pub struct ExtractArgs {
     /// A photo (PNG or JPEG), or a folder of them: the release's `raw_data` (`<id>_rgb.png`), or
     /// any PNG / JPEG files.
-    #[arg(long, alias = "images")]
+    #[arg(long)]
     pub image: PathBuf,
     /// SuperPoint weights (the release's `points_model.pth`).
-    #[arg(long, alias = "weights")]
+    #[arg(long)]
     pub superpoint: PathBuf,
     /// Where `<id>.pkl` files go (default: `points/` beside the photos' folder).
     #[arg(long)]

@@ -479,63 +479,75 @@ mod tests {
         assert!(missing.is_empty(), "options without help: {missing:#?}");
     }
 
-    /// One name per concept, the former names still parse (hidden: help shows one).
+    /// One name per concept: the names from before 0.1.0 are usage mistakes, not aliases.
     #[test]
-    fn former_flag_names_are_hidden_aliases_of_one_vocabulary() {
+    fn one_name_per_concept() {
         let parse = |args: &[&str]| {
             Cli::try_parse_from(std::iter::once("airloc").chain(args.iter().copied()))
-                .map_err(|e| e.to_string())
+                .map_err(|e| e.kind())
         };
-        for (old, new, values) in [
-            ("--scenes", "--building", "a,b"),
-            ("--methods", "--method", "airloc,appearance"),
+        let locate = ["locate", "--db", "B", "--netvlad", "N", "--points", "p"];
+        for (former, now) in [
+            (
+                &["eval", "--data", "D", "--netvlad", "N", "--scenes", "a"][..],
+                &["eval", "--data", "D", "--netvlad", "N", "--building", "a"][..],
+            ),
+            (
+                &[
+                    "eval",
+                    "--data",
+                    "D",
+                    "--netvlad",
+                    "N",
+                    "--methods",
+                    "airloc",
+                ],
+                &[
+                    "eval",
+                    "--data",
+                    "D",
+                    "--netvlad",
+                    "N",
+                    "--method",
+                    "airloc",
+                ],
+            ),
+            (
+                &[&locate[..], &["--seg", "m"]].concat(),
+                &[&locate[..], &["--mask", "m"]].concat(),
+            ),
+            (
+                &[&locate[..], &["--mask", "m", "--scene", "s"]].concat(),
+                &[&locate[..], &["--mask", "m", "--building", "s"]].concat(),
+            ),
+            (
+                &["extract", "--images", "I", "--weights", "W"],
+                &["extract", "--image", "I", "--superpoint", "W"],
+            ),
+            (
+                &["train", "--data", "D", "--scenes", "a", "--val-scenes", "b"],
+                &[
+                    "train",
+                    "--data",
+                    "D",
+                    "--building",
+                    "a",
+                    "--val-building",
+                    "b",
+                ],
+            ),
+            (&["--device", "cpu", "man"], &["--device", "flex", "man"]),
         ] {
-            for flag in [old, new] {
-                let cli = parse(&["eval", "--data", "D", "--netvlad", "N", flag, values]);
-                assert!(cli.is_ok(), "{flag}: {:?}", cli.err());
-            }
-        }
-        let Ok(Cli {
-            command: Command::Eval(a),
-            ..
-        }) = parse(&["eval", "--data", "D", "--netvlad", "N", "--scenes", "x,y"])
-        else {
-            panic!("eval did not parse");
-        };
-        assert_eq!(a.buildings.names(), ["x", "y"]);
-        for args in [
-            &[
-                "locate",
-                "--db",
-                "B",
-                "--netvlad",
-                "N",
-                "--points",
-                "p",
-                "--seg",
-                "m",
-            ][..],
-            &[
-                "locate",
-                "--db",
-                "B",
-                "--netvlad",
-                "N",
-                "--points",
-                "p",
-                "--mask",
-                "m",
-                "--scene",
-                "s",
-            ],
-            &["extract", "--images", "I", "--weights", "W"],
-            &["extract", "--image", "I", "--superpoint", "W"],
-            &["train", "--data", "D", "--scenes", "a", "--val-scenes", "b"],
-            &[
-                "netvlad", "init", "--data", "D", "--split", "train", "--out", "o.bpk",
-            ],
-        ] {
-            assert!(parse(args).is_ok(), "{args:?}: {:?}", parse(args).err());
+            assert!(parse(now).is_ok(), "{now:?}: {:?}", parse(now).err());
+            assert!(
+                matches!(
+                    parse(former),
+                    Err(clap::error::ErrorKind::UnknownArgument
+                        | clap::error::ErrorKind::InvalidValue)
+                ),
+                "{former:?} parsed: {:?}",
+                parse(former).err()
+            );
         }
         // A name and the split at once is a usage mistake.
         assert!(
@@ -552,17 +564,6 @@ mod tests {
             ])
             .is_err()
         );
-        let help = cli_reference();
-        for old in [
-            "--scenes",
-            "--val-scenes",
-            "--methods",
-            "--seg ",
-            "--weights",
-            "--images",
-        ] {
-            assert!(!help.contains(old), "the reference still shows {old}");
-        }
     }
 
     #[test]

@@ -101,7 +101,7 @@ pub struct CalibrateArgs {
     #[arg(long, value_delimiter = ',', default_value = "1,2,3,5,10")]
     pub k: Vec<usize>,
     /// Methods, comma-separated (default: those the given weights allow).
-    #[arg(long = "method", alias = "methods", value_enum, value_delimiter = ',')]
+    #[arg(long = "method", value_enum, value_delimiter = ',')]
     pub methods: Vec<Method>,
     #[command(flatten)]
     pub weights: Weights,
@@ -167,7 +167,7 @@ pub struct LocateArgs {
     pub points: Vec<PathBuf>,
     /// The instance mask, one per --points or --image, in their order: the release's
     /// `<id>_instance-seg.png`, or any single-channel PNG of the photo's size.
-    #[arg(long, alias = "seg", required = true)]
+    #[arg(long, required = true)]
     pub mask: Vec<PathBuf>,
     /// A photo instead (PNG or JPEG): keypoints computed here with SuperPoint; twice for a pair.
     #[arg(long, requires = "superpoint")]
@@ -180,15 +180,10 @@ pub struct LocateArgs {
     #[command(flatten)]
     pub weights: Weights,
     /// How rooms are scored.
-    #[arg(long, alias = "methods", value_enum, default_value_t = Method::Airloc)]
+    #[arg(long, value_enum, default_value_t = Method::Airloc)]
     pub method: Method,
     /// Only rooms of this building (default: every room of the database, all its buildings).
-    #[arg(
-        long = "building",
-        alias = "scene",
-        alias = "scenes",
-        value_name = "NAME"
-    )]
+    #[arg(long = "building", value_name = "NAME")]
     pub scene: Option<String>,
     /// T_diff: geometry is consulted where the appearance gap between the best two rooms is
     /// below it (`airloc` only; the paper's Table V).
@@ -225,7 +220,7 @@ pub struct EvalArgs {
     #[arg(long, value_delimiter = ',', default_value = "1")]
     pub k: Vec<usize>,
     /// Methods, comma-separated (default: those the given weights allow).
-    #[arg(long = "method", alias = "methods", value_enum, value_delimiter = ',')]
+    #[arg(long = "method", value_enum, value_delimiter = ',')]
     pub methods: Vec<Method>,
     #[command(flatten)]
     pub weights: Weights,

@@ -36,7 +36,7 @@ pub struct ServeArgs {
     #[arg(long, default_value_t = 16)]
     pub max_body_mib: usize,
     /// Milliseconds a client has to send its whole request; past it: 408.
-    #[arg(long, default_value_t = 10_000, alias = "timeout-ms")]
+    #[arg(long, default_value_t = 10_000)]
     pub read_timeout_ms: u64,
     /// Milliseconds the service has to answer a request once read; past it: 503 with
     /// Retry-After.
@@ -69,7 +69,7 @@ pub struct RequestArgs {
     #[arg(long, required = true)]
     pub points: Vec<PathBuf>,
     /// Its instance mask (`raw_data/<id>_instance-seg.png`), one per --points, in their order.
-    #[arg(long, alias = "seg", required = true)]
+    #[arg(long, required = true)]
     pub mask: Vec<PathBuf>,
     /// Only rooms of this building (default: every room the service holds).
     #[arg(long, value_name = "NAME")]

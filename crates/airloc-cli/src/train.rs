@@ -45,25 +45,14 @@ pub struct RunArgs {
     #[arg(long)]
     pub data: Option<PathBuf>,
     /// Training buildings (the release's scenes), comma-separated (the config's `buildings`).
-    #[arg(
-        long = "building",
-        alias = "scenes",
-        alias = "scene",
-        value_delimiter = ',',
-        value_name = "NAMES"
-    )]
+    #[arg(long = "building", value_delimiter = ',', value_name = "NAMES")]
     pub scenes: Vec<String>,
     /// Train on the release's split instead of --building: `train` (its 11 training scenes; validation on --val-building, else the last of them, held out).
     #[arg(long, value_enum, conflicts_with = "scenes")]
     pub split: Option<crate::buildings::SplitArg>,
     /// Validation buildings, held out of training (default: the last training building, when
     /// there are two or more; never a building a table reports).
-    #[arg(
-        long = "val-building",
-        alias = "val-scenes",
-        value_delimiter = ',',
-        value_name = "NAMES"
-    )]
+    #[arg(long = "val-building", value_delimiter = ',', value_name = "NAMES")]
     pub val_scenes: Vec<String>,
     /// Train on every training building and validate on none.
     #[arg(long, conflicts_with = "val_scenes")]
@@ -212,8 +201,6 @@ pub enum NetvladCommand {
         /// buildings, never those a table reports.
         #[arg(
             long = "building",
-            alias = "scenes",
-            alias = "scene",
             value_delimiter = ',',
             value_name = "NAMES",
             required_unless_present = "split"

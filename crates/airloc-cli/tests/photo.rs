@@ -10,7 +10,7 @@ use airloc_model::parity::max_abs_diff;
 use airloc_model::state::StateDict;
 
 fn parity(name: &str) -> PathBuf {
-    airloc_data::fixtures::parity().join(name)
+    airloc_testkit::parity().join(name)
 }
 
 fn s(p: &Path) -> &str {
@@ -98,12 +98,12 @@ fn extract_writes_the_release_keypoints_in_the_release_layout() {
     args.push("--overwrite");
     let o = airloc(&args);
     assert!(text(&o).contains("1 images extracted"), "{}", text(&o));
-    // One photo named by its path (the former flag names still accepted): the same file,
-    // beside the photo's folder, its id without `_rgb`.
+    // One photo named by its path: the same file, beside the photo's folder, its id without
+    // `_rgb`.
     let again = std::fs::read(out.join("0.pkl")).unwrap();
     std::fs::remove_file(out.join("0.pkl")).unwrap();
     let photo = raw.join("0_rgb.png");
-    let mut args = vec!["extract", "--images", s(&photo), "--weights", s(&weights)];
+    let mut args = vec!["extract", "--image", s(&photo), "--superpoint", s(&weights)];
     args.extend(settings.iter().map(String::as_str));
     let o = airloc(&args);
     assert!(text(&o).contains("1 images extracted"), "{}", text(&o));

@@ -61,10 +61,10 @@ pub struct GeometryTrainConfig {
     /// Dataset root (release layout) or cache folder.
     pub data: PathBuf,
     /// Training buildings (the release's scenes; the file's `buildings`, formerly `scenes`).
-    #[serde(rename = "buildings", alias = "scenes")]
+    #[serde(rename = "buildings")]
     pub scenes: Vec<String>,
     /// Held-out buildings validated each epoch (none: no validation, the last epoch is the best).
-    #[serde(rename = "val_buildings", alias = "val_scenes")]
+    #[serde(rename = "val_buildings")]
     pub val_scenes: Vec<String>,
     /// Database images per room (validation's K, and the least a training room is given).
     pub k: usize,
@@ -236,10 +236,10 @@ impl ObjectEncoder {
 pub struct ObjectTrainConfig {
     pub data: PathBuf,
     /// Training buildings (the file's `buildings`, formerly `scenes`).
-    #[serde(rename = "buildings", alias = "scenes")]
+    #[serde(rename = "buildings")]
     pub scenes: Vec<String>,
     /// Validation buildings (`val_buildings`, formerly `val_scenes`).
-    #[serde(rename = "val_buildings", alias = "val_scenes")]
+    #[serde(rename = "val_buildings")]
     pub val_scenes: Vec<String>,
     pub encoder: ObjectEncoder,
     /// NetVLAD to start from (`--encoder netvlad`: required; the k-means initialisation).
