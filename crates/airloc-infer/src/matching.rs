@@ -106,7 +106,7 @@ impl ObjectIndex {
     }
 
     /// From row-major object rows `[O, dim]`. On CPU devices the unit rows ([`unit_rows`], as
-    /// the queries' in [`appearance_scores`]) are laid out on the host only ([`RoomObjects`]);
+    /// the queries' in [`appearance_scores`]) are laid out on the host only (`RoomObjects`);
     /// elsewhere as [`ObjectIndex::new`].
     pub fn from_rows(rows: &[f32], dim: usize, offsets: &[usize], device: &Device) -> ObjectIndex {
         if !is_host(device) {

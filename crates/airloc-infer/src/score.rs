@@ -26,7 +26,7 @@ use crate::{InferError, Result};
 pub enum Batching {
     /// Every query's scores are the ones it gets alone: on CPU devices the whole batch in one
     /// pass of the host kernel (exact per query), elsewhere the appearance product in runs of at
-    /// most [`DEVICE_RUN_OBJECTS`] query objects; the geometry embedding one query at a time.
+    /// most `DEVICE_RUN_OBJECTS` query objects; the geometry embedding one query at a time.
     /// `locate_batch` and the service.
     Alone,
     /// One appearance product and one geometry embedding for the whole batch: `evaluate`.

@@ -1,7 +1,30 @@
-//! Which implementation runs a network on a device: burn's modules, or the host engines
-//! (SuperPoint's convolutions in [`crate::host::superpoint::HostSuperPoint`], the geometry module's
-//! training step and room embeddings in [`crate::host::geometry`]). Both pass the same parity
-//! tests.
+//! Which implementation runs a network on a device, chosen once by [`Engine::for_device`]:
+//! burn's modules, or the host engines ([`crate::host`]) on the CPU devices. This is the one
+//! boundary between them; everything above it (inference, training, the benchmarks) asks here.
+//!
+//! # The forms of the geometry module
+//!
+//! burn's module in [`crate::geometry`] is the readable reference; the others compute the same
+//! function faster and are held to it, and to the release's outputs, by tests:
+//!
+//! | form | for | held by |
+//! |---|---|---|
+//! | [`Geometry::forward_edges`](crate::geometry::Geometry::forward_edges): edge space, as the release computes eqs. 6-7 | the reference one room at a time | parity "geometry embedding, edge-space" (`tests/parity.rs`, `airloc parity`) |
+//! | [`Geometry::forward`](crate::geometry::Geometry::forward): node space, padded batches, differentiable | training by burn's autodiff (wgpu, `--engine burn`); inference on wgpu | parity "node-space batched" |
+//! | [`HostGeometry::forward`](crate::host::geometry::HostGeometry::forward) and `backward`: node space per graph, the chain rule by hand | the training step on CPU devices (`airloc-train`'s `engine::HostSteps`) | `host::geometry` tests `forward_matches_the_node_space_form`, `gradients_match_burns_autodiff`, `dropout_matches_burns_autodiff_through_the_same_scales`; `airloc-train`'s `three_adam_steps_match_the_release_on_the_host_engine` |
+//! | [`HostGeometry::embed`](crate::host::geometry::HostGeometry::embed): layer 1 by running sums over the sorted edges | inference on CPU devices, through [`RoomEmbedder`] | `embed_matches_the_forward_pass`; parity "host inference (split sums)" |
+//!
+//! The room-matching loss has two forms in [`crate::loss`]: on burn's tensors (autodiff) and
+//! on host buffers with its gradient (`the_loss_and_its_gradient_match_burns`).
+//!
+//! A change to the forward pass is made in `geometry.rs` first (both burn forms), then in
+//! `host/geometry.rs` (`forward`, `backward`, `embed`); the tests above then say which form
+//! disagrees. A change that leaves the release's architecture also needs the parity fixtures
+//! regenerated (`tests/regen/`) and, where the checkpoint's keys change, `checkpoint.rs`.
+//!
+//! NetVLAD ([`crate::netvlad`], host: [`crate::host::netvlad`]) and SuperPoint
+//! ([`crate::superpoint`], host: [`crate::host::superpoint`]) have one burn form and one host
+//! form each, both under the same parity checks.
 
 use burn::tensor::{Device, Tensor};
 use serde::{Deserialize, Serialize};

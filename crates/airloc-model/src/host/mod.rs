@@ -2,7 +2,8 @@
 //! calls), on the CPU devices ([`crate::Engine::Host`]). Here, matrix products over a
 //! bounds-checked strided [`View`]; [`conv`], SuperPoint's convolutions as tiled im2col + GEMM;
 //! [`superpoint`], the network on them; [`geometry`], the geometry module forward and backward
-//! by hand (the training engine).
+//! by hand (the training engine) and by running sums (inference). Which form runs where, and
+//! which test holds each to burn's reference: [`crate::engine`].
 
 pub mod conv;
 pub mod geometry;
@@ -63,7 +64,7 @@ pub(crate) fn dot(a: &[f32], b: &[f32]) -> f32 {
 }
 
 /// Each `dim`-wide row of `rows` divided by its length (at least 1e-12): the unit rows that
-/// cosine similarities are dot products of, with the length from [`dot`]'s eight running sums.
+/// cosine similarities are dot products of, with the length from `dot`'s eight running sums.
 pub fn unit_rows(rows: &mut [f32], dim: usize) {
     for row in rows.chunks_exact_mut(dim.max(1)) {
         let norm = unit_norm(row);
