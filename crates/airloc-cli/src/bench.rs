@@ -65,7 +65,7 @@ pub fn run(a: BenchArgs, backend: &str, device: &Device) -> Result<()> {
         limits.gemm_flops / 1e9,
         limits.read_bytes / 1e9
     );
-    let mut rows: Vec<(String, f64, usize, Option<f64>)> = Vec::new();
+    let mut rows: Vec<Row> = Vec::new();
     let mut time = |mut case: Case, budget: Duration| {
         let (ms, n) = median_ms(budget, &mut case.run);
         tracing::info!("{}: {ms:.2} ms", case.label);
@@ -129,7 +129,20 @@ pub fn run(a: BenchArgs, backend: &str, device: &Device) -> Result<()> {
         }
     }
 
-    let json = &a.json;
+    report(&a.json, backend, &limits, &rows, one_core)
+}
+
+/// A measured stage: its label, median ms, runs, and limit in ms where its work is counted.
+type Row = (String, f64, usize, Option<f64>);
+
+/// The table under its heading line, the limits' legend and the one-core rate; the JSON.
+fn report(
+    json: &crate::json::JsonArg,
+    backend: &str,
+    limits: &Limits,
+    rows: &[Row],
+    one_core: Option<(f64, f64)>,
+) -> Result<()> {
     let ms = |ms: f64| {
         if ms >= 1000.0 {
             format!("{:.2} s", ms / 1e3)
@@ -145,7 +158,7 @@ pub fn run(a: BenchArgs, backend: &str, device: &Device) -> Result<()> {
         "| measurement ({backend}) | median | limit | median / limit | runs |"
     );
     crate::json::say!(json, "|---|---|---|---|---|");
-    for (name, t, n, limit) in &rows {
+    for (name, t, n, limit) in rows {
         let (l, ratio) = match limit {
             Some(l) => (ms(*l), format!("{:.1}x", t / l)),
             None => ("–".into(), "–".into()),

@@ -210,79 +210,9 @@ fn run(cli: Cli) -> Result<()> {
                 .render(&mut std::io::stdout())
                 .context("writing the man page")?;
         }
-        Command::Parity { fixtures, json } => {
-            let dir = fixtures.unwrap_or_else(airloc_data::fixtures::parity);
-            let mut checks = parity::all(&dir, device)
-                .with_context(|| format!("parity against {}", dir.display()))?;
-            let image = airloc_data::photo::read_grey(&dir.join("superpoint_image.png"))?;
-            // Both engines where the host one runs (the default there), burn's elsewhere.
-            let engines = airloc_model::Engine::available(device);
-            let t = parity::Tolerances::for_device(device);
-            for engine in engines {
-                checks.extend(
-                    parity::superpoint(
-                        &dir,
-                        &image.pixels,
-                        [image.height, image.width],
-                        device,
-                        airloc_model::superpoint::DescriptorPath::Sparse,
-                        engine,
-                        t,
-                    )
-                    .with_context(|| {
-                        format!(
-                            "SuperPoint parity ({engine:?} engine) against {}",
-                            dir.display()
-                        )
-                    })?,
-                );
-            }
-            json::say!(
-                json,
-                "{:<44} {:>12} {:>10}  result",
-                "check",
-                "max error",
-                "tolerance"
-            );
-            for c in &checks {
-                let verdict = if c.passed() { "ok" } else { "FAILED" };
-                json::say!(
-                    json,
-                    "{:<44} {:>12.3e} {:>10.0e}  {verdict}",
-                    c.name,
-                    c.max_error,
-                    c.tolerance
-                );
-            }
-            let rows: Vec<_> = checks
-                .iter()
-                .map(|c| {
-                    serde_json::json!({
-                        "check": c.name, "max_error": c.max_error,
-                        "tolerance": c.tolerance, "passed": c.passed()
-                    })
-                })
-                .collect();
-            json.write(&serde_json::json!({ "checks": rows }))?;
-            if checks.iter().any(|c| !c.passed()) {
-                bail!("parity failed");
-            }
-        }
+        Command::Parity { fixtures, json } => run_parity(fixtures, &json, device)?,
         Command::Checkpoint(CheckpointCommand::Info { file, json }) => {
-            let s = StateDict::load(&file)?;
-            for (k, v) in &s.metadata {
-                json::say!(json, "# {k} = {v}");
-            }
-            for (k, e) in &s.tensors {
-                json::say!(json, "{k}\t{:?}", e.shape);
-            }
-            let values: usize = s.tensors.values().map(|e| e.data.len()).sum();
-            json::say!(json, "{} tensors, {values} values", s.tensors.len());
-            let shapes: std::collections::BTreeMap<&String, &Vec<usize>> =
-                s.tensors.iter().map(|(k, e)| (k, &e.shape)).collect();
-            json.write(&serde_json::json!({
-                "metadata": s.metadata, "tensors": shapes, "values": values
-            }))?;
+            checkpoint_info(&file, &json)?
         }
         Command::Checkpoint(CheckpointCommand::Convert {
             kind,
@@ -290,40 +220,143 @@ fn run(cli: Cli) -> Result<()> {
             output,
             to,
             data_parallel,
-        }) => {
-            let mut state = match kind {
-                Kind::Netvlad => NetVlad::load(&input, device)?.tagged_state(),
-                Kind::Geometry => Geometry::load(&input, device)?.tagged_state(),
-                Kind::Gcn => Gcn::load(&input, device)?.tagged_state(),
-            };
-            let to = match (to, output.extension().and_then(|e| e.to_str())) {
-                (Some(t), _) => t,
-                (None, Some("pth" | "pt")) => To::Pth,
-                (None, Some("safetensors")) => To::Safetensors,
-                (None, Some("bpk") | None) => To::Bpk,
-                (None, Some(other)) => bail!(
-                    "{}: unknown extension `.{other}`: give --to bpk, safetensors or pth",
-                    output.display()
-                ),
-            };
-            let prefix = if data_parallel { "module." } else { "" };
-            match to {
-                To::Pth => state.save_pth(&output, prefix)?,
-                To::Safetensors | To::Bpk => {
-                    state.tensors = std::mem::take(&mut state.tensors)
-                        .into_iter()
-                        .map(|(k, e)| (format!("{prefix}{k}"), e))
-                        .collect();
-                    if to == To::Bpk {
-                        state.save_burnpack(&output)?
-                    } else {
-                        state.save_safetensors(&output)?
-                    }
-                }
+        }) => checkpoint_convert(kind, &input, &output, to, data_parallel, device)?,
+    }
+    Ok(())
+}
+
+/// `airloc parity`: every check against the release's outputs in `fixtures` (default: the
+/// repository's), SuperPoint on both engines where the host one runs; fails if one fails.
+fn run_parity(
+    fixtures: Option<PathBuf>,
+    json: &json::JsonArg,
+    device: &airloc_model::Device,
+) -> Result<()> {
+    let dir = fixtures.unwrap_or_else(parity::default_fixtures);
+    let mut checks =
+        parity::all(&dir, device).with_context(|| format!("parity against {}", dir.display()))?;
+    let image = airloc_data::photo::read_grey(&dir.join("superpoint_image.png"))?;
+    // Both engines where the host one runs (the default there), burn's elsewhere.
+    let engines = airloc_model::Engine::available(device);
+    let t = parity::Tolerances::for_device(device);
+    for engine in engines {
+        checks.extend(
+            parity::superpoint(
+                &dir,
+                &image.pixels,
+                [image.height, image.width],
+                device,
+                airloc_model::superpoint::DescriptorPath::Sparse,
+                engine,
+                t,
+            )
+            .with_context(|| {
+                format!(
+                    "SuperPoint parity ({engine:?} engine) against {}",
+                    dir.display()
+                )
+            })?,
+        );
+    }
+    let width = checks
+        .iter()
+        .map(|c| c.name.chars().count())
+        .max()
+        .unwrap_or(0)
+        .max(44);
+    json::say!(
+        json,
+        "{:<width$} {:>12} {:>10}  result",
+        "check",
+        "max error",
+        "tolerance"
+    );
+    for c in &checks {
+        let verdict = if c.passed() { "ok" } else { "FAILED" };
+        json::say!(
+            json,
+            "{:<width$} {:>12.3e} {:>10.0e}  {verdict}",
+            c.name,
+            c.max_error,
+            c.tolerance
+        );
+    }
+    let rows: Vec<_> = checks
+        .iter()
+        .map(|c| {
+            serde_json::json!({
+                "check": c.name, "max_error": c.max_error,
+                "tolerance": c.tolerance, "passed": c.passed()
+            })
+        })
+        .collect();
+    json.write(&serde_json::json!({ "checks": rows }))?;
+    if checks.iter().any(|c| !c.passed()) {
+        bail!("parity failed");
+    }
+    Ok(())
+}
+
+/// `airloc checkpoint info`: a checkpoint's metadata and tensors.
+fn checkpoint_info(file: &std::path::Path, json: &json::JsonArg) -> Result<()> {
+    let s = StateDict::load(file)?;
+    for (k, v) in &s.metadata {
+        json::say!(json, "# {k} = {v}");
+    }
+    for (k, e) in &s.tensors {
+        json::say!(json, "{k}\t{:?}", e.shape);
+    }
+    let values: usize = s.tensors.values().map(|e| e.data.len()).sum();
+    json::say!(json, "{} tensors, {values} values", s.tensors.len());
+    let shapes: std::collections::BTreeMap<&String, &Vec<usize>> =
+        s.tensors.iter().map(|(k, e)| (k, &e.shape)).collect();
+    json.write(&serde_json::json!({
+        "metadata": s.metadata, "tensors": shapes, "values": values
+    }))?;
+    Ok(())
+}
+
+/// `airloc checkpoint convert`: a checkpoint of `kind` written as `.bpk`, `.safetensors` or
+/// the release's `.pth`.
+fn checkpoint_convert(
+    kind: Kind,
+    input: &std::path::Path,
+    output: &std::path::Path,
+    to: Option<To>,
+    data_parallel: bool,
+    device: &airloc_model::Device,
+) -> Result<()> {
+    let mut state = match kind {
+        Kind::Netvlad => NetVlad::load(input, device)?.tagged_state(),
+        Kind::Geometry => Geometry::load(input, device)?.tagged_state(),
+        Kind::Gcn => Gcn::load(input, device)?.tagged_state(),
+    };
+    let to = match (to, output.extension().and_then(|e| e.to_str())) {
+        (Some(t), _) => t,
+        (None, Some("pth" | "pt")) => To::Pth,
+        (None, Some("safetensors")) => To::Safetensors,
+        (None, Some("bpk") | None) => To::Bpk,
+        (None, Some(other)) => bail!(
+            "{}: unknown extension `.{other}`: give --to bpk, safetensors or pth",
+            output.display()
+        ),
+    };
+    let prefix = if data_parallel { "module." } else { "" };
+    match to {
+        To::Pth => state.save_pth(output, prefix)?,
+        To::Safetensors | To::Bpk => {
+            state.tensors = std::mem::take(&mut state.tensors)
+                .into_iter()
+                .map(|(k, e)| (format!("{prefix}{k}"), e))
+                .collect();
+            if to == To::Bpk {
+                state.save_burnpack(output)?
+            } else {
+                state.save_safetensors(output)?
             }
-            println!("wrote {}", output.display());
         }
     }
+    println!("wrote {}", output.display());
     Ok(())
 }
 
@@ -429,7 +462,14 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let service = matches!(cli.command, Command::Serve(_));
     log::init(cli.quiet, cli.verbose, service);
-    if !matches!(cli.command, Command::Serve(_) | Command::Bench(_)) {
+    // `bench serve` and `bench soak` talk to a service over sockets: as the service, they keep
+    // Rust's default. The stages' table is printed like any other command's.
+    let sockets = match &cli.command {
+        Command::Serve(_) => true,
+        Command::Bench(b) => b.command.is_some(),
+        _ => false,
+    };
+    if !sockets {
         quiet_broken_pipe();
     }
     match run(cli) {

@@ -6,14 +6,11 @@ mod common;
 use common::{airloc, failed, text};
 
 fn parity(name: &str) -> String {
-    airloc_data::fixtures::parity()
-        .join(name)
-        .display()
-        .to_string()
+    airloc_testkit::parity().join(name).display().to_string()
 }
 
 fn reloc() -> PathBuf {
-    airloc_data::fixtures::reloc_mini()
+    airloc_testkit::reloc_mini()
 }
 
 /// The fixture's scenes.
@@ -371,26 +368,32 @@ fn usage_mistakes_exit_2_and_a_closed_pipe_ends_quietly() {
     ]);
     failed(&o, 2);
 
-    // The reader is gone before the first line is written.
-    let (reader, writer) = std::io::pipe().unwrap();
-    drop(reader);
-    let o = std::process::Command::new(env!("CARGO_BIN_EXE_airloc"))
-        .arg("cli-reference")
-        .stdout(writer)
-        .stderr(std::process::Stdio::piped())
-        .output()
-        .unwrap();
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert!(!err.contains("panicked"), "{err}");
-    #[cfg(unix)]
-    {
-        use std::os::unix::process::ExitStatusExt;
-        assert_eq!(
-            o.status.signal(),
-            Some(libc_sigpipe()),
-            "{:?}: {err}",
-            o.status
-        );
+    // The reader is gone before the first line is written: the reference, and the stages'
+    // table of `bench` (which once panicked there).
+    for args in [
+        &["cli-reference"][..],
+        &["bench", "--no-superpoint", "--seconds", "0"],
+    ] {
+        let (reader, writer) = std::io::pipe().unwrap();
+        drop(reader);
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_airloc"))
+            .args(args)
+            .stdout(writer)
+            .stderr(std::process::Stdio::piped())
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!err.contains("panicked"), "{args:?}: {err}");
+        #[cfg(unix)]
+        {
+            use std::os::unix::process::ExitStatusExt;
+            assert_eq!(
+                o.status.signal(),
+                Some(libc_sigpipe()),
+                "{args:?}: {:?}: {err}",
+                o.status
+            );
+        }
     }
 }
 

@@ -31,13 +31,8 @@ fn the_service_answers_as_locate_does() {
     use airloc_serve::api::ImageJson;
     use airloc_serve::client::Client;
 
-    let parity = |n: &str| {
-        airloc_data::fixtures::parity()
-            .join(n)
-            .display()
-            .to_string()
-    };
-    let reloc = airloc_data::fixtures::reloc_mini();
+    let parity = |n: &str| airloc_testkit::parity().join(n).display().to_string();
+    let reloc = airloc_testkit::reloc_mini();
     let dir = tempfile::tempdir().unwrap();
     let db = dir.path().join("mini.safetensors");
     let (nv, geo) = (parity("netvlad.pth"), parity("geometry_dataparallel.pth"));
@@ -155,7 +150,7 @@ fn the_service_answers_as_locate_does() {
             assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
             let (got, want): (serde_json::Value, serde_json::Value) =
                 (r.json(), serde_json::from_slice(&o.stdout).unwrap());
-            if let Err(e) = airloc_infer::locate::same_answer(&got, &want) {
+            if let Err(e) = airloc_testkit::same_answer(&got, &want) {
                 panic!("{}: {e}", pts.display());
             }
             compared += 1;

@@ -116,7 +116,7 @@ fn dataset_generate_import_and_stats_agree() {
 
     // The release's layout (the mini fixture) into a cache elsewhere: the cache reads back as
     // the raw files do, and `stats` says the same of both.
-    let mini = airloc_data::fixtures::reloc_mini();
+    let mini = airloc_testkit::reloc_mini();
     let cache = dir.path().join("mini-cache");
     ok(&["dataset", "import", "--data", s(&mini), "--out", s(&cache)]);
     let scenes = common::scenes_of(&mini);
@@ -173,7 +173,7 @@ fn netvlad_init_checkpoint_info_and_convert_round_trip() {
         .map(|i| ((i * 7919) % 97) as f32 / 97.0 - 0.5)
         .collect();
     let objects = [&descs[..10 * 256], &descs[10 * 256..]];
-    let pth = airloc_data::fixtures::parity().join("netvlad.pth");
+    let pth = airloc_testkit::parity().join("netvlad.pth");
     let outputs = [
         ("converted.safetensors", vec![]),
         ("converted.pth", vec!["--data-parallel"]),
@@ -492,7 +492,7 @@ fn parity_passes_on_the_fixtures_and_fails_on_a_changed_output() {
 
     // The same fixtures with NetVLAD's expected output moved by 1e-3: the check fails.
     let dir = tempfile::tempdir().unwrap();
-    let src = airloc_data::fixtures::parity();
+    let src = airloc_testkit::parity();
     for e in std::fs::read_dir(&src).unwrap() {
         let p = e.unwrap().path();
         std::fs::copy(&p, dir.path().join(p.file_name().unwrap())).unwrap();

@@ -8,7 +8,12 @@
 //! - [`synth`]: the deterministic synthetic Reloc-like world, the embedded default;
 //! - [`features`]: the 12 geometric features of an object (pure f64 arithmetic);
 //! - [`atomic`]: writing files through a temporary file and a rename;
-//! - `fixtures` (feature `testkit`): where the tests find the release's outputs.
+//! - [`photo`]: photos for SuperPoint (grey as the release decodes them), their masks, and
+//!   keypoints written as the release's `points/<id>.pkl`;
+//! - [`pickle_write`]: pickles written as the release's preprocessing writes them;
+//! - [`layout`] and [`keypoints`]: how much a world's layouts and keypoints carry, measured
+//!   without learning (`airloc dataset stats`);
+//! - [`error`]: [`DataError`], naming the file, the field and what was expected;
 //!
 //! No deep-learning stack: the model crate builds on this one.
 
@@ -17,8 +22,6 @@ pub mod atomic;
 pub mod dataset;
 pub mod error;
 pub mod features;
-#[cfg(any(test, feature = "testkit"))]
-pub mod fixtures;
 pub mod keypoints;
 pub mod layout;
 pub mod photo;

@@ -11,7 +11,7 @@ use airloc_data::scene::SceneData;
 use airloc_data::synth::write_mask_png;
 
 fn fixture() -> PathBuf {
-    airloc_data::fixtures::reloc_mini()
+    airloc_testkit::reloc_mini()
 }
 
 fn copy_dir(from: &Path, to: &Path) {
@@ -476,7 +476,7 @@ fn a_cache_whose_header_or_numbers_are_damaged_is_refused() {
     }
     // Flipped bits anywhere (a deterministic sweep): an error or a scene, never a panic, and a
     // scene that loads has only finite numbers.
-    for (at, bytes) in airloc_data::fixtures::bit_flips(&good, 300, 0x2545_f491_4f6c_dd1du64) {
+    for (at, bytes) in airloc_testkit::bit_flips(&good, 300, 0x2545_f491_4f6c_dd1du64) {
         fs::write(&path, &bytes).unwrap();
         if let Ok(s) = SceneData::load_cache(&path) {
             let finite = s

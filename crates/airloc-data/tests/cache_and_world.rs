@@ -8,7 +8,7 @@ use airloc_data::scene::{Descriptors, Part, SceneData, cache_path};
 use airloc_data::synth::{self, WorldConfig};
 
 fn fixture() -> PathBuf {
-    airloc_data::fixtures::reloc_mini()
+    airloc_testkit::reloc_mini()
 }
 
 #[test]

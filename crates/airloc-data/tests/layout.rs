@@ -7,7 +7,7 @@ use airloc_data::reloc::QueryImage;
 use airloc_data::scene::SceneData;
 
 fn scenes() -> Vec<SceneData> {
-    let root = airloc_data::fixtures::reloc_mini();
+    let root = airloc_testkit::reloc_mini();
     airloc_data::reloc::scenes(&root)
         .unwrap()
         .iter()

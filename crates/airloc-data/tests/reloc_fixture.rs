@@ -16,7 +16,7 @@ const MIN_OBJECTS_EXCLUSIVE: usize = 4;
 use airloc_data::reloc;
 
 fn fixture() -> PathBuf {
-    airloc_data::fixtures::reloc_mini()
+    airloc_testkit::reloc_mini()
 }
 
 /// (scene, room, image id, keypoints, [(instance id, keypoints)]).

@@ -667,6 +667,7 @@ pub fn room_max_dots(objects: &RoomObjects, queries: &[f32]) -> Vec<f32> {
 
 /// [`room_max_dots`] on at most `cores` threads: the same values on any number (`airloc
 /// bench` times one core reading the database).
+#[cfg(any(test, feature = "bench"))]
 pub fn room_max_dots_on_cores(objects: &RoomObjects, queries: &[f32], cores: usize) -> Vec<f32> {
     room_max_dots_on(Isa::best(), objects, queries, cores)
 }

@@ -7,12 +7,18 @@
 //! - [`matching`]: appearance and geometry scores, the ensemble (REFERENCE.md section 7);
 //! - [`methods`]: AirLoc and the baselines of Tables I and II, each method's facts in one table;
 //! - [`score`]: the one scoring path (raw scores, geometry where asked, a decision per
-//!   ensemble) under [`eval`] (the tables) and [`locate`] (queries from a saved database);
+//!   ensemble) under [`eval`] (the tables) and [`locate`](mod@locate) (queries from a saved database);
 //! - [`confidence`]: how sure an answer is and the `room` / `unknown` verdict, fitted on
 //!   validation buildings ([`Calibration`]);
 //! - [`pr`]: precision-recall, PR-AUC, F1;
 //! - [`plot`]: PR curves and training curves as PNG;
-//! - [`extract`]: SuperPoint keypoints of photos, and the objects of a photo with its mask.
+//! - [`extract`]: SuperPoint keypoints of photos, and the objects of a photo with its mask;
+//! - [`explain`]: the picture of an answer's matches (`locate --explain`);
+//! - [`paper`]: the paper's published accuracies, the yardstick beside every table;
+//! - [`stats`]: Wilson's interval for an accuracy and the paired interval of a difference;
+//! - [`threads`]: independent jobs on worker threads, results in job order;
+//! - [`error`]: [`InferError`], naming the file and the field;
+//! - `workload` (feature `bench`): the benchmark workloads of `cargo bench` and `airloc bench`.
 
 pub mod confidence;
 pub mod database;
@@ -32,7 +38,7 @@ pub mod pr;
 pub mod score;
 pub mod stats;
 pub mod threads;
-#[cfg(any(test, feature = "testkit"))]
+#[cfg(any(test, feature = "bench"))]
 pub mod workload;
 
 pub use confidence::{Calibration, Judgement, Verdict, Verdicts};

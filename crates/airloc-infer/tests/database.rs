@@ -224,7 +224,7 @@ fn flipped_bits_in_a_database_never_panic() {
     let path = dir.path().join("db.safetensors");
     db.save(&path).unwrap();
     let good = std::fs::read(&path).unwrap();
-    for (at, bytes) in airloc_data::fixtures::bit_flips(&good, 200, 0x853c_49e6_748f_ea9bu64) {
+    for (at, bytes) in airloc_testkit::bit_flips(&good, 200, 0x853c_49e6_748f_ea9bu64) {
         std::fs::write(&path, &bytes).unwrap();
         if let Ok(loaded) = RoomDatabase::load(&path, &Device::flex()) {
             for s in &loaded.scenes {

@@ -4,13 +4,17 @@
 //! - [`geometry`]: the geometry module, a graph attention network over object differences;
 //! - [`host`]: the host engines on the CPU devices: matrix products over `gemm`, SuperPoint's
 //!   convolutions and network, the geometry module forward and backward by hand;
+//! - [`engine`]: which implementation runs on a device ([`Engine`]), and the page that names
+//!   every form of the geometry module and the test that holds each;
 //! - [`gcn`]: the GCN object-encoder baseline;
+//! - [`nn`]: small building blocks, each matching one torch function;
+//! - [`error`]: [`ModelError`], naming the file and what was wrong;
 //! - [`loss`]: the room-matching loss;
 //! - [`superpoint`]: the SuperPoint keypoint front end (detector and descriptor heads);
 //! - [`state`]: reading `.pth`, safetensors and burnpack checkpoints, and writing the last two;
 //! - [`checkpoint`]: the [`Checkpoint`] trait every model saves and loads through, and the
 //!   metadata our checkpoints carry (kind, configuration);
-//! - `parity` and `workload` (feature `testkit`): the checks against the release's outputs
+//! - `parity` and `workload` (feature `bench`): the checks against the release's outputs
 //!   and the benchmark workloads, for the tests, `cargo bench`, `airloc parity` and `airloc bench`.
 //!
 //! Every module takes a [`burn::tensor::Device`]; nothing assumes a backend.
@@ -24,11 +28,11 @@ pub mod host;
 pub mod loss;
 pub mod netvlad;
 pub mod nn;
-#[cfg(any(test, feature = "testkit"))]
+#[cfg(any(test, feature = "bench"))]
 pub mod parity;
 pub mod state;
 pub mod superpoint;
-#[cfg(any(test, feature = "testkit"))]
+#[cfg(any(test, feature = "bench"))]
 pub mod workload;
 
 pub use checkpoint::Checkpoint;
@@ -88,25 +92,4 @@ pub fn wgpu_if_available() -> Option<Device> {
     })
     .ok()
     .flatten()
-}
-
-#[cfg(any(test, feature = "testkit"))]
-/// For tests and checks that compare against wgpu: the device as `wgpu_if_available`, a skip
-/// (reported, naming `what`) when there is none, and a panic instead when the environment sets
-/// `AIRLOC_REQUIRE_WGPU` (CI's wgpu step), so a skipped comparison cannot pass there.
-pub fn wgpu_or_skip(what: &str) -> Option<Device> {
-    let d = wgpu_if_available();
-    if d.is_none() {
-        let why = if WGPU_BUILT {
-            "no wgpu adapter answered"
-        } else {
-            "this build has no wgpu feature"
-        };
-        assert!(
-            std::env::var_os("AIRLOC_REQUIRE_WGPU").is_none(),
-            "AIRLOC_REQUIRE_WGPU is set but {why}: {what} cannot run"
-        );
-        eprintln!("{why}: {what} skipped");
-    }
-    d
 }

@@ -1,4 +1,4 @@
-//! Checks against the release's outputs in a parity fixture folder ([`airloc_data::fixtures::parity`]).
+//! Checks against the release's outputs in a parity fixture folder ([`default_fixtures`]).
 //! The integration tests assert on these numbers; `airloc parity` prints them.
 
 use std::path::Path;
@@ -9,6 +9,17 @@ use crate::nn::{tensor_from, to_vec};
 use crate::state::{Entry, StateDict};
 use crate::{Checkpoint, Gcn, Geometry, ModelError, NetVlad, Result};
 use airloc_data::geometric_features;
+
+/// The fixture folder `airloc parity` and the tests read: `$AIRLOC_PARITY_FIXTURES`, else this
+/// source tree's `tests/fixtures/parity` (the repository's byte-identical copy of the release's
+/// outputs: checkpoints written by torch, inputs, outputs).
+pub fn default_fixtures() -> std::path::PathBuf {
+    std::env::var_os("AIRLOC_PARITY_FIXTURES")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| {
+            std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/parity")
+        })
+}
 
 /// One comparison: what was computed, its largest error, and the contract's tolerance.
 #[derive(Debug, Clone)]

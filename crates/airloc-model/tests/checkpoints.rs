@@ -347,7 +347,7 @@ fn flipped_bits_in_a_checkpoint_never_panic() {
         let path = dir.path().join(format!("g.{ext}"));
         model.save(&path).unwrap();
         let good = fs::read(&path).unwrap();
-        for (at, bytes) in airloc_data::fixtures::bit_flips(&good, 150, seed) {
+        for (at, bytes) in airloc_testkit::bit_flips(&good, 150, seed) {
             fs::write(&path, &bytes).unwrap();
             if let Ok(g) = Geometry::load(&path, &d) {
                 let w = g.to_state();
@@ -422,7 +422,7 @@ fn flipped_bits_in_a_pth_never_panic() {
     let d = Device::flex();
     let good = fs::read(fixture("netvlad.pth")).unwrap();
     let path = dir.path().join("flipped.pth");
-    for (at, bytes) in airloc_data::fixtures::bit_flips(&good, 300, 0xd1b5_4a32_d192_ed03) {
+    for (at, bytes) in airloc_testkit::bit_flips(&good, 300, 0xd1b5_4a32_d192_ed03) {
         fs::write(&path, &bytes).unwrap();
         if let Ok(m) = NetVlad::load(&path, &d) {
             let w = m.to_state();

@@ -17,9 +17,9 @@ fn wire(v: &impl serde::Serialize) -> Value {
     serde_json::from_str(&serde_json::to_string(v).unwrap()).unwrap()
 }
 
-/// Two answers the same, number by number ([`airloc_infer::locate::same_answer`]).
+/// Two answers the same, number by number ([`airloc_testkit::same_answer`]).
 fn same_answer(got: &Value, want: &Value, what: &str) {
-    if let Err(e) = airloc_infer::locate::same_answer(got, want) {
+    if let Err(e) = airloc_testkit::same_answer(got, want) {
         panic!("{what}: {e}");
     }
 }
@@ -566,7 +566,7 @@ fn a_photo_and_its_mask_answer_as_locate_does() {
     let path = dir.path().join("db.safetensors");
     let scenes = scenes();
     write_db(&scenes, &path);
-    let photo = airloc_data::fixtures::parity().join("superpoint_image.png");
+    let photo = airloc_testkit::parity().join("superpoint_image.png");
     let (w, h) = image::image_dimensions(&photo).unwrap();
     // A 3 x 3 grid of instances.
     let mask = image::GrayImage::from_fn(w, h, |x, y| {

@@ -12,7 +12,7 @@
 //! - [`data`]: training rooms, queries and image pairs, features precomputed once;
 //! - [`adam`]: Adam as torch computes it, with resumable moments;
 //! - [`kmeans`]: NetVLAD's centroids from database descriptors;
-//! - `workload` (feature `testkit`): the training-step benchmark.
+//! - `workload` (feature `bench`): the training-step benchmark.
 
 pub mod adam;
 pub mod config;
@@ -24,7 +24,7 @@ pub mod host;
 pub mod kmeans;
 pub mod objects;
 pub mod run;
-#[cfg(feature = "testkit")]
+#[cfg(feature = "bench")]
 pub mod workload;
 
 pub use error::{Result, TrainError};

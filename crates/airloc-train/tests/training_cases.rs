@@ -14,7 +14,7 @@ use airloc_train::adam::{Adam, AdamSettings, gradients_of};
 use airloc_train::host::HostTrainer;
 
 fn fixtures() -> std::path::PathBuf {
-    airloc_data::fixtures::parity()
+    airloc_testkit::parity()
 }
 
 fn features(cases: &StateDict, prefix: &str, n: usize) -> Vec<Vec<f32>> {
@@ -185,7 +185,7 @@ fn three_adam_steps_match_the_release_on_ndarray() {
 #[cfg(feature = "wgpu")]
 #[test]
 fn three_adam_steps_match_the_release_on_wgpu() {
-    if let Some(d) = airloc_model::wgpu_or_skip("three Adam steps on wgpu") {
+    if let Some(d) = airloc_testkit::wgpu_or_skip("three Adam steps on wgpu") {
         run(&d.autodiff());
     }
 }

@@ -7,11 +7,11 @@ use airloc_data::scene::SceneData;
 use airloc_model::Device;
 
 pub fn parity_dir() -> PathBuf {
-    airloc_data::fixtures::parity()
+    airloc_testkit::parity()
 }
 
 pub fn reloc_dir() -> PathBuf {
-    airloc_data::fixtures::reloc_mini()
+    airloc_testkit::reloc_mini()
 }
 
 /// Every scene of the fixture, as the library lists them.
@@ -61,7 +61,7 @@ pub fn read_f32(file: &str, key: &str) -> (Vec<f32>, Vec<usize>) {
 
 /// The wgpu device, or `None` when this build or machine has none (see `wgpu_or_skip`).
 pub fn wgpu() -> Option<Device> {
-    airloc_model::wgpu_or_skip("the wgpu comparison")
+    airloc_testkit::wgpu_or_skip("the wgpu comparison")
 }
 
 /// The ndarray device in a build with `--features ndarray` (CI's second pass), else `None`.

@@ -7,7 +7,7 @@ use airloc_model::Device;
 use airloc_model::state::StateDict;
 
 pub fn fixtures() -> PathBuf {
-    airloc_data::fixtures::parity()
+    airloc_testkit::parity()
 }
 
 pub fn fixture(name: &str) -> PathBuf {
@@ -35,7 +35,7 @@ pub use airloc_model::parity::max_abs_diff;
 
 /// The wgpu device, or `None` when this build or machine has none (see `wgpu_or_skip`).
 pub fn wgpu() -> Option<Device> {
-    airloc_model::wgpu_or_skip("wgpu parity")
+    airloc_testkit::wgpu_or_skip("wgpu parity")
 }
 
 /// The ndarray device in a build with `--features ndarray` (CI's second pass), else `None`.

@@ -15,7 +15,7 @@ use airloc_serve::{ServeOptions, Service};
 pub const TOKEN: &str = "a-test-token-of-some-length";
 
 pub fn encoders() -> Encoders {
-    let p = airloc_data::fixtures::parity();
+    let p = airloc_testkit::parity();
     Encoders::load(
         Device::flex(),
         &p.join("netvlad.pth"),
@@ -26,7 +26,7 @@ pub fn encoders() -> Encoders {
 }
 
 pub fn scenes() -> Vec<SceneData> {
-    let root = airloc_data::fixtures::reloc_mini();
+    let root = airloc_testkit::reloc_mini();
     airloc_data::reloc::scenes(&root)
         .expect("the fixture's scenes")
         .iter()
@@ -91,7 +91,7 @@ pub fn options() -> ServeOptions {
 pub fn start(dbs: Vec<PathBuf>, options: ServeOptions, superpoint: bool) -> Running {
     let extractor = superpoint.then(|| {
         airloc_infer::extract::Extractor::load(
-            &airloc_data::fixtures::parity().join("superpoint_dataparallel.pth"),
+            &airloc_testkit::parity().join("superpoint_dataparallel.pth"),
             airloc_model::superpoint::ExtractOptions::new(),
             Device::flex(),
         )
