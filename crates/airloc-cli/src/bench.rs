@@ -22,7 +22,7 @@ pub struct BenchArgs {
     #[command(subcommand)]
     pub command: Option<BenchCommand>,
     /// Seconds to spend on each measurement (at least 3 runs each).
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, default_value_t = 1.0, allow_hyphen_values = true, value_parser = crate::values::number::<f64>(crate::values::NON_NEGATIVE))]
     pub seconds: f64,
     /// Leave out the SuperPoint frames (on 2 cores about 1 s a run on the host engine, 3 s on burn's).
     #[arg(long)]
@@ -57,6 +57,7 @@ fn median_ms(budget: Duration, f: &mut dyn FnMut()) -> (f64, usize) {
 }
 
 pub fn run(a: BenchArgs, backend: &str, device: &Device) -> Result<()> {
+    a.json.check()?;
     let budget = Duration::from_secs_f64(a.seconds.max(0.0));
     let limits = Limits::measure();
     tracing::info!(

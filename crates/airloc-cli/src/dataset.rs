@@ -127,6 +127,7 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
             buildings,
             json,
         } => {
+            json.check()?;
             let scenes = buildings.names();
             let dataset = Dataset::open(&data)?;
             let scenes = dataset.scenes_or_all(&scenes);

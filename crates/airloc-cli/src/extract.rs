@@ -15,7 +15,7 @@ use indicatif::ProgressStyle;
 #[derive(Args, Clone)]
 pub struct SuperPointArgs {
     /// Keypoint probability threshold.
-    #[arg(long, default_value_t = 0.15)]
+    #[arg(long, default_value_t = 0.15, allow_hyphen_values = true, value_parser = crate::values::number::<f64>(crate::values::UNIT))]
     pub threshold: f64,
     /// The shorter side is resized to this...
     #[arg(long, default_value_t = 480)]

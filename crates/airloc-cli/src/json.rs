@@ -14,11 +14,65 @@ pub struct JsonArg {
     /// fractions in [0, 1] there, where tables print percent.
     #[arg(long, value_name = "PATH|-")]
     pub json: Option<PathBuf>,
+    /// Another output of the command takes standard output (`--predictions -`): the report and
+    /// the status lines stay off it, as for `--json -`.
+    #[arg(skip)]
+    pub other_on_stdout: bool,
+}
+
+/// An output path checked before any work: `-` (standard output) where `stdout` allows it, else
+/// a file that is not itself a folder, under folders that exist or can be made (the nearest
+/// existing one is a folder), with an extension of `extensions` (the format written); a
+/// mistake is a usage error naming the flag.
+pub fn check_output(flag: &str, path: &Path, extensions: &[&str], stdout: bool) -> Result<()> {
+    let usage = |why: String| Err(crate::Usage(format!("{flag} {}: {why}", path.display())).into());
+    if path.as_os_str() == "-" {
+        return if stdout {
+            Ok(())
+        } else {
+            usage("this output cannot go to standard output; name a file".into())
+        };
+    }
+    if path.is_dir() {
+        return usage("is a folder; name a file in it".into());
+    }
+    let existing = path
+        .ancestors()
+        .skip(1)
+        .find(|a| a.as_os_str().is_empty() || a.exists())
+        .filter(|a| !a.as_os_str().is_empty());
+    if let Some(a) = existing
+        && !a.is_dir()
+    {
+        return usage(format!("{} is a file, not a folder", a.display()));
+    }
+    let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("");
+    if !extensions.iter().any(|x| x.eq_ignore_ascii_case(ext)) {
+        let names: Vec<String> = extensions.iter().map(|x| format!(".{x}")).collect();
+        return usage(format!(
+            "this output is written as {}; name such a file",
+            names.join(" or ")
+        ));
+    }
+    Ok(())
 }
 
 impl JsonArg {
-    /// Whether the JSON takes standard output, so the human-readable report stays off it.
+    /// `--json`'s path checked before any work ([`check_output`]).
+    pub fn check(&self) -> Result<()> {
+        match &self.json {
+            Some(p) => check_output("--json", p, &["json"], true),
+            None => Ok(()),
+        }
+    }
+
+    /// Whether standard output is taken (by the JSON or another output), so the human-readable
+    /// report stays off it.
     pub fn on_stdout(&self) -> bool {
+        self.json_on_stdout() || self.other_on_stdout
+    }
+
+    fn json_on_stdout(&self) -> bool {
         self.json.as_deref().is_some_and(|p| p.as_os_str() == "-")
     }
 
@@ -26,10 +80,12 @@ impl JsonArg {
     pub fn write(&self, value: &impl Serialize) -> Result<()> {
         match &self.json {
             None => {}
-            Some(_) if self.on_stdout() => println!("{}", document(value)?),
+            Some(_) if self.json_on_stdout() => println!("{}", document(value)?),
             Some(path) => {
                 write_document(path, value)?;
-                println!("wrote {}", path.display());
+                if !self.other_on_stdout {
+                    println!("wrote {}", path.display());
+                }
             }
         }
         Ok(())

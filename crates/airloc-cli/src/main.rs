@@ -14,6 +14,7 @@ mod serve;
 mod soak;
 mod study;
 mod train;
+mod values;
 
 use airloc_model::Checkpoint;
 use std::path::PathBuf;
@@ -232,6 +233,7 @@ fn run_parity(
     json: &json::JsonArg,
     device: &airloc_model::Device,
 ) -> Result<()> {
+    json.check()?;
     let dir = fixtures.unwrap_or_else(parity::default_fixtures);
     let mut checks =
         parity::all(&dir, device).with_context(|| format!("parity against {}", dir.display()))?;
@@ -299,6 +301,7 @@ fn run_parity(
 
 /// `airloc checkpoint info`: a checkpoint's metadata and tensors.
 fn checkpoint_info(file: &std::path::Path, json: &json::JsonArg) -> Result<()> {
+    json.check()?;
     let s = StateDict::load(file)?;
     for (k, v) in &s.metadata {
         json::say!(json, "# {k} = {v}");
@@ -517,6 +520,65 @@ mod tests {
             .map(|(p, a)| format!("{p} --{}", a.get_long().unwrap_or(a.get_id().as_str())))
             .collect();
         assert!(missing.is_empty(), "options without help: {missing:#?}");
+    }
+
+    /// Every number option of every command refuses NaN, infinities and numbers out of its
+    /// range as it is parsed (exit 2, before any work); a count of rooms to print is at least 1.
+    #[test]
+    fn every_number_option_is_finite_and_in_range() {
+        use std::any::TypeId;
+        fn walk(
+            cmd: &clap::Command,
+            path: &mut Vec<String>,
+            found: &mut Vec<(Vec<String>, String)>,
+        ) {
+            for a in cmd.get_arguments() {
+                let t = a.get_value_parser().type_id();
+                let float = t == TypeId::of::<f32>() || t == TypeId::of::<f64>();
+                if let (true, Some(long)) = (float, a.get_long()) {
+                    found.push((path.clone(), long.to_string()));
+                }
+            }
+            for sub in cmd.get_subcommands() {
+                path.push(sub.get_name().to_string());
+                walk(sub, path, found);
+                path.pop();
+            }
+        }
+        let mut found = Vec::new();
+        walk(
+            &<Cli as clap::CommandFactory>::command(),
+            &mut Vec::new(),
+            &mut found,
+        );
+        assert!(found.len() >= 15, "number options found: {found:?}");
+        let kind = |words: Vec<String>| {
+            Cli::try_parse_from(std::iter::once("airloc".to_string()).chain(words))
+                .err()
+                .map(|e| e.kind())
+        };
+        for (path, long) in &found {
+            for bad in ["nan", "NaN", "inf", "-inf", "-1", "1e999"] {
+                let mut words = path.clone();
+                words.extend([format!("--{long}"), bad.to_string()]);
+                assert_eq!(
+                    kind(words),
+                    Some(clap::error::ErrorKind::ValueValidation),
+                    "airloc {} --{long} {bad}",
+                    path.join(" ")
+                );
+            }
+        }
+        for path in [&["locate"][..], &["serve"], &["request"]] {
+            let mut words: Vec<String> = path.iter().map(|w| w.to_string()).collect();
+            words.extend(["--top".to_string(), "0".to_string()]);
+            assert_eq!(
+                kind(words),
+                Some(clap::error::ErrorKind::ValueValidation),
+                "airloc {} --top 0",
+                path.join(" ")
+            );
+        }
     }
 
     /// One name per concept: the names from before 0.1.0 are usage mistakes, not aliases.

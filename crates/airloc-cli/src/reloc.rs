@@ -57,15 +57,8 @@ pub struct Judging {
     pub calibration: Option<PathBuf>,
     /// The precision the accepted answers aim at, in (0, 1] (default: the calibration's own,
     /// 0.95 unless `airloc calibrate --precision` said otherwise).
-    #[arg(long, value_parser = probability)]
+    #[arg(long, allow_hyphen_values = true, value_parser = crate::values::number::<f64>(crate::values::PROBABILITY))]
     pub precision: Option<f64>,
-}
-
-/// A probability in (0, 1].
-pub(crate) fn probability(s: &str) -> std::result::Result<f64, String> {
-    let p: f64 = s.trim().parse().map_err(|e| format!("{e}"))?;
-    airloc_infer::confidence::check_share("the precision", p, true).map_err(|e| e.to_string())?;
-    Ok(p)
 }
 
 impl Judging {
@@ -106,18 +99,18 @@ pub struct CalibrateArgs {
     #[command(flatten)]
     pub weights: Weights,
     /// T_diff of the `airloc` answers calibrated.
-    #[arg(long, default_value_t = Ensemble::default().t_diff)]
+    #[arg(long, default_value_t = Ensemble::default().t_diff, allow_hyphen_values = true, value_parser = crate::values::number::<f32>(crate::values::NON_NEGATIVE))]
     pub t_diff: f32,
     /// w of the `airloc` answers calibrated.
-    #[arg(long, default_value_t = Ensemble::default().w)]
+    #[arg(long, default_value_t = Ensemble::default().w, allow_hyphen_values = true, value_parser = crate::values::number::<f32>(crate::values::NON_NEGATIVE))]
     pub w: f32,
     /// The precision the `room` verdicts aim at; `--precision` of locate, eval and serve
     /// changes it without fitting again.
-    #[arg(long, value_parser = probability, default_value_t = DEFAULT_PRECISION)]
+    #[arg(long, default_value_t = DEFAULT_PRECISION, allow_hyphen_values = true, value_parser = crate::values::number::<f64>(crate::values::PROBABILITY))]
     pub precision: f64,
     /// The share of queries expected from rooms the database does not hold, in [0, 1): the
     /// validation answers against a database without their room are weighted to it.
-    #[arg(long, default_value_t = DEFAULT_UNKNOWN_SHARE)]
+    #[arg(long, default_value_t = DEFAULT_UNKNOWN_SHARE, allow_hyphen_values = true, value_parser = crate::values::number::<f64>(crate::values::CHANCE))]
     pub unknown_share: f64,
     /// The calibration file to write (.json).
     #[arg(long)]
@@ -187,13 +180,13 @@ pub struct LocateArgs {
     pub scene: Option<String>,
     /// T_diff: geometry is consulted where the appearance gap between the best two rooms is
     /// below it (`airloc` only; the paper's Table V).
-    #[arg(long, default_value_t = Ensemble::default().t_diff)]
+    #[arg(long, default_value_t = Ensemble::default().t_diff, allow_hyphen_values = true, value_parser = crate::values::number::<f32>(crate::values::NON_NEGATIVE))]
     pub t_diff: f32,
     /// w: the geometry score's weight where it is consulted (`airloc` only; Table VI).
-    #[arg(long, default_value_t = Ensemble::default().w)]
+    #[arg(long, default_value_t = Ensemble::default().w, allow_hyphen_values = true, value_parser = crate::values::number::<f32>(crate::values::NON_NEGATIVE))]
     pub w: f32,
     /// Rooms to print.
-    #[arg(long, default_value_t = 5)]
+    #[arg(long, default_value_t = 5, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
     pub top: usize,
     #[command(flatten)]
     pub judging: Judging,
@@ -232,10 +225,10 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = 1)]
     pub query_images: usize,
     /// T_diff values, comma-separated (several: the sweep of Table V).
-    #[arg(long, value_delimiter = ',', default_values_t = [Ensemble::default().t_diff])]
+    #[arg(long, value_delimiter = ',', default_values_t = [Ensemble::default().t_diff], allow_hyphen_values = true, value_parser = crate::values::number::<f32>(crate::values::NON_NEGATIVE))]
     pub t_diff: Vec<f32>,
     /// w values, comma-separated (several: the sweep of Table VI).
-    #[arg(long, value_delimiter = ',', default_values_t = [Ensemble::default().w])]
+    #[arg(long, value_delimiter = ',', default_values_t = [Ensemble::default().w], allow_hyphen_values = true, value_parser = crate::values::number::<f32>(crate::values::NON_NEGATIVE))]
     pub w: Vec<f32>,
     /// The ensemble `airloc train` chose on validation (`ensemble.toml` beside its checkpoint):
     /// reported beside the main T_diff and w, which it does not replace.
@@ -335,6 +328,7 @@ pub fn run_db(cmd: DbCommand, device: &Device) -> Result<()> {
             calibration,
             out,
         } => {
+            crate::json::check_output("--out", &out, &["safetensors"], false)?;
             let calibration = calibration.as_deref().map(Calibration::read).transpose()?;
             let enc = weights.load(device)?;
             let scenes = load_scenes(&data, &buildings.names())?;
@@ -365,6 +359,7 @@ pub fn run_db(cmd: DbCommand, device: &Device) -> Result<()> {
             );
         }
         DbCommand::Info { file, json } => {
+            json.check()?;
             let db = RoomDatabase::load(&file, device)?;
             say!(json, "K = {}", db.k);
             say!(
@@ -436,15 +431,10 @@ pub fn run_locate(a: LocateArgs, device: &Device) -> Result<()> {
         (a.image.len(), "--image")
     };
     check_pairs(what, given, a.mask.len())?;
-    if let Some(p) = &a.explain
-        && !p.extension().is_some_and(|e| e.eq_ignore_ascii_case("png"))
-    {
-        return Err(crate::Usage(format!(
-            "--explain {}: the picture is a PNG; name a .png file",
-            p.display()
-        ))
-        .into());
+    if let Some(p) = &a.explain {
+        crate::json::check_output("--explain", p, &["png"], false)?;
     }
+    a.json.check()?;
     let method = a.method;
     let enc = a.weights.load(device)?;
     let mut db = RoomDatabase::load(&a.db, enc.device())?;
@@ -597,7 +587,12 @@ fn methods_of(asked: &[Method], enc: &Encoders) -> Vec<Method> {
     }
 }
 
-pub fn run_eval(a: EvalArgs, device: &Device) -> Result<()> {
+pub fn run_eval(mut a: EvalArgs, device: &Device) -> Result<()> {
+    check_eval_outputs(&a)?;
+    a.json.other_on_stdout = a
+        .predictions
+        .as_deref()
+        .is_some_and(|p| p.as_os_str() == "-");
     let calibration = a.judging.resolve(None)?;
     let unknown = unknown_rooms(a.unknown_rooms.as_deref(), a.seed)?;
     let enc = a.weights.load(device)?;
@@ -667,20 +662,22 @@ pub fn run_eval(a: EvalArgs, device: &Device) -> Result<()> {
     produced.chosen_ensemble = chosen;
     a.json.write(&produced)?;
     if let Some(path) = &a.predictions {
-        crate::json::write_document(
-            path,
-            &serde_json::json!({
-                "scope": report.scope,
-                "scenes": report.scenes,
-                "predictions": report.predictions,
-            }),
-        )?;
-        say!(
-            a.json,
-            "wrote {} ({} predictions)",
-            path.display(),
-            report.predictions.len()
-        );
+        let predictions = serde_json::json!({
+            "scope": report.scope,
+            "scenes": report.scenes,
+            "predictions": report.predictions,
+        });
+        if path.as_os_str() == "-" {
+            println!("{}", crate::json::document(&predictions)?);
+        } else {
+            crate::json::write_document(path, &predictions)?;
+            say!(
+                a.json,
+                "wrote {} ({} predictions)",
+                path.display(),
+                report.predictions.len()
+            );
+        }
     }
     if let Some(path) = &a.plot {
         for p in airloc_infer::plot::all(&report, path)? {
@@ -691,6 +688,26 @@ pub fn run_eval(a: EvalArgs, device: &Device) -> Result<()> {
                 airloc_infer::plot::svg_of(&p).display()
             );
         }
+    }
+    Ok(())
+}
+
+/// Every output of `eval` checked before the evaluation: `--json` and `--predictions` take a
+/// .json file or `-` (one of them at most), `--plot` a .png.
+fn check_eval_outputs(a: &EvalArgs) -> Result<()> {
+    a.json.check()?;
+    if let Some(p) = &a.predictions {
+        crate::json::check_output("--predictions", p, &["json"], true)?;
+        if p.as_os_str() == "-" && a.json.on_stdout() {
+            return Err(crate::Usage(
+                "--json - and --predictions - both ask for standard output; name a file for one"
+                    .into(),
+            )
+            .into());
+        }
+    }
+    if let Some(p) = &a.plot {
+        crate::json::check_output("--plot", p, &["png"], false)?;
     }
     Ok(())
 }
@@ -1050,9 +1067,9 @@ pub fn print_report(r: &Report, opts: &EvalOptions) {
 /// `airloc calibrate`: every method's confidence fitted on validation buildings, written as one
 /// file that `locate`, `eval`, `serve` and `db build --calibration` read.
 pub fn run_calibrate(a: CalibrateArgs, device: &Device) -> Result<()> {
+    crate::json::check_output("--out", &a.out, &["json"], false)?;
+    a.json.check()?;
     let buildings = crate::buildings::validation(&a.buildings.names, a.buildings.split)?;
-    airloc_infer::confidence::check_share("--unknown-share", a.unknown_share, false)
-        .map_err(|e| crate::Usage(e.to_string()))?;
     let enc = a.weights.load(device)?;
     let dataset = Dataset::open(&a.data)?;
     let names = dataset.scenes_or_all(&buildings);

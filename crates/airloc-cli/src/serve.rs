@@ -50,13 +50,13 @@ pub struct ServeArgs {
     pub max_batch: usize,
     /// How long a batch waits for more queries after its first, milliseconds (0: it takes
     /// what is queued and goes; under load, queries queue while a batch is answered).
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.0, allow_hyphen_values = true, value_parser = crate::values::number::<f64>(crate::values::NON_NEGATIVE))]
     pub batch_wait_ms: f64,
     /// Threads answering batches (default: the cores on CPU devices, one on wgpu).
     #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
     pub workers: Option<u64>,
     /// Rooms answered when a query does not say.
-    #[arg(long, default_value_t = 5)]
+    #[arg(long, default_value_t = 5, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
     pub top: usize,
     #[command(flatten)]
     pub judging: crate::reloc::Judging,
@@ -79,13 +79,13 @@ pub struct RequestArgs {
     #[arg(long)]
     pub method: Option<String>,
     /// Rooms to answer (the service's default: its --top).
-    #[arg(long)]
+    #[arg(long, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
     pub top: Option<usize>,
     /// T_diff (`airloc` only; the paper's Table V; default: the service's).
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true, value_parser = crate::values::number::<f32>(crate::values::NON_NEGATIVE))]
     pub t_diff: Option<f32>,
     /// w (`airloc` only; Table VI; default: the service's).
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true, value_parser = crate::values::number::<f32>(crate::values::NON_NEGATIVE))]
     pub w: Option<f32>,
     /// Ask for each query object's best match in the answered room (`matches`).
     #[arg(long)]
@@ -105,7 +105,7 @@ pub struct BenchServeArgs {
     #[arg(long, value_delimiter = ',', default_value = "20,100,1000")]
     pub rooms: Vec<usize>,
     /// Seconds per measurement.
-    #[arg(long, default_value_t = 3.0)]
+    #[arg(long, default_value_t = 3.0, allow_hyphen_values = true, value_parser = crate::values::number::<f64>(crate::values::NON_NEGATIVE))]
     pub seconds: f64,
     /// Concurrent clients at saturation and at 80 % of it.
     #[arg(long, default_value_t = 16)]
@@ -114,7 +114,7 @@ pub struct BenchServeArgs {
     #[arg(long, default_value_t = 20_000)]
     pub max_requests: usize,
     /// How long a batch waits for more queries, milliseconds (passed to `airloc serve`).
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.0, allow_hyphen_values = true, value_parser = crate::values::number::<f64>(crate::values::NON_NEGATIVE))]
     pub batch_wait_ms: f64,
     /// Batch workers (passed to `airloc serve`; default: its default).
     #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
@@ -316,6 +316,7 @@ mod with_service {
 
     /// The service on `backend` (`device`, which also builds the workload's databases).
     pub fn bench(a: BenchServeArgs, backend: &str, device: &Device) -> Result<()> {
+        a.json.check()?;
         let dir = std::env::temp_dir().join(format!("airloc-bench-serve-{}", std::process::id()));
         std::fs::create_dir_all(&dir)?;
         let _cleanup = Cleanup(dir.clone());

@@ -9,13 +9,13 @@ use clap::Args;
 #[derive(Args)]
 pub struct SoakArgs {
     /// Minutes to run.
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, default_value_t = 1.0, allow_hyphen_values = true, value_parser = crate::values::number::<f64>(crate::values::POSITIVE))]
     pub minutes: f64,
     /// Seconds between kills, on average (each drawn from half to one and a half of it).
-    #[arg(long, default_value_t = 3.0)]
+    #[arg(long, default_value_t = 3.0, allow_hyphen_values = true, value_parser = crate::values::number::<f64>(crate::values::POSITIVE))]
     pub kill_every: f64,
     /// The share of the run at its start without kills, in which memory and latency are watched.
-    #[arg(long, default_value_t = 0.3)]
+    #[arg(long, default_value_t = 0.3, allow_hyphen_values = true, value_parser = crate::values::number::<f64>(crate::values::CHANCE))]
     pub steady_share: f64,
     /// Clients sending queries back to back.
     #[arg(long, default_value_t = 4)]
@@ -222,17 +222,12 @@ mod with_service {
     }
 
     pub fn run(a: SoakArgs, backend: &str, device: &Device) -> Result<()> {
-        if !(a.minutes.is_finite() && a.minutes > 0.0) {
-            bail!("--minutes must be above 0, found {}", a.minutes);
-        }
+        a.json.check()?;
         if !(a.kill_every.is_finite() && a.kill_every >= 0.2) {
             bail!(
                 "--kill-every must be 0.2 seconds or more, found {}",
                 a.kill_every
             );
-        }
-        if !(0.0..1.0).contains(&a.steady_share) {
-            bail!("--steady-share must be in [0, 1), found {}", a.steady_share);
         }
         if a.clients == 0 || a.rooms == 0 {
             bail!("--clients and --rooms must be 1 or more");

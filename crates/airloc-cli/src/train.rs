@@ -65,7 +65,7 @@ pub struct RunArgs {
     #[arg(long)]
     pub epochs: Option<usize>,
     /// Adam's learning rate (the config's `[adam] lr`).
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true, value_parser = crate::values::number::<f64>(crate::values::POSITIVE))]
     pub lr: Option<f64>,
     /// Queries (`train`) or image pairs (`train objects`) per batch.
     #[arg(long)]
@@ -175,13 +175,13 @@ pub struct TrainArgs {
     #[arg(long)]
     pub database_queries: bool,
     /// The chance that a training query is one image alone rather than a pair (the release: 0).
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true, value_parser = crate::values::number::<f64>(crate::values::UNIT))]
     pub single_images: Option<f64>,
     /// Score each step against the queries' own rooms and this many others drawn at random, not every training room (the release: every room).
     #[arg(long)]
     pub negatives: Option<usize>,
     /// Dropout on the attention's hidden layer while training (the paper's GAT: 0.5; the release: 0).
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true, value_parser = crate::values::number::<f64>(crate::values::CHANCE))]
     pub dropout: Option<f64>,
     /// Who computes the steps: host (forward and backward by hand on host buffers; the default on flex and ndarray) or burn (burn's autodiff on the device; the default on wgpu). Both reproduce the release's steps
     #[arg(long, value_enum)]

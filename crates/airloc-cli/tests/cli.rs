@@ -714,3 +714,69 @@ fn the_reloc110_recipe_runs_on_the_fixture() {
         assert!(text(&info).contains(s.as_str()), "{}", text(&info));
     }
 }
+
+/// Every output is checked before the work starts: a folder, a missing folder or a wrong
+/// extension is a usage mistake (exit 2) that names the flag, with nothing printed or written;
+/// `-` takes standard output wherever a JSON output is written, which then carries it alone.
+#[test]
+fn outputs_are_checked_before_the_work_and_dash_is_standard_output() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = reloc().display().to_string();
+    let nv = parity("netvlad.pth");
+    let d = dir.path().display().to_string();
+    let at = |name: &str| dir.path().join(name).display().to_string();
+    std::fs::write(dir.path().join("report.txt"), "a file").unwrap();
+    let eval = |extra: &[&str]| {
+        let mut args = vec!["eval", "--data", &data, "--netvlad", &nv, "--k", "1"];
+        args.extend_from_slice(extra);
+        airloc(&args)
+    };
+    for (extra, flag) in [
+        (vec!["--json", d.as_str()], "--json"),
+        (vec!["--predictions", d.as_str()], "--predictions"),
+        (vec!["--json", &at("report.txt/r.json")], "--json"),
+        (vec!["--plot", &at("pr.jpg")], "--plot"),
+        (vec!["--plot", "-"], "--plot"),
+        (vec!["--json", "-", "--predictions", "-"], "--predictions"),
+    ] {
+        let o = eval(&extra);
+        let t = failed(&o, 2);
+        assert!(t.contains(flag), "{extra:?}: {t}");
+        assert!(o.stdout.is_empty(), "{extra:?} printed: {t}");
+    }
+    let o = airloc(&[
+        "db",
+        "build",
+        "--data",
+        &data,
+        "--k",
+        "1",
+        "--netvlad",
+        &nv,
+        "--out",
+        &at("db.txt"),
+    ]);
+    assert!(failed(&o, 2).contains(".safetensors"));
+    // Nothing written beside the file the test made.
+    assert_eq!(
+        std::fs::read_dir(dir.path()).unwrap().count(),
+        1,
+        "nothing written"
+    );
+
+    // `--predictions -`: the predictions alone on standard output, the JSON report in its file.
+    let report = at("report.json");
+    let o = eval(&["--predictions", "-", "--json", &report]);
+    assert!(o.status.success(), "{}", text(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap_or_else(|e| {
+        panic!(
+            "standard output is not the predictions alone: {e}: {}",
+            text(&o)
+        )
+    });
+    assert!(
+        v["predictions"].as_array().is_some_and(|p| !p.is_empty()),
+        "{v}"
+    );
+    assert!(std::path::Path::new(&report).is_file());
+}
