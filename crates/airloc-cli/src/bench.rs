@@ -57,7 +57,6 @@ fn median_ms(budget: Duration, f: &mut dyn FnMut()) -> (f64, usize) {
 }
 
 pub fn run(a: BenchArgs, backend: &str, device: &Device) -> Result<()> {
-    a.json.check()?;
     let budget = Duration::from_secs_f64(a.seconds.max(0.0));
     let limits = Limits::measure();
     tracing::info!(

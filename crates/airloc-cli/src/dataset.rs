@@ -127,7 +127,6 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
             buildings,
             json,
         } => {
-            json.check()?;
             let scenes = buildings.names();
             let dataset = Dataset::open(&data)?;
             let scenes = dataset.scenes_or_all(&scenes);

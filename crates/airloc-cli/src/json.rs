@@ -12,60 +12,15 @@ pub struct JsonArg {
     /// Also write what this command reports as JSON: to PATH, or to standard output for `-`
     /// (which then carries nothing else). Accuracy, precision, recall, F1 and PR-AUC are
     /// fractions in [0, 1] there, where tables print percent.
-    #[arg(long, value_name = "PATH|-")]
+    #[arg(long, value_name = "PATH|-", value_parser = crate::values::output(&["json"], true))]
     pub json: Option<PathBuf>,
     /// Another output of the command takes standard output (`--predictions -`): the report and
     /// the status lines stay off it, as for `--json -`.
     #[arg(skip)]
-    pub other_on_stdout: bool,
-}
-
-/// An output path checked before any work: `-` (standard output) where `stdout` allows it, else
-/// a file that is not itself a folder, under folders that exist or can be made (the nearest
-/// existing one is a folder), with an extension of `extensions` (the format written); a
-/// mistake is a usage error naming the flag.
-pub fn check_output(flag: &str, path: &Path, extensions: &[&str], stdout: bool) -> Result<()> {
-    let usage = |why: String| Err(crate::Usage(format!("{flag} {}: {why}", path.display())).into());
-    if path.as_os_str() == "-" {
-        return if stdout {
-            Ok(())
-        } else {
-            usage("this output cannot go to standard output; name a file".into())
-        };
-    }
-    if path.is_dir() {
-        return usage("is a folder; name a file in it".into());
-    }
-    let existing = path
-        .ancestors()
-        .skip(1)
-        .find(|a| a.as_os_str().is_empty() || a.exists())
-        .filter(|a| !a.as_os_str().is_empty());
-    if let Some(a) = existing
-        && !a.is_dir()
-    {
-        return usage(format!("{} is a file, not a folder", a.display()));
-    }
-    let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("");
-    if !extensions.iter().any(|x| x.eq_ignore_ascii_case(ext)) {
-        let names: Vec<String> = extensions.iter().map(|x| format!(".{x}")).collect();
-        return usage(format!(
-            "this output is written as {}; name such a file",
-            names.join(" or ")
-        ));
-    }
-    Ok(())
+    pub(crate) other_on_stdout: bool,
 }
 
 impl JsonArg {
-    /// `--json`'s path checked before any work ([`check_output`]).
-    pub fn check(&self) -> Result<()> {
-        match &self.json {
-            Some(p) => check_output("--json", p, &["json"], true),
-            None => Ok(()),
-        }
-    }
-
     /// Whether standard output is taken (by the JSON or another output), so the human-readable
     /// report stays off it.
     pub fn on_stdout(&self) -> bool {

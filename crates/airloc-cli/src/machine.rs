@@ -2,7 +2,7 @@
 //! CPU, vector width, device, date and the command, on one line that `airloc bench` prints.
 
 /// The widest vector instructions this CPU offers that the kernels use.
-pub fn simd() -> &'static str {
+pub(crate) fn simd() -> &'static str {
     #[cfg(target_arch = "x86_64")]
     {
         if std::arch::is_x86_feature_detected!("avx512f") {
@@ -21,7 +21,7 @@ pub fn simd() -> &'static str {
 
 /// `2 cores of an AMD EPYC (family 26 model 2), AVX-512`: the threads this process may use and
 /// the CPU's name from /proc/cpuinfo (with its family and model where the name alone is vague).
-pub fn describe() -> String {
+fn describe() -> String {
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
     let field = |key: &str| {
@@ -42,7 +42,7 @@ pub fn describe() -> String {
 }
 
 /// Today's date in UTC, `YYYY-MM-DD`.
-pub fn today() -> String {
+fn today() -> String {
     let secs = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_secs());
@@ -65,7 +65,7 @@ fn civil_from_days(days: i64) -> (i64, u32, u32) {
 
 /// The line above a table of measurements: the machine, the device, the date and the command
 /// this process was started with.
-pub fn heading(device: &str) -> String {
+pub(crate) fn heading(device: &str) -> String {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let command = std::iter::once("airloc".to_string())
         .chain(args)

@@ -233,7 +233,6 @@ fn run_parity(
     json: &json::JsonArg,
     device: &airloc_model::Device,
 ) -> Result<()> {
-    json.check()?;
     let dir = fixtures.unwrap_or_else(parity::default_fixtures);
     let mut checks =
         parity::all(&dir, device).with_context(|| format!("parity against {}", dir.display()))?;
@@ -301,7 +300,6 @@ fn run_parity(
 
 /// `airloc checkpoint info`: a checkpoint's metadata and tensors.
 fn checkpoint_info(file: &std::path::Path, json: &json::JsonArg) -> Result<()> {
-    json.check()?;
     let s = StateDict::load(file)?;
     for (k, v) in &s.metadata {
         json::say!(json, "# {k} = {v}");

@@ -113,7 +113,7 @@ pub struct CalibrateArgs {
     #[arg(long, default_value_t = DEFAULT_UNKNOWN_SHARE, allow_hyphen_values = true, value_parser = crate::values::number::<f64>(crate::values::CHANCE))]
     pub unknown_share: f64,
     /// The calibration file to write (.json).
-    #[arg(long)]
+    #[arg(long, value_parser = crate::values::output(&["json"], false))]
     pub out: PathBuf,
     #[command(flatten)]
     pub json: JsonArg,
@@ -138,7 +138,7 @@ pub enum DbCommand {
         #[arg(long, value_name = "FILE")]
         calibration: Option<PathBuf>,
         /// Output file (.safetensors).
-        #[arg(long)]
+        #[arg(long, value_parser = crate::values::output(&["safetensors"], false))]
         out: PathBuf,
     },
     /// Describe a database file.
@@ -196,7 +196,7 @@ pub struct LocateArgs {
     pub matches: bool,
     /// Draw why (.png): the query's mask, each object in the colour of the room object it
     /// matched, beside the answered room's database image with a line between matched objects.
-    #[arg(long, value_name = "FILE.png")]
+    #[arg(long, value_name = "FILE.png", value_parser = crate::values::output(&["png"], false))]
     pub explain: Option<PathBuf>,
     #[command(flatten)]
     pub json: JsonArg,
@@ -239,12 +239,12 @@ pub struct EvalArgs {
     /// Write the PR curves (Fig. 6) as PNG here, an SVG beside it, and beside them (`<name>_*.png`)
     /// accuracy against K, the T_diff and w sweeps when several are given, and each
     /// building's confusion matrix.
-    #[arg(long)]
+    #[arg(long, value_parser = crate::values::output(&["png"], false))]
     pub plot: Option<PathBuf>,
     /// Write every query's answer here as JSON, for error analysis: per method and K (airloc at
     /// the main T_diff and w), the query's images, its room, whether it was right, whether
     /// geometry was consulted, and every room ranked with its score.
-    #[arg(long, value_name = "FILE")]
+    #[arg(long, value_name = "FILE", value_parser = crate::values::output(&["json"], true))]
     pub predictions: Option<PathBuf>,
     /// Worker threads over the scenes (default: the cores on CPU devices, one on wgpu). The
     /// results do not depend on it.
@@ -328,7 +328,6 @@ pub fn run_db(cmd: DbCommand, device: &Device) -> Result<()> {
             calibration,
             out,
         } => {
-            crate::json::check_output("--out", &out, &["safetensors"], false)?;
             let calibration = calibration.as_deref().map(Calibration::read).transpose()?;
             let enc = weights.load(device)?;
             let scenes = load_scenes(&data, &buildings.names())?;
@@ -359,7 +358,6 @@ pub fn run_db(cmd: DbCommand, device: &Device) -> Result<()> {
             );
         }
         DbCommand::Info { file, json } => {
-            json.check()?;
             let db = RoomDatabase::load(&file, device)?;
             say!(json, "K = {}", db.k);
             say!(
@@ -431,10 +429,6 @@ pub fn run_locate(a: LocateArgs, device: &Device) -> Result<()> {
         (a.image.len(), "--image")
     };
     check_pairs(what, given, a.mask.len())?;
-    if let Some(p) = &a.explain {
-        crate::json::check_output("--explain", p, &["png"], false)?;
-    }
-    a.json.check()?;
     let method = a.method;
     let enc = a.weights.load(device)?;
     let mut db = RoomDatabase::load(&a.db, enc.device())?;
@@ -588,11 +582,18 @@ fn methods_of(asked: &[Method], enc: &Encoders) -> Vec<Method> {
 }
 
 pub fn run_eval(mut a: EvalArgs, device: &Device) -> Result<()> {
-    check_eval_outputs(&a)?;
-    a.json.other_on_stdout = a
+    // Each output path is checked by its value parser; standard output goes to one at most.
+    let predictions_on_stdout = a
         .predictions
         .as_deref()
         .is_some_and(|p| p.as_os_str() == "-");
+    if predictions_on_stdout && a.json.on_stdout() {
+        return Err(crate::Usage(
+            "--json - and --predictions - both ask for standard output; name a file for one".into(),
+        )
+        .into());
+    }
+    a.json.other_on_stdout = predictions_on_stdout;
     let calibration = a.judging.resolve(None)?;
     let unknown = unknown_rooms(a.unknown_rooms.as_deref(), a.seed)?;
     let enc = a.weights.load(device)?;
@@ -688,26 +689,6 @@ pub fn run_eval(mut a: EvalArgs, device: &Device) -> Result<()> {
                 airloc_infer::plot::svg_of(&p).display()
             );
         }
-    }
-    Ok(())
-}
-
-/// Every output of `eval` checked before the evaluation: `--json` and `--predictions` take a
-/// .json file or `-` (one of them at most), `--plot` a .png.
-fn check_eval_outputs(a: &EvalArgs) -> Result<()> {
-    a.json.check()?;
-    if let Some(p) = &a.predictions {
-        crate::json::check_output("--predictions", p, &["json"], true)?;
-        if p.as_os_str() == "-" && a.json.on_stdout() {
-            return Err(crate::Usage(
-                "--json - and --predictions - both ask for standard output; name a file for one"
-                    .into(),
-            )
-            .into());
-        }
-    }
-    if let Some(p) = &a.plot {
-        crate::json::check_output("--plot", p, &["png"], false)?;
     }
     Ok(())
 }
@@ -1067,8 +1048,6 @@ pub fn print_report(r: &Report, opts: &EvalOptions) {
 /// `airloc calibrate`: every method's confidence fitted on validation buildings, written as one
 /// file that `locate`, `eval`, `serve` and `db build --calibration` read.
 pub fn run_calibrate(a: CalibrateArgs, device: &Device) -> Result<()> {
-    crate::json::check_output("--out", &a.out, &["json"], false)?;
-    a.json.check()?;
     let buildings = crate::buildings::validation(&a.buildings.names, a.buildings.split)?;
     let enc = a.weights.load(device)?;
     let dataset = Dataset::open(&a.data)?;
@@ -1121,8 +1100,6 @@ pub fn run_calibrate(a: CalibrateArgs, device: &Device) -> Result<()> {
         "ECE"
     );
     for m in &c.methods {
-        let at =
-            ((m.threshold * 1000.0).round() as usize).min(m.accepted_at.len().saturating_sub(1));
         say!(
             a.json,
             "{:<14} {:>7} {:>7} {:>8} {:>10.3} {:>8.1}% {:>7.3}",
@@ -1131,7 +1108,7 @@ pub fn run_calibrate(a: CalibrateArgs, device: &Device) -> Result<()> {
             m.wrong,
             m.unknown,
             m.threshold,
-            100.0 * m.accepted_at.get(at).copied().unwrap_or(0.0),
+            100.0 * m.accepted_share(),
             m.ece
         );
     }

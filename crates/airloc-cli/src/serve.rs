@@ -316,7 +316,6 @@ mod with_service {
 
     /// The service on `backend` (`device`, which also builds the workload's databases).
     pub fn bench(a: BenchServeArgs, backend: &str, device: &Device) -> Result<()> {
-        a.json.check()?;
         let dir = std::env::temp_dir().join(format!("airloc-bench-serve-{}", std::process::id()));
         std::fs::create_dir_all(&dir)?;
         let _cleanup = Cleanup(dir.clone());

@@ -222,7 +222,6 @@ mod with_service {
     }
 
     pub fn run(a: SoakArgs, backend: &str, device: &Device) -> Result<()> {
-        a.json.check()?;
         if !(a.kill_every.is_finite() && a.kill_every >= 0.2) {
             bail!(
                 "--kill-every must be 0.2 seconds or more, found {}",

@@ -110,7 +110,6 @@ fn mean_sd(v: &[f64]) -> (f64, f64) {
 
 pub fn run(cmd: StudyCommand, device: &Device) -> Result<()> {
     let StudyCommand::Geometry(a) = cmd;
-    a.json.check()?;
     let base: WorldConfig = match &a.world {
         Some(p) => serde_json::from_slice(
             &std::fs::read(p).with_context(|| format!("reading {}", p.display()))?,

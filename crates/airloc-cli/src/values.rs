@@ -1,12 +1,13 @@
-//! The one check every number option gets when it is parsed: a finite number within the
-//! option's range. NaN, infinities and numbers outside are usage mistakes (exit status 2) that
-//! name the range, before any work starts.
+//! The checks options get as clap parses them, before any work starts: every number option a
+//! finite number within its range, every output path a file of its format. A mistake is a
+//! usage error (exit status 2) naming the flag and what was expected.
 
+use std::path::{Path, PathBuf};
 use std::str::FromStr;
 
 /// Where an option's number must lie: from `lo` to `hi`, each end in or out.
 #[derive(Debug, Clone, Copy)]
-pub struct Within {
+pub(crate) struct Within {
     lo: f64,
     hi: f64,
     lo_in: bool,
@@ -14,15 +15,15 @@ pub struct Within {
 }
 
 /// 0 or more (a time, a margin, a weight).
-pub const NON_NEGATIVE: Within = Within::new(0.0, f64::INFINITY, true, false);
+pub(crate) const NON_NEGATIVE: Within = Within::new(0.0, f64::INFINITY, true, false);
 /// Above 0 (a learning rate, a period).
-pub const POSITIVE: Within = Within::new(0.0, f64::INFINITY, false, false);
+pub(crate) const POSITIVE: Within = Within::new(0.0, f64::INFINITY, false, false);
 /// From 0 to 1, both in (a share, a threshold on a probability).
-pub const UNIT: Within = Within::new(0.0, 1.0, true, true);
+pub(crate) const UNIT: Within = Within::new(0.0, 1.0, true, true);
 /// From 0 up to 1, 1 out (a chance that must leave something: dropout, the unknown share).
-pub const CHANCE: Within = Within::new(0.0, 1.0, true, false);
+pub(crate) const CHANCE: Within = Within::new(0.0, 1.0, true, false);
 /// Above 0 up to 1 (a target precision).
-pub const PROBABILITY: Within = Within::new(0.0, 1.0, false, true);
+pub(crate) const PROBABILITY: Within = Within::new(0.0, 1.0, false, true);
 
 impl Within {
     const fn new(lo: f64, hi: f64, lo_in: bool, hi_in: bool) -> Self {
@@ -63,7 +64,7 @@ impl Within {
 }
 
 /// The value parser of a number option of type `T` (`f32` or `f64`) within `within`.
-pub fn number<T>(within: Within) -> impl Fn(&str) -> Result<T, String> + Clone + Send + Sync
+pub(crate) fn number<T>(within: Within) -> impl Fn(&str) -> Result<T, String> + Clone + Send + Sync
 where
     T: FromStr + Into<f64> + Copy + Send + Sync + 'static,
 {
@@ -78,6 +79,50 @@ where
             Err(format!("expected a finite number {}", within.describe()))
         }
     }
+}
+
+/// The value parser of an output path: `-` (standard output) where `stdout` allows it, else a
+/// file that is not a folder, under folders that exist or can be made (the nearest existing one
+/// is a folder), named with one of `extensions` (the format written).
+pub(crate) fn output(
+    extensions: &'static [&'static str],
+    stdout: bool,
+) -> impl Fn(&str) -> Result<PathBuf, String> + Clone + Send + Sync {
+    move |s: &str| {
+        let path = PathBuf::from(s);
+        output_fits(&path, extensions, stdout).map(|()| path)
+    }
+}
+
+fn output_fits(path: &Path, extensions: &[&str], stdout: bool) -> Result<(), String> {
+    if path.as_os_str() == "-" {
+        return match stdout {
+            true => Ok(()),
+            false => Err("this output cannot go to standard output; name a file".into()),
+        };
+    }
+    if path.is_dir() {
+        return Err("a folder; name a file in it".into());
+    }
+    let existing = path
+        .ancestors()
+        .skip(1)
+        .find(|a| a.as_os_str().is_empty() || a.exists())
+        .filter(|a| !a.as_os_str().is_empty());
+    if let Some(a) = existing
+        && !a.is_dir()
+    {
+        return Err(format!("{} is a file, not a folder", a.display()));
+    }
+    let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("");
+    if !extensions.iter().any(|x| x.eq_ignore_ascii_case(ext)) {
+        let names: Vec<String> = extensions.iter().map(|x| format!(".{x}")).collect();
+        return Err(format!(
+            "this output is written as {}; name such a file",
+            names.join(" or ")
+        ));
+    }
+    Ok(())
 }
 
 #[cfg(test)]

@@ -281,11 +281,20 @@ impl MethodCalibration {
     }
 
     /// The threshold a database of `k` images per room is judged at.
-    pub fn threshold_at(&self, k: usize) -> f64 {
+    pub(crate) fn threshold_at(&self, k: usize) -> f64 {
         self.by_k
             .iter()
             .find(|b| b.k == k)
             .map_or(self.threshold, |b| b.threshold)
+    }
+
+    /// The weighted share of the validation answers its threshold accepts.
+    pub fn accepted_share(&self) -> f64 {
+        let at = (self.threshold * THRESHOLDS as f64).round() as usize;
+        self.accepted_at
+            .get(at.min(THRESHOLDS))
+            .copied()
+            .unwrap_or(0.0)
     }
 }
 

@@ -10,19 +10,6 @@ use airloc_infer::Method;
 use airloc_model::Device;
 use std::path::PathBuf;
 
-/// The workspace's `tests/fixtures/<name>`.
-fn in_repository(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("../../tests/fixtures")
-        .join(name)
-}
-
-fn from_env_or(var: &str, name: &str) -> PathBuf {
-    std::env::var_os(var)
-        .map(PathBuf::from)
-        .unwrap_or_else(|| in_repository(name))
-}
-
 /// Checkpoints, inputs and outputs written by torch with the release's modules:
 /// `$AIRLOC_PARITY_FIXTURES`, else `tests/fixtures/parity` (the folder `airloc parity` reads).
 pub fn parity() -> PathBuf {
@@ -32,7 +19,11 @@ pub fn parity() -> PathBuf {
 /// A small dataset in the release's layout: `$AIRLOC_RELOC_FIXTURE`, else
 /// `tests/fixtures/reloc110-mini`.
 pub fn reloc_mini() -> PathBuf {
-    from_env_or("AIRLOC_RELOC_FIXTURE", "reloc110-mini")
+    std::env::var_os("AIRLOC_RELOC_FIXTURE")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| {
+            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/reloc110-mini")
+        })
 }
 
 /// The fuzz sweeps' inputs: `good` with one bit flipped, `cases` times (or `$AIRLOC_FUZZ_CASES`
