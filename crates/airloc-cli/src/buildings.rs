@@ -79,6 +79,36 @@ pub fn validation(named: &[String], split: Option<SplitArg>) -> anyhow::Result<V
     Ok(names)
 }
 
+/// A calibration's distractors: buildings whose rooms join the validation buildings' list
+/// (their queries not asked), neither a validation building nor one a table reports.
+pub fn distractors(named: &[String], validation: &[String]) -> anyhow::Result<Vec<String>> {
+    let reported: Vec<&str> = named
+        .iter()
+        .filter(|n| n.starts_with("test") || Split::Test.scenes().contains(&n.as_str()))
+        .map(String::as_str)
+        .collect();
+    if !reported.is_empty() {
+        return Err(crate::Usage(format!(
+            "--distractors {}: held out for the tables; take distractors from the training buildings (e.g. --distractors train00,train01)",
+            reported.join(", ")
+        ))
+        .into());
+    }
+    if let Some(v) = named.iter().find(|n| validation.contains(n)) {
+        return Err(crate::Usage(format!(
+            "--distractors {v}: already a validation building (--building); a distractor's queries are not asked"
+        ))
+        .into());
+    }
+    let mut out: Vec<String> = Vec::new();
+    for n in named.iter().filter(|n| !n.is_empty()) {
+        if !out.contains(n) {
+            out.push(n.clone());
+        }
+    }
+    Ok(out)
+}
+
 /// The buildings to train on (or to draw NetVLAD's descriptors from): the test split is refused,
 /// since the tables report it.
 pub fn training(named: &[String], split: Option<SplitArg>) -> anyhow::Result<Vec<String>> {

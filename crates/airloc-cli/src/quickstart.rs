@@ -156,15 +156,23 @@ fn verdicts(
         methods: Method::available(enc),
         ..EvalOptions::default()
     };
+    // The validation building's queries, against its rooms and the training buildings'.
+    let names: Vec<String> = world
+        .val_scenes
+        .iter()
+        .chain(&world.train_scenes)
+        .cloned()
+        .collect();
     let val = airloc_infer::eval::FromDataset {
         dataset,
-        names: &world.val_scenes,
+        names: &names,
     };
     let calibration = airloc_infer::eval::calibrate(
         enc,
         &val,
         &EvalOptions {
             ks: ks.to_vec(),
+            distractors: world.train_scenes.clone(),
             ..opts.clone()
         },
         airloc_infer::confidence::DEFAULT_UNKNOWN_SHARE,
@@ -174,8 +182,9 @@ fn verdicts(
     let path = out.with_extension("calibration.json");
     calibration.save(&path)?;
     println!(
-        "calibrated on {}: {}",
+        "calibrated on {} beside the rooms of {}: {}",
         calibration.buildings.join(", "),
+        calibration.distractors.join(", "),
         path.display()
     );
     let opts = EvalOptions {

@@ -89,6 +89,12 @@ pub struct CalibrateArgs {
     /// split are refused).
     #[command(flatten)]
     pub buildings: crate::buildings::Select,
+    /// Buildings whose rooms join the validation rooms' list as further rooms to answer with,
+    /// comma-separated (their queries are not asked): the validation answers are sampled in lists
+    /// of every size from one building's to all of them, so that the confidence carries to
+    /// larger databases. Take them from the training buildings.
+    #[arg(long, value_name = "NAMES", value_delimiter = ',')]
+    pub distractors: Vec<String>,
     /// Database images per room to calibrate at, comma-separated (K is one of the model's
     /// inputs, so the confidence carries to the K between them).
     #[arg(long, value_delimiter = ',', default_value = "1,2,3,5,10")]
@@ -402,7 +408,7 @@ pub fn run_db(cmd: DbCommand, device: &Device) -> Result<()> {
             json.write(&serde_json::json!({
                 "k": db.k, "fingerprints": db.fingerprints, "scenes": scenes,
                 "calibration": db.calibration.as_ref().map(|c| serde_json::json!({
-                    "buildings": c.buildings, "precision": c.precision,
+                    "buildings": c.buildings, "distractors": c.distractors, "precision": c.precision,
                     "methods": c.methods.iter().map(|m| &m.method).collect::<Vec<_>>(),
                 })),
             }))?;
@@ -1049,9 +1055,14 @@ pub fn print_report(r: &Report, opts: &EvalOptions) {
 /// file that `locate`, `eval`, `serve` and `db build --calibration` read.
 pub fn run_calibrate(a: CalibrateArgs, device: &Device) -> Result<()> {
     let buildings = crate::buildings::validation(&a.buildings.names, a.buildings.split)?;
+    let distractors = crate::buildings::distractors(&a.distractors, &buildings)?;
     let enc = a.weights.load(device)?;
     let dataset = Dataset::open(&a.data)?;
-    let names = dataset.scenes_or_all(&buildings);
+    let names: Vec<String> = dataset
+        .scenes_or_all(&buildings)
+        .into_iter()
+        .chain(distractors.iter().cloned())
+        .collect();
     let scenes = airloc_infer::eval::FromDataset {
         dataset: &dataset,
         names: &names,
@@ -1060,6 +1071,7 @@ pub fn run_calibrate(a: CalibrateArgs, device: &Device) -> Result<()> {
         ks: a.k.clone(),
         methods: methods_of(&a.methods, &enc),
         ensembles: vec![Ensemble::with(Some(a.t_diff), Some(a.w)).map_err(anyhow::Error::msg)?],
+        distractors,
         ..EvalOptions::default()
     };
     let pb = crate::log::bar(0);
@@ -1079,8 +1091,12 @@ pub fn run_calibrate(a: CalibrateArgs, device: &Device) -> Result<()> {
     c.save(&a.out)?;
     say!(
         a.json,
-        "calibrated on {} (K = {}), unknown-room share {}, target precision {}:",
+        "calibrated on {}{} (K = {}), unknown-room share {}, target precision {}:",
         c.buildings.join(", "),
+        match c.distractors.is_empty() {
+            true => String::new(),
+            false => format!(" beside the rooms of {}", c.distractors.join(", ")),
+        },
         a.k.iter()
             .map(|k| k.to_string())
             .collect::<Vec<_>>()

@@ -679,9 +679,25 @@ fn calibrate_then_eval_and_locate_give_verdicts_and_confidence() {
     );
     assert!(t.contains("test00") && t.contains("validation"), "{t}");
     assert!(!cal.exists());
+    // Distractors from the tables' buildings, or the validation building itself: refused.
+    for (named, why) in [("test00", "held out"), ("val00", "already a validation")] {
+        let args = [
+            "--building",
+            "val00",
+            "--distractors",
+            named,
+            "--out",
+            s(&cal),
+        ];
+        let t = failed(&run(base("calibrate"), &args), 2);
+        assert!(t.contains(named) && t.contains(why), "{t}");
+    }
+    assert!(!cal.exists());
     let fit = [
         "--building",
         "val00",
+        "--distractors",
+        "train00",
         "--k",
         "1,2",
         "--method",
@@ -692,6 +708,7 @@ fn calibrate_then_eval_and_locate_give_verdicts_and_confidence() {
     assert!(run(base("calibrate"), &fit).status.success());
     let c: serde_json::Value = serde_json::from_slice(&std::fs::read(&cal).unwrap()).unwrap();
     assert_eq!(c["buildings"], serde_json::json!(["val00"]));
+    assert_eq!(c["distractors"], serde_json::json!(["train00"]));
 
     // Evaluated on its own building: refused, by name, before any work.
     let own = [

@@ -5,7 +5,7 @@
 
 use airloc_data::assemble::{Place, assemble_place};
 use airloc_data::reloc::ImageObjects;
-use airloc_infer::confidence::{MethodSamples, Sample, evidence};
+use airloc_infer::confidence::{Columns, MethodSamples, Sample, evidence};
 use airloc_infer::matching::{appearance_scores, geometry_scores};
 use airloc_infer::places::PlaceSet;
 use airloc_infer::workload::{image, locate_cases};
@@ -101,6 +101,10 @@ fn stream(c: &mut Criterion) {
     group.finish();
 }
 
+fn columns<'a>(raw: &'a [f32], maxima: &'a [f32]) -> Columns<'a> {
+    Columns { raw, maxima }
+}
+
 /// A calibration of `airloc` fitted on made-up answers (the cost does not depend on its fit).
 fn calibration() -> Calibration {
     let mut rng = Rng(3);
@@ -110,7 +114,7 @@ fn calibration() -> Calibration {
             let answer = i % 7;
             Sample {
                 k: 1,
-                evidence: evidence(Method::Airloc, &raw, answer, 10, 1, false),
+                evidence: evidence(Method::Airloc, columns(&raw, &[]), answer, 10, 1, false),
                 right: i % 3 == 0,
                 unknown: i % 4 == 0,
             }
@@ -146,15 +150,13 @@ fn verdict(c: &mut Criterion) {
             b.iter(|| locate(&db, &enc, images, Method::Airloc, Ensemble::default(), None))
         });
     }
-    let raw: Vec<f32> = (0..1000).map(|i| (i as f32 * 0.37).sin()).collect();
+    // 1,000 rooms and a query of 10 objects: its raw scores and the per-object maxima they sum.
+    let maxima: Vec<f32> = (0..1000 * 10).map(|i| (i as f32 * 0.37).sin()).collect();
+    let raw: Vec<f32> = maxima.chunks(10).map(|m| m.iter().sum()).collect();
     group.bench_function("evidence_and_judge", |b| {
         b.iter(|| {
-            cal.judge(
-                Method::Airloc,
-                &evidence(Method::Airloc, &raw, 3, 10, 1, false),
-                1,
-                raw.len(),
-            )
+            let e = evidence(Method::Airloc, columns(&raw, &maxima), 3, 10, 1, false);
+            cal.judge(Method::Airloc, &e, 1, raw.len())
         })
     });
     group.finish();

@@ -4,13 +4,17 @@
 //!
 //! A method's scores rank rooms; they do not carry from one database to another (a normalised
 //! score shrinks as rooms are added). The confidence is a logistic model of what does carry
-//! ([`evidence`]): per query object, the answered room's raw score over the median room's and
-//! its margin over the best other room; the query's object count, K and whether geometry
-//! decided. A list of one room has nothing to compare the answer with: it is not judged. Validation also needs
-//! queries of rooms the database does not hold: each validation query is scored a second time
-//! against the database without its own room ([`Sample`]), an answer that is wrong by
-//! construction. The two kinds are weighted to the share of unknown-room queries expected
-//! ([`Calibration::unknown_share`]).
+//! ([`evidence`]): per query object, how its best cosine in the answered room compares with its
+//! best in any other room; per room, the answer's raw score over the median room's and its
+//! margin over the second; the query's object count, K, the list's room count and whether
+//! geometry decided. A list of one room has nothing to compare the answer with: it is not
+//! judged.
+//!
+//! Validation answers are taken in lists of several sizes (smaller than a building, a building,
+//! then one more pooled building at a time, distractors included: [`crate::EvalOptions`]), and
+//! each again against the list without the query's own room ([`Sample`]): an unknown-room
+//! answer, wrong by construction. The two kinds are weighted to the share of unknown-room
+//! queries expected ([`Calibration::unknown_share`]).
 
 use std::path::Path;
 
@@ -21,8 +25,8 @@ use crate::methods::{Method, Raw};
 use crate::stats::wilson_interval;
 use crate::{InferError, Result};
 
-/// The calibration file's format version.
-pub const CALIBRATION_VERSION: u32 = 1;
+/// The calibration file's format version (2: the per-object evidence).
+pub const CALIBRATION_VERSION: u32 = 2;
 
 /// The precision the verdict aims at when none is given.
 pub const DEFAULT_PRECISION: f64 = 0.95;
@@ -33,18 +37,25 @@ pub const DEFAULT_UNKNOWN_SHARE: f64 = 0.25;
 /// Inputs of the confidence model, in this order (the first is the intercept).
 pub const EVIDENCE: [&str; EVIDENCE_LEN] = [
     "intercept",
+    "share of objects whose best room is the answer",
+    "object margin over the best other room, mean",
+    "share of objects matched clearly (margin over 0.02)",
     "score over the median room, per object",
     "margin over the second room, per object",
     "sqrt of the margin",
     "ln objects",
     "ln K",
-    "score over the median room x ln K",
-    "margin x ln K",
     "geometry decided",
+    "ln rooms",
+    "ln rooms x margin",
+    "ln rooms x share of objects",
 ];
 
 /// How many inputs the confidence model reads.
-pub const EVIDENCE_LEN: usize = 9;
+pub const EVIDENCE_LEN: usize = 13;
+
+/// A query object's margin over the best other room above which it is matched clearly.
+const CLEAR_MARGIN: f32 = 0.02;
 
 /// Bins of the reliability diagram and of the expected calibration error.
 pub const RELIABILITY_BINS: usize = 10;
@@ -62,11 +73,61 @@ pub enum Verdict {
     Unknown,
 }
 
-/// The confidence model's inputs for an answer: `raw` is the query's column of raw scores over
-/// the rooms it was scored against, `answer` the room decided, `objects` the query's object count.
+/// What a query's answer is judged on: its column of raw scores over the rooms it was scored
+/// against and, for an object-level method, the `[rooms, objects]` maxima they sum (room-major;
+/// empty for the others).
+#[derive(Debug, Clone, Copy)]
+pub struct Columns<'a> {
+    pub raw: &'a [f32],
+    pub maxima: &'a [f32],
+}
+
+impl Columns<'_> {
+    /// These columns restricted to `rooms` (indices into them, in order).
+    pub(crate) fn restricted(&self, rooms: &[usize]) -> (Vec<f32>, Vec<f32>) {
+        let raw: Vec<f32> = rooms.iter().map(|&r| self.raw[r]).collect();
+        let per = self.maxima.len() / self.raw.len().max(1);
+        let maxima = rooms
+            .iter()
+            .flat_map(|&r| &self.maxima[r * per..(r + 1) * per])
+            .copied()
+            .collect();
+        (raw, maxima)
+    }
+}
+
+/// Per query object, the answered room's maximum against the best other room's: the share of
+/// objects whose best room is the answer, their mean margin and the share matched clearly. An
+/// image-level method reads its column as one object.
+fn object_evidence(c: Columns, answer: usize) -> [f64; 3] {
+    let rooms = c.raw.len();
+    let (m, per) = match c.maxima.len() / rooms.max(1) {
+        0 => (c.raw, 1),
+        per => (c.maxima, per),
+    };
+    if rooms < 2 || per == 0 {
+        return [1.0; 3];
+    }
+    let (mut votes, mut margin, mut clear) = (0usize, 0.0f64, 0usize);
+    for o in 0..per {
+        let mine = m[answer * per + o];
+        let other = (0..rooms)
+            .filter(|&r| r != answer)
+            .map(|r| m[r * per + o])
+            .fold(f32::NEG_INFINITY, f32::max);
+        votes += (mine > other) as usize;
+        clear += (mine - other > CLEAR_MARGIN) as usize;
+        margin += (mine - other) as f64;
+    }
+    let n = per as f64;
+    [votes as f64 / n, margin / n, clear as f64 / n]
+}
+
+/// The confidence model's inputs for the answer `answer` to a query of `objects` objects, from
+/// its columns over the rooms it was scored against.
 pub fn evidence(
     method: Method,
-    raw: &[f32],
+    c: Columns,
     answer: usize,
     objects: usize,
     k: usize,
@@ -77,8 +138,9 @@ pub fn evidence(
         Raw::Appearance | Raw::GcnObjects => objects.max(1) as f64,
         _ => 1.0,
     };
-    let top = raw.get(answer).copied().unwrap_or(0.0) as f64 / per;
-    let mut others: Vec<f64> = raw
+    let top = c.raw.get(answer).copied().unwrap_or(0.0) as f64 / per;
+    let mut others: Vec<f64> = c
+        .raw
         .iter()
         .enumerate()
         .filter(|&(r, _)| r != answer)
@@ -100,17 +162,22 @@ pub fn evidence(
             )
         }
     };
-    let ln_k = (k.max(1) as f64).ln();
+    let [votes, object_margin, clear] = object_evidence(c, answer);
+    let ln_rooms = (c.raw.len().max(1) as f64).ln();
     [
         1.0,
+        votes,
+        object_margin,
+        clear,
         over_median,
         margin,
         margin.max(0.0).sqrt(),
         (objects.max(1) as f64).ln(),
-        ln_k,
-        over_median * ln_k,
-        margin * ln_k,
+        (k.max(1) as f64).ln(),
         used_geometry as u8 as f64,
+        ln_rooms,
+        ln_rooms * margin,
+        ln_rooms * votes,
     ]
 }
 
@@ -134,26 +201,18 @@ pub struct MethodSamples {
     pub samples: Vec<Sample>,
 }
 
-/// A column without room `t` (the query's room, left out to make an unknown-room answer).
-pub(crate) fn without(col: &[f32], t: usize) -> Vec<f32> {
-    col.iter()
-        .enumerate()
-        .filter(|&(r, _)| r != t)
-        .map(|(_, &s)| s)
-        .collect()
-}
-
-/// The query's answer against its rooms but its own (room `t`), for a calibration's unknown
-/// samples: the method's decision on the columns without `t`.
-pub(crate) fn decide_without(
+/// The query's answer against `rooms` of its list alone (a calibration's smaller databases, and
+/// its unknown samples: the list without the query's room): the restricted columns, and the
+/// method's decision on them.
+pub(crate) fn decide_among(
     method: Method,
-    raw: &[f32],
+    c: Columns,
     geometry: Option<&[f32]>,
-    t: usize,
+    rooms: &[usize],
     ensemble: Ensemble,
-) -> (Vec<f32>, Decision) {
-    let r = without(raw, t);
-    let g = geometry.map(|g| without(g, t));
+) -> (Vec<f32>, Vec<f32>, Decision) {
+    let (r, m) = c.restricted(rooms);
+    let g: Option<Vec<f32>> = geometry.map(|g| rooms.iter().map(|&i| g[i]).collect());
     let d = if method.facts().geometry {
         ensemble.decide(&r, g.as_deref())
     } else {
@@ -163,7 +222,7 @@ pub(crate) fn decide_without(
             scores: Vec::new(),
         }
     };
-    (r, d)
+    (r, m, d)
 }
 
 /// The confidence model of one method, and the precision its thresholds reached on validation.
@@ -231,6 +290,11 @@ pub struct Calibration {
     pub version: u32,
     /// The buildings fitted on: never one a table reports ([`Calibration::check_buildings`]).
     pub buildings: Vec<String>,
+    /// Buildings whose rooms stood beside the validation rooms as further rooms to answer with,
+    /// their queries not asked (`airloc calibrate --distractors`): never one a table reports
+    /// either.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub distractors: Vec<String>,
     /// The share of queries from rooms the database lacks the validation answers were weighted to.
     pub unknown_share: f64,
     /// The target precision of the accepted answers the thresholds were chosen for.
@@ -464,6 +528,7 @@ impl Calibration {
         let c = Calibration {
             version: CALIBRATION_VERSION,
             buildings: buildings.to_vec(),
+            distractors: Vec::new(),
             unknown_share,
             precision,
             methods,
@@ -522,6 +587,7 @@ impl Calibration {
         let shared: Vec<&str> = self
             .buildings
             .iter()
+            .chain(&self.distractors)
             .filter(|b| reported.contains(b))
             .map(String::as_str)
             .collect();
@@ -529,7 +595,7 @@ impl Calibration {
             return Ok(());
         }
         Err(InferError::Input(format!(
-            "{source}: the calibration was fitted on {}, which this evaluation reports; fit it on validation buildings held out of the table (`airloc calibrate --building val00`)",
+            "{source}: the calibration was fitted on {}, which this evaluation reports; fit it on validation buildings held out of the table (`airloc calibrate --building val00 --distractors train00`)",
             shared.join(", ")
         )))
     }
@@ -792,6 +858,11 @@ mod tests {
         ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
     }
 
+    /// The model's first inputs, the others 0.
+    fn padded(head: [f64; 5]) -> [f64; EVIDENCE_LEN] {
+        std::array::from_fn(|i| head.get(i).copied().unwrap_or(0.0))
+    }
+
     /// Answers whose truth follows a known logistic law of the score: the fit finds it back,
     /// and its confidences are calibrated on fresh answers of the same law.
     #[test]
@@ -804,7 +875,7 @@ mod tests {
                     let (s, m) = (uniform(&mut state), uniform(&mut state) * 0.5);
                     let p = if unknown { 0.0 } else { law(s, m) };
                     let right = uniform(&mut state) < p;
-                    let mut e = [1.0, s, m, m.sqrt(), 2.0, 0.0, 0.0, 0.0, 0.0];
+                    let mut e = padded([1.0, s, m, m.sqrt(), 2.0]);
                     e[4] += uniform(&mut state);
                     Sample {
                         k: 1,
@@ -857,7 +928,7 @@ mod tests {
             v.accepted
         );
         // The model's probability at a point, against the law's.
-        let x = [1.0, 0.8, 0.3, 0.3f64.sqrt(), 2.5, 0.0, 0.0, 0.0, 0.0];
+        let x = padded([1.0, 0.8, 0.3, 0.3f64.sqrt(), 2.5]);
         assert!((m.confidence(&x) - law(0.8, 0.3)).abs() < 0.05);
         // A stricter target raises the threshold.
         let strict = c.clone().with_precision(0.97).expect("precision");
@@ -887,16 +958,17 @@ mod tests {
         let c = Calibration {
             version: CALIBRATION_VERSION,
             buildings: vec!["val00".into()],
+            distractors: Vec::new(),
             unknown_share: 0.25,
             precision: 0.95,
             methods: vec![m],
         };
         c.check("test").expect("a valid calibration");
-        let e = evidence(Method::Appearance, &[3.0, 1.0], 0, 5, 1, false);
+        let e = evidence(Method::Appearance, column(&[3.0, 1.0]), 0, 5, 1, false);
         let j = c.judge(Method::Appearance, &e, 1, 2);
         assert_eq!(j.confidence, Some(1.0));
         assert_eq!(j.verdict, Verdict::Unknown);
-        let alone = evidence(Method::Appearance, &[3.0], 0, 5, 1, false);
+        let alone = evidence(Method::Appearance, column(&[3.0]), 0, 5, 1, false);
         assert_eq!(
             c.judge(Method::Appearance, &alone, 1, 1),
             Judgement::UNCALIBRATED
@@ -935,16 +1007,53 @@ mod tests {
         assert_eq!(v.risk_coverage[100], [1.0, 0.6]);
     }
 
+    fn column(raw: &[f32]) -> Columns<'_> {
+        Columns { raw, maxima: &[] }
+    }
+
     #[test]
     fn evidence_reads_per_object_scores_and_the_margin() {
         // Per object: the answer 0.8, the others 0.6 and 0.4 (median 0.5).
-        let e = evidence(Method::Appearance, &[3.0, 4.0, 2.0], 1, 5, 3, false);
-        assert!((e[1] - 0.3).abs() < 1e-6 && (e[2] - 0.2).abs() < 1e-6);
-        assert!((e[4] - 5f64.ln()).abs() < 1e-12 && (e[5] - 3f64.ln()).abs() < 1e-12);
-        assert!((e[6] - 0.3 * 3f64.ln()).abs() < 1e-6 && (e[7] - 0.2 * 3f64.ln()).abs() < 1e-6);
+        let e = evidence(Method::Appearance, column(&[3.0, 4.0, 2.0]), 1, 5, 3, false);
+        assert!((e[4] - 0.3).abs() < 1e-6 && (e[5] - 0.2).abs() < 1e-6);
+        assert!((e[6] - 0.2f64.sqrt()).abs() < 1e-6);
+        assert!((e[7] - 5f64.ln()).abs() < 1e-12 && (e[8] - 3f64.ln()).abs() < 1e-12);
         // One room: the largest margin; a geometry answer below the top: a negative margin.
-        assert_eq!(evidence(Method::Appearance, &[3.0], 0, 5, 1, false)[2], 1.0);
-        assert!(evidence(Method::Airloc, &[3.0, 4.0], 0, 5, 1, true)[2] < 0.0);
+        assert_eq!(
+            evidence(Method::Appearance, column(&[3.0]), 0, 5, 1, false)[5],
+            1.0
+        );
+        let below = evidence(Method::Airloc, column(&[3.0, 4.0]), 0, 5, 1, true);
+        assert!(below[5] < 0.0 && below[9] == 1.0);
+        assert!((below[10] - 2f64.ln()).abs() < 1e-12 && below[11] < 0.0);
+    }
+
+    /// Three objects over two rooms: the answer is the best room of two, one by more than
+    /// the clear margin; the column read as one object where no maxima are given.
+    #[test]
+    fn evidence_reads_each_query_object_against_the_best_other_room() {
+        let raw = [1.91f32, 1.63];
+        let maxima = [0.81f32, 0.6, 0.5, 0.8, 0.61, 0.22];
+        let c = Columns {
+            raw: &raw,
+            maxima: &maxima,
+        };
+        let e = evidence(Method::Appearance, c, 0, 3, 1, false);
+        assert!((e[1] - 2.0 / 3.0).abs() < 1e-9, "votes {}", e[1]);
+        assert!((e[2] - 0.28 / 3.0).abs() < 1e-6, "margin {}", e[2]);
+        assert!((e[3] - 1.0 / 3.0).abs() < 1e-9, "clear {}", e[3]);
+        let other = evidence(Method::Appearance, c, 1, 3, 1, false);
+        assert!((other[1] - 1.0 / 3.0).abs() < 1e-9 && other[2] < 0.0);
+        // The restriction to one room keeps that room's row of maxima.
+        assert_eq!(c.restricted(&[1]), (vec![1.63], vec![0.8, 0.61, 0.22]));
+        let image = evidence(Method::Netvlad, column(&[0.7, 0.6]), 0, 3, 1, false);
+        assert_eq!(
+            image[1..4]
+                .iter()
+                .map(|v| (v * 100.0).round())
+                .collect::<Vec<_>>(),
+            vec![100.0, 10.0, 100.0]
+        );
     }
 
     #[test]
@@ -952,6 +1061,7 @@ mod tests {
         let c = Calibration {
             version: CALIBRATION_VERSION,
             buildings: vec!["val00".into(), "test01".into()],
+            distractors: vec!["train00".into()],
             unknown_share: 0.25,
             precision: 0.95,
             methods: Vec::new(),
@@ -962,5 +1072,10 @@ mod tests {
         assert!(e.to_string().contains("test01"), "{e}");
         c.check_buildings(&["test00".into()], "c.json")
             .expect("held out");
+        // A distractor's rooms were seen too: a table of that building is refused as well.
+        let e = c
+            .check_buildings(&["train00".into()], "c.json")
+            .expect_err("refused");
+        assert!(e.to_string().contains("train00"), "{e}");
     }
 }

@@ -13,7 +13,7 @@ use serde::Serialize;
 
 use crate::confidence::Judgement;
 use crate::confidence::{
-    Calibration, Judged, MethodSamples, Sample, Verdict, Verdicts, decide_without, evidence,
+    Calibration, Columns, Judged, MethodSamples, Sample, Verdict, Verdicts, decide_among, evidence,
 };
 use crate::database::{EncodedRooms, QuerySet, SceneDatabase};
 use crate::encoders::Encoders;
@@ -189,8 +189,13 @@ pub struct EvalOptions {
     /// Rooms left out of every database: their queries are right only when answered `unknown`.
     pub unknown_rooms: UnknownRooms,
     /// Keep the validation answers a calibration is fitted on ([`Report::samples`]): each query's
-    /// answer, and its answer against the database without its room.
+    /// answer, and its answer against the database without its room, in the query's own
+    /// building's list and in each larger list the pooled buildings make (its own, then one more
+    /// building at a time, in the order given).
     pub calibration_samples: bool,
+    /// Buildings whose rooms join the pooled list but whose queries are not asked: further rooms
+    /// to answer with (a calibration's distractors, under `Scope::All`).
+    pub distractors: Vec<String>,
 }
 
 /// Rooms an evaluation leaves out of its databases, to measure the `unknown` verdict.
@@ -218,6 +223,7 @@ impl Default for EvalOptions {
             calibration: None,
             unknown_rooms: UnknownRooms::None,
             calibration_samples: false,
+            distractors: Vec::new(),
         }
     }
 }
@@ -585,6 +591,8 @@ struct SceneWork<'a> {
     ensembles: &'a [Ensemble],
     /// What each query computes besides its NetVLAD objects.
     wants: crate::places::Wants,
+    /// Per K, the rooms of each building in the pooled list (`Scope::All`; empty otherwise).
+    blocks: &'a [Vec<std::ops::Range<usize>>],
 }
 
 impl SceneWork<'_> {
@@ -670,6 +678,8 @@ impl SceneWork<'_> {
                         let asked = Asked {
                             i,
                             k,
+                            k_index,
+                            scene: scene_index,
                             objects: q.object_count(i),
                             truth: *t,
                             ensemble: e,
@@ -754,6 +764,8 @@ impl SceneWork<'_> {
 struct Asked {
     i: usize,
     k: usize,
+    k_index: usize,
+    scene: usize,
     objects: usize,
     /// Its room in the database, `None` where the database lacks it.
     truth: Option<usize>,
@@ -764,50 +776,144 @@ struct Asked {
 
 impl SceneWork<'_> {
     /// The verdict on query `a.i`'s answer `d` under the evaluation's calibration (kept in
-    /// `acc`); for a calibration to be fitted, its answer and its answer without its room.
+    /// `acc`); for a calibration to be fitted, its answers in each list of [`Self::ladder`],
+    /// and each without its room.
     fn judge(&self, scored: &Scored, a: &Asked, d: &Decision, acc: &mut Acc) -> Judgement {
         // Neither judged nor fitted: no evidence to gather.
         if self.opts.calibration.is_none() && !self.opts.calibration_samples {
             return Judgement::UNCALIBRATED;
         }
-        let (method, raw) = (scored.method, &scored.raw[a.i]);
-        let ev = evidence(method, raw, d.room, a.objects, a.k, d.used_geometry);
-        let right = Some(d.room) == a.truth;
+        let method = scored.method;
+        let c = Columns {
+            raw: &scored.raw[a.i],
+            maxima: scored.maxima.get(a.i).map_or(&[], Vec::as_slice),
+        };
         if self.opts.calibration_samples && a.main {
-            let unknown = a.truth.is_none();
-            acc.samples.push(Sample {
-                k: a.k,
-                evidence: ev,
-                right,
-                unknown,
-            });
-            if let Some(t) = a.truth.filter(|_| raw.len() > 1) {
-                let g = scored.geometry[a.i].as_deref();
-                let (r, u) = decide_without(method, raw, g, t, a.ensemble.unwrap_or_default());
-                let evidence = evidence(method, &r, u.room, a.objects, a.k, u.used_geometry);
-                acc.samples.push(Sample {
-                    k: a.k,
-                    evidence,
-                    right: false,
-                    unknown: true,
-                });
+            for rooms in self.ladder(a, c.raw.len()) {
+                self.sample(scored, a, &rooms, acc);
             }
         }
-        let Some(c) = &self.opts.calibration else {
+        let Some(cal) = &self.opts.calibration else {
             return Judgement::UNCALIBRATED;
         };
-        let j = c.judge(method, &ev, a.k, raw.len());
+        let ev = evidence(method, c, d.room, a.objects, a.k, d.used_geometry);
+        let j = cal.judge(method, &ev, a.k, c.raw.len());
         if let Some(confidence) = j.confidence {
-            let known = a.truth.is_some();
             acc.judged.push(Judged {
                 confidence,
                 verdict: j.verdict,
-                right,
-                known,
+                right: Some(d.room) == a.truth,
+                known: a.truth.is_some(),
             });
         }
         j
     }
+
+    /// The lists a calibration samples query `a` in: its room with the next 3 and 4 of its
+    /// building's rooms (lists smaller than a building), its building's rooms, then one more
+    /// pooled building's at a time, up to all `rooms` of its database.
+    fn ladder(&self, a: &Asked, rooms: usize) -> Vec<Vec<usize>> {
+        // The pooled list's buildings; none (one list) under `Scope::Building`.
+        let blocks: &[std::ops::Range<usize>] = match self.blocks.get(a.k_index) {
+            Some(b) if b.len() > 1 && b.last().map(|r| r.end) == Some(rooms) => b,
+            _ => &[],
+        };
+        let own = match blocks.is_empty() {
+            true => 0..rooms,
+            false => blocks.get(a.scene).cloned().unwrap_or(0..0),
+        };
+        let mut lists = Vec::new();
+        if let Some(t) = a.truth.filter(|t| own.contains(t)) {
+            for m in SMALL_LISTS.iter().filter(|&&m| m < own.len()) {
+                let at = |j: usize| own.start + (t - own.start + j) % own.len();
+                let mut list: Vec<usize> = (0..*m).map(at).collect();
+                list.sort_unstable();
+                lists.push(list);
+            }
+        }
+        let mut list: Vec<usize> = own.clone().collect();
+        lists.push(list.clone());
+        for (b, r) in blocks.iter().enumerate() {
+            if b != a.scene {
+                list.extend(r.clone());
+                list.sort_unstable();
+                lists.push(list.clone());
+            }
+        }
+        lists.retain(|l| l.len() >= 2);
+        lists
+    }
+
+    /// Query `a`'s validation answers among `rooms`: its answer there, and its answer without
+    /// its room (wrong by construction).
+    fn sample(&self, scored: &Scored, a: &Asked, rooms: &[usize], acc: &mut Acc) {
+        let (method, e) = (scored.method, a.ensemble.unwrap_or_default());
+        let c = Columns {
+            raw: &scored.raw[a.i],
+            maxima: scored.maxima.get(a.i).map_or(&[], Vec::as_slice),
+        };
+        let g = scored.geometry[a.i].as_deref();
+        let truth = a.truth.and_then(|t| rooms.iter().position(|&r| r == t));
+        let mut push = |rooms: &[usize], truth: Option<usize>| {
+            let (raw, maxima, d) = decide_among(method, c, g, rooms, e);
+            let within = Columns {
+                raw: &raw,
+                maxima: &maxima,
+            };
+            acc.samples.push(Sample {
+                k: a.k,
+                evidence: evidence(method, within, d.room, a.objects, a.k, d.used_geometry),
+                right: Some(d.room) == truth,
+                unknown: truth.is_none(),
+            });
+        };
+        push(rooms, truth);
+        if let Some(t) = truth.filter(|_| rooms.len() > 2) {
+            let without: Vec<usize> = rooms.iter().copied().filter(|&r| r != rooms[t]).collect();
+            push(&without, None);
+        }
+    }
+}
+
+/// The sizes of a calibration's lists smaller than a building: the query's room and the next
+/// rooms of its building.
+const SMALL_LISTS: [usize; 2] = [4, 5];
+
+/// Distractors are pooled buildings of the evaluation, and leave a building to ask.
+fn check_distractors(opts: &EvalOptions, names: &[String]) -> Result<()> {
+    if opts.distractors.is_empty() {
+        return Ok(());
+    }
+    if opts.scope != Scope::All {
+        return Err(InferError::Input(
+            "distractors join the pooled list of rooms: they need the scope `all`".into(),
+        ));
+    }
+    if let Some(d) = opts.distractors.iter().find(|d| !names.contains(d)) {
+        return Err(InferError::Input(format!(
+            "distractor {d} is not a building of this evaluation (it has {})",
+            names.join(", ")
+        )));
+    }
+    if names.iter().all(|b| opts.distractors.contains(b)) {
+        return Err(InferError::Input(
+            "every building is a distractor: no queries are left to ask".into(),
+        ));
+    }
+    Ok(())
+}
+
+/// The rooms of each building's part in the list their pool makes, in order.
+fn room_blocks(parts: &[EncodedRooms]) -> Vec<std::ops::Range<usize>> {
+    let mut at = 0;
+    parts
+        .iter()
+        .map(|p| {
+            let r = at..at + p.rooms.len();
+            at = r.end;
+            r
+        })
+        .collect()
 }
 
 fn check(enc: &Encoders, opts: &EvalOptions, scenes: &dyn Scenes) -> Result<()> {
@@ -867,7 +973,6 @@ pub fn evaluate_scenes(
     let query_images = (0..n)
         .map(|i| scenes.query_images(i))
         .collect::<Result<Vec<usize>>>()?;
-    let total = query_images.iter().sum::<usize>() * opts.ks.len();
     let mut skipped = Skipped::default();
 
     // The databases, built once per K, one scene's rooms in memory at a time: per scene, or
@@ -888,12 +993,19 @@ pub fn evaluate_scenes(
             parts[k_index].push(EncodedRooms::of(enc, &scene, k, wants).map_err(with_k)?);
         }
     }
+    check_distractors(opts, &names)?;
+    let asked = |i: &usize| !opts.distractors.contains(&names[*i]);
+    let total = (0..n).filter(asked).map(|i| query_images[i]).sum::<usize>() * opts.ks.len();
     let unknown_rooms = unknown_keys(&opts.unknown_rooms, &parts[0])?;
     if !unknown_rooms.is_empty() {
         for part in parts.iter_mut().flatten() {
             part.leave_out(&unknown_rooms)?;
         }
     }
+    let blocks: Vec<Vec<std::ops::Range<usize>>> = match opts.scope {
+        Scope::All => parts.iter().map(|p| room_blocks(p)).collect(),
+        Scope::Building => Vec::new(),
+    };
     let mut databases: Vec<Vec<SceneDatabase>> = Vec::with_capacity(opts.ks.len());
     for (k_parts, &k) in parts.into_iter().zip(&opts.ks) {
         let dbs = match opts.scope {
@@ -940,6 +1052,7 @@ pub fn evaluate_scenes(
         databases: &databases,
         ensembles: &ensembles,
         wants: wants.for_queries(),
+        blocks: &blocks,
     };
     let threads = opts
         .threads
@@ -950,7 +1063,7 @@ pub fn evaluate_scenes(
         skipped,
         ..ScenePart::default()
     };
-    for i in 0..n {
+    for i in (0..n).filter(asked) {
         // Pairs: which image pairs with which, from the keypoints alone. Then each chunk reads
         // the descriptors of its own images and their partners only.
         let nq = query_images[i];
@@ -1180,5 +1293,13 @@ pub fn calibrate(
         ..opts.clone()
     };
     let report = evaluate_scenes(enc, scenes, &opts, progress)?;
-    Calibration::fit(&report.scenes, &report.samples, unknown_share, precision)
+    let asked: Vec<String> = report
+        .scenes
+        .iter()
+        .filter(|b| !opts.distractors.contains(b))
+        .cloned()
+        .collect();
+    let mut c = Calibration::fit(&asked, &report.samples, unknown_share, precision)?;
+    c.distractors = opts.distractors.clone();
+    Ok(c)
 }

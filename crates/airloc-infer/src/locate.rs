@@ -5,7 +5,7 @@ use airloc_data::assemble::{self, MIN_OBJECTS_EXCLUSIVE, Place};
 use airloc_data::reloc::ImageObjects;
 use serde::Serialize;
 
-use crate::confidence::{Judgement, Verdict, evidence};
+use crate::confidence::{Columns, Judgement, Verdict, evidence};
 use crate::database::RoomDatabase;
 use crate::encoders::Encoders;
 use crate::matching::Ensemble;
@@ -248,14 +248,11 @@ fn locate_group(
                 ));
             };
             let objects = c.place.objects.len();
-            let ev = evidence(
-                method,
-                &scored.raw[j],
-                d.room,
-                objects,
-                db.k,
-                d.used_geometry,
-            );
+            let columns = Columns {
+                raw: &scored.raw[j],
+                maxima: scored.maxima.get(j).map_or(&[], Vec::as_slice),
+            };
+            let ev = evidence(method, columns, d.room, objects, db.k, d.used_geometry);
             let judgement = db
                 .calibration
                 .as_ref()

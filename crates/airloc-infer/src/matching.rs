@@ -157,6 +157,18 @@ pub fn appearance_scores(
     offsets: &[usize],
     device: &Device,
 ) -> Scores {
+    appearance_scores_and_maxima(index, queries, offsets, device, false).0
+}
+
+/// [`appearance_scores`] and, when `keep`, the `[R, O]` maxima it sums: row `r` holds
+/// `max_{o_r} cos(o_r, o_q)` for every query object `o_q` (the evidence of a confidence).
+pub(crate) fn appearance_scores_and_maxima(
+    index: &ObjectIndex,
+    queries: Tensor<2>,
+    offsets: &[usize],
+    device: &Device,
+    keep: bool,
+) -> (Scores, Option<Vec<f32>>) {
     let nq = offsets.len().saturating_sub(1);
     let (r, z) = (index.rooms, index.zmax);
     // On CPU devices the host kernel, whatever the number of queries
@@ -175,11 +187,12 @@ pub fn appearance_scores(
                     .sum();
             }
         }
-        return Scores {
+        let scores = Scores {
             rooms: r,
             queries: nq,
             data,
         };
+        return (scores, keep.then_some(best));
     }
     let unit = l2_normalize(queries, 1);
     let mut data = vec![0.0f32; r * nq];
@@ -188,6 +201,8 @@ pub fn appearance_scores(
         Some(p) => p.clone(),
         None => Tensor::zeros([r * z, index.dim], device),
     };
+    let all = offsets[nq];
+    let mut maxima = keep.then(|| vec![0.0f32; r * all]);
     let per_chunk = (SIMILARITY_BUDGET / (r * z).max(1)).max(1);
     let mut q0 = 0;
     while q0 < nq && r > 0 {
@@ -201,6 +216,12 @@ pub fn appearance_scores(
         let q = unit.clone().slice([o0..o1]).transpose(); // [D, O_q]: small
         let sims = padded.clone().matmul(q) + index.bias.clone(); // [R*Z, O_q]
         let best = sims.reshape([r, z, no]).max_dim(1).reshape([r, no]); // [R, O_q]
+        if let Some(m) = maxima.as_mut() {
+            let b = to_vec(best.clone());
+            for room in 0..r {
+                m[room * all + o0..room * all + o1].copy_from_slice(&b[room * no..(room + 1) * no]);
+            }
+        }
         let mut inc = vec![0.0f32; no * (q1 - q0)];
         for (qi, qq) in (q0..q1).enumerate() {
             for o in offsets[qq]..offsets[qq + 1] {
@@ -214,11 +235,12 @@ pub fn appearance_scores(
         }
         q0 = q1;
     }
-    Scores {
+    let scores = Scores {
         rooms: r,
         queries: nq,
         data,
-    }
+    };
+    (scores, maxima)
 }
 
 /// Geometry scores `G[r,q] = r_r · r_q` (paper eq. 8) of unit embeddings `[R, n]`, `[Q, n]`.
@@ -415,4 +437,56 @@ pub struct Decision {
     pub used_geometry: bool,
     /// Per room: `R/|R|` for a clear query, `(w R/|R| + G/|G|)/(1 + w)` for an ambiguous one.
     pub scores: Vec<f32>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Three rooms of 2, 3 and 1 objects; two queries of 2 and 3 objects (rows of dimension 4).
+    fn maxima_on(device: &Device) -> (Scores, Vec<f32>) {
+        let mut state = 3u32;
+        let mut next = || {
+            state = state.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+            (state >> 8) as f32 / (1u32 << 24) as f32 - 0.5
+        };
+        let rooms: Vec<f32> = (0..6 * 4).map(|_| next()).collect();
+        let queries: Vec<f32> = (0..5 * 4).map(|_| next()).collect();
+        let index = ObjectIndex::new(tensor_from(rooms, [6, 4], device), &[0, 2, 5, 6], device);
+        let (s, m) = appearance_scores_and_maxima(
+            &index,
+            tensor_from(queries, [5, 4], device),
+            &[0, 2, 5],
+            device,
+            true,
+        );
+        (s, m.expect("kept"))
+    }
+
+    /// Each query's score for a room is the sum of its objects' maxima in that room's row, on
+    /// the host kernel and on the device product alike.
+    #[test]
+    fn the_kept_maxima_sum_to_the_appearance_scores() {
+        let (s, m) = maxima_on(&Device::flex());
+        assert_eq!((s.rooms, s.queries, m.len()), (3, 2, 3 * 5));
+        for r in 0..3 {
+            let sums = [
+                m[r * 5..r * 5 + 2].iter().sum::<f32>(),
+                m[r * 5 + 2..r * 5 + 5].iter().sum(),
+            ];
+            for (q, sum) in sums.iter().enumerate() {
+                assert!((s.data[r * 2 + q] - sum).abs() < 1e-5, "room {r} query {q}");
+            }
+        }
+        assert!(m.iter().all(|v| (-1.0..=1.0 + 1e-6).contains(v)));
+        if let Some(w) = airloc_testkit::wgpu_or_skip("the maxima on wgpu") {
+            let (_, on_gpu) = maxima_on(&w);
+            let err = m
+                .iter()
+                .zip(&on_gpu)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f32::max);
+            assert!(err <= 1e-5, "flex and wgpu maxima differ by {err}");
+        }
+    }
 }

@@ -14,8 +14,8 @@ use burn::tensor::Tensor;
 use crate::database::SceneDatabase;
 use crate::encoders::Encoders;
 use crate::matching::{
-    DEVICE_RUN_OBJECTS, Decision, Ensemble, Scores, appearance_scores, argmax, colnorm, gap,
-    geometry_scores, mean_rows, one_minus_distance,
+    DEVICE_RUN_OBJECTS, Decision, Ensemble, Scores, appearance_scores_and_maxima, argmax, colnorm,
+    gap, geometry_scores, mean_rows, one_minus_distance,
 };
 use crate::methods::{Method, Raw};
 use crate::places::PlaceSet;
@@ -42,25 +42,37 @@ fn rows(t: &Tensor<2>) -> (Vec<f32>, usize) {
     (to_vec(t.clone()), d)
 }
 
-/// Raw `rooms x queries` scores of kind `raw` of `q` against `db`'s rooms.
-pub fn raw_scores(raw: Raw, db: &SceneDatabase, q: &PlaceSet, enc: &Encoders) -> Result<Scores> {
+/// Raw `rooms x queries` scores of kind `raw` of `q` against `db`'s rooms and, for the
+/// object-level kinds, the `[R, O]` per-object maxima they sum.
+pub fn raw_scores(
+    raw: Raw,
+    db: &SceneDatabase,
+    q: &PlaceSet,
+    enc: &Encoders,
+) -> Result<(Scores, Option<Vec<f32>>)> {
     let dev = enc.device();
     Ok(match raw {
-        Raw::Appearance => appearance_scores(&db.index, q.objects.clone(), &q.offsets, dev),
-        Raw::GcnObjects => appearance_scores(
+        Raw::Appearance => {
+            appearance_scores_and_maxima(&db.index, q.objects.clone(), &q.offsets, dev, true)
+        }
+        Raw::GcnObjects => appearance_scores_and_maxima(
             need(db.gcn_index.as_ref(), "GCN room objects")?,
             need(q.gcn.as_ref(), "GCN query objects")?.clone(),
             &q.offsets,
             dev,
+            true,
         ),
         Raw::ImageVlad => {
             let (a, d) = rows(need(db.rooms.image_vlad.as_ref(), "whole-image vectors")?);
             let (b, _) = rows(need(q.image_vlad.as_ref(), "whole-image query vectors")?);
-            one_minus_distance(&a, &b, d)
+            (one_minus_distance(&a, &b, d), None)
         }
-        Raw::Geometry => geometry_scores(
-            need(db.rooms.geometry.as_ref(), "room geometry embeddings")?.clone(),
-            q.embed_geometry(enc, &(0..q.len()).collect::<Vec<_>>())?,
+        Raw::Geometry => (
+            geometry_scores(
+                need(db.rooms.geometry.as_ref(), "room geometry embeddings")?.clone(),
+                q.embed_geometry(enc, &(0..q.len()).collect::<Vec<_>>())?,
+            ),
+            None,
         ),
         Raw::NetvladMean | Raw::GcnMean => {
             let (ra, rb) = if raw == Raw::NetvladMean {
@@ -73,11 +85,12 @@ pub fn raw_scores(raw: Raw, db: &SceneDatabase, q: &PlaceSet, enc: &Encoders) ->
             };
             let (a, d) = rows(ra);
             let (b, _) = rows(rb);
-            one_minus_distance(
+            let means = one_minus_distance(
                 &mean_rows(&a, &db.rooms.offsets, d),
                 &mean_rows(&b, &q.offsets, d),
                 d,
-            )
+            );
+            (means, None)
         }
     })
 }
@@ -133,14 +146,21 @@ impl<'a> Batch<'a> {
         runs
     }
 
-    /// Per query, its column of raw scores of kind `raw`.
-    fn raw_columns(&self, raw: Raw, enc: &Encoders) -> Result<Vec<Vec<f32>>> {
+    /// Per query, its column of raw scores of kind `raw` and, for the object-level kinds, its
+    /// `[rooms, objects]` maxima (room-major; empty for the other kinds).
+    fn raw_columns(&self, raw: Raw, enc: &Encoders) -> Result<Columns> {
         let n = self.queries.len();
         if raw == Raw::Geometry {
             // Embedded as the ensemble embeds a query (alone, or the batch together).
-            return self.geometry_columns(&(0..n).collect::<Vec<_>>(), enc);
+            let sums = self.geometry_columns(&(0..n).collect::<Vec<_>>(), enc)?;
+            return Ok(Columns {
+                sums,
+                maxima: vec![Vec::new(); n],
+            });
         }
         let mut parts: Vec<BTreeMap<usize, Vec<f32>>> = vec![BTreeMap::new(); n];
+        let mut maxima: Vec<BTreeMap<usize, Vec<f32>>> = vec![BTreeMap::new(); n];
+        let off = &self.queries.offsets;
         for run in self.runs(raw) {
             let sub = if run.start == 0 && run.end == n {
                 self.queries.clone()
@@ -154,15 +174,22 @@ impl<'a> Batch<'a> {
             dbs.sort_unstable();
             dbs.dedup();
             for d in dbs {
-                let scores = raw_scores(raw, self.databases[d], &sub, enc)?;
-                for j in run.clone() {
-                    if self.against[j].contains(&d) {
-                        parts[j].insert(d, scores.column(j - run.start));
+                let (scores, m) = raw_scores(raw, self.databases[d], &sub, enc)?;
+                let all = off[run.end] - off[run.start];
+                for j in run.clone().filter(|j| self.against[*j].contains(&d)) {
+                    parts[j].insert(d, scores.column(j - run.start));
+                    if let Some(m) = &m {
+                        let (a, b) = (off[j] - off[run.start], off[j + 1] - off[run.start]);
+                        let rows = (0..scores.rooms).flat_map(|r| &m[r * all + a..r * all + b]);
+                        maxima[j].insert(d, rows.copied().collect());
                     }
                 }
             }
         }
-        Ok(self.concatenated(parts))
+        Ok(Columns {
+            sums: self.concatenated(parts),
+            maxima: self.concatenated(maxima),
+        })
     }
 
     /// Each query's columns joined in the order of its databases.
@@ -215,6 +242,12 @@ impl<'a> Batch<'a> {
     }
 }
 
+/// Per query of a batch, its raw scores and per-object maxima ([`Batch::raw_columns`]).
+struct Columns {
+    sums: Vec<Vec<f32>>,
+    maxima: Vec<Vec<f32>>,
+}
+
 /// A batch scored by one method.
 #[derive(Debug, Clone)]
 pub struct Scored {
@@ -222,6 +255,9 @@ pub struct Scored {
     /// Per query, its raw score for each of its rooms (for `airloc`: the appearance sums);
     /// shared with the other methods of the same raw score, not copied.
     pub raw: Arc<Vec<Vec<f32>>>,
+    /// Per query of an object-level method, the `[rooms, objects]` maxima its raw scores sum
+    /// (room-major); empty for the others. What a confidence reads per object.
+    pub maxima: Arc<Vec<Vec<f32>>>,
     /// Per query, its geometry column where its appearance gap asked for one.
     pub geometry: Vec<Option<Vec<f32>>>,
     /// The raw scores' time, when they were computed for this method (not reused).
@@ -272,8 +308,11 @@ impl Scored {
 pub struct Scorer<'a> {
     enc: &'a Encoders,
     batch: Batch<'a>,
-    raw: BTreeMap<Raw, Arc<Vec<Vec<f32>>>>,
+    raw: BTreeMap<Raw, Kept>,
 }
+
+/// A kind of raw score computed once: per query, its sums and its per-object maxima.
+type Kept = (Arc<Vec<Vec<f32>>>, Arc<Vec<Vec<f32>>>);
 
 impl<'a> Scorer<'a> {
     pub fn new(enc: &'a Encoders, batch: Batch<'a>) -> Self {
@@ -293,10 +332,11 @@ impl<'a> Scorer<'a> {
             None
         } else {
             let cols = self.batch.raw_columns(f.raw, self.enc)?;
-            self.raw.insert(f.raw, Arc::new(cols));
+            let kept = (Arc::new(cols.sums), Arc::new(cols.maxima));
+            self.raw.insert(f.raw, kept);
             Some(start.elapsed())
         };
-        let raw = self.raw.get(&f.raw).cloned().unwrap_or_default();
+        let (raw, maxima) = self.raw.get(&f.raw).cloned().unwrap_or_default();
         let start = Instant::now();
         let mut geometry = vec![None; raw.len()];
         if f.geometry {
@@ -313,6 +353,7 @@ impl<'a> Scorer<'a> {
         Ok(Scored {
             method,
             raw,
+            maxima,
             geometry,
             raw_time,
             geometry_time: start.elapsed(),

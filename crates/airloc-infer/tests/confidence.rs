@@ -89,6 +89,67 @@ fn a_calibration_judges_every_answer_and_is_refused_on_its_own_building() {
     }
 }
 
+/// Distractors: the second building's rooms join the first's list, its queries unasked. The
+/// first building's answers are sampled in both lists (more samples than alone), and a table
+/// of the distractor is refused like one of the validation building.
+#[test]
+fn distractors_add_rooms_to_answer_with_and_no_queries() {
+    let enc = encoders();
+    let scenes = scenes();
+    let alone = fitted(&enc, &scenes);
+    let (first, second) = (scenes[0].scene.clone(), scenes[1].scene.clone());
+    let both = airloc_infer::eval::Loaded(&scenes);
+    let with = |distractors: Vec<String>| EvalOptions {
+        distractors,
+        ..options()
+    };
+    let c = calibrate(
+        &enc,
+        &both,
+        &with(vec![second.clone()]),
+        0.25,
+        0.9,
+        &|_, _| {},
+    )
+    .expect("calibrates");
+    assert_eq!(
+        (c.buildings.clone(), c.distractors.clone()),
+        (vec![first], vec![second.clone()])
+    );
+    for (m, a) in c.methods.iter().zip(&alone.methods) {
+        assert_eq!(m.method, a.method);
+        let answers =
+            |m: &airloc_infer::confidence::MethodCalibration| m.right + m.wrong + m.unknown;
+        assert!(
+            answers(m) > answers(a),
+            "{} {} {}",
+            m.method,
+            answers(m),
+            answers(a)
+        );
+    }
+    let opts = EvalOptions {
+        calibration: Some(c),
+        ..options()
+    };
+    let err = evaluate(&enc, &scenes[1..], &opts, &|_, _| {}).expect_err("refused");
+    assert!(err.to_string().contains(&second), "{err}");
+    // Refused: a distractor not evaluated, distractors outside the pooled list, no query left.
+    let everyone: Vec<String> = scenes.iter().map(|s| s.scene.clone()).collect();
+    let per_building = EvalOptions {
+        scope: airloc_infer::Scope::Building,
+        ..with(vec![second])
+    };
+    for (bad, why) in [
+        (with(vec!["nope".into()]), "nope"),
+        (per_building, "scope"),
+        (with(everyone), "no queries"),
+    ] {
+        let err = calibrate(&enc, &both, &bad, 0.25, 0.9, &|_, _| {}).expect_err(why);
+        assert!(err.to_string().contains(why), "{err}");
+    }
+}
+
 /// The service and `locate` read the calibration a database file holds; their answers'
 /// confidence is the one `evaluate` gives the same query.
 #[test]
