@@ -780,3 +780,73 @@ fn outputs_are_checked_before_the_work_and_dash_is_standard_output() {
     );
     assert!(std::path::Path::new(&report).is_file());
 }
+
+/// Every output keeps the umask's mode, the atomically written ones (JSON, PNG, SVG, databases,
+/// the world and its caches) as much as the checkpoints: 0644 under umask 022, so that a
+/// database one user builds another can serve; 0600 under 077.
+#[cfg(unix)]
+#[test]
+fn outputs_keep_the_umasks_mode() {
+    use std::os::unix::fs::PermissionsExt;
+    let (data, nv) = (reloc().display().to_string(), parity("netvlad.pth"));
+    for (umask, mode) in [("022", 0o644), ("077", 0o600)] {
+        let dir = tempfile::tempdir().unwrap();
+        let d = |name: &str| dir.path().join(name).display().to_string();
+        let with_umask = |args: &[&str]| {
+            let o = std::process::Command::new("sh")
+                .arg("-c")
+                .arg(format!("umask {umask} && exec \"$0\" \"$@\""))
+                .arg(env!("CARGO_BIN_EXE_airloc"))
+                .args(args)
+                .output()
+                .unwrap();
+            assert!(o.status.success(), "umask {umask} {args:?}: {}", text(&o));
+        };
+        with_umask(&[
+            "dataset",
+            "generate",
+            "--size",
+            "tiny",
+            "--out",
+            &d("world"),
+        ]);
+        let (db, json, plot) = (d("db.safetensors"), d("e.json"), d("e.png"));
+        with_umask(&[
+            "db",
+            "build",
+            "--data",
+            &data,
+            "--k",
+            "1",
+            "--netvlad",
+            &nv,
+            "--out",
+            &db,
+        ]);
+        let eval = [
+            "eval",
+            "--data",
+            &data,
+            "--method",
+            "appearance",
+            "--netvlad",
+            &nv,
+        ];
+        with_umask(&[&eval[..], &["--json", &json, "--plot", &plot]].concat());
+        let mut files = Vec::new();
+        let mut dirs = vec![dir.path().to_path_buf()];
+        while let Some(p) = dirs.pop() {
+            for e in std::fs::read_dir(&p).unwrap().flatten() {
+                match e.file_type().unwrap().is_dir() {
+                    true => dirs.push(e.path()),
+                    false => files.push(e.path()),
+                }
+            }
+        }
+        assert!(files.len() >= 6, "{files:?}");
+        for f in files {
+            let m = std::fs::metadata(&f).unwrap().permissions().mode() & 0o777;
+            assert_eq!(m, mode, "umask {umask}: {} is {m:o}", f.display());
+        }
+    }
+}

@@ -37,9 +37,14 @@ pub fn temp_beside(
     } else {
         format!("{what}.")
     };
-    tempfile::Builder::new()
-        .prefix(&format!(".{name}.{what}"))
-        .suffix(suffix)
+    let prefix = format!(".{name}.{what}");
+    let mut builder = tempfile::Builder::new();
+    builder.prefix(&prefix).suffix(suffix);
+    // As `File::create` makes a file: read-write for all, less the umask (tempfile's own
+    // default, owner-only, would outlive the rename).
+    #[cfg(unix)]
+    builder.permissions(std::os::unix::fs::PermissionsExt::from_mode(0o666));
+    builder
         .tempfile_in(dir)
         .map_err(|e| (dir.join(format!(".{name}.{what}*{suffix}")), e))
 }
