@@ -460,7 +460,11 @@ fn quiet_broken_pipe() {
 
 fn main() -> ExitCode {
     keep_freed_pages();
-    let cli = Cli::parse();
+    let matches = <Cli as clap::CommandFactory>::command().get_matches();
+    let cli = match <Cli as clap::FromArgMatches>::from_arg_matches(&matches) {
+        Ok(cli) => cli,
+        Err(e) => e.exit(),
+    };
     let service = matches!(cli.command, Command::Serve(_));
     log::init(cli.quiet, cli.verbose, service);
     // `bench serve` and `bench soak` talk to a service over sockets: as the service, they keep
@@ -475,16 +479,28 @@ fn main() -> ExitCode {
     }
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
-        Err(e) if e.downcast_ref::<Usage>().is_some() => {
-            let mut cmd = <Cli as clap::CommandFactory>::command();
-            cmd.error(clap::error::ErrorKind::ArgumentConflict, e.to_string())
-                .exit()
-        }
+        Err(e) if e.downcast_ref::<Usage>().is_some() => usage_error(&matches, &e.to_string()),
         Err(e) => {
             eprintln!("error: {}", error_message(&e));
             ExitCode::FAILURE
         }
     }
+}
+
+/// A usage mistake clap could not see, exit 2 with the usage of the subcommand it was made in.
+fn usage_error(matches: &clap::ArgMatches, message: &str) -> ! {
+    let mut cmd = <Cli as clap::CommandFactory>::command();
+    cmd.build();
+    let mut m = matches;
+    while let Some((name, sub)) = m.subcommand() {
+        match cmd.find_subcommand(name) {
+            Some(c) => cmd = c.clone(),
+            None => break,
+        }
+        m = sub;
+    }
+    cmd.error(clap::error::ErrorKind::ArgumentConflict, message)
+        .exit()
 }
 
 #[cfg(test)]

@@ -157,12 +157,13 @@ pub enum DbCommand {
 }
 
 #[derive(Args)]
+#[command(group(clap::ArgGroup::new("query").required(true).args(["points", "image"])))]
 pub struct LocateArgs {
     /// A database written by `airloc db build`.
     #[arg(long)]
     pub db: PathBuf,
     /// The query's keypoints file (`points/<id>.pkl`); twice for a pair.
-    #[arg(long, required_unless_present = "image", conflicts_with = "image")]
+    #[arg(long, conflicts_with = "image")]
     pub points: Vec<PathBuf>,
     /// The instance mask, one per --points or --image, in their order: the release's
     /// `<id>_instance-seg.png`, or any single-channel PNG of the photo's size.

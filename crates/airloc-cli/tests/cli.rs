@@ -349,12 +349,22 @@ fn usage_mistakes_exit_2_and_a_closed_pipe_ends_quietly() {
         "a.png",
     ]);
     let t = failed(&o, 2);
+    // The message, under the usage of the command it was made in.
     assert!(t.contains("--points and --mask come in pairs"), "{t}");
+    assert!(t.contains("Usage: airloc locate"), "{t}");
     let o = airloc(&["train"]);
     let t = failed(&o, 2);
     assert!(t.contains("--config") && t.contains("--data"), "{t}");
     let o = airloc(&["train", "--data", "D", "--split", "test"]);
-    assert!(failed(&o, 2).contains("test split"), "{}", text(&o));
+    let t = failed(&o, 2);
+    assert!(
+        t.contains("test split") && t.contains("Usage: airloc train"),
+        "{t}"
+    );
+    // A query is keypoints or a photo: the error names both.
+    let o = airloc(&["locate", "--db", "x", "--netvlad", &nv, "--mask", "a.png"]);
+    let t = failed(&o, 2);
+    assert!(t.contains("--points") && t.contains("--image"), "{t}");
     let o = airloc(&[
         "eval",
         "--data",
