@@ -92,7 +92,7 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
             let start = Instant::now();
             let world = synth::generate(&out, &cfg, &|n, _| pb.set_position(n as u64))?;
             pb.finish();
-            println!(
+            crate::log::status!(
                 "generated {} train, {} test and {} validation buildings in {:.1} s under {}",
                 world.train_scenes.len(),
                 world.test_scenes.len(),

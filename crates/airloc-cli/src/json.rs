@@ -39,7 +39,7 @@ impl JsonArg {
             Some(path) => {
                 write_document(path, value)?;
                 if !self.other_on_stdout {
-                    println!("wrote {}", path.display());
+                    crate::log::status!("wrote {}", path.display());
                 }
             }
         }

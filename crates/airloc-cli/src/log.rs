@@ -51,6 +51,22 @@ pub fn init(quiet: bool, verbose: u8, service: bool) {
     };
 }
 
+/// Whether `-q` was given: errors only on stderr.
+pub(crate) fn quiet() -> bool {
+    QUIET.load(Ordering::Relaxed)
+}
+
+/// A status line (what was written, how long it took) on stderr, silenced by `-q`: standard
+/// output carries results alone.
+macro_rules! status {
+    ($($arg:tt)*) => {
+        if !$crate::log::quiet() {
+            eprintln!($($arg)*);
+        }
+    };
+}
+pub(crate) use status;
+
 fn target() -> ProgressDrawTarget {
     if QUIET.load(Ordering::Relaxed) {
         ProgressDrawTarget::hidden()

@@ -56,7 +56,8 @@ struct Cli {
     /// Where tensors live: flex (default), ndarray or wgpu (in a build with `--features ndarray` or `--features wgpu`).
     #[arg(long, global = true, value_enum, default_value_t = device::Backend::Flex)]
     device: device::Backend,
-    /// Errors only on stderr: no progress bars, no log lines (results still go to stdout).
+    /// Errors only on stderr: no progress bars, no log lines, no status lines ("wrote ...",
+    /// "evaluated in ..."); results still go to stdout.
     #[arg(short, long, global = true, conflicts_with = "verbose")]
     quiet: bool,
     /// More log lines: -v debug, -vv trace. RUST_LOG (e.g. `RUST_LOG=airloc_serve=debug`)
@@ -357,7 +358,7 @@ fn checkpoint_convert(
             }
         }
     }
-    println!("wrote {}", output.display());
+    log::status!("wrote {}", output.display());
     Ok(())
 }
 

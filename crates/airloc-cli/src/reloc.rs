@@ -356,8 +356,8 @@ pub fn run_db(cmd: DbCommand, device: &Device) -> Result<()> {
                     tracing::warn!("left out {room}: {n} objects (5 or more needed)");
                 }
             }
-            println!(
-                "built {} rooms of {} scenes (K = {k}) in {:.2} s: {}",
+            crate::log::status!(
+                "built {} rooms of {} buildings (K = {k}) in {:.2} s: {}",
                 db.room_count(),
                 db.scenes.len(),
                 start.elapsed().as_secs_f64(),
@@ -511,7 +511,7 @@ pub fn run_locate(a: LocateArgs, device: &Device) -> Result<()> {
     );
     print_ranking(&answer, a.top);
     if let Some(path) = &a.explain {
-        println!("wrote {}", path.display());
+        crate::log::status!("wrote {}", path.display());
     }
     if let Some(matches) = &answer.matches {
         println!(
@@ -658,7 +658,7 @@ pub fn run_eval(mut a: EvalArgs, device: &Device) -> Result<()> {
         if let (Some(c), Some(path)) = (&chosen, &a.ensemble) {
             print_chosen(&report, &opts, c, path);
         }
-        println!(
+        crate::log::status!(
             "evaluated in {:.1} s on {}",
             start.elapsed().as_secs_f64(),
             report.device
@@ -679,8 +679,7 @@ pub fn run_eval(mut a: EvalArgs, device: &Device) -> Result<()> {
             println!("{}", crate::json::document(&predictions)?);
         } else {
             crate::json::write_document(path, &predictions)?;
-            say!(
-                a.json,
+            crate::log::status!(
                 "wrote {} ({} predictions)",
                 path.display(),
                 report.predictions.len()
@@ -689,8 +688,7 @@ pub fn run_eval(mut a: EvalArgs, device: &Device) -> Result<()> {
     }
     if let Some(path) = &a.plot {
         for p in airloc_infer::plot::all(&report, path)? {
-            say!(
-                a.json,
+            crate::log::status!(
                 "wrote {} and {}",
                 p.display(),
                 airloc_infer::plot::svg_of(&p).display()
@@ -1141,7 +1139,7 @@ pub fn run_calibrate(a: CalibrateArgs, device: &Device) -> Result<()> {
             .collect();
         say!(a.json, "  {:<12} {}", m.method, by.join(", "));
     }
-    say!(a.json, "wrote {}", a.out.display());
+    crate::log::status!("wrote {}", a.out.display());
     a.json.write(&c)?;
     Ok(())
 }

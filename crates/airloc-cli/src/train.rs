@@ -484,7 +484,7 @@ pub fn run_netvlad(cmd: NetvladCommand, device: &Device) -> Result<()> {
             let model = init_netvlad(&scenes, k, settings, device)?;
             spinner.finish_and_clear();
             model.save(&out)?;
-            println!(
+            crate::log::status!(
                 "k-means ({clusters} clusters, up to {samples} descriptors) in {:.1} s: {}",
                 start.elapsed().as_secs_f64(),
                 out.display()

@@ -860,3 +860,52 @@ fn outputs_keep_the_umasks_mode() {
         }
     }
 }
+
+/// Status lines (what was written, how long it took) go to stderr, and `-q` silences them:
+/// standard output carries results alone, so `eval > table.txt` holds the tables only.
+#[test]
+fn status_goes_to_stderr_and_quiet_silences_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let (data, nv) = (reloc().display().to_string(), parity("netvlad.pth"));
+    let d = |name: &str| dir.path().join(name).display().to_string();
+    let streams = |o: &std::process::Output| {
+        assert!(o.status.success(), "{}", text(o));
+        let s = |b: &[u8]| String::from_utf8_lossy(b).into_owned();
+        (s(&o.stdout), s(&o.stderr))
+    };
+    let build = |out: &str, quiet: bool| {
+        let mut args = vec!["db", "build", "--data", &data, "--k", "1", "--netvlad", &nv];
+        args.extend(["--out", out]);
+        if quiet {
+            args.push("-q");
+        }
+        streams(&airloc(&args))
+    };
+    let (out, err) = build(&d("a.safetensors"), false);
+    assert!(out.is_empty() && err.contains("built"), "{out} | {err}");
+    assert_eq!(
+        build(&d("b.safetensors"), true),
+        (String::new(), String::new())
+    );
+    let json = d("e.json");
+    let eval = [
+        "eval",
+        "--data",
+        &data,
+        "--method",
+        "appearance",
+        "--netvlad",
+        &nv,
+    ];
+    let (out, err) = streams(&airloc(&[&eval[..], &["--json", &json]].concat()));
+    assert!(
+        out.contains("Accuracy") && !out.contains("wrote") && !out.contains("evaluated in"),
+        "{out}"
+    );
+    assert!(
+        err.contains("wrote") && err.contains("evaluated in"),
+        "{err}"
+    );
+    let (out, err) = streams(&airloc(&[&eval[..], &["--json", &json, "-q"]].concat()));
+    assert!(out.contains("Accuracy") && err.is_empty(), "{out} | {err}");
+}
