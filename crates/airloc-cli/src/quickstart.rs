@@ -234,6 +234,43 @@ fn step(n: usize, what: &str) {
     println!("\n[{n}/6] {what}");
 }
 
+/// Generate the quickstart's world into `data`.
+fn generate_world(
+    data: &std::path::Path,
+    config: &synth::WorldConfig,
+    start: Instant,
+) -> Result<synth::World> {
+    let rooms = config.buildings() * config.rooms_per_building;
+    let pb = crate::log::bar(rooms as u64).with_style(
+        ProgressStyle::with_template("rooms [{bar:40}] {pos}/{len} {elapsed_precise}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let w = synth::generate(data, config, &|n, _| pb.set_position(n as u64))?;
+    pb.finish_and_clear();
+    println!(
+        "generated {} in {:.1} s",
+        data.display(),
+        start.elapsed().as_secs_f64()
+    );
+    Ok(w)
+}
+
+/// The quickstart writes its world into an empty or missing folder, or over a world of its
+/// own (`world.json`): never beside a dataset it did not make.
+fn refuse_foreign_folder(data: &std::path::Path) -> Result<()> {
+    let held = match std::fs::read_dir(data) {
+        Ok(entries) => entries.flatten().count(),
+        Err(_) => 0,
+    };
+    if held > 0 {
+        anyhow::bail!(
+            "{}: the folder holds {held} entries and no world.json it can read, so it is not a synthetic world; the quickstart writes its world only into a new or empty folder (give --data another)",
+            data.display()
+        );
+    }
+    Ok(())
+}
+
 pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
     let start = Instant::now();
     let tiny = a.size == WorldSize::Tiny;
@@ -250,20 +287,10 @@ pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
             println!("reusing {}", a.data.display());
             w
         }
-        _ => {
-            let rooms = world_config.buildings() * world_config.rooms_per_building;
-            let pb = crate::log::bar(rooms as u64).with_style(
-                ProgressStyle::with_template("rooms [{bar:40}] {pos}/{len} {elapsed_precise}")
-                    .unwrap_or_else(|_| ProgressStyle::default_bar()),
-            );
-            let w = synth::generate(&a.data, &world_config, &|n, _| pb.set_position(n as u64))?;
-            pb.finish_and_clear();
-            println!(
-                "generated {} in {:.1} s",
-                a.data.display(),
-                start.elapsed().as_secs_f64()
-            );
-            w
+        Ok(_) => generate_world(&a.data, &world_config, start)?,
+        Err(_) => {
+            refuse_foreign_folder(&a.data)?;
+            generate_world(&a.data, &world_config, start)?
         }
     };
     let dataset = Dataset::open(&a.data)?;

@@ -909,3 +909,32 @@ fn status_goes_to_stderr_and_quiet_silences_it() {
     let (out, err) = streams(&airloc(&[&eval[..], &["--json", &json, "-q"]].concat()));
     assert!(out.contains("Accuracy") && err.is_empty(), "{out} | {err}");
 }
+
+/// The quickstart never writes its world beside a dataset it did not make: a folder holding a
+/// dataset (here the fixture) is refused by name, before anything is written into it.
+#[test]
+fn the_quickstart_refuses_a_folder_it_did_not_make() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("reloc110");
+    common::copy_dir(&reloc(), &data);
+    let before = std::fs::read_dir(&data).unwrap().count();
+    let (ck, res) = (dir.path().join("ck"), dir.path().join("res"));
+    let o = airloc(&[
+        "quickstart",
+        "--size",
+        "tiny",
+        "--data",
+        data.to_str().unwrap(),
+        "--checkpoints",
+        ck.to_str().unwrap(),
+        "--results",
+        res.to_str().unwrap(),
+    ]);
+    let t = failed(&o, 1);
+    assert!(
+        t.contains(data.to_str().unwrap()) && t.contains("world.json"),
+        "{t}"
+    );
+    assert_eq!(std::fs::read_dir(&data).unwrap().count(), before);
+    assert!(!data.join("world.json").exists() && !ck.exists());
+}
