@@ -71,7 +71,8 @@ pub struct QuickstartArgs {
     /// Where the trained NetVLAD, GCN and geometry checkpoints go.
     #[arg(long, default_value = "checkpoints")]
     pub checkpoints: PathBuf,
-    /// Where the tables (quickstart.json) and the plots go.
+    /// Where the tables (quickstart.json; quickstart-tiny.json for --size tiny) and the plots
+    /// go.
     #[arg(long, default_value = "results")]
     pub results: PathBuf,
     /// Geometry training epochs (default: the configuration's 25; tiny: 3).
