@@ -670,11 +670,18 @@ pub fn run_eval(mut a: EvalArgs, device: &Device) -> Result<()> {
     produced.chosen_ensemble = chosen;
     a.json.write(&produced)?;
     if let Some(path) = &a.predictions {
-        let predictions = serde_json::json!({
-            "scope": report.scope,
-            "scenes": report.scenes,
-            "predictions": report.predictions,
-        });
+        // Serialised as the structs are (a `serde_json::Value` would widen every f32).
+        #[derive(serde::Serialize)]
+        struct Predictions<'a> {
+            scope: &'a Scope,
+            scenes: &'a [String],
+            predictions: &'a [airloc_infer::eval::Prediction],
+        }
+        let predictions = Predictions {
+            scope: &report.scope,
+            scenes: &report.scenes,
+            predictions: &report.predictions,
+        };
         if path.as_os_str() == "-" {
             println!("{}", crate::json::document(&predictions)?);
         } else {

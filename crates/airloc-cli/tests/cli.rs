@@ -223,8 +223,14 @@ fn eval_writes_json_and_a_plot() {
     assert!(!dir.path().join("w.png").exists(), "one w: no w sweep");
     // The predictions: one per query asked for each main row, agreeing with its accuracy; the
     // answer ranked first; a right answer is the query's room.
-    let p: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(&predictions).unwrap()).unwrap();
+    let bytes = std::fs::read(&predictions).unwrap();
+    // Floats as short as they were computed: 0.05, not 0.05000000074505806.
+    let raw = String::from_utf8_lossy(&bytes);
+    assert!(
+        raw.contains("\"t_diff\": 0.05,") && !raw.contains("0.0500000"),
+        "{raw:.400}"
+    );
+    let p: serde_json::Value = serde_json::from_slice(&bytes).unwrap();
     assert_eq!(p["schema_version"], 1);
     let p = p["predictions"].as_array().unwrap();
     for r in rows
