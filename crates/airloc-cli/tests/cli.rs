@@ -18,6 +18,22 @@ fn scenes() -> Vec<String> {
     common::scenes_of(&reloc())
 }
 
+/// `db build` of every fixture building at K = 1 into `out`.
+fn db_build<'a>(data: &'a str, netvlad: &'a str, out: &'a str) -> [&'a str; 10] {
+    [
+        "db",
+        "build",
+        "--data",
+        data,
+        "--k",
+        "1",
+        "--netvlad",
+        netvlad,
+        "--out",
+        out,
+    ]
+}
+
 #[test]
 fn build_a_database_then_locate_a_query_from_its_files() {
     let dir = tempfile::tempdir().unwrap();
@@ -760,18 +776,7 @@ fn outputs_are_checked_before_the_work_and_dash_is_standard_output() {
         assert!(t.contains(flag), "{extra:?}: {t}");
         assert!(o.stdout.is_empty(), "{extra:?} printed: {t}");
     }
-    let o = airloc(&[
-        "db",
-        "build",
-        "--data",
-        &data,
-        "--k",
-        "1",
-        "--netvlad",
-        &nv,
-        "--out",
-        &at("db.txt"),
-    ]);
+    let o = airloc(&db_build(&data, &nv, &at("db.txt")));
     assert!(failed(&o, 2).contains(".safetensors"));
     // Nothing written beside the file the test made.
     assert_eq!(
@@ -827,18 +832,7 @@ fn outputs_keep_the_umasks_mode() {
             &d("world"),
         ]);
         let (db, json, plot) = (d("db.safetensors"), d("e.json"), d("e.png"));
-        with_umask(&[
-            "db",
-            "build",
-            "--data",
-            &data,
-            "--k",
-            "1",
-            "--netvlad",
-            &nv,
-            "--out",
-            &db,
-        ]);
+        with_umask(&db_build(&data, &nv, &db));
         let eval = [
             "eval",
             "--data",
@@ -880,8 +874,7 @@ fn status_goes_to_stderr_and_quiet_silences_it() {
         (s(&o.stdout), s(&o.stderr))
     };
     let build = |out: &str, quiet: bool| {
-        let mut args = vec!["db", "build", "--data", &data, "--k", "1", "--netvlad", &nv];
-        args.extend(["--out", out]);
+        let mut args = db_build(&data, &nv, out).to_vec();
         if quiet {
             args.push("-q");
         }
