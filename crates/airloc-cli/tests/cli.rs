@@ -34,6 +34,19 @@ fn db_build<'a>(data: &'a str, netvlad: &'a str, out: &'a str) -> [&'a str; 10] 
     ]
 }
 
+/// `eval` of appearance alone on `data`.
+fn eval_appearance<'a>(data: &'a str, netvlad: &'a str) -> [&'a str; 7] {
+    [
+        "eval",
+        "--data",
+        data,
+        "--method",
+        "appearance",
+        "--netvlad",
+        netvlad,
+    ]
+}
+
 #[test]
 fn build_a_database_then_locate_a_query_from_its_files() {
     let dir = tempfile::tempdir().unwrap();
@@ -833,15 +846,7 @@ fn outputs_keep_the_umasks_mode() {
         ]);
         let (db, json, plot) = (d("db.safetensors"), d("e.json"), d("e.png"));
         with_umask(&db_build(&data, &nv, &db));
-        let eval = [
-            "eval",
-            "--data",
-            &data,
-            "--method",
-            "appearance",
-            "--netvlad",
-            &nv,
-        ];
+        let eval = eval_appearance(&data, &nv);
         with_umask(&[&eval[..], &["--json", &json, "--plot", &plot]].concat());
         let mut files = Vec::new();
         let mut dirs = vec![dir.path().to_path_buf()];
@@ -887,15 +892,7 @@ fn status_goes_to_stderr_and_quiet_silences_it() {
         (String::new(), String::new())
     );
     let json = d("e.json");
-    let eval = [
-        "eval",
-        "--data",
-        &data,
-        "--method",
-        "appearance",
-        "--netvlad",
-        &nv,
-    ];
+    let eval = eval_appearance(&data, &nv);
     let (out, err) = streams(&airloc(&[&eval[..], &["--json", &json]].concat()));
     assert!(
         out.contains("Accuracy") && !out.contains("wrote") && !out.contains("evaluated in"),
