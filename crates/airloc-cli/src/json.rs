@@ -10,12 +10,12 @@ use serde::Serialize;
 #[derive(Args, Clone, Debug, Default)]
 pub struct JsonArg {
     /// Also write what this command reports as JSON: to PATH, or to standard output for `-`
-    /// (which then carries nothing else). Accuracy, precision, recall, F1 and PR-AUC are
-    /// fractions in [0, 1] there, where tables print percent.
+    /// (which then carries nothing else). Shares there are fractions in [0, 1] where the
+    /// tables print percent.
     #[arg(long, value_name = "PATH|-", value_parser = crate::values::output(&["json"], true))]
     pub json: Option<PathBuf>,
-    /// Another output of the command takes standard output (`--predictions -`): the report and
-    /// the status lines stay off it, as for `--json -`.
+    /// Another output of the command takes standard output (`--predictions -`): the report
+    /// stays off it, as for `--json -`.
     #[arg(skip)]
     pub(crate) other_on_stdout: bool,
 }
