@@ -53,16 +53,22 @@ pub fn resolve(named: &[String], split: Option<SplitArg>) -> Vec<String> {
     }
 }
 
+/// The buildings of `names` that the tables report: the release's test split, the synthetic
+/// world's `test*` buildings.
+fn reported(names: &[String]) -> Vec<&str> {
+    names
+        .iter()
+        .map(String::as_str)
+        .filter(|n| n.starts_with("test") || Split::Test.scenes().contains(n))
+        .collect()
+}
+
 /// The buildings to calibrate on: validation buildings, never those the tables report (the
 /// release's test split, the synthetic world's `test*` buildings), refused by name.
 pub fn validation(named: &[String], split: Option<SplitArg>) -> anyhow::Result<Vec<String>> {
     let names = resolve(named, split);
-    let reported: Vec<&String> = names
-        .iter()
-        .filter(|n| n.starts_with("test") || Split::Test.scenes().contains(&n.as_str()))
-        .collect();
-    if split == Some(SplitArg::Test) || !reported.is_empty() {
-        let list: Vec<&str> = reported.iter().map(|s| s.as_str()).collect();
+    let list = reported(&names);
+    if split == Some(SplitArg::Test) || !list.is_empty() {
         return Err(crate::Usage(format!(
             "{} held out for the tables: calibrate on validation buildings (e.g. --building val00), never on a building a table reports",
             if list.is_empty() { "--split test is".to_string() } else { format!("{} {}", list.join(", "), if list.len() == 1 { "is" } else { "are" }) }
@@ -82,15 +88,11 @@ pub fn validation(named: &[String], split: Option<SplitArg>) -> anyhow::Result<V
 /// A calibration's distractors: buildings whose rooms join the validation buildings' list
 /// (their queries not asked), neither a validation building nor one a table reports.
 pub fn distractors(named: &[String], validation: &[String]) -> anyhow::Result<Vec<String>> {
-    let reported: Vec<&str> = named
-        .iter()
-        .filter(|n| n.starts_with("test") || Split::Test.scenes().contains(&n.as_str()))
-        .map(String::as_str)
-        .collect();
-    if !reported.is_empty() {
+    let held_out = reported(named);
+    if !held_out.is_empty() {
         return Err(crate::Usage(format!(
             "--distractors {}: held out for the tables; take distractors from the training buildings (e.g. --distractors train00,train01)",
-            reported.join(", ")
+            held_out.join(", ")
         ))
         .into());
     }

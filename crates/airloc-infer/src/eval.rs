@@ -644,7 +644,10 @@ impl SceneWork<'_> {
                         .push((k, q.keys[i].clone()));
                 }
             }
-            let mut scorer = Scorer::new(enc, Batch::one_list(db, q, Batching::Together));
+            // Maxima for the confidence only where answers are judged or sampled (`judge`).
+            let maxima = opts.calibration.is_some() || opts.calibration_samples;
+            let batch = Batch::one_list(db, q, Batching::Together, maxima);
+            let mut scorer = Scorer::new(enc, batch);
             // A calibration's unknown samples decide without the query's room: any may need geometry.
             let t_max = match opts.calibration_samples {
                 true => f32::INFINITY,
@@ -783,11 +786,7 @@ impl SceneWork<'_> {
         if self.opts.calibration.is_none() && !self.opts.calibration_samples {
             return Judgement::UNCALIBRATED;
         }
-        let method = scored.method;
-        let c = Columns {
-            raw: &scored.raw[a.i],
-            maxima: scored.maxima.get(a.i).map_or(&[], Vec::as_slice),
-        };
+        let (method, c) = (scored.method, scored.columns(a.i));
         if self.opts.calibration_samples && a.main {
             for rooms in self.ladder(a, c.raw.len()) {
                 self.sample(scored, a, &rooms, acc);
@@ -847,11 +846,11 @@ impl SceneWork<'_> {
     /// Query `a`'s validation answers among `rooms`: its answer there, and its answer without
     /// its room (wrong by construction).
     fn sample(&self, scored: &Scored, a: &Asked, rooms: &[usize], acc: &mut Acc) {
-        let (method, e) = (scored.method, a.ensemble.unwrap_or_default());
-        let c = Columns {
-            raw: &scored.raw[a.i],
-            maxima: scored.maxima.get(a.i).map_or(&[], Vec::as_slice),
-        };
+        let (method, e, c) = (
+            scored.method,
+            a.ensemble.unwrap_or_default(),
+            scored.columns(a.i),
+        );
         let g = scored.geometry[a.i].as_deref();
         let truth = a.truth.and_then(|t| rooms.iter().position(|&r| r == t));
         let mut push = |rooms: &[usize], truth: Option<usize>| {

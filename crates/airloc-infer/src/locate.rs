@@ -5,7 +5,7 @@ use airloc_data::assemble::{self, MIN_OBJECTS_EXCLUSIVE, Place};
 use airloc_data::reloc::ImageObjects;
 use serde::Serialize;
 
-use crate::confidence::{Columns, Judgement, Verdict, evidence};
+use crate::confidence::{Judgement, Verdict, evidence};
 use crate::database::RoomDatabase;
 use crate::encoders::Encoders;
 use crate::matching::Ensemble;
@@ -227,6 +227,7 @@ fn locate_group(
         queries: &q,
         against: group.iter().map(|(_, c)| c.scenes.clone()).collect(),
         batching: Batching::Alone,
+        maxima: db.calibration.is_some(),
     };
     let ensembles: Vec<Ensemble> = group.iter().map(|&(i, _)| queries[i].ensemble).collect();
     let within: Vec<f32> = ensembles.iter().map(|e| e.t_diff).collect();
@@ -248,11 +249,14 @@ fn locate_group(
                 ));
             };
             let objects = c.place.objects.len();
-            let columns = Columns {
-                raw: &scored.raw[j],
-                maxima: scored.maxima.get(j).map_or(&[], Vec::as_slice),
-            };
-            let ev = evidence(method, columns, d.room, objects, db.k, d.used_geometry);
+            let ev = evidence(
+                method,
+                scored.columns(j),
+                d.room,
+                objects,
+                db.k,
+                d.used_geometry,
+            );
             let judgement = db
                 .calibration
                 .as_ref()

@@ -481,11 +481,7 @@ mod tests {
         assert!(m.iter().all(|v| (-1.0..=1.0 + 1e-6).contains(v)));
         if let Some(w) = airloc_testkit::wgpu_or_skip("the maxima on wgpu") {
             let (_, on_gpu) = maxima_on(&w);
-            let err = m
-                .iter()
-                .zip(&on_gpu)
-                .map(|(a, b)| (a - b).abs())
-                .fold(0.0, f32::max);
+            let err = airloc_model::parity::max_abs_diff(&m, &on_gpu);
             assert!(err <= 1e-5, "flex and wgpu maxima differ by {err}");
         }
     }

@@ -11,6 +11,7 @@ use std::time::{Duration, Instant};
 use airloc_model::nn::to_vec;
 use burn::tensor::Tensor;
 
+use crate::confidence::Columns;
 use crate::database::SceneDatabase;
 use crate::encoders::Encoders;
 use crate::matching::{
@@ -43,24 +44,25 @@ fn rows(t: &Tensor<2>) -> (Vec<f32>, usize) {
 }
 
 /// Raw `rooms x queries` scores of kind `raw` of `q` against `db`'s rooms and, for the
-/// object-level kinds, the `[R, O]` per-object maxima they sum.
+/// object-level kinds when `keep`, the `[R, O]` per-object maxima they sum.
 pub fn raw_scores(
     raw: Raw,
     db: &SceneDatabase,
     q: &PlaceSet,
     enc: &Encoders,
+    keep: bool,
 ) -> Result<(Scores, Option<Vec<f32>>)> {
     let dev = enc.device();
     Ok(match raw {
         Raw::Appearance => {
-            appearance_scores_and_maxima(&db.index, q.objects.clone(), &q.offsets, dev, true)
+            appearance_scores_and_maxima(&db.index, q.objects.clone(), &q.offsets, dev, keep)
         }
         Raw::GcnObjects => appearance_scores_and_maxima(
             need(db.gcn_index.as_ref(), "GCN room objects")?,
             need(q.gcn.as_ref(), "GCN query objects")?.clone(),
             &q.offsets,
             dev,
-            true,
+            keep,
         ),
         Raw::ImageVlad => {
             let (a, d) = rows(need(db.rooms.image_vlad.as_ref(), "whole-image vectors")?);
@@ -103,16 +105,25 @@ pub struct Batch<'a> {
     /// Per query, the databases it is scored against: its rooms are theirs, in this order.
     pub against: Vec<Vec<usize>>,
     pub batching: Batching,
+    /// Keep the per-object maxima of the object-level scores ([`Scored::maxima`]): a
+    /// confidence will read them.
+    pub maxima: bool,
 }
 
 impl<'a> Batch<'a> {
     /// Every query against the rooms of `db`.
-    pub fn one_list(db: &'a SceneDatabase, queries: &'a PlaceSet, batching: Batching) -> Self {
+    pub fn one_list(
+        db: &'a SceneDatabase,
+        queries: &'a PlaceSet,
+        batching: Batching,
+        maxima: bool,
+    ) -> Self {
         Batch {
             databases: vec![db],
             queries,
             against: vec![vec![0]; queries.len()],
             batching,
+            maxima,
         }
     }
 
@@ -146,17 +157,14 @@ impl<'a> Batch<'a> {
         runs
     }
 
-    /// Per query, its column of raw scores of kind `raw` and, for the object-level kinds, its
-    /// `[rooms, objects]` maxima (room-major; empty for the other kinds).
-    fn raw_columns(&self, raw: Raw, enc: &Encoders) -> Result<Columns> {
+    /// Per query, its column of raw scores of kind `raw` and, for the object-level kinds when
+    /// [`Batch::maxima`] asks, its `[rooms, objects]` maxima (room-major; else empty).
+    fn raw_columns(&self, raw: Raw, enc: &Encoders) -> Result<Kept> {
         let n = self.queries.len();
         if raw == Raw::Geometry {
             // Embedded as the ensemble embeds a query (alone, or the batch together).
             let sums = self.geometry_columns(&(0..n).collect::<Vec<_>>(), enc)?;
-            return Ok(Columns {
-                sums,
-                maxima: vec![Vec::new(); n],
-            });
+            return Ok((Arc::new(sums), Arc::new(vec![Vec::new(); n])));
         }
         let mut parts: Vec<BTreeMap<usize, Vec<f32>>> = vec![BTreeMap::new(); n];
         let mut maxima: Vec<BTreeMap<usize, Vec<f32>>> = vec![BTreeMap::new(); n];
@@ -174,7 +182,7 @@ impl<'a> Batch<'a> {
             dbs.sort_unstable();
             dbs.dedup();
             for d in dbs {
-                let (scores, m) = raw_scores(raw, self.databases[d], &sub, enc)?;
+                let (scores, m) = raw_scores(raw, self.databases[d], &sub, enc, self.maxima)?;
                 let all = off[run.end] - off[run.start];
                 for j in run.clone().filter(|j| self.against[*j].contains(&d)) {
                     parts[j].insert(d, scores.column(j - run.start));
@@ -186,10 +194,8 @@ impl<'a> Batch<'a> {
                 }
             }
         }
-        Ok(Columns {
-            sums: self.concatenated(parts),
-            maxima: self.concatenated(maxima),
-        })
+        let sums = self.concatenated(parts);
+        Ok((Arc::new(sums), Arc::new(self.concatenated(maxima))))
     }
 
     /// Each query's columns joined in the order of its databases.
@@ -242,12 +248,6 @@ impl<'a> Batch<'a> {
     }
 }
 
-/// Per query of a batch, its raw scores and per-object maxima ([`Batch::raw_columns`]).
-struct Columns {
-    sums: Vec<Vec<f32>>,
-    maxima: Vec<Vec<f32>>,
-}
-
 /// A batch scored by one method.
 #[derive(Debug, Clone)]
 pub struct Scored {
@@ -256,7 +256,8 @@ pub struct Scored {
     /// shared with the other methods of the same raw score, not copied.
     pub raw: Arc<Vec<Vec<f32>>>,
     /// Per query of an object-level method, the `[rooms, objects]` maxima its raw scores sum
-    /// (room-major); empty for the others. What a confidence reads per object.
+    /// (room-major) where [`Batch::maxima`] asked; empty for the others. What a confidence
+    /// reads per object.
     pub maxima: Arc<Vec<Vec<f32>>>,
     /// Per query, its geometry column where its appearance gap asked for one.
     pub geometry: Vec<Option<Vec<f32>>>,
@@ -266,6 +267,14 @@ pub struct Scored {
 }
 
 impl Scored {
+    /// What query `i`'s confidence reads: its raw scores and per-object maxima.
+    pub fn columns(&self, i: usize) -> Columns<'_> {
+        Columns {
+            raw: &self.raw[i],
+            maxima: self.maxima.get(i).map_or(&[], Vec::as_slice),
+        }
+    }
+
     /// Query `i`'s answer under `ensemble` (which only `airloc` reads), with the scores
     /// precision/recall is measured on.
     pub fn decide(&self, i: usize, ensemble: Ensemble) -> Decision {
@@ -331,8 +340,7 @@ impl<'a> Scorer<'a> {
         let raw_time = if self.raw.contains_key(&f.raw) {
             None
         } else {
-            let cols = self.batch.raw_columns(f.raw, self.enc)?;
-            let kept = (Arc::new(cols.sums), Arc::new(cols.maxima));
+            let kept = self.batch.raw_columns(f.raw, self.enc)?;
             self.raw.insert(f.raw, kept);
             Some(start.elapsed())
         };
