@@ -387,7 +387,9 @@ impl Task for GeometryTask<'_> {
     }
 
     fn halt(&self, history: &[run::Epoch<GeometryMeasures>]) -> Option<String> {
-        collapsed(history, self.cfg.margins())
+        // A run shorter than the guard's window is judged on all its epochs when it ends.
+        let window = COLLAPSE_EPOCHS.min(self.cfg.epochs.max(1));
+        collapsed(history, self.cfg.margins(), window)
     }
 
     fn checkpoint(&self, model: &Geometry) -> StateDict {
@@ -410,19 +412,25 @@ pub fn constant_embedding_loss(m: Margins) -> f64 {
 pub const COLLAPSE_EPOCHS: usize = 2;
 pub const COLLAPSE_TOLERANCE: f64 = 2e-3;
 
-/// Why a run has collapsed, if it has: its last [`COLLAPSE_EPOCHS`] training losses within
-/// [`COLLAPSE_TOLERANCE`] of what a constant embedding gives. Such a model tells no two rooms
-/// apart (seen at lr 1e-3 on a 12-building world), and more epochs do not bring it back.
-pub fn collapsed(history: &[run::Epoch<GeometryMeasures>], m: Margins) -> Option<String> {
+/// Why a run has collapsed, if it has: its last `window` training losses (at most
+/// [`COLLAPSE_EPOCHS`] while a run goes on) within [`COLLAPSE_TOLERANCE`] of what a constant
+/// embedding gives. Such a model tells no two rooms apart (seen at lr 1e-3 on a 12-building
+/// world), and more epochs do not bring it back.
+pub fn collapsed(
+    history: &[run::Epoch<GeometryMeasures>],
+    m: Margins,
+    window: usize,
+) -> Option<String> {
     let c = constant_embedding_loss(m);
-    let last = history.get(history.len().checked_sub(COLLAPSE_EPOCHS)?..)?;
+    let last = history.get(history.len().checked_sub(window.max(1))?..)?;
     last.iter()
         .all(|e| (e.train_loss - c).abs() < COLLAPSE_TOLERANCE)
         .then(|| {
             format!(
-                "the embeddings have collapsed: the training loss has sat at {:.4} for {COLLAPSE_EPOCHS} epochs, \
+                "the embeddings have collapsed: the training loss has sat at {:.4} for {} epoch(s), \
                  the {c:.4} that one embedding for every room gives; a lower learning rate (--lr) may train",
-                last[last.len() - 1].train_loss
+                last[last.len() - 1].train_loss,
+                last.len()
             )
         })
 }

@@ -371,9 +371,12 @@ pub fn run<T: Task>(
             progress.warn(&e.to_string());
         }
         progress.epoch(&metrics);
-        if let Some(reason) = task.halt(&state.history)
-            && epoch < settings.epochs
-        {
+        if let Some(reason) = task.halt(&state.history) {
+            if epoch == settings.epochs {
+                // Nothing left to stop, but the checkpoint is no better for it.
+                progress.warn(&format!("the run ended collapsed: {reason}"));
+                break;
+            }
             write_atomic(&settings.stopped_marker(), epoch.to_string().as_bytes())?;
             progress.warn(&format!(
                 "stopped after epoch {epoch}: {reason} (best: epoch {})",

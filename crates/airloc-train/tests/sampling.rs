@@ -241,12 +241,15 @@ fn a_loss_at_the_constant_embeddings_value_stops_the_run_and_says_why() {
             .enumerate()
             .map(|(i, &l)| epoch(i + 1, l))
             .collect();
-        collapsed(&h, m)
+        collapsed(&h, m, COLLAPSE_EPOCHS)
     };
     assert_eq!(COLLAPSE_EPOCHS, 2);
     let why = at(&[0.5, 0.8001, 0.7999]).expect("two epochs at 0.8");
     assert!(why.contains("collapsed") && why.contains("0.8000"), "{why}");
     assert_eq!(at(&[0.8]), None, "one epoch is not enough");
+    // A one-epoch run is judged on its one epoch when it ends.
+    let one = [epoch(1, 0.8)];
+    assert!(collapsed(&one, m, 1).is_some_and(|w| w.contains("1 epoch(s)")));
     assert_eq!(at(&[0.8, 0.79]), None, "a loss still moving");
     assert_eq!(at(&[0.8, 0.3]), None);
     // Other margins move the value: m⁺ = 1.5, m⁻ = 0.5 give 0.5 + 0.5.
