@@ -28,8 +28,7 @@ use airloc_train::run::{Measures, Trained};
 use indicatif::{MultiProgress, ProgressStyle};
 
 /// The training settings of the quickstart (see the files for why they differ from the release's).
-pub(crate) const TRAIN_CONFIG: &str =
-    include_str!("../../../configs/train_geometry_synthetic.toml");
+pub(crate) use crate::train::RECOMMENDED as TRAIN_CONFIG;
 const OBJECTS_CONFIG: &str = include_str!("../../../configs/train_objects_synthetic.toml");
 
 /// Run `train` unless the same run finished before (`finished` names its best checkpoint);

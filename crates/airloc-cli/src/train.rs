@@ -84,7 +84,10 @@ pub struct RunArgs {
 /// A configuration read from `--config` (or the default) with the flags of `RunArgs` applied:
 /// both configurations name these fields alike.
 macro_rules! configure {
-    ($config:ty, $a:expr) => {{
+    ($config:ty, $a:expr) => {
+        configure!($config, $a, <$config>::default())
+    };
+    ($config:ty, $a:expr, $base:expr) => {{
         let a: &RunArgs = $a;
         if a.config.is_none() && a.data.is_none() {
             return Err(crate::Usage(
@@ -95,7 +98,7 @@ macro_rules! configure {
         }
         let mut cfg = match &a.config {
             Some(p) => <$config>::from_toml_file(p)?,
-            None => <$config>::default(),
+            None => $base,
         };
         if let Some(v) = &a.data {
             cfg.data = v.clone();
@@ -163,8 +166,51 @@ pub struct ObjectArgs {
     pub run: RunArgs,
 }
 
+/// A geometry training recipe by name: the model's widths and the optimiser's settings, with
+/// the data, buildings and output left to the flags.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Recipe {
+    /// The release's (REFERENCE.md section 4, configs/train_geometry.toml): points encoder
+    /// 12-32-64-128-256, hidden 512, 8 heads, 1,024 out, lr 1e-4, 35 epochs. Its checkpoints are
+    /// the release's and load in its code.
+    Release,
+    /// This project's (configs/train_geometry_synthetic.toml, the quickstart's): points encoder
+    /// 12-32-64-128, hidden 128, 4 heads, 256 out, lr 3e-4 chosen on a validation building,
+    /// standardised first-layer inputs, 25 epochs; it learns where the release's recipe learns
+    /// little (docs/training.md). Its checkpoints need this project: the release's code fixes
+    /// its widths.
+    Recommended,
+}
+
+/// The recommended recipe's file, embedded: the quickstart trains with it.
+pub(crate) const RECOMMENDED: &str = include_str!("../../../configs/train_geometry_synthetic.toml");
+
+impl Recipe {
+    /// The recipe's configuration, its paths and buildings the release's defaults.
+    pub fn config(self) -> Result<GeometryTrainConfig> {
+        let mut cfg = GeometryTrainConfig::default();
+        if self == Recipe::Recommended {
+            let recipe: GeometryTrainConfig =
+                toml::from_str(RECOMMENDED).context("the built-in recommended recipe")?;
+            let (data, out) = (cfg.data.clone(), cfg.out.clone());
+            cfg = GeometryTrainConfig {
+                data,
+                out,
+                netvlad: None,
+                ..recipe
+            };
+            cfg.scenes.clear();
+            cfg.val_scenes.clear();
+        }
+        Ok(cfg)
+    }
+}
+
 #[derive(Args)]
 pub struct TrainArgs {
+    /// The recipe, unless --config names a file: `release` (the default) or `recommended`.
+    #[arg(long, value_enum, conflicts_with = "config")]
+    pub recipe: Option<Recipe>,
     /// Database images per room (validation's K, and the least a training room is given).
     #[arg(long)]
     pub k: Option<usize>,
@@ -387,7 +433,8 @@ pub fn run_objects(a: ObjectArgs, device: &Device) -> Result<()> {
 }
 
 pub fn run_geometry(a: TrainArgs, device: &Device) -> Result<()> {
-    let mut cfg = configure!(GeometryTrainConfig, &a.run);
+    let base = a.recipe.unwrap_or(Recipe::Release).config()?;
+    let mut cfg = configure!(GeometryTrainConfig, &a.run, base);
     if let Some(v) = a.k {
         cfg.k = v;
     }

@@ -284,6 +284,61 @@ fn train_holds_out_a_training_building_for_validation() {
     );
 }
 
+/// `--recipe` trains with a named recipe on any dataset (here the release's layout, not the
+/// synthetic world), and a run whose loss ends at the constant embedding's says it collapsed.
+#[test]
+fn train_recipes_by_name_on_the_releases_layout() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = airloc_testkit::reloc_mini();
+    let buildings = common::scenes_of(&data);
+    assert!(buildings.len() >= 2, "{buildings:?}");
+    let run = |recipe: &str| {
+        let out = dir.path().join(recipe);
+        let said = ok(&[
+            "train",
+            "--recipe",
+            recipe,
+            "--data",
+            s(&data),
+            "--building",
+            &buildings[0],
+            "--val-building",
+            &buildings[1],
+            "--epochs",
+            "1",
+            "--out",
+            s(&out),
+        ]);
+        let dict = StateDict::load(&out.join("best.bpk")).unwrap();
+        let widths = dict
+            .metadata
+            .get("airloc.config")
+            .cloned()
+            .unwrap_or_default();
+        let loss = column(&out.join("log.csv"), "train_loss")[0];
+        (said, widths, loss)
+    };
+    let (said, widths, loss) = run("recommended");
+    assert!(
+        widths.contains("\"hidden_dim\":128") && widths.contains("\"nout\":256"),
+        "{widths}"
+    );
+    // Said either way: collapsed exactly when the loss sits at 0.8 (the release's margins).
+    let at_constant = (loss - 0.8).abs() < airloc_train::geometry::COLLAPSE_TOLERANCE;
+    assert_eq!(
+        said.contains("the run ended collapsed"),
+        at_constant,
+        "loss {loss}: {said}"
+    );
+    let (_, widths, _) = run("release");
+    assert!(
+        widths.contains("\"hidden_dim\":512") && widths.contains("\"nout\":1024"),
+        "{widths}"
+    );
+    let o = airloc(&["train", "--recipe", "recommended", "--config", "x.toml"]);
+    failed(&o, 2);
+}
+
 #[test]
 fn train_and_train_objects_write_checkpoints_that_load() {
     let dir = tempfile::tempdir().unwrap();
