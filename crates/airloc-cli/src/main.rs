@@ -302,6 +302,12 @@ fn run_parity(
 /// `airloc checkpoint info`: a checkpoint's metadata and tensors.
 fn checkpoint_info(file: &std::path::Path, json: &json::JsonArg) -> Result<()> {
     let s = StateDict::load(file)?;
+    let kind = airloc_model::checkpoint::recognised(&s);
+    let how = match s.metadata.contains_key(airloc_model::checkpoint::KIND_KEY) {
+        true => "tagged",
+        false => "by its keys",
+    };
+    json::say!(json, "kind: {} ({how})", kind.unwrap_or("not recognised"));
     for (k, v) in &s.metadata {
         json::say!(json, "# {k} = {v}");
     }
@@ -313,7 +319,7 @@ fn checkpoint_info(file: &std::path::Path, json: &json::JsonArg) -> Result<()> {
     let shapes: std::collections::BTreeMap<&String, &Vec<usize>> =
         s.tensors.iter().map(|(k, e)| (k, &e.shape)).collect();
     json.write(&serde_json::json!({
-        "metadata": s.metadata, "tensors": shapes, "values": values
+        "kind": kind, "metadata": s.metadata, "tensors": shapes, "values": values
     }))?;
     Ok(())
 }

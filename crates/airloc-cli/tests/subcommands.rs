@@ -166,6 +166,20 @@ fn netvlad_init_checkpoint_info_and_convert_round_trip() {
     assert_eq!(all_finite(&nv), 3, "centroids, conv weight and bias");
     let info = ok(&["checkpoint", "info", s(&nv)]);
     assert!(info.contains("netvlad.centroids\t[32, 256]"), "{info}");
+    assert!(info.starts_with("kind: netvlad (tagged)"), "{info}");
+    // The release's files carry no tag: their keys name the module.
+    let parity = airloc_testkit::parity();
+    for (file, kind) in [
+        ("geometry_small.pth", "geometry"),
+        ("gcn_small.pth", "gcn"),
+        ("superpoint_dataparallel.pth", "superpoint"),
+    ] {
+        let info = ok(&["checkpoint", "info", s(&parity.join(file))]);
+        assert!(
+            info.starts_with(&format!("kind: {kind} (by its keys)")),
+            "{file}: {info}"
+        );
+    }
 
     // Ours to safetensors, and the release's .pth to safetensors: same encodings after.
     let d = Device::flex();

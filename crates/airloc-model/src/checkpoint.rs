@@ -150,13 +150,18 @@ pub fn stored_config<C: burn::config::Config>(state: &StateDict, kind: Kind) -> 
         }
         Some(k) => Err(ModelError::Format {
             path: state.source.clone(),
-            message: format!("holds a `{k}` module, expected `{}`", kind.name()),
+            message: format!(
+                "this is a {} checkpoint (by its tag), expected a {} one",
+                display_name(k),
+                display_name(kind.name())
+            ),
         }),
     }
 }
 
 /// The configuration a checkpoint was saved with if it is one of ours, else the one `infer`
-/// reads off the release's keys: what every model's `load` builds from.
+/// reads off the release's keys: what every model's `load` builds from. A file of another
+/// module is named as such.
 pub fn config_or_inferred<C: burn::config::Config>(
     state: &StateDict,
     kind: Kind,
@@ -164,7 +169,63 @@ pub fn config_or_inferred<C: burn::config::Config>(
 ) -> Result<C> {
     match stored_config::<C>(state, kind)? {
         Some(c) => Ok(c),
-        None => infer(state),
+        None => expect_kind(state, kind.name()).and_then(|()| infer(state)),
+    }
+}
+
+/// An error naming the module `state` holds when its keys name another than `kind`.
+pub(crate) fn expect_kind(state: &StateDict, kind: &str) -> Result<()> {
+    match recognised(state) {
+        Some(other) if other != kind => Err(ModelError::Format {
+            path: state.source.clone(),
+            message: format!(
+                "this is a {} checkpoint ({}), expected a {} one",
+                display_name(other),
+                match state.metadata.contains_key(KIND_KEY) {
+                    true => "by its tag",
+                    false => "by its keys",
+                },
+                display_name(kind)
+            ),
+        }),
+        _ => Ok(()),
+    }
+}
+
+/// The module a checkpoint holds: the kind it is tagged with, else the one its keys name (the
+/// release's files carry no tag): `netvlad`, `geometry`, `gcn` or `superpoint`.
+pub fn recognised(state: &StateDict) -> Option<&'static str> {
+    if let Some(k) = state.metadata.get(KIND_KEY) {
+        return [Kind::NetVlad, Kind::Geometry, Kind::Gcn]
+            .into_iter()
+            .map(Kind::name)
+            .find(|n| n == k);
+    }
+    let has = |head: &str| {
+        state
+            .tensors
+            .keys()
+            .any(|k| k.split('.').next() == Some(head))
+    };
+    [
+        ("gnn", "geometry"),
+        ("gcn", "gcn"),
+        ("netvlad", "netvlad"),
+        ("convPa", "superpoint"),
+    ]
+    .into_iter()
+    .find(|(head, _)| has(head))
+    .map(|(_, kind)| kind)
+}
+
+/// How a kind is written in a sentence.
+fn display_name(kind: &str) -> &str {
+    match kind {
+        "netvlad" => "NetVLAD",
+        "geometry" => "geometry-module",
+        "gcn" => "GCN",
+        "superpoint" => "SuperPoint",
+        other => other,
     }
 }
 

@@ -213,6 +213,7 @@ impl SuperPoint {
     /// Read a checkpoint (`.pth` with or without `module.`, safetensors, burnpack).
     pub fn load(path: impl AsRef<std::path::Path>, device: &Device) -> Result<SuperPoint> {
         let state = StateDict::load(path)?;
+        crate::checkpoint::expect_kind(&state, "superpoint")?;
         SuperPointConfig::new()
             .infer_from_state(&state)?
             .init_from_state(&state, device)

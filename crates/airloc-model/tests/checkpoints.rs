@@ -81,6 +81,45 @@ fn a_checkpoint_of_other_widths_is_refused_with_key_and_shapes() {
     );
 }
 
+/// A checkpoint of one module given for another is named for what it is: the release's files
+/// by their keys, ours by their tag; the error names the file.
+#[test]
+fn a_checkpoint_of_another_module_is_named_for_what_it_is() {
+    let d = Device::flex();
+    let say = |e: ModelError| e.to_string();
+    let netvlad = fixture("netvlad.pth");
+    let e = say(Geometry::load(&netvlad, &d).unwrap_err());
+    assert!(
+        e.contains("netvlad.pth")
+            && e.contains(
+                "this is a NetVLAD checkpoint (by its keys), expected a geometry-module one"
+            ),
+        "{e}"
+    );
+    let e = say(NetVlad::load(fixture("gcn_small.pth"), &d).unwrap_err());
+    assert!(e.contains("this is a GCN checkpoint"), "{e}");
+    let e = say(
+        airloc_model::superpoint::SuperPoint::load(fixture("geometry_small.pth"), &d).unwrap_err(),
+    );
+    assert!(e.contains("this is a geometry-module checkpoint"), "{e}");
+    let e = say(Gcn::load(fixture("superpoint_dataparallel.pth"), &d).unwrap_err());
+    assert!(e.contains("this is a SuperPoint checkpoint"), "{e}");
+    // Ours carry their kind.
+    let dir = tempfile::tempdir().unwrap();
+    let ours = dir.path().join("netvlad.bpk");
+    NetVlad::load(&netvlad, &d).unwrap().save(&ours).unwrap();
+    let e = say(Geometry::load(&ours, &d).unwrap_err());
+    assert!(
+        e.contains("this is a NetVLAD checkpoint (by its tag)"),
+        "{e}"
+    );
+    let state = StateDict::load(&ours).unwrap();
+    assert_eq!(
+        airloc_model::checkpoint::recognised(&state),
+        Some("netvlad")
+    );
+}
+
 #[test]
 fn bad_files_give_errors_that_name_them() {
     let dir = tempfile::tempdir().unwrap();
@@ -132,13 +171,7 @@ fn bad_files_give_errors_that_name_them() {
         );
     }
 
-    // A checkpoint of another module: the key that is missing is named.
-    let err = NetVlad::load(fixture("gcn_small.pth"), &d).unwrap_err();
-    match err {
-        ModelError::MissingKey { key, .. } => assert_eq!(key, "netvlad.centroids"),
-        other => panic!("expected a missing key, got {other}"),
-    }
-
+    // A checkpoint of another module: a_checkpoint_of_another_module_is_named_for_what_it_is.
     // One key removed from an otherwise good file.
     let mut s = StateDict::load(fixture("netvlad.pth")).unwrap();
     s.tensors.remove("netvlad.centroids");
