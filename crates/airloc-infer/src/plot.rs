@@ -14,6 +14,7 @@ use plotters::coord::Shift;
 use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 use plotters::style::FontStyle;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
 
 use crate::eval::{Report, ResultRow};
 use crate::{Ensemble, InferError, Result};
@@ -439,6 +440,7 @@ pub fn pr_curves(report: &Report, path: &Path) -> Result<()> {
                 .y_desc("precision")
                 .draw()
                 .map_err(text)?;
+            let mut drawn = Vec::new();
             for (i, m) in methods_of(report).iter().enumerate() {
                 let Some(row) = row_of(report, k, m) else {
                     continue;
@@ -451,8 +453,12 @@ pub fn pr_curves(report: &Report, path: &Path) -> Result<()> {
                     format!("{m} (AUC {:.3})", row.pr_auc),
                     20,
                 )?;
+                drawn.push(pts);
             }
-            legend(&mut chart, SeriesLabelPosition::LowerLeft)?;
+            // Where the fewest curves run: the weak ones hug the lower edge, the strong the top.
+            let share = (0.6, (0.06 * drawn.len() as f64 + 0.03).min(0.7));
+            let at = emptiest(&drawn, (0.0, 1.0), (0.0, 1.02), share);
+            legend(&mut chart, at)?;
         }
         root.present().map_err(text)
     }
@@ -718,7 +724,7 @@ pub fn confusion(report: &Report, path: &Path) -> Result<()> {
             let mut chart = ChartBuilder::on(panel)
                 .caption(&m.building, ("sans-serif", 16))
                 .margin(10)
-                .x_label_area_size(60)
+                .x_label_area_size(125)
                 .y_label_area_size(90)
                 .build_cartesian_2d(0f64..(n + 1) as f64, 0f64..n as f64)
                 .map_err(text)?;
@@ -727,10 +733,11 @@ pub fn confusion(report: &Report, path: &Path) -> Result<()> {
                 let i = x.floor() as usize;
                 if (x - x.floor() - 0.5).abs() > 1e-6 {
                     String::new()
-                } else if i < n {
-                    short[i].clone()
                 } else {
-                    "other".into()
+                    let name = short.get(i).map_or("other building", String::as_str);
+                    // plotters centres a turned label on its tick: as many spaces before it
+                    // (about half a letter each) put all of it below the axis.
+                    format!("{}{name}", " ".repeat(2 * name.len() + 1))
                 }
             };
             let row_name = |y: &f64| -> String {
@@ -745,11 +752,17 @@ pub fn confusion(report: &Report, path: &Path) -> Result<()> {
             chart
                 .configure_mesh()
                 .disable_mesh()
-                .x_desc("answered")
+                .x_desc("answered (other building: any room of another building)")
                 .y_desc("query's room")
                 .x_labels(2 * (n + 1) + 1)
                 .y_labels(2 * n + 1)
                 .x_label_formatter(&col_name)
+                // Upright, the names of neighbouring columns run into each other.
+                .x_label_style(
+                    TextStyle::from(("sans-serif", 13).into_font())
+                        .transform(FontTransform::Rotate90),
+                )
+                .axis_desc_style(("sans-serif", 13))
                 .y_label_formatter(&row_name)
                 .draw()
                 .map_err(text)?;
@@ -770,11 +783,13 @@ pub fn confusion(report: &Report, path: &Path) -> Result<()> {
                         )))
                         .map_err(text)?;
                     if c > 0 {
+                        let centred = TextStyle::from(("sans-serif", 14).into_font())
+                            .pos(Pos::new(HPos::Center, VPos::Center));
                         chart
                             .draw_series(std::iter::once(Text::new(
                                 c.to_string(),
-                                (a as f64 + 0.35, y + 0.6),
-                                ("sans-serif", 14),
+                                (a as f64 + 0.5, y + 0.5),
+                                centred,
                             )))
                             .map_err(text)?;
                     }

@@ -463,7 +463,7 @@ fn plot<M: Measures>(out: &Path, history: &[Epoch<M>], best: Option<usize>) -> R
         .unwrap_or_default();
     let acc = Panel {
         title: M::ACCURACY,
-        y_label: "accuracy",
+        y_label: "accuracy (%)",
         series: names
             .iter()
             .filter_map(|&name| {
@@ -473,6 +473,7 @@ fn plot<M: Measures>(out: &Path, history: &[Epoch<M>], best: Option<usize>) -> R
                         .into_iter()
                         .find(|(n, _)| *n == name)
                         .and_then(|(_, v)| v)
+                        .map(|v| 100.0 * v)
                 })
             })
             .collect(),
