@@ -11,7 +11,7 @@ pub struct Select {
     /// Buildings (the release's scenes), comma-separated (default: every building of the dataset).
     #[arg(long = "building", value_delimiter = ',', value_name = "NAMES")]
     pub names: Vec<String>,
-    /// The release's split instead of --building: `test` (its 3 evaluated scenes) or `train` (the 11 others).
+    /// The release's split instead of --building: `test` (its 3 evaluated buildings) or `train` (the 11 others).
     #[arg(long, value_enum, conflicts_with = "names")]
     pub split: Option<SplitArg>,
 }
@@ -23,12 +23,12 @@ impl Select {
     }
 }
 
-/// `--split`: the release's Reloc110 split by scene.
+/// `--split`: the release's Reloc110 split by building.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum SplitArg {
-    /// RPmz2sHmrrY, S9hNv5qa7GM, ULsKaCPVFJR: the scenes the release's `config/eval_Airloc.yaml` evaluates.
+    /// RPmz2sHmrrY, S9hNv5qa7GM, ULsKaCPVFJR: the buildings the release's `config/eval_Airloc.yaml` evaluates.
     Test,
-    /// The 11 other scenes listed (commented out) in the release's configs.
+    /// The 11 other buildings listed (commented out) in the release's configs.
     Train,
 }
 

@@ -48,7 +48,7 @@ pub enum DatasetCommand {
         #[arg(long)]
         config: Option<PathBuf>,
     },
-    /// Convert scenes of the release's layout into the native cache.
+    /// Convert buildings of the release's layout into the native cache.
     Import {
         /// The dataset root (holding database_raw/ and data/).
         #[arg(long)]
@@ -113,14 +113,14 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
                 scenes
             };
             let out = out.unwrap_or_else(|| data.join("cache"));
-            let pb = bar(scenes.len(), "scenes");
+            let pb = bar(scenes.len(), "buildings");
             for scene in &scenes {
                 pb.set_message(scene.clone());
                 SceneData::import_release(&data, scene, &cache_path(&out, scene))?;
                 pb.inc(1);
             }
             pb.finish();
-            println!("imported {} scenes into {}", scenes.len(), out.display());
+            println!("imported {} buildings into {}", scenes.len(), out.display());
         }
         DatasetCommand::Stats {
             data,
@@ -133,7 +133,7 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
             say!(
                 json,
                 "{:<16} {:>6} {:>8} {:>8} {:>14} {:>18}",
-                "scene",
+                "building",
                 "rooms",
                 "db imgs",
                 "queries",
@@ -176,7 +176,7 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
                 let layout = airloc_data::layout::LayoutSignal::of(&s);
                 let keypoints = airloc_data::keypoints::KeypointSignal::of(&s);
                 let row = serde_json::json!({
-                    "scene": scene,
+                    "building": scene,
                     "rooms": rooms,
                     "database_images": database_images,
                     "queries": s.queries.len(),
@@ -199,7 +199,7 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
             say!(
                 json,
                 "{:<16} {:>8} {:>22} {:>22} {:>12} {:>10}",
-                "scene",
+                "building",
                 "queries",
                 "objects AUC",
                 "pairs AUC",

@@ -12,7 +12,7 @@ use airloc_infer::eval::{EvalOptions, Report, ResultRow, Scope};
 use airloc_infer::locate::{Query, locate_batch};
 use airloc_infer::methods::wants_of;
 use airloc_infer::{
-    Calibration, Encoders, Ensemble, Method, RoomDatabase, Verdict, evaluate_scenes,
+    Calibration, Encoders, Ensemble, Fingerprints, Method, RoomDatabase, Verdict, evaluate_scenes,
 };
 use airloc_model::Device;
 use anyhow::{Context, Result};
@@ -225,7 +225,7 @@ pub struct EvalArgs {
     #[command(flatten)]
     pub weights: Weights,
     /// Which rooms each query is scored against: `all` (the release's protocol: the rooms of
-    /// every evaluated scene in one list) or `building` (only its own building's rooms).
+    /// every evaluated building in one list) or `building` (only its own building's rooms).
     #[arg(long, value_enum, default_value_t = Scope::All)]
     pub scope: Scope,
     /// Images per query: 1, or 2 for pairs.
@@ -253,7 +253,7 @@ pub struct EvalArgs {
     /// geometry was consulted, and every room ranked with its score.
     #[arg(long, value_name = "FILE", value_parser = crate::values::output(&["json"], true))]
     pub predictions: Option<PathBuf>,
-    /// Worker threads over the scenes (default: the cores on CPU devices, one on wgpu). The
+    /// Worker threads over the buildings (default: the cores on CPU devices, one on wgpu). The
     /// results do not depend on it.
     #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
     pub threads: Option<u64>,
@@ -367,28 +367,61 @@ pub fn run_db(cmd: DbCommand, device: &Device) -> Result<()> {
         DbCommand::Info { file, json } => {
             let db = RoomDatabase::load(&file, device)?;
             say!(json, "K = {}", db.k);
+            let (f, w) = (&db.fingerprints, &db.fingerprints.files);
             say!(
                 json,
                 "weights: netvlad {}, geometry {}, gcn {}",
-                db.fingerprints.netvlad,
-                db.fingerprints.geometry.as_deref().unwrap_or("-"),
-                db.fingerprints.gcn.as_deref().unwrap_or("-")
+                Fingerprints::named(Some(&f.netvlad), w.netvlad.as_deref()),
+                Fingerprints::named(f.geometry.as_deref(), w.geometry.as_deref()),
+                Fingerprints::named(f.gcn.as_deref(), w.gcn.as_deref())
             );
             say!(
                 json,
-                "{:<20} {:>6} {:>8} {:>8}",
-                "scene",
-                "rooms",
+                "{:<20} {:<20} {:>8} {:>7}",
+                "building",
+                "room",
                 "objects",
-                "left out"
+                "images"
             );
-            let mut scenes = Vec::new();
-            for (scene, (rooms, objects, left_out)) in db.summary() {
-                say!(json, "{scene:<20} {rooms:>6} {objects:>8} {left_out:>8}");
-                scenes.push(serde_json::json!({
-                    "scene": scene, "rooms": rooms, "objects": objects, "left_out": left_out
+            let mut buildings = Vec::new();
+            for b in &db.scenes {
+                let r = &b.rooms;
+                let mut rooms = Vec::new();
+                for (i, key) in r.keys.iter().enumerate() {
+                    let (name, objects) = (b.room_name(key), r.offsets[i + 1] - r.offsets[i]);
+                    say!(
+                        json,
+                        "{:<20} {name:<20} {objects:>8} {:>7}",
+                        b.scene,
+                        r.images[i].len()
+                    );
+                    rooms.push(serde_json::json!({
+                        "room": name, "key": key, "objects": objects, "images": r.images[i].len()
+                    }));
+                }
+                let left_out: Vec<_> = (b.skipped.iter())
+                    .map(|(key, objects)| {
+                        let name = b.room_name(key);
+                        say!(
+                            json,
+                            "{:<20} {name:<20} {objects:>8}  left out: 4 objects or fewer",
+                            b.scene
+                        );
+                        serde_json::json!({"room": name, "key": key, "objects": objects,
+                            "why": "4 objects or fewer"})
+                    })
+                    .collect();
+                buildings.push(serde_json::json!({
+                    "building": b.scene, "rooms": rooms, "left_out": left_out
                 }));
             }
+            say!(
+                json,
+                "{} rooms of {} buildings, {} left out",
+                db.room_count(),
+                db.scenes.len(),
+                db.scenes.iter().map(|b| b.skipped.len()).sum::<usize>()
+            );
             match &db.calibration {
                 Some(c) => say!(
                     json,
@@ -407,7 +440,7 @@ pub fn run_db(cmd: DbCommand, device: &Device) -> Result<()> {
                 ),
             }
             json.write(&serde_json::json!({
-                "k": db.k, "fingerprints": db.fingerprints, "scenes": scenes,
+                "k": db.k, "weights": db.fingerprints, "buildings": buildings,
                 "calibration": db.calibration.as_ref().map(|c| serde_json::json!({
                     "buildings": c.buildings, "distractors": c.distractors, "precision": c.precision,
                     "methods": c.methods.iter().map(|m| &m.method).collect::<Vec<_>>(),
@@ -516,7 +549,7 @@ pub fn run_locate(a: LocateArgs, device: &Device) -> Result<()> {
     if let Some(matches) = &answer.matches {
         println!(
             "\nquery object -> object of {} (cosine):",
-            answer.ranked.first().map_or("", |r| r.room.as_str())
+            answer.ranked.first().map_or("", |r| r.name.as_str())
         );
         for m in matches {
             println!(
@@ -538,7 +571,7 @@ pub fn run_locate(a: LocateArgs, device: &Device) -> Result<()> {
 fn print_verdict(answer: &airloc_infer::Located, calibration: Option<&Calibration>) {
     let top = answer.ranked.first();
     let room = top.map_or("-".to_string(), |r| {
-        format!("{} (building {})", r.room, r.scene)
+        format!("{} of building {}", r.name, r.scene)
     });
     match (answer.confidence, calibration) {
         (Some(c), Some(cal)) => {
@@ -564,12 +597,23 @@ fn print_verdict(answer: &airloc_infer::Located, calibration: Option<&Calibratio
 
 /// The ranking, with what its columns mean.
 fn print_ranking(answer: &airloc_infer::Located, top: usize) {
-    println!("{:>4}  {:<40} {:>8} {:>9}", "rank", "room", "score", "raw");
+    let width = |f: fn(&airloc_infer::locate::RankedRoom) -> usize| {
+        answer.ranked.iter().take(top).map(f).max().unwrap_or(0)
+    };
+    let (wb, wr) = (
+        width(|r| r.scene.len()).max(8),
+        width(|r| r.name.len()).max(4),
+    );
+    println!(
+        "{:>4}  {:<wb$}  {:<wr$} {:>8} {:>9}",
+        "rank", "building", "room", "score", "raw"
+    );
     for (i, r) in answer.ranked.iter().take(top).enumerate() {
         println!(
-            "{:>4}  {:<40} {:>8.4} {:>9.4}",
+            "{:>4}  {:<wb$}  {:<wr$} {:>8.4} {:>9.4}",
             i + 1,
-            r.room,
+            r.scene,
+            r.name,
             r.score,
             r.raw
         );
@@ -901,7 +945,7 @@ pub(crate) fn print_verdicts(r: &Report, opts: &EvalOptions) {
 /// The paper's tables: accuracy (Table I), PR-AUC (Table II), best F1; sweeps (Tables V, VI).
 pub fn print_report(r: &Report, opts: &EvalOptions) {
     println!(
-        "scenes {}; scope {}: {}; {} image(s) per query; airloc at T_diff {} and w {}",
+        "buildings {}; scope {}: {}; {} image(s) per query; airloc at T_diff {} and w {}",
         r.scenes.join(", "),
         r.scope.name(),
         r.scope.describe(),

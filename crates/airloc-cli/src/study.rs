@@ -40,7 +40,7 @@ pub struct GeometryStudyArgs {
     #[arg(long)]
     pub world: Option<PathBuf>,
     /// The geometry training configuration (default: the quickstart's,
-    /// configs/train_geometry_synthetic.toml); its data, scenes, NetVLAD, seed and out are the
+    /// configs/train_geometry_synthetic.toml); its data, buildings, NetVLAD, seed and out are the
     /// study's.
     #[arg(long)]
     pub config: Option<PathBuf>,

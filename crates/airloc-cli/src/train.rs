@@ -47,7 +47,7 @@ pub struct RunArgs {
     /// Training buildings (the release's scenes), comma-separated (the config's `buildings`).
     #[arg(long = "building", value_delimiter = ',', value_name = "NAMES")]
     pub scenes: Vec<String>,
-    /// Train on the release's split instead of --building: `train` (its 11 training scenes; validation on --val-building, else the last of them, held out).
+    /// Train on the release's split instead of --building: `train` (its 11 training buildings; validation on --val-building, else the last of them, held out).
     #[arg(long, value_enum, conflicts_with = "scenes")]
     pub split: Option<crate::buildings::SplitArg>,
     /// Validation buildings, held out of training (default: the last training building, when
@@ -252,7 +252,7 @@ pub enum NetvladCommand {
             required_unless_present = "split"
         )]
         scenes: Vec<String>,
-        /// The release's split instead of --building: `train` (its 11 training scenes).
+        /// The release's split instead of --building: `train` (its 11 training buildings).
         #[arg(long, value_enum, conflicts_with = "scenes")]
         split: Option<crate::buildings::SplitArg>,
         /// Database images per room to draw descriptors from.

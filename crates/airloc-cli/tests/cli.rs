@@ -77,9 +77,53 @@ fn build_a_database_then_locate_a_query_from_its_files() {
         "{}",
         text(&o)
     );
+    // Every room by building and name, the rooms left out and why, the weights by file.
+    let saved = airloc_infer::RoomDatabase::load(&db, &airloc_model::Device::flex()).unwrap();
+    let info = String::from_utf8_lossy(&o.stdout).to_string();
+    assert!(
+        info.contains(&format!("netvlad {} ({nv})", saved.fingerprints.netvlad)),
+        "{info}"
+    );
+    let b = &saved.scenes[0];
+    for key in &b.rooms.keys {
+        let line = format!("{scene:<20} {:<20}", b.room_name(key));
+        assert!(info.lines().any(|l| l.starts_with(&line)), "{key}: {info}");
+    }
+    for (key, _) in &b.skipped {
+        let left = info
+            .lines()
+            .find(|l| l.contains(&format!(" {} ", b.room_name(key))));
+        assert!(
+            left.is_some_and(|l| l.ends_with("left out: 4 objects or fewer")),
+            "{key}: {info}"
+        );
+    }
+    // Other weights than the database's: both files named, before any query is read.
+    let mut changed = airloc_model::state::StateDict::load(&nv).unwrap();
+    if let Some(e) = changed.tensors.values_mut().next() {
+        e.data[0] += 1.0;
+    }
+    let other = dir.path().join("other.safetensors");
+    changed.save_safetensors(&other).unwrap();
+    let other = other.display().to_string();
+    let o = airloc(&[
+        "locate",
+        "--db",
+        db.to_str().unwrap(),
+        "--netvlad",
+        &other,
+        "--points",
+        "nowhere.pkl",
+        "--mask",
+        "nowhere.png",
+    ]);
+    let said = common::failed(&o, 1);
+    assert!(
+        said.contains(&format!("({nv})")) && said.contains(&format!("({other})")),
+        "{said}"
+    );
 
     // A room the database kept: its image 0 is located in it.
-    let saved = airloc_infer::RoomDatabase::load(&db, &airloc_model::Device::flex()).unwrap();
     let (dataset, key) = (
         &saved.scenes[0].dataset,
         saved.scenes[0].rooms.keys[0].clone(),
@@ -309,7 +353,7 @@ fn unknown_scenes_and_bad_weights_fail_with_a_message() {
     ]);
     failed(&o, 1);
     assert!(
-        text(&o).contains("unknown scene `NoSuchScene`") && text(&o).contains(&scenes()[0]),
+        text(&o).contains("unknown building `NoSuchScene`") && text(&o).contains(&scenes()[0]),
         "{}",
         text(&o)
     );

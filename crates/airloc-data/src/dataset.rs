@@ -44,7 +44,7 @@ impl Dataset {
         if scenes.is_empty() {
             return Err(DataError::invalid(
                 &root,
-                "no scenes (expected cache files or a database_raw/ folder)",
+                "no buildings (expected cache files or a database_raw/ folder)",
             ));
         }
         Ok(Dataset {
@@ -178,12 +178,12 @@ impl Dataset {
             return Err(DataError::invalid(
                 &self.root,
                 format!(
-                    "unknown scene `{scene}`: the dataset has {}{}",
+                    "unknown building `{scene}`: the dataset has {}{}",
                     self.scenes.join(", "),
                     if self.root.join("database_raw").is_dir() {
                         ""
                     } else {
-                        " (a cache folder: `airloc dataset import` adds a scene from the release's layout)"
+                        " (a cache folder: `airloc dataset import` adds a building from the release's layout)"
                     }
                 ),
             ));

@@ -357,7 +357,9 @@ pub fn dataset_of(root: &Path, scene: &str) -> Result<String> {
         .into_iter()
         .find(|(_, s)| s == scene)
         .map(|(d, _)| d)
-        .ok_or_else(|| DataError::invalid(&base, format!("no scene `{scene}` under any dataset")))
+        .ok_or_else(|| {
+            DataError::invalid(&base, format!("no building `{scene}` under any dataset"))
+        })
 }
 
 fn str_field(path: &Path, field: &str, v: &Value) -> Result<String> {

@@ -219,7 +219,7 @@ fn missing_files_and_folders() {
     );
     expect_err(
         assemble::database(dir.path(), "nosuchscene", 1),
-        &["no scene `nosuchscene`"],
+        &["no building `nosuchscene`"],
     );
     expect_err(
         assemble::queries(dir.path(), "Mg6CBVoZT28", 1),
@@ -521,7 +521,7 @@ fn a_partial_import_hides_no_scene() {
     // A scene that is nowhere: named, with the list.
     let err = ds.load("NoSuchScene").unwrap_err().to_string();
     assert!(
-        err.contains("unknown scene `NoSuchScene`") && err.contains(&all[0]),
+        err.contains("unknown building `NoSuchScene`") && err.contains(&all[0]),
         "{err}"
     );
 }

@@ -102,7 +102,7 @@ fn room_images<'a>(scene: &'a SceneData, place: &Place) -> Result<Vec<&'a ImageO
         .rooms
         .iter()
         .find(|r| scene.room_key(&r.name) == place.room)
-        .ok_or_else(|| InferError::Input(format!("room {} is not in its scene", place.room)))?;
+        .ok_or_else(|| InferError::Input(format!("room {} is not in its building", place.room)))?;
     place
         .sources
         .iter()
@@ -562,25 +562,37 @@ impl RoomDatabase {
     pub fn check_encoders(&self, enc: &Encoders, source: &Path) -> Result<()> {
         let mine = &self.fingerprints;
         let theirs = enc.fingerprints();
-        if mine.netvlad != theirs.netvlad {
-            return Err(InferError::database(
-                source,
-                format!(
-                    "built with NetVLAD weights {} but the query's NetVLAD is {}: rebuild the database or pass the weights it was built with",
-                    mine.netvlad, theirs.netvlad
-                ),
-            ));
-        }
+        let (f, g) = (&mine.files, &theirs.files);
+        let named = |h: &Option<String>, file: &Option<String>| {
+            Fingerprints::named(h.as_deref(), file.as_deref())
+        };
         for (what, a, b) in [
-            ("geometry", &mine.geometry, &theirs.geometry),
-            ("GCN", &mine.gcn, &theirs.gcn),
+            (
+                "NetVLAD",
+                (Some(mine.netvlad.clone()), &f.netvlad),
+                (Some(theirs.netvlad.clone()), &g.netvlad),
+            ),
+            (
+                "geometry",
+                (mine.geometry.clone(), &f.geometry),
+                (theirs.geometry.clone(), &g.geometry),
+            ),
+            (
+                "GCN",
+                (mine.gcn.clone(), &f.gcn),
+                (theirs.gcn.clone(), &g.gcn),
+            ),
         ] {
-            if let (Some(a), Some(b)) = (a, b)
-                && a != b
+            if let (Some(x), Some(y)) = (&a.0, &b.0)
+                && x != y
             {
                 return Err(InferError::database(
                     source,
-                    format!("built with {what} weights {a} but the given {what} weights are {b}"),
+                    format!(
+                        "built with {what} weights {} but the given {what} weights are {}: rebuild the database or pass the weights it was built with",
+                        named(&a.0, a.1),
+                        named(&b.0, b.1)
+                    ),
                 ));
             }
         }
@@ -846,7 +858,7 @@ fn read_sources(
             return Err(InferError::database(
                 path,
                 format!(
-                    "scene {}: source tensors are {ps:?} and {ds:?}, expected [{total}, 2] and [{total}, {DESC_DIM}]",
+                    "building {}: source tensors are {ps:?} and {ds:?}, expected [{total}, 2] and [{total}, {DESC_DIM}]",
                     s.scene
                 ),
             ));

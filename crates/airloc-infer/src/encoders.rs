@@ -12,12 +12,45 @@ use sha2::{Digest, Sha256};
 
 use crate::Result;
 
-/// Content fingerprints (the first 16 hex digits of a SHA-256 over keys, shapes and values).
+/// Content fingerprints (the first 16 hex digits of a SHA-256 over keys, shapes and values),
+/// and the files the weights were read from where they were.
 #[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Fingerprints {
     pub netvlad: String,
     pub geometry: Option<String>,
     pub gcn: Option<String>,
+    /// Where each was loaded from (weights made in memory have none); not part of the
+    /// identity: the same weights from another file are the same weights.
+    #[serde(default, skip_serializing_if = "WeightFiles::is_empty")]
+    pub files: WeightFiles,
+}
+
+/// The files a database's weights were read from ([`Fingerprints::files`]).
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct WeightFiles {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub netvlad: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub geometry: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gcn: Option<String>,
+}
+
+impl WeightFiles {
+    fn is_empty(&self) -> bool {
+        self.netvlad.is_none() && self.geometry.is_none() && self.gcn.is_none()
+    }
+}
+
+impl Fingerprints {
+    /// "15bd476a21e3a8c0 (checkpoints/netvlad.pth)": a module's fingerprint and its file.
+    pub fn named(hash: Option<&str>, file: Option<&str>) -> String {
+        match (hash, file) {
+            (None, _) => "-".into(),
+            (Some(h), None) => h.into(),
+            (Some(h), Some(f)) => format!("{h} ({f})"),
+        }
+    }
 }
 
 /// Fingerprint of a module's state: independent of the file format it came from.
@@ -67,6 +100,7 @@ impl Encoders {
             netvlad: fingerprint(&netvlad.to_state()),
             geometry: geometry.as_ref().map(|g| fingerprint(&g.to_state())),
             gcn: gcn.as_ref().map(|g| fingerprint(&g.to_state())),
+            files: WeightFiles::default(),
         };
         let embedder = geometry.as_ref().map(|g| RoomEmbedder::new(g, &device));
         Encoders {
@@ -88,8 +122,15 @@ impl Encoders {
     ) -> Result<Encoders> {
         let nv = NetVlad::load(netvlad, &device)?;
         let geo = geometry.map(|p| Geometry::load(p, &device)).transpose()?;
-        let gcn = gcn.map(|p| Gcn::load(p, &device)).transpose()?;
-        Ok(Encoders::new(device, nv, geo, gcn))
+        let gcn_model = gcn.map(|p| Gcn::load(p, &device)).transpose()?;
+        let mut enc = Encoders::new(device, nv, geo, gcn_model);
+        let name = |p: &Path| p.display().to_string();
+        enc.fingerprints.files = WeightFiles {
+            netvlad: Some(name(netvlad)),
+            geometry: geometry.map(name),
+            gcn: gcn.map(name),
+        };
+        Ok(enc)
     }
 
     pub fn device(&self) -> &Device {

@@ -124,11 +124,11 @@ pub const QUERY_CHUNK: usize = 32;
 #[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 #[serde(rename_all = "lowercase")]
 pub enum Scope {
-    /// The release's protocol (`eval_airloc.py`): the rooms of all evaluated scenes form one
+    /// The release's protocol (`eval_airloc.py`): the rooms of all evaluated buildings form one
     /// list and every query is scored against all of them.
     #[default]
     All,
-    /// Each scene's queries against the rooms of their own building only.
+    /// Each building's queries against its own rooms only.
     Building,
 }
 
@@ -147,7 +147,7 @@ impl Scope {
     pub fn describe(self) -> &'static str {
         match self {
             Scope::All => {
-                "every query against the rooms of all evaluated scenes (the release's protocol)"
+                "every query against the rooms of all evaluated buildings (the release's protocol)"
             }
             Scope::Building => "each query against the rooms of its own building",
         }
@@ -941,7 +941,7 @@ fn check(enc: &Encoders, opts: &EvalOptions, scenes: &dyn Scenes) -> Result<()> 
         }
     }
     if scenes.count() == 0 {
-        return Err(InferError::Input("no scenes to evaluate".into()));
+        return Err(InferError::Input("no buildings to evaluate".into()));
     }
     Ok(())
 }

@@ -43,7 +43,7 @@ pub mod workload;
 
 pub use confidence::{Calibration, Judgement, Verdict, Verdicts};
 pub use database::{QuerySet, RoomDatabase, SceneDatabase};
-pub use encoders::{Encoders, Fingerprints};
+pub use encoders::{Encoders, Fingerprints, WeightFiles};
 pub use error::{InferError, Result};
 pub use eval::{EvalOptions, Report, Scope, evaluate, evaluate_scenes};
 pub use locate::{Located, Query, locate, locate_batch};

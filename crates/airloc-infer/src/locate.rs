@@ -20,8 +20,10 @@ pub struct RankedRoom {
     /// The room's building (the release's scene); `building` in the JSON, as in the API.
     #[serde(rename = "building")]
     pub scene: String,
-    /// The room's key, `<dataset>_<building>_<room>`.
+    /// The room's key, `<dataset>_<building>_<room>`, as the release names it.
     pub room: String,
+    /// The room's name within its building (`livingroom`).
+    pub name: String,
     /// The score precision/recall is measured on (see [`Ensemble::decide`]).
     pub score: f32,
     /// The method's raw score (for airloc: the appearance sum).
@@ -131,7 +133,7 @@ fn check(db: &RoomDatabase, q: &Query) -> Result<Checked> {
     if scenes.is_empty() {
         let known: Vec<&str> = db.scenes.iter().map(|s| s.scene.as_str()).collect();
         return Err(InferError::Input(format!(
-            "scene `{}` is not in the database (it holds {})",
+            "building `{}` is not in the database (it holds {})",
             q.scene.as_deref().unwrap_or(""),
             known.join(", ")
         )));
@@ -278,9 +280,11 @@ fn locate_group(
                     .into_iter()
                     .map(|r| {
                         let (s, p) = rooms[r];
+                        let (b, key) = (&db.scenes[s], &db.scenes[s].rooms.keys[p]);
                         RankedRoom {
-                            scene: db.scenes[s].scene.clone(),
-                            room: db.scenes[s].rooms.keys[p].clone(),
+                            scene: b.scene.clone(),
+                            room: key.clone(),
+                            name: b.room_name(key).to_string(),
                             score: d.scores[r],
                             raw: scored.raw[j][r],
                             geometry: geometry.map(|g| g[r]),

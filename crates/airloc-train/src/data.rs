@@ -173,7 +173,7 @@ impl TrainingSet {
         }
         if set.rooms.is_empty() {
             return Err(TrainError::Config(format!(
-                "no rooms with 5 or more objects in scenes {}",
+                "no rooms with 5 or more objects in buildings {}",
                 scenes
                     .iter()
                     .map(|s| s.scene.as_str())
