@@ -85,6 +85,23 @@ pub fn validation(named: &[String], split: Option<SplitArg>) -> anyhow::Result<V
     Ok(names)
 }
 
+/// A calibration's validation buildings and distractors. `--split train` without
+/// `--distractors` calibrates on the split's last building, the one `airloc train --split train`
+/// holds out for validation, beside the other training buildings' rooms.
+pub fn calibration(
+    select: &Select,
+    named_distractors: &[String],
+) -> anyhow::Result<(Vec<String>, Vec<String>)> {
+    if select.split == Some(SplitArg::Train) && named_distractors.is_empty() {
+        let mut rest = select.names();
+        let last = rest.pop().into_iter().collect::<Vec<_>>();
+        return Ok((last, rest));
+    }
+    let buildings = validation(&select.names, select.split)?;
+    let distractors = distractors(named_distractors, &buildings)?;
+    Ok((buildings, distractors))
+}
+
 /// A calibration's distractors: buildings whose rooms join the validation buildings' list
 /// (their queries not asked), neither a validation building nor one a table reports.
 pub fn distractors(named: &[String], validation: &[String]) -> anyhow::Result<Vec<String>> {

@@ -92,7 +92,9 @@ pub struct CalibrateArgs {
     /// Buildings whose rooms join the validation rooms' list as further rooms to answer with,
     /// comma-separated (their queries are not asked): the validation answers are sampled in lists
     /// of every size from one building's to all of them, so that the confidence carries to
-    /// larger databases. Take them from the training buildings.
+    /// larger databases. Take them from the training buildings. With `--split train` and no
+    /// distractors: the split's last building is calibrated on (the one `airloc train --split
+    /// train` holds out for validation), the other ten are the distractors.
     #[arg(long, value_name = "NAMES", value_delimiter = ',')]
     pub distractors: Vec<String>,
     /// Database images per room to calibrate at, comma-separated (K is one of the model's
@@ -1104,8 +1106,7 @@ pub fn print_report(r: &Report, opts: &EvalOptions) {
 /// `airloc calibrate`: every method's confidence fitted on validation buildings, written as one
 /// file that `locate`, `eval`, `serve` and `db build --calibration` read.
 pub fn run_calibrate(a: CalibrateArgs, device: &Device) -> Result<()> {
-    let buildings = crate::buildings::validation(&a.buildings.names, a.buildings.split)?;
-    let distractors = crate::buildings::distractors(&a.distractors, &buildings)?;
+    let (buildings, distractors) = crate::buildings::calibration(&a.buildings, &a.distractors)?;
     let enc = a.weights.load(device)?;
     let dataset = Dataset::open(&a.data)?;
     let names: Vec<String> = dataset

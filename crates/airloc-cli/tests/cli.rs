@@ -370,7 +370,7 @@ fn unknown_scenes_and_bad_weights_fail_with_a_message() {
     ]);
     failed(&o, 1);
     assert!(
-        text(&o).contains("netvlad.pth") && text(&o).contains("missing key"),
+        text(&o).contains("netvlad.pth") && text(&o).contains("this is a NetVLAD checkpoint"),
         "{}",
         text(&o)
     );
@@ -722,6 +722,10 @@ fn the_reloc110_recipe_runs_on_the_fixture() {
         ),
         ("K".into(), "1,2,3".into()),
         ("OUT".into(), out.display().to_string()),
+        (
+            "CAL".into(),
+            format!("--building {} --distractors {}", scenes[0], scenes[1]),
+        ),
     ];
     // The block's variables are the ones the test sets; its commands, with continuations joined.
     let mut names = Vec::new();
@@ -797,11 +801,15 @@ fn the_reloc110_recipe_runs_on_the_fixture() {
         b"PNG"
     );
     assert!(out.join("geometry/best.bpk").is_file());
+    assert!(out.join("geometry_recommended/best.bpk").is_file());
+    assert!(out.join("calibration.json").is_file());
     assert!(out.join("geometry/ensemble.toml").is_file());
     let info = airloc(&["db", "info", out.join("test.safetensors").to_str().unwrap()]);
     for s in &scenes {
         assert!(text(&info).contains(s.as_str()), "{}", text(&info));
     }
+    let kept = format!("calibration: fitted on {} for", scenes[0]);
+    assert!(text(&info).contains(&kept), "{}", text(&info));
 }
 
 /// Every output is checked before the work starts: a folder, a missing folder or a wrong
