@@ -36,7 +36,7 @@ pub enum DatasetCommand {
     /// Generate the deterministic synthetic world (release layout + native cache).
     Generate {
         /// Output folder.
-        #[arg(long, default_value = "datasets/synthetic")]
+        #[arg(long, default_value = "datasets/synthetic", value_parser = crate::values::output_folder)]
         out: PathBuf,
         /// The world's seed: one seed, one world, byte for byte (7 is the quickstart's).
         #[arg(long, default_value_t = 7)]
@@ -56,10 +56,10 @@ pub enum DatasetCommand {
         #[command(flatten)]
         buildings: crate::buildings::Select,
         /// Where the cache files go (default: DATA/cache).
-        #[arg(long)]
+        #[arg(long, value_parser = crate::values::output_folder)]
         out: Option<PathBuf>,
     },
-    /// Scenes, rooms, images, objects per image and keypoints per object.
+    /// Buildings, rooms, images, objects per image and keypoints per object.
     Stats {
         /// A dataset root (release layout) or a cache folder.
         #[arg(long)]

@@ -61,7 +61,7 @@ pub struct ExtractArgs {
     #[arg(long)]
     pub superpoint: PathBuf,
     /// Where `<id>.pkl` files go (default: `points/` beside the photos' folder).
-    #[arg(long)]
+    #[arg(long, value_parser = crate::values::output_folder)]
     pub out: Option<PathBuf>,
     /// Recompute files that already exist (default: keep them).
     #[arg(long)]

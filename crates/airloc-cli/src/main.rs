@@ -689,6 +689,64 @@ mod tests {
         );
     }
 
+    /// Every option that writes checks its path as it is parsed, before any work (exit 2): a
+    /// path under a file is refused, as is a folder given for a file or a file for a folder; `-`
+    /// is standard output for the text outputs and refused, with a reason, for files of other
+    /// formats and for folders.
+    #[test]
+    fn every_output_is_checked_as_it_is_parsed() {
+        const WRITES: [&str; 8] = [
+            "out",
+            "json",
+            "predictions",
+            "plot",
+            "explain",
+            "results",
+            "checkpoints",
+            "output",
+        ];
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("a-file.json");
+        std::fs::write(&file, "{}").unwrap();
+        let mut outputs = Vec::new();
+        for (path, a) in arguments() {
+            let quickstart_data = path == "airloc quickstart" && a.get_id() == "data";
+            if a.get_value_parser().type_id() != std::any::TypeId::of::<PathBuf>()
+                || !(WRITES.contains(&a.get_id().as_str()) || quickstart_data)
+            {
+                continue;
+            }
+            let Some(long) = a.get_long() else { continue };
+            let parse = |value: &str| {
+                let mut words: Vec<&str> = path.split(' ').collect();
+                words.extend([format!("--{long}").leak() as &str, value]);
+                help::reference()
+                    .try_get_matches_from(words)
+                    .err()
+                    .map(|e| e.kind())
+            };
+            let refused = Some(clap::error::ErrorKind::ValueValidation);
+            let under = file.join("x.json");
+            assert_eq!(
+                parse(&under.display().to_string()),
+                refused,
+                "{path} --{long} under a file"
+            );
+            let (as_dir, as_file) = (
+                parse(&dir.path().display().to_string()),
+                parse(&file.display().to_string()),
+            );
+            assert!(
+                as_dir == refused || as_file == refused,
+                "{path} --{long}: neither a folder nor a file refused"
+            );
+            let text = ["json", "predictions"].contains(&long) || path == "airloc request";
+            assert_eq!(parse("-") == refused, !text, "{path} --{long} -");
+            outputs.push(format!("{path} --{long}"));
+        }
+        assert!(outputs.len() >= 20, "outputs found: {outputs:#?}");
+    }
+
     #[test]
     fn the_split_names_the_releases_scenes() {
         use buildings::{SplitArg, resolve};
@@ -699,6 +757,16 @@ mod tests {
         assert!(train.iter().all(|s| !test.contains(s)));
         assert_eq!(resolve(&["a".into()], None), ["a"]);
         assert!(buildings::training(&[], Some(SplitArg::Test)).is_err());
+        // Calibrating on the training split: its last building, beside the other ten.
+        let select = |split| buildings::Select {
+            names: Vec::new(),
+            split,
+        };
+        let (val, distractors) =
+            buildings::calibration(&select(Some(SplitArg::Train)), &[]).unwrap();
+        assert_eq!(val, [train[10].clone()]);
+        assert_eq!(distractors, train[..10]);
+        assert!(buildings::calibration(&select(Some(SplitArg::Test)), &[]).is_err());
     }
 
     #[test]

@@ -65,14 +65,14 @@ pub struct QuickstartArgs {
     #[arg(long, value_enum, default_value_t = WorldSize::Default)]
     pub size: WorldSize,
     /// The world's folder: generated there unless a world of the same configuration is already there.
-    #[arg(long, default_value = "datasets/synthetic")]
+    #[arg(long, default_value = "datasets/synthetic", value_parser = crate::values::output_folder)]
     pub data: PathBuf,
     /// Where the trained NetVLAD, GCN and geometry checkpoints go.
-    #[arg(long, default_value = "checkpoints")]
+    #[arg(long, default_value = "checkpoints", value_parser = crate::values::output_folder)]
     pub checkpoints: PathBuf,
     /// Where the tables (quickstart.json; quickstart-tiny.json for --size tiny) and the plots
     /// go.
-    #[arg(long, default_value = "results")]
+    #[arg(long, default_value = "results", value_parser = crate::values::output_folder)]
     pub results: PathBuf,
     /// Geometry training epochs (default: the configuration's 25; tiny: 3).
     #[arg(long)]

@@ -95,7 +95,7 @@ pub struct RequestArgs {
     #[arg(long)]
     pub lists: bool,
     /// Where to write the body (written whole or not at all); `-` or absent: stdout.
-    #[arg(long, value_name = "FILE")]
+    #[arg(long, value_name = "FILE", value_parser = crate::values::output(&["json"], true))]
     pub out: Option<PathBuf>,
 }
 

@@ -48,7 +48,7 @@ pub struct GeometryStudyArgs {
     #[arg(long, value_delimiter = ',', default_values_t = [1usize, 2, 3])]
     pub k: Vec<usize>,
     /// Where worlds, NetVLAD and trained modules go (reused when already there).
-    #[arg(long, default_value = "studies/geometry")]
+    #[arg(long, default_value = "studies/geometry", value_parser = crate::values::output_folder)]
     pub out: PathBuf,
     #[command(flatten)]
     pub json: JsonArg,

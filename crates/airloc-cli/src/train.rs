@@ -74,7 +74,7 @@ pub struct RunArgs {
     #[arg(long)]
     pub seed: Option<u64>,
     /// Folder for the epoch checkpoints, best.bpk, log.csv and curves.png (the config's `out`).
-    #[arg(long)]
+    #[arg(long, value_parser = crate::values::output_folder)]
     pub out: Option<PathBuf>,
     /// Continue from a checkpoint written by a run of the same task and widths.
     #[arg(long)]
@@ -268,7 +268,7 @@ pub enum NetvladCommand {
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// Output checkpoint (.bpk or .safetensors).
-        #[arg(long)]
+        #[arg(long, value_parser = crate::values::output(&["bpk", "safetensors"], false))]
         out: PathBuf,
     },
 }

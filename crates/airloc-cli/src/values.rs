@@ -94,6 +94,32 @@ pub(crate) fn output(
     }
 }
 
+/// The value parser of an output folder: not `-`, not a file, under folders that exist or can
+/// be made.
+pub(crate) fn output_folder(s: &str) -> Result<PathBuf, String> {
+    let path = PathBuf::from(s);
+    if s == "-" {
+        return Err("a folder of files cannot go to standard output; name a folder".into());
+    }
+    if path.exists() && !path.is_dir() {
+        return Err("a file, not a folder".into());
+    }
+    nearest_is_folder(&path).map(|()| path)
+}
+
+/// The nearest ancestor of `path` that exists is a folder.
+fn nearest_is_folder(path: &Path) -> Result<(), String> {
+    let existing = path
+        .ancestors()
+        .skip(1)
+        .find(|a| a.as_os_str().is_empty() || a.exists())
+        .filter(|a| !a.as_os_str().is_empty());
+    match existing {
+        Some(a) if !a.is_dir() => Err(format!("{} is a file, not a folder", a.display())),
+        _ => Ok(()),
+    }
+}
+
 fn output_fits(path: &Path, extensions: &[&str], stdout: bool) -> Result<(), String> {
     if path.as_os_str() == "-" {
         return match stdout {
@@ -104,16 +130,7 @@ fn output_fits(path: &Path, extensions: &[&str], stdout: bool) -> Result<(), Str
     if path.is_dir() {
         return Err("a folder; name a file in it".into());
     }
-    let existing = path
-        .ancestors()
-        .skip(1)
-        .find(|a| a.as_os_str().is_empty() || a.exists())
-        .filter(|a| !a.as_os_str().is_empty());
-    if let Some(a) = existing
-        && !a.is_dir()
-    {
-        return Err(format!("{} is a file, not a folder", a.display()));
-    }
+    nearest_is_folder(path)?;
     let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("");
     if !extensions.iter().any(|x| x.eq_ignore_ascii_case(ext)) {
         let names: Vec<String> = extensions.iter().map(|x| format!(".{x}")).collect();
