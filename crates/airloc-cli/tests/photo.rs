@@ -192,7 +192,7 @@ fn locate_answers_from_a_photo_and_its_segmentation() {
         (&photo, &small, &weights, "mask is 100 x 100"),
         (&photo, &rgb, &weights, "grey instance mask"),
         (&junk, &seg, &weights, "not a readable image"),
-        (&photo, &seg, &nv, "pretrained_net.features.0.weight"),
+        (&photo, &seg, &nv, "this is a NetVLAD checkpoint"),
     ] {
         let o = airloc(&[
             "locate",

@@ -180,7 +180,7 @@ fn bad_requests_name_what_is_wrong() {
     .unwrap()
     .to_string();
     assert!(
-        err.contains("geometry_small.pth") && err.contains("netvlad.centroids"),
+        err.contains("geometry_small.pth") && err.contains("this is a geometry-module checkpoint"),
         "{err}"
     );
     // airloc without geometry weights.

@@ -169,7 +169,7 @@ fn a_checkpoint_of_another_architecture_is_refused_naming_the_file() {
         .expect_err("NetVLAD weights are not SuperPoint");
     let msg = err.to_string();
     assert!(
-        msg.contains("netvlad.pth") && msg.contains("pretrained_net.features.0.weight"),
+        msg.contains("netvlad.pth") && msg.contains("this is a NetVLAD checkpoint"),
         "{msg}"
     );
 }
