@@ -80,37 +80,55 @@ pub struct QuickstartArgs {
 }
 
 /// Each method's accuracy beside the paper's (Table I; appearance: the ablation's "w/o
-/// geometry" row), and whether the calibration targets hold (`calibrated`: the world is the
-/// one calibrated to them).
+/// geometry" row), and whether the calibration targets hold: on the world calibrated to the
+/// paper only (`calibrated`), since another world's figures say nothing of Reloc110's.
 fn print_beside_paper(report: &airloc_infer::eval::Report, opts: &EvalOptions, calibrated: bool) {
     use airloc_infer::paper;
+    if !calibrated {
+        println!(
+            "\nBeside the paper's Reloc110 accuracies: not shown, this world is not the one calibrated to Reloc110's difficulty (the default world is)"
+        );
+        return;
+    }
     println!(
         "\nBeside the paper's Reloc110 accuracies (ours [95 % interval] / paper / difference, points)"
     );
+    let ks: Vec<usize> = (opts.ks.iter().copied())
+        .filter(|&k| {
+            opts.methods
+                .iter()
+                .any(|&m| paper::accuracy(m, k).is_some())
+        })
+        .collect();
+    let head: Vec<String> = ks
+        .iter()
+        .map(|k| format!("{:>38}", format!("K={k}")))
+        .collect();
+    println!("{:<13}{}", "method", head.join(""));
     for &m in &opts.methods {
-        let cells: Vec<String> = opts
-            .ks
+        let cells: Vec<String> = ks
             .iter()
-            .filter_map(|&k| {
-                let ours = report.row(m, k, m.facts().geometry.then(|| opts.main_ensemble()))?;
-                let theirs = paper::accuracy(m, k)?;
-                let [lo, hi] = ours.accuracy_interval;
-                Some(format!(
-                    "K={k} {:.2} [{:.1}, {:.1}] / {theirs:.2} / {:+.2}",
-                    100.0 * ours.accuracy,
-                    100.0 * lo,
-                    100.0 * hi,
-                    100.0 * ours.accuracy - theirs
-                ))
+            .map(|&k| {
+                let ours = report.row(m, k, m.facts().geometry.then(|| opts.main_ensemble()));
+                let cell = match (ours, paper::accuracy(m, k)) {
+                    (Some(ours), Some(theirs)) => {
+                        let [lo, hi] = ours.accuracy_interval;
+                        format!(
+                            "{:.2} [{:.1}, {:.1}] / {theirs:.2} / {:+.2}",
+                            100.0 * ours.accuracy,
+                            100.0 * lo,
+                            100.0 * hi,
+                            100.0 * ours.accuracy - theirs
+                        )
+                    }
+                    _ => "-".to_string(),
+                };
+                format!("{cell:>38}")
             })
             .collect();
-        if !cells.is_empty() {
-            println!("  {:<13} {}", m.name(), cells.join("   "));
+        if cells.iter().any(|c| c.trim() != "-") {
+            println!("{:<13}{}", m.name(), cells.join(""));
         }
-    }
-    if !calibrated {
-        println!("  calibration: not checked, this world is not the one calibrated to the paper");
-        return;
     }
     for &m in &opts.methods {
         let Some(tol) = paper::calibration_tolerance(m) else {
@@ -208,7 +226,7 @@ fn verdicts(
     );
     let json = out.with_extension("json");
     crate::json::write_document(&json, &report)?;
-    println!("wrote {}", json.display());
+    crate::log::status!("wrote {}", json.display());
     for p in [
         airloc_infer::plot::reliability,
         airloc_infer::plot::risk_coverage,
@@ -223,7 +241,7 @@ fn verdicts(
         draw(&report, &p).map(|()| p)
     }) {
         match p {
-            Ok(p) => println!("wrote {} (and .svg)", p.display()),
+            Ok(p) => crate::log::status!("wrote {} (and .svg)", p.display()),
             Err(e) => tracing::warn!("{e}"),
         }
     }
@@ -247,7 +265,7 @@ fn generate_world(
     );
     let w = synth::generate(data, config, &|n, _| pb.set_position(n as u64))?;
     pb.finish_and_clear();
-    println!(
+    crate::log::status!(
         "generated {} in {:.1} s",
         data.display(),
         start.elapsed().as_secs_f64()
@@ -319,7 +337,7 @@ pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
             device,
         )?;
         m.save(&netvlad_path)?;
-        println!(
+        crate::log::status!(
             "wrote {} in {:.1} s",
             netvlad_path.display(),
             t.elapsed().as_secs_f64()
@@ -513,11 +531,11 @@ pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
         crate::json::Produced::of(&netvlad_path, Some(&best), Some(&gcn_path), &report)?;
     produced.chosen_ensemble = chosen;
     crate::json::write_document(&json, &produced)?;
-    println!("wrote {}", json.display());
+    crate::log::status!("wrote {}", json.display());
     match airloc_infer::plot::all(&report, &png) {
         Ok(written) => {
             for p in written {
-                println!("wrote {} (and .svg)", p.display());
+                crate::log::status!("wrote {} (and .svg)", p.display());
             }
         }
         Err(e) => tracing::warn!("{e}"),

@@ -600,12 +600,25 @@ fn the_quickstart_runs_end_to_end_and_reuses_its_work() {
             "{r}"
         );
     }
+    // The tiny world is not set beside Reloc110's rows: its 6 queries say nothing of them.
     assert!(
-        out.contains("Beside the paper's Reloc110 accuracies")
+        out.contains("Beside the paper's Reloc110 accuracies: not shown")
             && out.contains("Geometry's gain: airloc minus appearance")
-            && out.contains("calibration: not checked")
             && !out.contains("calibration: appearance"),
         "{out}"
+    );
+    // What it wrote is status, on stderr; the report alone on stdout.
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr),
+    );
+    assert!(
+        !stdout.contains("wrote ") && !stdout.contains("generated "),
+        "{stdout}"
+    );
+    assert!(
+        stderr.contains("wrote ") && stderr.contains("quickstart-tiny.json"),
+        "{stderr}"
     );
     for trained in ["geometry-tiny", "objects_gcn-tiny", "objects_netvlad-tiny"] {
         let f = dir.path().join("ck").join(trained).join("best.safetensors");
