@@ -40,13 +40,6 @@ const EXAMPLES: &[(&str, &[&str])] = &[
         ],
     ),
     (
-        "dataset",
-        &[
-            "airloc dataset generate --out datasets/synthetic",
-            "airloc dataset stats --data Reloc110",
-        ],
-    ),
-    (
         "dataset generate",
         &["airloc dataset generate --out datasets/synthetic --seed 7"],
     ),
@@ -58,12 +51,6 @@ const EXAMPLES: &[(&str, &[&str])] = &[
     (
         "extract",
         &["airloc extract --image photos/ --superpoint points_model.pth --out points/"],
-    ),
-    (
-        "db",
-        &[
-            "airloc db build --data Reloc110 --split test --netvlad netvlad.pth --out test.safetensors",
-        ],
     ),
     (
         "db build",
@@ -90,20 +77,10 @@ const EXAMPLES: &[(&str, &[&str])] = &[
         &["airloc train objects --data datasets/synthetic --out checkpoints/gcn"],
     ),
     (
-        "netvlad",
-        &[
-            "airloc netvlad init --data datasets/synthetic --building train00,train01 --out netvlad.bpk",
-        ],
-    ),
-    (
         "netvlad init",
         &[
             "airloc netvlad init --data datasets/synthetic --building train00,train01 --out netvlad.bpk",
         ],
-    ),
-    (
-        "study",
-        &["airloc study geometry --world-seeds 1,2,3 --train-seeds 1,2"],
     ),
     (
         "study geometry",
@@ -128,7 +105,6 @@ const EXAMPLES: &[(&str, &[&str])] = &[
             "airloc parity --fixtures tests/fixtures/parity --json -",
         ],
     ),
-    ("checkpoint", &["airloc checkpoint info geometry.pth"]),
     ("checkpoint info", &["airloc checkpoint info geometry.pth"]),
     (
         "checkpoint convert",
@@ -163,10 +139,31 @@ pub fn reference() -> clap::Command {
     dress(crate::Cli::command(), false)
 }
 
+/// The examples of the command at `path`: its own, else its subcommands'.
+fn examples(path: &str) -> Vec<&'static str> {
+    let own: Vec<&'static str> = (EXAMPLES.iter().filter(|(p, _)| *p == path))
+        .flat_map(|(_, l)| l.iter().copied())
+        .collect();
+    if !own.is_empty() {
+        return own;
+    }
+    let below = format!("{path} ");
+    (EXAMPLES.iter().filter(|(p, _)| p.starts_with(&below)))
+        .flat_map(|(_, l)| l.iter().copied())
+        .collect()
+}
+
 fn dress(mut cmd: clap::Command, hide_service: bool) -> clap::Command {
-    for (path, lines) in EXAMPLES {
-        let text = format!("Examples:\n  {}", lines.join("\n  "));
-        cmd = at(cmd, path, &|c| c.after_help(text.clone()));
+    let heads = EXAMPLES
+        .iter()
+        .map(|(p, _)| p.split(' ').next().unwrap_or(p));
+    let mut done = Vec::new();
+    for path in EXAMPLES.iter().map(|(p, _)| *p).chain(heads) {
+        if !done.contains(&path) {
+            let text = format!("Examples:\n  {}", examples(path).join("\n  "));
+            cmd = at(cmd, path, &|c| c.after_help(text.clone()));
+            done.push(path);
+        }
     }
     if hide_service {
         for path in SERVICE {
@@ -270,11 +267,7 @@ mod tests {
         let mut paths = Vec::new();
         walk(&reference(), "", &mut paths);
         for path in &paths {
-            let lines = EXAMPLES.iter().find(|(p, _)| p == path).map(|(_, l)| *l);
-            assert!(
-                lines.is_some_and(|l| !l.is_empty()),
-                "`airloc {path}` has no example"
-            );
+            assert!(!examples(path).is_empty(), "`airloc {path}` has no example");
         }
         for (path, lines) in EXAMPLES {
             assert!(

@@ -12,7 +12,7 @@ use airloc_data::synth;
 use airloc_infer::eval::EvalOptions;
 use airloc_infer::{Encoders, Method, evaluate_scenes};
 use airloc_model::{Device, Gcn, Geometry, NetVlad};
-use airloc_train::config::{GeometryTrainConfig, ObjectEncoder, ObjectTrainConfig};
+use airloc_train::config::{ObjectEncoder, ObjectTrainConfig};
 use airloc_train::data::PairSet;
 use airloc_train::geometry::train_geometry_from;
 use airloc_train::kmeans::{KMeans, init_netvlad};
@@ -27,8 +27,6 @@ use crate::train::Bars;
 use airloc_train::run::{Measures, Trained};
 use indicatif::{MultiProgress, ProgressStyle};
 
-/// The training settings of the quickstart (see the files for why they differ from the release's).
-pub(crate) use crate::train::RECOMMENDED as TRAIN_CONFIG;
 const OBJECTS_CONFIG: &str = include_str!("../../../configs/train_objects_synthetic.toml");
 
 /// Run `train` unless the same run finished before (`finished` names its best checkpoint);
@@ -366,8 +364,7 @@ pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
     tune_cfg.netvlad = Some(netvlad_path.clone());
     tune_cfg.adam.lr = 1e-4;
     tune_cfg.out = a.checkpoints.join(format!("objects_netvlad{suffix}"));
-    let mut cfg: GeometryTrainConfig =
-        toml::from_str(TRAIN_CONFIG).context("the built-in training configuration")?;
+    let mut cfg = crate::train::recommended_file()?;
     cfg.data = a.data.clone();
     cfg.scenes = world.train_scenes.clone();
     cfg.val_scenes = world.val_scenes.clone();

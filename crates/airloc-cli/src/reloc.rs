@@ -369,14 +369,16 @@ pub fn run_db(cmd: DbCommand, device: &Device) -> Result<()> {
         DbCommand::Info { file, json } => {
             let db = RoomDatabase::load(&file, device)?;
             say!(json, "K = {}", db.k);
-            let (f, w) = (&db.fingerprints, &db.fingerprints.files);
-            say!(
-                json,
-                "weights: netvlad {}, geometry {}, gcn {}",
-                Fingerprints::named(Some(&f.netvlad), w.netvlad.as_deref()),
-                Fingerprints::named(f.geometry.as_deref(), w.geometry.as_deref()),
-                Fingerprints::named(f.gcn.as_deref(), w.gcn.as_deref())
-            );
+            let weights: Vec<String> = (db.fingerprints.modules().into_iter())
+                .map(|(what, hash, file)| {
+                    format!(
+                        "{} {}",
+                        what.to_lowercase(),
+                        Fingerprints::named(hash, file)
+                    )
+                })
+                .collect();
+            say!(json, "weights: {}", weights.join(", "));
             say!(
                 json,
                 "{:<20} {:<20} {:>8} {:>7}",

@@ -124,8 +124,7 @@ pub fn run(cmd: StudyCommand, device: &Device) -> Result<()> {
     }
     let train_cfg: GeometryTrainConfig = match &a.config {
         Some(p) => GeometryTrainConfig::from_toml_file(p)?,
-        None => toml::from_str(crate::quickstart::TRAIN_CONFIG)
-            .context("the built-in training configuration")?,
+        None => crate::train::recommended_file()?,
     };
     let runs = a.world_seeds.len() * a.train_seeds.len();
     let pb = crate::reloc::bar(runs, "study");

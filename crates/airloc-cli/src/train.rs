@@ -183,15 +183,20 @@ pub enum Recipe {
 }
 
 /// The recommended recipe's file, embedded: the quickstart trains with it.
-pub(crate) const RECOMMENDED: &str = include_str!("../../../configs/train_geometry_synthetic.toml");
+const RECOMMENDED: &str = include_str!("../../../configs/train_geometry_synthetic.toml");
+
+/// The recommended recipe's file as written (its synthetic world's paths and buildings
+/// included): the quickstart's and `study`'s training.
+pub(crate) fn recommended_file() -> Result<GeometryTrainConfig> {
+    toml::from_str(RECOMMENDED).context("the built-in recommended recipe")
+}
 
 impl Recipe {
     /// The recipe's configuration, its paths and buildings the release's defaults.
     pub fn config(self) -> Result<GeometryTrainConfig> {
         let mut cfg = GeometryTrainConfig::default();
         if self == Recipe::Recommended {
-            let recipe: GeometryTrainConfig =
-                toml::from_str(RECOMMENDED).context("the built-in recommended recipe")?;
+            let recipe = recommended_file()?;
             let (data, out) = (cfg.data.clone(), cfg.out.clone());
             cfg = GeometryTrainConfig {
                 data,

@@ -560,38 +560,17 @@ impl RoomDatabase {
     /// Refuse `enc` unless it holds the weights this database was built with (and those a
     /// method needs).
     pub fn check_encoders(&self, enc: &Encoders, source: &Path) -> Result<()> {
-        let mine = &self.fingerprints;
-        let theirs = enc.fingerprints();
-        let (f, g) = (&mine.files, &theirs.files);
-        let named = |h: &Option<String>, file: &Option<String>| {
-            Fingerprints::named(h.as_deref(), file.as_deref())
-        };
-        for (what, a, b) in [
-            (
-                "NetVLAD",
-                (Some(mine.netvlad.clone()), &f.netvlad),
-                (Some(theirs.netvlad.clone()), &g.netvlad),
-            ),
-            (
-                "geometry",
-                (mine.geometry.clone(), &f.geometry),
-                (theirs.geometry.clone(), &g.geometry),
-            ),
-            (
-                "GCN",
-                (mine.gcn.clone(), &f.gcn),
-                (theirs.gcn.clone(), &g.gcn),
-            ),
-        ] {
-            if let (Some(x), Some(y)) = (&a.0, &b.0)
+        let theirs = enc.fingerprints().modules();
+        for ((what, a, af), (_, b, bf)) in self.fingerprints.modules().into_iter().zip(theirs) {
+            if let (Some(x), Some(y)) = (a, b)
                 && x != y
             {
                 return Err(InferError::database(
                     source,
                     format!(
                         "built with {what} weights {} but the given {what} weights are {}: rebuild the database or pass the weights it was built with",
-                        named(&a.0, a.1),
-                        named(&b.0, b.1)
+                        Fingerprints::named(a, af),
+                        Fingerprints::named(b, bf)
                     ),
                 ));
             }

@@ -43,6 +43,16 @@ impl WeightFiles {
 }
 
 impl Fingerprints {
+    /// Each module's name, fingerprint (none: not loaded) and file: NetVLAD, geometry, GCN.
+    pub fn modules(&self) -> [(&'static str, Option<&str>, Option<&str>); 3] {
+        let f = &self.files;
+        [
+            ("NetVLAD", Some(self.netvlad.as_str()), f.netvlad.as_deref()),
+            ("geometry", self.geometry.as_deref(), f.geometry.as_deref()),
+            ("GCN", self.gcn.as_deref(), f.gcn.as_deref()),
+        ]
+    }
+
     /// "15bd476a21e3a8c0 (checkpoints/netvlad.pth)": a module's fingerprint and its file.
     pub fn named(hash: Option<&str>, file: Option<&str>) -> String {
         match (hash, file) {

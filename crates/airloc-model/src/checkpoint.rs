@@ -148,14 +148,7 @@ pub fn stored_config<C: burn::config::Config>(state: &StateDict, kind: Kind) -> 
                     ),
                 })
         }
-        Some(k) => Err(ModelError::Format {
-            path: state.source.clone(),
-            message: format!(
-                "this is a {} checkpoint (by its tag), expected a {} one",
-                display_name(k),
-                display_name(kind.name())
-            ),
-        }),
+        Some(k) => Err(wrong_kind(state, k, kind.name())),
     }
 }
 
@@ -176,19 +169,24 @@ pub fn config_or_inferred<C: burn::config::Config>(
 /// An error naming the module `state` holds when its keys name another than `kind`.
 pub(crate) fn expect_kind(state: &StateDict, kind: &str) -> Result<()> {
     match recognised(state) {
-        Some(other) if other != kind => Err(ModelError::Format {
-            path: state.source.clone(),
-            message: format!(
-                "this is a {} checkpoint ({}), expected a {} one",
-                display_name(other),
-                match state.metadata.contains_key(KIND_KEY) {
-                    true => "by its tag",
-                    false => "by its keys",
-                },
-                display_name(kind)
-            ),
-        }),
+        Some(other) if other != kind => Err(wrong_kind(state, other, kind)),
         _ => Ok(()),
+    }
+}
+
+/// "this is a NetVLAD checkpoint (by its keys), expected a geometry-module one".
+fn wrong_kind(state: &StateDict, found: &str, expected: &str) -> ModelError {
+    let how = match state.metadata.contains_key(KIND_KEY) {
+        true => "by its tag",
+        false => "by its keys",
+    };
+    ModelError::Format {
+        path: state.source.clone(),
+        message: format!(
+            "this is a {} checkpoint ({how}), expected a {} one",
+            display_name(found),
+            display_name(expected)
+        ),
     }
 }
 
