@@ -5,7 +5,6 @@
 //! here, not in a README. And on the control world, where rooms differ by arrangement, the
 //! geometry module trained with the quickstart's recipe finds held-out rooms above chance.
 
-use airloc_data::Dataset;
 use airloc_data::synth::{self, WorldConfig};
 use airloc_infer::eval::EvalOptions;
 use airloc_infer::{Encoders, Method, evaluate, paper};
@@ -14,23 +13,20 @@ use airloc_train::kmeans::{KMeans, init_netvlad};
 
 #[test]
 fn the_default_world_scores_appearance_and_netvlad_within_the_calibration_distances() {
-    let dir = tempfile::tempdir().unwrap();
+    // In memory: on disk the default world takes 5 GB.
     let cfg = WorldConfig::default();
-    let world = synth::generate(dir.path(), &cfg, &|_, _| {}).unwrap();
-    let dataset = Dataset::open(dir.path()).unwrap();
+    let (world, scenes) = synth::generate_in_memory(&cfg, &|_, _| {}).unwrap();
+    let (train, rest) = scenes.split_at(world.train_scenes.len());
+    let test = &rest[..world.test_scenes.len()];
     let device = Device::flex();
-    let netvlad = {
-        let train = dataset.load_all(&world.train_scenes).unwrap();
-        init_netvlad(&train, cfg.database_images, KMeans::default(), &device).unwrap()
-    };
-    let test = dataset.load_all(&world.test_scenes).unwrap();
+    let netvlad = init_netvlad(train, cfg.database_images, KMeans::default(), &device).unwrap();
     let enc = Encoders::new(device, netvlad, None, None);
     let opts = EvalOptions {
         ks: paper::CALIBRATION_KS.to_vec(),
         methods: vec![Method::Appearance, Method::Netvlad],
         ..EvalOptions::default()
     };
-    let report = evaluate(&enc, &test, &opts, &|_, _| {}).unwrap();
+    let report = evaluate(&enc, test, &opts, &|_, _| {}).unwrap();
     let mut off = Vec::new();
     for m in [Method::Appearance, Method::Netvlad] {
         let tol = paper::calibration_tolerance(m).expect("a calibration target");
@@ -61,12 +57,10 @@ fn on_the_control_world_geometry_alone_finds_held_out_rooms_above_chance() {
         ..control
     };
     let dir = tempfile::tempdir().unwrap();
-    let world = synth::generate(&dir.path().join("world"), &cfg, &|_, _| {}).unwrap();
-    let dataset = Dataset::open(&dir.path().join("world")).unwrap();
+    let (world, scenes) = synth::generate_in_memory(&cfg, &|_, _| {}).unwrap();
+    let (train, rest) = scenes.split_at(world.train_scenes.len());
+    let (test, val) = rest.split_at(world.test_scenes.len());
     let device = Device::flex();
-    let train = dataset.load_all(&world.train_scenes).unwrap();
-    let val = dataset.load_all(&world.val_scenes).unwrap();
-    let test = dataset.load_all(&world.test_scenes).unwrap();
     let mut train_cfg: GeometryTrainConfig = toml::from_str(
         &std::fs::read_to_string(root.join("train_geometry_synthetic.toml")).unwrap(),
     )
@@ -77,22 +71,22 @@ fn on_the_control_world_geometry_alone_finds_held_out_rooms_above_chance() {
     train_cfg.out = dir.path().join("geometry");
     let trained = airloc_train::geometry::train_geometry(
         &train_cfg,
-        &train,
-        &val,
+        train,
+        val,
         None,
         &device,
         &airloc_train::run::Silent,
     )
     .unwrap();
     let geometry = airloc_model::Geometry::load(&trained.run.best, &device).unwrap();
-    let netvlad = init_netvlad(&train, 1, KMeans::default(), &device).unwrap();
+    let netvlad = init_netvlad(train, 1, KMeans::default(), &device).unwrap();
     let enc = Encoders::new(device, netvlad, Some(geometry), None);
     let opts = EvalOptions {
         ks: vec![1],
         methods: vec![Method::Geometry],
         ..EvalOptions::default()
     };
-    let report = evaluate(&enc, &test, &opts, &|_, _| {}).unwrap();
+    let report = evaluate(&enc, test, &opts, &|_, _| {}).unwrap();
     let row = report.row(Method::Geometry, 1, None).unwrap();
     eprintln!(
         "control world: geometry alone {:.2} % [{:.1}, {:.1}], chance {:.2} %",

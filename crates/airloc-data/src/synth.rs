@@ -1100,48 +1100,79 @@ pub fn generate(
     config: &WorldConfig,
     progress: &(dyn Fn(usize, usize) + Sync),
 ) -> Result<World> {
+    let (world, _) = generate_buildings(Some(out), config, progress)?;
+    let json =
+        serde_json::to_vec_pretty(&world).map_err(|e| DataError::invalid(out, e.to_string()))?;
+    write_atomic(&out.join("world.json"), &json)?;
+    Ok(world)
+}
+
+/// The world [`generate`] writes, in memory and nowhere else: its buildings' scenes in the
+/// world's order (training, test, validation), equal to what its cache would load.
+pub fn generate_in_memory(
+    config: &WorldConfig,
+    progress: &(dyn Fn(usize, usize) + Sync),
+) -> Result<(World, Vec<SceneData>)> {
+    generate_buildings(None, config, progress)
+}
+
+/// Every building, in parallel (each from its own seed, so identically): written under `out`
+/// where there is one, kept in memory where not.
+fn generate_buildings(
+    out: Option<&Path>,
+    config: &WorldConfig,
+    progress: &(dyn Fn(usize, usize) + Sync),
+) -> Result<(World, Vec<SceneData>)> {
     config.check()?;
     let total = config.buildings();
     let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
     let vocab = Vocabulary::new(&mut rng, config);
     let names: Vec<String> = (0..total).map(|b| config.building_name(b)).collect();
-    // Each building gets its own seed so buildings can be generated in parallel, identically.
     let seeds: Vec<u64> = (0..total).map(|_| rng.random()).collect();
     let rooms_total = total * config.rooms_per_building;
     let done = std::sync::atomic::AtomicUsize::new(0);
-    let results: Vec<Result<()>> = std::thread::scope(|s| {
-        let workers = std::thread::available_parallelism()
-            .map(|n| n.get())
-            .unwrap_or(1)
-            .min(total);
-        let chunks: Vec<Vec<usize>> = (0..workers)
-            .map(|w| (w..total).step_by(workers).collect())
-            .collect();
-        let handles: Vec<_> = chunks
-            .into_iter()
-            .map(|buildings| {
+    let workers = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1)
+        .min(total);
+    let results: Vec<Result<Vec<(usize, SceneData)>>> = std::thread::scope(|s| {
+        let handles: Vec<_> = (0..workers)
+            .map(|w| {
                 let (vocab, names, seeds, done) = (&vocab, &names, &seeds, &done);
-                s.spawn(move || -> Result<()> {
-                    for b in buildings {
+                s.spawn(move || -> Result<Vec<(usize, SceneData)>> {
+                    let mut kept = Vec::new();
+                    for b in (w..total).step_by(workers) {
                         let queries = config.queries_of_building(b);
-                        building(out, config, vocab, &names[b], seeds[b], queries, &|| {
-                            let n = done.fetch_add(1, std::sync::atomic::Ordering::SeqCst) + 1;
-                            progress(n, rooms_total);
-                        })?;
+                        let scene =
+                            building(out, config, vocab, &names[b], seeds[b], queries, &|| {
+                                let n = done.fetch_add(1, std::sync::atomic::Ordering::SeqCst) + 1;
+                                progress(n, rooms_total);
+                            })?;
+                        kept.extend(scene.map(|s| (b, s)));
                     }
-                    Ok(())
+                    Ok(kept)
                 })
             })
             .collect();
         handles
             .into_iter()
             .map(|h| {
-                h.join()
-                    .unwrap_or_else(|_| Err(DataError::invalid(out, "a generator thread panicked")))
+                h.join().unwrap_or_else(|_| {
+                    Err(DataError::invalid(
+                        out.unwrap_or(Path::new("(memory)")),
+                        "a generator thread panicked",
+                    ))
+                })
             })
             .collect()
     });
-    results.into_iter().collect::<Result<Vec<()>>>()?;
+    let mut scenes: Vec<(usize, SceneData)> = results
+        .into_iter()
+        .collect::<Result<Vec<_>>>()?
+        .into_iter()
+        .flatten()
+        .collect();
+    scenes.sort_by_key(|(b, _)| *b);
     let world = World {
         config: config.clone(),
         dataset: DATASET.into(),
@@ -1150,10 +1181,7 @@ pub fn generate(
             .to_vec(),
         val_scenes: names[config.train_buildings + config.test_buildings..].to_vec(),
     };
-    let json =
-        serde_json::to_vec_pretty(&world).map_err(|e| DataError::invalid(out, e.to_string()))?;
-    write_atomic(&out.join("world.json"), &json)?;
-    Ok(world)
+    Ok((world, scenes.into_iter().map(|(_, s)| s).collect()))
 }
 
 /// Read `world.json` of a generated world.
@@ -1164,15 +1192,16 @@ pub fn read_world(dir: &Path) -> Result<World> {
         .map_err(|e| DataError::invalid(&path, format!("not a world description: {e}")))
 }
 
+/// One building: written under `out` (returning nothing), or returned where there is none.
 fn building(
-    out: &Path,
+    out: Option<&Path>,
     cfg: &WorldConfig,
     vocab: &Vocabulary,
     scene: &str,
     seed: u64,
     queries_per_room: usize,
     tick: &dyn Fn(),
-) -> Result<()> {
+) -> Result<Option<SceneData>> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut counts = vec![0usize; ROOM_TYPES.len()];
     let mut rooms = Vec::new();
@@ -1202,12 +1231,13 @@ fn building(
         if counts[kind] == 1 {
             furnished[kind] = model.picks.clone();
         }
-        let dir = out
-            .join("database_raw")
-            .join(DATASET)
-            .join(scene)
-            .join("rooms")
-            .join(&name);
+        let dir = out.map(|out| {
+            out.join("database_raw")
+                .join(DATASET)
+                .join(scene)
+                .join("rooms")
+                .join(&name)
+        });
         // Views that share a vantage stand near one spot of the room's.
         let spot = cfg
             .vantage
@@ -1231,7 +1261,9 @@ fn building(
                 }
             }
             let Some(view) = view else { continue };
-            write_database_image(&dir, id, &view)?;
+            if let Some(dir) = &dir {
+                write_database_image(dir, id, &view)?;
+            }
             images.push((
                 id,
                 ImageObjects {
@@ -1262,11 +1294,15 @@ fn building(
         rooms,
         queries,
     };
+    let Some(out) = out else {
+        return Ok(Some(scene_data));
+    };
     write_query_file(
         &out.join("data").join(format!("{scene}.pkl")),
         &scene_data.queries,
     )?;
-    scene_data.save_cache(&cache_path(&out.join("cache"), scene))
+    scene_data.save_cache(&cache_path(&out.join("cache"), scene))?;
+    Ok(None)
 }
 
 /// The objects as the reader will regroup them from the files: sorted by instance id.

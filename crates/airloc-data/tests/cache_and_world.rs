@@ -173,6 +173,27 @@ fn the_synthetic_world_is_deterministic_and_reads_back_through_the_release_layou
     assert_eq!(world.test_scenes, vec!["test00"]);
     assert_eq!(world.val_scenes, vec!["val00"]);
     assert_eq!(synth::read_world(a.path()).unwrap().config, cfg);
+    // The world in memory is the one the files hold, building for building.
+    let (in_memory, scenes) = synth::generate_in_memory(&cfg, &|_, _| {}).unwrap();
+    assert_eq!(
+        (
+            &in_memory.train_scenes,
+            &in_memory.test_scenes,
+            &in_memory.val_scenes
+        ),
+        (&world.train_scenes, &world.test_scenes, &world.val_scenes)
+    );
+    let names = world
+        .train_scenes
+        .iter()
+        .chain(&world.test_scenes)
+        .chain(&world.val_scenes);
+    assert_eq!(scenes.len(), names.clone().count());
+    for (scene, memory) in names.zip(&scenes) {
+        let cached =
+            SceneData::load_cache(&cache_path(&synth::cache_dir(a.path()), scene)).unwrap();
+        assert_eq!(&cached, memory, "{scene}: in memory as in the cache");
+    }
     for scene in world
         .train_scenes
         .iter()
