@@ -18,21 +18,21 @@ const STREAM_OBJECTS: usize = 10;
 
 #[derive(Args)]
 #[command(args_conflicts_with_subcommands = true)]
-pub struct BenchArgs {
+pub(crate) struct BenchArgs {
     #[command(subcommand)]
-    pub command: Option<BenchCommand>,
+    pub(crate) command: Option<BenchCommand>,
     /// Seconds to spend on each measurement (at least 3 runs each).
     #[arg(long, default_value_t = 1.0, allow_hyphen_values = true, value_parser = crate::values::number::<f64>(crate::values::NON_NEGATIVE))]
-    pub seconds: f64,
+    pub(crate) seconds: f64,
     /// Leave out the SuperPoint frames (on 2 cores about 1 s a run on the host engine, 3 s on burn's).
     #[arg(long)]
-    pub no_superpoint: bool,
+    pub(crate) no_superpoint: bool,
     #[command(flatten)]
-    pub json: crate::json::JsonArg,
+    pub(crate) json: crate::json::JsonArg,
 }
 
 #[derive(clap::Subcommand)]
-pub enum BenchCommand {
+pub(crate) enum BenchCommand {
     /// Drive `airloc serve` on loopback: queries/s, p50 / p99 latency and CPU at 20, 100 and
     /// 1,000 rooms, one client, saturation and 80 % of it (a build with `--features serve`).
     Serve(crate::serve::BenchServeArgs),
@@ -56,7 +56,7 @@ fn median_ms(budget: Duration, f: &mut dyn FnMut()) -> (f64, usize) {
     (times[times.len() / 2], times.len())
 }
 
-pub fn run(a: BenchArgs, backend: &str, device: &Device) -> Result<()> {
+pub(crate) fn run(a: BenchArgs, backend: &str, device: &Device) -> Result<()> {
     let budget = Duration::from_secs_f64(a.seconds.max(0.0));
     let limits = Limits::measure();
     tracing::info!(

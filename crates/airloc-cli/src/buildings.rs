@@ -7,25 +7,25 @@ use clap::{Args, ValueEnum};
 /// `--building` or `--split`: the buildings a command reads (every one of the dataset when
 /// neither is given).
 #[derive(Args, Clone, Debug, Default)]
-pub struct Select {
+pub(crate) struct Select {
     /// Buildings (the release's scenes), comma-separated (default: every building of the dataset).
     #[arg(long = "building", value_delimiter = ',', value_name = "NAMES")]
-    pub names: Vec<String>,
+    pub(crate) names: Vec<String>,
     /// The release's split instead of --building: `test` (its 3 evaluated buildings) or `train` (the 11 others).
     #[arg(long, value_enum, conflicts_with = "names")]
-    pub split: Option<SplitArg>,
+    pub(crate) split: Option<SplitArg>,
 }
 
 impl Select {
     /// The buildings chosen; empty for all.
-    pub fn names(&self) -> Vec<String> {
+    pub(crate) fn names(&self) -> Vec<String> {
         resolve(&self.names, self.split)
     }
 }
 
 /// `--split`: the release's Reloc110 split by building.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
-pub enum SplitArg {
+pub(crate) enum SplitArg {
     /// RPmz2sHmrrY, S9hNv5qa7GM, ULsKaCPVFJR: the buildings the release's `config/eval_Airloc.yaml` evaluates.
     Test,
     /// The 11 other buildings listed (commented out) in the release's configs.
@@ -42,7 +42,7 @@ impl From<SplitArg> for Split {
 }
 
 /// The buildings named, or the split's (clap keeps the two flags apart).
-pub fn resolve(named: &[String], split: Option<SplitArg>) -> Vec<String> {
+pub(crate) fn resolve(named: &[String], split: Option<SplitArg>) -> Vec<String> {
     match split {
         Some(s) => Split::from(s)
             .scenes()
@@ -65,7 +65,7 @@ fn reported(names: &[String]) -> Vec<&str> {
 
 /// The buildings to calibrate on: validation buildings, never those the tables report (the
 /// release's test split, the synthetic world's `test*` buildings), refused by name.
-pub fn validation(named: &[String], split: Option<SplitArg>) -> anyhow::Result<Vec<String>> {
+pub(crate) fn validation(named: &[String], split: Option<SplitArg>) -> anyhow::Result<Vec<String>> {
     let names = resolve(named, split);
     let list = reported(&names);
     if split == Some(SplitArg::Test) || !list.is_empty() {
@@ -88,7 +88,7 @@ pub fn validation(named: &[String], split: Option<SplitArg>) -> anyhow::Result<V
 /// A calibration's validation buildings and distractors. `--split train` without
 /// `--distractors` calibrates on the split's last building, the one `airloc train --split train`
 /// holds out for validation, beside the other training buildings' rooms.
-pub fn calibration(
+pub(crate) fn calibration(
     select: &Select,
     named_distractors: &[String],
 ) -> anyhow::Result<(Vec<String>, Vec<String>)> {
@@ -104,7 +104,7 @@ pub fn calibration(
 
 /// A calibration's distractors: buildings whose rooms join the validation buildings' list
 /// (their queries not asked), neither a validation building nor one a table reports.
-pub fn distractors(named: &[String], validation: &[String]) -> anyhow::Result<Vec<String>> {
+pub(crate) fn distractors(named: &[String], validation: &[String]) -> anyhow::Result<Vec<String>> {
     let held_out = reported(named);
     if !held_out.is_empty() {
         return Err(crate::Usage(format!(
@@ -130,7 +130,7 @@ pub fn distractors(named: &[String], validation: &[String]) -> anyhow::Result<Ve
 
 /// The buildings to train on (or to draw NetVLAD's descriptors from): the test split is refused,
 /// since the tables report it.
-pub fn training(named: &[String], split: Option<SplitArg>) -> anyhow::Result<Vec<String>> {
+pub(crate) fn training(named: &[String], split: Option<SplitArg>) -> anyhow::Result<Vec<String>> {
     if split == Some(SplitArg::Test) {
         return Err(crate::Usage(
             "--split test: the test split is what the tables report; train on --split train (or name buildings with --building)".into(),

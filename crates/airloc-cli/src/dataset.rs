@@ -14,13 +14,13 @@ use crate::reloc::bar;
 
 /// The synthetic world's two built-in sizes (`dataset generate`, `quickstart`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum WorldSize {
+pub(crate) enum WorldSize {
     Default,
     Tiny,
 }
 
 impl WorldSize {
-    pub fn config(self, seed: u64) -> WorldConfig {
+    pub(crate) fn config(self, seed: u64) -> WorldConfig {
         match self {
             WorldSize::Default => WorldConfig {
                 seed,
@@ -32,7 +32,7 @@ impl WorldSize {
 }
 
 #[derive(Subcommand)]
-pub enum DatasetCommand {
+pub(crate) enum DatasetCommand {
     /// Generate the deterministic synthetic world (release layout + native cache).
     Generate {
         /// Output folder.
@@ -71,7 +71,7 @@ pub enum DatasetCommand {
     },
 }
 
-pub fn run(cmd: DatasetCommand) -> Result<()> {
+pub(crate) fn run(cmd: DatasetCommand) -> Result<()> {
     match cmd {
         DatasetCommand::Generate {
             out,

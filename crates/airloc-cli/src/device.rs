@@ -7,7 +7,7 @@ use clap::ValueEnum;
 
 /// Where tensors live.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum Backend {
+pub(crate) enum Backend {
     // burn's pure-Rust CPU backend, the default (plain comments: the flag's help says it all).
     Flex,
     Ndarray,
@@ -16,7 +16,7 @@ pub enum Backend {
 
 impl Backend {
     /// The flag's value (`--device flex`), as a child process is given it.
-    pub fn name(self) -> &'static str {
+    pub(crate) fn name(self) -> &'static str {
         match self {
             Backend::Flex => "flex",
             Backend::Ndarray => "ndarray",
@@ -24,7 +24,7 @@ impl Backend {
         }
     }
 
-    pub fn device(self) -> Result<Device> {
+    pub(crate) fn device(self) -> Result<Device> {
         Ok(match self {
             Backend::Flex => Device::flex(),
             Backend::Ndarray => match airloc_model::ndarray_device() {
@@ -47,14 +47,14 @@ impl Backend {
 
 /// Who computes training steps (`airloc train --engine`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum EngineArg {
+pub(crate) enum EngineArg {
     // Plain comments: the flag's help names both.
     Host,
     Burn,
 }
 
 impl EngineArg {
-    pub fn engine(self) -> airloc_model::Engine {
+    pub(crate) fn engine(self) -> airloc_model::Engine {
         match self {
             EngineArg::Host => airloc_model::Engine::Host,
             EngineArg::Burn => airloc_model::Engine::Burn,

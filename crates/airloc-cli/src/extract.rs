@@ -13,29 +13,33 @@ use indicatif::ProgressStyle;
 
 /// SuperPoint settings shared by `extract` and `locate --image`.
 #[derive(Args, Clone)]
-pub struct SuperPointArgs {
+pub(crate) struct SuperPointArgs {
     /// Keypoint probability threshold.
     #[arg(long, default_value_t = 0.15, allow_hyphen_values = true, value_parser = crate::values::number::<f64>(crate::values::UNIT))]
-    pub threshold: f64,
+    pub(crate) threshold: f64,
     /// The shorter side is resized to this...
     #[arg(long, default_value_t = 480)]
-    pub min_size: usize,
+    pub(crate) min_size: usize,
     /// ...unless the longer side would pass this.
     #[arg(long, default_value_t = 640)]
-    pub max_size: usize,
+    pub(crate) max_size: usize,
     /// Non-maximum suppression radius (pixels of the resized image).
     #[arg(long, default_value_t = 4)]
-    pub nms_radius: usize,
+    pub(crate) nms_radius: usize,
     /// Border removed (pixels of the resized image).
     #[arg(long, default_value_t = 4)]
-    pub border: usize,
+    pub(crate) border: usize,
     /// Upsample the whole descriptor map (the release's way; slower, same result).
     #[arg(long)]
-    pub dense: bool,
+    pub(crate) dense: bool,
 }
 
 impl SuperPointArgs {
-    pub fn extractor(&self, weights: &std::path::Path, device: &Device) -> Result<Extractor> {
+    pub(crate) fn extractor(
+        &self,
+        weights: &std::path::Path,
+        device: &Device,
+    ) -> Result<Extractor> {
         let options = ExtractOptions::new()
             .with_threshold(self.threshold)
             .with_min_size(self.min_size)
@@ -52,25 +56,25 @@ impl SuperPointArgs {
 }
 
 #[derive(Args)]
-pub struct ExtractArgs {
+pub(crate) struct ExtractArgs {
     /// A photo (PNG or JPEG), or a folder of them: the release's `raw_data` (`<id>_rgb.png`), or
     /// any PNG / JPEG files.
     #[arg(long)]
-    pub image: PathBuf,
+    pub(crate) image: PathBuf,
     /// SuperPoint weights (the release's `points_model.pth`).
     #[arg(long)]
-    pub superpoint: PathBuf,
+    pub(crate) superpoint: PathBuf,
     /// Where `<id>.pkl` files go (default: `points/` beside the photos' folder).
     #[arg(long, value_parser = crate::values::output_folder)]
-    pub out: Option<PathBuf>,
+    pub(crate) out: Option<PathBuf>,
     /// Recompute files that already exist (default: keep them).
     #[arg(long)]
-    pub overwrite: bool,
+    pub(crate) overwrite: bool,
     #[command(flatten)]
-    pub settings: SuperPointArgs,
+    pub(crate) settings: SuperPointArgs,
 }
 
-pub fn run(a: ExtractArgs, device: &Device) -> Result<()> {
+pub(crate) fn run(a: ExtractArgs, device: &Device) -> Result<()> {
     let (photos, folder) = if a.image.is_file() {
         let stem = a
             .image

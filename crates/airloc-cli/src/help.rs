@@ -130,12 +130,12 @@ const EXAMPLES: &[(&str, &[&str])] = &[
 const SERVICE: &[&str] = &["serve", "request", "bench serve", "bench soak"];
 
 /// The command line as this build shows it.
-pub fn command() -> clap::Command {
+pub(crate) fn command() -> clap::Command {
     dress(crate::Cli::command(), !cfg!(feature = "serve"))
 }
 
 /// The command line as docs/CLI.md shows it, whatever the build: the service's commands too.
-pub fn reference() -> clap::Command {
+pub(crate) fn reference() -> clap::Command {
     dress(crate::Cli::command(), false)
 }
 

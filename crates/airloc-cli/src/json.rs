@@ -8,12 +8,12 @@ use clap::Args;
 use serde::Serialize;
 
 #[derive(Args, Clone, Debug, Default)]
-pub struct JsonArg {
+pub(crate) struct JsonArg {
     /// Also write what this command reports as JSON: to PATH, or to standard output for `-`
     /// (which then carries nothing else). Shares there are fractions in [0, 1] where the
     /// tables print percent.
     #[arg(long, value_name = "PATH|-", value_parser = crate::values::output(&["json"], true))]
-    pub json: Option<PathBuf>,
+    pub(crate) json: Option<PathBuf>,
     /// Another output of the command takes standard output (`--predictions -`): the report
     /// stays off it, as for `--json -`.
     #[arg(skip)]
@@ -23,7 +23,7 @@ pub struct JsonArg {
 impl JsonArg {
     /// Whether standard output is taken (by the JSON or another output), so the human-readable
     /// report stays off it.
-    pub fn on_stdout(&self) -> bool {
+    pub(crate) fn on_stdout(&self) -> bool {
         self.json_on_stdout() || self.other_on_stdout
     }
 
@@ -32,7 +32,7 @@ impl JsonArg {
     }
 
     /// Write `value` (a JSON object) where `--json` says, if it says, as a [`document`].
-    pub fn write(&self, value: &impl Serialize) -> Result<()> {
+    pub(crate) fn write(&self, value: &impl Serialize) -> Result<()> {
         match &self.json {
             None => {}
             Some(_) if self.json_on_stdout() => println!("{}", document(value)?),
@@ -50,11 +50,11 @@ impl JsonArg {
 /// The version of the JSON every command writes: raised when a field changes meaning or goes
 /// away (a field added leaves it). Values named `accuracy`, `precision`, `recall`, `f1` and
 /// `pr_auc` are fractions in [0, 1]; tables print them in percent.
-pub const SCHEMA_VERSION: u32 = 1;
+pub(crate) const SCHEMA_VERSION: u32 = 1;
 
 /// `value`, a JSON object, with `schema_version` first, pretty-printed. Written straight from
 /// `value` (not through `serde_json::Value`, which would widen every f32 to f64 digits).
-pub fn document(value: &impl Serialize) -> Result<String> {
+pub(crate) fn document(value: &impl Serialize) -> Result<String> {
     let text = serde_json::to_string_pretty(value)?;
     let version = format!("\"schema_version\": {SCHEMA_VERSION}");
     if text == "{}" {
@@ -67,7 +67,7 @@ pub fn document(value: &impl Serialize) -> Result<String> {
 }
 
 /// A [`document`] written atomically to `path`.
-pub fn write_document(path: &Path, value: &impl Serialize) -> Result<()> {
+pub(crate) fn write_document(path: &Path, value: &impl Serialize) -> Result<()> {
     let text = document(value)?;
     airloc_data::atomic::write_atomic(path, text.as_bytes())?;
     Ok(())
@@ -75,13 +75,13 @@ pub fn write_document(path: &Path, value: &impl Serialize) -> Result<()> {
 
 /// A weights file: where it was and its SHA-256 (as `sha256sum` prints it).
 #[derive(Serialize)]
-pub struct WeightsFile {
+pub(crate) struct WeightsFile {
     path: PathBuf,
     sha256: String,
 }
 
 impl WeightsFile {
-    pub fn of(path: &Path) -> Result<WeightsFile> {
+    pub(crate) fn of(path: &Path) -> Result<WeightsFile> {
         use sha2::{Digest, Sha256};
         let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
         let digest = Sha256::digest(&bytes);
@@ -95,20 +95,20 @@ impl WeightsFile {
 /// An evaluation report with what produced it: the project's version and the weights files
 /// (`eval --json` and the quickstart's `quickstart.json`).
 #[derive(Serialize)]
-pub struct Produced<'a> {
-    pub airloc_version: &'static str,
-    pub netvlad: WeightsFile,
-    pub geometry: Option<WeightsFile>,
-    pub gcn: Option<WeightsFile>,
+pub(crate) struct Produced<'a> {
+    pub(crate) airloc_version: &'static str,
+    pub(crate) netvlad: WeightsFile,
+    pub(crate) geometry: Option<WeightsFile>,
+    pub(crate) gcn: Option<WeightsFile>,
     /// `--ensemble`'s file: the ensemble chosen on validation, reported beside the main one.
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub chosen_ensemble: Option<airloc_train::geometry::ChosenEnsemble>,
+    pub(crate) chosen_ensemble: Option<airloc_train::geometry::ChosenEnsemble>,
     #[serde(flatten)]
-    pub report: &'a airloc_infer::eval::Report,
+    pub(crate) report: &'a airloc_infer::eval::Report,
 }
 
 impl<'a> Produced<'a> {
-    pub fn of(
+    pub(crate) fn of(
         netvlad: &Path,
         geometry: Option<&Path>,
         gcn: Option<&Path>,

@@ -22,7 +22,7 @@ const OURS: [&str; 7] = [
 
 /// The filter `-q` (errors only) or `-v` (debug; `-vv` trace) asks for: this project's lines
 /// at info by default. `RUST_LOG`, when set, replaces it.
-pub fn directives(quiet: bool, verbose: u8) -> String {
+pub(crate) fn directives(quiet: bool, verbose: u8) -> String {
     let level = match (quiet, verbose) {
         (true, _) => return "error".into(),
         (false, 0) => "info",
@@ -35,7 +35,7 @@ pub fn directives(quiet: bool, verbose: u8) -> String {
 }
 
 /// Start logging to stderr. `service`: lines carry their time, as an access log needs.
-pub fn init(quiet: bool, verbose: u8, service: bool) {
+pub(crate) fn init(quiet: bool, verbose: u8, service: bool) {
     QUIET.store(quiet, Ordering::Relaxed);
     let filter = EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| EnvFilter::new(directives(quiet, verbose)));
@@ -76,19 +76,19 @@ fn target() -> ProgressDrawTarget {
 }
 
 /// A progress bar of `len` steps (hidden by `-q`).
-pub fn bar(len: u64) -> ProgressBar {
+pub(crate) fn bar(len: u64) -> ProgressBar {
     ProgressBar::with_draw_target(Some(len), target())
 }
 
 /// A spinner (hidden by `-q`).
-pub fn spinner() -> ProgressBar {
+pub(crate) fn spinner() -> ProgressBar {
     let s = ProgressBar::new_spinner();
     s.set_draw_target(target());
     s
 }
 
 /// Bars drawn together (hidden by `-q`).
-pub fn multi() -> MultiProgress {
+pub(crate) fn multi() -> MultiProgress {
     MultiProgress::with_draw_target(target())
 }
 

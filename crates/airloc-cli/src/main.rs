@@ -444,7 +444,7 @@ fn error_message(e: &anyhow::Error) -> String {
 /// A mistake in the command line that clap's own checks cannot see (flags that must pair up):
 /// reported as clap reports its own, with exit status 2.
 #[derive(Debug)]
-pub struct Usage(pub String);
+pub(crate) struct Usage(pub String);
 
 impl std::fmt::Display for Usage {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {

@@ -57,24 +57,24 @@ fn train_once<M: Measures>(
 }
 
 #[derive(Args)]
-pub struct QuickstartArgs {
+pub(crate) struct QuickstartArgs {
     /// `default`: the embedded world, 4 training, 4 test and 1 validation buildings of 7 rooms;
     /// `tiny`: 1 + 1 + 1 buildings of 3 rooms, 3 geometry epochs and 1 object-encoder epoch (a smoke test).
     #[arg(long, value_enum, default_value_t = WorldSize::Default)]
-    pub size: WorldSize,
+    pub(crate) size: WorldSize,
     /// The world's folder: generated there unless a world of the same configuration is already there.
     #[arg(long, default_value = "datasets/synthetic", value_parser = crate::values::output_folder)]
-    pub data: PathBuf,
+    pub(crate) data: PathBuf,
     /// Where the trained NetVLAD, GCN and geometry checkpoints go.
     #[arg(long, default_value = "checkpoints", value_parser = crate::values::output_folder)]
-    pub checkpoints: PathBuf,
+    pub(crate) checkpoints: PathBuf,
     /// Where the tables (quickstart.json; quickstart-tiny.json for --size tiny) and the plots
     /// go.
     #[arg(long, default_value = "results", value_parser = crate::values::output_folder)]
-    pub results: PathBuf,
+    pub(crate) results: PathBuf,
     /// Geometry training epochs (default: the configuration's 25; tiny: 3).
     #[arg(long)]
-    pub epochs: Option<usize>,
+    pub(crate) epochs: Option<usize>,
 }
 
 /// Each method's accuracy beside the paper's (Table I; appearance: the ablation's "w/o
@@ -287,7 +287,7 @@ fn refuse_foreign_folder(data: &std::path::Path) -> Result<()> {
     Ok(())
 }
 
-pub fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
+pub(crate) fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
     let start = Instant::now();
     let tiny = a.size == WorldSize::Tiny;
     let world_config = a.size.config(7);

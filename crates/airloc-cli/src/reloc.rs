@@ -23,20 +23,20 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 /// The weights every command takes.
 #[derive(Args, Clone)]
-pub struct Weights {
+pub(crate) struct Weights {
     /// NetVLAD weights: the release's .pth or ours (.bpk / .safetensors).
     #[arg(long)]
-    pub netvlad: PathBuf,
+    pub(crate) netvlad: PathBuf,
     /// Geometry module weights (needed by `airloc`).
     #[arg(long)]
-    pub geometry: Option<PathBuf>,
+    pub(crate) geometry: Option<PathBuf>,
     /// GCN encoder weights (needed by `gcn`, `gcn-mean`).
     #[arg(long)]
-    pub gcn: Option<PathBuf>,
+    pub(crate) gcn: Option<PathBuf>,
 }
 
 impl Weights {
-    pub fn load(&self, device: &Device) -> Result<Encoders> {
+    pub(crate) fn load(&self, device: &Device) -> Result<Encoders> {
         Encoders::load(
             device.clone(),
             &self.netvlad,
@@ -49,21 +49,21 @@ impl Weights {
 
 /// How answers are judged: a calibration (`airloc calibrate`) and the precision it aims at.
 #[derive(Args, Clone, Default)]
-pub struct Judging {
+pub(crate) struct Judging {
     /// A calibration written by `airloc calibrate` (default: the one the database holds, if
     /// any). Every answer then carries a confidence (the probability that its room is right) and
     /// a verdict: `room`, or `unknown` below the threshold of the target precision.
     #[arg(long, value_name = "FILE")]
-    pub calibration: Option<PathBuf>,
+    pub(crate) calibration: Option<PathBuf>,
     /// The precision the accepted answers aim at, in (0, 1] (default: the calibration's own,
     /// 0.95 unless `airloc calibrate --precision` said otherwise).
     #[arg(long, allow_hyphen_values = true, value_parser = crate::values::number::<f64>(crate::values::PROBABILITY))]
-    pub precision: Option<f64>,
+    pub(crate) precision: Option<f64>,
 }
 
 impl Judging {
     /// The calibration given, else `held` (the database's), at the precision given.
-    pub fn resolve(&self, held: Option<Calibration>) -> Result<Option<Calibration>> {
+    pub(crate) fn resolve(&self, held: Option<Calibration>) -> Result<Option<Calibration>> {
         let c = match &self.calibration {
             Some(p) => Some(Calibration::read(p)?),
             None => held,
@@ -81,14 +81,14 @@ impl Judging {
 
 /// `airloc calibrate`: fit the confidence of every method on validation buildings.
 #[derive(Args)]
-pub struct CalibrateArgs {
+pub(crate) struct CalibrateArgs {
     /// Dataset root (release layout) or cache folder.
     #[arg(long)]
-    pub data: PathBuf,
+    pub(crate) data: PathBuf,
     /// The validation buildings (never one a table reports: `test*` and the release's test
     /// split are refused).
     #[command(flatten)]
-    pub buildings: crate::buildings::Select,
+    pub(crate) buildings: crate::buildings::Select,
     /// Buildings whose rooms join the validation rooms' list as further rooms to answer with,
     /// comma-separated (their queries are not asked): the validation answers are sampled in lists
     /// of every size from one building's to all of them, so that the confidence carries to
@@ -96,39 +96,39 @@ pub struct CalibrateArgs {
     /// distractors: the split's last building is calibrated on (the one `airloc train --split
     /// train` holds out for validation), the other ten are the distractors.
     #[arg(long, value_name = "NAMES", value_delimiter = ',')]
-    pub distractors: Vec<String>,
+    pub(crate) distractors: Vec<String>,
     /// Database images per room to calibrate at, comma-separated (K is one of the model's
     /// inputs, so the confidence carries to the K between them).
     #[arg(long, value_delimiter = ',', default_value = "1,2,3,5,10")]
-    pub k: Vec<usize>,
+    pub(crate) k: Vec<usize>,
     /// Methods, comma-separated (default: those the given weights allow).
     #[arg(long = "method", value_enum, value_delimiter = ',')]
-    pub methods: Vec<Method>,
+    pub(crate) methods: Vec<Method>,
     #[command(flatten)]
-    pub weights: Weights,
+    pub(crate) weights: Weights,
     /// T_diff of the `airloc` answers calibrated.
     #[arg(long, default_value_t = Ensemble::default().t_diff, allow_hyphen_values = true, value_parser = crate::values::number::<f32>(crate::values::NON_NEGATIVE))]
-    pub t_diff: f32,
+    pub(crate) t_diff: f32,
     /// w of the `airloc` answers calibrated.
     #[arg(long, default_value_t = Ensemble::default().w, allow_hyphen_values = true, value_parser = crate::values::number::<f32>(crate::values::NON_NEGATIVE))]
-    pub w: f32,
+    pub(crate) w: f32,
     /// The precision the `room` verdicts aim at; `--precision` of locate, eval and serve
     /// changes it without fitting again.
     #[arg(long, default_value_t = DEFAULT_PRECISION, allow_hyphen_values = true, value_parser = crate::values::number::<f64>(crate::values::PROBABILITY))]
-    pub precision: f64,
+    pub(crate) precision: f64,
     /// The share of queries expected from rooms the database does not hold, in [0, 1): the
     /// validation answers against a database without their room are weighted to it.
     #[arg(long, default_value_t = DEFAULT_UNKNOWN_SHARE, allow_hyphen_values = true, value_parser = crate::values::number::<f64>(crate::values::CHANCE))]
-    pub unknown_share: f64,
+    pub(crate) unknown_share: f64,
     /// The calibration file to write (.json).
     #[arg(long, value_parser = crate::values::output(&["json"], false))]
-    pub out: PathBuf,
+    pub(crate) out: PathBuf,
     #[command(flatten)]
-    pub json: JsonArg,
+    pub(crate) json: JsonArg,
 }
 
 #[derive(Subcommand)]
-pub enum DbCommand {
+pub(crate) enum DbCommand {
     /// Build the room database of one or more buildings from K images per room.
     Build {
         /// Dataset root (release layout) or cache folder.
@@ -160,117 +160,117 @@ pub enum DbCommand {
 
 #[derive(Args)]
 #[command(group(clap::ArgGroup::new("query").required(true).args(["points", "image"])))]
-pub struct LocateArgs {
+pub(crate) struct LocateArgs {
     /// A database written by `airloc db build`.
     #[arg(long)]
-    pub db: PathBuf,
+    pub(crate) db: PathBuf,
     /// The query's keypoints file (`points/<id>.pkl`); twice for a pair.
     #[arg(long, conflicts_with = "image")]
-    pub points: Vec<PathBuf>,
+    pub(crate) points: Vec<PathBuf>,
     /// The instance mask, one per --points or --image, in their order: the release's
     /// `<id>_instance-seg.png`, or any single-channel PNG of the photo's size.
     #[arg(long, required = true)]
-    pub mask: Vec<PathBuf>,
+    pub(crate) mask: Vec<PathBuf>,
     /// A photo instead (PNG or JPEG): keypoints computed here with SuperPoint; twice for a pair.
     #[arg(long, requires = "superpoint")]
-    pub image: Vec<PathBuf>,
+    pub(crate) image: Vec<PathBuf>,
     /// SuperPoint weights for --image (the release's `points_model.pth`).
     #[arg(long)]
-    pub superpoint: Option<PathBuf>,
+    pub(crate) superpoint: Option<PathBuf>,
     #[command(flatten)]
-    pub superpoint_settings: crate::extract::SuperPointArgs,
+    pub(crate) superpoint_settings: crate::extract::SuperPointArgs,
     #[command(flatten)]
-    pub weights: Weights,
+    pub(crate) weights: Weights,
     /// How rooms are scored.
     #[arg(long, value_enum, default_value_t = Method::Airloc)]
-    pub method: Method,
+    pub(crate) method: Method,
     /// Only rooms of this building (default: every room of the database, all its buildings).
     #[arg(long = "building", value_name = "NAME")]
-    pub scene: Option<String>,
+    pub(crate) scene: Option<String>,
     /// T_diff: geometry is consulted where the appearance gap between the best two rooms is
     /// below it (`airloc` only; the paper's Table V).
     #[arg(long, default_value_t = Ensemble::default().t_diff, allow_hyphen_values = true, value_parser = crate::values::number::<f32>(crate::values::NON_NEGATIVE))]
-    pub t_diff: f32,
+    pub(crate) t_diff: f32,
     /// w: the geometry score's weight where it is consulted (`airloc` only; Table VI).
     #[arg(long, default_value_t = Ensemble::default().w, allow_hyphen_values = true, value_parser = crate::values::number::<f32>(crate::values::NON_NEGATIVE))]
-    pub w: f32,
+    pub(crate) w: f32,
     /// Rooms to print.
     #[arg(long, default_value_t = 5, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
-    pub top: usize,
+    pub(crate) top: usize,
     #[command(flatten)]
-    pub judging: Judging,
+    pub(crate) judging: Judging,
     /// Also list, per query object, the object of the answered room it matched (instance id,
     /// cosine); in the JSON as `matches`.
     #[arg(long)]
-    pub matches: bool,
+    pub(crate) matches: bool,
     /// Draw why (.png): the query's mask, each object in the colour of the room object it
     /// matched, beside the answered room's database image with a line between matched objects.
     #[arg(long, value_name = "FILE.png", value_parser = crate::values::output(&["png"], false))]
-    pub explain: Option<PathBuf>,
+    pub(crate) explain: Option<PathBuf>,
     #[command(flatten)]
-    pub json: JsonArg,
+    pub(crate) json: JsonArg,
 }
 
 #[derive(Args)]
-pub struct EvalArgs {
+pub(crate) struct EvalArgs {
     /// Dataset root (release layout) or cache folder.
     #[arg(long)]
-    pub data: PathBuf,
+    pub(crate) data: PathBuf,
     #[command(flatten)]
-    pub buildings: crate::buildings::Select,
+    pub(crate) buildings: crate::buildings::Select,
     /// Database images per room (the paper's K), comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "1")]
-    pub k: Vec<usize>,
+    pub(crate) k: Vec<usize>,
     /// Methods, comma-separated (default: those the given weights allow).
     #[arg(long = "method", value_enum, value_delimiter = ',')]
-    pub methods: Vec<Method>,
+    pub(crate) methods: Vec<Method>,
     #[command(flatten)]
-    pub weights: Weights,
+    pub(crate) weights: Weights,
     /// Which rooms each query is scored against: `all` (the release's protocol: the rooms of
     /// every evaluated building in one list) or `building` (only its own building's rooms).
     #[arg(long, value_enum, default_value_t = Scope::All)]
-    pub scope: Scope,
+    pub(crate) scope: Scope,
     /// Images per query: 1, or 2 for pairs.
     #[arg(long, default_value_t = 1)]
-    pub query_images: usize,
+    pub(crate) query_images: usize,
     /// T_diff values, comma-separated (several: the sweep of Table V).
     #[arg(long, value_delimiter = ',', default_values_t = [Ensemble::default().t_diff], allow_hyphen_values = true, value_parser = crate::values::number::<f32>(crate::values::NON_NEGATIVE))]
-    pub t_diff: Vec<f32>,
+    pub(crate) t_diff: Vec<f32>,
     /// w values, comma-separated (several: the sweep of Table VI).
     #[arg(long, value_delimiter = ',', default_values_t = [Ensemble::default().w], allow_hyphen_values = true, value_parser = crate::values::number::<f32>(crate::values::NON_NEGATIVE))]
-    pub w: Vec<f32>,
+    pub(crate) w: Vec<f32>,
     /// The ensemble `airloc train` chose on validation (`ensemble.toml` beside its checkpoint):
     /// reported beside the main T_diff and w, which it does not replace.
     #[arg(long)]
-    pub ensemble: Option<PathBuf>,
+    pub(crate) ensemble: Option<PathBuf>,
     #[command(flatten)]
-    pub json: JsonArg,
+    pub(crate) json: JsonArg,
     /// Write the PR curves (Fig. 6) as PNG here, an SVG beside it, and beside them (`<name>_*.png`)
     /// accuracy against K, the T_diff and w sweeps when several are given, and each
     /// building's confusion matrix.
     #[arg(long, value_parser = crate::values::output(&["png"], false))]
-    pub plot: Option<PathBuf>,
+    pub(crate) plot: Option<PathBuf>,
     /// Write every query's answer here as JSON, for error analysis: per method and K (airloc at
     /// the main T_diff and w), the query's images, its room, whether it was right, whether
     /// geometry was consulted, and every room ranked with its score.
     #[arg(long, value_name = "FILE", value_parser = crate::values::output(&["json"], true))]
-    pub predictions: Option<PathBuf>,
+    pub(crate) predictions: Option<PathBuf>,
     /// Worker threads over the buildings (default: the cores on CPU devices, one on wgpu). The
     /// results do not depend on it.
     #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
-    pub threads: Option<u64>,
+    pub(crate) threads: Option<u64>,
     /// Judge every answer: verdicts, confidence and their figures (precision of the accepted
     /// answers, right answers accepted, unknown rooms refused, calibration error).
     #[command(flatten)]
-    pub judging: Judging,
+    pub(crate) judging: Judging,
     /// Leave rooms out of the databases, so that their queries are right only when answered
     /// `unknown`: a share of each building's rooms in [0, 1) drawn by --seed (e.g. 0.25), or
     /// rooms named building/room, comma-separated.
     #[arg(long, value_name = "SHARE|ROOMS")]
-    pub unknown_rooms: Option<String>,
+    pub(crate) unknown_rooms: Option<String>,
     /// The seed of the rooms --unknown-rooms draws.
     #[arg(long, default_value_t = 0)]
-    pub seed: u64,
+    pub(crate) seed: u64,
 }
 
 /// `--unknown-rooms`: a share, or rooms by name.
@@ -298,7 +298,7 @@ pub(crate) fn unknown_rooms(given: Option<&str>, seed: u64) -> Result<UnknownRoo
 }
 
 /// A bar of `len` steps labelled `what`.
-pub fn bar(len: usize, what: &str) -> ProgressBar {
+pub(crate) fn bar(len: usize, what: &str) -> ProgressBar {
     crate::log::bar(len as u64)
         .with_style(
             ProgressStyle::with_template(
@@ -311,7 +311,7 @@ pub fn bar(len: usize, what: &str) -> ProgressBar {
 }
 
 /// The named scenes of a dataset (all of them when none is named), loaded one by one with a bar.
-pub fn load_scenes(data: &Path, names: &[String]) -> Result<Vec<SceneData>> {
+pub(crate) fn load_scenes(data: &Path, names: &[String]) -> Result<Vec<SceneData>> {
     let dataset = Dataset::open(data)?;
     let names = dataset.scenes_or_all(names);
     let pb = bar(names.len(), "loading");
@@ -327,7 +327,7 @@ pub fn load_scenes(data: &Path, names: &[String]) -> Result<Vec<SceneData>> {
     Ok(scenes)
 }
 
-pub fn run_db(cmd: DbCommand, device: &Device) -> Result<()> {
+pub(crate) fn run_db(cmd: DbCommand, device: &Device) -> Result<()> {
     match cmd {
         DbCommand::Build {
             data,
@@ -466,7 +466,7 @@ pub(crate) fn check_pairs(what: &str, given: usize, masks: usize) -> Result<()> 
     Ok(())
 }
 
-pub fn run_locate(a: LocateArgs, device: &Device) -> Result<()> {
+pub(crate) fn run_locate(a: LocateArgs, device: &Device) -> Result<()> {
     let (given, what) = if a.image.is_empty() {
         (a.points.len(), "--points")
     } else {
@@ -636,7 +636,7 @@ fn methods_of(asked: &[Method], enc: &Encoders) -> Vec<Method> {
     }
 }
 
-pub fn run_eval(mut a: EvalArgs, device: &Device) -> Result<()> {
+pub(crate) fn run_eval(mut a: EvalArgs, device: &Device) -> Result<()> {
     // Each output path is checked by its value parser; standard output goes to one at most.
     let predictions_on_stdout = a
         .predictions
@@ -947,7 +947,7 @@ pub(crate) fn print_verdicts(r: &Report, opts: &EvalOptions) {
 }
 
 /// The paper's tables: accuracy (Table I), PR-AUC (Table II), best F1; sweeps (Tables V, VI).
-pub fn print_report(r: &Report, opts: &EvalOptions) {
+pub(crate) fn print_report(r: &Report, opts: &EvalOptions) {
     println!(
         "buildings {}; scope {}: {}; {} image(s) per query; airloc at T_diff {} and w {}",
         r.scenes.join(", "),
@@ -1107,7 +1107,7 @@ pub fn print_report(r: &Report, opts: &EvalOptions) {
 
 /// `airloc calibrate`: every method's confidence fitted on validation buildings, written as one
 /// file that `locate`, `eval`, `serve` and `db build --calibration` read.
-pub fn run_calibrate(a: CalibrateArgs, device: &Device) -> Result<()> {
+pub(crate) fn run_calibrate(a: CalibrateArgs, device: &Device) -> Result<()> {
     let (buildings, distractors) = crate::buildings::calibration(&a.buildings, &a.distractors)?;
     let enc = a.weights.load(device)?;
     let dataset = Dataset::open(&a.data)?;

@@ -11,116 +11,116 @@ use clap::Args;
 use crate::reloc::Weights;
 
 #[derive(Args)]
-pub struct ServeArgs {
+pub(crate) struct ServeArgs {
     /// A room database (`airloc db build`); repeat for several files. New buildings go to the
     /// first.
     #[arg(long, required = true)]
-    pub db: Vec<PathBuf>,
+    pub(crate) db: Vec<PathBuf>,
     #[command(flatten)]
-    pub weights: Weights,
+    pub(crate) weights: Weights,
     /// SuperPoint weights: photos and masks are then accepted as multipart uploads.
     #[arg(long)]
-    pub superpoint: Option<PathBuf>,
+    pub(crate) superpoint: Option<PathBuf>,
     #[command(flatten)]
-    pub superpoint_settings: crate::extract::SuperPointArgs,
+    pub(crate) superpoint_settings: crate::extract::SuperPointArgs,
     /// Address to listen on (port 0: any free port, printed).
     #[arg(long, default_value = "127.0.0.1:8080")]
-    pub listen: SocketAddr,
+    pub(crate) listen: SocketAddr,
     /// A file holding the bearer token that writes need (without it, writes are refused).
     #[arg(long)]
-    pub token_file: Option<PathBuf>,
+    pub(crate) token_file: Option<PathBuf>,
     /// Reads (locate, buildings, metrics) need the token too.
     #[arg(long, requires = "token_file")]
-    pub protect_reads: bool,
+    pub(crate) protect_reads: bool,
     /// Largest request body, MiB.
     #[arg(long, default_value_t = 16)]
-    pub max_body_mib: usize,
+    pub(crate) max_body_mib: usize,
     /// Milliseconds a client has to send its whole request; past it: 408.
     #[arg(long, default_value_t = 10_000)]
-    pub read_timeout_ms: u64,
+    pub(crate) read_timeout_ms: u64,
     /// Milliseconds the service has to answer a request once read; past it: 503 with
     /// Retry-After.
     #[arg(long, default_value_t = 10_000)]
-    pub answer_timeout_ms: u64,
+    pub(crate) answer_timeout_ms: u64,
     /// Queries waiting at most; past it the service answers 503.
     #[arg(long, default_value_t = 256)]
-    pub queue: usize,
+    pub(crate) queue: usize,
     /// Queries relocalized together at most.
     #[arg(long, default_value_t = 32)]
-    pub max_batch: usize,
+    pub(crate) max_batch: usize,
     /// How long a batch waits for more queries after its first, milliseconds (0: it takes
     /// what is queued and goes; under load, queries queue while a batch is answered).
     #[arg(long, default_value_t = 0.0, allow_hyphen_values = true, value_parser = crate::values::number::<f64>(crate::values::NON_NEGATIVE))]
-    pub batch_wait_ms: f64,
+    pub(crate) batch_wait_ms: f64,
     /// Threads answering batches (default: the cores on CPU devices, one on wgpu).
     #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
-    pub workers: Option<u64>,
+    pub(crate) workers: Option<u64>,
     /// Rooms answered when a query does not say.
     #[arg(long, default_value_t = 5, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
-    pub top: usize,
+    pub(crate) top: usize,
     #[command(flatten)]
-    pub judging: crate::reloc::Judging,
+    pub(crate) judging: crate::reloc::Judging,
 }
 
 /// `airloc request`: the JSON body of `POST /v1/locate` from the release's files.
 #[derive(Args)]
-pub struct RequestArgs {
+pub(crate) struct RequestArgs {
     /// The query's keypoints file (`points/<id>.pkl`); twice for a pair.
     #[arg(long, required = true)]
-    pub points: Vec<PathBuf>,
+    pub(crate) points: Vec<PathBuf>,
     /// Its instance mask (`raw_data/<id>_instance-seg.png`), one per --points, in their order.
     #[arg(long, required = true)]
-    pub mask: Vec<PathBuf>,
+    pub(crate) mask: Vec<PathBuf>,
     /// Only rooms of this building (default: every room the service holds).
     #[arg(long, value_name = "NAME")]
-    pub building: Option<String>,
+    pub(crate) building: Option<String>,
     /// How rooms are scored: airloc (the service's default), appearance, or a baseline the
     /// database was built for.
     #[arg(long)]
-    pub method: Option<String>,
+    pub(crate) method: Option<String>,
     /// Rooms to answer (the service's default: its --top).
     #[arg(long, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
-    pub top: Option<usize>,
+    pub(crate) top: Option<usize>,
     /// T_diff (`airloc` only; the paper's Table V; default: the service's).
     #[arg(long, allow_hyphen_values = true, value_parser = crate::values::number::<f32>(crate::values::NON_NEGATIVE))]
-    pub t_diff: Option<f32>,
+    pub(crate) t_diff: Option<f32>,
     /// w (`airloc` only; Table VI; default: the service's).
     #[arg(long, allow_hyphen_values = true, value_parser = crate::values::number::<f32>(crate::values::NON_NEGATIVE))]
-    pub w: Option<f32>,
+    pub(crate) w: Option<f32>,
     /// Ask for each query object's best match in the answered room (`matches`).
     #[arg(long)]
-    pub explain: bool,
+    pub(crate) explain: bool,
     /// Descriptors as the release's nested lists of floats, not base64 (`descs_b64`): larger
     /// and slower to parse, readable by any JSON tool.
     #[arg(long)]
-    pub lists: bool,
+    pub(crate) lists: bool,
     /// Where to write the body (written whole or not at all); `-` or absent: stdout.
     #[arg(long, value_name = "FILE", value_parser = crate::values::output(&["json"], true))]
-    pub out: Option<PathBuf>,
+    pub(crate) out: Option<PathBuf>,
 }
 
 #[derive(Args)]
-pub struct BenchServeArgs {
+pub(crate) struct BenchServeArgs {
     /// Database sizes, rooms (10 objects of 60 keypoints each, release widths).
     #[arg(long, value_delimiter = ',', default_value = "20,100,1000")]
-    pub rooms: Vec<usize>,
+    pub(crate) rooms: Vec<usize>,
     /// Seconds per measurement.
     #[arg(long, default_value_t = 3.0, allow_hyphen_values = true, value_parser = crate::values::number::<f64>(crate::values::NON_NEGATIVE))]
-    pub seconds: f64,
+    pub(crate) seconds: f64,
     /// Concurrent clients at saturation and at 80 % of it.
     #[arg(long, default_value_t = 16)]
-    pub clients: usize,
+    pub(crate) clients: usize,
     /// Requests per measurement at most.
     #[arg(long, default_value_t = 20_000)]
-    pub max_requests: usize,
+    pub(crate) max_requests: usize,
     /// How long a batch waits for more queries, milliseconds (passed to `airloc serve`).
     #[arg(long, default_value_t = 0.0, allow_hyphen_values = true, value_parser = crate::values::number::<f64>(crate::values::NON_NEGATIVE))]
-    pub batch_wait_ms: f64,
+    pub(crate) batch_wait_ms: f64,
     /// Batch workers (passed to `airloc serve`; default: its default).
     #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
-    pub workers: Option<u64>,
+    pub(crate) workers: Option<u64>,
     #[command(flatten)]
-    pub json: crate::json::JsonArg,
+    pub(crate) json: crate::json::JsonArg,
 }
 
 #[cfg(not(feature = "serve"))]
@@ -132,24 +132,24 @@ pub(crate) fn missing() -> anyhow::Error {
 }
 
 #[cfg(not(feature = "serve"))]
-pub fn run(_: ServeArgs, _: &airloc_model::Device) -> Result<()> {
+pub(crate) fn run(_: ServeArgs, _: &airloc_model::Device) -> Result<()> {
     Err(missing())
 }
 
 #[cfg(not(feature = "serve"))]
-pub fn request(_: RequestArgs) -> Result<()> {
+pub(crate) fn request(_: RequestArgs) -> Result<()> {
     Err(missing())
 }
 
 #[cfg(not(feature = "serve"))]
-pub fn bench(_: BenchServeArgs, _: &str, _: &airloc_model::Device) -> Result<()> {
+pub(crate) fn bench(_: BenchServeArgs, _: &str, _: &airloc_model::Device) -> Result<()> {
     Err(missing())
 }
 
 #[cfg(feature = "serve")]
 pub(crate) use with_service::{Cleanup, spawn};
 #[cfg(feature = "serve")]
-pub use with_service::{bench, request, run};
+pub(crate) use with_service::{bench, request, run};
 
 #[cfg(feature = "serve")]
 mod with_service {
@@ -168,7 +168,7 @@ mod with_service {
 
     use super::{BenchServeArgs, RequestArgs, ServeArgs};
 
-    pub fn request(a: RequestArgs) -> Result<()> {
+    pub(crate) fn request(a: RequestArgs) -> Result<()> {
         crate::reloc::check_pairs("--points", a.points.len(), a.mask.len())?;
         let mut images = Vec::new();
         for (points, mask) in a.points.iter().zip(&a.mask) {
@@ -198,7 +198,7 @@ mod with_service {
         Ok(())
     }
 
-    pub fn run(a: ServeArgs, device: &Device) -> Result<()> {
+    pub(crate) fn run(a: ServeArgs, device: &Device) -> Result<()> {
         let enc = a.weights.load(device)?;
         let extractor = a
             .superpoint
@@ -315,7 +315,7 @@ mod with_service {
     }
 
     /// The service on `backend` (`device`, which also builds the workload's databases).
-    pub fn bench(a: BenchServeArgs, backend: &str, device: &Device) -> Result<()> {
+    pub(crate) fn bench(a: BenchServeArgs, backend: &str, device: &Device) -> Result<()> {
         let dir = std::env::temp_dir().join(format!("airloc-bench-serve-{}", std::process::id()));
         std::fs::create_dir_all(&dir)?;
         let _cleanup = Cleanup(dir.clone());

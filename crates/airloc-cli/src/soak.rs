@@ -7,33 +7,33 @@
 use clap::Args;
 
 #[derive(Args)]
-pub struct SoakArgs {
+pub(crate) struct SoakArgs {
     /// Minutes to run.
     #[arg(long, default_value_t = 1.0, allow_hyphen_values = true, value_parser = crate::values::number::<f64>(crate::values::POSITIVE))]
-    pub minutes: f64,
+    pub(crate) minutes: f64,
     /// Seconds between kills, on average (each drawn from half to one and a half of it).
     #[arg(long, default_value_t = 3.0, allow_hyphen_values = true, value_parser = crate::values::number::<f64>(crate::values::POSITIVE))]
-    pub kill_every: f64,
+    pub(crate) kill_every: f64,
     /// The share of the run at its start without kills, in which memory and latency are watched.
     #[arg(long, default_value_t = 0.3, allow_hyphen_values = true, value_parser = crate::values::number::<f64>(crate::values::CHANCE))]
-    pub steady_share: f64,
+    pub(crate) steady_share: f64,
     /// Clients sending queries back to back.
     #[arg(long, default_value_t = 4)]
-    pub clients: usize,
+    pub(crate) clients: usize,
     /// Rooms in the database besides the one written to (10 objects of 60 keypoints each).
     #[arg(long, default_value_t = 20)]
-    pub rooms: usize,
+    pub(crate) rooms: usize,
     #[command(flatten)]
-    pub json: crate::json::JsonArg,
+    pub(crate) json: crate::json::JsonArg,
 }
 
 #[cfg(not(feature = "serve"))]
-pub fn run(_: SoakArgs, _: &str, _: &airloc_model::Device) -> anyhow::Result<()> {
+pub(crate) fn run(_: SoakArgs, _: &str, _: &airloc_model::Device) -> anyhow::Result<()> {
     Err(crate::serve::missing())
 }
 
 #[cfg(feature = "serve")]
-pub use with_service::run;
+pub(crate) use with_service::run;
 
 #[cfg(feature = "serve")]
 mod with_service {
@@ -221,7 +221,7 @@ mod with_service {
         shared.writer_idle.store(true, Ordering::SeqCst);
     }
 
-    pub fn run(a: SoakArgs, backend: &str, device: &Device) -> Result<()> {
+    pub(crate) fn run(a: SoakArgs, backend: &str, device: &Device) -> Result<()> {
         if !(a.kill_every.is_finite() && a.kill_every >= 0.2) {
             bail!(
                 "--kill-every must be 0.2 seconds or more, found {}",

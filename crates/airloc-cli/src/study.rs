@@ -22,59 +22,59 @@ use serde::Serialize;
 use crate::json::JsonArg;
 
 #[derive(Subcommand)]
-pub enum StudyCommand {
+pub(crate) enum StudyCommand {
     /// Geometry's gain over world seeds x training seeds, against the null and the ceiling.
     Geometry(GeometryStudyArgs),
 }
 
 #[derive(Args)]
-pub struct GeometryStudyArgs {
+pub(crate) struct GeometryStudyArgs {
     /// World seeds, comma-separated: one generated world each.
     #[arg(long, value_delimiter = ',', default_values_t = [7u64, 8, 9])]
-    pub world_seeds: Vec<u64>,
+    pub(crate) world_seeds: Vec<u64>,
     /// Training seeds, comma-separated: one geometry module per world and seed.
     #[arg(long, value_delimiter = ',', default_values_t = [0u64, 1])]
-    pub train_seeds: Vec<u64>,
+    pub(crate) train_seeds: Vec<u64>,
     /// A JSON world configuration (as `dataset generate --config`; default: the embedded
     /// default world); each world seed replaces its seed. It needs validation buildings.
     #[arg(long)]
-    pub world: Option<PathBuf>,
+    pub(crate) world: Option<PathBuf>,
     /// The geometry training configuration (default: the quickstart's,
     /// configs/train_geometry_synthetic.toml); its data, buildings, NetVLAD, seed and out are the
     /// study's.
     #[arg(long)]
-    pub config: Option<PathBuf>,
+    pub(crate) config: Option<PathBuf>,
     /// Database images per room, comma-separated.
     #[arg(long, value_delimiter = ',', default_values_t = [1usize, 2, 3])]
-    pub k: Vec<usize>,
+    pub(crate) k: Vec<usize>,
     /// Where worlds, NetVLAD and trained modules go (reused when already there).
     #[arg(long, default_value = "studies/geometry", value_parser = crate::values::output_folder)]
-    pub out: PathBuf,
+    pub(crate) out: PathBuf,
     #[command(flatten)]
-    pub json: JsonArg,
+    pub(crate) json: JsonArg,
 }
 
 /// One module's result at one K, in points (the gain and null) or percent (accuracies).
 #[derive(Debug, Clone, Serialize)]
-pub struct Cell {
-    pub k: usize,
-    pub gain: f64,
-    pub gain_interval: [f64; 2],
-    pub won: usize,
-    pub lost: usize,
-    pub null_mean: f64,
-    pub null_p95: f64,
-    pub ceiling: f64,
-    pub geometry_alone: f64,
-    pub chance: f64,
+pub(crate) struct Cell {
+    pub(crate) k: usize,
+    pub(crate) gain: f64,
+    pub(crate) gain_interval: [f64; 2],
+    pub(crate) won: usize,
+    pub(crate) lost: usize,
+    pub(crate) null_mean: f64,
+    pub(crate) null_p95: f64,
+    pub(crate) ceiling: f64,
+    pub(crate) geometry_alone: f64,
+    pub(crate) chance: f64,
 }
 
 #[derive(Debug, Clone, Serialize)]
-pub struct StudyRow {
-    pub world_seed: u64,
-    pub train_seed: u64,
-    pub best_epoch: usize,
-    pub cells: Vec<Cell>,
+pub(crate) struct StudyRow {
+    pub(crate) world_seed: u64,
+    pub(crate) train_seed: u64,
+    pub(crate) best_epoch: usize,
+    pub(crate) cells: Vec<Cell>,
 }
 
 fn cells(report: &Report, ks: &[usize]) -> Vec<Cell> {
@@ -108,7 +108,7 @@ fn mean_sd(v: &[f64]) -> (f64, f64) {
     (m, var.sqrt())
 }
 
-pub fn run(cmd: StudyCommand, device: &Device) -> Result<()> {
+pub(crate) fn run(cmd: StudyCommand, device: &Device) -> Result<()> {
     let StudyCommand::Geometry(a) = cmd;
     let base: WorldConfig = match &a.world {
         Some(p) => serde_json::from_slice(

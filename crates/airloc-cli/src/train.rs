@@ -20,15 +20,15 @@ use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
 /// `airloc train [flags]` trains the geometry module; `airloc train objects` an object encoder.
 #[derive(Args)]
 #[command(args_conflicts_with_subcommands = true)]
-pub struct TrainCommand {
+pub(crate) struct TrainCommand {
     #[command(subcommand)]
-    pub objects: Option<TrainSub>,
+    pub(crate) objects: Option<TrainSub>,
     #[command(flatten)]
-    pub geometry: TrainArgs,
+    pub(crate) geometry: TrainArgs,
 }
 
 #[derive(Subcommand)]
-pub enum TrainSub {
+pub(crate) enum TrainSub {
     /// Train an object encoder (the GCN baseline, or NetVLAD from its k-means start) with the
     /// object-matching loss on pairs of images of one room.
     Objects(ObjectArgs),
@@ -36,49 +36,49 @@ pub enum TrainSub {
 
 /// The flags both trainers take; each overrides its configuration's field.
 #[derive(Args)]
-pub struct RunArgs {
+pub(crate) struct RunArgs {
     /// A TOML configuration (configs/train_geometry.toml and configs/train_objects.toml carry
     /// the release's values).
     #[arg(long)]
-    pub config: Option<PathBuf>,
+    pub(crate) config: Option<PathBuf>,
     /// The dataset: a root in the release's layout or a cache folder (the config's `data`).
     #[arg(long)]
-    pub data: Option<PathBuf>,
+    pub(crate) data: Option<PathBuf>,
     /// Training buildings (the release's scenes), comma-separated (the config's `buildings`).
     #[arg(long = "building", value_delimiter = ',', value_name = "NAMES")]
-    pub scenes: Vec<String>,
+    pub(crate) scenes: Vec<String>,
     /// Train on the release's split instead of --building: `train` (its 11 training buildings; validation on --val-building, else the last of them, held out).
     #[arg(long, value_enum, conflicts_with = "scenes")]
-    pub split: Option<crate::buildings::SplitArg>,
+    pub(crate) split: Option<crate::buildings::SplitArg>,
     /// Validation buildings, held out of training (default: the last training building, when
     /// there are two or more; never a building a table reports).
     #[arg(long = "val-building", value_delimiter = ',', value_name = "NAMES")]
-    pub val_scenes: Vec<String>,
+    pub(crate) val_scenes: Vec<String>,
     /// Train on every training building and validate on none.
     #[arg(long, conflicts_with = "val_scenes")]
-    pub no_val: bool,
+    pub(crate) no_val: bool,
     /// NetVLAD weights: frozen, for validating the full airloc method (`train`); the start to
     /// fine-tune (`train objects --encoder netvlad`).
     #[arg(long)]
-    pub netvlad: Option<PathBuf>,
+    pub(crate) netvlad: Option<PathBuf>,
     /// Epochs at most (the config's `epochs`).
     #[arg(long)]
-    pub epochs: Option<usize>,
+    pub(crate) epochs: Option<usize>,
     /// Adam's learning rate (the config's `[adam] lr`).
     #[arg(long, allow_hyphen_values = true, value_parser = crate::values::number::<f64>(crate::values::POSITIVE))]
-    pub lr: Option<f64>,
+    pub(crate) lr: Option<f64>,
     /// Queries (`train`) or image pairs (`train objects`) per batch.
     #[arg(long)]
-    pub batch: Option<usize>,
+    pub(crate) batch: Option<usize>,
     /// Seed of initialisation, sampling and shuffling: a run is reproducible from it.
     #[arg(long)]
-    pub seed: Option<u64>,
+    pub(crate) seed: Option<u64>,
     /// Folder for the epoch checkpoints, best.bpk, log.csv and curves.png (the config's `out`).
     #[arg(long, value_parser = crate::values::output_folder)]
-    pub out: Option<PathBuf>,
+    pub(crate) out: Option<PathBuf>,
     /// Continue from a checkpoint written by a run of the same task and widths.
     #[arg(long)]
-    pub resume: Option<PathBuf>,
+    pub(crate) resume: Option<PathBuf>,
 }
 
 /// A configuration read from `--config` (or the default) with the flags of `RunArgs` applied:
@@ -158,18 +158,18 @@ fn hold_out(scenes: &mut Vec<String>, val: &mut Vec<String>, no_val: bool) {
 }
 
 #[derive(Args)]
-pub struct ObjectArgs {
+pub(crate) struct ObjectArgs {
     /// Which encoder to train (the config's `encoder`).
     #[arg(long, value_enum)]
-    pub encoder: Option<ObjectEncoder>,
+    pub(crate) encoder: Option<ObjectEncoder>,
     #[command(flatten)]
-    pub run: RunArgs,
+    pub(crate) run: RunArgs,
 }
 
 /// A geometry training recipe by name: the model's widths and the optimiser's settings, with
 /// the data, buildings and output left to the flags.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
-pub enum Recipe {
+pub(crate) enum Recipe {
     /// The release's (REFERENCE.md section 4, configs/train_geometry.toml): points encoder
     /// 12-32-64-128-256, hidden 512, 8 heads, 1,024 out, lr 1e-4, 35 epochs. Its checkpoints are
     /// the release's and load in its code.
@@ -193,7 +193,7 @@ pub(crate) fn recommended_file() -> Result<GeometryTrainConfig> {
 
 impl Recipe {
     /// The recipe's configuration, its paths and buildings the release's defaults.
-    pub fn config(self) -> Result<GeometryTrainConfig> {
+    pub(crate) fn config(self) -> Result<GeometryTrainConfig> {
         let mut cfg = GeometryTrainConfig::default();
         if self == Recipe::Recommended {
             let recipe = recommended_file()?;
@@ -212,37 +212,37 @@ impl Recipe {
 }
 
 #[derive(Args)]
-pub struct TrainArgs {
+pub(crate) struct TrainArgs {
     /// The recipe, unless --config names a file: `release` (the default) or `recommended`.
     #[arg(long, value_enum, conflicts_with = "config")]
-    pub recipe: Option<Recipe>,
+    pub(crate) recipe: Option<Recipe>,
     /// Database images per room (validation's K, and the least a training room is given).
     #[arg(long)]
-    pub k: Option<usize>,
+    pub(crate) k: Option<usize>,
     /// Draw each training room's K per step from K up to this (the release: always K).
     #[arg(long)]
-    pub k_max: Option<usize>,
+    pub(crate) k_max: Option<usize>,
     /// Use training rooms' database images beyond the largest K as extra queries.
     #[arg(long)]
-    pub database_queries: bool,
+    pub(crate) database_queries: bool,
     /// The chance that a training query is one image alone rather than a pair (the release: 0).
     #[arg(long, allow_hyphen_values = true, value_parser = crate::values::number::<f64>(crate::values::UNIT))]
-    pub single_images: Option<f64>,
+    pub(crate) single_images: Option<f64>,
     /// Score each step against the queries' own rooms and this many others drawn at random, not every training room (the release: every room).
     #[arg(long)]
-    pub negatives: Option<usize>,
+    pub(crate) negatives: Option<usize>,
     /// Dropout on the attention's hidden layer while training (the paper's GAT: 0.5; the release: 0).
     #[arg(long, allow_hyphen_values = true, value_parser = crate::values::number::<f64>(crate::values::CHANCE))]
-    pub dropout: Option<f64>,
+    pub(crate) dropout: Option<f64>,
     /// Who computes the steps: host (forward and backward by hand on host buffers; the default on flex and ndarray) or burn (burn's autodiff on the device; the default on wgpu). Both reproduce the release's steps
     #[arg(long, value_enum)]
-    pub engine: Option<crate::device::EngineArg>,
+    pub(crate) engine: Option<crate::device::EngineArg>,
     #[command(flatten)]
-    pub run: RunArgs,
+    pub(crate) run: RunArgs,
 }
 
 #[derive(Subcommand)]
-pub enum NetvladCommand {
+pub(crate) enum NetvladCommand {
     /// Initialise NetVLAD from k-means centroids of database descriptors.
     Init {
         /// The dataset: a root in the release's layout or a cache folder.
@@ -278,7 +278,7 @@ pub enum NetvladCommand {
     },
 }
 
-pub struct Bars {
+pub(crate) struct Bars {
     epochs: ProgressBar,
     batches: ProgressBar,
     /// Printed before each epoch's line (which run it is, when runs go side by side).
@@ -287,13 +287,13 @@ pub struct Bars {
 
 impl Bars {
     /// An epoch bar and a batch bar.
-    pub fn new(epochs: usize) -> Bars {
+    pub(crate) fn new(epochs: usize) -> Bars {
         Bars::within(&crate::log::multi(), "", epochs)
     }
 
     /// The bars of one of several runs going side by side in `multi`, their lines headed by
     /// `label`.
-    pub fn within(multi: &MultiProgress, label: &str, epochs: usize) -> Bars {
+    pub(crate) fn within(multi: &MultiProgress, label: &str, epochs: usize) -> Bars {
         let style = |t: &str| {
             ProgressStyle::with_template(&format!("{label:<9}{t}"))
                 .unwrap_or_else(|_| ProgressStyle::default_bar())
@@ -313,7 +313,7 @@ impl Bars {
         }
     }
 
-    pub fn finish(&self) {
+    pub(crate) fn finish(&self) {
         self.batches.finish_and_clear();
         self.epochs.finish();
     }
@@ -373,14 +373,14 @@ fn split(
     ))
 }
 
-pub fn run(cmd: TrainCommand, device: &Device) -> Result<()> {
+pub(crate) fn run(cmd: TrainCommand, device: &Device) -> Result<()> {
     match cmd.objects {
         Some(TrainSub::Objects(a)) => run_objects(a, device),
         None => run_geometry(cmd.geometry, device),
     }
 }
 
-pub fn run_objects(a: ObjectArgs, device: &Device) -> Result<()> {
+pub(crate) fn run_objects(a: ObjectArgs, device: &Device) -> Result<()> {
     let mut cfg = configure!(ObjectTrainConfig, &a.run);
     if let Some(e) = a.encoder {
         cfg.encoder = e;
@@ -437,7 +437,7 @@ pub fn run_objects(a: ObjectArgs, device: &Device) -> Result<()> {
     Ok(())
 }
 
-pub fn run_geometry(a: TrainArgs, device: &Device) -> Result<()> {
+pub(crate) fn run_geometry(a: TrainArgs, device: &Device) -> Result<()> {
     let base = a.recipe.unwrap_or(Recipe::Release).config()?;
     let mut cfg = configure!(GeometryTrainConfig, &a.run, base);
     if let Some(v) = a.k {
@@ -508,7 +508,7 @@ pub fn run_geometry(a: TrainArgs, device: &Device) -> Result<()> {
     Ok(())
 }
 
-pub fn run_netvlad(cmd: NetvladCommand, device: &Device) -> Result<()> {
+pub(crate) fn run_netvlad(cmd: NetvladCommand, device: &Device) -> Result<()> {
     match cmd {
         NetvladCommand::Init {
             data,

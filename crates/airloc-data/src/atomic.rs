@@ -12,7 +12,7 @@ pub use tempfile::{NamedTempFile, TempPath};
 use crate::{DataError, Result};
 
 /// The path that failed and why (for crates with errors of their own).
-pub type Failure = (PathBuf, std::io::Error);
+pub(crate) type Failure = (PathBuf, std::io::Error);
 
 /// A new temporary file beside `path`, named `.<name>.<what>XXXXXX<suffix>` (`what` may be
 /// empty), removed when dropped unless [`persist`]ed. The folder is created.

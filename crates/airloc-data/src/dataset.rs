@@ -79,11 +79,11 @@ impl Dataset {
 
     /// [`Dataset::load`], reading descriptors or not (a scene from the cache only; the release's
     /// layout is read whole).
-    pub fn load_with(&self, scene: &str, descriptors: Descriptors) -> Result<SceneData> {
+    pub(crate) fn load_with(&self, scene: &str, descriptors: Descriptors) -> Result<SceneData> {
         self.load_part(scene, descriptors, Part::Whole)
     }
 
-    /// [`Dataset::load_with`], only the images of `part` (from the release's layout the scene is
+    /// `Dataset::load_with`, only the images of `part` (from the release's layout the scene is
     /// read whole and the rest dropped).
     pub fn load_part(
         &self,

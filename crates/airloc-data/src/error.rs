@@ -52,11 +52,11 @@ pub type Result<T, E = DataError> = std::result::Result<T, E>;
 
 /// The index of the first NaN or infinity in `values`, if there is one: every reader checks what
 /// it reads with this, so a bad number stops at the file it came from.
-pub fn first_non_finite<T: Copy + Into<f64>>(values: &[T]) -> Option<usize> {
+pub(crate) fn first_non_finite<T: Copy + Into<f64>>(values: &[T]) -> Option<usize> {
     values.iter().position(|&v| !v.into().is_finite())
 }
 
-/// [`first_non_finite`] for `f32`s at memory speed: blocks of 64 are tested without a branch
+/// `first_non_finite` for `f32`s at memory speed: blocks of 64 are tested without a branch
 /// (all exponent bits set is NaN or infinity), and only a block that fails is searched.
 pub fn first_non_finite_f32(values: &[f32]) -> Option<usize> {
     const EXPONENT: u32 = 0x7f80_0000;
@@ -72,7 +72,13 @@ pub fn first_non_finite_f32(values: &[f32]) -> Option<usize> {
 }
 
 /// The error for a non-finite value at `index` of a field whose rows are `cols` wide.
-pub fn non_finite(path: &Path, field: &str, index: usize, cols: usize, value: f64) -> DataError {
+pub(crate) fn non_finite(
+    path: &Path,
+    field: &str,
+    index: usize,
+    cols: usize,
+    value: f64,
+) -> DataError {
     DataError::field(
         path,
         field,

@@ -75,18 +75,3 @@ fn singular_values(points: &[[f64; 2]]) -> [f64; 2] {
     };
     [big.sqrt(), small.sqrt()]
 }
-
-/// Features of many objects, row-major `Z x 12`.
-pub fn features_of_objects<'a>(
-    objects: impl IntoIterator<Item = &'a [[f64; 2]]>,
-) -> Result<Vec<f32>> {
-    let mut out = Vec::new();
-    for (i, o) in objects.into_iter().enumerate() {
-        let f = geometric_features(o).map_err(|e| FeatureError::Object {
-            object: i,
-            source: Box::new(e),
-        })?;
-        out.extend_from_slice(&f);
-    }
-    Ok(out)
-}

@@ -18,7 +18,7 @@ pub struct GreyImage {
 
 /// OpenCV's `RGB2GRAY` for 8-bit images: `0.299 R + 0.587 G + 0.114 B` in 14-bit fixed point,
 /// rounded.
-pub fn grey_of_rgb(r: u8, g: u8, b: u8) -> u8 {
+pub(crate) fn grey_of_rgb(r: u8, g: u8, b: u8) -> u8 {
     const SHIFT: u32 = 14;
     let v = 4899 * u32::from(r) + 9617 * u32::from(g) + 1868 * u32::from(b) + (1 << (SHIFT - 1));
     (v >> SHIFT) as u8

@@ -133,7 +133,7 @@ impl PickledTensor {
     }
 
     /// Is this a floating-point tensor?
-    pub fn is_float(&self) -> bool {
+    pub(crate) fn is_float(&self) -> bool {
         matches!(self.dtype, DType::F32 | DType::F64 | DType::F16)
     }
 }

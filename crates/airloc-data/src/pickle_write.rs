@@ -64,7 +64,7 @@ impl TensorOut {
 }
 
 /// Row-major strides of `shape`.
-pub fn contiguous_stride(shape: &[usize]) -> Vec<usize> {
+pub(crate) fn contiguous_stride(shape: &[usize]) -> Vec<usize> {
     let mut s = vec![1; shape.len()];
     for k in (0..shape.len().saturating_sub(1)).rev() {
         s[k] = s[k + 1] * shape[k + 1];
@@ -384,7 +384,7 @@ pub fn torch_state_dict_pickle(tensors: &[ZipTensor]) -> Vec<u8> {
 /// `dumps(&Py::Dict(vec![(Py::Str(key), Py::List(items))]), protocol)` written to `out` an item
 /// at a time, `item(i)` making the `i`-th of `n` when it is written: the same bytes, with one
 /// item in memory (a building's query file, written as it is generated).
-pub fn dump_dict_of_list(
+pub(crate) fn dump_dict_of_list(
     out: &mut impl std::io::Write,
     key: &str,
     n: usize,

@@ -91,7 +91,7 @@ fn read_bytes(path: &Path) -> Result<Vec<u8>> {
 }
 
 /// Parse a whole pickle file.
-pub fn read_pickle(path: &Path) -> Result<Value> {
+pub(crate) fn read_pickle(path: &Path) -> Result<Value> {
     let bytes = read_bytes(path)?;
     pickle::read_all(&bytes).map_err(|source| DataError::Pickle {
         path: path.to_path_buf(),
@@ -200,7 +200,7 @@ pub fn read_mask(path: &Path) -> Result<Mask> {
 }
 
 /// [`read_mask`] of a PNG's bytes; errors name `path`.
-pub fn decode_mask(bytes: &[u8], path: &Path) -> Result<Mask> {
+pub(crate) fn decode_mask(bytes: &[u8], path: &Path) -> Result<Mask> {
     let img = image::ImageReader::new(std::io::Cursor::new(bytes))
         .with_guessed_format()
         .map_err(|e| DataError::io(path, e))?
@@ -297,7 +297,7 @@ pub fn room_image_ids(room_dir: &Path) -> Result<Vec<u32>> {
 
 /// Image ids of a room's masks, ascending (from `raw_data/<id>_instance-seg.png`; none when the
 /// folder is absent).
-pub fn room_mask_ids(room_dir: &Path) -> Result<Vec<u32>> {
+pub(crate) fn room_mask_ids(room_dir: &Path) -> Result<Vec<u32>> {
     let dir = room_dir.join("raw_data");
     if !dir.is_dir() {
         return Ok(Vec::new());
@@ -400,7 +400,10 @@ pub fn read_query_file(path: &Path) -> Result<Vec<QueryImage>> {
 /// [`read_query_file`] one image at a time: the file is mapped, not read, and each image goes to
 /// `f` as the pickle yields it (see [`pickle::read_streaming`]), so memory holds a batch of
 /// images, not the scene. Returns how many images there were.
-pub fn for_each_query(path: &Path, mut f: impl FnMut(QueryImage) -> Result<()>) -> Result<usize> {
+pub(crate) fn for_each_query(
+    path: &Path,
+    mut f: impl FnMut(QueryImage) -> Result<()>,
+) -> Result<usize> {
     let file = fs::File::open(path).map_err(|e| DataError::io(path, e))?;
     // SAFETY: the map is read-only and lives only in this function; a file changed underneath
     // gives a parse error or wrong values, never undefined behaviour in the safe code reading it.

@@ -24,7 +24,7 @@ use crate::reloc::{self, DESC_DIM, ImageObjects, QueryImage, RawObject};
 use crate::{DataError, Result};
 
 /// Version written to `airloc.cache`.
-pub const CACHE_VERSION: &str = "1";
+pub(crate) const CACHE_VERSION: &str = "1";
 
 /// Whether loading a scene reads its keypoints' descriptors.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -139,7 +139,7 @@ impl SceneData {
     }
 
     /// Read only images 0..k-1 of every room (no queries); a missing one is an error naming it.
-    pub fn read_database(root: &Path, scene: &str, k: usize) -> Result<SceneData> {
+    pub(crate) fn read_database(root: &Path, scene: &str, k: usize) -> Result<SceneData> {
         Self::read_rooms(root, scene, Some(k))
     }
 
@@ -241,7 +241,7 @@ impl SceneData {
     }
 
     /// Import `scene` from the release's layout into the cache file `path` with the query file
-    /// streamed (see [`reloc::for_each_query`]): memory holds the database images and a batch
+    /// streamed (see `reloc::for_each_query`): memory holds the database images and a batch
     /// of queries, never the scene's queries whole. Returns the number of query images.
     pub fn import_release(root: &Path, scene: &str, path: &Path) -> Result<usize> {
         let s = Self::read_rooms(root, scene, None)?;
@@ -307,7 +307,7 @@ impl SceneData {
 
     /// The images of `part`, the descriptors read where `descriptors_of(query, n)` for the `n`-th
     /// query image (`query`) or database image (in file order).
-    pub fn load_cache_selected(
+    pub(crate) fn load_cache_selected(
         path: &Path,
         part: Part,
         descriptors_of: &dyn Fn(bool, usize) -> bool,
@@ -518,7 +518,7 @@ fn read_header(path: &Path, map: &[u8]) -> Result<CacheHeader> {
 }
 
 /// Whether each of `queries` is one of the first `n` of its room (in order).
-pub fn first_of_each_room(queries: &[QueryImage], n: usize) -> Vec<bool> {
+pub(crate) fn first_of_each_room(queries: &[QueryImage], n: usize) -> Vec<bool> {
     let mut seen: std::collections::HashMap<&str, usize> = Default::default();
     queries
         .iter()
@@ -557,7 +557,7 @@ pub fn cache_path(dir: &Path, scene: &str) -> PathBuf {
 /// ids) and the header stay in memory. [`CacheWriter::finish`] writes the safetensors header and
 /// then the data into a temporary file and renames it over the target, so a failure at any
 /// point leaves what was there.
-pub struct CacheWriter {
+pub(crate) struct CacheWriter {
     path: PathBuf,
     dataset: String,
     scene: String,

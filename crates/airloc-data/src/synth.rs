@@ -34,12 +34,12 @@ use crate::scene::{Room, SceneData, cache_path};
 use crate::{DataError, Result};
 
 /// Image size and intrinsics of Reloc110.
-pub const WIDTH: usize = 1920;
-pub const HEIGHT: usize = 1080;
-pub const FX: f64 = 960.0;
-pub const FY: f64 = 960.0;
-pub const CX: f64 = 960.5;
-pub const CY: f64 = 540.4;
+pub(crate) const WIDTH: usize = 1920;
+pub(crate) const HEIGHT: usize = 1080;
+pub(crate) const FX: f64 = 960.0;
+pub(crate) const FY: f64 = 960.0;
+pub(crate) const CX: f64 = 960.5;
+pub(crate) const CY: f64 = 540.4;
 
 /// Sizes and difficulty of a synthetic world. Each difficulty knob models one thing that makes
 /// Reloc110 hard (crate README, "What makes it hard"); every method sees the same world.
@@ -191,7 +191,7 @@ impl WorldConfig {
 
     /// Query images per room of building `b` (training buildings first): the held-out ones,
     /// test and validation alike, get `test_query_images`.
-    pub fn queries_of_building(&self, b: usize) -> usize {
+    pub(crate) fn queries_of_building(&self, b: usize) -> usize {
         if b < self.train_buildings {
             self.query_images
         } else {
@@ -1091,7 +1091,7 @@ impl World {
 }
 
 /// Name of the dataset folder the generator writes under `database_raw/`.
-pub const DATASET: &str = "synthetic";
+pub(crate) const DATASET: &str = "synthetic";
 
 /// Generate a world into `out` (the release's layout, the native cache under `out/cache`, and
 /// `out/world.json`). Deterministic in `config.seed`. `progress` is called once per room.

@@ -26,7 +26,7 @@ use crate::stats::wilson_interval;
 use crate::{InferError, Result};
 
 /// The calibration file's format version (2: the per-object evidence).
-pub const CALIBRATION_VERSION: u32 = 2;
+pub(crate) const CALIBRATION_VERSION: u32 = 2;
 
 /// The precision the verdict aims at when none is given.
 pub const DEFAULT_PRECISION: f64 = 0.95;
@@ -35,7 +35,7 @@ pub const DEFAULT_PRECISION: f64 = 0.95;
 pub const DEFAULT_UNKNOWN_SHARE: f64 = 0.25;
 
 /// Inputs of the confidence model, in this order (the first is the intercept).
-pub const EVIDENCE: [&str; EVIDENCE_LEN] = [
+pub(crate) const EVIDENCE: [&str; EVIDENCE_LEN] = [
     "intercept",
     "share of objects whose best room is the answer",
     "object margin over the best other room, mean",
@@ -52,13 +52,13 @@ pub const EVIDENCE: [&str; EVIDENCE_LEN] = [
 ];
 
 /// How many inputs the confidence model reads.
-pub const EVIDENCE_LEN: usize = 13;
+pub(crate) const EVIDENCE_LEN: usize = 13;
 
 /// A query object's margin over the best other room above which it is matched clearly.
 const CLEAR_MARGIN: f32 = 0.02;
 
 /// Bins of the reliability diagram and of the expected calibration error.
-pub const RELIABILITY_BINS: usize = 10;
+pub(crate) const RELIABILITY_BINS: usize = 10;
 
 /// Thresholds of the precision table a calibration keeps: `i / THRESHOLDS`.
 const THRESHOLDS: usize = 1000;
@@ -236,7 +236,7 @@ pub struct MethodCalibration {
     pub ensemble: Option<Ensemble>,
     /// The K the validation databases were built with.
     pub ks: Vec<usize>,
-    /// The logistic model over [`EVIDENCE`], standardised: `(x - mean) / scale`.
+    /// The logistic model over `EVIDENCE`, standardised: `(x - mean) / scale`.
     pub mean: Vec<f64>,
     pub scale: Vec<f64>,
     pub weights: Vec<f64>,
@@ -312,7 +312,7 @@ pub struct Judgement {
 
 impl Judgement {
     /// No calibration: the answered room, with no confidence.
-    pub const UNCALIBRATED: Judgement = Judgement {
+    pub(crate) const UNCALIBRATED: Judgement = Judgement {
         confidence: None,
         verdict: Verdict::Room,
     };
@@ -720,7 +720,7 @@ pub struct Bin {
     /// The bin's confidences: `[lo, hi)` (the last closed).
     pub range: [f64; 2],
     pub answers: f64,
-    pub mean_confidence: f64,
+    pub(crate) mean_confidence: f64,
     /// The share of its answered rooms that were right.
     pub accuracy: f64,
 }

@@ -22,10 +22,10 @@ use crate::places::{PlaceSet, Wants};
 use crate::{InferError, Result};
 
 /// Metadata key of a database file's header.
-pub const DATABASE_KEY: &str = "airloc.database";
+pub(crate) const DATABASE_KEY: &str = "airloc.database";
 /// Version written to the header. Version 2 keeps the images each room was made from (so that
 /// a room can be re-encoded with an image more); version 1 files are read, their rooms fixed.
-pub const DATABASE_VERSION: u32 = 2;
+pub(crate) const DATABASE_VERSION: u32 = 2;
 
 /// The database of one scene (building).
 #[derive(Debug, Clone)]
@@ -38,7 +38,7 @@ pub struct SceneDatabase {
     /// NetVLAD room objects laid out for matching.
     pub index: ObjectIndex,
     /// GCN room objects laid out for matching, when the database has them.
-    pub gcn_index: Option<ObjectIndex>,
+    pub(crate) gcn_index: Option<ObjectIndex>,
     /// The images each room was made from, when kept (databases written to a file).
     pub sources: Option<Vec<Arc<Vec<ImageObjects>>>>,
 }
@@ -211,7 +211,7 @@ impl SceneDatabase {
     }
 
     /// [`SceneDatabase::build`], keeping each room's images (for a file that can be updated).
-    pub fn build_keeping_images(
+    pub(crate) fn build_keeping_images(
         enc: &Encoders,
         scene: &SceneData,
         k: usize,
@@ -386,8 +386,9 @@ impl SceneDatabase {
         )
     }
 
-    /// A database from places assembled elsewhere (a building not in the release's layout).
-    pub fn from_places(
+    /// A database from places assembled elsewhere (the benchmarks' synthetic buildings).
+    #[cfg(any(test, feature = "bench"))]
+    pub(crate) fn from_places(
         enc: &Encoders,
         dataset: &str,
         scene: &str,
@@ -881,7 +882,7 @@ fn read_sources(
 
 /// Queries of one scene, encoded.
 #[derive(Debug, Clone)]
-pub struct QuerySet {
+pub(crate) struct QuerySet {
     pub places: PlaceSet,
     /// Queries left out (4 objects or fewer) with their object counts.
     pub skipped: Vec<(String, usize)>,
@@ -890,19 +891,10 @@ pub struct QuerySet {
 }
 
 impl QuerySet {
-    /// The queries of `scene` (one image each, or pairs), with what `wants` adds.
-    pub fn build(
-        enc: &Encoders,
-        scene: &SceneData,
-        per_query: usize,
-        wants: Wants,
-    ) -> Result<QuerySet> {
-        Self::build_range(enc, scene, per_query, wants, 0..scene.queries.len())
-    }
-
-    /// [`QuerySet::build`] of the queries whose first image is one of `which`: a scene's
+    /// The queries of `scene` (one image each, or pairs) whose first image is one of `which`, with
+    /// what `wants` adds: a scene's
     /// queries a chunk at a time, each query as it is in the whole set.
-    pub fn build_range(
+    pub(crate) fn build_range(
         enc: &Encoders,
         scene: &SceneData,
         per_query: usize,
@@ -925,7 +917,7 @@ impl QuerySet {
     /// [`QuerySet::build_range`] that moves the queries' descriptors out of `scene` rather than
     /// copying them (unless `wants` needs the whole images): the queries of `which` and their
     /// partners are left without objects.
-    pub fn build_range_taking(
+    pub(crate) fn build_range_taking(
         enc: &Encoders,
         scene: &mut SceneData,
         per_query: usize,

@@ -64,7 +64,7 @@ impl Fingerprints {
 }
 
 /// Fingerprint of a module's state: independent of the file format it came from.
-pub fn fingerprint(state: &StateDict) -> String {
+pub(crate) fn fingerprint(state: &StateDict) -> String {
     let mut h = Sha256::new();
     for (k, e) in &state.tensors {
         h.update(k.as_bytes());

@@ -441,7 +441,7 @@ impl EvalOptions {
         self.ensembles.first().copied().unwrap_or_default()
     }
 
-    /// The sweep of Table V or VI: see [`sweep_of`].
+    /// The sweep of Table V or VI: see `sweep_of`.
     pub fn sweep(&self, over_t_diff: bool) -> Vec<Ensemble> {
         sweep_of(&self.ensembles, over_t_diff)
     }
@@ -449,7 +449,7 @@ impl EvalOptions {
 
 /// The sweep of Table V (`T_diff` varied at the main `w`) or VI (`w` at the main `T_diff`):
 /// the ensembles that share the main one's (the first's) other setting, in order.
-pub fn sweep_of(ensembles: &[Ensemble], over_t_diff: bool) -> Vec<Ensemble> {
+pub(crate) fn sweep_of(ensembles: &[Ensemble], over_t_diff: bool) -> Vec<Ensemble> {
     let main = ensembles.first().copied().unwrap_or_default();
     let mut out: Vec<Ensemble> = Vec::new();
     for &e in ensembles {
@@ -471,7 +471,7 @@ impl Report {
         self.ensembles.first().copied().unwrap_or_default()
     }
 
-    /// The sweep of Table V or VI among the ensembles evaluated: see [`sweep_of`].
+    /// The sweep of Table V or VI among the ensembles evaluated: see `sweep_of`.
     pub fn sweep(&self, over_t_diff: bool) -> Vec<Ensemble> {
         sweep_of(&self.ensembles, over_t_diff)
     }

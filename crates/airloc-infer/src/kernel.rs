@@ -23,7 +23,7 @@ const QTILE: usize = 48;
 /// `t * k0 + i * kb`, so a block of every object of the tile is contiguous; then each object's
 /// last `dim % 8` floats.
 #[derive(Debug, Clone)]
-pub struct RoomObjects {
+pub(crate) struct RoomObjects {
     dim: usize,
     rooms: usize,
     /// The room of each object.
@@ -660,7 +660,7 @@ impl Isa {
 /// `[R, Q]` maxima of dot products between the room objects and the unit query objects
 /// `queries` (`Q x dim`), the objects split across the available cores, on the widest
 /// instruction set the CPU has (the x86 ones give the same bits).
-pub fn room_max_dots(objects: &RoomObjects, queries: &[f32]) -> Vec<f32> {
+pub(crate) fn room_max_dots(objects: &RoomObjects, queries: &[f32]) -> Vec<f32> {
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     room_max_dots_on(Isa::best(), objects, queries, cores)
 }
@@ -668,7 +668,11 @@ pub fn room_max_dots(objects: &RoomObjects, queries: &[f32]) -> Vec<f32> {
 /// [`room_max_dots`] on at most `cores` threads: the same values on any number (`airloc
 /// bench` times one core reading the database).
 #[cfg(any(test, feature = "bench"))]
-pub fn room_max_dots_on_cores(objects: &RoomObjects, queries: &[f32], cores: usize) -> Vec<f32> {
+pub(crate) fn room_max_dots_on_cores(
+    objects: &RoomObjects,
+    queries: &[f32],
+    cores: usize,
+) -> Vec<f32> {
     room_max_dots_on(Isa::best(), objects, queries, cores)
 }
 

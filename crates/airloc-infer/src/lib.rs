@@ -3,7 +3,7 @@
 //!
 //! - [`encoders`]: the networks on one device, with fingerprints of their weights;
 //! - [`places`]: database rooms and queries encoded (NetVLAD objects, features, extras);
-//! - [`database`]: [`RoomDatabase`] (K images per room; saved and loaded) and [`QuerySet`];
+//! - [`database`]: [`RoomDatabase`] (K images per room; saved and loaded) and `QuerySet`;
 //! - [`matching`]: appearance and geometry scores, the ensemble (REFERENCE.md section 7);
 //! - [`methods`]: AirLoc and the baselines of Tables I and II, each method's facts in one table;
 //! - [`score`]: the one scoring path (raw scores, geometry where asked, a decision per
@@ -41,9 +41,9 @@ pub mod threads;
 #[cfg(any(test, feature = "bench"))]
 pub mod workload;
 
-pub use confidence::{Calibration, Judgement, Verdict, Verdicts};
-pub use database::{QuerySet, RoomDatabase, SceneDatabase};
-pub use encoders::{Encoders, Fingerprints, WeightFiles};
+pub use confidence::{Calibration, Verdict, Verdicts};
+pub use database::{RoomDatabase, SceneDatabase};
+pub use encoders::{Encoders, Fingerprints};
 pub use error::{InferError, Result};
 pub use eval::{EvalOptions, Report, Scope, evaluate, evaluate_scenes};
 pub use locate::{Located, Query, locate, locate_batch};

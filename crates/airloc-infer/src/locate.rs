@@ -42,7 +42,7 @@ pub struct Match {
     /// The room object's instance id (empty for a database file that predates them) and the
     /// database images the room was made from.
     pub room_object: String,
-    pub room_images: Vec<String>,
+    pub(crate) room_images: Vec<String>,
     /// Their cosine similarity (the object's term of eq. 3).
     pub cosine: f32,
 }

@@ -108,7 +108,12 @@ impl ObjectIndex {
     /// From row-major object rows `[O, dim]`. On CPU devices the unit rows ([`unit_rows`], as
     /// the queries' in [`appearance_scores`]) are laid out on the host only (`RoomObjects`);
     /// elsewhere as [`ObjectIndex::new`].
-    pub fn from_rows(rows: &[f32], dim: usize, offsets: &[usize], device: &Device) -> ObjectIndex {
+    pub(crate) fn from_rows(
+        rows: &[f32],
+        dim: usize,
+        offsets: &[usize],
+        device: &Device,
+    ) -> ObjectIndex {
         if !is_host(device) {
             let n = rows.len() / dim.max(1);
             return Self::new(
@@ -249,7 +254,7 @@ pub fn geometry_scores(rooms: Tensor<2>, queries: Tensor<2>) -> Scores {
 }
 
 /// `1 - |a_r - b_q|` for the vector baselines (`netvlad`, `netvlad-mean`, `gcn-mean`), in f64.
-pub fn one_minus_distance(rooms: &[f32], queries: &[f32], dim: usize) -> Scores {
+pub(crate) fn one_minus_distance(rooms: &[f32], queries: &[f32], dim: usize) -> Scores {
     let (nr, nq) = (rooms.len() / dim.max(1), queries.len() / dim.max(1));
     let mut data = vec![0.0f32; nr * nq];
     for r in 0..nr {
@@ -272,7 +277,7 @@ pub fn one_minus_distance(rooms: &[f32], queries: &[f32], dim: usize) -> Scores 
 }
 
 /// Rows `0..n` means of consecutive groups given by `offsets` (objects to places), row-major.
-pub fn mean_rows(rows: &[f32], offsets: &[usize], dim: usize) -> Vec<f32> {
+pub(crate) fn mean_rows(rows: &[f32], offsets: &[usize], dim: usize) -> Vec<f32> {
     let n = offsets.len().saturating_sub(1);
     let mut out = vec![0.0f32; n * dim];
     for p in 0..n {
@@ -289,13 +294,13 @@ pub fn mean_rows(rows: &[f32], offsets: &[usize], dim: usize) -> Vec<f32> {
 }
 
 /// A column divided by its L2 norm (`F.normalize` over rooms, eps 1e-12).
-pub fn colnorm(col: &[f32]) -> Vec<f32> {
+pub(crate) fn colnorm(col: &[f32]) -> Vec<f32> {
     let n = col.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
     col.iter().map(|v| v / n).collect()
 }
 
 /// Index of the first largest value.
-pub fn argmax(col: &[f32]) -> usize {
+pub(crate) fn argmax(col: &[f32]) -> usize {
     let mut best = 0;
     for (i, v) in col.iter().enumerate() {
         if *v > col[best] {

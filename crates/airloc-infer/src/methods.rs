@@ -1,7 +1,7 @@
-//! The relocalization methods of the paper's Tables I and II, each stated once in [`FACTS`]:
+//! The relocalization methods of the paper's Tables I and II, each stated once in `FACTS`:
 //! what it scores rooms by, what it needs, how its scores are read, and the paper's row.
-//! Adding a method is a variant here, its row of [`FACTS`], and (for a new kind of score) a
-//! branch of [`crate::score::raw_scores`].
+//! Adding a method is a variant here, its row of `FACTS`, and (for a new kind of score) a
+//! branch of `crate::score::raw_scores`.
 
 use serde::Serialize;
 
@@ -49,12 +49,12 @@ pub enum Raw {
 
 impl Raw {
     /// Computed from GCN object descriptors (so it needs GCN weights).
-    pub fn uses_gcn(self) -> bool {
+    pub(crate) fn uses_gcn(self) -> bool {
         matches!(self, Raw::GcnObjects | Raw::GcnMean)
     }
 
     /// Computed from the geometry module's room embeddings.
-    pub fn uses_geometry(self) -> bool {
+    pub(crate) fn uses_geometry(self) -> bool {
         self == Raw::Geometry
     }
 }
@@ -72,9 +72,8 @@ pub struct Facts {
     /// Its score columns are normalised over rooms for precision/recall (object matching sums
     /// grow with the objects; `1 - distance` is already bounded).
     pub normalises: bool,
-    /// The paper's row in Table I (for `appearance`, Table IV's "w/o geometry"): its label and
-    /// accuracies in percent at K = 1, 2, 3, 5, 10 (as many as it published).
-    pub paper_row: &'static str,
+    /// The paper's row in Table I (for `appearance`, Table IV's "w/o geometry"): accuracies in
+    /// percent at K = 1, 2, 3, 5, 10 (as many as it published).
     pub paper: &'static [f64],
     /// How close the synthetic world is held to the paper at K = 1, 2, 3 (points), for the
     /// methods it is calibrated with.
@@ -82,14 +81,13 @@ pub struct Facts {
 }
 
 /// The methods, in table order.
-pub const FACTS: [Facts; 7] = [
+pub(crate) const FACTS: [Facts; 7] = [
     Facts {
         method: Method::Airloc,
         name: "airloc",
         raw: Raw::Appearance,
         geometry: true,
         normalises: true,
-        paper_row: "AirLoc",
         paper: &[75.35, 87.26, 91.75, 94.35, 98.32],
         calibration: None,
     },
@@ -99,7 +97,6 @@ pub const FACTS: [Facts; 7] = [
         raw: Raw::Appearance,
         geometry: false,
         normalises: true,
-        paper_row: "AirLoc w/o geometry",
         paper: &[74.14, 85.86, 90.97],
         calibration: Some(3.0),
     },
@@ -109,7 +106,6 @@ pub const FACTS: [Facts; 7] = [
         raw: Raw::ImageVlad,
         geometry: false,
         normalises: false,
-        paper_row: "NetVLAD",
         paper: &[58.01, 74.16, 79.89, 90.02, 95.37],
         calibration: Some(5.0),
     },
@@ -119,7 +115,6 @@ pub const FACTS: [Facts; 7] = [
         raw: Raw::NetvladMean,
         geometry: false,
         normalises: false,
-        paper_row: "Baseline 1",
         paper: &[40.64, 61.55, 69.88, 78.69, 84.81],
         calibration: None,
     },
@@ -129,7 +124,6 @@ pub const FACTS: [Facts; 7] = [
         raw: Raw::GcnObjects,
         geometry: false,
         normalises: true,
-        paper_row: "GCN",
         paper: &[61.31, 76.57, 86.30, 91.61, 96.62],
         calibration: None,
     },
@@ -139,7 +133,6 @@ pub const FACTS: [Facts; 7] = [
         raw: Raw::GcnMean,
         geometry: false,
         normalises: false,
-        paper_row: "Baseline 2",
         paper: &[41.31, 49.14, 51.65, 61.67, 65.64],
         calibration: None,
     },
@@ -149,7 +142,6 @@ pub const FACTS: [Facts; 7] = [
         raw: Raw::Geometry,
         geometry: false,
         normalises: false,
-        paper_row: "geometry alone (not in the paper)",
         paper: &[],
         calibration: None,
     },
@@ -175,7 +167,7 @@ impl Method {
         all
     };
 
-    /// This method's row of [`FACTS`].
+    /// This method's row of `FACTS`.
     pub fn facts(self) -> &'static Facts {
         &FACTS[self as usize]
     }
@@ -199,7 +191,7 @@ impl Method {
     }
 
     /// The weights it needs beside NetVLAD's: `(geometry, gcn)`.
-    pub fn needs_weights(self) -> (bool, bool) {
+    pub(crate) fn needs_weights(self) -> (bool, bool) {
         let f = self.facts();
         (f.geometry || f.raw.uses_geometry(), f.raw.uses_gcn())
     }
@@ -217,7 +209,7 @@ impl Method {
     }
 
     /// An error naming the weights this method lacks in `enc`, if it lacks any.
-    pub fn check_weights(self, enc: &Encoders) -> Result<()> {
+    pub(crate) fn check_weights(self, enc: &Encoders) -> Result<()> {
         let (g, c) = self.needs_weights();
         if g && enc.geometry().is_none() {
             return Err(InferError::Input(format!(
@@ -246,7 +238,7 @@ impl Method {
 
     /// What a query of this method computes besides its NetVLAD objects (its geometry is
     /// embedded on demand, when its appearance gap asks for it).
-    pub fn query_wants(self) -> Wants {
+    pub(crate) fn query_wants(self) -> Wants {
         self.wants().for_queries()
     }
 

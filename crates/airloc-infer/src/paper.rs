@@ -5,7 +5,7 @@
 use crate::methods::Method;
 
 /// The K of the paper's Table I columns.
-pub const KS: [usize; 5] = [1, 2, 3, 5, 10];
+pub(crate) const KS: [usize; 5] = [1, 2, 3, 5, 10];
 
 /// The paper's accuracy of `method` at `k` in percent, where it published one.
 pub fn accuracy(method: Method, k: usize) -> Option<f64> {
@@ -24,8 +24,8 @@ pub const CALIBRATION_KS: [usize; 3] = [1, 2, 3];
 
 /// The values of the paper's sweeps: `T_diff` in Table V (at w = 10) and `w` in Table VI (at
 /// `T_diff` = 0.1). Its chosen 0.1 and 10 are [`crate::Ensemble::default`].
-pub const T_DIFF_SWEEP: [f32; 6] = [0.01, 0.05, 0.1, 0.2, 0.35, 0.5];
-pub const W_SWEEP: [f32; 5] = [1.0, 5.0, 10.0, 20.0, 50.0];
+pub(crate) const T_DIFF_SWEEP: [f32; 6] = [0.01, 0.05, 0.1, 0.2, 0.35, 0.5];
+pub(crate) const W_SWEEP: [f32; 5] = [1.0, 5.0, 10.0, 20.0, 50.0];
 
 /// The paper's ensemble first, then every other of the sweeps' grid: what the quickstart
 /// evaluates and what training chooses its ensemble from.

@@ -24,7 +24,7 @@ pub struct Wants {
 impl Wants {
     /// What a query computes of these: all but its geometry, which the scorer embeds on demand
     /// (alone or with its batch, as the ensemble asks).
-    pub fn for_queries(self) -> Wants {
+    pub(crate) fn for_queries(self) -> Wants {
         Wants {
             geometry: false,
             ..self

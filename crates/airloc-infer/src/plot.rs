@@ -409,7 +409,7 @@ pub fn risk_coverage(report: &Report, path: &Path) -> Result<()> {
 
 /// Precision over recall, one panel per K and one curve per method (for `airloc`, the
 /// setting closest to the main ensemble).
-pub fn pr_curves(report: &Report, path: &Path) -> Result<()> {
+pub(crate) fn pr_curves(report: &Report, path: &Path) -> Result<()> {
     let ks = ks_of(report);
     if ks.is_empty() {
         return Err(InferError::Input(
@@ -471,7 +471,7 @@ pub fn pr_curves(report: &Report, path: &Path) -> Result<()> {
 }
 
 /// Accuracy (%) against K, one line per method (airloc at the main ensemble): Table I drawn.
-pub fn accuracy_over_k(report: &Report, path: &Path) -> Result<()> {
+pub(crate) fn accuracy_over_k(report: &Report, path: &Path) -> Result<()> {
     let ks = ks_of(report);
     let title = format!("Accuracy against K on {}", scope_of(report));
     fn draw<DB: DrawingBackend>(

@@ -3,7 +3,7 @@
 use serde::Serialize;
 
 /// Thresholds `i / STEPS`, `i = 0..=STEPS`.
-pub const STEPS: usize = 200;
+pub(crate) const STEPS: usize = 200;
 
 /// A precision-recall curve and what is read off it.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -67,7 +67,7 @@ pub fn precision_recall(scores: &[f32], positive: &[bool]) -> PrCurve {
 }
 
 /// `|∫ precision d(recall)|` by the trapezoid rule in threshold order.
-pub fn trapezoid_area(points: &[[f64; 2]]) -> f64 {
+pub(crate) fn trapezoid_area(points: &[[f64; 2]]) -> f64 {
     points
         .windows(2)
         .map(|w| (w[1][1] - w[0][1]) * (w[0][0] + w[1][0]) / 2.0)

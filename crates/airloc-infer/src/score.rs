@@ -2,7 +2,7 @@
 //! scores, then, for a method that asks geometry, the geometry column of each query whose
 //! appearance gap is within the widest T_diff it will be decided at; then one
 //! [`Decision`] per query and ensemble. [`crate::locate_batch`] (and through it the service)
-//! and [`crate::evaluate`] both score through [`Scorer`].
+//! and [`crate::evaluate`] both score through `Scorer`.
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -45,7 +45,7 @@ fn rows(t: &Tensor<2>) -> (Vec<f32>, usize) {
 
 /// Raw `rooms x queries` scores of kind `raw` of `q` against `db`'s rooms and, for the
 /// object-level kinds when `keep`, the `[R, O]` per-object maxima they sum.
-pub fn raw_scores(
+pub(crate) fn raw_scores(
     raw: Raw,
     db: &SceneDatabase,
     q: &PlaceSet,
@@ -105,14 +105,14 @@ pub struct Batch<'a> {
     /// Per query, the databases it is scored against: its rooms are theirs, in this order.
     pub against: Vec<Vec<usize>>,
     pub batching: Batching,
-    /// Keep the per-object maxima of the object-level scores ([`Scored::maxima`]): a
+    /// Keep the per-object maxima of the object-level scores (`Scored::maxima`): a
     /// confidence will read them.
     pub maxima: bool,
 }
 
 impl<'a> Batch<'a> {
     /// Every query against the rooms of `db`.
-    pub fn one_list(
+    pub(crate) fn one_list(
         db: &'a SceneDatabase,
         queries: &'a PlaceSet,
         batching: Batching,
@@ -250,7 +250,7 @@ impl<'a> Batch<'a> {
 
 /// A batch scored by one method.
 #[derive(Debug, Clone)]
-pub struct Scored {
+pub(crate) struct Scored {
     pub method: Method,
     /// Per query, its raw score for each of its rooms (for `airloc`: the appearance sums);
     /// shared with the other methods of the same raw score, not copied.
@@ -262,8 +262,8 @@ pub struct Scored {
     /// Per query, its geometry column where its appearance gap asked for one.
     pub geometry: Vec<Option<Vec<f32>>>,
     /// The raw scores' time, when they were computed for this method (not reused).
-    pub raw_time: Option<Duration>,
-    pub geometry_time: Duration,
+    pub(crate) raw_time: Option<Duration>,
+    pub(crate) geometry_time: Duration,
 }
 
 impl Scored {
@@ -314,7 +314,7 @@ impl Scored {
 }
 
 /// Scores a batch by one method after another, computing each kind of raw score once.
-pub struct Scorer<'a> {
+pub(crate) struct Scorer<'a> {
     enc: &'a Encoders,
     batch: Batch<'a>,
     raw: BTreeMap<Raw, Kept>,

@@ -30,16 +30,9 @@ pub struct PairedGain {
     pub lost: usize,
 }
 
-impl PairedGain {
-    /// Whether the interval excludes no change.
-    pub fn significant(&self) -> bool {
-        self.interval[0] > 0.0 || self.interval[1] < 0.0
-    }
-}
-
 /// The paired difference of two methods' hits on the same queries, in the same order; `None`
 /// when the lists differ in length or are empty.
-pub fn paired_gain(first: &[bool], second: &[bool]) -> Option<PairedGain> {
+pub(crate) fn paired_gain(first: &[bool], second: &[bool]) -> Option<PairedGain> {
     if first.len() != second.len() || first.is_empty() {
         return None;
     }
@@ -103,10 +96,10 @@ mod tests {
         assert!((g.gain - 0.02).abs() < 1e-12);
         let half = Z95 * ((0.04f64 - 0.0004) / 1000.0).sqrt();
         assert!((g.interval[1] - 0.02 - half).abs() < 1e-12);
-        assert!(g.significant());
+        assert!(g.interval[0] > 0.0, "the interval excludes no change");
         // Equal hits: no gain and a zero-width interval; unequal lengths: no answer.
         let g = paired_gain(&a, &a).unwrap();
-        assert!(g.gain == 0.0 && g.interval == [0.0, 0.0] && !g.significant());
+        assert!(g.gain == 0.0 && g.interval == [0.0, 0.0]);
         assert!(paired_gain(&a, &b[1..]).is_none());
     }
 }

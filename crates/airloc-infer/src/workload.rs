@@ -15,7 +15,7 @@ use crate::{
 };
 
 /// Keypoints per object in every workload.
-pub const KEYPOINTS: usize = 60;
+pub(crate) const KEYPOINTS: usize = 60;
 
 /// An image of `z` objects with 60 keypoints each: unit descriptors, positions in 1080 x 1920.
 pub fn image(rng: &mut Lcg, z: usize, name: String) -> ImageObjects {
@@ -104,11 +104,11 @@ pub fn stream_case(rooms: usize, z: usize) -> Case<'static> {
 }
 
 /// Queries in the batch case of [`locate_cases`], as many as the service batches at most.
-pub const BATCH: usize = 32;
+pub(crate) const BATCH: usize = 32;
 
 /// `locate` with the `airloc` method, one query image of `z` objects against `db` (of `rooms`
 /// rooms of `z` objects): the appearance gap clear (no geometry), and geometry asked; and
-/// `locate_batch` of [`BATCH`] such queries, gap clear (one pass over the database).
+/// `locate_batch` of `BATCH` such queries, gap clear (one pass over the database).
 pub fn locate_cases<'a>(
     enc: &'a Encoders,
     db: &'a RoomDatabase,

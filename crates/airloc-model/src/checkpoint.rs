@@ -127,7 +127,10 @@ fn with_added_fields(json: &str, kind: Kind) -> String {
 }
 
 /// The configuration stored in a checkpoint, if it is one of ours and of `kind`.
-pub fn stored_config<C: burn::config::Config>(state: &StateDict, kind: Kind) -> Result<Option<C>> {
+pub(crate) fn stored_config<C: burn::config::Config>(
+    state: &StateDict,
+    kind: Kind,
+) -> Result<Option<C>> {
     match state.metadata.get(KIND_KEY) {
         None => Ok(None),
         Some(k) if k == kind.name() => {
@@ -155,7 +158,7 @@ pub fn stored_config<C: burn::config::Config>(state: &StateDict, kind: Kind) -> 
 /// The configuration a checkpoint was saved with if it is one of ours, else the one `infer`
 /// reads off the release's keys: what every model's `load` builds from. A file of another
 /// module is named as such.
-pub fn config_or_inferred<C: burn::config::Config>(
+pub(crate) fn config_or_inferred<C: burn::config::Config>(
     state: &StateDict,
     kind: Kind,
     infer: impl FnOnce(&StateDict) -> Result<C>,

@@ -84,9 +84,9 @@ pub fn kept_keypoints(n: usize, max_points: Option<usize>) -> Vec<usize> {
 /// One head: `q, k, v = relu(·)`, `adj = softmax_row(leaky_relu(q kᵀ))`, output `adj v`.
 #[derive(Module, Debug)]
 pub struct GcnHead {
-    pub tranq: Linear,
-    pub trank: Linear,
-    pub tranv: Linear,
+    pub(crate) tranq: Linear,
+    pub(crate) trank: Linear,
+    pub(crate) tranv: Linear,
 }
 
 /// An attention block: heads, `merge` + ReLU, `[x, m]`, two MLP layers with BatchNorm.
@@ -94,27 +94,27 @@ pub struct GcnHead {
 pub struct GcnBlock {
     pub heads: Vec<GcnHead>,
     pub merge: Linear,
-    pub mlp1: Linear,
+    pub(crate) mlp1: Linear,
     pub bn1: BatchNorm,
-    pub mlp2: Linear,
-    pub bn2: BatchNorm,
+    pub(crate) mlp2: Linear,
+    pub(crate) bn2: BatchNorm,
 }
 
 /// The GCN object encoder.
 #[derive(Module, Debug)]
 pub struct Gcn {
     /// `points_encoder.point_encoder{0,3,6}`.
-    pub points_linear: Vec<Linear>,
+    pub(crate) points_linear: Vec<Linear>,
     /// `points_encoder.point_encoder{1,4}`.
-    pub points_bn: Vec<BatchNorm>,
+    pub(crate) points_bn: Vec<BatchNorm>,
     pub atten1: GcnBlock,
     pub atten2: GcnBlock,
     pub tran1: Linear,
-    pub feature_encoder1: Linear,
-    pub feature_encoder2: Linear,
-    pub feature_encoder3: Linear,
-    pub location_encoder1: Linear,
-    pub location_encoder2: Linear,
+    pub(crate) feature_encoder1: Linear,
+    pub(crate) feature_encoder2: Linear,
+    pub(crate) feature_encoder3: Linear,
+    pub(crate) location_encoder1: Linear,
+    pub(crate) location_encoder2: Linear,
     pub alpha: f64,
     /// See [`GcnConfig::max_points`].
     #[module(skip)]

@@ -49,9 +49,9 @@ pub struct AttentionHead {
     /// `tran`, no bias.
     pub tran: Linear,
     /// `att1` as a column `[hidden, 1]`.
-    pub att1: Param<Tensor<2>>,
+    pub(crate) att1: Param<Tensor<2>>,
     /// `att2` as a column `[hidden, 1]`.
-    pub att2: Param<Tensor<2>>,
+    pub(crate) att2: Param<Tensor<2>>,
 }
 
 /// The geometry module.
@@ -66,7 +66,7 @@ pub struct Geometry {
     /// `gnn.linear`.
     pub linear: Linear,
     /// Negative slope of the leaky ReLUs.
-    pub slope: f64,
+    pub(crate) slope: f64,
 }
 
 /// Products of the weights that the node-space form uses, made once per model (or per training
@@ -194,7 +194,7 @@ fn head_from_state(
 
 impl AttentionHead {
     /// The head in edge space, literally: `A = leaky_relu(1 (h a1)ᵀ + (h a2) 1ᵀ)`, output `A h`.
-    pub fn attend(&self, x: Tensor<2>, slope: f64) -> Tensor<2> {
+    pub(crate) fn attend(&self, x: Tensor<2>, slope: f64) -> Tensor<2> {
         let h = self.tran.forward(x);
         let s1 = h.clone().matmul(self.att1.val()); // [E, 1]: a1·h_j
         let s2 = h.clone().matmul(self.att2.val()); // [E, 1]: a2·h_i
@@ -273,7 +273,7 @@ impl Dropout {
 }
 
 /// Index pairs `(i, j)`, `i < j`, of the upper triangle in row-major order.
-pub fn edge_pairs(z: usize) -> Vec<(usize, usize)> {
+pub(crate) fn edge_pairs(z: usize) -> Vec<(usize, usize)> {
     (0..z)
         .flat_map(|i| (i + 1..z).map(move |j| (i, j)))
         .collect()
@@ -281,7 +281,7 @@ pub fn edge_pairs(z: usize) -> Vec<(usize, usize)> {
 
 /// Objects per room of rooms given as row-major `Z x 12` features; a room whose length is not
 /// a multiple of 12, or with fewer than 2 objects, is an error naming it.
-pub fn object_counts(rooms: &[&[f32]]) -> Result<Vec<usize>> {
+pub(crate) fn object_counts(rooms: &[&[f32]]) -> Result<Vec<usize>> {
     let f = GEOMETRIC_FEATURES;
     rooms
         .iter()
@@ -306,9 +306,9 @@ pub struct RoomBatch {
     /// `[R, Emax, Zmax]`: +1 at `j`, -1 at `i` for edge `(i, j)`; zero rows for padding.
     pub incidence: Tensor<3>,
     /// `[R, 1, Emax]`: 1 for a real edge.
-    pub edge_mask: Tensor<3>,
+    pub(crate) edge_mask: Tensor<3>,
     /// `[R, 1]`: the number of edges of each room.
-    pub edge_count: Tensor<2>,
+    pub(crate) edge_count: Tensor<2>,
 }
 
 impl RoomBatch {
@@ -418,11 +418,11 @@ impl Geometry {
     }
 
     /// [`Geometry::forward`] with the weight products already made.
-    pub fn forward_prepared(&self, p: &Prepared, batch: &RoomBatch) -> Tensor<2> {
+    pub(crate) fn forward_prepared(&self, p: &Prepared, batch: &RoomBatch) -> Tensor<2> {
         self.forward_dropped(p, batch, None)
     }
 
-    /// [`Geometry::forward_prepared`] with layer 1's output scaled by `dropout`'s
+    /// `Geometry::forward_prepared` with layer 1's output scaled by `dropout`'s
     /// `[R, H, Emax, D]` scales ([`Dropout::batch_scales`]): the training form with dropout.
     pub fn forward_dropped(
         &self,
@@ -494,7 +494,7 @@ impl Geometry {
 
     /// [`Geometry::embed_rooms`] with the weight products of [`Geometry::prepare`] made already
     /// (a caller embedding rooms one at a time prepares once).
-    pub fn embed_rooms_with(
+    pub(crate) fn embed_rooms_with(
         &self,
         prepared: &Prepared,
         rooms: &[&[f32]],

@@ -134,7 +134,7 @@ impl NetVlad {
 
     /// [`NetVlad::encode`] by a given engine: the host one ([`crate::host::netvlad`]), or burn's
     /// modules, objects padded in length-sorted chunks so that little work is wasted on padding.
-    pub fn encode_on(
+    pub(crate) fn encode_on(
         &self,
         engine: crate::Engine,
         objects: &[&[f32]],

@@ -16,7 +16,7 @@ pub fn l2_normalize<const D: usize>(x: Tensor<D>, dim: usize) -> Tensor<D> {
 }
 
 /// Build a burn `Linear` from torch keys `<prefix>.weight` `[out, in]` and `<prefix>.bias`.
-pub fn linear_from_state(
+pub(crate) fn linear_from_state(
     state: &StateDict,
     prefix: &str,
     d_in: usize,
@@ -41,7 +41,7 @@ pub fn linear_from_state(
 }
 
 /// Write a burn `Linear` under torch keys.
-pub fn linear_to_state(state: &mut StateDict, prefix: &str, linear: &Linear) {
+pub(crate) fn linear_to_state(state: &mut StateDict, prefix: &str, linear: &Linear) {
     state.insert_linear_weight(format!("{prefix}.weight"), linear.weight.val());
     if let Some(b) = &linear.bias {
         state.insert(format!("{prefix}.bias"), b.val());
@@ -71,7 +71,7 @@ pub fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
 /// Consecutive groups of `order` (sorted by ascending length) to pad and run together: at most
 /// `max` objects each, and the padded rows (count x longest) at most 1/8 above the real rows,
 /// so that padding costs little while most groups stay large.
-pub fn padded_chunks<'a>(
+pub(crate) fn padded_chunks<'a>(
     order: &'a [usize],
     len: impl Fn(usize) -> usize,
     max: usize,
@@ -95,7 +95,7 @@ pub fn padded_chunks<'a>(
 
 /// Rows computed in `order` (chunks of a length-sorted batch), concatenated and put back in the
 /// callers' order: row `order[k]` of the result is row `k` of the concatenation.
-pub fn unsort_rows(parts: Vec<Tensor<2>>, order: &[usize], device: &Device) -> Tensor<2> {
+pub(crate) fn unsort_rows(parts: Vec<Tensor<2>>, order: &[usize], device: &Device) -> Tensor<2> {
     let sorted = Tensor::cat(parts, 0);
     let mut inverse = vec![0i64; order.len()];
     for (pos, &i) in order.iter().enumerate() {
@@ -107,7 +107,12 @@ pub fn unsort_rows(parts: Vec<Tensor<2>>, order: &[usize], device: &Device) -> T
 }
 
 /// A BatchNorm from its four tensors (torch eps 1e-5, momentum 0.1).
-pub fn batch_norm(gamma: Tensor<1>, beta: Tensor<1>, mean: Tensor<1>, var: Tensor<1>) -> BatchNorm {
+pub(crate) fn batch_norm(
+    gamma: Tensor<1>,
+    beta: Tensor<1>,
+    mean: Tensor<1>,
+    var: Tensor<1>,
+) -> BatchNorm {
     BatchNorm {
         gamma: Param::from_tensor(gamma),
         beta: Param::from_tensor(beta),
@@ -120,7 +125,12 @@ pub fn batch_norm(gamma: Tensor<1>, beta: Tensor<1>, mean: Tensor<1>, var: Tenso
 }
 
 /// A BatchNorm from torch keys `<prefix>.{weight,bias,running_mean,running_var}`.
-pub fn bn_from_state(s: &StateDict, prefix: &str, n: usize, device: &Device) -> Result<BatchNorm> {
+pub(crate) fn bn_from_state(
+    s: &StateDict,
+    prefix: &str,
+    n: usize,
+    device: &Device,
+) -> Result<BatchNorm> {
     let t = |k: &str| s.tensor(&format!("{prefix}.{k}"), [n], device);
     Ok(batch_norm(
         t("weight")?,
@@ -131,7 +141,7 @@ pub fn bn_from_state(s: &StateDict, prefix: &str, n: usize, device: &Device) -> 
 }
 
 /// A BatchNorm at identity: gamma 1, beta 0, running mean 0, variance 1.
-pub fn fresh_bn(n: usize, device: &Device) -> BatchNorm {
+pub(crate) fn fresh_bn(n: usize, device: &Device) -> BatchNorm {
     batch_norm(
         Tensor::ones([n], device),
         Tensor::zeros([n], device),

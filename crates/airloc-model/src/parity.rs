@@ -129,7 +129,7 @@ pub fn netvlad_on(
 }
 
 /// Keypoint positions of every object of room `r` in `geometry_cases.safetensors`.
-pub fn room_points(c: &StateDict, r: usize) -> Result<Vec<Vec<[f64; 2]>>> {
+pub(crate) fn room_points(c: &StateDict, r: usize) -> Result<Vec<Vec<[f64; 2]>>> {
     let z = entry(c, &format!("room_{r}_features"))?.shape[0];
     (0..z)
         .map(|o| {
@@ -251,14 +251,14 @@ pub struct Tolerances {
     /// Measured 6.0e-8 on all three.
     pub gcn: f32,
     /// SuperPoint's preprocessed input in [0, 1]; measured 1.2e-7 (an ulp at 1).
-    pub superpoint_input: f32,
+    pub(crate) superpoint_input: f32,
     /// SuperPoint's logits; measured 6.6e-7 (host engine), 1.4e-6 (burn), 1.8e-6 (wgpu).
-    pub superpoint_logits: f32,
+    pub(crate) superpoint_logits: f32,
     /// SuperPoint's probabilities; measured 1.9e-8 (host), 5.6e-8 (burn).
-    pub superpoint_probability: f32,
+    pub(crate) superpoint_probability: f32,
     /// SuperPoint's raw and sampled descriptors; measured 1.2e-7 (host), 1.8e-7 (burn), 2.2e-7
     /// (wgpu).
-    pub superpoint_descriptors: f32,
+    pub(crate) superpoint_descriptors: f32,
 }
 
 impl Tolerances {
@@ -312,7 +312,7 @@ pub fn all(dir: &Path, device: &Device) -> Result<Vec<Check>> {
 /// Two keypoints ordered by our probabilities, each within `error` of the release's, can swap
 /// only where the release's probabilities differ by at most twice that: the tie allowance of
 /// the order check follows from the probability error measured, never a constant below it.
-pub fn order_tie(probability_error: f32) -> f32 {
+pub(crate) fn order_tie(probability_error: f32) -> f32 {
     2.0 * probability_error
 }
 

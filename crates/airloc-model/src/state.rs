@@ -25,7 +25,7 @@ pub enum Format {
 
 impl Format {
     /// Tell the format from the file's first bytes (not its name).
-    pub fn sniff(path: &Path) -> Result<Format> {
+    pub(crate) fn sniff(path: &Path) -> Result<Format> {
         use std::io::Read;
         let mut head = [0u8; 16];
         let mut file = fs::File::open(path).map_err(|e| ModelError::io(path, e))?;
@@ -330,7 +330,7 @@ impl StateDict {
     }
 
     /// A torch `Linear.weight` `[out, in]`, transposed to burn's `[in, out]`.
-    pub fn linear_weight(
+    pub(crate) fn linear_weight(
         &self,
         key: &str,
         d_in: usize,
@@ -356,28 +356,8 @@ impl StateDict {
     }
 
     /// Insert a burn `[in, out]` linear weight as torch's `[out, in]`.
-    pub fn insert_linear_weight(&mut self, key: impl Into<String>, weight: Tensor<2>) {
+    pub(crate) fn insert_linear_weight(&mut self, key: impl Into<String>, weight: Tensor<2>) {
         self.insert(key, weight.transpose());
-    }
-
-    /// Copy each `from` key of `self` to `to` (the release stores some tensors twice).
-    pub fn alias(&mut self, from_prefix: &str, to_prefix: &str) {
-        let copies: Vec<(String, Entry)> = self
-            .tensors
-            .iter()
-            .filter_map(|(k, v)| {
-                k.strip_prefix(from_prefix)
-                    .map(|rest| (format!("{to_prefix}{rest}"), v.clone()))
-            })
-            .collect();
-        self.tensors.extend(copies);
-    }
-
-    /// Put every tensor of `other` under `prefix.`.
-    pub fn extend_scoped(&mut self, prefix: &str, other: StateDict) {
-        for (k, v) in other.tensors {
-            self.tensors.insert(format!("{prefix}.{k}"), v);
-        }
     }
 
     /// Write as safetensors (the release's keys), atomically: a temporary file, then a rename.

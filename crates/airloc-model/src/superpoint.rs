@@ -21,7 +21,7 @@ use crate::state::StateDict;
 use crate::{ModelError, Result};
 
 /// Pixels per detector cell (three 2 x 2 poolings).
-pub const CELL: usize = 8;
+pub(crate) const CELL: usize = 8;
 /// VGG16 `features` indices of the convolutions kept (the file may hold 17..28; unused).
 pub const VGG_CONVS: [usize; 7] = [0, 2, 5, 7, 10, 12, 14];
 /// A 2 x 2 pooling follows these convolutions (positions in [`VGG_CONVS`]).
@@ -226,7 +226,7 @@ impl SuperPoint {
 
     /// The shared encoder: VGG16 convolutions with ReLU, 2 x 2 max pooling after the 2nd, 4th
     /// and 7th; stride 8.
-    pub fn backbone(&self, x: Tensor<4>) -> Tensor<4> {
+    pub(crate) fn backbone(&self, x: Tensor<4>) -> Tensor<4> {
         let mut x = x;
         for (i, c) in self.vgg.iter().enumerate() {
             x = relu(c.forward(x));
@@ -303,7 +303,7 @@ pub fn resized_size(height: usize, width: usize, min_size: usize, max_size: usiz
 
 /// Bilinear resampling of one channel with half-pixel centres (torch's `interpolate`,
 /// `align_corners=False`, no antialiasing).
-pub fn resize_bilinear(src: &[f32], h: usize, w: usize, oh: usize, ow: usize) -> Vec<f32> {
+pub(crate) fn resize_bilinear(src: &[f32], h: usize, w: usize, oh: usize, ow: usize) -> Vec<f32> {
     let taps = |n_in: usize, n_out: usize| -> Vec<(usize, usize, f32)> {
         let scale = n_in as f32 / n_out as f32;
         (0..n_out)
@@ -449,7 +449,7 @@ pub fn sample_descriptors(
 
 /// Positions on the resized grid scaled back to the original image and rounded half to even
 /// (as torch and numpy round), `(row, col)`.
-pub fn to_original(
+pub(crate) fn to_original(
     points: &[Detection],
     resized: [usize; 2],
     original: [usize; 2],
@@ -497,7 +497,7 @@ pub struct Extraction {
     /// `D x H/8 x W/8`.
     pub desc_raw: Vec<f32>,
     /// Kept keypoints on the padded grid, strongest first.
-    pub detections: Vec<Detection>,
+    pub(crate) detections: Vec<Detection>,
     pub keypoints: Keypoints,
 }
 

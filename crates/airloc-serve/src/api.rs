@@ -108,7 +108,7 @@ pub struct Problem {
 
 /// A field of the request that is not what it must be, named by its path (`images[0].descs[3]`).
 #[derive(Debug, Clone, PartialEq)]
-pub struct FieldError {
+pub(crate) struct FieldError {
     pub field: String,
     pub message: String,
 }
@@ -127,7 +127,11 @@ impl ImageJson {
     /// The image's objects, every list checked: as many ids as point lists as descriptor lists,
     /// each keypoint with a 256-wide descriptor, every value finite. `at` names the image in
     /// errors (`images[0]`).
-    pub fn to_objects(&self, at: &str, default_name: &str) -> Result<ImageObjects, FieldError> {
+    pub(crate) fn to_objects(
+        &self,
+        at: &str,
+        default_name: &str,
+    ) -> Result<ImageObjects, FieldError> {
         let n = self.ids.len();
         let (field, count) = match (&self.descs, &self.descs_b64) {
             (Some(d), None) => ("descs", d.len()),

@@ -53,14 +53,14 @@ struct Job {
 }
 
 /// The queue of queries and the threads that answer them.
-pub struct Batcher {
+pub(crate) struct Batcher {
     tx: SyncSender<Job>,
     depth: Arc<AtomicUsize>,
 }
 
 /// The queue is full.
 #[derive(Debug)]
-pub struct Busy;
+pub(crate) struct Busy;
 
 impl Batcher {
     pub fn start(
@@ -91,7 +91,7 @@ impl Batcher {
     }
 
     /// Queue `query`; the answer comes on the receiver. `Err(Busy)` when the queue is full.
-    pub fn submit(&self, query: Query) -> Result<oneshot::Receiver<Answer>, Busy> {
+    pub(crate) fn submit(&self, query: Query) -> Result<oneshot::Receiver<Answer>, Busy> {
         let (reply, rx) = oneshot::channel();
         self.depth.fetch_add(1, Ordering::SeqCst);
         let job = Job {

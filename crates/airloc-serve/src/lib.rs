@@ -20,4 +20,3 @@ pub mod store;
 
 pub use batch::BatchOptions;
 pub use service::{ServeOptions, Service, router, run, serve};
-pub use store::{Store, StoreError};

@@ -30,7 +30,7 @@ pub struct LoadResult {
 }
 
 /// The service's `airloc_batch_queries` sum and count so far, from its `/metrics`.
-pub fn batch_totals(addr: SocketAddr) -> Option<(f64, f64)> {
+pub(crate) fn batch_totals(addr: SocketAddr) -> Option<(f64, f64)> {
     let reply = Client::connect(addr)
         .ok()?
         .request("GET", "/metrics", &[], &[])
@@ -52,7 +52,7 @@ pub fn batch_totals(addr: SocketAddr) -> Option<(f64, f64)> {
 }
 
 /// CPU seconds (user + system) of process `pid`, from `/proc` (Linux; clock ticks of 1/100 s).
-pub fn cpu_seconds(pid: u32) -> Option<f64> {
+pub(crate) fn cpu_seconds(pid: u32) -> Option<f64> {
     let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
     // The fields after the command name, which is in parentheses and may hold spaces.
     let rest = &stat[stat.rfind(')')? + 2..];

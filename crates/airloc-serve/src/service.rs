@@ -66,7 +66,7 @@ pub struct Service {
     pub enc: Arc<Encoders>,
     pub extractor: Option<Arc<Extractor>>,
     pub metrics: Arc<Metrics>,
-    pub batcher: Batcher,
+    pub(crate) batcher: Batcher,
     pub options: ServeOptions,
 }
 
@@ -98,7 +98,7 @@ impl Service {
 
 /// An error answer: a status and a message naming what was wrong.
 #[derive(Debug)]
-pub struct ApiError(pub StatusCode, pub String);
+pub(crate) struct ApiError(pub StatusCode, pub String);
 
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {

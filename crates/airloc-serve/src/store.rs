@@ -10,7 +10,7 @@ use airloc_infer::{Calibration, Encoders, InferError, RoomDatabase, SceneDatabas
 use crate::api::{BuildingInfo, RoomInfo};
 
 /// Dataset name given to buildings created by the service.
-pub const NEW_DATASET: &str = "airloc";
+pub(crate) const NEW_DATASET: &str = "airloc";
 
 /// What a write or a reload could not do.
 #[derive(Debug, thiserror::Error)]
@@ -198,7 +198,7 @@ impl Store {
 
     /// Give room `room` of `building` the image `image` (creating both as needed); the room is
     /// encoded again and its file rewritten before this returns.
-    pub fn add_image(
+    pub(crate) fn add_image(
         &self,
         building: &str,
         room: &str,
@@ -243,7 +243,7 @@ impl Store {
     }
 
     /// Delete room `room` of `building` (and the building with its last room).
-    pub fn delete_room(&self, building: &str, room: &str) -> Result<String, StoreError> {
+    pub(crate) fn delete_room(&self, building: &str, room: &str) -> Result<String, StoreError> {
         let _turn = self.turn();
         let mut snap = (*self.current()).clone();
         let s = snap
@@ -347,7 +347,7 @@ fn check_name(what: &str, name: &str) -> Result<(), StoreError> {
 }
 
 /// The message for a building the service does not hold.
-pub fn unknown_building(snap: &Snapshot, building: &str) -> String {
+pub(crate) fn unknown_building(snap: &Snapshot, building: &str) -> String {
     let known: Vec<&str> = snap.db.scenes.iter().map(|s| s.scene.as_str()).collect();
     format!(
         "unknown building `{building}` (this service holds {})",
@@ -357,7 +357,7 @@ pub fn unknown_building(snap: &Snapshot, building: &str) -> String {
 
 /// Remove the temporary siblings of `file` that `write_atomic` leaves when killed before its
 /// rename ([`airloc_data::atomic::is_left_temporary`]).
-pub fn remove_stale_temporaries(file: &Path) -> usize {
+pub(crate) fn remove_stale_temporaries(file: &Path) -> usize {
     let Some(dir) = file.parent() else {
         return 0;
     };

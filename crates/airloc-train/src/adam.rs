@@ -130,7 +130,7 @@ impl Adam {
     }
 
     /// The moments on the host, per parameter in visit order (`None` before its first step).
-    pub fn host_moments(&self) -> Vec<Option<(Vec<f32>, Vec<f32>)>> {
+    pub(crate) fn host_moments(&self) -> Vec<Option<(Vec<f32>, Vec<f32>)>> {
         self.moments
             .iter()
             .map(|mv| {
@@ -141,7 +141,7 @@ impl Adam {
     }
 
     /// Replace the moments by host values (as [`Adam::host_moments`] gives them), on `device`.
-    pub fn set_host_moments(
+    pub(crate) fn set_host_moments(
         &mut self,
         moments: &[Option<(Vec<f32>, Vec<f32>)>],
         device: &burn::tensor::Device,
@@ -179,7 +179,7 @@ impl Adam {
 
     /// Read the moments written by [`Adam::to_state`] (on `device`), checking their sizes
     /// against `sizes`, the parameter sizes of the module in visit order.
-    pub fn load_moments(
+    pub(crate) fn load_moments(
         &mut self,
         state: &StateDict,
         sizes: &[usize],
@@ -216,7 +216,7 @@ impl Adam {
 }
 
 /// Number of values of each float parameter, in visit order.
-pub fn parameter_sizes<M: Module>(module: &M) -> Vec<usize> {
+pub(crate) fn parameter_sizes<M: Module>(module: &M) -> Vec<usize> {
     struct Sizes(Vec<usize>);
     impl burn::module::ModuleVisitor for Sizes {
         fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {

@@ -26,7 +26,7 @@ macro_rules! run_config {
                 from_toml_file(path)
             }
 
-            pub fn to_toml(&self) -> String {
+            pub(crate) fn to_toml(&self) -> String {
                 toml::to_string_pretty(self).unwrap_or_default()
             }
 
@@ -296,7 +296,7 @@ run_config!(ObjectTrainConfig);
 
 impl ObjectTrainConfig {
     /// The GCN to train: `gcn`'s widths, within `max_points`.
-    pub fn gcn_config(&self) -> GcnConfig {
+    pub(crate) fn gcn_config(&self) -> GcnConfig {
         GcnConfig {
             max_points: self.max_points,
             ..self.gcn.clone()

@@ -77,8 +77,8 @@ pub struct TrainingSet {
     larger: Vec<Vec<Vec<f32>>>,
     k: usize,
     /// Rooms left out (4 objects or fewer) and query images whose room is not kept.
-    pub skipped_rooms: Vec<(String, usize)>,
-    pub skipped_images: usize,
+    pub(crate) skipped_rooms: Vec<(String, usize)>,
+    pub(crate) skipped_images: usize,
     images: Vec<ImageFeatures>,
     /// Query images of each room.
     by_room: Vec<Vec<usize>>,
@@ -343,7 +343,7 @@ pub struct PairSet {
 }
 
 /// Two images of one room: `(room, image a, image b)`.
-pub type Pair = (usize, usize, usize);
+pub(crate) type Pair = (usize, usize, usize);
 
 impl PairSet {
     pub fn new(scenes: &[SceneData]) -> PairSet {

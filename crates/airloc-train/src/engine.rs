@@ -1,7 +1,7 @@
 //! The seam between the geometry module's two training engines: one Adam step of the
 //! room-matching loss (paper eq. 10) of a batch of queries against every training room, by
-//! burn's autodiff ([`BurnSteps`]) or by hand on host buffers ([`HostSteps`]). Which one runs is
-//! chosen once, by [`steps_for`]; the trainer and the benchmark only see [`GeometrySteps`].
+//! burn's autodiff (`BurnSteps`) or by hand on host buffers ([`HostSteps`]). Which one runs is
+//! chosen once, by `steps_for`; the trainer and the benchmark only see `GeometrySteps`.
 
 use airloc_model::geometry::{Dropout, RoomBatch};
 use airloc_model::loss::{Margins, room_matching_loss};
@@ -14,7 +14,7 @@ use crate::adam::Adam;
 use crate::host::HostTrainer;
 
 /// A training engine of the geometry module, holding the training rooms in its own form.
-pub trait GeometrySteps {
+pub(crate) trait GeometrySteps {
     /// One Adam step of `queries` (each a `Z x 12` feature block) against every training room,
     /// or against `rooms` where given (sampled rooms, a drawn K), `conns` `[R, Q]` row-major
     /// with 1 where query q is of room r. Returns the model after the step and the batch's
@@ -35,12 +35,10 @@ pub trait GeometrySteps {
     /// `model` with the trained parameters, and Adam's moments written back into `adam`: what
     /// checkpoints and validation read.
     fn sync(&mut self, model: Geometry, adam: &mut Adam) -> Geometry;
-
-    fn engine(&self) -> Engine;
 }
 
 /// The engine `engine` over `rooms` on `device` (an autodiff device).
-pub fn steps_for(
+pub(crate) fn steps_for(
     engine: Engine,
     rooms: &[&[f32]],
     device: &Device,
@@ -61,7 +59,7 @@ pub fn steps_for(
 }
 
 /// burn's modules and autodiff on the device.
-pub struct BurnSteps {
+pub(crate) struct BurnSteps {
     rooms: RoomBatch,
     /// The rooms' features, for the dropout's scales (their edge counts).
     features: Vec<Vec<f32>>,
@@ -153,14 +151,10 @@ impl GeometrySteps for BurnSteps {
     fn sync(&mut self, model: Geometry, _adam: &mut Adam) -> Geometry {
         model
     }
-
-    fn engine(&self) -> Engine {
-        Engine::Burn
-    }
 }
 
 /// The host engine: forward and backward by hand ([`HostTrainer`]); its parameters live on the
-/// host from the first step on and are written back by [`GeometrySteps::sync`].
+/// host from the first step on and are written back by `GeometrySteps::sync`.
 pub struct HostSteps {
     rooms: Vec<Vec<f32>>,
     trainer: Option<HostTrainer>,
@@ -199,9 +193,5 @@ impl GeometrySteps for HostSteps {
             Some(t) => t.sync(model, adam, &self.device),
             None => model,
         }
-    }
-
-    fn engine(&self) -> Engine {
-        Engine::Host
     }
 }

@@ -123,7 +123,7 @@ pub struct ChosenEnsemble {
 }
 
 impl ChosenEnsemble {
-    /// Read a file [`choose_ensemble`] wrote, naming the file and field on error.
+    /// Read a file `choose_ensemble` wrote, naming the file and field on error.
     pub fn read(path: &Path) -> Result<ChosenEnsemble> {
         let text = std::fs::read_to_string(path)
             .map_err(|e| crate::TrainError::Config(format!("{}: {e}", path.display())))?;
@@ -139,7 +139,7 @@ impl ChosenEnsemble {
 /// The ensemble of the paper's sweeps ([`airloc_infer::paper::ensemble_grid`]) under which `model` with `netvlad` locates
 /// the most validation queries at K = `k`. Ties go to the paper's ensemble, then to the smaller
 /// `T_diff` and `w` (geometry consulted less, and weighted less).
-pub fn choose_ensemble(
+pub(crate) fn choose_ensemble(
     model: &Geometry,
     netvlad: &NetVlad,
     val_scenes: &dyn Scenes,

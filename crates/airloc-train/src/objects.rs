@@ -100,7 +100,7 @@ impl EncodesObjects for DescriptorMean {
 
 /// An object encoder the trainer can train: how it starts, resumes and leaves the autodiff
 /// device; saved and loaded as a [`Checkpoint`].
-pub trait TrainableEncoder: EncodesObjects + Module + Checkpoint {
+pub(crate) trait TrainableEncoder: EncodesObjects + Module + Checkpoint {
     const ENCODER: ObjectEncoder;
     fn fresh(cfg: &ObjectTrainConfig, device: &Device) -> Result<Self>;
     fn resumed(
@@ -174,7 +174,7 @@ fn same_instance(a: &[TrainObject], b: &[TrainObject], device: &Device) -> Tenso
 
 /// The object-matching loss of one pair: `S = O_a O_bᵀ`, the same form and margins as the
 /// room-matching loss (eq. 10) with `C` the instance identity.
-pub fn object_matching_loss(
+pub(crate) fn object_matching_loss(
     oa: Tensor<2>,
     ob: Tensor<2>,
     a: &[TrainObject],

@@ -20,7 +20,7 @@ use crate::adam::{Adam, AdamSettings, parameter_sizes};
 use crate::{Result, TrainError};
 
 /// Metadata key of the training state in a checkpoint.
-pub const TRAIN_KEY: &str = "airloc.train";
+pub(crate) const TRAIN_KEY: &str = "airloc.train";
 
 /// What the loop takes from a configuration.
 #[derive(Debug, Clone)]
@@ -37,7 +37,7 @@ pub struct RunSettings {
     /// Where checkpoints, `config.toml`, the log and the plot go.
     pub out: PathBuf,
     /// The configuration as written to `config.toml`.
-    pub config_toml: String,
+    pub(crate) config_toml: String,
 }
 
 impl RunSettings {

@@ -13,7 +13,7 @@ use rayon::prelude::*;
 /// `C x H x W` with a zero border of `pad` (see the module's layout note).
 #[derive(Debug, Clone)]
 pub struct Padded {
-    pub channels: usize,
+    pub(crate) channels: usize,
     pub height: usize,
     pub width: usize,
     pub pad: usize,
@@ -66,7 +66,8 @@ impl Padded {
     }
 
     /// The interior as `C x H x W` row-major values.
-    pub fn to_chw(&self) -> Vec<f32> {
+    #[cfg(test)]
+    fn to_chw(&self) -> Vec<f32> {
         let mut out = Vec::with_capacity(self.channels * self.height * self.width);
         for c in 0..self.channels {
             for r in 0..self.height {
@@ -91,7 +92,7 @@ pub struct Epilogue {
 #[derive(Debug, Clone)]
 pub struct HostConv {
     pub c_in: usize,
-    pub c_out: usize,
+    pub(crate) c_out: usize,
     pub k: usize,
     pub weight: Vec<f32>,
     pub bias: Vec<f32>,

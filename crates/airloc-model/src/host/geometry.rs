@@ -428,7 +428,7 @@ impl HostGeometry {
     /// [`HostGeometry::products`] with `W₂` and the linear layer folded into one `[H·D, nout]`
     /// matrix, for inference: a room's readout then reads a third of the weights it read
     /// (one `[1, H·D]` row against 2 MiB, not 6 MiB, at the release's widths).
-    pub fn inference_products(&self) -> Products {
+    pub(crate) fn inference_products(&self) -> Products {
         let (hd, nout, a, p) = (
             self.heads * self.hidden,
             self.nout,

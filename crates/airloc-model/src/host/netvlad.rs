@@ -11,7 +11,7 @@ use crate::nn::to_vec;
 
 /// A NetVLAD's weights as host vectors.
 #[derive(Debug, Clone)]
-pub struct HostNetVlad {
+pub(crate) struct HostNetVlad {
     /// The soft assignment's `[D, K]` weight and `[K]` bias.
     weight: Vec<f32>,
     bias: Vec<f32>,
@@ -29,7 +29,7 @@ fn normalize(x: &mut [f32]) {
 }
 
 impl HostNetVlad {
-    pub fn from_netvlad(model: &NetVlad) -> HostNetVlad {
+    pub(crate) fn from_netvlad(model: &NetVlad) -> HostNetVlad {
         let (k, d) = model.dims();
         let bias = match &model.assign.bias {
             Some(b) => to_vec(b.val()),
