@@ -13,7 +13,7 @@ use crate::scene::SceneData;
 use crate::{DataError, Result};
 
 /// An object counts when it has more than this many keypoints in an image.
-pub const MIN_KEYPOINTS_EXCLUSIVE: usize = 3;
+pub(crate) const MIN_KEYPOINTS_EXCLUSIVE: usize = 3;
 /// A place counts when it has more than this many objects.
 pub const MIN_OBJECTS_EXCLUSIVE: usize = 4;
 

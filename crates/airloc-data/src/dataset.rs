@@ -54,10 +54,6 @@ impl Dataset {
         })
     }
 
-    pub fn root(&self) -> &Path {
-        &self.root
-    }
-
     /// The scenes, sorted.
     pub fn scenes(&self) -> &[String] {
         &self.scenes

@@ -27,20 +27,20 @@ pub enum DataError {
 }
 
 impl DataError {
-    pub fn io(path: &Path, source: std::io::Error) -> Self {
+    pub(crate) fn io(path: &Path, source: std::io::Error) -> Self {
         DataError::Io {
             path: path.to_path_buf(),
             source,
         }
     }
-    pub fn field(path: &Path, field: impl Into<String>, message: impl Into<String>) -> Self {
+    pub(crate) fn field(path: &Path, field: impl Into<String>, message: impl Into<String>) -> Self {
         DataError::Field {
             path: path.to_path_buf(),
             field: field.into(),
             message: message.into(),
         }
     }
-    pub fn invalid(path: &Path, message: impl Into<String>) -> Self {
+    pub(crate) fn invalid(path: &Path, message: impl Into<String>) -> Self {
         DataError::Invalid {
             path: path.to_path_buf(),
             message: message.into(),

@@ -56,8 +56,8 @@ impl DType {
 /// A torch storage: raw little-endian elements.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Storage {
-    pub dtype: DType,
-    pub bytes: Rc<Vec<u8>>,
+    pub(crate) dtype: DType,
+    pub(crate) bytes: Rc<Vec<u8>>,
 }
 
 /// A tensor gathered into row-major order.
@@ -67,11 +67,11 @@ pub struct PickledTensor {
     pub shape: Vec<usize>,
     /// Row-major little-endian elements of `dtype` (shared: the memo's copy of a tensor is
     /// not a second copy of its data).
-    pub bytes: Rc<Vec<u8>>,
+    pub(crate) bytes: Rc<Vec<u8>>,
 }
 
 impl PickledTensor {
-    pub fn numel(&self) -> usize {
+    pub(crate) fn numel(&self) -> usize {
         self.shape.iter().product()
     }
 
@@ -180,7 +180,7 @@ impl Value {
     }
 
     /// What kind of value this is, for messages.
-    pub fn kind(&self) -> &'static str {
+    pub(crate) fn kind(&self) -> &'static str {
         match self {
             Value::None => "None",
             Value::Bool(_) => "bool",
@@ -213,7 +213,7 @@ impl Value {
 /// A malformed pickle: where and what.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct PickleError {
-    pub offset: usize,
+    pub(crate) offset: usize,
     pub message: String,
 }
 

@@ -52,7 +52,7 @@ impl TensorOut {
     }
 
     /// A contiguous f64 tensor.
-    pub fn f64(data: &[f64], shape: &[usize]) -> Py {
+    pub(crate) fn f64(data: &[f64], shape: &[usize]) -> Py {
         Py::Tensor(TensorOut {
             dtype: DType::F64,
             storage: data.iter().flat_map(|v| v.to_le_bytes()).collect(),

@@ -686,7 +686,7 @@ impl CacheWriter {
     /// Write the file: the header, then the tensors in the order `safetensors::serialize` puts
     /// them (by dtype, widest first, then by name: image and object offsets, relative
     /// distances, descriptors, points), so the bytes are what it would write.
-    pub fn finish(mut self) -> Result<()> {
+    pub(crate) fn finish(mut self) -> Result<()> {
         let (np, no, ni) = (self.npoints, self.ids.len(), self.metas.len());
         let le = |v: &[i64]| -> Vec<u8> { v.iter().flat_map(|x| x.to_le_bytes()).collect() };
         let (oo, io) = (le(&self.object_offsets), le(&self.image_offsets));

@@ -1072,7 +1072,7 @@ fn render(
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct World {
     pub config: WorldConfig,
-    pub dataset: String,
+    pub(crate) dataset: String,
     pub train_scenes: Vec<String>,
     pub test_scenes: Vec<String>,
     /// Absent from worlds written before validation buildings existed.

@@ -233,17 +233,17 @@ pub struct MethodCalibration {
     /// `airloc`'s ensemble when fitted (the confidence of another ensemble's answers is read
     /// with this one's model).
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub ensemble: Option<Ensemble>,
+    pub(crate) ensemble: Option<Ensemble>,
     /// The K the validation databases were built with.
-    pub ks: Vec<usize>,
+    pub(crate) ks: Vec<usize>,
     /// The logistic model over `EVIDENCE`, standardised: `(x - mean) / scale`.
-    pub mean: Vec<f64>,
-    pub scale: Vec<f64>,
-    pub weights: Vec<f64>,
+    pub(crate) mean: Vec<f64>,
+    pub(crate) scale: Vec<f64>,
+    pub(crate) weights: Vec<f64>,
     /// On validation (weighted to the unknown share), at confidence thresholds `i / 1000`: the
     /// precision of the answers accepted and the share accepted.
-    pub precision_at: Vec<f64>,
-    pub accepted_at: Vec<f64>,
+    pub(crate) precision_at: Vec<f64>,
+    pub(crate) accepted_at: Vec<f64>,
     /// The threshold of the target precision over all K (`unknown` below it), for a database of
     /// a K not fitted.
     pub threshold: f64,
@@ -265,9 +265,9 @@ pub struct MethodCalibration {
 pub struct ByK {
     pub k: usize,
     /// Validation answers at this K.
-    pub answers: usize,
-    pub precision_at: Vec<f64>,
-    pub accepted_at: Vec<f64>,
+    pub(crate) answers: usize,
+    pub(crate) precision_at: Vec<f64>,
+    pub(crate) accepted_at: Vec<f64>,
     pub threshold: f64,
 }
 
@@ -287,7 +287,7 @@ fn threshold_of(precision_at: &[f64], accepted_at: &[f64], answers: usize, preci
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Calibration {
-    pub version: u32,
+    pub(crate) version: u32,
     /// The buildings fitted on: never one a table reports ([`Calibration::check_buildings`]).
     pub buildings: Vec<String>,
     /// Buildings whose rooms stood beside the validation rooms as further rooms to answer with,
@@ -306,8 +306,8 @@ pub struct Calibration {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Judgement {
     /// The probability that the answered room is right; `None`: not calibrated.
-    pub confidence: Option<f64>,
-    pub verdict: Verdict,
+    pub(crate) confidence: Option<f64>,
+    pub(crate) verdict: Verdict,
 }
 
 impl Judgement {
@@ -324,7 +324,7 @@ fn sigmoid(z: f64) -> f64 {
 
 impl MethodCalibration {
     /// The probability that an answer with this evidence is right.
-    pub fn confidence(&self, x: &[f64; EVIDENCE_LEN]) -> f64 {
+    pub(crate) fn confidence(&self, x: &[f64; EVIDENCE_LEN]) -> f64 {
         let z: f64 = x
             .iter()
             .zip(&self.mean)
@@ -718,16 +718,16 @@ fn precision_table(conf: &[f64], right: &[bool], w: &[f64]) -> (Vec<f64>, Vec<f6
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Bin {
     /// The bin's confidences: `[lo, hi)` (the last closed).
-    pub range: [f64; 2],
+    pub(crate) range: [f64; 2],
     pub answers: f64,
     pub(crate) mean_confidence: f64,
     /// The share of its answered rooms that were right.
-    pub accuracy: f64,
+    pub(crate) accuracy: f64,
 }
 
-/// The reliability diagram over [`RELIABILITY_BINS`] equal bins and the expected calibration
+/// The reliability diagram over `RELIABILITY_BINS` equal bins and the expected calibration
 /// error, `Σ_bins n_b / n |accuracy_b - confidence_b|`, weighted.
-pub(crate) fn reliability(conf: &[f64], right: &[bool], w: &[f64]) -> (Vec<Bin>, f64) {
+pub fn reliability(conf: &[f64], right: &[bool], w: &[f64]) -> (Vec<Bin>, f64) {
     let nb = RELIABILITY_BINS;
     let (mut n, mut c, mut a) = (vec![0.0; nb], vec![0.0; nb], vec![0.0; nb]);
     for ((&p, &r), &w) in conf.iter().zip(right).zip(w) {
@@ -756,19 +756,19 @@ pub(crate) fn reliability(conf: &[f64], right: &[bool], w: &[f64]) -> (Vec<Bin>,
 /// One query's verdict as evaluation counts it.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Judged {
-    pub confidence: f64,
-    pub verdict: Verdict,
+    pub(crate) confidence: f64,
+    pub(crate) verdict: Verdict,
     /// The answered room is the query's.
-    pub right: bool,
+    pub(crate) right: bool,
     /// The database holds the query's room (else the right verdict is `unknown`).
-    pub known: bool,
+    pub(crate) known: bool,
 }
 
 /// What the verdicts of an evaluation came to ([`Verdicts::of`]).
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Verdicts {
     /// The target precision the thresholds were chosen for on validation.
-    pub target_precision: f64,
+    pub(crate) target_precision: f64,
     pub queries: usize,
     /// Queries whose room the database does not hold.
     pub unknown_queries: usize,
@@ -788,7 +788,7 @@ pub struct Verdicts {
     pub reliability: Vec<Bin>,
     /// `(coverage, risk)`: the queries accepted by confidence, most confident first, against the
     /// share of their answered rooms that were wrong; 101 points.
-    pub risk_coverage: Vec<[f64; 2]>,
+    pub(crate) risk_coverage: Vec<[f64; 2]>,
 }
 
 impl Verdicts {

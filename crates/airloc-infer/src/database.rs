@@ -1,7 +1,6 @@
 //! Room databases: K images per room encoded once, saved to one file, loaded again to answer
 //! queries without the dataset (REFERENCE.md section 6).
 
-use std::collections::BTreeMap;
 use std::path::Path;
 use std::sync::Arc;
 
@@ -142,12 +141,12 @@ fn encode_rooms<'a>(
 
 /// One scene's database rooms at one K, encoded and not yet indexed: a building alone
 /// ([`SceneDatabase::alone`]) or one of a pool ([`SceneDatabase::pool`]).
-pub struct EncodedRooms {
-    pub dataset: String,
-    pub scene: String,
-    pub rooms: PlaceSet,
+pub(crate) struct EncodedRooms {
+    pub(crate) dataset: String,
+    pub(crate) scene: String,
+    pub(crate) rooms: PlaceSet,
     /// Rooms left out (4 objects or fewer) with their object counts.
-    pub skipped: Vec<(String, usize)>,
+    pub(crate) skipped: Vec<(String, usize)>,
 }
 
 impl EncodedRooms {
@@ -342,19 +341,10 @@ impl SceneDatabase {
         Ok(Some(db))
     }
 
-    /// The rooms of all `scenes` as one database, indexed once: the list the release scores a
-    /// query against (REFERENCE.md section 7). Its scene is the scenes' names joined by `+`.
-    pub fn pooled(enc: &Encoders, scenes: &[SceneData], k: usize, wants: Wants) -> Result<Self> {
-        let parts = scenes
-            .iter()
-            .map(|scene| EncodedRooms::of(enc, scene, k, wants))
-            .collect::<Result<Vec<_>>>()?;
-        Self::pool(enc, parts)
-    }
-
-    /// The rooms of `parts` (one scene's each, encoded apart) as one list: what
-    /// [`SceneDatabase::pooled`] gives for their scenes, with no two scenes in memory at once.
-    pub fn pool(enc: &Encoders, parts: Vec<EncodedRooms>) -> Result<Self> {
+    /// The rooms of `parts` (one scene's each, encoded apart) as one list, indexed once: the list
+    /// the release scores a query against (REFERENCE.md section 7), with no two scenes in memory
+    /// at once. Its scene is the scenes' names joined by `+`.
+    pub(crate) fn pool(enc: &Encoders, parts: Vec<EncodedRooms>) -> Result<Self> {
         let name = |f: &dyn Fn(&EncodedRooms) -> &str| {
             let mut names: Vec<&str> = parts.iter().map(f).collect();
             names.dedup();
@@ -376,7 +366,7 @@ impl SceneDatabase {
     }
 
     /// The database of one scene's encoded rooms: [`SceneDatabase::build`] of its scene.
-    pub fn alone(enc: &Encoders, part: EncodedRooms) -> Self {
+    pub(crate) fn alone(enc: &Encoders, part: EncodedRooms) -> Self {
         Self::indexed(
             part.dataset,
             part.scene,
@@ -750,17 +740,6 @@ impl RoomDatabase {
                 .transpose()?,
         })
     }
-
-    /// Rooms per scene and object counts, for `airloc db info`.
-    pub fn summary(&self) -> BTreeMap<String, (usize, usize, usize)> {
-        self.scenes
-            .iter()
-            .map(|s| {
-                let o = s.rooms.offsets[s.rooms.len()];
-                (s.scene.clone(), (s.rooms.len(), o, s.skipped.len()))
-            })
-            .collect()
-    }
 }
 
 /// Write the rooms' images of `scene` as its `source_points` and `source_descs` rows; each
@@ -883,11 +862,11 @@ fn read_sources(
 /// Queries of one scene, encoded.
 #[derive(Debug, Clone)]
 pub(crate) struct QuerySet {
-    pub places: PlaceSet,
+    pub(crate) places: PlaceSet,
     /// Queries left out (4 objects or fewer) with their object counts.
-    pub skipped: Vec<(String, usize)>,
+    pub(crate) skipped: Vec<(String, usize)>,
     /// Time spent on the node encoding (NetVLAD of every query object).
-    pub node_encoding: std::time::Duration,
+    pub(crate) node_encoding: std::time::Duration,
 }
 
 impl QuerySet {

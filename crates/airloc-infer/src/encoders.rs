@@ -17,23 +17,23 @@ use crate::Result;
 #[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Fingerprints {
     pub netvlad: String,
-    pub geometry: Option<String>,
-    pub gcn: Option<String>,
+    pub(crate) geometry: Option<String>,
+    pub(crate) gcn: Option<String>,
     /// Where each was loaded from (weights made in memory have none); not part of the
     /// identity: the same weights from another file are the same weights.
     #[serde(default, skip_serializing_if = "WeightFiles::is_empty")]
-    pub files: WeightFiles,
+    pub(crate) files: WeightFiles,
 }
 
 /// The files a database's weights were read from ([`Fingerprints::files`]).
 #[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
-pub struct WeightFiles {
+pub(crate) struct WeightFiles {
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub netvlad: Option<String>,
+    pub(crate) netvlad: Option<String>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub geometry: Option<String>,
+    pub(crate) geometry: Option<String>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub gcn: Option<String>,
+    pub(crate) gcn: Option<String>,
 }
 
 impl WeightFiles {

@@ -152,15 +152,6 @@ impl Scope {
             Scope::Building => "each query against the rooms of its own building",
         }
     }
-
-    pub fn parse(s: &str) -> Result<Scope> {
-        Scope::ALL
-            .into_iter()
-            .find(|m| m.name() == s.trim())
-            .ok_or_else(|| {
-                InferError::Input(format!("unknown scope `{s}`: expected all or building"))
-            })
-    }
 }
 
 /// What to evaluate.
@@ -188,7 +179,7 @@ pub struct EvalOptions {
     pub calibration: Option<Calibration>,
     /// Rooms left out of every database: their queries are right only when answered `unknown`.
     pub unknown_rooms: UnknownRooms,
-    /// Keep the validation answers a calibration is fitted on ([`Report::samples`]): each query's
+    /// Keep the validation answers a calibration is fitted on (`Report::samples`): each query's
     /// answer, and its answer against the database without its room, in the query's own
     /// building's list and in each larger list the pooled buildings make (its own, then one more
     /// building at a time, in the order given).
@@ -274,7 +265,7 @@ pub struct ResultRow {
     /// `1 - L2 distance` is negative for vectors more than 1 apart).
     pub max_score: f32,
     /// The whole curve: `(precision, recall)` at the 201 thresholds, so a plot can be redrawn.
-    pub curve: PrCurve,
+    pub(crate) curve: PrCurve,
     /// The verdicts under the evaluation's calibration, when one was given and covers the method.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub verdicts: Option<Verdicts>,
@@ -340,7 +331,7 @@ pub struct Report {
     pub query_images: usize,
     pub skipped: Skipped,
     /// The ensembles `airloc` was decided at, the main one first.
-    pub ensembles: Vec<Ensemble>,
+    pub(crate) ensembles: Vec<Ensemble>,
     /// Per query, when [`EvalOptions::predictions`] asked for them (written apart: `eval
     /// --predictions FILE`), in the order of `results` and, within one, of the queries.
     #[serde(skip)]
@@ -353,7 +344,7 @@ pub struct Report {
     /// Per method (and `airloc`'s main ensemble): the K and validation answers, when
     /// [`EvalOptions::calibration_samples`] asked for them.
     #[serde(skip)]
-    pub samples: Vec<MethodSamples>,
+    pub(crate) samples: Vec<MethodSamples>,
 }
 
 /// Which calibration judged an evaluation.
@@ -367,15 +358,15 @@ pub struct CalibratedOn {
 #[derive(Debug, Clone, Serialize)]
 pub struct Prediction {
     pub method: String,
-    pub k: usize,
+    pub(crate) k: usize,
     /// `airloc`'s ensemble (`t_diff`, `w`); none for the other methods.
     #[serde(flatten)]
-    pub ensemble: Option<Ensemble>,
+    pub(crate) ensemble: Option<Ensemble>,
     /// The query's building and images (one, or two for a pair; named within the building).
     pub building: String,
     pub query: Vec<String>,
     /// The room it was taken in.
-    pub truth: String,
+    pub(crate) truth: String,
     /// Whether the database holds that room (a room left out makes the query a miss).
     pub truth_in_database: bool,
     pub correct: bool,

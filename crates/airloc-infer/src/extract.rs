@@ -14,9 +14,9 @@ use crate::{InferError, Result};
 #[derive(Debug)]
 pub struct Extractor {
     pub model: Network,
-    pub options: ExtractOptions,
+    pub(crate) options: ExtractOptions,
     pub path: DescriptorPath,
-    pub device: Device,
+    pub(crate) device: Device,
 }
 
 impl Extractor {

@@ -68,7 +68,7 @@ impl RoomObjects {
         }
     }
 
-    pub fn rooms(&self) -> usize {
+    pub(crate) fn rooms(&self) -> usize {
         self.rooms
     }
 

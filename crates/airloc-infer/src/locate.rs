@@ -30,7 +30,7 @@ pub struct RankedRoom {
     pub raw: f32,
     /// The geometry score `r_r · r_q` (paper eq. 8), where geometry decided the answer.
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub geometry: Option<f32>,
+    pub(crate) geometry: Option<f32>,
 }
 
 /// A query object and the object of the answered room it matched best by appearance (the
@@ -164,7 +164,7 @@ fn check(db: &RoomDatabase, q: &Query) -> Result<Checked> {
 }
 
 /// Answer `queries` together: per method, the NetVLAD of all their objects in one batch, then
-/// the scoring path with [`Batching::Alone`], so a query's answer is the one [`locate`] gives it
+/// the scoring path with `Batching::Alone`, so a query's answer is the one [`locate`] gives it
 /// alone, but for the NetVLAD padding of the batch (rounding).
 pub fn locate_batch(db: &RoomDatabase, enc: &Encoders, queries: &[Query]) -> Vec<Result<Located>> {
     let mut out: Vec<Option<Result<Located>>> = queries.iter().map(|_| None).collect();

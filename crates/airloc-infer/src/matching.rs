@@ -16,7 +16,7 @@ pub struct Scores {
 
 impl Scores {
     /// An `[R, Q]` tensor read back.
-    pub fn from_tensor(t: Tensor<2>) -> Scores {
+    pub(crate) fn from_tensor(t: Tensor<2>) -> Scores {
         let [rooms, queries] = t.dims();
         Scores {
             rooms,
@@ -138,10 +138,6 @@ impl ObjectIndex {
             zmax,
             host: Some(std::sync::Arc::new(objects)),
         }
-    }
-
-    pub fn rooms(&self) -> usize {
-        self.rooms
     }
 
     /// Whether [`appearance_scores`] scores any number of queries against this index in one
@@ -311,7 +307,7 @@ pub(crate) fn argmax(col: &[f32]) -> usize {
 }
 
 /// `top1 - top2` of a column; infinite with a single room (nothing to confuse it with).
-pub fn gap(col: &[f32]) -> f32 {
+pub(crate) fn gap(col: &[f32]) -> f32 {
     let mut s: Vec<f32> = col.to_vec();
     s.sort_by(|a, b| b.total_cmp(a));
     match s.as_slice() {
@@ -397,7 +393,7 @@ impl Ensemble {
     }
 
     /// Does a query with this appearance column need geometry?
-    pub fn ambiguous(&self, r: &[f32]) -> bool {
+    pub(crate) fn ambiguous(&self, r: &[f32]) -> bool {
         gap(r) <= self.t_diff
     }
 

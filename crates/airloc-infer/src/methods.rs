@@ -32,7 +32,7 @@ pub enum Method {
 
 /// The raw `rooms x queries` score a method ranks by.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
-pub enum Raw {
+pub(crate) enum Raw {
     /// `Σ_{o_q} max_{o_r} cos` over NetVLAD objects (paper eq. 3).
     Appearance,
     /// The same over GCN objects.
@@ -62,22 +62,22 @@ impl Raw {
 /// Everything the code knows about one method.
 #[derive(Debug, Clone, Copy)]
 pub struct Facts {
-    pub method: Method,
+    pub(crate) method: Method,
     /// On the command line, in the API and in reports.
-    pub name: &'static str,
-    pub raw: Raw,
+    pub(crate) name: &'static str,
+    pub(crate) raw: Raw,
     /// Asks the geometry module where the appearance gap is within T_diff (paper eq. 9): needs
     /// geometry weights, and the database keeps its rooms' embeddings.
     pub geometry: bool,
     /// Its score columns are normalised over rooms for precision/recall (object matching sums
     /// grow with the objects; `1 - distance` is already bounded).
-    pub normalises: bool,
+    pub(crate) normalises: bool,
     /// The paper's row in Table I (for `appearance`, Table IV's "w/o geometry"): accuracies in
     /// percent at K = 1, 2, 3, 5, 10 (as many as it published).
-    pub paper: &'static [f64],
+    pub(crate) paper: &'static [f64],
     /// How close the synthetic world is held to the paper at K = 1, 2, 3 (points), for the
     /// methods it is calibrated with.
-    pub calibration: Option<f64>,
+    pub(crate) calibration: Option<f64>,
 }
 
 /// The methods, in table order.

@@ -42,17 +42,17 @@ pub struct PlaceSet {
     /// Place `p` owns objects `offsets[p]..offsets[p + 1]`.
     pub offsets: Vec<usize>,
     /// Per object, its instance id (empty where a database file predates them).
-    pub object_ids: Vec<String>,
+    pub(crate) object_ids: Vec<String>,
     /// `[O, K*D]`: per object, the mean of its views' NetVLAD vectors (not re-normalised).
     pub objects: Tensor<2>,
     /// Row-major `O x 12` geometric features.
-    pub features: Vec<f32>,
+    pub(crate) features: Vec<f32>,
     /// `[P, nout]` geometry embeddings, when asked for.
     pub geometry: Option<Tensor<2>>,
     /// `[P, K*D]` whole-image NetVLAD, when asked for.
-    pub image_vlad: Option<Tensor<2>>,
+    pub(crate) image_vlad: Option<Tensor<2>>,
     /// `[O, G]` GCN object descriptors (mean over views), when asked for.
-    pub gcn: Option<Tensor<2>>,
+    pub(crate) gcn: Option<Tensor<2>>,
 }
 
 /// Row means over consecutive groups of `sizes[g]` rows (sizes sum to the row count).
@@ -76,7 +76,7 @@ impl PlaceSet {
         self.keys.len()
     }
 
-    pub fn is_empty(&self) -> bool {
+    pub(crate) fn is_empty(&self) -> bool {
         self.keys.is_empty()
     }
 
@@ -92,7 +92,7 @@ impl PlaceSet {
     }
 
     /// Places `r` as a set of their own (`r` not empty).
-    pub fn range(&self, r: std::ops::Range<usize>) -> PlaceSet {
+    pub(crate) fn range(&self, r: std::ops::Range<usize>) -> PlaceSet {
         let (o0, o1) = (self.offsets[r.start], self.offsets[r.end]);
         let rows = |t: &Tensor<2>, a: usize, b: usize| t.clone().slice([a..b]);
         PlaceSet {
@@ -125,7 +125,7 @@ impl PlaceSet {
 
     /// The places of `sets` in order, as one set (their rooms' keys are distinct: they carry
     /// the scene). What every set has is kept; what one lacks is dropped.
-    pub fn concat(sets: Vec<PlaceSet>) -> Result<PlaceSet> {
+    pub(crate) fn concat(sets: Vec<PlaceSet>) -> Result<PlaceSet> {
         let mut sets = sets;
         if sets.iter().any(|s| !s.is_empty()) {
             sets.retain(|s| !s.is_empty());
@@ -216,7 +216,7 @@ impl PlaceSet {
     }
 
     /// Compute what `wants` asks for and this set lacks (`places` as given to encode).
-    pub fn add(
+    pub(crate) fn add(
         &mut self,
         enc: &Encoders,
         places: &[Place],

@@ -683,7 +683,7 @@ fn confusions(report: &Report, method: &str, k: usize) -> Vec<Confusion> {
 /// The confusion matrix of each building for airloc (else the first method) at the smallest
 /// K: rows the query's room, columns the room answered, the last column another building's
 /// room; each cell shaded by its share of its row and labelled with its count.
-pub fn confusion(report: &Report, path: &Path) -> Result<()> {
+pub(crate) fn confusion(report: &Report, path: &Path) -> Result<()> {
     let method = if report.predictions.iter().any(|p| p.method == "airloc") {
         "airloc".to_string()
     } else {

@@ -13,10 +13,10 @@ pub struct PrCurve {
     /// Trapezoid area under precision over recall.
     pub auc: f64,
     /// The best F1 over the thresholds, with its precision, recall and threshold.
-    pub f1: f64,
-    pub precision: f64,
-    pub recall: f64,
-    pub threshold: f64,
+    pub(crate) f1: f64,
+    pub(crate) precision: f64,
+    pub(crate) recall: f64,
+    pub(crate) threshold: f64,
 }
 
 /// The curve of `scores` (one per (room, query) pair) against `positive` (the query is of that

@@ -24,7 +24,7 @@ use crate::{InferError, Result};
 
 /// How a batch goes through the products.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Batching {
+pub(crate) enum Batching {
     /// Every query's scores are the ones it gets alone: on CPU devices the whole batch in one
     /// pass of the host kernel (exact per query), elsewhere the appearance product in runs of at
     /// most `DEVICE_RUN_OBJECTS` query objects; the geometry embedding one query at a time.
@@ -98,16 +98,16 @@ pub(crate) fn raw_scores(
 }
 
 /// A batch of queries and the rooms each is scored against.
-pub struct Batch<'a> {
+pub(crate) struct Batch<'a> {
     /// The room lists.
-    pub databases: Vec<&'a SceneDatabase>,
-    pub queries: &'a PlaceSet,
+    pub(crate) databases: Vec<&'a SceneDatabase>,
+    pub(crate) queries: &'a PlaceSet,
     /// Per query, the databases it is scored against: its rooms are theirs, in this order.
-    pub against: Vec<Vec<usize>>,
-    pub batching: Batching,
+    pub(crate) against: Vec<Vec<usize>>,
+    pub(crate) batching: Batching,
     /// Keep the per-object maxima of the object-level scores (`Scored::maxima`): a
     /// confidence will read them.
-    pub maxima: bool,
+    pub(crate) maxima: bool,
 }
 
 impl<'a> Batch<'a> {
@@ -251,16 +251,16 @@ impl<'a> Batch<'a> {
 /// A batch scored by one method.
 #[derive(Debug, Clone)]
 pub(crate) struct Scored {
-    pub method: Method,
+    pub(crate) method: Method,
     /// Per query, its raw score for each of its rooms (for `airloc`: the appearance sums);
     /// shared with the other methods of the same raw score, not copied.
-    pub raw: Arc<Vec<Vec<f32>>>,
+    pub(crate) raw: Arc<Vec<Vec<f32>>>,
     /// Per query of an object-level method, the `[rooms, objects]` maxima its raw scores sum
     /// (room-major) where [`Batch::maxima`] asked; empty for the others. What a confidence
     /// reads per object.
-    pub maxima: Arc<Vec<Vec<f32>>>,
+    pub(crate) maxima: Arc<Vec<Vec<f32>>>,
     /// Per query, its geometry column where its appearance gap asked for one.
-    pub geometry: Vec<Option<Vec<f32>>>,
+    pub(crate) geometry: Vec<Option<Vec<f32>>>,
     /// The raw scores' time, when they were computed for this method (not reused).
     pub(crate) raw_time: Option<Duration>,
     pub(crate) geometry_time: Duration,
@@ -268,7 +268,7 @@ pub(crate) struct Scored {
 
 impl Scored {
     /// What query `i`'s confidence reads: its raw scores and per-object maxima.
-    pub fn columns(&self, i: usize) -> Columns<'_> {
+    pub(crate) fn columns(&self, i: usize) -> Columns<'_> {
         Columns {
             raw: &self.raw[i],
             maxima: self.maxima.get(i).map_or(&[], Vec::as_slice),
@@ -296,7 +296,7 @@ impl Scored {
 
     /// Query `i`'s rooms, best first, for decision `d`: by the ensemble's scores where geometry
     /// was used, else by the raw scores; ties to the earlier room.
-    pub fn ranking(&self, i: usize, d: &Decision) -> Vec<usize> {
+    pub(crate) fn ranking(&self, i: usize, d: &Decision) -> Vec<usize> {
         let key: &[f32] = if d.used_geometry {
             &d.scores
         } else {
@@ -308,7 +308,7 @@ impl Scored {
     }
 
     /// The appearance gap `top1 - top2` of query `i`, for the methods that report it.
-    pub fn gap(&self, i: usize) -> Option<f32> {
+    pub(crate) fn gap(&self, i: usize) -> Option<f32> {
         self.method.reports_gap().then(|| gap(&self.raw[i]))
     }
 }
@@ -334,7 +334,7 @@ impl<'a> Scorer<'a> {
 
     /// `method`'s scores; for a method that asks geometry, the geometry columns of the queries
     /// whose appearance gap is at most `within[i]` (the widest T_diff query `i` is decided at).
-    pub fn score(&mut self, method: Method, within: &[f32]) -> Result<Scored> {
+    pub(crate) fn score(&mut self, method: Method, within: &[f32]) -> Result<Scored> {
         let f = method.facts();
         let start = Instant::now();
         let raw_time = if self.raw.contains_key(&f.raw) {

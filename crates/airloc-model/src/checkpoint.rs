@@ -76,7 +76,7 @@ impl Kind {
 }
 
 /// Record in `state`'s metadata which module it holds and the module's configuration.
-pub fn tag<C: serde::Serialize>(state: &mut StateDict, kind: Kind, config: &C) {
+pub(crate) fn tag<C: serde::Serialize>(state: &mut StateDict, kind: Kind, config: &C) {
     state.metadata.insert(KIND_KEY.into(), kind.name().into());
     state.metadata.insert(
         CONFIG_KEY.into(),
@@ -243,7 +243,7 @@ pub(crate) fn rows(state: &StateDict, key: &str) -> Result<usize> {
 }
 
 /// How many `<prefix>{k}.<leaf>` keys there are for k = 0, 1, ...
-pub(crate) fn count(state: &StateDict, prefix: &str, leaf: &str) -> usize {
+pub fn count(state: &StateDict, prefix: &str, leaf: &str) -> usize {
     (0..)
         .take_while(|k| state.contains(&format!("{prefix}{k}.{leaf}")))
         .count()

@@ -12,7 +12,7 @@
 //! | [`Geometry::forward_edges`](crate::geometry::Geometry::forward_edges): edge space, as the release computes eqs. 6-7 | the reference one room at a time | parity "geometry embedding, edge-space" (`tests/parity.rs`, `airloc parity`) |
 //! | [`Geometry::forward`](crate::geometry::Geometry::forward): node space, padded batches, differentiable | training by burn's autodiff (wgpu, `--engine burn`); inference on wgpu | parity "node-space batched" |
 //! | [`HostGeometry::forward`](crate::host::geometry::HostGeometry::forward) and `backward`: node space per graph, the chain rule by hand | the training step on CPU devices (`airloc-train`'s `engine::HostSteps`) | `host::geometry` tests `forward_matches_the_node_space_form`, `gradients_match_burns_autodiff`, `dropout_matches_burns_autodiff_through_the_same_scales`; `airloc-train`'s `three_adam_steps_match_the_release_on_the_host_engine` |
-//! | [`HostGeometry::embed`](crate::host::geometry::HostGeometry::embed): layer 1 by running sums over the sorted edges | inference on CPU devices, through [`RoomEmbedder`] | `embed_matches_the_forward_pass`; parity "host inference (split sums)" |
+//! | `HostGeometry::embed`: layer 1 by running sums over the sorted edges | inference on CPU devices, through [`RoomEmbedder`] | `embed_matches_the_forward_pass`; parity "host inference (split sums)" |
 //!
 //! The room-matching loss has two forms in [`crate::loss`]: on burn's tensors (autodiff) and
 //! on host buffers with its gradient (`the_loss_and_its_gradient_match_burns`).
@@ -70,7 +70,7 @@ impl Engine {
 }
 
 /// The geometry module as inference runs it, chosen once by [`Engine::for_device`]: on the CPU
-/// backends the host engine's [`HostGeometry::embed`] (layer 1 by running sums, `O(E D)` a head),
+/// backends the host engine's `HostGeometry::embed` (layer 1 by running sums, `O(E D)` a head),
 /// elsewhere burn's node-space form with its weight products made once.
 #[derive(Debug, Clone)]
 pub enum RoomEmbedder {

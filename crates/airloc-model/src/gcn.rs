@@ -83,7 +83,7 @@ pub fn kept_keypoints(n: usize, max_points: Option<usize>) -> Vec<usize> {
 
 /// One head: `q, k, v = relu(·)`, `adj = softmax_row(leaky_relu(q kᵀ))`, output `adj v`.
 #[derive(Module, Debug)]
-pub struct GcnHead {
+pub(crate) struct GcnHead {
     pub(crate) tranq: Linear,
     pub(crate) trank: Linear,
     pub(crate) tranv: Linear,
@@ -92,10 +92,10 @@ pub struct GcnHead {
 /// An attention block: heads, `merge` + ReLU, `[x, m]`, two MLP layers with BatchNorm.
 #[derive(Module, Debug)]
 pub struct GcnBlock {
-    pub heads: Vec<GcnHead>,
-    pub merge: Linear,
+    pub(crate) heads: Vec<GcnHead>,
+    pub(crate) merge: Linear,
     pub(crate) mlp1: Linear,
-    pub bn1: BatchNorm,
+    pub(crate) bn1: BatchNorm,
     pub(crate) mlp2: Linear,
     pub(crate) bn2: BatchNorm,
 }
@@ -124,7 +124,7 @@ pub struct Gcn {
     pub batch_statistics: BatchStatistics,
     /// See [`GcnConfig::positions`].
     #[module(skip)]
-    pub positions: Positions,
+    pub(crate) positions: Positions,
 }
 
 fn bn_to_state(s: &mut StateDict, prefix: &str, bn: &BatchNorm) {
@@ -491,7 +491,7 @@ impl Gcn {
 
 impl GcnConfig {
     /// This configuration with its widths read off the release's keys (alpha is kept).
-    pub fn infer_from_state(&self, state: &StateDict) -> Result<GcnConfig> {
+    pub(crate) fn infer_from_state(&self, state: &StateDict) -> Result<GcnConfig> {
         let pe = |i: usize| rows(state, &format!("points_encoder.point_encoder{i}.weight"));
         let tran1 = rows(state, "gcn.tran1.weight")?;
         let points = pe(6)?;

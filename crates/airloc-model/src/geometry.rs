@@ -40,7 +40,7 @@ pub struct GeometryConfig {
     pub nout: usize,
     /// Negative slope of the leaky ReLUs.
     #[config(default = 0.01)]
-    pub slope: f64,
+    pub(crate) slope: f64,
 }
 
 /// One attention head: `h = x Wᵀ`, `A[i,j] = leaky_relu(a1·h_j + a2·h_i)`, output `A h`.
@@ -62,9 +62,9 @@ pub struct Geometry {
     /// `gnn.attention_{k}`.
     pub heads: Vec<AttentionHead>,
     /// `gnn.attn`, the output head.
-    pub attn: AttentionHead,
+    pub(crate) attn: AttentionHead,
     /// `gnn.linear`.
-    pub linear: Linear,
+    pub(crate) linear: Linear,
     /// Negative slope of the leaky ReLUs.
     pub(crate) slope: f64,
 }
@@ -223,7 +223,7 @@ pub struct Dropout {
 impl Dropout {
     /// The scales of graph `graph`'s layer-1 values, `[E, H·D]` row-major (`len` of them):
     /// 0 or `1 / (1 - p)`, from a splitmix64 stream of the graph's own, 16 bits per value.
-    pub fn scales(&self, graph: usize, len: usize) -> Vec<f32> {
+    pub(crate) fn scales(&self, graph: usize, len: usize) -> Vec<f32> {
         let mut state = self.seed ^ (graph as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15);
         let threshold = (self.p.clamp(0.0, 1.0) * 65536.0).round() as u32;
         let keep = 1.0 / (1.0 - self.p);
@@ -302,9 +302,9 @@ pub(crate) fn object_counts(rooms: &[&[f32]]) -> Result<Vec<usize>> {
 #[derive(Debug, Clone)]
 pub struct RoomBatch {
     /// `[R, Zmax, 12]` geometric features, zero-padded.
-    pub features: Tensor<3>,
+    pub(crate) features: Tensor<3>,
     /// `[R, Emax, Zmax]`: +1 at `j`, -1 at `i` for edge `(i, j)`; zero rows for padding.
-    pub incidence: Tensor<3>,
+    pub(crate) incidence: Tensor<3>,
     /// `[R, 1, Emax]`: 1 for a real edge.
     pub(crate) edge_mask: Tensor<3>,
     /// `[R, 1]`: the number of edges of each room.
@@ -359,7 +359,7 @@ impl Geometry {
     }
 
     /// Width of the room embedding.
-    pub fn output_dim(&self) -> usize {
+    pub(crate) fn output_dim(&self) -> usize {
         self.linear.weight.dims()[1]
     }
 

@@ -24,16 +24,16 @@ pub struct NetVladConfig {
     pub dim: usize,
     /// Soft-assignment sharpness of the release's initialisation.
     #[config(default = 100.0)]
-    pub alpha: f64,
+    pub(crate) alpha: f64,
 }
 
 /// NetVLAD: a 1x1 convolution (here a linear map) for soft assignment, and the centroids.
 #[derive(Module, Debug)]
 pub struct NetVlad {
     /// `conv` of the release: `[D] -> [K]` with bias.
-    pub assign: Linear,
+    pub(crate) assign: Linear,
     /// The K centroids, `[K, D]`.
-    pub centroids: Param<Tensor<2>>,
+    pub(crate) centroids: Param<Tensor<2>>,
 }
 
 /// The most objects per padded batch when encoding many objects.
@@ -88,7 +88,7 @@ impl NetVladConfig {
 
 impl NetVlad {
     /// Number of clusters and descriptor width.
-    pub fn dims(&self) -> (usize, usize) {
+    pub(crate) fn dims(&self) -> (usize, usize) {
         let [k, d] = self.centroids.dims();
         (k, d)
     }

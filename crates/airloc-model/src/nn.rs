@@ -49,7 +49,7 @@ pub(crate) fn linear_to_state(state: &mut StateDict, prefix: &str, linear: &Line
 }
 
 /// A fresh `Linear` with torch's default initialisation bounds.
-pub fn linear(d_in: usize, d_out: usize, bias: bool, device: &Device) -> Linear {
+pub(crate) fn linear(d_in: usize, d_out: usize, bias: bool, device: &Device) -> Linear {
     LinearConfig::new(d_in, d_out).with_bias(bias).init(device)
 }
 

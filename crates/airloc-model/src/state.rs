@@ -14,7 +14,7 @@ use crate::error::{ModelError, Result};
 
 /// Checkpoint formats this crate reads.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Format {
+pub(crate) enum Format {
     /// `torch.save` (zip or legacy), as the release writes.
     Pytorch,
     /// safetensors, as `airloc` exports for the release.
@@ -69,7 +69,7 @@ pub struct Entry {
 pub struct StateDict {
     pub source: PathBuf,
     /// Prefix of this view's keys in the file (set by [`StateDict::scope`]), for messages.
-    pub prefix: String,
+    pub(crate) prefix: String,
     pub tensors: BTreeMap<String, Entry>,
     pub metadata: BTreeMap<String, String>,
 }
@@ -263,7 +263,7 @@ impl StateDict {
     }
 
     /// Drop `prefix` from every key that has it.
-    pub fn strip_prefix(&mut self, prefix: &str) {
+    pub(crate) fn strip_prefix(&mut self, prefix: &str) {
         if self.tensors.keys().any(|k| k.starts_with(prefix)) {
             self.tensors = std::mem::take(&mut self.tensors)
                 .into_iter()
@@ -276,7 +276,7 @@ impl StateDict {
     }
 
     /// The keys under `prefix.` (with the prefix removed), as a dict of its own.
-    pub fn scope(&self, prefix: &str) -> StateDict {
+    pub(crate) fn scope(&self, prefix: &str) -> StateDict {
         let p = format!("{prefix}.");
         StateDict {
             source: self.source.clone(),
@@ -291,7 +291,7 @@ impl StateDict {
     }
 
     /// Is there a tensor named `key`?
-    pub fn contains(&self, key: &str) -> bool {
+    pub(crate) fn contains(&self, key: &str) -> bool {
         self.tensors.contains_key(key)
     }
 
@@ -316,7 +316,7 @@ impl StateDict {
     }
 
     /// The tensor `key` of `shape`, on `device`.
-    pub fn tensor<const D: usize>(
+    pub(crate) fn tensor<const D: usize>(
         &self,
         key: &str,
         shape: [usize; D],
@@ -523,7 +523,7 @@ pub(crate) fn transpose(data: &[f32], rows: usize, cols: usize) -> Vec<f32> {
 }
 
 /// The project's atomic writer with this crate's error.
-pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     airloc_data::atomic::write_file_atomic(path, bytes).map_err(|(p, e)| ModelError::io(&p, e))
 }
 

@@ -32,13 +32,13 @@ pub const POOL_AFTER: [usize; 3] = [1, 3, 6];
 pub struct SuperPointConfig {
     /// Output channels of the seven VGG convolutions.
     #[config(default = "vec![64, 64, 128, 128, 256, 256, 256]")]
-    pub vgg_dims: Vec<usize>,
+    pub(crate) vgg_dims: Vec<usize>,
     /// Width of the first convolution of each head.
     #[config(default = 256)]
-    pub head_dim: usize,
+    pub(crate) head_dim: usize,
     /// Descriptor width.
     #[config(default = 256)]
-    pub descriptor_dim: usize,
+    pub(crate) descriptor_dim: usize,
 }
 
 /// Detection and preprocessing settings; the defaults are the release's.
@@ -52,13 +52,13 @@ pub struct ExtractOptions {
     pub max_size: usize,
     /// Keypoint probability threshold.
     #[config(default = 0.15)]
-    pub threshold: f64,
+    pub(crate) threshold: f64,
     /// Grid non-maximum suppression radius, in pixels of the resized image.
     #[config(default = 4)]
-    pub nms_radius: usize,
+    pub(crate) nms_radius: usize,
     /// Keypoints this close to the resized image's border are dropped.
     #[config(default = 4)]
-    pub border: usize,
+    pub(crate) border: usize,
 }
 
 /// The network.
@@ -186,7 +186,7 @@ impl SuperPointConfig {
     }
 
     /// Widths read off a checkpoint's shapes (a file of another architecture fails on its keys).
-    pub fn infer_from_state(&self, state: &StateDict) -> Result<SuperPointConfig> {
+    pub(crate) fn infer_from_state(&self, state: &StateDict) -> Result<SuperPointConfig> {
         let out = |key: &str| -> Result<usize> {
             state
                 .tensors
@@ -220,7 +220,7 @@ impl SuperPoint {
     }
 
     /// Descriptor width.
-    pub fn descriptor_dim(&self) -> usize {
+    pub(crate) fn descriptor_dim(&self) -> usize {
         self.conv_db.weight.dims()[0]
     }
 
@@ -282,7 +282,7 @@ pub struct Preprocessed {
     /// `3 x padded[0] x padded[1]`, row-major: grey / 255 in each channel, zero padding.
     pub data: Vec<f32>,
     /// The original image's `[height, width]`.
-    pub original: [usize; 2],
+    pub(crate) original: [usize; 2],
     /// After resizing.
     pub resized: [usize; 2],
     /// After zero-padding to multiples of 32.
@@ -489,13 +489,13 @@ pub struct Keypoints {
 /// Everything one image goes through, host-side (what the parity test compares).
 #[derive(Debug, Clone)]
 pub struct Extraction {
-    pub input: Preprocessed,
+    pub(crate) input: Preprocessed,
     /// `65 x H/8 x W/8`.
-    pub semi: Vec<f32>,
+    pub(crate) semi: Vec<f32>,
     /// `H x W` (the padded grid).
-    pub prob: Vec<f32>,
+    pub(crate) prob: Vec<f32>,
     /// `D x H/8 x W/8`.
-    pub desc_raw: Vec<f32>,
+    pub(crate) desc_raw: Vec<f32>,
     /// Kept keypoints on the padded grid, strongest first.
     pub(crate) detections: Vec<Detection>,
     pub keypoints: Keypoints,
@@ -586,7 +586,7 @@ impl Network {
         }
     }
 
-    pub fn descriptor_dim(&self) -> usize {
+    pub(crate) fn descriptor_dim(&self) -> usize {
         match self {
             Network::Burn(m) => m.descriptor_dim(),
             Network::Host(m) => m.descriptor_dim(),

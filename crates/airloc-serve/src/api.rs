@@ -12,16 +12,16 @@ use serde::{Deserialize, Serialize};
 pub struct ImageJson {
     /// Where it came from (kept with a database image).
     #[serde(default)]
-    pub name: Option<String>,
-    pub ids: Vec<String>,
-    pub points: Vec<Vec<[f32; 2]>>,
+    pub(crate) name: Option<String>,
+    pub(crate) ids: Vec<String>,
+    pub(crate) points: Vec<Vec<[f32; 2]>>,
     /// Per instance, one 256-value list per keypoint (the release's layout)...
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub descs: Option<Vec<Vec<Vec<f32>>>>,
+    pub(crate) descs: Option<Vec<Vec<Vec<f32>>>>,
     /// ...or, instead, per instance the base64 of its N x 256 little-endian f32 values (the
     /// compact form: a tenth of the parsing).
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub descs_b64: Option<Vec<String>>,
+    pub(crate) descs_b64: Option<Vec<String>>,
 }
 
 /// `POST /v1/locate` with a JSON body; unknown fields are ignored.
@@ -51,66 +51,66 @@ pub struct LocateRequest {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Timing {
     /// Waiting for its batch.
-    pub queue_ms: f64,
+    pub(crate) queue_ms: f64,
     /// Its batch's relocalization (shared by the batch's queries).
-    pub compute_ms: f64,
+    pub(crate) compute_ms: f64,
     /// Keypoints from a photo (SuperPoint), when one was sent.
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub keypoints_ms: Option<f64>,
+    pub(crate) keypoints_ms: Option<f64>,
     /// From the request's arrival to the answer.
-    pub total_ms: f64,
+    pub(crate) total_ms: f64,
     /// Queries relocalized together.
-    pub batch: usize,
+    pub(crate) batch: usize,
 }
 
 /// The answer to `POST /v1/locate`: `airloc locate`'s answer, its ranking cut to `top`.
 #[derive(Debug, Clone, Serialize)]
-pub struct LocateResponse {
+pub(crate) struct LocateResponse {
     #[serde(flatten)]
-    pub located: Located,
-    pub timing: Timing,
+    pub(crate) located: Located,
+    pub(crate) timing: Timing,
 }
 
 /// A room as `GET /v1/buildings` and the write routes describe it. `room` is the key, as in
 /// `/v1/locate`'s ranking; `name` the room's own name, as in the routes' paths.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
-pub struct RoomInfo {
-    pub room: String,
-    pub name: String,
-    pub images: usize,
-    pub objects: usize,
+pub(crate) struct RoomInfo {
+    pub(crate) room: String,
+    pub(crate) name: String,
+    pub(crate) images: usize,
+    pub(crate) objects: usize,
 }
 
 /// A building (scene) of the service.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
-pub struct BuildingInfo {
-    pub building: String,
-    pub dataset: String,
+pub(crate) struct BuildingInfo {
+    pub(crate) building: String,
+    pub(crate) dataset: String,
     /// The name of the database file it lives in (its folder on the server is not shown).
-    pub file: String,
+    pub(crate) file: String,
     /// Whether rooms can be given images (the file keeps them: version 2).
-    pub updatable: bool,
-    pub rooms: Vec<RoomInfo>,
+    pub(crate) updatable: bool,
+    pub(crate) rooms: Vec<RoomInfo>,
 }
 
 /// An error answer: an RFC 9457 problem (`application/problem+json`).
 #[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct Problem {
+pub(crate) struct Problem {
     /// `about:blank`: the status says what kind of problem it is.
     #[serde(rename = "type")]
-    pub kind: String,
+    pub(crate) kind: String,
     /// The status's reason phrase.
-    pub title: String,
-    pub status: u16,
+    pub(crate) title: String,
+    pub(crate) status: u16,
     /// What was wrong, naming the field or the flag.
-    pub detail: String,
+    pub(crate) detail: String,
 }
 
 /// A field of the request that is not what it must be, named by its path (`images[0].descs[3]`).
 #[derive(Debug, Clone, PartialEq)]
 pub(crate) struct FieldError {
-    pub field: String,
-    pub message: String,
+    pub(crate) field: String,
+    pub(crate) message: String,
 }
 
 impl std::fmt::Display for FieldError {

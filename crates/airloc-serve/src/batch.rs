@@ -39,11 +39,11 @@ impl Default for BatchOptions {
 }
 
 /// An answer with how it was made.
-pub struct Answer {
-    pub located: Result<Located, airloc_infer::InferError>,
-    pub queue: Duration,
-    pub compute: Duration,
-    pub batch: usize,
+pub(crate) struct Answer {
+    pub(crate) located: Result<Located, airloc_infer::InferError>,
+    pub(crate) queue: Duration,
+    pub(crate) compute: Duration,
+    pub(crate) batch: usize,
 }
 
 struct Job {
@@ -63,7 +63,7 @@ pub(crate) struct Batcher {
 pub(crate) struct Busy;
 
 impl Batcher {
-    pub fn start(
+    pub(crate) fn start(
         opts: BatchOptions,
         store: Arc<Store>,
         enc: Arc<Encoders>,
@@ -109,7 +109,7 @@ impl Batcher {
     }
 
     /// Queries waiting or being answered.
-    pub fn depth(&self) -> usize {
+    pub(crate) fn depth(&self) -> usize {
         self.depth.load(Ordering::SeqCst)
     }
 }

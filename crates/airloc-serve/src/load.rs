@@ -16,10 +16,10 @@ use crate::client::Client;
 pub struct LoadResult {
     pub clients: usize,
     /// Queries per second asked (open loop), or `None` (closed loop).
-    pub rate: Option<f64>,
-    pub answered: usize,
+    pub(crate) rate: Option<f64>,
+    pub(crate) answered: usize,
     pub errors: usize,
-    pub seconds: f64,
+    pub(crate) seconds: f64,
     pub qps: f64,
     pub p50_ms: f64,
     pub p99_ms: f64,

@@ -94,7 +94,7 @@ impl Metrics {
     }
 
     /// A `method` request to `route` answered with `status` after `took`.
-    pub fn request(&self, method: &str, route: &str, status: u16, took: Duration) {
+    pub(crate) fn request(&self, method: &str, route: &str, status: u16, took: Duration) {
         self.with(|m| {
             *m.requests
                 .entry((method.to_string(), route.to_string(), status))
@@ -107,7 +107,7 @@ impl Metrics {
     }
 
     /// A batch of `n` queries answered.
-    pub fn batch(&self, n: usize) {
+    pub(crate) fn batch(&self, n: usize) {
         self.with(|m| m.batches.observe(&BATCH_BUCKETS, n as f64));
     }
 
@@ -125,7 +125,7 @@ impl Metrics {
     /// Prometheus text (its naming conventions: `http_*` for the HTTP layer with a `code`
     /// label, `airloc_*` for the service's own, `process_*` from /proc), with the queue depth
     /// and rooms held now.
-    pub fn render(&self, queue_depth: usize, rooms: usize) -> String {
+    pub(crate) fn render(&self, queue_depth: usize, rooms: usize) -> String {
         self.with(|m| {
             let mut out = String::new();
             let help = |out: &mut String, name: &str, kind: &str, text: &str| {

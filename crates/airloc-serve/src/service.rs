@@ -63,11 +63,10 @@ impl Default for ServeOptions {
 /// Everything a request needs.
 pub struct Service {
     pub store: Arc<Store>,
-    pub enc: Arc<Encoders>,
     pub extractor: Option<Arc<Extractor>>,
     pub metrics: Arc<Metrics>,
     pub(crate) batcher: Batcher,
-    pub options: ServeOptions,
+    pub(crate) options: ServeOptions,
 }
 
 impl Service {
@@ -87,7 +86,6 @@ impl Service {
         let batcher = Batcher::start(options.batch, store.clone(), enc.clone(), metrics.clone());
         Ok(Arc::new(Service {
             store,
-            enc,
             extractor: extractor.map(Arc::new),
             metrics,
             batcher,

@@ -31,7 +31,7 @@ pub enum StoreError {
 pub struct Snapshot {
     pub db: RoomDatabase,
     /// `owner[s]`: index in [`Store::files`] of the file holding building `s`.
-    pub owner: Vec<usize>,
+    pub(crate) owner: Vec<usize>,
     /// K of each file's header.
     ks: Vec<usize>,
     /// The calibration each file holds (kept when the file is rewritten); the answers are
@@ -119,7 +119,7 @@ fn check_one_k(snap: &Snapshot, files: &[PathBuf]) -> Result<(), StoreError> {
 impl Store {
     /// Load the database files (`--db`, one or more). Temporary files a killed service left
     /// beside them (`.<name>.<pid>.tmp`, never renamed into place) are removed.
-    pub fn open(files: Vec<PathBuf>, enc: Arc<Encoders>) -> Result<Store, StoreError> {
+    pub(crate) fn open(files: Vec<PathBuf>, enc: Arc<Encoders>) -> Result<Store, StoreError> {
         for f in &files {
             remove_stale_temporaries(f);
         }
@@ -147,10 +147,6 @@ impl Store {
         }
         self.publish(snap);
         Ok(())
-    }
-
-    pub fn files(&self) -> &[PathBuf] {
-        &self.files
     }
 
     /// The databases as they are now.
@@ -277,7 +273,7 @@ impl Store {
 
     /// Read every file again; a file that does not load (truncated, replaced by something
     /// else) is refused with the reason and the databases in memory stay as they were.
-    pub fn reload(&self) -> Result<usize, StoreError> {
+    pub(crate) fn reload(&self) -> Result<usize, StoreError> {
         let _turn = self.turn();
         let mut snap = load(&self.files, &self.enc)?;
         let judging = match self.judging.lock() {
@@ -294,7 +290,7 @@ impl Store {
     }
 
     /// The buildings and their rooms.
-    pub fn buildings(&self) -> Vec<BuildingInfo> {
+    pub(crate) fn buildings(&self) -> Vec<BuildingInfo> {
         let snap = self.current();
         snap.db
             .scenes

@@ -33,14 +33,14 @@ impl Default for AdamSettings {
 /// The optimiser: its settings, the step count and the moments of each parameter.
 #[derive(Debug, Clone)]
 pub struct Adam {
-    pub settings: AdamSettings,
+    pub(crate) settings: AdamSettings,
     pub step: u64,
     /// Per parameter in visit order: first and second moments, flattened.
     moments: Vec<Option<(Tensor<1>, Tensor<1>)>>,
     /// Per-element step scales of some parameters (index in visit order, `[n]` scales): Adam
     /// on raw inputs with the first layer's rows scaled by `1/σ` steps as Adam on standardised
     /// inputs would.
-    pub scales: Vec<(usize, Tensor<1>)>,
+    pub(crate) scales: Vec<(usize, Tensor<1>)>,
 }
 
 struct StepMapper<'a> {
@@ -160,7 +160,7 @@ impl Adam {
     }
 
     /// The moments as `adam.m.<i>` / `adam.v.<i>` entries.
-    pub fn to_state(&self, state: &mut StateDict) {
+    pub(crate) fn to_state(&self, state: &mut StateDict) {
         for (i, mv) in self.moments.iter().enumerate() {
             if let Some((m, v)) = mv {
                 for (name, t) in [("m", m), ("v", v)] {

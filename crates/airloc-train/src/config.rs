@@ -151,7 +151,7 @@ run_config!(GeometryTrainConfig);
 
 impl GeometryTrainConfig {
     /// How epochs draw queries and steps their rooms.
-    pub fn sampling(&self) -> crate::data::Sampling {
+    pub(crate) fn sampling(&self) -> crate::data::Sampling {
         crate::data::Sampling {
             k_max: self.k_max.unwrap_or(self.k),
             database_queries: self.database_queries,

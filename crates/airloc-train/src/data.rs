@@ -75,7 +75,6 @@ pub struct TrainingSet {
     /// Each room's features from its first `K + 1`, ... `k_max` images (empty at the release's
     /// sampling).
     larger: Vec<Vec<Vec<f32>>>,
-    k: usize,
     /// Rooms left out (4 objects or fewer) and query images whose room is not kept.
     pub(crate) skipped_rooms: Vec<(String, usize)>,
     pub(crate) skipped_images: usize,
@@ -103,7 +102,6 @@ impl TrainingSet {
             keys: Vec::new(),
             rooms: Vec::new(),
             larger: Vec::new(),
-            k,
             skipped_rooms: Vec::new(),
             skipped_images: 0,
             images: Vec::new(),
@@ -310,11 +308,6 @@ impl TrainingSet {
             })
             .collect();
         Some(StepRooms { rooms, features })
-    }
-
-    /// The K of the room side at the release's sampling.
-    pub fn k(&self) -> usize {
-        self.k
     }
 }
 

@@ -1,6 +1,6 @@
 //! The seam between the geometry module's two training engines: one Adam step of the
 //! room-matching loss (paper eq. 10) of a batch of queries against every training room, by
-//! burn's autodiff (`BurnSteps`) or by hand on host buffers ([`HostSteps`]). Which one runs is
+//! burn's autodiff (`BurnSteps`) or by hand on host buffers (`HostSteps`). Which one runs is
 //! chosen once, by `steps_for`; the trainer and the benchmark only see `GeometrySteps`.
 
 use airloc_model::geometry::{Dropout, RoomBatch};
@@ -69,7 +69,7 @@ pub(crate) struct BurnSteps {
 
 /// One Adam step of the room-matching loss (eq. 10) on burn's tensors; `dropout` holds the
 /// rooms' and the queries' layer-1 scales ([`Dropout::batch_scales`]).
-pub fn training_step(
+pub(crate) fn training_step(
     model: Geometry,
     adam: &mut Adam,
     rooms: &RoomBatch,
@@ -155,7 +155,7 @@ impl GeometrySteps for BurnSteps {
 
 /// The host engine: forward and backward by hand ([`HostTrainer`]); its parameters live on the
 /// host from the first step on and are written back by `GeometrySteps::sync`.
-pub struct HostSteps {
+pub(crate) struct HostSteps {
     rooms: Vec<Vec<f32>>,
     trainer: Option<HostTrainer>,
     device: Device,

@@ -118,8 +118,8 @@ pub struct ChosenEnsemble {
     /// The validation queries and scenes it was chosen on, and the epoch's checkpoint.
     pub val_queries: usize,
     pub val_scenes: Vec<String>,
-    pub epoch: usize,
-    pub k: usize,
+    pub(crate) epoch: usize,
+    pub(crate) k: usize,
 }
 
 impl ChosenEnsemble {

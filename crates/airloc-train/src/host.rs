@@ -17,7 +17,7 @@ use crate::adam::Adam;
 /// The trained state on the host: the parameters and Adam's moments. The step count, the
 /// settings and the step scales stay in the [`Adam`] each step is given.
 pub struct HostTrainer {
-    pub model: HostGeometry,
+    pub(crate) model: HostGeometry,
     moments: Vec<Option<(Vec<f32>, Vec<f32>)>>,
     scales: Vec<(usize, Vec<f32>)>,
 }
@@ -62,7 +62,7 @@ impl HostTrainer {
     }
 
     /// One Adam step of the room-matching loss; a non-finite loss leaves everything as it was.
-    pub fn step(
+    pub(crate) fn step(
         &mut self,
         adam: &mut Adam,
         rooms: &[&[f32]],

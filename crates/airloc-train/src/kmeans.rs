@@ -71,7 +71,7 @@ fn assign(x: &Tensor<2>, c: &[f32], k: usize, d: usize, device: &Device) -> Vec<
 }
 
 /// Centroids (`clusters x 256`, row-major) by k-means++ seeding and Lloyd iterations.
-pub fn kmeans(descs: &[f32], settings: KMeans, device: &Device) -> Result<Vec<f32>> {
+pub(crate) fn kmeans(descs: &[f32], settings: KMeans, device: &Device) -> Result<Vec<f32>> {
     let (k, d) = (settings.clusters, 256);
     let n = descs.len() / d;
     if n < k {

@@ -234,7 +234,7 @@ pub struct ObjectMeasures {
     /// Nearest-object re-identification accuracy on the validation pairs.
     pub val_reid_accuracy: Option<f64>,
     /// Training pairs left out this epoch (no common instance).
-    pub pairs_skipped: usize,
+    pub(crate) pairs_skipped: usize,
 }
 
 impl Measures for ObjectMeasures {

@@ -25,27 +25,27 @@ pub(crate) const TRAIN_KEY: &str = "airloc.train";
 /// What the loop takes from a configuration.
 #[derive(Debug, Clone)]
 pub struct RunSettings {
-    pub epochs: usize,
+    pub(crate) epochs: usize,
     /// Training items (queries, image pairs) per step.
-    pub batch: usize,
-    pub seed: u64,
+    pub(crate) batch: usize,
+    pub(crate) seed: u64,
     /// Epoch checkpoints kept besides the best (0 keeps all).
-    pub keep_last: usize,
+    pub(crate) keep_last: usize,
     /// Stop once validation has not improved for this many epochs.
-    pub patience: Option<usize>,
-    pub adam: AdamSettings,
+    pub(crate) patience: Option<usize>,
+    pub(crate) adam: AdamSettings,
     /// Where checkpoints, `config.toml`, the log and the plot go.
-    pub out: PathBuf,
+    pub(crate) out: PathBuf,
     /// The configuration as written to `config.toml`.
     pub(crate) config_toml: String,
 }
 
 impl RunSettings {
-    pub fn best(&self) -> PathBuf {
+    pub(crate) fn best(&self) -> PathBuf {
         self.out.join("best.bpk")
     }
 
-    pub fn exported(&self) -> PathBuf {
+    pub(crate) fn exported(&self) -> PathBuf {
         self.out.join("best.safetensors")
     }
 

@@ -14,15 +14,15 @@ use rayon::prelude::*;
 #[derive(Debug, Clone)]
 pub struct Padded {
     pub(crate) channels: usize,
-    pub height: usize,
-    pub width: usize,
-    pub pad: usize,
-    pub data: Vec<f32>,
+    pub(crate) height: usize,
+    pub(crate) width: usize,
+    pub(crate) pad: usize,
+    pub(crate) data: Vec<f32>,
 }
 
 impl Padded {
     /// All zeros.
-    pub fn zeros(channels: usize, height: usize, width: usize, pad: usize) -> Padded {
+    pub(crate) fn zeros(channels: usize, height: usize, width: usize, pad: usize) -> Padded {
         let (hp, wp) = (height + 2 * pad, width + 2 * pad);
         Padded {
             channels,
@@ -93,9 +93,9 @@ pub struct Epilogue {
 pub struct HostConv {
     pub c_in: usize,
     pub(crate) c_out: usize,
-    pub k: usize,
-    pub weight: Vec<f32>,
-    pub bias: Vec<f32>,
+    pub(crate) k: usize,
+    pub(crate) weight: Vec<f32>,
+    pub(crate) bias: Vec<f32>,
 }
 
 /// A raw pointer that tiles writing disjoint rows may share.

@@ -64,7 +64,7 @@ pub struct Tape {
     dropout: Option<Dropout>,
 }
 
-/// Products of weights a pass needs ([`HostGeometry::products`]).
+/// Products of weights a pass needs (`HostGeometry::products`).
 #[derive(Debug, Clone)]
 pub struct Products {
     v1: Vec<f32>,
@@ -325,7 +325,7 @@ impl HostGeometry {
     }
 
     /// [`HostGeometry::forward`] with `dropout` on layer 1's output (graph `k` of `graphs`
-    /// draws [`Dropout::scales`] of index `k`): the training form with dropout.
+    /// draws `Dropout::scales` of index `k`): the training form with dropout.
     pub fn forward_dropped(&self, graphs: &[&[f32]], dropout: Option<Dropout>) -> Result<Tape> {
         let Nodes {
             sizes,
@@ -388,7 +388,7 @@ impl HostGeometry {
     /// The products of weights both layers' logits need: `W a` per head, pulled back to the
     /// node space (`[node, H]` for `att1` and `att2`), and `W₂ a` for layer 2 (`[H·D]`). Made
     /// each training step, once for inference.
-    pub fn products(&self) -> Products {
+    pub(crate) fn products(&self) -> Products {
         let (nh, dh, node, nout) = (self.heads, self.hidden, self.node(), self.nout);
         let p = &self.params;
         let (mut v1, mut v2) = (vec![0.0f32; node * nh], vec![0.0f32; node * nh]);
@@ -549,7 +549,7 @@ impl HostGeometry {
     /// suffix of `(s_k + s) v_k` plus the slope times its prefix, split at the first `s_k > -s`
     /// (the direct sum's own partition: a float sum is positive exactly when `s_k > -s`), read
     /// off running sums kept in f64.
-    pub fn embed(&self, products: &Products, graphs: &[&[f32]]) -> Result<Vec<f32>> {
+    pub(crate) fn embed(&self, products: &Products, graphs: &[&[f32]]) -> Result<Vec<f32>> {
         let nodes = self.nodes(graphs, products)?;
         let pooled: Vec<f32> = (0..graphs.len())
             .into_par_iter()

@@ -94,7 +94,12 @@ impl<'a> View<'a> {
     }
 
     /// Row-major with `row_stride` values between rows (a block of columns of a wider matrix).
-    pub fn strided(data: &'a [f32], rows: usize, cols: usize, row_stride: usize) -> View<'a> {
+    pub(crate) fn strided(
+        data: &'a [f32],
+        rows: usize,
+        cols: usize,
+        row_stride: usize,
+    ) -> View<'a> {
         let v = View {
             data,
             rows,
@@ -107,7 +112,7 @@ impl<'a> View<'a> {
     }
 
     /// The transpose (no copy).
-    pub fn t(self) -> View<'a> {
+    pub(crate) fn t(self) -> View<'a> {
         View {
             data: self.data,
             rows: self.cols,
@@ -132,14 +137,14 @@ impl<'a> View<'a> {
 
 /// How a product runs: on the calling thread, or over rayon's pool.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Threads {
+pub(crate) enum Threads {
     One,
     Pool,
 }
 
 /// `dst = a b` (or `dst += a b` when `accumulate`), `dst` row-major with `dst_stride` values
 /// between rows.
-pub fn matmul(
+pub(crate) fn matmul(
     dst: &mut [f32],
     dst_stride: usize,
     a: View,
@@ -195,7 +200,7 @@ pub fn matmul(
 }
 
 /// `a b` as a fresh row-major `rows(a) x cols(b)` buffer.
-pub fn product(a: View, b: View, threads: Threads) -> Vec<f32> {
+pub(crate) fn product(a: View, b: View, threads: Threads) -> Vec<f32> {
     let mut out = vec![0.0f32; a.rows * b.cols];
     matmul(&mut out, b.cols, a, b, false, threads);
     out

@@ -96,7 +96,7 @@ impl HostSuperPoint {
     }
 
     /// Descriptor width.
-    pub fn descriptor_dim(&self) -> usize {
+    pub(crate) fn descriptor_dim(&self) -> usize {
         self.descriptors.c_out
     }
 
