@@ -20,6 +20,7 @@ pub const MIN_OBJECTS_EXCLUSIVE: usize = 4;
 /// One view of an object: its keypoints in one image.
 #[derive(Debug, Clone, PartialEq)]
 pub struct View {
+    /// Keypoint positions, `(row, col)`.
     pub points: Vec<[f32; 2]>,
     /// Row-major `N x 256`.
     pub descs: Vec<f32>,
@@ -28,8 +29,11 @@ pub struct View {
 /// An object of a place: its views and the mean of their geometric features.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PlaceObject {
+    /// Its instance id.
     pub id: String,
+    /// One view per image that shows it.
     pub views: Vec<View>,
+    /// The mean of its views' geometric features.
     pub features: [f32; GEOMETRIC_FEATURES],
 }
 
@@ -43,6 +47,7 @@ pub struct Place {
     /// Where those images are: image ids for a database room, positions in the query file
     /// for a query.
     pub sources: Vec<usize>,
+    /// Its objects, by instance id.
     pub objects: Vec<PlaceObject>,
 }
 
@@ -56,7 +61,9 @@ impl Place {
 /// Places kept, and the ones left out with their object counts.
 #[derive(Debug, Clone, Default)]
 pub struct Split {
+    /// The places kept.
     pub places: Vec<Place>,
+    /// The places left out (4 objects or fewer), with their object counts.
     pub skipped: Vec<(String, usize)>,
 }
 

@@ -2,28 +2,45 @@
 
 use std::path::{Path, PathBuf};
 
+/// What can go wrong reading or writing a dataset, a cache or a world.
 #[derive(Debug, thiserror::Error)]
 pub enum DataError {
+    /// A file could not be read or written.
     #[error("{path}: {source}")]
     Io {
+        /// The file.
         path: PathBuf,
+        /// What the system said.
         #[source]
         source: std::io::Error,
     },
+    /// A pickle that the reader cannot follow.
     #[error("{path}: {source}")]
     Pickle {
+        /// The file.
         path: PathBuf,
+        /// Where in it, and what.
         #[source]
         source: crate::pickle::PickleError,
     },
+    /// A field of a file holds the wrong thing.
     #[error("{path}: field `{field}`: {message}")]
     Field {
+        /// The file.
         path: PathBuf,
+        /// The field.
         field: String,
+        /// What was expected, and what was found.
         message: String,
     },
+    /// A file, or a folder, is not what it should be.
     #[error("{path}: {message}")]
-    Invalid { path: PathBuf, message: String },
+    Invalid {
+        /// The file or folder.
+        path: PathBuf,
+        /// What is wrong with it.
+        message: String,
+    },
 }
 
 impl DataError {
@@ -48,6 +65,7 @@ impl DataError {
     }
 }
 
+/// A result of the data layer.
 pub type Result<T, E = DataError> = std::result::Result<T, E>;
 
 /// The index of the first NaN or infinity in `values`, if there is one: every reader checks what

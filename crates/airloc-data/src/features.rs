@@ -3,13 +3,18 @@
 /// Why an object has no features.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum FeatureError {
+    /// Fewer than 2 keypoints (the count).
     #[error("geometric features need at least 2 keypoints, found {0}")]
     TooFewKeypoints(usize),
+    /// A keypoint position is NaN or infinite.
     #[error("keypoint positions must be finite")]
     NonFinite,
+    /// One object of several failed.
     #[error("object {object}: {source}")]
     Object {
+        /// Its index.
         object: usize,
+        /// Why.
         #[source]
         source: Box<FeatureError>,
     },

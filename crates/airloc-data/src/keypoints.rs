@@ -22,14 +22,17 @@ pub const QUERIES_PER_ROOM: usize = 10;
 pub struct KeypointSignal {
     /// Instances seen in both views, and query keypoints measured.
     pub instances: usize,
+    /// Query keypoints measured.
     pub keypoints: usize,
     /// The AUC of the partner at the nearest relative position against the object's other
     /// keypoints, and its 95 % interval over instances.
     pub position_auc: f64,
+    /// Its 95 % interval over instances.
     pub position_interval: [f64; 2],
     /// Mean cosine similarity of a query keypoint's descriptor to its partner's, and to every
     /// keypoint of the same object in the other view.
     pub partner_similarity: f64,
+    /// The mean to the object's every keypoint in the other view.
     pub object_similarity: f64,
     #[serde(skip)]
     per_instance: Vec<f64>,

@@ -29,9 +29,11 @@ pub struct LayoutSignal {
     pub queries: usize,
     /// Own room against the others by the objects' features: mean AUC and its 95 % interval.
     pub objects_auc: f64,
+    /// Its 95 % interval.
     pub objects_interval: [f64; 2],
     /// The same by the pairwise differences (queries of 2 objects or more).
     pub pairs_auc: f64,
+    /// Its 95 % interval.
     pub pairs_interval: [f64; 2],
     /// Per feature, Pearson's r of an instance across two views (NaN where undefined).
     pub view_correlation: Vec<f64>,

@@ -1,3 +1,4 @@
+#![warn(missing_docs)]
 //! Reloc110 as the release distributes it, read in pure Rust (REFERENCE.md section 6).
 //!
 //! - [`pickle`]: a defensive pickle reader for the release's `.pkl` files (torch tensors inside);

@@ -11,8 +11,11 @@ use crate::{DataError, Result};
 /// An 8-bit grey image, row-major.
 #[derive(Debug, Clone)]
 pub struct GreyImage {
+    /// Rows.
     pub height: usize,
+    /// Columns.
     pub width: usize,
+    /// `height x width` values, row-major.
     pub pixels: Vec<u8>,
 }
 

@@ -16,14 +16,23 @@ use std::rc::Rc;
 /// Element types of torch storages this reader accepts.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum DType {
+    /// 32-bit float.
     F32,
+    /// 64-bit float.
     F64,
+    /// 16-bit float.
     F16,
+    /// 64-bit integer.
     I64,
+    /// 32-bit integer.
     I32,
+    /// 16-bit integer.
     I16,
+    /// Unsigned byte.
     U8,
+    /// Signed byte.
     I8,
+    /// Boolean, one byte.
     Bool,
 }
 
@@ -63,7 +72,9 @@ pub struct Storage {
 /// A tensor gathered into row-major order.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PickledTensor {
+    /// Its element type.
     pub dtype: DType,
+    /// Its shape.
     pub shape: Vec<usize>,
     /// Row-major little-endian elements of `dtype` (shared: the memo's copy of a tensor is
     /// not a second copy of its data).
@@ -145,15 +156,25 @@ fn arr8(c: &[u8]) -> [u8; 8] {
 /// A value of the pickle machine.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Value {
+    /// `None`.
     None,
+    /// A boolean.
     Bool(bool),
+    /// An integer.
     Int(i64),
+    /// A float.
     Float(f64),
+    /// A string.
     Str(Rc<str>),
+    /// Bytes.
     Bytes(Rc<Vec<u8>>),
+    /// A list.
     List(Vec<Value>),
+    /// A tuple.
     Tuple(Vec<Value>),
+    /// A dict, in insertion order.
     Dict(Vec<(Value, Value)>),
+    /// A set.
     Set(Vec<Value>),
     /// `module.name`, not resolved.
     Global(Rc<str>, Rc<str>),
@@ -163,7 +184,9 @@ pub enum Value {
     Build(Box<Value>, Box<Value>),
     /// A persistent id (legacy torch storages).
     PersId(Box<Value>),
+    /// A torch storage.
     Storage(Storage),
+    /// A torch tensor, rebuilt.
     Tensor(PickledTensor),
 }
 
@@ -214,6 +237,7 @@ impl Value {
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct PickleError {
     pub(crate) offset: usize,
+    /// What is wrong.
     pub message: String,
 }
 

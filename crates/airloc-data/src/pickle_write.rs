@@ -7,24 +7,36 @@ use crate::pickle::DType;
 /// A Python value to pickle.
 #[derive(Debug, Clone)]
 pub enum Py {
+    /// `None`.
     None,
+    /// A boolean.
     Bool(bool),
+    /// An integer.
     Int(i64),
+    /// A float.
     Float(f64),
+    /// A string.
     Str(String),
+    /// A list.
     List(Vec<Py>),
+    /// A dict, in this order.
     Dict(Vec<(Py, Py)>),
+    /// A torch tensor.
     Tensor(TensorOut),
 }
 
 /// A torch tensor as `_rebuild_tensor_v2(storage, offset, size, stride)` over `storage`.
 #[derive(Debug, Clone)]
 pub struct TensorOut {
+    /// Its element type.
     pub dtype: DType,
     /// Little-endian elements of the whole storage.
     pub storage: Vec<u8>,
+    /// Its first element's index in the storage.
     pub offset: usize,
+    /// Its shape.
     pub shape: Vec<usize>,
+    /// Its strides, in elements.
     pub stride: Vec<usize>,
 }
 
@@ -337,9 +349,13 @@ fn legacy_storage_bytes(dtype: DType, data: &[u8], key: u64) -> Vec<u8> {
 /// `data/<storage>` of the archive), contiguous.
 #[derive(Debug, Clone)]
 pub struct ZipTensor {
+    /// Its key.
     pub key: String,
+    /// Its element type.
     pub dtype: DType,
+    /// Its shape.
     pub shape: Vec<usize>,
+    /// The name of its storage's record.
     pub storage: String,
 }
 

@@ -65,6 +65,7 @@ pub struct RawObject {
 pub struct ImageObjects {
     /// Where it came from (`<room>/<id>` or the query's rgb path).
     pub name: String,
+    /// Its objects, as the files group them.
     pub objects: Vec<RawObject>,
 }
 
@@ -73,6 +74,7 @@ pub struct ImageObjects {
 pub struct QueryImage {
     /// `<dataset>_<scene>_<room>`.
     pub room_key: String,
+    /// Its objects.
     pub image: ImageObjects,
     /// Per instance, the file's `relative_distance` (3 values).
     pub relative_distance: Vec<[f64; 3]>,
@@ -81,8 +83,11 @@ pub struct QueryImage {
 /// An instance mask: ids per pixel, row-major.
 #[derive(Debug, Clone)]
 pub struct Mask {
+    /// Columns.
     pub width: usize,
+    /// Rows.
     pub height: usize,
+    /// `height x width` instance ids (0: background).
     pub ids: Vec<u16>,
 }
 

@@ -29,6 +29,7 @@ pub(crate) const CACHE_VERSION: &str = "1";
 /// Whether loading a scene reads its keypoints' descriptors.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Descriptors {
+    /// Read them.
     Load,
     /// Keypoints and instance ids only (objects' `descs` empty).
     Skip,
@@ -38,6 +39,7 @@ pub enum Descriptors {
 /// it encodes them, then its query images while it scores them, never both.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub enum Part {
+    /// Every image.
     #[default]
     Whole,
     /// The database rooms (`queries` empty).
@@ -59,6 +61,7 @@ impl Part {
 /// One database room with its images by id.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Room {
+    /// Its name (`livingroom`).
     pub name: String,
     /// `(image id, objects)`, ascending ids.
     pub images: Vec<(u32, ImageObjects)>,
@@ -67,9 +70,13 @@ pub struct Room {
 /// A scene: its database rooms and its query images.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SceneData {
+    /// The dataset it belongs to (`mp3d`, `synthetic`).
     pub dataset: String,
+    /// The building's name.
     pub scene: String,
+    /// Its database rooms, by name.
     pub rooms: Vec<Room>,
+    /// Its query images, in the file's order.
     pub queries: Vec<QueryImage>,
 }
 

@@ -46,14 +46,17 @@ pub(crate) const CY: f64 = 540.4;
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default)]
 pub struct WorldConfig {
+    /// Everything is drawn from it: the same seed, the same world.
     pub seed: u64,
-    /// Buildings for training and held out for testing (whole buildings, as Reloc110 holds out scenes).
+    /// Buildings for training.
     pub train_buildings: usize,
+    /// Buildings held out for testing (whole buildings, as Reloc110 holds out scenes).
     pub test_buildings: usize,
     /// Buildings held out of both for validation (`val00`, ...): training chooses its epoch and
     /// settings there, so that the test buildings are only evaluated. They are generated after
     /// the others, which therefore do not change with this number.
     pub val_buildings: usize,
+    /// Rooms of every building.
     pub rooms_per_building: usize,
     /// Database images per room (ids 0..n-1).
     pub database_images: usize,
@@ -61,11 +64,13 @@ pub struct WorldConfig {
     pub query_images: usize,
     /// Query images per room of a held-out building (the evaluation's queries).
     pub test_query_images: usize,
-    /// Objects per room, inclusive range.
+    /// Objects per room, at least.
     pub objects_min: usize,
+    /// Objects per room, at most.
     pub objects_max: usize,
-    /// Keypoints on one object instance, inclusive range.
+    /// Keypoints on one object instance, at least.
     pub keypoints_min: usize,
+    /// Keypoints on one object instance, at most.
     pub keypoints_max: usize,
     /// Background (wall) keypoints per room.
     pub wall_keypoints: usize,
@@ -1071,9 +1076,12 @@ fn render(
 /// What was generated: where, and which scenes are for training, testing and validation.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct World {
+    /// The configuration it was generated from.
     pub config: WorldConfig,
     pub(crate) dataset: String,
+    /// The training buildings.
     pub train_scenes: Vec<String>,
+    /// The test buildings.
     pub test_scenes: Vec<String>,
     /// Absent from worlds written before validation buildings existed.
     #[serde(default)]

@@ -78,7 +78,9 @@ pub enum Verdict {
 /// empty for the others).
 #[derive(Debug, Clone, Copy)]
 pub struct Columns<'a> {
+    /// The raw scores, one a room.
     pub raw: &'a [f32],
+    /// Each room's per-object best matches, room-major (empty but for object-level methods).
     pub maxima: &'a [f32],
 }
 
@@ -186,7 +188,9 @@ pub fn evidence(
 pub struct Sample {
     /// The K of the database it was scored against.
     pub k: usize,
+    /// What its confidence is read from (`EVIDENCE`).
     pub evidence: [f64; EVIDENCE_LEN],
+    /// Whether the answered room was the query's.
     pub right: bool,
     /// Scored against a database without the query's room (its answer wrong by construction).
     pub unknown: bool,
@@ -195,9 +199,13 @@ pub struct Sample {
 /// The validation answers of one method (and `airloc`'s ensemble) over the K it was scored at.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct MethodSamples {
+    /// The method (`None` before any answer).
     pub method: Option<Method>,
+    /// `airloc`'s ensemble, for `airloc`.
     pub ensemble: Option<Ensemble>,
+    /// The K of the validation databases.
     pub ks: Vec<usize>,
+    /// The answers.
     pub samples: Vec<Sample>,
 }
 
@@ -229,6 +237,7 @@ pub(crate) fn decide_among(
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct MethodCalibration {
+    /// The method's name.
     pub method: String,
     /// `airloc`'s ensemble when fitted (the confidence of another ensemble's answers is read
     /// with this one's model).
@@ -251,9 +260,11 @@ pub struct MethodCalibration {
     /// K is judged by its own.
     #[serde(default)]
     pub by_k: Vec<ByK>,
-    /// Validation answers fitted: right-room answers, wrong ones, unknown-room ones.
+    /// Validation answers fitted whose room was right.
     pub right: usize,
+    /// Those whose room was wrong.
     pub wrong: usize,
+    /// Those of a room the database lacked.
     pub unknown: usize,
     /// The expected calibration error on validation.
     pub ece: f64,
@@ -263,11 +274,13 @@ pub struct MethodCalibration {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ByK {
+    /// The K.
     pub k: usize,
     /// Validation answers at this K.
     pub(crate) answers: usize,
     pub(crate) precision_at: Vec<f64>,
     pub(crate) accepted_at: Vec<f64>,
+    /// The threshold of the target precision at this K.
     pub threshold: f64,
 }
 
@@ -299,6 +312,7 @@ pub struct Calibration {
     pub unknown_share: f64,
     /// The target precision of the accepted answers the thresholds were chosen for.
     pub precision: f64,
+    /// One model per method.
     pub methods: Vec<MethodCalibration>,
 }
 
@@ -719,6 +733,7 @@ fn precision_table(conf: &[f64], right: &[bool], w: &[f64]) -> (Vec<f64>, Vec<f6
 pub struct Bin {
     /// The bin's confidences: `[lo, hi)` (the last closed).
     pub(crate) range: [f64; 2],
+    /// Answers in it (weighted).
     pub answers: f64,
     pub(crate) mean_confidence: f64,
     /// The share of its answered rooms that were right.
@@ -769,12 +784,15 @@ pub struct Judged {
 pub struct Verdicts {
     /// The target precision the thresholds were chosen for on validation.
     pub(crate) target_precision: f64,
+    /// Queries judged.
     pub queries: usize,
     /// Queries whose room the database does not hold.
     pub unknown_queries: usize,
+    /// Answers accepted: `room`, not `unknown`.
     pub accepted: usize,
     /// The share of accepted answers whose room was right, with Wilson's 95 % interval.
     pub precision: f64,
+    /// Its interval.
     pub precision_interval: [f64; 2],
     /// The share of right answers (the answered room the query's) accepted.
     pub right_accepted: f64,
@@ -785,6 +803,7 @@ pub struct Verdicts {
     pub verdict_accuracy: f64,
     /// The expected calibration error over all queries, and its reliability diagram.
     pub ece: f64,
+    /// The reliability diagram's bins.
     pub reliability: Vec<Bin>,
     /// `(coverage, risk)`: the queries accepted by confidence, most confident first, against the
     /// share of their answered rooms that were wrong; 101 points.

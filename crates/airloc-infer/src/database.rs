@@ -29,8 +29,11 @@ pub(crate) const DATABASE_VERSION: u32 = 2;
 /// The database of one scene (building).
 #[derive(Debug, Clone)]
 pub struct SceneDatabase {
+    /// The dataset it belongs to.
     pub dataset: String,
+    /// The building's name.
     pub scene: String,
+    /// Its rooms, each from its first K images.
     pub rooms: PlaceSet,
     /// Rooms left out (4 objects or fewer) with their object counts.
     pub skipped: Vec<(String, usize)>,
@@ -45,9 +48,13 @@ pub struct SceneDatabase {
 /// Databases of one or more scenes, built with one set of weights and one K.
 #[derive(Debug, Clone)]
 pub struct RoomDatabase {
+    /// Database images per room.
     pub k: usize,
+    /// The weights it was built with.
     pub fingerprints: Fingerprints,
+    /// What its rooms were encoded for (geometry embeddings, GCN objects).
     pub wants: Wants,
+    /// One database per building.
     pub scenes: Vec<SceneDatabase>,
     /// The confidence models its answers are judged by (`airloc db build --calibration`), kept
     /// in the file.

@@ -16,6 +16,7 @@ use crate::Result;
 /// and the files the weights were read from where they were.
 #[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Fingerprints {
+    /// NetVLAD's.
     pub netvlad: String,
     pub(crate) geometry: Option<String>,
     pub(crate) gcn: Option<String>,
@@ -100,6 +101,7 @@ pub struct Encoders {
 }
 
 impl Encoders {
+    /// The encoders of these modules on `device`, fingerprinted.
     pub fn new(
         device: Device,
         netvlad: NetVlad,
@@ -143,18 +145,22 @@ impl Encoders {
         Ok(enc)
     }
 
+    /// The device they run on.
     pub fn device(&self) -> &Device {
         &self.device
     }
 
+    /// NetVLAD.
     pub fn netvlad(&self) -> &NetVlad {
         &self.netvlad
     }
 
+    /// The geometry module, where loaded.
     pub fn geometry(&self) -> Option<&Geometry> {
         self.geometry.as_ref()
     }
 
+    /// The GCN, where loaded.
     pub fn gcn(&self) -> Option<&Gcn> {
         self.gcn.as_ref()
     }
@@ -163,6 +169,7 @@ impl Encoders {
         self.embedder.as_ref()
     }
 
+    /// Their fingerprints, and the files they were read from.
     pub fn fingerprints(&self) -> &Fingerprints {
         &self.fingerprints
     }

@@ -28,6 +28,7 @@ use crate::{InferError, Result};
 /// Where an evaluation reads its scenes: already in memory (a slice), or from a dataset a part
 /// at a time ([`FromDataset`]), so that only one building's images are held at once.
 pub trait Scenes: Sync {
+    /// How many scenes.
     fn count(&self) -> usize;
     /// The query images of scene `i` (for progress totals).
     fn query_images(&self, i: usize) -> Result<usize>;
@@ -77,7 +78,9 @@ impl Scenes for Loaded<'_> {
 
 /// Scenes of a dataset, loaded when evaluation reaches them and dropped when it is done.
 pub struct FromDataset<'a> {
+    /// The dataset.
     pub dataset: &'a Dataset,
+    /// The buildings to evaluate, in order.
     pub names: &'a [String],
 }
 
@@ -133,6 +136,7 @@ pub enum Scope {
 }
 
 impl Scope {
+    /// Every scope.
     pub const ALL: [Scope; 2] = [Scope::All, Scope::Building];
 
     /// The name used on the command line and in reports.
@@ -161,6 +165,7 @@ pub struct EvalOptions {
     pub scope: Scope,
     /// Database images per room.
     pub ks: Vec<usize>,
+    /// The methods to evaluate.
     pub methods: Vec<Method>,
     /// Images per query: 1, or 2 for pairs.
     pub query_images: usize,
@@ -192,13 +197,19 @@ pub struct EvalOptions {
 /// Rooms an evaluation leaves out of its databases, to measure the `unknown` verdict.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub enum UnknownRooms {
+    /// Every room is in the databases.
     #[default]
     None,
     /// These rooms: keys (`<dataset>_<building>_<room>`) or `building/room`.
     Rooms(Vec<String>),
     /// This share of each building's rooms the first K's database holds (rounded, at least one
     /// where the share is above 0, never all), drawn by `seed`.
-    Share { share: f64, seed: u64 },
+    Share {
+        /// The share, in `[0, 1)`.
+        share: f64,
+        /// The seed of the draw.
+        seed: u64,
+    },
 }
 
 impl Default for EvalOptions {
@@ -222,7 +233,9 @@ impl Default for EvalOptions {
 /// One row of the results: a method at one K (and for `airloc` one `T_diff` and `w`).
 #[derive(Debug, Clone, Serialize)]
 pub struct ResultRow {
+    /// The method's name.
     pub method: String,
+    /// Database images per room.
     pub k: usize,
     /// The ensemble of an `airloc` row (its `t_diff`, `w` in the JSON); none for the others.
     #[serde(flatten)]
@@ -235,7 +248,9 @@ pub struct ResultRow {
     /// Queries asked whose room the database left out (4 objects or fewer in its K images):
     /// each is a miss, and its PR column holds no positive.
     pub room_missing: usize,
+    /// Queries whose answer the geometry module decided (within `T_diff`).
     pub used_geometry: usize,
+    /// The share of queries whose best room was theirs (paper Table I).
     pub accuracy: f64,
     /// Wilson's 95 % interval of `accuracy` over the queries asked.
     pub accuracy_interval: [f64; 2],
@@ -256,9 +271,13 @@ pub struct ResultRow {
     /// The accuracy of a room drawn at random: the mean of one over the rooms each query is
     /// scored against.
     pub chance: f64,
+    /// The area under the precision-recall curve (paper Table II).
     pub pr_auc: f64,
+    /// The best F1 on the curve.
     pub f1: f64,
+    /// The precision at the best F1.
     pub precision: f64,
+    /// The recall at the best F1.
     pub recall: f64,
     /// The largest score of any (room, query) pair. The thresholds are `i / 200` in [0, 1], so
     /// at 0 or below no pair ever matches and PR-AUC is 0 whatever the accuracy (NetVLAD's
@@ -277,9 +296,11 @@ pub const NULL_DRAWS: usize = 200;
 /// The gain over appearance of a geometry of shuffled room embeddings, over its draws.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct NullGain {
+    /// The mean gain over the draws.
     pub mean: f64,
     /// The 95th percentile: a real gain above it is unlikely to be a null's.
     pub p95: f64,
+    /// Draws made.
     pub draws: usize,
 }
 
@@ -303,9 +324,13 @@ fn shuffled(n: usize, seed: u64) -> Vec<usize> {
 /// Milliseconds per query of each stage of the `airloc` method (paper Table III).
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct Timing {
+    /// NetVLAD of every query object.
     pub node_encoding: f64,
+    /// Matching the objects against every room.
     pub appearance: f64,
+    /// The geometry module, where asked.
     pub geometry: f64,
+    /// All of it.
     pub overall: f64,
 }
 
@@ -323,12 +348,19 @@ pub struct Skipped {
 /// An evaluation's results.
 #[derive(Debug, Clone, Serialize)]
 pub struct Report {
+    /// One row per method, K and ensemble.
     pub results: Vec<ResultRow>,
+    /// Milliseconds per query of each stage.
     pub timing_ms_per_query: Timing,
+    /// The device it ran on.
     pub device: String,
+    /// Which rooms each query was scored against.
     pub scope: Scope,
+    /// The buildings evaluated.
     pub scenes: Vec<String>,
+    /// Images per query.
     pub query_images: usize,
+    /// What was left out.
     pub skipped: Skipped,
     /// The ensembles `airloc` was decided at, the main one first.
     pub(crate) ensembles: Vec<Ensemble>,
@@ -350,13 +382,16 @@ pub struct Report {
 /// Which calibration judged an evaluation.
 #[derive(Debug, Clone, Serialize)]
 pub struct CalibratedOn {
+    /// The buildings it was fitted on.
     pub buildings: Vec<String>,
+    /// The precision its thresholds were chosen for.
     pub target_precision: f64,
 }
 
 /// One query's answer under one method and K, for error analysis.
 #[derive(Debug, Clone, Serialize)]
 pub struct Prediction {
+    /// The method's name.
     pub method: String,
     pub(crate) k: usize,
     /// `airloc`'s ensemble (`t_diff`, `w`); none for the other methods.
@@ -364,12 +399,15 @@ pub struct Prediction {
     pub(crate) ensemble: Option<Ensemble>,
     /// The query's building and images (one, or two for a pair; named within the building).
     pub building: String,
+    /// Its images.
     pub query: Vec<String>,
     /// The room it was taken in.
     pub(crate) truth: String,
     /// Whether the database holds that room (a room left out makes the query a miss).
     pub truth_in_database: bool,
+    /// Whether the answered room was the query's.
     pub correct: bool,
+    /// Whether the geometry module decided the answer.
     pub used_geometry: bool,
     /// The probability that the answered room is right, under the evaluation's calibration
     /// (`null`: none given, or none covering the method or a list of one room).
@@ -384,7 +422,9 @@ pub struct Prediction {
 /// A room and its score in a [`Prediction`].
 #[derive(Debug, Clone, Serialize)]
 pub struct RankedRoom {
+    /// The room's key (`<dataset>_<building>_<room>`).
     pub room: String,
+    /// Its score, as the decision ranked it.
     pub score: f32,
 }
 

@@ -13,8 +13,10 @@ use crate::{InferError, Result};
 /// SuperPoint with its settings, on one device (the host engine on CPU devices).
 #[derive(Debug)]
 pub struct Extractor {
+    /// SuperPoint, on its engine.
     pub model: Network,
     pub(crate) options: ExtractOptions,
+    /// How descriptors are sampled at the keypoints.
     pub path: DescriptorPath,
     pub(crate) device: Device,
 }

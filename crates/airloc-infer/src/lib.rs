@@ -1,3 +1,4 @@
+#![warn(missing_docs)]
 //! AirLoc relocalization (Aryan et al., 2023): room databases built once, queries answered by
 //! appearance with geometry where appearance is ambiguous, and the paper's evaluation.
 //!

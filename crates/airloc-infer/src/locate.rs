@@ -50,6 +50,7 @@ pub struct Match {
 /// The answer to one query.
 #[derive(Debug, Clone, Serialize)]
 pub struct Located {
+    /// The method that answered.
     pub method: String,
     /// `room`: the first of `ranked` stands; `unknown`: its confidence is below the threshold of
     /// the calibrated precision, as for a room the database does not hold.
@@ -61,6 +62,7 @@ pub struct Located {
     pub calibrated: bool,
     /// Rooms, best first.
     pub ranked: Vec<RankedRoom>,
+    /// Whether the geometry module decided the answer.
     pub used_geometry: bool,
     /// Appearance gap top1 - top2 (airloc and appearance).
     pub gap: Option<f32>,
@@ -75,9 +77,13 @@ pub struct Located {
 /// `scene` (every room of the database when `None`).
 #[derive(Debug, Clone)]
 pub struct Query {
+    /// The query's image, or its two.
     pub images: Vec<ImageObjects>,
+    /// The method to score with.
     pub method: Method,
+    /// `airloc`'s `T_diff` and `w`.
     pub ensemble: Ensemble,
+    /// The building to answer in (`None`: every room).
     pub scene: Option<String>,
     /// Answer with [`Located::matches`].
     pub matches: bool,

@@ -9,8 +9,11 @@ use burn::tensor::{Device, Int, Tensor, TensorData};
 /// A `rooms x queries` score matrix, row-major.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Scores {
+    /// Rows.
     pub rooms: usize,
+    /// Columns.
     pub queries: usize,
+    /// The scores, row-major.
     pub data: Vec<f32>,
 }
 
@@ -324,7 +327,9 @@ pub(crate) fn gap(col: &[f32]) -> f32 {
 #[derive(Debug, Clone, Copy, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Ensemble {
+    /// The appearance gap within which geometry is asked (paper eq. 9).
     pub t_diff: f32,
+    /// The weight of appearance beside geometry where it is asked.
     pub w: f32,
 }
 
@@ -434,7 +439,9 @@ impl Ensemble {
 /// One query's answer with the scores precision/recall is measured on.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Decision {
+    /// The answered room's index.
     pub room: usize,
+    /// Whether the geometry module decided it.
     pub used_geometry: bool,
     /// Per room: `R/|R|` for a clear query, `(w R/|R| + G/|G|)/(1 + w)` for an ambiguous one.
     pub scores: Vec<f32>,

@@ -157,6 +157,7 @@ const _: () = {
 };
 
 impl Method {
+    /// Every method, in table order.
     pub const ALL: [Method; FACTS.len()] = {
         let mut all = [Method::Airloc; FACTS.len()];
         let mut i = 0;
@@ -177,6 +178,7 @@ impl Method {
         self.facts().name
     }
 
+    /// The method of a name ([`Method::name`]; `_` for `-` allowed).
     pub fn parse(s: &str) -> Result<Method> {
         let s = s.trim().replace('_', "-");
         Method::ALL

@@ -808,8 +808,11 @@ pub(crate) fn confusion(report: &Report, path: &Path) -> Result<()> {
 
 /// One panel of line series sharing an x axis.
 pub struct Panel<'a> {
+    /// Its title.
     pub title: &'a str,
+    /// The y axis' label.
     pub y_label: &'a str,
+    /// Named series of `(x, y)` points.
     pub series: Vec<(String, Vec<(f64, f64)>)>,
 }
 

@@ -25,8 +25,9 @@ pub struct PairedGain {
     pub gain: f64,
     /// Its 95 % interval (normal approximation to the paired difference).
     pub interval: [f64; 2],
-    /// Queries the first answers right and the second wrong, and the other way round.
+    /// Queries the first answers right and the second wrong.
     pub won: usize,
+    /// Queries the second answers right and the first wrong.
     pub lost: usize,
 }
 

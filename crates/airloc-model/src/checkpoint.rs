@@ -15,6 +15,7 @@ use crate::{ModelError, Result};
 pub trait Checkpoint: Sized {
     /// The kind stored under [`KIND_KEY`].
     const KIND: Kind;
+    /// The module's configuration, stored under [`CONFIG_KEY`].
     type Config: burn::config::Config;
 
     /// The module's state with the release's keys.
@@ -59,8 +60,11 @@ pub const CONFIG_KEY: &str = "airloc.config";
 /// Which module a checkpoint holds.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Kind {
+    /// The NetVLAD aggregator (appearance; the release's `netvlad.pth`).
     NetVlad,
+    /// The geometry module (the graph-attention network over object differences).
     Geometry,
+    /// The GCN object encoder (the paper's baseline).
     Gcn,
 }
 

@@ -74,7 +74,9 @@ impl Engine {
 /// elsewhere burn's node-space form with its weight products made once.
 #[derive(Debug, Clone)]
 pub enum RoomEmbedder {
+    /// The host engine, with its weight products made once.
     Host(HostGeometry, Products),
+    /// burn's node-space form, prepared once.
     Burn(Prepared),
 }
 
@@ -94,6 +96,7 @@ impl RoomEmbedder {
         }
     }
 
+    /// Which engine runs it.
     pub fn engine(&self) -> Engine {
         match self {
             RoomEmbedder::Host(..) => Engine::Host,

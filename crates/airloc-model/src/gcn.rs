@@ -107,14 +107,18 @@ pub struct Gcn {
     pub(crate) points_linear: Vec<Linear>,
     /// `points_encoder.point_encoder{1,4}`.
     pub(crate) points_bn: Vec<BatchNorm>,
+    /// The first attention block (`atten1`).
     pub atten1: GcnBlock,
+    /// The second attention block (`atten2`).
     pub atten2: GcnBlock,
+    /// The output projection (`tran1`).
     pub tran1: Linear,
     pub(crate) feature_encoder1: Linear,
     pub(crate) feature_encoder2: Linear,
     pub(crate) feature_encoder3: Linear,
     pub(crate) location_encoder1: Linear,
     pub(crate) location_encoder2: Linear,
+    /// Negative slope of the attention's leaky ReLU.
     pub alpha: f64,
     /// See [`GcnConfig::max_points`].
     #[module(skip)]

@@ -216,7 +216,9 @@ impl AttentionHead {
 /// drop the same values.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Dropout {
+    /// The chance that a value is dropped.
     pub p: f32,
+    /// The seed the draws are a function of.
     pub seed: u64,
 }
 

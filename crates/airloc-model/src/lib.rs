@@ -1,3 +1,4 @@
+#![warn(missing_docs)]
 //! AirLoc's networks (Aryan et al., 2023) in burn, with the release's checkpoints.
 //!
 //! - [`netvlad`]: the appearance object encoder (NetVLAD over SuperPoint descriptors);

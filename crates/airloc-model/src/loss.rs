@@ -9,7 +9,9 @@ use burn::tensor::activation::relu;
 /// and every default elsewhere is this one.
 #[derive(Debug, Clone, Copy)]
 pub struct Margins {
+    /// A true room's score is pushed up to this.
     pub positive: f64,
+    /// Another room's score is pushed down to this (the paper's ζ).
     pub negative: f64,
 }
 

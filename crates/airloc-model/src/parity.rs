@@ -24,12 +24,16 @@ pub fn default_fixtures() -> std::path::PathBuf {
 /// One comparison: what was computed, its largest error, and the contract's tolerance.
 #[derive(Debug, Clone)]
 pub struct Check {
+    /// What was compared.
     pub name: String,
+    /// Its largest absolute error against the release's output.
     pub max_error: f32,
+    /// The most the contract allows.
     pub tolerance: f32,
 }
 
 impl Check {
+    /// Whether the error is within the tolerance.
     pub fn passed(&self) -> bool {
         self.max_error <= self.tolerance
     }

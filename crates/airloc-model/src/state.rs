@@ -60,17 +60,22 @@ impl Format {
 /// One tensor of a checkpoint, row-major f32.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Entry {
+    /// Its shape, as torch stores it.
     pub shape: Vec<usize>,
+    /// Its values, row-major.
     pub data: Vec<f32>,
 }
 
 /// Named tensors plus string metadata, and the file they came from (for error messages).
 #[derive(Debug, Clone, Default)]
 pub struct StateDict {
+    /// The file it was read from (empty for one made in memory).
     pub source: PathBuf,
     /// Prefix of this view's keys in the file (set by [`StateDict::scope`]), for messages.
     pub(crate) prefix: String,
+    /// The tensors by key (the release's keys).
     pub tensors: BTreeMap<String, Entry>,
+    /// String metadata (the module's kind and configuration, among others).
     pub metadata: BTreeMap<String, String>,
 }
 

@@ -66,14 +66,23 @@ pub struct ExtractOptions {
 pub struct SuperPoint {
     /// `pretrained_net.features.{0,2,5,7,10,12,14}`, each followed by a ReLU.
     pub vgg: Vec<Conv2d>,
+    /// The encoder's 2 x 2 max pooling.
     pub pool: MaxPool2d,
+    /// The detector head's 3 x 3 convolution (`convPa`).
     pub conv_pa: Conv2d,
+    /// Its batch norm (`bnPa`).
     pub bn_pa: BatchNorm,
+    /// The detector head's 1 x 1 convolution to 65 cells (`convPb`).
     pub conv_pb: Conv2d,
+    /// Its batch norm (`bnPb`).
     pub bn_pb: BatchNorm,
+    /// The descriptor head's 3 x 3 convolution (`convDa`).
     pub conv_da: Conv2d,
+    /// Its batch norm (`bnDa`).
     pub bn_da: BatchNorm,
+    /// The descriptor head's 1 x 1 convolution to 256 channels (`convDb`).
     pub conv_db: Conv2d,
+    /// Its batch norm (`bnDb`).
     pub bn_db: BatchNorm,
 }
 
@@ -365,8 +374,11 @@ pub fn preprocess(
 /// A detected keypoint on the network's (resized, padded) grid.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Detection {
+    /// Its row.
     pub row: usize,
+    /// Its column.
     pub col: usize,
+    /// The detector's probability there.
     pub score: f32,
 }
 
@@ -498,6 +510,7 @@ pub struct Extraction {
     pub(crate) desc_raw: Vec<f32>,
     /// Kept keypoints on the padded grid, strongest first.
     pub(crate) detections: Vec<Detection>,
+    /// The keypoints in the photo's own pixels, with their descriptors.
     pub keypoints: Keypoints,
 }
 
@@ -558,7 +571,9 @@ pub use crate::engine::Engine;
 /// SuperPoint ready to run on one engine.
 #[derive(Debug, Clone)]
 pub enum Network {
+    /// burn's module.
     Burn(SuperPoint),
+    /// The host engine's direct convolutions.
     Host(HostSuperPoint),
 }
 
@@ -579,6 +594,7 @@ impl Network {
         ))
     }
 
+    /// Which engine runs it.
     pub fn engine(&self) -> Engine {
         match self {
             Network::Burn(_) => Engine::Burn,

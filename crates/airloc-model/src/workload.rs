@@ -34,6 +34,7 @@ pub struct Case<'a> {
     pub id: String,
     /// The `airloc bench` table's row.
     pub label: String,
+    /// One repetition of what is timed.
     pub run: Box<dyn FnMut() + 'a>,
     /// What the stage must do at least, where it is counted: its limit on a machine is
     /// [`Limits::seconds`].
@@ -41,6 +42,7 @@ pub struct Case<'a> {
 }
 
 impl<'a> Case<'a> {
+    /// A case without its work counted.
     pub fn new(id: impl Into<String>, label: impl Into<String>, run: impl FnMut() + 'a) -> Self {
         Case {
             id: id.into(),
@@ -64,7 +66,9 @@ impl<'a> Case<'a> {
 /// (weights and database rows, which a cold cache must bring in).
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct Work {
+    /// Floating-point operations.
     pub flops: f64,
+    /// Bytes read from memory once.
     pub bytes: f64,
 }
 

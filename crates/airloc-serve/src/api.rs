@@ -38,8 +38,10 @@ pub struct LocateRequest {
     /// Rooms to answer (default 5).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub top: Option<usize>,
+    /// The appearance gap within which geometry is asked (paper eq. 9; default: the database's).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub t_diff: Option<f32>,
+    /// The weight of geometry's score where it is asked (default: the database's).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub w: Option<f32>,
     /// Answer with each query object's best match in the answered room (`matches`).

@@ -1,3 +1,4 @@
+#![warn(missing_docs)]
 //! `airloc serve`: AirLoc relocalization as a long-running HTTP service. Databases and weights
 //! load once; queries are micro-batched; rooms are given images or deleted while it runs,
 //! each update written to its database file atomically before it is answered.

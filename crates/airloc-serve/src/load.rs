@@ -14,14 +14,19 @@ use crate::client::Client;
 /// What a run measured.
 #[derive(Debug, Clone, Serialize)]
 pub struct LoadResult {
+    /// Clients asking at once.
     pub clients: usize,
     /// Queries per second asked (open loop), or `None` (closed loop).
     pub(crate) rate: Option<f64>,
     pub(crate) answered: usize,
+    /// Requests answered with an error, or not at all.
     pub errors: usize,
     pub(crate) seconds: f64,
+    /// Answers per second.
     pub qps: f64,
+    /// The median latency, in milliseconds.
     pub p50_ms: f64,
+    /// The 99th percentile latency, in milliseconds.
     pub p99_ms: f64,
     /// Cores of CPU the service used over the run (`/proc/<pid>/stat`), when its pid is known.
     pub cpu_cores: Option<f64>,

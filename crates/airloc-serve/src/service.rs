@@ -38,6 +38,7 @@ pub struct ServeOptions {
     pub read_timeout: Duration,
     /// A request the service has not answered within this, once read, is answered 503.
     pub answer_timeout: Duration,
+    /// How queries are gathered into batches.
     pub batch: BatchOptions,
     /// Rooms answered when a query does not say.
     pub top: usize,
@@ -62,8 +63,11 @@ impl Default for ServeOptions {
 
 /// Everything a request needs.
 pub struct Service {
+    /// The databases, and their files.
     pub store: Arc<Store>,
+    /// SuperPoint, for photos (none: photos are refused).
     pub extractor: Option<Arc<Extractor>>,
+    /// The counters behind `/metrics`.
     pub metrics: Arc<Metrics>,
     pub(crate) batcher: Batcher,
     pub(crate) options: ServeOptions,

@@ -29,8 +29,9 @@ pub enum StoreError {
 /// Every database of the service as one [`RoomDatabase`], with the file of each building.
 #[derive(Debug, Clone)]
 pub struct Snapshot {
+    /// Every building's rooms, in one database.
     pub db: RoomDatabase,
-    /// `owner[s]`: index in [`Store::files`] of the file holding building `s`.
+    /// `owner[s]`: index in the store's files of the file holding building `s`.
     pub(crate) owner: Vec<usize>,
     /// K of each file's header.
     ks: Vec<usize>,

@@ -13,9 +13,13 @@ use crate::{Result, TrainError};
 /// Adam's settings; the release's are lr 1e-4, betas (0.9, 0.999), eps 1e-8.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct AdamSettings {
+    /// The learning rate.
     pub lr: f64,
+    /// The first moment's decay.
     pub beta1: f64,
+    /// The second moment's decay.
     pub beta2: f64,
+    /// Added to the second moment's root, against division by zero.
     pub eps: f64,
 }
 
@@ -34,6 +38,7 @@ impl Default for AdamSettings {
 #[derive(Debug, Clone)]
 pub struct Adam {
     pub(crate) settings: AdamSettings,
+    /// Steps taken (what the bias corrections use).
     pub step: u64,
     /// Per parameter in visit order: first and second moments, flattened.
     moments: Vec<Option<(Tensor<1>, Tensor<1>)>>,
@@ -110,6 +115,7 @@ pub fn gradients_of<M: Module>(module: M, grads: &Gradients) -> M {
 }
 
 impl Adam {
+    /// A fresh optimiser: no steps, no moments.
     pub fn new(settings: AdamSettings) -> Adam {
         Adam {
             settings,

@@ -30,6 +30,7 @@ macro_rules! run_config {
                 toml::to_string_pretty(self).unwrap_or_default()
             }
 
+            /// The loss's margins.
             pub fn margins(&self) -> Margins {
                 Margins {
                     positive: self.positive_margin,
@@ -84,12 +85,17 @@ pub struct GeometryTrainConfig {
     pub dropout: f64,
     /// Frozen NetVLAD weights, for the validation of the full `airloc` method.
     pub netvlad: Option<PathBuf>,
+    /// Epochs to train.
     pub epochs: usize,
     /// Queries per batch, each batch against all training rooms.
     pub batch: usize,
+    /// The seed of the run's random draws.
     pub seed: u64,
+    /// The optimiser's settings.
     pub adam: AdamSettings,
+    /// The loss's positive margin ([`Margins::positive`]).
     pub positive_margin: f64,
+    /// The loss's negative margin ([`Margins::negative`]).
     pub negative_margin: f64,
     /// The ensemble used when validating `airloc` (a TOML table `[ensemble]` with `t_diff`
     /// and `w`; unset: the paper's).
@@ -207,11 +213,14 @@ impl GeometryTrainConfig {
 #[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 #[serde(rename_all = "lowercase")]
 pub enum ObjectEncoder {
+    /// The GCN baseline, trained from scratch.
     Gcn,
+    /// NetVLAD, fine-tuned from its k-means start.
     Netvlad,
 }
 
 impl ObjectEncoder {
+    /// The encoder named `gcn` or `netvlad`.
     pub fn parse(name: &str) -> Result<ObjectEncoder> {
         match name {
             "gcn" => Ok(ObjectEncoder::Gcn),
@@ -222,6 +231,7 @@ impl ObjectEncoder {
         }
     }
 
+    /// Its name, as [`ObjectEncoder::parse`] reads it.
     pub fn name(self) -> &'static str {
         match self {
             ObjectEncoder::Gcn => "gcn",
@@ -234,6 +244,7 @@ impl ObjectEncoder {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ObjectTrainConfig {
+    /// The dataset's root.
     pub data: PathBuf,
     /// Training buildings (the file's `buildings`, formerly `scenes`).
     #[serde(rename = "buildings")]
@@ -241,16 +252,23 @@ pub struct ObjectTrainConfig {
     /// Validation buildings (`val_buildings`, formerly `val_scenes`).
     #[serde(rename = "val_buildings")]
     pub val_scenes: Vec<String>,
+    /// The encoder to train.
     pub encoder: ObjectEncoder,
     /// NetVLAD to start from (`--encoder netvlad`: required; the k-means initialisation).
     pub netvlad: Option<PathBuf>,
+    /// Epochs to train.
     pub epochs: usize,
     /// Image pairs per batch.
     pub batch: usize,
+    /// The seed of the run's random draws.
     pub seed: u64,
+    /// The optimiser's settings.
     pub adam: AdamSettings,
+    /// The loss's positive margin ([`Margins::positive`]).
     pub positive_margin: f64,
+    /// The loss's negative margin ([`Margins::negative`]).
     pub negative_margin: f64,
+    /// The run's folder: checkpoints, `log.csv`, the curves.
     pub out: PathBuf,
     /// Epoch checkpoints kept (0: all).
     pub keep_last: usize,

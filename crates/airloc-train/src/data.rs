@@ -18,7 +18,9 @@ use crate::{Result, TrainError};
 /// A place's features: row-major `Z x 12`, and the index of its room.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Sample {
+    /// Its room's index in the set.
     pub room: usize,
+    /// Its objects' geometric features.
     pub features: Vec<f32>,
 }
 
@@ -61,7 +63,9 @@ impl Sampling {
 /// The rooms one step scores against: indices into the set's rooms and each one's features.
 #[derive(Debug, Clone, PartialEq)]
 pub struct StepRooms {
+    /// The rooms' indices in the set.
     pub rooms: Vec<usize>,
+    /// Each room's features, row-major `Z x 12`.
     pub features: Vec<Vec<f32>>,
 }
 
@@ -182,10 +186,12 @@ impl TrainingSet {
         Ok(set)
     }
 
+    /// Training rooms kept.
     pub fn room_count(&self) -> usize {
         self.rooms.len()
     }
 
+    /// Query images kept.
     pub fn image_count(&self) -> usize {
         self.images.len()
     }
@@ -314,8 +320,11 @@ impl TrainingSet {
 /// One object of one image: its instance id, positions (row, col) and descriptors.
 #[derive(Debug, Clone)]
 pub struct TrainObject {
+    /// Its instance id.
     pub id: String,
+    /// Its keypoints, `(row, col)` pairs.
     pub points: Vec<f32>,
+    /// Its descriptors, 256 a keypoint.
     pub descs: Vec<f32>,
 }
 
@@ -339,6 +348,7 @@ pub struct PairSet {
 pub(crate) type Pair = (usize, usize, usize);
 
 impl PairSet {
+    /// The pairs of `scenes` at the default limits.
     pub fn new(scenes: &[SceneData]) -> PairSet {
         Self::with_limits(scenes, PairLimits::default())
     }
@@ -383,6 +393,7 @@ impl PairSet {
         PairSet { rooms }
     }
 
+    /// Images in every room.
     pub fn image_count(&self) -> usize {
         self.rooms.iter().map(Vec::len).sum()
     }

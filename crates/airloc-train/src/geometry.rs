@@ -28,11 +28,13 @@ use crate::run::{self, Measures, Progress, Task, Trained, cell};
 /// What validation measured after an epoch.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct GeometryMeasures {
+    /// The room-matching loss on the validation queries.
     pub val_loss: Option<f64>,
     /// Room accuracy of the geometry embedding alone on the validation queries.
     pub val_geometry_accuracy: Option<f64>,
     /// Accuracy of the full `airloc` method (needs NetVLAD weights) and of appearance alone.
     pub val_airloc_accuracy: Option<f64>,
+    /// Room accuracy of appearance alone, beside it.
     pub val_appearance_accuracy: Option<f64>,
 }
 
@@ -94,9 +96,11 @@ impl Measures for GeometryMeasures {
 
 /// A finished run of the geometry module.
 pub struct TrainedGeometry {
+    /// The run's epochs and checkpoints.
     pub run: Trained<GeometryMeasures>,
-    /// Training rooms and query images.
+    /// Training rooms.
     pub rooms: usize,
+    /// Query images.
     pub images: usize,
     /// The ensemble chosen on validation for the best epoch (with NetVLAD and validation
     /// scenes), also written to [`ENSEMBLE_FILE`] beside the checkpoint.
@@ -111,12 +115,15 @@ pub const ENSEMBLE_FILE: &str = "ensemble.toml";
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ChosenEnsemble {
+    /// The chosen `T_diff` and `w`.
     pub ensemble: Ensemble,
     /// `airloc`'s validation accuracy with it, and with the paper's ensemble.
     pub val_accuracy: f64,
+    /// The same with the paper's ensemble.
     pub paper_val_accuracy: f64,
     /// The validation queries and scenes it was chosen on, and the epoch's checkpoint.
     pub val_queries: usize,
+    /// The validation buildings.
     pub val_scenes: Vec<String>,
     pub(crate) epoch: usize,
     pub(crate) k: usize,
@@ -410,6 +417,7 @@ pub fn constant_embedding_loss(m: Margins) -> f64 {
 /// Epochs in a row whose training loss sits at [`constant_embedding_loss`] before the run is
 /// stopped as collapsed, and how close counts as at it.
 pub const COLLAPSE_EPOCHS: usize = 2;
+/// How close to that loss counts as at it.
 pub const COLLAPSE_TOLERANCE: f64 = 2e-3;
 
 /// Why a run has collapsed, if it has: its last `window` training losses (at most

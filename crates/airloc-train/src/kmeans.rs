@@ -13,10 +13,13 @@ use crate::{Result, TrainError};
 /// Settings of the k-means initialisation.
 #[derive(Debug, Clone, Copy)]
 pub struct KMeans {
+    /// Clusters (NetVLAD's K).
     pub clusters: usize,
     /// Descriptors sampled from the database images (all of them if fewer).
     pub samples: usize,
+    /// Lloyd iterations.
     pub iterations: usize,
+    /// The seed of the sampling and the first centroids.
     pub seed: u64,
 }
 

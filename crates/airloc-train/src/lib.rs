@@ -1,3 +1,4 @@
+#![warn(missing_docs)]
 //! Training AirLoc (paper Sec. III-C; REFERENCE.md section 4): the geometry module with the
 //! room-matching loss, the object encoders with the object-matching loss, NetVLAD's k-means
 //! initialisation without the release's weights.

@@ -230,6 +230,7 @@ pub fn reidentify<E: EncodesObjects + ?Sized>(
 /// What an epoch measured beside the training loss.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ObjectMeasures {
+    /// The object-matching loss on the validation pairs.
     pub val_loss: Option<f64>,
     /// Nearest-object re-identification accuracy on the validation pairs.
     pub val_reid_accuracy: Option<f64>,
@@ -280,6 +281,7 @@ impl Measures for ObjectMeasures {
 
 /// A finished run of an object encoder.
 pub struct TrainedObjects {
+    /// The run's epochs and checkpoints.
     pub run: Trained<ObjectMeasures>,
     /// Images of the training rooms.
     pub images: usize,
@@ -442,12 +444,14 @@ impl<E: TrainableEncoder> Task for ObjectTask<'_, E> {
 /// configuration's limits. Built once, they serve every encoder of the same limits, and the
 /// scenes they were drawn from can go.
 pub struct ObjectData {
+    /// The training pairs.
     pub set: PairSet,
     /// The validation pairs, when there are validation scenes.
     pub val: Option<PairSet>,
 }
 
 impl ObjectData {
+    /// The pairs of `train_scenes` and `val_scenes` within `cfg`'s limits.
     pub fn of(
         cfg: &ObjectTrainConfig,
         train_scenes: &[SceneData],

@@ -75,10 +75,13 @@ pub trait Measures: Clone + Debug + Serialize + DeserializeOwned {
     const ITEMS: &'static str;
     /// The log's columns for these measures, in the order of [`Measures::csv`].
     const COLUMNS: &'static str;
-    /// Titles of the plot's panels: the loss, the validation accuracies.
+    /// The title of the plot's loss panel.
     const LOSS: &'static str;
+    /// The title of the plot's panel of validation accuracies.
     const ACCURACY: &'static str;
+    /// The log's cells for these measures, comma-separated, in [`Measures::COLUMNS`]' order.
     fn csv(&self) -> String;
+    /// The validation loss, where there is validation.
     fn val_loss(&self) -> Option<f64>;
     /// Named accuracies for the plot.
     fn accuracies(&self) -> Vec<(&'static str, Option<f64>)>;
@@ -92,12 +95,16 @@ pub trait Measures: Clone + Debug + Serialize + DeserializeOwned {
 /// One finished epoch.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Epoch<M> {
+    /// The epoch (from 1).
     pub epoch: usize,
+    /// The training loss over its steps, each weighted by its items.
     pub train_loss: f64,
+    /// What validation measured after it.
     #[serde(flatten)]
     pub measured: M,
     /// Training items per second over the epoch's steps.
     pub items_per_second: f64,
+    /// Its wall time, validation included.
     pub seconds: f64,
 }
 
@@ -107,12 +114,14 @@ pub trait Task {
     type Model: Module;
     /// The module as validation and checkpoints see it.
     type Plain;
+    /// What validation measures.
     type Measures: Measures;
     /// What a checkpoint must share with the configuration to be resumed (kind, widths).
     type Identity: Serialize + DeserializeOwned;
 
     /// The autodiff device the model trains on.
     fn device(&self) -> &Device;
+    /// This run's identity, stored in its checkpoints.
     fn identity(&self) -> Self::Identity;
     /// Why a checkpoint whose identity is `found` cannot be resumed here.
     fn refuse(&self, path: &Path, found: &Self::Identity) -> String;
@@ -137,7 +146,9 @@ pub trait Task {
     fn sync(&mut self, model: Self::Model, _adam: &mut Adam) -> Result<Self::Model> {
         Ok(model)
     }
+    /// The model without autodiff, for validation and checkpoints.
     fn plain(&self, model: &Self::Model) -> Result<Self::Plain>;
+    /// Validate `plain`.
     fn measure(&self, plain: &Self::Plain) -> Result<Self::Measures>;
     /// What validation says of the starting model (fresh runs only), where it is worth knowing.
     fn initial(&self, _model: &Self::Model) -> Result<Option<Self::Measures>> {
@@ -156,8 +167,11 @@ pub trait Task {
 
 /// Callbacks for progress bars.
 pub trait Progress<M> {
+    /// The run begins at `first_epoch` of `epochs`, each of `batches` steps.
     fn start(&self, _first_epoch: usize, _epochs: usize, _batches: usize) {}
+    /// A step ended with `loss`.
     fn batch(&self, _epoch: usize, _batch: usize, _loss: f32) {}
+    /// An epoch ended, validated.
     fn epoch(&self, _metrics: &Epoch<M>) {}
     /// Something worth saying that does not stop the run (a plot that cannot be drawn).
     fn warn(&self, message: &str) {
@@ -174,10 +188,13 @@ impl<M> Progress<M> for Silent {}
 pub struct Trained<M> {
     /// Validation of the starting model, where the task measures it (fresh runs only).
     pub initial: Option<M>,
+    /// The epoch validation chose (the last one without validation).
     pub best_epoch: usize,
     /// `best.bpk` (with the training state) and its export `best.safetensors`.
     pub best: PathBuf,
+    /// The best model for inference, with the release's keys.
     pub exported: PathBuf,
+    /// Every epoch of the run, resumed ones included.
     pub history: Vec<Epoch<M>>,
 }
 

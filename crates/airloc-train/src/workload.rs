@@ -12,8 +12,11 @@ use crate::engine::steps_for;
 /// The shape of one training step: training rooms, queries per batch, objects per room.
 #[derive(Debug, Clone, Copy)]
 pub struct StepShape {
+    /// Training rooms.
     pub rooms: usize,
+    /// Queries per batch.
     pub batch: usize,
+    /// Objects per room.
     pub objects: usize,
 }
 

@@ -82,6 +82,7 @@ impl Padded {
 /// What follows the convolution inside its epilogue.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Epilogue {
+    /// A ReLU on every output value.
     pub relu: bool,
     /// 2 x 2 max pooling, stride 2 (H and W even).
     pub pool: bool,
@@ -91,6 +92,7 @@ pub struct Epilogue {
 /// stores them.
 #[derive(Debug, Clone)]
 pub struct HostConv {
+    /// Input channels.
     pub c_in: usize,
     pub(crate) c_out: usize,
     pub(crate) k: usize,

@@ -24,6 +24,7 @@ use airloc_data::GEOMETRIC_FEATURES;
 /// `attn.{tran.weight, att1, att2}`, then `linear.{weight, bias}`.
 #[derive(Debug, Clone)]
 pub struct HostGeometry {
+    /// Every parameter tensor, row-major, in the order above.
     pub params: Vec<Vec<f32>>,
     /// Widths of the points encoder, input first.
     dims: Vec<usize>,
