@@ -2,6 +2,7 @@
 //! best F1 per method and K, sweeps over T_diff and w, and the per-stage timing of Table III.
 
 use std::collections::BTreeMap;
+use std::ops::Range;
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
@@ -623,7 +624,7 @@ struct SceneWork<'a> {
     /// What each query computes besides its NetVLAD objects.
     wants: crate::places::Wants,
     /// Per K, the rooms of each building in the pooled list (`Scope::All`; empty otherwise).
-    blocks: &'a [Vec<std::ops::Range<usize>>],
+    blocks: &'a [Vec<Range<usize>>],
 }
 
 impl SceneWork<'_> {
@@ -641,7 +642,7 @@ impl SceneWork<'_> {
         &self,
         scene_index: usize,
         scene: Cow<'_, SceneData>,
-        which: std::ops::Range<usize>,
+        which: Range<usize>,
         tick: &(dyn Fn(usize) + Sync),
     ) -> Result<ScenePart> {
         let (enc, opts) = (self.enc, self.opts);
@@ -839,39 +840,14 @@ impl SceneWork<'_> {
         j
     }
 
-    /// The lists a calibration samples query `a` in: its room with the next 3 and 4 of its
-    /// building's rooms (lists smaller than a building), its building's rooms, then one more
-    /// pooled building's at a time, up to all `rooms` of its database.
+    /// The lists a calibration samples query `a` in: see [`ladder`].
     fn ladder(&self, a: &Asked, rooms: usize) -> Vec<Vec<usize>> {
         // The pooled list's buildings; none (one list) under `Scope::Building`.
-        let blocks: &[std::ops::Range<usize>] = match self.blocks.get(a.k_index) {
+        let blocks: &[Range<usize>] = match self.blocks.get(a.k_index) {
             Some(b) if b.len() > 1 && b.last().map(|r| r.end) == Some(rooms) => b,
             _ => &[],
         };
-        let own = match blocks.is_empty() {
-            true => 0..rooms,
-            false => blocks.get(a.scene).cloned().unwrap_or(0..0),
-        };
-        let mut lists = Vec::new();
-        if let Some(t) = a.truth.filter(|t| own.contains(t)) {
-            for m in SMALL_LISTS.iter().filter(|&&m| m < own.len()) {
-                let at = |j: usize| own.start + (t - own.start + j) % own.len();
-                let mut list: Vec<usize> = (0..*m).map(at).collect();
-                list.sort_unstable();
-                lists.push(list);
-            }
-        }
-        let mut list: Vec<usize> = own.clone().collect();
-        lists.push(list.clone());
-        for (b, r) in blocks.iter().enumerate() {
-            if b != a.scene {
-                list.extend(r.clone());
-                list.sort_unstable();
-                lists.push(list.clone());
-            }
-        }
-        lists.retain(|l| l.len() >= 2);
-        lists
+        ladder(blocks, a.scene, a.truth, rooms)
     }
 
     /// Query `a`'s validation answers among `rooms`: its answer there, and its answer without
@@ -905,6 +881,42 @@ impl SceneWork<'_> {
     }
 }
 
+/// The lists a calibration samples a query of building `scene` in, among `rooms` pooled from
+/// `blocks` (one range of rooms per building; none for a single list): its room (`truth`) with
+/// the next 3 and 4 of its building's rooms, its building's rooms, then one more building's
+/// rooms at a time, in building order, up to all `rooms`. (Lists that double in length
+/// instead were tried twice on validation worlds: at 1,000 rooms they accept fewer answers.)
+fn ladder(
+    blocks: &[Range<usize>],
+    scene: usize,
+    truth: Option<usize>,
+    rooms: usize,
+) -> Vec<Vec<usize>> {
+    let own = match blocks.is_empty() {
+        true => 0..rooms,
+        false => blocks.get(scene).cloned().unwrap_or(0..0),
+    };
+    let mut lists = Vec::new();
+    if let Some(t) = truth.filter(|t| own.contains(t)) {
+        for m in SMALL_LISTS.iter().filter(|&&m| m < own.len()) {
+            let at = |j: usize| own.start + (t - own.start + j) % own.len();
+            let mut list: Vec<usize> = (0..*m).map(at).collect();
+            list.sort_unstable();
+            lists.push(list);
+        }
+    }
+    let mut list: Vec<usize> = own.clone().collect();
+    lists.push(list.clone());
+    let others = (0..blocks.len()).filter(|&b| b != scene);
+    for b in others {
+        list.extend(blocks[b].clone());
+        list.sort_unstable();
+        lists.push(list.clone());
+    }
+    lists.retain(|l| l.len() >= 2);
+    lists
+}
+
 /// The sizes of a calibration's lists smaller than a building: the query's room and the next
 /// rooms of its building.
 const SMALL_LISTS: [usize; 2] = [4, 5];
@@ -934,7 +946,7 @@ fn check_distractors(opts: &EvalOptions, names: &[String]) -> Result<()> {
 }
 
 /// The rooms of each building's part in the list their pool makes, in order.
-fn room_blocks(parts: &[EncodedRooms]) -> Vec<std::ops::Range<usize>> {
+fn room_blocks(parts: &[EncodedRooms]) -> Vec<Range<usize>> {
     let mut at = 0;
     parts
         .iter()
@@ -1032,7 +1044,7 @@ pub fn evaluate_scenes(
             part.leave_out(&unknown_rooms)?;
         }
     }
-    let blocks: Vec<Vec<std::ops::Range<usize>>> = match opts.scope {
+    let blocks: Vec<Vec<Range<usize>>> = match opts.scope {
         Scope::All => parts.iter().map(|p| room_blocks(p)).collect(),
         Scope::Building => Vec::new(),
     };
@@ -1104,7 +1116,7 @@ pub fn evaluate_scenes(
                 opts.query_images,
             ),
         };
-        let chunks: Vec<std::ops::Range<usize>> = (0..nq)
+        let chunks: Vec<Range<usize>> = (0..nq)
             .step_by(QUERY_CHUNK)
             .map(|a| a..(a + QUERY_CHUNK).min(nq))
             .collect();
@@ -1332,4 +1344,41 @@ pub fn calibrate(
     let mut c = Calibration::fit(&asked, &report.samples, unknown_share, precision)?;
     c.distractors = opts.distractors.clone();
     Ok(c)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sizes(lists: &[Vec<usize>]) -> Vec<usize> {
+        lists.iter().map(Vec::len).collect()
+    }
+
+    #[test]
+    fn the_ladder_pools_one_more_building_at_a_time_up_to_all() {
+        let blocks: Vec<Range<usize>> = (0..10).map(|b| b * 7..b * 7 + 7).collect();
+        let lists = ladder(&blocks, 3, Some(26), 70);
+        assert_eq!(sizes(&lists), [4, 5, 7, 14, 21, 28, 35, 42, 49, 56, 63, 70]);
+        // The small lists start at the query's room and wrap round its building.
+        assert_eq!(lists[0], [21, 22, 26, 27]);
+        assert_eq!(lists[2], (21..28).collect::<Vec<_>>());
+        for l in &lists {
+            assert!(
+                l.contains(&26) && l.windows(2).all(|w| w[0] < w[1]),
+                "{l:?}"
+            );
+        }
+        // Pooled in building order, its own building skipped: 3, then 0, then 1, ...
+        assert_eq!(lists[3], (0..7).chain(21..28).collect::<Vec<_>>());
+        assert_eq!(lists[4], (0..14).chain(21..28).collect::<Vec<_>>());
+    }
+
+    #[test]
+    fn a_single_list_or_an_unknown_room_has_no_pooled_or_small_lists() {
+        assert_eq!(sizes(&ladder(&[], 0, Some(5), 7)), [4, 5, 7]);
+        assert_eq!(sizes(&ladder(&[], 0, Some(1), 3)), [3]);
+        let blocks: Vec<Range<usize>> = (0..3).map(|b| b * 7..b * 7 + 7).collect();
+        assert_eq!(sizes(&ladder(&blocks, 1, None, 21)), [7, 14, 21]);
+        assert!(ladder(&[], 0, None, 1).is_empty());
+    }
 }
