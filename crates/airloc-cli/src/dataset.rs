@@ -120,7 +120,7 @@ pub(crate) fn run(cmd: DatasetCommand) -> Result<()> {
                 pb.inc(1);
             }
             pb.finish();
-            println!("imported {} buildings into {}", scenes.len(), out.display());
+            crate::log::status!("imported {} buildings into {}", scenes.len(), out.display());
         }
         DatasetCommand::Stats {
             data,

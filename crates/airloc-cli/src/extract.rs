@@ -130,7 +130,7 @@ pub(crate) fn run(a: ExtractArgs, device: &Device) -> Result<()> {
     } else {
         (0.0, 0.0)
     };
-    println!(
+    crate::log::status!(
         "{done} images extracted ({points} keypoints, {fps:.2} frames/s, {per:.2} s per image, SuperPoint on the {} engine), {kept} already there: {}",
         x.model.engine().name(),
         out.display()
