@@ -221,6 +221,30 @@ mod with_service {
         shared.writer_idle.store(true, Ordering::SeqCst);
     }
 
+    /// What a soak runs against: the service's files, the database's states after each write
+    /// of the written room, the query bodies and the service's arguments.
+    struct Setup {
+        _cleanup: Cleanup,
+        path: std::path::PathBuf,
+        /// The database with the written room at 0, 1, ... [`FULL`] images.
+        states: Vec<RoomDatabase>,
+        written: Vec<ImageObjects>,
+        bodies: Vec<Vec<u8>>,
+        args: Vec<String>,
+        rng: Lcg,
+    }
+
+    /// What the kills found, and the memory and restarts seen along the way.
+    #[derive(Default)]
+    struct Lives {
+        /// (seconds since the start, MiB) while nothing is killed.
+        rss: Vec<(f64, f64)>,
+        failures: Vec<String>,
+        kills: u64,
+        restart_ms: Vec<f64>,
+        life_end_rss: Vec<f64>,
+    }
+
     pub(crate) fn run(a: SoakArgs, backend: &str, device: &Device) -> Result<()> {
         if !(a.kill_every.is_finite() && a.kill_every >= 0.2) {
             bail!(
@@ -231,9 +255,30 @@ mod with_service {
         if a.clients == 0 || a.rooms == 0 {
             bail!("--clients and --rooms must be 1 or more");
         }
+        let mut setup = prepare(&a, backend, device)?;
+        let shared = Arc::new(Shared {
+            addr: Mutex::new(None),
+            stop: AtomicBool::new(false),
+            paused: AtomicBool::new(false),
+            writer_idle: AtomicBool::new(true),
+            ledger: Mutex::new(Ledger::default()),
+            latencies: Mutex::new(Vec::new()),
+            statuses: Mutex::new(BTreeMap::new()),
+            refused_writes: Mutex::new(Vec::new()),
+            connection_errors: AtomicU64::new(0),
+            start: Instant::now(),
+        });
+        let lives = drive(&a, &mut setup, &shared)?;
+        report(&a, backend, device, &shared, lives)
+    }
+
+    /// The service's files in a temporary folder (removed at the end), a building of `rooms`
+    /// rooms that keeps its images, so that rooms can be written, and what each write makes of
+    /// it.
+    fn prepare(a: &SoakArgs, backend: &str, device: &Device) -> Result<Setup> {
         let dir = std::env::temp_dir().join(format!("airloc-soak-{}", std::process::id()));
         std::fs::create_dir_all(&dir)?;
-        let _cleanup = Cleanup(dir.clone());
+        let cleanup = Cleanup(dir.clone());
         let enc = workload::encoders(device.clone())?;
         let (nv, geo, token) = (
             dir.join("netvlad.bpk"),
@@ -245,7 +290,6 @@ mod with_service {
             .context("the workload has a geometry module")?
             .save(&geo)?;
         std::fs::write(&token, TOKEN)?;
-        // One building of `rooms` rooms that keeps its images, so that rooms can be written.
         let wants = Wants {
             geometry: true,
             ..Wants::default()
@@ -283,53 +327,62 @@ mod with_service {
             next.scenes[0] = next.scenes[0].with_image(&enc, wants, "bench_b_soak", img.clone())?;
             states.push(next);
         }
-        let bodies: Vec<Vec<u8>> = (0..8)
-            .map(|i| {
-                serde_json::to_vec(&LocateRequest {
-                    images: vec![ImageJson::compact(&workload::image(
-                        &mut rng,
-                        z,
-                        format!("query{i}"),
-                    ))],
-                    building: None,
-                    method: None,
-                    top: Some(5),
-                    t_diff: None,
-                    w: None,
-                    explain: false,
-                })
-            })
-            .collect::<std::result::Result<_, _>>()?;
+        let bodies = query_bodies(&mut rng, z)?;
+        let file = |p: &std::path::Path| p.display().to_string();
         let args: Vec<String> = [
             "--device",
             backend,
             "--db",
-            &path.display().to_string(),
+            &file(&path),
             "--netvlad",
-            &nv.display().to_string(),
+            &file(&nv),
             "--geometry",
-            &geo.display().to_string(),
+            &file(&geo),
             "--listen",
             "127.0.0.1:0",
             "--token-file",
-            &token.display().to_string(),
+            &file(&token),
         ]
         .iter()
         .map(|s| s.to_string())
         .collect();
+        Ok(Setup {
+            _cleanup: cleanup,
+            path,
+            states,
+            written,
+            bodies,
+            args,
+            rng,
+        })
+    }
 
-        let shared = Arc::new(Shared {
-            addr: Mutex::new(None),
-            stop: AtomicBool::new(false),
-            paused: AtomicBool::new(false),
-            writer_idle: AtomicBool::new(true),
-            ledger: Mutex::new(Ledger::default()),
-            latencies: Mutex::new(Vec::new()),
-            statuses: Mutex::new(BTreeMap::new()),
-            refused_writes: Mutex::new(Vec::new()),
-            connection_errors: AtomicU64::new(0),
-            start: Instant::now(),
-        });
+    /// Eight `POST /v1/locate` bodies of one query image of `z` objects each.
+    fn query_bodies(rng: &mut Lcg, z: usize) -> Result<Vec<Vec<u8>>> {
+        let body = |i: usize, rng: &mut Lcg| {
+            serde_json::to_vec(&LocateRequest {
+                images: vec![ImageJson::compact(&workload::image(
+                    rng,
+                    z,
+                    format!("query{i}"),
+                ))],
+                building: None,
+                method: None,
+                top: Some(5),
+                t_diff: None,
+                w: None,
+                explain: false,
+            })
+        };
+        Ok((0..8)
+            .map(|i| body(i, rng))
+            .collect::<std::result::Result<_, _>>()?)
+    }
+
+    /// The service under the clients and the writer for `a.minutes`: memory watched in the
+    /// steady part, then a SIGKILL and a restart every `a.kill_every` seconds or so, each kill
+    /// checked against the file.
+    fn drive(a: &SoakArgs, setup: &mut Setup, shared: &Arc<Shared>) -> Result<Lives> {
         let total = Duration::from_secs_f64(a.minutes * 60.0);
         let steady = total.mul_f64(a.steady_share);
         let bar = crate::log::bar(total.as_secs());
@@ -337,42 +390,26 @@ mod with_service {
             indicatif::ProgressStyle::with_template("soak {bar:30} {pos}/{len} s  {msg}")
                 .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
         );
-
-        let first = spawn(&args)?;
+        let first = spawn(&setup.args)?;
         *shared.addr.lock().unwrap_or_else(|e| e.into_inner()) = Some(first.addr);
         let mut child = Some(first);
-        let bodies = Arc::new(bodies);
-        let written = Arc::new(written);
-        let mut threads = Vec::new();
-        for c in 0..a.clients {
-            let (shared, bodies) = (shared.clone(), bodies.clone());
-            threads.push(std::thread::spawn(move || {
-                query_client(&shared, &bodies, 17 + c as u64)
-            }));
-        }
-        {
-            let (shared, written) = (shared.clone(), written.clone());
-            threads.push(std::thread::spawn(move || writer(&shared, &written)));
-        }
-
-        // Memory and latency while nothing is killed: a sample every half second.
-        let mut rss: Vec<(f64, f64)> = Vec::new();
-        let mut failures: Vec<String> = Vec::new();
-        let mut kills = 0u64;
-        let mut restart_ms: Vec<f64> = Vec::new();
-        let mut life_end_rss: Vec<f64> = Vec::new();
+        let threads = start_clients(a, setup, shared);
+        let mut lives = Lives::default();
         let mut next_kill =
-            steady + Duration::from_secs_f64(a.kill_every * (0.5 + rng.next() as f64));
+            steady + Duration::from_secs_f64(a.kill_every * (0.5 + setup.rng.next() as f64));
         while shared.start.elapsed() < total {
             std::thread::sleep(Duration::from_millis(100));
             let now = shared.start.elapsed();
             bar.set_position(now.as_secs());
             let pid = child.as_ref().map(|c| c.process.id());
             if now < steady
-                && rss.last().is_none_or(|(t, _)| now.as_secs_f64() - t >= 0.5)
+                && lives
+                    .rss
+                    .last()
+                    .is_none_or(|(t, _)| now.as_secs_f64() - t >= 0.5)
                 && let Some(m) = pid.and_then(rss_mib)
             {
-                rss.push((now.as_secs_f64(), m));
+                lives.rss.push((now.as_secs_f64(), m));
             }
             if now < next_kill {
                 continue;
@@ -380,80 +417,113 @@ mod with_service {
             // A kill: no new write begins; SIGKILL; the write it cut settles from the file.
             shared.paused.store(true, Ordering::SeqCst);
             if let Some(m) = pid.and_then(rss_mib) {
-                life_end_rss.push(m);
+                lives.life_end_rss.push(m);
             }
             *shared.addr.lock().unwrap_or_else(|e| e.into_inner()) = None;
             drop(child.take());
-            kills += 1;
-            let waited = Instant::now();
-            while !shared.writer_idle.load(Ordering::SeqCst) {
-                if waited.elapsed() > Duration::from_secs(60) {
-                    bail!("the writer did not return within 60 s of a kill");
-                }
-                std::thread::sleep(Duration::from_millis(1));
-            }
-            let file = RoomDatabase::load(&path, &Device::flex())
-                .with_context(|| format!("kill {kills}: the file no longer loads"))?;
-            {
-                let mut l = shared.ledger.lock().unwrap_or_else(|e| e.into_inner());
-                let candidates: Vec<usize> = std::iter::once(l.images).chain(l.in_flight).collect();
-                match candidates
-                    .iter()
-                    .find(|&&n| states[n].difference(&file).is_none())
-                {
-                    Some(&n) => {
-                        if l.in_flight.is_some() {
-                            if n == l.images {
-                                l.dropped_unanswered += 1;
-                            } else {
-                                l.landed_unanswered += 1;
-                            }
-                        }
-                        l.images = n;
-                        l.in_flight = None;
-                    }
-                    None => {
-                        let d = states[l.images].difference(&file).unwrap_or_default();
-                        failures.push(format!(
-                            "kill {kills}: the file is neither the {} image(s) answered nor the write in flight: {d}",
-                            l.images
-                        ));
-                        break;
-                    }
-                }
+            lives.kills += 1;
+            if let Some(failure) = settle_kill(setup, shared, lives.kills)? {
+                lives.failures.push(failure);
+                break;
             }
             let restarted = Instant::now();
-            let next = spawn(&args)?;
-            restart_ms.push(restarted.elapsed().as_secs_f64() * 1e3);
+            let next = spawn(&setup.args)?;
+            lives
+                .restart_ms
+                .push(restarted.elapsed().as_secs_f64() * 1e3);
             *shared.addr.lock().unwrap_or_else(|e| e.into_inner()) = Some(next.addr);
             child = Some(next);
             shared.paused.store(false, Ordering::SeqCst);
             next_kill = shared.start.elapsed()
-                + Duration::from_secs_f64(a.kill_every * (0.5 + rng.next() as f64));
+                + Duration::from_secs_f64(a.kill_every * (0.5 + setup.rng.next() as f64));
             let l = shared.ledger.lock().unwrap_or_else(|e| e.into_inner());
             bar.set_message(format!(
-                "{kills} kills, {} writes answered, nothing lost",
-                l.answered
+                "{} kills, {} writes answered, nothing lost",
+                lives.kills, l.answered
             ));
         }
         shared.stop.store(true, Ordering::SeqCst);
         if let Some(m) = child.as_ref().and_then(|c| rss_mib(c.process.id())) {
-            life_end_rss.push(m);
+            lives.life_end_rss.push(m);
         }
         drop(child.take());
         for t in threads {
             if t.join().is_err() {
-                failures.push("a client thread panicked".into());
+                lives.failures.push("a client thread panicked".into());
             }
         }
         bar.finish_and_clear();
-        // The file after the last life: what was answered, or that plus the write in flight.
-        let file = RoomDatabase::load(&path, &Device::flex()).context("the file after the run")?;
+        check_last_file(setup, shared, &mut lives.failures)?;
+        Ok(lives)
+    }
+
+    /// `a.clients` query clients and the writer, each on a thread of its own.
+    fn start_clients(
+        a: &SoakArgs,
+        setup: &Setup,
+        shared: &Arc<Shared>,
+    ) -> Vec<std::thread::JoinHandle<()>> {
+        let bodies = Arc::new(setup.bodies.clone());
+        let written = Arc::new(setup.written.clone());
+        let mut threads = Vec::new();
+        for c in 0..a.clients {
+            let (shared, bodies) = (shared.clone(), bodies.clone());
+            threads.push(std::thread::spawn(move || {
+                query_client(&shared, &bodies, 17 + c as u64)
+            }));
+        }
+        let shared = shared.clone();
+        threads.push(std::thread::spawn(move || writer(&shared, &written)));
+        threads
+    }
+
+    /// After kill `kill`, once the writer is idle: the file must be the writes answered, or
+    /// those and the one in flight (which the ledger then settles); otherwise, the failure.
+    fn settle_kill(setup: &Setup, shared: &Shared, kill: u64) -> Result<Option<String>> {
+        let waited = Instant::now();
+        while !shared.writer_idle.load(Ordering::SeqCst) {
+            if waited.elapsed() > Duration::from_secs(60) {
+                bail!("the writer did not return within 60 s of a kill");
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        let file = RoomDatabase::load(&setup.path, &Device::flex())
+            .with_context(|| format!("kill {kill}: the file no longer loads"))?;
+        let states = &setup.states;
+        let mut l = shared.ledger.lock().unwrap_or_else(|e| e.into_inner());
+        let candidates: Vec<usize> = std::iter::once(l.images).chain(l.in_flight).collect();
+        let Some(&n) = candidates
+            .iter()
+            .find(|&&n| states[n].difference(&file).is_none())
+        else {
+            let d = states[l.images].difference(&file).unwrap_or_default();
+            return Ok(Some(format!(
+                "kill {kill}: the file is neither the {} image(s) answered nor the write in flight: {d}",
+                l.images
+            )));
+        };
+        if l.in_flight.is_some() {
+            if n == l.images {
+                l.dropped_unanswered += 1;
+            } else {
+                l.landed_unanswered += 1;
+            }
+        }
+        l.images = n;
+        l.in_flight = None;
+        Ok(None)
+    }
+
+    /// The file after the last life: what was answered, or that plus the write in flight; and
+    /// every write the service refused.
+    fn check_last_file(setup: &Setup, shared: &Shared, failures: &mut Vec<String>) -> Result<()> {
+        let file =
+            RoomDatabase::load(&setup.path, &Device::flex()).context("the file after the run")?;
         let l = shared.ledger.lock().unwrap_or_else(|e| e.into_inner());
         if failures.is_empty()
             && std::iter::once(l.images)
                 .chain(l.in_flight)
-                .all(|n| states[n].difference(&file).is_some())
+                .all(|n| setup.states[n].difference(&file).is_some())
         {
             failures.push(format!(
                 "the file after the run does not hold the {} image(s) answered",
@@ -468,7 +538,50 @@ mod with_service {
                 .iter()
                 .map(|w| format!("a write was refused: {w}")),
         );
+        Ok(())
+    }
 
+    /// The p99 latency over the steady part's first and last fifths (after a 2 s warm-up), and
+    /// with kills (after the steady part's `steady_s` seconds).
+    fn latency_p99s(latencies: &[(f64, f64)], steady_s: f64) -> [Option<f64>; 3] {
+        let warm = 2.0f64.min(steady_s / 2.0);
+        let fifth = (steady_s - warm) / 5.0;
+        let window = |from: f64, to: f64| {
+            p99(latencies
+                .iter()
+                .filter(|(t, _)| *t >= from && *t < to)
+                .map(|(_, ms)| *ms)
+                .collect())
+        };
+        let kills = window(steady_s, f64::INFINITY);
+        match fifth > 0.0 {
+            true => [
+                window(warm, warm + fifth),
+                window(steady_s - fifth, steady_s),
+                kills,
+            ],
+            false => [None, None, kills],
+        }
+    }
+
+    /// The soak's figures, printed and in its JSON; an error if anything was lost.
+    fn report(
+        a: &SoakArgs,
+        backend: &str,
+        device: &Device,
+        shared: &Shared,
+        lives: Lives,
+    ) -> Result<()> {
+        let Lives {
+            rss,
+            failures,
+            kills,
+            mut restart_ms,
+            life_end_rss,
+        } = lives;
+        let total = Duration::from_secs_f64(a.minutes * 60.0);
+        let steady = total.mul_f64(a.steady_share);
+        let l = shared.ledger.lock().unwrap_or_else(|e| e.into_inner());
         let latencies = shared
             .latencies
             .lock()
@@ -480,26 +593,8 @@ mod with_service {
             .unwrap_or_else(|e| e.into_inner())
             .clone();
         let ok = statuses.get(&200).copied().unwrap_or(0);
-        // p99 over the steady part's first and last fifths (after a 2 s warm-up).
-        let warm = 2.0f64.min(steady.as_secs_f64() / 2.0);
         let steady_s = steady.as_secs_f64();
-        let fifth = (steady_s - warm) / 5.0;
-        let window = |from: f64, to: f64| {
-            p99(latencies
-                .iter()
-                .filter(|(t, _)| *t >= from && *t < to)
-                .map(|(_, ms)| *ms)
-                .collect())
-        };
-        let (p99_first, p99_last) = if fifth > 0.0 {
-            (
-                window(warm, warm + fifth),
-                window(steady_s - fifth, steady_s),
-            )
-        } else {
-            (None, None)
-        };
-        let p99_kills = window(steady_s, f64::INFINITY);
+        let [p99_first, p99_last, p99_kills] = latency_p99s(&latencies, steady_s);
         // Memory after a third of the steady part (allocators and thread pools settle in the
         // first tens of seconds), against its end.
         let rss_warm = steady_s / 3.0;
