@@ -39,7 +39,7 @@ fn train_once<M: Measures>(
     train: impl FnOnce(&Bars) -> Result<Trained<M>>,
 ) -> Result<PathBuf> {
     if let Some(best) = finished {
-        println!("reusing {}", best.display());
+        crate::log::status!("reusing {}", best.display());
         return Ok(best);
     }
     let t = Instant::now();
@@ -287,146 +287,265 @@ fn refuse_foreign_folder(data: &std::path::Path) -> Result<()> {
     Ok(())
 }
 
+/// The three trainings' configurations: the GCN baseline, NetVLAD fine-tuned from k-means,
+/// and the geometry module's recommended recipe, on the world's buildings.
+struct Recipes {
+    gcn: ObjectTrainConfig,
+    tune: ObjectTrainConfig,
+    geometry: airloc_train::config::GeometryTrainConfig,
+}
+
+/// What the trainings wrote: each one's best checkpoint.
+struct Checkpoints {
+    gcn: PathBuf,
+    tuned: PathBuf,
+    geometry: PathBuf,
+}
+
 pub(crate) fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
     let start = Instant::now();
     let tiny = a.size == WorldSize::Tiny;
     let world_config = a.size.config(7);
-    let (epochs, ks) = match a.size {
-        WorldSize::Default => (a.epochs.unwrap_or(25), vec![1, 2, 3, 5, 10]),
-        WorldSize::Tiny => (a.epochs.unwrap_or(3), vec![1, 2, 3]),
-    };
+    let suffix = if tiny { "-tiny" } else { "" };
 
-    // 1. The world, unless the same one is there already.
     step(1, "synthetic world");
-    let world = match synth::read_world(&a.data) {
-        Ok(w) if w.is(&world_config) => {
-            println!("reusing {}", a.data.display());
-            w
-        }
-        Ok(_) => generate_world(&a.data, &world_config, start)?,
-        Err(_) => {
-            refuse_foreign_folder(&a.data)?;
-            generate_world(&a.data, &world_config, start)?
-        }
-    };
+    let world = open_world(&a.data, &world_config, start)?;
     let dataset = Dataset::open(&a.data)?;
     let mut train_scenes = dataset.load_all(&world.train_scenes)?;
     // Training chooses its epochs on the validation building; the test buildings are only
     // evaluated, and read one at a time when they are.
     let val_scenes = dataset.load_all(&world.val_scenes)?;
-    let val_source = airloc_infer::eval::FromDataset {
-        dataset: &dataset,
-        names: &world.val_scenes,
-    };
 
-    // 2. NetVLAD by k-means over the training buildings' database descriptors.
     step(2, "NetVLAD from k-means centroids");
-    let suffix = if tiny { "-tiny" } else { "" };
     let netvlad_path = a.checkpoints.join(format!("netvlad-kmeans{suffix}.bpk"));
-    let netvlad = if netvlad_path.is_file() {
-        println!("reusing {}", netvlad_path.display());
-        NetVlad::load(&netvlad_path, device)?
-    } else {
-        let t = Instant::now();
-        let m = init_netvlad(
-            &train_scenes,
-            world_config.database_images,
-            KMeans::default(),
-            device,
-        )?;
-        m.save(&netvlad_path)?;
-        crate::log::status!(
-            "wrote {} in {:.1} s",
-            netvlad_path.display(),
-            t.elapsed().as_secs_f64()
-        );
-        m
-    };
+    let netvlad = kmeans_netvlad(
+        &netvlad_path,
+        &train_scenes,
+        world_config.database_images,
+        device,
+    )?;
 
-    // 3. Three trainings on two threads, as each keeps about one core busy: the GCN baseline
-    // on one; NetVLAD fine-tuned from k-means (reported beside it; the tables use k-means),
-    // then the geometry module, on the other.
     step(
         3,
         "training the GCN | NetVLAD fine-tuning, then the geometry module (side by side)",
     );
-    let mut gcn_cfg: ObjectTrainConfig =
-        toml::from_str(OBJECTS_CONFIG).context("the built-in object-encoder configuration")?;
-    gcn_cfg.data = a.data.clone();
-    gcn_cfg.scenes = world.train_scenes.clone();
-    gcn_cfg.val_scenes = world.val_scenes.clone();
-    if tiny {
-        gcn_cfg.epochs = 1;
-    }
-    gcn_cfg.out = a.checkpoints.join(format!("objects_gcn{suffix}"));
-    let mut tune_cfg = gcn_cfg.clone();
-    tune_cfg.encoder = ObjectEncoder::Netvlad;
-    tune_cfg.netvlad = Some(netvlad_path.clone());
-    tune_cfg.adam.lr = 1e-4;
-    tune_cfg.out = a.checkpoints.join(format!("objects_netvlad{suffix}"));
-    let mut cfg = crate::train::recommended_file()?;
-    cfg.data = a.data.clone();
-    cfg.scenes = world.train_scenes.clone();
-    cfg.val_scenes = world.val_scenes.clone();
-    cfg.netvlad = Some(netvlad_path.clone());
-    cfg.epochs = epochs;
-    cfg.out = a.checkpoints.join(format!("geometry{suffix}"));
+    let recipes = recipes(&a, &world, &netvlad_path, suffix)?;
     // What the trainings need is drawn once and the scenes freed: the object encoders' pairs
     // (both encoders draw within the same limits), the training scenes without descriptors for
     // the geometry module, the validation building read again when geometry validates.
-    let object_data = ObjectData::of(&gcn_cfg, &train_scenes, &val_scenes);
+    let object_data = ObjectData::of(&recipes.gcn, &train_scenes, &val_scenes);
     drop(val_scenes);
     train_scenes
         .iter_mut()
         .for_each(SceneData::forget_descriptors);
-    let multi = crate::log::multi();
-    let train = &train_scenes[..];
-    let objects = |c: &ObjectTrainConfig| {
-        train_once(
-            c.encoder.name(),
-            c.run().finished(),
-            c.epochs,
-            &multi,
-            |bars| Ok(train_objects_on(c, &object_data, None, device, bars)?.run),
-        )
+    let val_source = airloc_infer::eval::FromDataset {
+        dataset: &dataset,
+        names: &world.val_scenes,
     };
-    let (gcn_path, tuned_path, best) = std::thread::scope(|s| -> Result<_> {
-        let gcn = s.spawn(|| objects(&gcn_cfg));
-        let other = objects(&tune_cfg).and_then(|tuned| {
-            let best = train_once(
-                "geometry",
-                cfg.run().finished(),
-                cfg.epochs,
-                &multi,
-                |bars| Ok(train_geometry_from(&cfg, train, &val_source, None, device, bars)?.run),
-            )?;
-            Ok((tuned, best))
-        });
-        let gcn = gcn
-            .join()
-            .map_err(|_| anyhow::anyhow!("the GCN's training thread panicked"))?;
-        let (tuned, best) = other?;
-        Ok((gcn?, tuned, best))
-    })?;
+    let trained = train_all(&recipes, &object_data, &train_scenes, &val_source, device)?;
+    drop(train_scenes);
 
-    // 4. Object re-identification of the three object encoders.
     step(4, "object re-identification");
-    let tuned = NetVlad::load(&tuned_path, device)?;
-    let margins = gcn_cfg.margins();
-    let gcn = Gcn::load(&gcn_path, device)?;
+    let gcn = Gcn::load(&trained.gcn, device)?;
+    let tuned = NetVlad::load(&trained.tuned, device)?;
     let encoders: [(&str, &(dyn EncodesObjects + Sync)); 4] = [
         ("k-means NetVLAD", &netvlad),
         ("fine-tuned NetVLAD", &tuned),
         ("trained GCN", &gcn),
         ("descriptor mean (no learning)", &DescriptorMean),
     ];
-    // Re-identification on the held-out and on the training buildings (the pairs training
-    // validates on): the gap is overfitting. The pairs are drawn a building at a time (what
-    // all at once gives), the training buildings dropped first. One job per set and encoder.
-    let limits = gcn_cfg.pair_limits();
-    drop(train_scenes);
-    drop(object_data.val);
-    let train_pairs = object_data.set;
+    let ObjectData {
+        set: train_pairs,
+        val,
+    } = object_data;
+    drop(val);
+    reidentification(
+        &encoders,
+        &recipes.gcn,
+        train_pairs,
+        &dataset,
+        &world,
+        device,
+    )?;
+    // The tables use the k-means NetVLAD, the fixed descriptor the world is calibrated with
+    // (as the paper's NetVLAD was not trained on Reloc110); fine-tuning is reported above.
+    println!(
+        "appearance and whole-image NetVLAD use the k-means NetVLAD ({}); fine-tuned: {}",
+        netvlad_path.display(),
+        trained.tuned.display()
+    );
+
+    step(5, "evaluation on the held-out buildings");
+    let geometry = Geometry::load(&trained.geometry, device)?;
+    let enc = Encoders::new(device.clone(), netvlad, Some(geometry), Some(gcn));
+    let ks = match tiny {
+        false => vec![1, 2, 3, 5, 10],
+        true => vec![1, 2, 3],
+    };
+    let opts = evaluate(
+        &a,
+        &enc,
+        &dataset,
+        &world,
+        ks,
+        &recipes,
+        &netvlad_path,
+        &trained,
+    )?;
+
+    step(
+        6,
+        "how sure: calibrated on the validation building, a quarter of the test rooms unknown",
+    );
+    verdicts(
+        &enc,
+        &dataset,
+        &world,
+        &opts.ks,
+        &a.results.join(format!("quickstart{suffix}_verdicts")),
+    )?;
+    println!(
+        "\nquickstart done in {:.1} s",
+        start.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+/// Step 1: the world in `data`, unless the same one is there already.
+fn open_world(
+    data: &std::path::Path,
+    config: &synth::WorldConfig,
+    start: Instant,
+) -> Result<synth::World> {
+    match synth::read_world(data) {
+        Ok(w) if w.is(config) => {
+            crate::log::status!("reusing {}", data.display());
+            Ok(w)
+        }
+        Ok(_) => generate_world(data, config, start),
+        Err(_) => {
+            refuse_foreign_folder(data)?;
+            generate_world(data, config, start)
+        }
+    }
+}
+
+/// Step 2: NetVLAD by k-means over the training buildings' database descriptors, unless
+/// `path` holds it already.
+fn kmeans_netvlad(
+    path: &std::path::Path,
+    train: &[SceneData],
+    database_images: usize,
+    device: &Device,
+) -> Result<NetVlad> {
+    if path.is_file() {
+        crate::log::status!("reusing {}", path.display());
+        return Ok(NetVlad::load(path, device)?);
+    }
+    let t = Instant::now();
+    let m = init_netvlad(train, database_images, KMeans::default(), device)?;
+    m.save(path)?;
+    crate::log::status!(
+        "wrote {} in {:.1} s",
+        path.display(),
+        t.elapsed().as_secs_f64()
+    );
+    Ok(m)
+}
+
+/// The quickstart's three recipes on `world`, their checkpoints under `a.checkpoints`.
+fn recipes(
+    a: &QuickstartArgs,
+    world: &synth::World,
+    netvlad: &std::path::Path,
+    suffix: &str,
+) -> Result<Recipes> {
+    let tiny = a.size == WorldSize::Tiny;
+    let mut gcn: ObjectTrainConfig =
+        toml::from_str(OBJECTS_CONFIG).context("the built-in object-encoder configuration")?;
+    gcn.data = a.data.clone();
+    gcn.scenes = world.train_scenes.clone();
+    gcn.val_scenes = world.val_scenes.clone();
+    if tiny {
+        gcn.epochs = 1;
+    }
+    gcn.out = a.checkpoints.join(format!("objects_gcn{suffix}"));
+    let mut tune = gcn.clone();
+    tune.encoder = ObjectEncoder::Netvlad;
+    tune.netvlad = Some(netvlad.to_path_buf());
+    tune.adam.lr = 1e-4;
+    tune.out = a.checkpoints.join(format!("objects_netvlad{suffix}"));
+    let mut geometry = crate::train::recommended_file()?;
+    geometry.data = a.data.clone();
+    geometry.scenes = world.train_scenes.clone();
+    geometry.val_scenes = world.val_scenes.clone();
+    geometry.netvlad = Some(netvlad.to_path_buf());
+    geometry.epochs = a.epochs.unwrap_or(if tiny { 3 } else { 25 });
+    geometry.out = a.checkpoints.join(format!("geometry{suffix}"));
+    Ok(Recipes {
+        gcn,
+        tune,
+        geometry,
+    })
+}
+
+/// Step 3: three trainings on two threads, as each keeps about one core busy: the GCN
+/// baseline on one; NetVLAD fine-tuned from k-means (reported beside it; the tables use
+/// k-means), then the geometry module, on the other.
+fn train_all(
+    r: &Recipes,
+    object_data: &ObjectData,
+    train: &[SceneData],
+    val: &airloc_infer::eval::FromDataset,
+    device: &Device,
+) -> Result<Checkpoints> {
+    let multi = crate::log::multi();
+    let objects = |c: &ObjectTrainConfig| {
+        train_once(
+            c.encoder.name(),
+            c.run().finished(),
+            c.epochs,
+            &multi,
+            |bars| Ok(train_objects_on(c, object_data, None, device, bars)?.run),
+        )
+    };
+    let cfg = &r.geometry;
+    std::thread::scope(|s| -> Result<_> {
+        let gcn = s.spawn(|| objects(&r.gcn));
+        let other = objects(&r.tune).and_then(|tuned| {
+            let best = train_once(
+                "geometry",
+                cfg.run().finished(),
+                cfg.epochs,
+                &multi,
+                |bars| Ok(train_geometry_from(cfg, train, val, None, device, bars)?.run),
+            )?;
+            Ok((tuned, best))
+        });
+        let gcn = gcn
+            .join()
+            .map_err(|_| anyhow::anyhow!("the GCN's training thread panicked"))?;
+        let (tuned, geometry) = other?;
+        Ok(Checkpoints {
+            gcn: gcn?,
+            tuned,
+            geometry,
+        })
+    })
+}
+
+/// Step 4: object re-identification of the object encoders on the held-out and on the
+/// training buildings (the pairs training validates on): the gap is overfitting.
+fn reidentification(
+    encoders: &[(&str, &(dyn EncodesObjects + Sync)); 4],
+    cfg: &ObjectTrainConfig,
+    train_pairs: PairSet,
+    dataset: &Dataset,
+    world: &synth::World,
+    device: &Device,
+) -> Result<()> {
+    // The held-out pairs are drawn a building at a time (what all at once gives).
+    let limits = cfg.pair_limits();
     let mut test_pairs = PairSet { rooms: Vec::new() };
     for name in &world.test_scenes {
         // The pairs read a room's first queries only: the others' descriptors stay on disk.
@@ -451,6 +570,7 @@ pub(crate) fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
         (0..jobs).filter(|j| j % n < 2).collect(),
         (0..jobs).filter(|j| j % n >= 2).collect(),
     ];
+    let margins = cfg.margins();
     let done =
         airloc_infer::threads::on_threads(2, airloc_infer::threads::for_device(device), |l| {
             lanes[l]
@@ -468,12 +588,10 @@ pub(crate) fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
         rates[j] = rate;
     }
     pb.finish_and_clear();
-    drop(sets);
-    let reid: Vec<&[f64]> = rates.chunks(encoders.len()).collect();
     for (row, which) in ["held-out", "training"].into_iter().enumerate() {
         let parts: Vec<String> = encoders
             .iter()
-            .zip(reid[row])
+            .zip(&rates[row * n..(row + 1) * n])
             .map(|((name, _), r)| format!("{name} {:.2}%", 100.0 * r))
             .collect();
         println!(
@@ -481,38 +599,46 @@ pub(crate) fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
             parts.join(", ")
         );
     }
-    // The tables use the k-means NetVLAD, the fixed descriptor the world is calibrated with
-    // (as the paper's NetVLAD was not trained on Reloc110); fine-tuning is reported above.
-    println!(
-        "appearance and whole-image NetVLAD use the k-means NetVLAD ({}); fine-tuned: {}",
-        netvlad_path.display(),
-        tuned_path.display()
-    );
+    Ok(())
+}
 
-    let geometry = Geometry::load(&best, device)?;
-
-    // 5. Every method with these weights, on the held-out buildings.
-    step(5, "evaluation on the held-out buildings");
-    let enc = Encoders::new(device.clone(), netvlad, Some(geometry), Some(gcn));
+/// Step 5: every method with these weights on the held-out buildings, printed beside the
+/// paper, its JSON and plots written; returns the options evaluated with.
+#[allow(clippy::too_many_arguments)]
+fn evaluate(
+    a: &QuickstartArgs,
+    enc: &Encoders,
+    dataset: &Dataset,
+    world: &synth::World,
+    ks: Vec<usize>,
+    recipes: &Recipes,
+    netvlad: &std::path::Path,
+    trained: &Checkpoints,
+) -> Result<EvalOptions> {
+    let tiny = a.size == WorldSize::Tiny;
+    let suffix = if tiny { "-tiny" } else { "" };
     let opts = EvalOptions {
         ks,
-        methods: Method::available(&enc),
+        methods: Method::available(enc),
         // The paper's ensemble first (the tables' main rows), then the sweeps of Tables V, VI;
         // the ensemble training chose on validation is among them.
         ensembles: airloc_infer::paper::ensemble_grid(),
         ..EvalOptions::default()
     };
-    let chosen_path = cfg.out.join(airloc_train::geometry::ENSEMBLE_FILE);
+    let chosen_path = recipes
+        .geometry
+        .out
+        .join(airloc_train::geometry::ENSEMBLE_FILE);
     let chosen = airloc_train::geometry::ChosenEnsemble::read(&chosen_path).ok();
     let pb = crate::log::bar(0).with_style(
         ProgressStyle::with_template("queries [{bar:40}] {pos}/{len} {elapsed_precise}")
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
     let scenes = airloc_infer::eval::FromDataset {
-        dataset: &dataset,
+        dataset,
         names: &world.test_scenes,
     };
-    let report = evaluate_scenes(&enc, &scenes, &opts, &|d, total| {
+    let report = evaluate_scenes(enc, &scenes, &opts, &|d, total| {
         pb.set_length(total as u64);
         pb.set_position(d as u64)
     })?;
@@ -524,8 +650,12 @@ pub(crate) fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
     print_beside_paper(&report, &opts, !tiny);
     let json = a.results.join(format!("quickstart{suffix}.json"));
     let png = a.results.join(format!("quickstart{suffix}_pr.png"));
-    let mut produced =
-        crate::json::Produced::of(&netvlad_path, Some(&best), Some(&gcn_path), &report)?;
+    let mut produced = crate::json::Produced::of(
+        netvlad,
+        Some(&trained.geometry),
+        Some(&trained.gcn),
+        &report,
+    )?;
     produced.chosen_ensemble = chosen;
     crate::json::write_document(&json, &produced)?;
     crate::log::status!("wrote {}", json.display());
@@ -537,20 +667,5 @@ pub(crate) fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
         }
         Err(e) => tracing::warn!("{e}"),
     }
-    step(
-        6,
-        "how sure: calibrated on the validation building, a quarter of the test rooms unknown",
-    );
-    verdicts(
-        &enc,
-        &dataset,
-        &world,
-        &opts.ks,
-        &a.results.join(format!("quickstart{suffix}_verdicts")),
-    )?;
-    println!(
-        "\nquickstart done in {:.1} s",
-        start.elapsed().as_secs_f64()
-    );
-    Ok(())
+    Ok(opts)
 }
