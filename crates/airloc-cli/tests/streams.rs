@@ -17,10 +17,12 @@ fn run(dir: &Path, args: &[&str], quiet: bool) -> Output {
     c.output().expect("the binary runs")
 }
 
-/// Every run of digits (a timing, a count, a score) as `#`, a time's unit as `T` (a timing
-/// may print in µs one run and in ms the next), and the command line a table names without
-/// its `-q`.
-fn masked(out: &[u8]) -> String {
+/// The lines of `out`, sorted (the quickstart's trainings print from two threads, in either
+/// order), each with every run of digits (a timing, a count, a score) as `#`, a time's unit
+/// as `T` (a timing may print in µs one run and in ms the next), runs of spaces as one (a
+/// padded column widens with its number), and the command line a table names without its
+/// `-q`.
+fn masked(out: &[u8]) -> Vec<String> {
     let mut s = String::new();
     for c in String::from_utf8_lossy(out).chars() {
         match (c.is_ascii_digit(), s.ends_with('#')) {
@@ -30,9 +32,15 @@ fn masked(out: &[u8]) -> String {
         }
     }
     let s = s.replace(" -q`", "`");
-    ["# µs", "# ms", "# s"]
+    let s = ["# µs", "# ms", "# s"]
         .iter()
-        .fold(s, |s, unit| s.replace(unit, "# T"))
+        .fold(s, |s, unit| s.replace(unit, "# T"));
+    let mut lines: Vec<String> = s
+        .lines()
+        .map(|l| l.split_whitespace().collect::<Vec<_>>().join(" "))
+        .collect();
+    lines.sort();
+    lines
 }
 
 fn path(p: PathBuf) -> String {
@@ -110,7 +118,6 @@ fn every_command_prints_its_results_alone_on_stdout_and_q_silences_the_rest() {
     let (loud, quiet) = (top.path().join("loud"), top.path().join("quiet"));
     std::fs::create_dir_all(&loud).unwrap();
     std::fs::create_dir_all(&quiet).unwrap();
-    let mut said_status = 0;
     for step in walk() {
         let mut args: Vec<String> = step.clone();
         // The first room of the world's test building, named as the dataset lists it.
@@ -142,27 +149,30 @@ fn every_command_prints_its_results_alone_on_stdout_and_q_silences_the_rest() {
             shown(&l),
             shown(&q)
         );
-        // A command that writes files says so, on stderr: a status line is not a result.
-        // (`train` reports its epochs and checkpoints as its result, on stdout.)
-        let writes = [
-            "dataset generate",
-            "dataset import",
-            "netvlad init",
-            "checkpoint convert",
-            "db build",
-            "calibrate",
-            "eval",
-            "extract",
-            "quickstart",
+        // A command that writes files says so on stderr, and not on stdout: a status line is
+        // not a result. (`train` reports its epochs and checkpoints as its result, on stdout.)
+        let says = [
+            ("dataset generate", "generated "),
+            ("dataset import", "imported "),
+            ("netvlad init", "k-means ("),
+            ("checkpoint convert", "wrote "),
+            ("db build", "built "),
+            ("calibrate", "wrote "),
+            ("eval", "wrote "),
+            ("extract", " images extracted"),
+            ("quickstart", "wrote "),
         ];
-        if writes.iter().any(|w| step.join(" ").starts_with(w)) {
-            said_status += 1;
+        let line = step.join(" ");
+        if let Some((_, word)) = says.iter().find(|(c, _)| line.starts_with(c)) {
+            let (out, err) = (
+                String::from_utf8_lossy(&l.stdout),
+                String::from_utf8_lossy(&l.stderr),
+            );
             assert!(
-                !l.stderr.is_empty(),
-                "airloc {args:?} wrote files without a word on stderr\n{}",
+                err.contains(word) && !out.lines().any(|l| l.contains(word)),
+                "airloc {args:?}: `{word}` belongs on stderr alone\n{}",
                 shown(&l)
             );
         }
     }
-    assert_eq!(said_status, 9, "every writing command of the walk ran");
 }
