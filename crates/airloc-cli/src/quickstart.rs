@@ -290,9 +290,39 @@ fn refuse_foreign_folder(data: &std::path::Path) -> Result<()> {
 /// The three trainings' configurations: the GCN baseline, NetVLAD fine-tuned from k-means,
 /// and the geometry module's recommended recipe, on the world's buildings.
 struct Recipes {
+    /// The k-means NetVLAD the tables use and the fine-tuning starts from.
+    netvlad: PathBuf,
     gcn: ObjectTrainConfig,
     tune: ObjectTrainConfig,
     geometry: airloc_train::config::GeometryTrainConfig,
+}
+
+/// What a world size decides for the quickstart: its files' suffix, the K of its tables and
+/// the object encoders' and the geometry module's epochs (unless `--epochs`).
+struct Plan {
+    suffix: &'static str,
+    ks: Vec<usize>,
+    object_epochs: Option<usize>,
+    geometry_epochs: usize,
+}
+
+impl Plan {
+    fn of(size: WorldSize) -> Plan {
+        match size {
+            WorldSize::Default => Plan {
+                suffix: "",
+                ks: vec![1, 2, 3, 5, 10],
+                object_epochs: None,
+                geometry_epochs: 25,
+            },
+            WorldSize::Tiny => Plan {
+                suffix: "-tiny",
+                ks: vec![1, 2, 3],
+                object_epochs: Some(1),
+                geometry_epochs: 3,
+            },
+        }
+    }
 }
 
 /// What the trainings wrote: each one's best checkpoint.
@@ -304,9 +334,9 @@ struct Checkpoints {
 
 pub(crate) fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
     let start = Instant::now();
-    let tiny = a.size == WorldSize::Tiny;
+    let plan = Plan::of(a.size);
     let world_config = a.size.config(7);
-    let suffix = if tiny { "-tiny" } else { "" };
+    let suffix = plan.suffix;
 
     step(1, "synthetic world");
     let world = open_world(&a.data, &world_config, start)?;
@@ -329,7 +359,7 @@ pub(crate) fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
         3,
         "training the GCN | NetVLAD fine-tuning, then the geometry module (side by side)",
     );
-    let recipes = recipes(&a, &world, &netvlad_path, suffix)?;
+    let recipes = recipes(&a, &world, &netvlad_path, &plan)?;
     // What the trainings need is drawn once and the scenes freed: the object encoders' pairs
     // (both encoders draw within the same limits), the training scenes without descriptors for
     // the geometry module, the validation building read again when geometry validates.
@@ -378,20 +408,7 @@ pub(crate) fn run(a: QuickstartArgs, device: &Device) -> Result<()> {
     step(5, "evaluation on the held-out buildings");
     let geometry = Geometry::load(&trained.geometry, device)?;
     let enc = Encoders::new(device.clone(), netvlad, Some(geometry), Some(gcn));
-    let ks = match tiny {
-        false => vec![1, 2, 3, 5, 10],
-        true => vec![1, 2, 3],
-    };
-    let opts = evaluate(
-        &a,
-        &enc,
-        &dataset,
-        &world,
-        ks,
-        &recipes,
-        &netvlad_path,
-        &trained,
-    )?;
+    let opts = evaluate(&a, &enc, &dataset, &world, &plan, &recipes, &trained)?;
 
     step(
         6,
@@ -458,16 +475,16 @@ fn recipes(
     a: &QuickstartArgs,
     world: &synth::World,
     netvlad: &std::path::Path,
-    suffix: &str,
+    plan: &Plan,
 ) -> Result<Recipes> {
-    let tiny = a.size == WorldSize::Tiny;
+    let suffix = plan.suffix;
     let mut gcn: ObjectTrainConfig =
         toml::from_str(OBJECTS_CONFIG).context("the built-in object-encoder configuration")?;
     gcn.data = a.data.clone();
     gcn.scenes = world.train_scenes.clone();
     gcn.val_scenes = world.val_scenes.clone();
-    if tiny {
-        gcn.epochs = 1;
+    if let Some(epochs) = plan.object_epochs {
+        gcn.epochs = epochs;
     }
     gcn.out = a.checkpoints.join(format!("objects_gcn{suffix}"));
     let mut tune = gcn.clone();
@@ -480,9 +497,10 @@ fn recipes(
     geometry.scenes = world.train_scenes.clone();
     geometry.val_scenes = world.val_scenes.clone();
     geometry.netvlad = Some(netvlad.to_path_buf());
-    geometry.epochs = a.epochs.unwrap_or(if tiny { 3 } else { 25 });
+    geometry.epochs = a.epochs.unwrap_or(plan.geometry_epochs);
     geometry.out = a.checkpoints.join(format!("geometry{suffix}"));
     Ok(Recipes {
+        netvlad: netvlad.to_path_buf(),
         gcn,
         tune,
         geometry,
@@ -604,21 +622,18 @@ fn reidentification(
 
 /// Step 5: every method with these weights on the held-out buildings, printed beside the
 /// paper, its JSON and plots written; returns the options evaluated with.
-#[allow(clippy::too_many_arguments)]
 fn evaluate(
     a: &QuickstartArgs,
     enc: &Encoders,
     dataset: &Dataset,
     world: &synth::World,
-    ks: Vec<usize>,
+    plan: &Plan,
     recipes: &Recipes,
-    netvlad: &std::path::Path,
     trained: &Checkpoints,
 ) -> Result<EvalOptions> {
-    let tiny = a.size == WorldSize::Tiny;
-    let suffix = if tiny { "-tiny" } else { "" };
+    let suffix = plan.suffix;
     let opts = EvalOptions {
-        ks,
+        ks: plan.ks.clone(),
         methods: Method::available(enc),
         // The paper's ensemble first (the tables' main rows), then the sweeps of Tables V, VI;
         // the ensemble training chose on validation is among them.
@@ -647,11 +662,11 @@ fn evaluate(
     if let Some(c) = &chosen {
         crate::reloc::print_chosen(&report, &opts, c, &chosen_path);
     }
-    print_beside_paper(&report, &opts, !tiny);
+    print_beside_paper(&report, &opts, a.size == WorldSize::Default);
     let json = a.results.join(format!("quickstart{suffix}.json"));
     let png = a.results.join(format!("quickstart{suffix}_pr.png"));
     let mut produced = crate::json::Produced::of(
-        netvlad,
+        &recipes.netvlad,
         Some(&trained.geometry),
         Some(&trained.gcn),
         &report,

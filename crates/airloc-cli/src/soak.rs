@@ -457,14 +457,15 @@ mod with_service {
         Ok(lives)
     }
 
-    /// `a.clients` query clients and the writer, each on a thread of its own.
+    /// `a.clients` query clients and the writer, each on a thread of its own, given the
+    /// setup's query bodies and written images.
     fn start_clients(
         a: &SoakArgs,
-        setup: &Setup,
+        setup: &mut Setup,
         shared: &Arc<Shared>,
     ) -> Vec<std::thread::JoinHandle<()>> {
-        let bodies = Arc::new(setup.bodies.clone());
-        let written = Arc::new(setup.written.clone());
+        let bodies = Arc::new(std::mem::take(&mut setup.bodies));
+        let written = Arc::new(std::mem::take(&mut setup.written));
         let mut threads = Vec::new();
         for c in 0..a.clients {
             let (shared, bodies) = (shared.clone(), bodies.clone());

@@ -5,16 +5,15 @@
 //! the status lines went.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Output;
+
+mod common;
+use common::{airloc_in, config};
 
 /// `airloc args` run in `dir`, with `-q` when `quiet`.
 fn run(dir: &Path, args: &[&str], quiet: bool) -> Output {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_airloc"));
-    c.current_dir(dir).args(args).env_remove("RUST_LOG");
-    if quiet {
-        c.arg("-q");
-    }
-    c.output().expect("the binary runs")
+    let quiet_args: Vec<&str> = args.iter().copied().chain(["-q"]).collect();
+    airloc_in(dir, if quiet { &quiet_args } else { args })
 }
 
 /// The lines of `out`, sorted (the quickstart's trainings print from two threads, in either
@@ -104,12 +103,6 @@ fn walk() -> Vec<Vec<String>> {
         .iter()
         .map(|s| s.split_whitespace().map(String::from).collect())
         .collect()
-}
-
-fn config(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("../../configs")
-        .join(name)
 }
 
 #[test]

@@ -5,7 +5,7 @@
 use airloc_model::Checkpoint;
 use std::path::{Path, PathBuf};
 mod common;
-use common::{airloc, failed, text};
+use common::{airloc, config, failed, text};
 
 use airloc_data::scene::SceneData;
 use airloc_model::state::StateDict;
@@ -13,12 +13,6 @@ use airloc_model::{Device, Geometry, NetVlad};
 
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
-}
-
-fn config(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("../../configs")
-        .join(name)
 }
 
 fn ok(args: &[&str]) -> String {

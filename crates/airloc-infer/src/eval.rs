@@ -884,8 +884,10 @@ impl SceneWork<'_> {
 /// The lists a calibration samples a query of building `scene` in, among `rooms` pooled from
 /// `blocks` (one range of rooms per building; none for a single list): its room (`truth`) with
 /// the next 3 and 4 of its building's rooms, its building's rooms, then one more building's
-/// rooms at a time, in building order, up to all `rooms`. (Lists that double in length
-/// instead were tried twice on validation worlds: at 1,000 rooms they accept fewer answers.)
+/// rooms at a time, in building order, up to all `rooms`. The small lists exist only where
+/// the building holds the query's room and more rooms than the list. (Lists that double in
+/// length instead were tried twice on validation worlds: at 1,000 rooms and K = 3 they accept
+/// fewer answers.)
 fn ladder(
     blocks: &[Range<usize>],
     scene: usize,

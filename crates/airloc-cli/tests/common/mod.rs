@@ -6,12 +6,25 @@ use std::process::{Command, Output};
 
 /// Run the `airloc` binary built for these tests.
 pub fn airloc(args: &[&str]) -> Output {
+    airloc_in(Path::new("."), args)
+}
+
+/// [`airloc`] run in `dir`, where relative paths start.
+pub fn airloc_in(dir: &Path, args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_airloc"))
+        .current_dir(dir)
         .args(args)
         // The log lines tests read are the default filter's.
         .env_remove("RUST_LOG")
         .output()
         .expect("the binary runs")
+}
+
+/// A configuration of the repository's `configs/`.
+pub fn config(name: &str) -> std::path::PathBuf {
+    std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../../configs")
+        .join(name)
 }
 
 /// Its stdout and stderr, for messages and assertions.
